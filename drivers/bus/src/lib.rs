@@ -1,0 +1,666 @@
+//! agvloc's shared-memory bus: the topics and payloads of SPEC §2 over iceoryx2, typed
+//! publisher and subscriber handles, and the one host clock every message is stamped with.
+//!
+//! A [`Bus`] is one iceoryx2 node in one *domain* (an iceoryx2 prefix, so that test runs and a
+//! deployed system never see each other). Handles are typed by topic: a node writes
+//! `bus.publisher::<FusionPoseTopic>()` and the service name, payload type and QoS come from the
+//! topic. Production uses `ipc::Service` (between processes); unit tests use `local::Service`.
+#![deny(unsafe_code)]
+
+pub mod clock;
+pub mod payload;
+pub mod topic;
+pub mod wire;
+
+use clock::Clock;
+use iceoryx2::port::publisher::Publisher as IoxPublisher;
+use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use payload::{FrameHeader, MsgHeader};
+use std::marker::PhantomData;
+use std::sync::Arc;
+use std::time::Duration;
+use topic::{CameraFrameTopic, Qos, Topic};
+
+pub use iceoryx2::prelude::{ipc, local};
+pub use iceoryx2::service::Service as ServiceKind;
+
+/// The domain used when none is given: `AGVLOC_BUS_DOMAIN`, else `agvloc`.
+pub fn default_domain() -> String {
+    std::env::var("AGVLOC_BUS_DOMAIN").unwrap_or_else(|_| "agvloc".to_owned())
+}
+
+/// Errors of the bus, each naming the topic it happened on.
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    /// The domain name cannot be used as a file-name prefix.
+    #[error("bus domain {0:?} is invalid: use 1–32 letters, digits, '-' or '_'")]
+    InvalidDomain(String),
+    /// The iceoryx2 node could not be created.
+    #[error("cannot create the bus node in domain {domain:?}: {reason}")]
+    Node {
+        /// The domain.
+        domain: String,
+        /// What iceoryx2 said.
+        reason: String,
+    },
+    /// The service of a topic could not be opened or created (for example: another program
+    /// created it with another payload type or smaller QoS).
+    #[error("topic {topic}: cannot open or create the service: {reason}")]
+    Service {
+        /// The topic.
+        topic: &'static str,
+        /// What iceoryx2 said.
+        reason: String,
+    },
+    /// A publisher or subscriber port could not be created (too many of them, out of memory).
+    #[error("topic {topic}: cannot create a {port}: {reason}")]
+    Port {
+        /// The topic.
+        topic: &'static str,
+        /// "publisher" or "subscriber".
+        port: &'static str,
+        /// What iceoryx2 said.
+        reason: String,
+    },
+    /// A message could not be loaned or sent.
+    #[error("topic {topic}: publish failed: {reason}")]
+    Publish {
+        /// The topic.
+        topic: &'static str,
+        /// What iceoryx2 said.
+        reason: String,
+    },
+    /// A message could not be received.
+    #[error("topic {topic}: receive failed: {reason}")]
+    Receive {
+        /// The topic.
+        topic: &'static str,
+        /// What iceoryx2 said.
+        reason: String,
+    },
+    /// A frame's pixels do not match its header or exceed the publisher's capacity.
+    #[error("camera/frame: {0}")]
+    BadFrame(String),
+    /// Services could not be listed.
+    #[error("cannot list the services of domain {domain:?}: {reason}")]
+    List {
+        /// The domain.
+        domain: String,
+        /// What iceoryx2 said.
+        reason: String,
+    },
+    /// The process was asked to stop (SIGINT, SIGTERM).
+    #[error("interrupted by a termination signal")]
+    Interrupted,
+}
+
+fn config_for(domain: &str) -> Result<Config, BusError> {
+    let valid = !domain.is_empty()
+        && domain.len() <= 32
+        && domain
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+    if !valid {
+        return Err(BusError::InvalidDomain(domain.to_owned()));
+    }
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(format!("agvloc_{domain}_").as_bytes())
+        .map_err(|_| BusError::InvalidDomain(domain.to_owned()))?;
+    Ok(config)
+}
+
+type PortFactoryOf<S, P, H> =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, P, H>;
+
+/// Applies a topic's QoS to a service builder, every setting stated.
+fn with_qos<P, H, S>(
+    b: iceoryx2::service::builder::publish_subscribe::Builder<P, H, S>,
+    qos: Qos,
+) -> iceoryx2::service::builder::publish_subscribe::Builder<P, H, S>
+where
+    P: std::fmt::Debug + IceoryxSend + ?Sized,
+    H: std::fmt::Debug + ZeroCopySend,
+    S: ServiceKind,
+{
+    b.history_size(qos.history)
+        .subscriber_max_buffer_size(qos.buffer)
+        .enable_safe_overflow(qos.safe_overflow)
+        .max_publishers(qos.max_publishers)
+        .max_subscribers(qos.max_subscribers)
+        .subscriber_max_borrowed_samples(2)
+}
+
+/// A topic as `agvloc bus list` shows it.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct TopicInfo {
+    /// Service name.
+    pub name: String,
+    /// Processes (iceoryx2 nodes) attached, alive or not yet cleaned up.
+    pub nodes: usize,
+    /// Payload type name.
+    pub payload_type: String,
+}
+
+/// One node on the bus, with its clock.
+pub struct Bus<S: ServiceKind = ipc::Service> {
+    node: Node<S>,
+    clock: Arc<dyn Clock>,
+    domain: String,
+}
+
+impl<S: ServiceKind> Bus<S> {
+    /// Joins `domain` as a node called `name`, stamping messages with `clock`.
+    pub fn open(domain: &str, name: &str, clock: Arc<dyn Clock>) -> Result<Self, BusError> {
+        let config = config_for(domain)?;
+        let node_err = |reason: String| BusError::Node {
+            domain: domain.to_owned(),
+            reason,
+        };
+        let node_name = NodeName::new(name).map_err(|e| node_err(format!("node name: {e:?}")))?;
+        let node = NodeBuilder::new()
+            .config(&config)
+            .name(&node_name)
+            .create::<S>()
+            .map_err(|e| node_err(format!("{e:?}")))?;
+        Ok(Self {
+            node,
+            clock,
+            domain: domain.to_owned(),
+        })
+    }
+
+    /// The domain this node is in.
+    pub fn domain(&self) -> &str {
+        &self.domain
+    }
+
+    /// The clock messages are stamped with.
+    pub fn clock(&self) -> &Arc<dyn Clock> {
+        &self.clock
+    }
+
+    /// Sleeps up to `timeout`, returning [`BusError::Interrupted`] once a termination signal
+    /// arrived.
+    pub fn wait(&self, timeout: Duration) -> Result<(), BusError> {
+        self.node.wait(timeout).map_err(|_| BusError::Interrupted)
+    }
+
+    /// Releases the resources of nodes whose process died (their ports, the samples they held)
+    /// and returns how many were cleaned up.
+    pub fn cleanup_dead_nodes(&self) -> u64 {
+        self.node.try_cleanup_dead_nodes().cleanups
+    }
+
+    fn service_name(topic: &'static str) -> Result<ServiceName, BusError> {
+        ServiceName::new(topic).map_err(|e| BusError::Service {
+            topic,
+            reason: format!("{e:?}"),
+        })
+    }
+
+    fn open_err<E: std::fmt::Debug>(topic: &'static str) -> impl FnOnce(E) -> BusError {
+        move |e| BusError::Service {
+            topic,
+            reason: format!("{e:?}"),
+        }
+    }
+
+    fn port_err<E: std::fmt::Debug>(
+        topic: &'static str,
+        port: &'static str,
+    ) -> impl FnOnce(E) -> BusError {
+        move |e| BusError::Port {
+            topic,
+            port,
+            reason: format!("{e:?}"),
+        }
+    }
+
+    fn fixed_service<T: Topic>(&self) -> Result<PortFactoryOf<S, T::Payload, MsgHeader>, BusError> {
+        let builder = self
+            .node
+            .service_builder(&Self::service_name(T::NAME)?)
+            .publish_subscribe::<T::Payload>()
+            .user_header::<MsgHeader>();
+        with_qos(builder, T::QOS)
+            .open_or_create()
+            .map_err(Self::open_err(T::NAME))
+    }
+
+    fn frame_service(&self) -> Result<PortFactoryOf<S, [u8], FrameHeader>, BusError> {
+        let builder = self
+            .node
+            .service_builder(&Self::service_name(CameraFrameTopic::NAME)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<FrameHeader>();
+        with_qos(builder, CameraFrameTopic::QOS)
+            .open_or_create()
+            .map_err(Self::open_err(CameraFrameTopic::NAME))
+    }
+
+    /// A publisher on topic `T`.
+    pub fn publisher<T: Topic>(&self) -> Result<Publisher<S, T>, BusError> {
+        let service = self.fixed_service::<T>()?;
+        let port = service
+            .publisher_builder()
+            .max_loaned_samples(2)
+            .create()
+            .map_err(Self::port_err(T::NAME, "publisher"))?;
+        Ok(Publisher {
+            port,
+            service,
+            seq: 0,
+            clock: self.clock.clone(),
+            _topic: PhantomData,
+        })
+    }
+
+    /// A subscriber on topic `T`; it receives the topic's history on joining.
+    pub fn subscriber<T: Topic>(&self) -> Result<Subscriber<S, T>, BusError> {
+        let port = self
+            .fixed_service::<T>()?
+            .subscriber_builder()
+            .create()
+            .map_err(Self::port_err(T::NAME, "subscriber"))?;
+        Ok(Subscriber {
+            port,
+            _topic: PhantomData,
+        })
+    }
+
+    /// A publisher of `camera/frame` for frames of at most `max_bytes` pixel bytes.
+    pub fn frame_publisher(&self, max_bytes: usize) -> Result<FramePublisher<S>, BusError> {
+        let service = self.frame_service()?;
+        let port = service
+            .publisher_builder()
+            .initial_max_slice_len(max_bytes)
+            .max_loaned_samples(2)
+            .create()
+            .map_err(Self::port_err(CameraFrameTopic::NAME, "publisher"))?;
+        Ok(FramePublisher {
+            port,
+            service,
+            max_bytes,
+            seq: 0,
+            clock: self.clock.clone(),
+        })
+    }
+
+    /// A subscriber of `camera/frame`.
+    pub fn frame_subscriber(&self) -> Result<FrameSubscriber<S>, BusError> {
+        let port = self
+            .frame_service()?
+            .subscriber_builder()
+            .create()
+            .map_err(Self::port_err(CameraFrameTopic::NAME, "subscriber"))?;
+        Ok(FrameSubscriber { port })
+    }
+
+    /// The services that exist in `domain`, by name.
+    pub fn list(domain: &str) -> Result<Vec<TopicInfo>, BusError> {
+        let config = config_for(domain)?;
+        let mut out = Vec::new();
+        S::list(&config, |details| {
+            let s = &details.static_details;
+            if let iceoryx2::service::static_config::messaging_pattern::MessagingPattern::PublishSubscribe(ps) =
+                s.messaging_pattern()
+            {
+                out.push(TopicInfo {
+                    name: s.name().to_string(),
+                    nodes: details.dynamic_details.as_ref().map_or(0, |d| d.nodes.len()),
+                    payload_type: ps.message_type_details().payload.type_name().to_string(),
+                });
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|e| BusError::List {
+            domain: domain.to_owned(),
+            reason: format!("{e:?}"),
+        })?;
+        out.sort_by(|a, b| a.name.cmp(&b.name));
+        Ok(out)
+    }
+}
+
+/// A message as received: header and a copy of the payload.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Message<P> {
+    /// Sequence number and times.
+    pub header: MsgHeader,
+    /// The payload.
+    pub payload: P,
+}
+
+/// A typed publisher of topic `T`.
+pub struct Publisher<S: ServiceKind, T: Topic> {
+    port: IoxPublisher<S, T::Payload, MsgHeader>,
+    service: PortFactoryOf<S, T::Payload, MsgHeader>,
+    seq: u64,
+    clock: Arc<dyn Clock>,
+    _topic: PhantomData<T>,
+}
+
+impl<S: ServiceKind, T: Topic> Publisher<S, T> {
+    /// Publishes `payload` describing an event at `t_event_ns`; the sequence number and publish
+    /// time are filled in. Returns the header sent.
+    pub fn publish(
+        &mut self,
+        t_event_ns: u64,
+        payload: &T::Payload,
+    ) -> Result<MsgHeader, BusError> {
+        let header = MsgHeader {
+            seq: self.seq,
+            t_event_ns,
+            t_publish_ns: self.clock.now_ns(),
+        };
+        self.publish_with_header(header, payload)?;
+        Ok(header)
+    }
+
+    /// Publishes with a header given whole (replay re-publishes recorded headers unchanged).
+    pub fn publish_with_header(
+        &mut self,
+        header: MsgHeader,
+        payload: &T::Payload,
+    ) -> Result<(), BusError> {
+        let err = |e: String| BusError::Publish {
+            topic: T::NAME,
+            reason: e,
+        };
+        let mut sample = self.port.loan_uninit().map_err(|e| err(format!("{e:?}")))?;
+        *sample.user_header_mut() = header;
+        sample
+            .write_payload(*payload)
+            .send()
+            .map_err(|e| err(format!("{e:?}")))?;
+        self.seq = header.seq.wrapping_add(1);
+        Ok(())
+    }
+
+    /// Subscribers currently connected to the topic.
+    pub fn subscribers(&self) -> usize {
+        self.service.dynamic_config().number_of_subscribers()
+    }
+
+    /// Connects subscribers that joined since the last send and hands them the history; a
+    /// publisher loop calls it while it has nothing to send.
+    pub fn update_connections(&self) -> Result<(), BusError> {
+        self.port
+            .update_connections()
+            .map_err(|e| BusError::Publish {
+                topic: T::NAME,
+                reason: format!("{e:?}"),
+            })
+    }
+}
+
+/// A typed subscriber of topic `T`.
+pub struct Subscriber<S: ServiceKind, T: Topic> {
+    port: IoxSubscriber<S, T::Payload, MsgHeader>,
+    _topic: PhantomData<T>,
+}
+
+impl<S: ServiceKind, T: Topic> Subscriber<S, T> {
+    /// The oldest unread message, if any.
+    pub fn receive(&self) -> Result<Option<Message<T::Payload>>, BusError> {
+        let sample = self.port.receive().map_err(|e| BusError::Receive {
+            topic: T::NAME,
+            reason: format!("{e:?}"),
+        })?;
+        Ok(sample.map(|s| Message {
+            header: *s.user_header(),
+            payload: *s.payload(),
+        }))
+    }
+}
+
+/// The publisher of `camera/frame`.
+pub struct FramePublisher<S: ServiceKind> {
+    port: IoxPublisher<S, [u8], FrameHeader>,
+    service: PortFactoryOf<S, [u8], FrameHeader>,
+    max_bytes: usize,
+    seq: u64,
+    clock: Arc<dyn Clock>,
+}
+
+impl<S: ServiceKind> FramePublisher<S> {
+    /// Copies `pixels` once into shared memory and publishes them with `header`; the header's
+    /// sequence number and publish time are filled in (the publish time is taken after the
+    /// copy, just before the send). Returns the header sent.
+    pub fn publish(
+        &mut self,
+        mut header: FrameHeader,
+        pixels: &[u8],
+    ) -> Result<FrameHeader, BusError> {
+        header.msg.seq = self.seq;
+        self.publish_inner(header, pixels, true)
+    }
+
+    /// Publishes with a header given whole (replay).
+    pub fn publish_with_header(
+        &mut self,
+        header: FrameHeader,
+        pixels: &[u8],
+    ) -> Result<FrameHeader, BusError> {
+        self.publish_inner(header, pixels, false)
+    }
+
+    fn publish_inner(
+        &mut self,
+        mut header: FrameHeader,
+        pixels: &[u8],
+        stamp: bool,
+    ) -> Result<FrameHeader, BusError> {
+        match header.frame_bytes() {
+            Some(n) if n == pixels.len() => {}
+            Some(n) => {
+                return Err(BusError::BadFrame(format!(
+                    "header says {}x{} ({n} bytes) but {} pixel bytes were given",
+                    header.width,
+                    header.height,
+                    pixels.len()
+                )))
+            }
+            None => {
+                return Err(BusError::BadFrame(format!(
+                    "unsupported pixel format 0x{:08x}",
+                    header.pixel_format
+                )))
+            }
+        }
+        if pixels.len() > self.max_bytes {
+            return Err(BusError::BadFrame(format!(
+                "{} bytes exceed the publisher's capacity of {} bytes",
+                pixels.len(),
+                self.max_bytes
+            )));
+        }
+        let err = |e: String| BusError::Publish {
+            topic: CameraFrameTopic::NAME,
+            reason: e,
+        };
+        let sample = self
+            .port
+            .loan_slice_uninit(pixels.len())
+            .map_err(|e| err(format!("{e:?}")))?;
+        let mut sample = sample.write_from_slice(pixels);
+        if stamp {
+            header.msg.t_publish_ns = self.clock.now_ns();
+        }
+        *sample.user_header_mut() = header;
+        sample.send().map_err(|e| err(format!("{e:?}")))?;
+        self.seq = header.msg.seq.wrapping_add(1);
+        Ok(header)
+    }
+
+    /// Subscribers currently connected.
+    pub fn subscribers(&self) -> usize {
+        self.service.dynamic_config().number_of_subscribers()
+    }
+}
+
+/// A frame in shared memory, borrowed until dropped.
+pub struct Frame<S: ServiceKind> {
+    sample: Sample<S, [u8], FrameHeader>,
+}
+
+impl<S: ServiceKind> Frame<S> {
+    /// The frame's header.
+    pub fn header(&self) -> &FrameHeader {
+        self.sample.user_header()
+    }
+    /// The pixels, in place in shared memory.
+    pub fn pixels(&self) -> &[u8] {
+        self.sample.payload()
+    }
+}
+
+/// A subscriber of `camera/frame`.
+pub struct FrameSubscriber<S: ServiceKind> {
+    port: IoxSubscriber<S, [u8], FrameHeader>,
+}
+
+impl<S: ServiceKind> FrameSubscriber<S> {
+    /// The oldest unread frame, if any, without copying it.
+    pub fn receive(&self) -> Result<Option<Frame<S>>, BusError> {
+        let sample = self.port.receive().map_err(|e| BusError::Receive {
+            topic: CameraFrameTopic::NAME,
+            reason: format!("{e:?}"),
+        })?;
+        Ok(sample.map(|sample| Frame { sample }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::clock::ManualClock;
+    use crate::payload::*;
+    use crate::topic::*;
+
+    fn bus(domain: &str, clock: Arc<ManualClock>) -> Bus<local::Service> {
+        let domain = format!("t{}_{domain}", std::process::id());
+        Bus::open(&domain, "test", clock).unwrap()
+    }
+
+    #[test]
+    fn publish_receive_with_header_and_sequence() {
+        let clock = Arc::new(ManualClock::new(1_000));
+        let b = bus("pr", clock.clone());
+        let mut p = b.publisher::<VisionPoseTopic>().unwrap();
+        let s = b.subscriber::<VisionPoseTopic>().unwrap();
+        for k in 0..3u32 {
+            clock.advance_ns(10);
+            let pose = VisionPose {
+                x_m: f64::from(k),
+                leds_used: 16,
+                ..Default::default()
+            };
+            p.publish(500 + u64::from(k), &pose).unwrap();
+        }
+        for k in 0..3u64 {
+            let m = s.receive().unwrap().unwrap();
+            assert_eq!(m.header.seq, k);
+            assert_eq!(m.header.t_event_ns, 500 + k);
+            assert_eq!(m.header.t_publish_ns, 1_010 + 10 * k);
+            assert_eq!(m.payload.x_m, k as f64);
+        }
+        assert!(s.receive().unwrap().is_none());
+    }
+
+    #[test]
+    fn late_subscriber_gets_history_and_overflow_drops_oldest() {
+        let b = bus("hist", Arc::new(ManualClock::new(0)));
+        let mut p = b.publisher::<FusionPoseTopic>().unwrap();
+        for k in 0..5 {
+            p.publish(k, &FusionPose::default()).unwrap();
+        }
+        let late = b.subscriber::<FusionPoseTopic>().unwrap();
+        p.update_connections().unwrap();
+        let m = late.receive().unwrap().unwrap();
+        assert_eq!(m.header.seq, 4, "history of 1 delivers the newest");
+        assert!(late.receive().unwrap().is_none());
+
+        let buffer = FusionPoseTopic::QOS.buffer as u64;
+        for k in 0..buffer + 10 {
+            p.publish(100 + k, &FusionPose::default()).unwrap();
+        }
+        let first = late.receive().unwrap().unwrap();
+        assert_eq!(first.header.seq, 5 + 10, "the 10 oldest were dropped");
+    }
+
+    #[test]
+    fn frames_roundtrip_zero_copy_and_bad_frames_are_refused() {
+        let b = bus("frame", Arc::new(ManualClock::new(7)));
+        let mut p = b.frame_publisher(64 * 32).unwrap();
+        let s = b.frame_subscriber().unwrap();
+        let header = FrameHeader {
+            width: 64,
+            height: 32,
+            pixel_format: PIXEL_FORMAT_MONO8,
+            exposure_us: 300.0,
+            msg: MsgHeader {
+                t_event_ns: 3,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let pixels: Vec<u8> = (0..64 * 32).map(|i| (i % 251) as u8).collect();
+        p.publish(header, &pixels).unwrap();
+        let f = s.receive().unwrap().unwrap();
+        assert_eq!(f.pixels(), &pixels[..]);
+        assert_eq!(f.header().msg.t_event_ns, 3);
+        assert_eq!(f.header().msg.t_publish_ns, 7);
+        assert_eq!(f.header().width, 64);
+
+        assert!(matches!(
+            p.publish(header, &pixels[1..]),
+            Err(BusError::BadFrame(_))
+        ));
+        let big = FrameHeader {
+            width: 128,
+            ..header
+        };
+        assert!(matches!(
+            p.publish(big, &vec![0; 128 * 32]),
+            Err(BusError::BadFrame(_))
+        ));
+        let odd = FrameHeader {
+            pixel_format: 0x1234,
+            ..header
+        };
+        assert!(matches!(
+            p.publish(odd, &pixels),
+            Err(BusError::BadFrame(_))
+        ));
+    }
+
+    #[test]
+    fn invalid_domains_are_refused() {
+        for d in ["", "a/b", "with space", &"x".repeat(33)] {
+            assert!(matches!(
+                Bus::<local::Service>::open(d, "n", Arc::new(ManualClock::new(0))),
+                Err(BusError::InvalidDomain(_))
+            ));
+        }
+    }
+
+    #[test]
+    fn list_shows_created_topics() {
+        let domain = format!("t{}_list", std::process::id());
+        let b =
+            Bus::<local::Service>::open(&domain, "lister", Arc::new(ManualClock::new(0))).unwrap();
+        let _p = b.publisher::<ImuSampleTopic>().unwrap();
+        let _f = b.frame_subscriber().unwrap();
+        let names: Vec<_> = Bus::<local::Service>::list(&domain)
+            .unwrap()
+            .into_iter()
+            .map(|t| (t.name, t.payload_type))
+            .collect();
+        assert!(names.contains(&("imu/sample".to_owned(), "agvloc.ImuSample".to_owned())));
+        assert!(names.iter().any(|(n, _)| n == "camera/frame"));
+    }
+}

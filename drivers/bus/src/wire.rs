@@ -1,0 +1,224 @@
+//! The recorded byte form of bus messages: little-endian, fields in declaration order, no
+//! padding, independent of the in-memory `#[repr(C)]` layout.
+//!
+//! Each message type describes itself ([`FieldSpec`]) with Python `struct` format codes, so that
+//! any tool can decode a recording from the schema stored in the file (see `docs/recording.md`).
+
+use serde::Serialize;
+
+/// A recorded message could not be decoded.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum WireError {
+    /// The message is shorter than its type's fixed size.
+    #[error("{type_name}: message truncated: needs {needed} more bytes at byte {at}")]
+    Truncated {
+        /// The message type.
+        type_name: &'static str,
+        /// Byte offset where the data ran out.
+        at: usize,
+        /// Bytes still needed.
+        needed: usize,
+    },
+    /// The message is longer than its type's fixed size.
+    #[error("{type_name}: {extra} unexpected bytes after the end of the message")]
+    TrailingBytes {
+        /// The message type.
+        type_name: &'static str,
+        /// Bytes left over.
+        extra: usize,
+    },
+}
+
+/// How one field is laid out in the recorded form.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct FieldSpec {
+    /// Field name, with its unit (`x_m`, `t_event_ns`).
+    pub name: &'static str,
+    /// Python `struct` format codes of the field (`d`, `9d`, or the expansion of a nested type).
+    pub format: String,
+    /// For an array: its length.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub count: Option<usize>,
+    /// For a nested type (or an array of one): its fields.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub fields: Vec<FieldSpec>,
+}
+
+/// A value with a fixed little-endian recorded form.
+pub trait WireField: Sized {
+    /// Appends the Python `struct` format codes of this type.
+    fn format(out: &mut String);
+    /// Appends the recorded bytes.
+    fn put(&self, out: &mut Vec<u8>);
+    /// Reads a value from the front of `b`, advancing it. `at` is the offset of `b` in the
+    /// whole message, for error messages.
+    fn take(b: &mut &[u8], at: &mut usize, type_name: &'static str) -> Result<Self, WireError>;
+    /// The description of a field of this type called `name`.
+    fn spec(name: &'static str) -> FieldSpec {
+        let mut format = String::new();
+        Self::format(&mut format);
+        FieldSpec {
+            name,
+            format,
+            count: None,
+            fields: Vec::new(),
+        }
+    }
+}
+
+fn take_bytes<'a, const N: usize>(
+    b: &mut &'a [u8],
+    at: &mut usize,
+    type_name: &'static str,
+) -> Result<[u8; N], WireError> {
+    let Some((head, rest)) = b.split_first_chunk::<N>() else {
+        return Err(WireError::Truncated {
+            type_name,
+            at: *at,
+            needed: N - b.len(),
+        });
+    };
+    *b = rest;
+    *at += N;
+    Ok(*head)
+}
+
+macro_rules! wire_primitive {
+    ($($ty:ty => $code:literal),* $(,)?) => {$(
+        impl WireField for $ty {
+            fn format(out: &mut String) {
+                out.push_str($code);
+            }
+            fn put(&self, out: &mut Vec<u8>) {
+                out.extend_from_slice(&self.to_le_bytes());
+            }
+            fn take(b: &mut &[u8], at: &mut usize, type_name: &'static str) -> Result<Self, WireError> {
+                Ok(<$ty>::from_le_bytes(take_bytes(b, at, type_name)?))
+            }
+        }
+    )*};
+}
+
+wire_primitive!(u8 => "B", u16 => "H", u32 => "I", u64 => "Q", i32 => "i", i64 => "q", f32 => "f", f64 => "d");
+
+impl<T: WireField + Copy + Default, const N: usize> WireField for [T; N] {
+    fn format(out: &mut String) {
+        let mut one = String::new();
+        T::format(&mut one);
+        if one.len() == 1 {
+            out.push_str(&format!("{N}{one}"));
+        } else {
+            for _ in 0..N {
+                out.push_str(&one);
+            }
+        }
+    }
+    fn put(&self, out: &mut Vec<u8>) {
+        for v in self {
+            v.put(out);
+        }
+    }
+    fn take(b: &mut &[u8], at: &mut usize, type_name: &'static str) -> Result<Self, WireError> {
+        let mut a = [T::default(); N];
+        for v in &mut a {
+            *v = T::take(b, at, type_name)?;
+        }
+        Ok(a)
+    }
+    fn spec(name: &'static str) -> FieldSpec {
+        let mut spec = T::spec(name);
+        spec.format.clear();
+        Self::format(&mut spec.format);
+        spec.count = Some(N);
+        spec
+    }
+}
+
+/// A whole message type: a named struct of [`WireField`]s.
+pub trait Wire: WireField {
+    /// The stable type name, shared with the bus (`agvloc.VisionPose`).
+    const TYPE_NAME: &'static str;
+    /// The layout of every field, in order.
+    fn fields() -> Vec<FieldSpec>;
+    /// The recorded bytes of this value.
+    fn to_wire(&self) -> Vec<u8> {
+        let mut out = Vec::new();
+        self.put(&mut out);
+        out
+    }
+    /// Decodes exactly one value from `bytes`.
+    fn from_wire(bytes: &[u8]) -> Result<Self, WireError> {
+        let mut b = bytes;
+        let mut at = 0;
+        let v = Self::take(&mut b, &mut at, Self::TYPE_NAME)?;
+        if !b.is_empty() {
+            return Err(WireError::TrailingBytes {
+                type_name: Self::TYPE_NAME,
+                extra: b.len(),
+            });
+        }
+        Ok(v)
+    }
+    /// The Python `struct` format of the whole message, with its byte-order mark (`<…`).
+    fn struct_format() -> String {
+        let mut s = String::from("<");
+        Self::format(&mut s);
+        s
+    }
+}
+
+/// Defines a `#[repr(C)]` bus payload and its recorded form in one place, so that the struct,
+/// its byte layout and its schema cannot disagree.
+#[macro_export]
+#[doc(hidden)]
+macro_rules! wire_struct {
+    (
+        $(#[$meta:meta])*
+        pub struct $name:ident as $type_name:tt {
+            $( $(#[$fmeta:meta])* pub $field:ident : $ty:ty ),* $(,)?
+        }
+    ) => {
+        $(#[$meta])*
+        #[repr(C)]
+        #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize)]
+        #[type_name($type_name)]
+        pub struct $name {
+            $( $(#[$fmeta])* pub $field: $ty, )*
+        }
+
+        impl $crate::wire::WireField for $name {
+            fn format(out: &mut String) {
+                $( <$ty as $crate::wire::WireField>::format(out); )*
+            }
+            fn put(&self, out: &mut Vec<u8>) {
+                $( $crate::wire::WireField::put(&self.$field, out); )*
+            }
+            fn take(
+                b: &mut &[u8],
+                at: &mut usize,
+                type_name: &'static str,
+            ) -> Result<Self, $crate::wire::WireError> {
+                Ok(Self {
+                    $( $field: $crate::wire::WireField::take(b, at, type_name)?, )*
+                })
+            }
+            fn spec(name: &'static str) -> $crate::wire::FieldSpec {
+                let mut format = String::new();
+                <Self as $crate::wire::WireField>::format(&mut format);
+                $crate::wire::FieldSpec {
+                    name,
+                    format,
+                    count: None,
+                    fields: <Self as $crate::wire::Wire>::fields(),
+                }
+            }
+        }
+
+        impl $crate::wire::Wire for $name {
+            const TYPE_NAME: &'static str = $type_name;
+            fn fields() -> Vec<$crate::wire::FieldSpec> {
+                vec![ $( <$ty as $crate::wire::WireField>::spec(stringify!($field)), )* ]
+            }
+        }
+    };
+}
