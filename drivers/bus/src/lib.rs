@@ -8,6 +8,7 @@
 #![deny(unsafe_code)]
 
 pub mod clock;
+pub mod dynamic;
 pub mod payload;
 pub mod topic;
 pub mod wire;
@@ -91,6 +92,14 @@ pub enum BusError {
         domain: String,
         /// What iceoryx2 said.
         reason: String,
+    },
+    /// No topic has this name.
+    #[error("no topic {topic:?}; the topics are: {known}")]
+    UnknownTopic {
+        /// The name asked for.
+        topic: String,
+        /// The known names.
+        known: String,
     },
     /// The process was asked to stop (SIGINT, SIGTERM).
     #[error("interrupted by a termination signal")]

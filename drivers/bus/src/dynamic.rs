@@ -1,0 +1,323 @@
+//! Topics chosen by name at run time (`agvloc bus echo TOPIC`, `record`, `replay`): every topic
+//! behind one interface that speaks the recorded byte form of [`crate::wire`].
+//!
+//! A message's recorded form is its header ([`MsgHeader`], or [`FrameHeader`] for
+//! `camera/frame`) followed by its payload (for frames: the pixels).
+
+use crate::payload::{FrameHeader, MsgHeader};
+use crate::topic::*;
+use crate::wire::{FieldSpec, Wire};
+use crate::{Bus, BusError, FramePublisher, FrameSubscriber, Publisher, ServiceKind, Subscriber};
+use serde_json::{json, Value};
+
+/// A message in its recorded form.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WireMessage {
+    /// Its topic.
+    pub topic: &'static str,
+    /// Sequence number and times (for frames: those of the frame header).
+    pub header: MsgHeader,
+    /// Header and payload, recorded form.
+    pub bytes: Vec<u8>,
+}
+
+/// A subscriber of a topic chosen at run time.
+pub trait AnySubscriber {
+    /// The topic.
+    fn topic(&self) -> &'static str;
+    /// The oldest unread message, in recorded form.
+    fn receive(&mut self) -> Result<Option<WireMessage>, BusError>;
+}
+
+/// A publisher of a topic chosen at run time.
+pub trait AnyPublisher {
+    /// The topic.
+    fn topic(&self) -> &'static str;
+    /// Publishes a message given in recorded form with its header unchanged (replay).
+    fn publish_wire(&mut self, bytes: &[u8]) -> Result<(), BusError>;
+    /// Subscribers connected now.
+    fn subscribers(&self) -> usize;
+    /// Serves late joiners their history.
+    fn update_connections(&self) -> Result<(), BusError>;
+}
+
+fn bad_wire(topic: &'static str, e: impl std::fmt::Display) -> BusError {
+    BusError::Publish {
+        topic,
+        reason: format!("recorded message does not decode: {e}"),
+    }
+}
+
+impl<S: ServiceKind, T: Topic> AnySubscriber for Subscriber<S, T> {
+    fn topic(&self) -> &'static str {
+        T::NAME
+    }
+    fn receive(&mut self) -> Result<Option<WireMessage>, BusError> {
+        Ok(Subscriber::receive(self)?.map(|m| {
+            let mut bytes = m.header.to_wire();
+            crate::wire::WireField::put(&m.payload, &mut bytes);
+            WireMessage {
+                topic: T::NAME,
+                header: m.header,
+                bytes,
+            }
+        }))
+    }
+}
+
+impl<S: ServiceKind, T: Topic> AnyPublisher for Publisher<S, T> {
+    fn topic(&self) -> &'static str {
+        T::NAME
+    }
+    fn publish_wire(&mut self, bytes: &[u8]) -> Result<(), BusError> {
+        let (header, payload) = split_fixed::<T>(bytes)?;
+        self.publish_with_header(header, &payload)
+    }
+    fn subscribers(&self) -> usize {
+        Publisher::subscribers(self)
+    }
+    fn update_connections(&self) -> Result<(), BusError> {
+        Publisher::update_connections(self)
+    }
+}
+
+fn split_fixed<T: Topic>(bytes: &[u8]) -> Result<(MsgHeader, T::Payload), BusError> {
+    let n = MSG_HEADER_BYTES.min(bytes.len());
+    let header = MsgHeader::from_wire(&bytes[..n]).map_err(|e| bad_wire(T::NAME, e))?;
+    let payload = T::Payload::from_wire(&bytes[n..]).map_err(|e| bad_wire(T::NAME, e))?;
+    Ok((header, payload))
+}
+
+/// Bytes of a recorded [`MsgHeader`].
+pub const MSG_HEADER_BYTES: usize = 24;
+/// Bytes of a recorded [`FrameHeader`].
+pub const FRAME_HEADER_BYTES: usize = 48;
+
+fn split_frame(bytes: &[u8]) -> Result<(FrameHeader, &[u8]), BusError> {
+    let n = FRAME_HEADER_BYTES.min(bytes.len());
+    let header =
+        FrameHeader::from_wire(&bytes[..n]).map_err(|e| bad_wire(CameraFrameTopic::NAME, e))?;
+    Ok((header, &bytes[n..]))
+}
+
+impl<S: ServiceKind> AnySubscriber for FrameSubscriber<S> {
+    fn topic(&self) -> &'static str {
+        CameraFrameTopic::NAME
+    }
+    fn receive(&mut self) -> Result<Option<WireMessage>, BusError> {
+        Ok(FrameSubscriber::receive(self)?.map(|f| {
+            let mut bytes = f.header().to_wire();
+            bytes.extend_from_slice(f.pixels());
+            WireMessage {
+                topic: CameraFrameTopic::NAME,
+                header: f.header().msg,
+                bytes,
+            }
+        }))
+    }
+}
+
+impl<S: ServiceKind> AnyPublisher for FramePublisher<S> {
+    fn topic(&self) -> &'static str {
+        CameraFrameTopic::NAME
+    }
+    fn publish_wire(&mut self, bytes: &[u8]) -> Result<(), BusError> {
+        let (header, pixels) = split_frame(bytes)?;
+        self.publish_with_header(header, pixels).map(|_| ())
+    }
+    fn subscribers(&self) -> usize {
+        FramePublisher::subscribers(self)
+    }
+    fn update_connections(&self) -> Result<(), BusError> {
+        Ok(())
+    }
+}
+
+/// Calls `$body` with `$T` bound to the marker type of the fixed topic called `$name`, or
+/// evaluates `$else` when no fixed topic has that name.
+macro_rules! with_fixed_topic {
+    ($name:expr, $T:ident => $body:expr, _ => $else:expr) => {
+        match $name {
+            PlatformStateTopic::NAME => { type $T = PlatformStateTopic; $body }
+            ImuSampleTopic::NAME => { type $T = ImuSampleTopic; $body }
+            PlcWheelsTopic::NAME => { type $T = PlcWheelsTopic; $body }
+            OdometryTwistTopic::NAME => { type $T = OdometryTwistTopic; $body }
+            VisionBlobsTopic::NAME => { type $T = VisionBlobsTopic; $body }
+            VisionPoseTopic::NAME => { type $T = VisionPoseTopic; $body }
+            FusionPoseTopic::NAME => { type $T = FusionPoseTopic; $body }
+            HealthTopic::NAME => { type $T = HealthTopic; $body }
+            _ => $else,
+        }
+    };
+}
+
+fn unknown(topic: &str) -> BusError {
+    BusError::UnknownTopic {
+        topic: topic.to_owned(),
+        known: all_topics().collect::<Vec<_>>().join(", "),
+    }
+}
+
+/// The canonical `&'static` name of a topic, or an error listing the known ones.
+pub fn topic_name(topic: &str) -> Result<&'static str, BusError> {
+    all_topics().find(|t| *t == topic).ok_or_else(|| unknown(topic))
+}
+
+/// A subscriber of `topic`.
+pub fn subscriber<S: ServiceKind + 'static>(
+    bus: &Bus<S>,
+    topic: &str,
+) -> Result<Box<dyn AnySubscriber>, BusError> {
+    if topic == CameraFrameTopic::NAME {
+        return Ok(Box::new(bus.frame_subscriber()?));
+    }
+    with_fixed_topic!(topic, T => Ok(Box::new(bus.subscriber::<T>()?)), _ => Err(unknown(topic)))
+}
+
+/// A publisher of `topic`; frames of at most `max_frame_bytes`.
+pub fn publisher<S: ServiceKind + 'static>(
+    bus: &Bus<S>,
+    topic: &str,
+    max_frame_bytes: usize,
+) -> Result<Box<dyn AnyPublisher>, BusError> {
+    if topic == CameraFrameTopic::NAME {
+        return Ok(Box::new(bus.frame_publisher(max_frame_bytes)?));
+    }
+    with_fixed_topic!(topic, T => Ok(Box::new(bus.publisher::<T>()?)), _ => Err(unknown(topic)))
+}
+
+/// The schema of `topic`'s recorded form, as JSON (stored in recordings; `docs/recording.md`).
+pub fn schema_json(topic: &str) -> Result<Value, BusError> {
+    fn doc(type_name: &str, header: Vec<FieldSpec>, header_fmt: String, payload: Value) -> Value {
+        json!({
+            "encoding": "agvloc.wire.v1",
+            "byte_order": "little",
+            "type_name": type_name,
+            "header": header,
+            "header_struct_format": header_fmt,
+            "payload": payload,
+        })
+    }
+    if topic == CameraFrameTopic::NAME {
+        return Ok(doc(
+            "agvloc.CameraFrame",
+            FrameHeader::fields(),
+            FrameHeader::struct_format(),
+            json!({"pixels": "u8 rows packed; width*height*bytes_per_pixel(pixel_format) bytes"}),
+        ));
+    }
+    with_fixed_topic!(topic, T => Ok(doc(
+        <T as Topic>::Payload::TYPE_NAME,
+        MsgHeader::fields(),
+        MsgHeader::struct_format(),
+        json!({
+            "fields": <T as Topic>::Payload::fields(),
+            "struct_format": <T as Topic>::Payload::struct_format(),
+        }),
+    )), _ => Err(unknown(topic)))
+}
+
+/// The schema name of `topic` in recordings.
+pub fn schema_name(topic: &str) -> Result<&'static str, BusError> {
+    if topic == CameraFrameTopic::NAME {
+        return Ok("agvloc.CameraFrame");
+    }
+    with_fixed_topic!(topic, T => Ok(<T as Topic>::Payload::TYPE_NAME), _ => Err(unknown(topic)))
+}
+
+/// A recorded message as JSON: `{"header": {...}, "payload": {...}}`; for frames the payload
+/// is a summary of the pixels (byte count, maximum, mean), not the pixels.
+pub fn to_json(topic: &str, bytes: &[u8]) -> Result<Value, BusError> {
+    let topic = topic_name(topic)?;
+    if topic == CameraFrameTopic::NAME {
+        let (header, pixels) = split_frame(bytes)?;
+        let max = pixels.iter().copied().max().unwrap_or(0);
+        let mean = if pixels.is_empty() {
+            0.0
+        } else {
+            pixels.iter().map(|&p| f64::from(p)).sum::<f64>() / pixels.len() as f64
+        };
+        return Ok(json!({
+            "header": header.msg,
+            "payload": {
+                "width": header.width, "height": header.height,
+                "pixel_format": header.pixel_format, "exposure_us": header.exposure_us,
+                "gain_db": header.gain_db, "camera_frame_id": header.camera_frame_id,
+                "pixel_bytes": pixels.len(), "max_byte": max, "mean_byte": mean,
+            },
+        }));
+    }
+    with_fixed_topic!(topic, T => {
+        let (header, payload) = split_fixed::<T>(bytes)?;
+        Ok(json!({"header": header, "payload": payload}))
+    }, _ => Err(unknown(topic)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::clock::ManualClock;
+    use crate::payload::*;
+    use crate::wire::WireField;
+    use std::sync::Arc;
+
+    #[test]
+    fn header_sizes_match_their_recorded_form() {
+        assert_eq!(MsgHeader::default().to_wire().len(), MSG_HEADER_BYTES);
+        assert_eq!(FrameHeader::default().to_wire().len(), FRAME_HEADER_BYTES);
+    }
+
+    #[test]
+    fn every_topic_has_a_schema_and_a_name() {
+        for t in all_topics() {
+            let s = schema_json(t).unwrap();
+            assert_eq!(s["encoding"], "agvloc.wire.v1");
+            assert_eq!(s["type_name"], schema_name(t).unwrap());
+        }
+        assert!(matches!(
+            schema_json("no/such"),
+            Err(BusError::UnknownTopic { .. })
+        ));
+    }
+
+    #[test]
+    fn wire_publish_and_receive_keep_headers_and_bytes() {
+        let domain = format!("t{}_dyn", std::process::id());
+        let bus = Bus::<crate::local::Service>::open(&domain, "dyn", Arc::new(ManualClock::new(9)))
+            .unwrap();
+        for topic in all_topics() {
+            let mut sub = subscriber(&bus, topic).unwrap();
+            let mut publ = publisher(&bus, topic, 16).unwrap();
+            let header = MsgHeader {
+                seq: 41,
+                t_event_ns: 5,
+                t_publish_ns: 6,
+            };
+            let bytes = if topic == CameraFrameTopic::NAME {
+                let fh = FrameHeader {
+                    msg: header,
+                    width: 4,
+                    height: 4,
+                    pixel_format: PIXEL_FORMAT_MONO8,
+                    ..Default::default()
+                };
+                let mut b = fh.to_wire();
+                b.extend(0u8..16);
+                b
+            } else {
+                let mut b = header.to_wire();
+                with_fixed_topic!(topic, T => {
+                    <T as Topic>::Payload::default().put(&mut b)
+                }, _ => unreachable!());
+                b
+            };
+            publ.publish_wire(&bytes).unwrap();
+            let got = sub.receive().unwrap().unwrap();
+            assert_eq!(got.bytes, bytes, "{topic}");
+            assert_eq!(got.header, header, "{topic}");
+            let j = to_json(topic, &got.bytes).unwrap();
+            assert_eq!(j["header"]["seq"], 41);
+            assert!(publ.publish_wire(&bytes[..bytes.len() - 1]).is_err(), "{topic}");
+        }
+    }
+}
