@@ -138,14 +138,38 @@ impl<S: ServiceKind> AnyPublisher for FramePublisher<S> {
 macro_rules! with_fixed_topic {
     ($name:expr, $T:ident => $body:expr, _ => $else:expr) => {
         match $name {
-            PlatformStateTopic::NAME => { type $T = PlatformStateTopic; $body }
-            ImuSampleTopic::NAME => { type $T = ImuSampleTopic; $body }
-            PlcWheelsTopic::NAME => { type $T = PlcWheelsTopic; $body }
-            OdometryTwistTopic::NAME => { type $T = OdometryTwistTopic; $body }
-            VisionBlobsTopic::NAME => { type $T = VisionBlobsTopic; $body }
-            VisionPoseTopic::NAME => { type $T = VisionPoseTopic; $body }
-            FusionPoseTopic::NAME => { type $T = FusionPoseTopic; $body }
-            HealthTopic::NAME => { type $T = HealthTopic; $body }
+            PlatformStateTopic::NAME => {
+                type $T = PlatformStateTopic;
+                $body
+            }
+            ImuSampleTopic::NAME => {
+                type $T = ImuSampleTopic;
+                $body
+            }
+            PlcWheelsTopic::NAME => {
+                type $T = PlcWheelsTopic;
+                $body
+            }
+            OdometryTwistTopic::NAME => {
+                type $T = OdometryTwistTopic;
+                $body
+            }
+            VisionBlobsTopic::NAME => {
+                type $T = VisionBlobsTopic;
+                $body
+            }
+            VisionPoseTopic::NAME => {
+                type $T = VisionPoseTopic;
+                $body
+            }
+            FusionPoseTopic::NAME => {
+                type $T = FusionPoseTopic;
+                $body
+            }
+            HealthTopic::NAME => {
+                type $T = HealthTopic;
+                $body
+            }
             _ => $else,
         }
     };
@@ -160,7 +184,9 @@ fn unknown(topic: &str) -> BusError {
 
 /// The canonical `&'static` name of a topic, or an error listing the known ones.
 pub fn topic_name(topic: &str) -> Result<&'static str, BusError> {
-    all_topics().find(|t| *t == topic).ok_or_else(|| unknown(topic))
+    all_topics()
+        .find(|t| *t == topic)
+        .ok_or_else(|| unknown(topic))
 }
 
 /// A subscriber of `topic`.
@@ -317,7 +343,10 @@ mod tests {
             assert_eq!(got.header, header, "{topic}");
             let j = to_json(topic, &got.bytes).unwrap();
             assert_eq!(j["header"]["seq"], 41);
-            assert!(publ.publish_wire(&bytes[..bytes.len() - 1]).is_err(), "{topic}");
+            assert!(
+                publ.publish_wire(&bytes[..bytes.len() - 1]).is_err(),
+                "{topic}"
+            );
         }
     }
 }
