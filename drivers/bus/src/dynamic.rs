@@ -4,10 +4,10 @@
 //! A message's recorded form is its header ([`MsgHeader`], or [`FrameHeader`] for
 //! `camera/frame`) followed by its payload (for frames: the pixels).
 
-use crate::payload::{FrameHeader, MsgHeader};
+use crate::payload::MsgHeader;
 use crate::topic::*;
 use crate::wire::{FieldSpec, Wire};
-use crate::{Bus, BusError, FramePublisher, FrameSubscriber, Publisher, ServiceKind, Subscriber};
+use crate::{Bus, BusError, Publisher, ServiceKind, SlicePublisher, SliceSubscriber, Subscriber};
 use serde_json::{json, Value};
 
 /// A message in its recorded form.
@@ -90,47 +90,84 @@ fn split_fixed<T: Topic>(bytes: &[u8]) -> Result<(MsgHeader, T::Payload), BusErr
 
 /// Bytes of a recorded [`MsgHeader`].
 pub const MSG_HEADER_BYTES: usize = 24;
-/// Bytes of a recorded [`FrameHeader`].
+/// Bytes of a recorded [`crate::payload::FrameHeader`].
 pub const FRAME_HEADER_BYTES: usize = 48;
 
-fn split_frame(bytes: &[u8]) -> Result<(FrameHeader, &[u8]), BusError> {
-    let n = FRAME_HEADER_BYTES.min(bytes.len());
-    let header =
-        FrameHeader::from_wire(&bytes[..n]).map_err(|e| bad_wire(CameraFrameTopic::NAME, e))?;
+/// Bytes of the recorded form of a header type.
+fn wire_len<H: Wire + Default>() -> usize {
+    H::default().to_wire().len()
+}
+
+fn split_slice<T: SliceTopic>(bytes: &[u8]) -> Result<(T::Header, &[u8]), BusError> {
+    let n = wire_len::<T::Header>().min(bytes.len());
+    let header = T::Header::from_wire(&bytes[..n]).map_err(|e| bad_wire(T::NAME, e))?;
     Ok((header, &bytes[n..]))
 }
 
-impl<S: ServiceKind> AnySubscriber for FrameSubscriber<S> {
+impl<S: ServiceKind, T: SliceTopic> AnySubscriber for SliceSubscriber<S, T> {
     fn topic(&self) -> &'static str {
-        CameraFrameTopic::NAME
+        T::NAME
     }
     fn receive(&mut self) -> Result<Option<WireMessage>, BusError> {
-        Ok(FrameSubscriber::receive(self)?.map(|f| {
-            let mut bytes = f.header().to_wire();
-            bytes.extend_from_slice(f.pixels());
+        Ok(SliceSubscriber::receive(self)?.map(|m| {
+            let mut bytes = m.header().to_wire();
+            bytes.extend_from_slice(m.bytes());
             WireMessage {
-                topic: CameraFrameTopic::NAME,
-                header: f.header().msg,
+                topic: T::NAME,
+                header: *T::msg(m.header()),
                 bytes,
             }
         }))
     }
 }
 
-impl<S: ServiceKind> AnyPublisher for FramePublisher<S> {
+impl<S: ServiceKind, T: SliceTopic> AnyPublisher for SlicePublisher<S, T> {
     fn topic(&self) -> &'static str {
-        CameraFrameTopic::NAME
+        T::NAME
     }
     fn publish_wire(&mut self, bytes: &[u8]) -> Result<(), BusError> {
-        let (header, pixels) = split_frame(bytes)?;
-        self.publish_with_header(header, pixels).map(|_| ())
+        let (header, slice) = split_slice::<T>(bytes)?;
+        self.publish_with_header(header, slice).map(|_| ())
     }
     fn subscribers(&self) -> usize {
-        FramePublisher::subscribers(self)
+        SlicePublisher::subscribers(self)
     }
     fn update_connections(&self) -> Result<(), BusError> {
+        // Slice topics keep no history: nothing to hand a late joiner.
         Ok(())
     }
+}
+
+/// Calls `$body` with `$T` bound to the marker type of the slice topic called `$name`, or
+/// evaluates `$else`.
+macro_rules! with_slice_topic {
+    ($name:expr, $T:ident => $body:expr, _ => $else:expr) => {
+        match $name {
+            CameraFrameTopic::NAME => { type $T = CameraFrameTopic; $body }
+            _ => with_raw_topic!($name, $T => $body, _ => $else),
+        }
+    };
+}
+
+/// [`with_slice_topic`] for the `raw/*` topics alone.
+macro_rules! with_raw_topic {
+    ($name:expr, $T:ident => $body:expr, _ => $else:expr) => {
+        match $name {
+            RawPlatformTopic::NAME => {
+                type $T = RawPlatformTopic;
+                $body
+            }
+            RawImuTopic::NAME => {
+                type $T = RawImuTopic;
+                $body
+            }
+            RawPlcTopic::NAME => {
+                type $T = RawPlcTopic;
+                $body
+            }
+            _ => $else,
+        }
+    };
 }
 
 /// Calls `$body` with `$T` bound to the marker type of the fixed topic called `$name`, or
@@ -194,45 +231,66 @@ pub fn subscriber<S: ServiceKind + 'static>(
     bus: &Bus<S>,
     topic: &str,
 ) -> Result<Box<dyn AnySubscriber>, BusError> {
-    if topic == CameraFrameTopic::NAME {
-        return Ok(Box::new(bus.frame_subscriber()?));
-    }
+    with_slice_topic!(topic, T => return Ok(Box::new(bus.slice_subscriber::<T>()?)), _ => ());
     with_fixed_topic!(topic, T => Ok(Box::new(bus.subscriber::<T>()?)), _ => Err(unknown(topic)))
 }
 
-/// A publisher of `topic`; frames of at most `max_frame_bytes`.
+/// A publisher of `topic`; slices (frames, raw chunks) of at most `max_slice_bytes`, or the
+/// topic's default capacity when `None`.
 pub fn publisher<S: ServiceKind + 'static>(
     bus: &Bus<S>,
     topic: &str,
-    max_frame_bytes: usize,
+    max_slice_bytes: Option<usize>,
 ) -> Result<Box<dyn AnyPublisher>, BusError> {
-    if topic == CameraFrameTopic::NAME {
-        return Ok(Box::new(bus.frame_publisher(max_frame_bytes)?));
-    }
+    with_slice_topic!(topic, T => {
+        let max = max_slice_bytes.unwrap_or(T::DEFAULT_MAX_BYTES);
+        return Ok(Box::new(bus.slice_publisher::<T>(max)?));
+    }, _ => ());
     with_fixed_topic!(topic, T => Ok(Box::new(bus.publisher::<T>()?)), _ => Err(unknown(topic)))
+}
+
+fn schema_doc(
+    type_name: &str,
+    header: Vec<FieldSpec>,
+    header_fmt: String,
+    payload: Value,
+) -> Value {
+    json!({
+        "encoding": WIRE_ENCODING,
+        "byte_order": "little",
+        "type_name": type_name,
+        "header": header,
+        "header_struct_format": header_fmt,
+        "payload": payload,
+    })
+}
+
+/// The encoding name of agvloc's recorded form, in schemas and channels.
+pub const WIRE_ENCODING: &str = "agvloc.wire.v1";
+
+/// The schema name of `topic` in recordings: the payload type, or for a slice topic its
+/// header type.
+pub fn schema_name(topic: &str) -> Result<&'static str, BusError> {
+    with_slice_topic!(topic, T => return Ok(<T as SliceTopic>::Header::TYPE_NAME), _ => ());
+    with_fixed_topic!(topic, T => Ok(<T as Topic>::Payload::TYPE_NAME), _ => Err(unknown(topic)))
 }
 
 /// The schema of `topic`'s recorded form, as JSON (stored in recordings; `docs/recording.md`).
 pub fn schema_json(topic: &str) -> Result<Value, BusError> {
-    fn doc(type_name: &str, header: Vec<FieldSpec>, header_fmt: String, payload: Value) -> Value {
-        json!({
-            "encoding": "agvloc.wire.v1",
-            "byte_order": "little",
-            "type_name": type_name,
-            "header": header,
-            "header_struct_format": header_fmt,
-            "payload": payload,
-        })
-    }
-    if topic == CameraFrameTopic::NAME {
-        return Ok(doc(
-            "agvloc.CameraFrame",
-            FrameHeader::fields(),
-            FrameHeader::struct_format(),
-            json!({"pixels": "u8 rows packed; width*height*bytes_per_pixel(pixel_format) bytes"}),
+    with_slice_topic!(topic, T => {
+        let rest = if topic == CameraFrameTopic::NAME {
+            "pixels: u8, rows packed, width*height*bytes_per_pixel(pixel_format) bytes"
+        } else {
+            "the bytes as they crossed the link"
+        };
+        return Ok(schema_doc(
+            <T as SliceTopic>::Header::TYPE_NAME,
+            <T as SliceTopic>::Header::fields(),
+            <T as SliceTopic>::Header::struct_format(),
+            json!({"slice": rest}),
         ));
-    }
-    with_fixed_topic!(topic, T => Ok(doc(
+    }, _ => ());
+    with_fixed_topic!(topic, T => Ok(schema_doc(
         <T as Topic>::Payload::TYPE_NAME,
         MsgHeader::fields(),
         MsgHeader::struct_format(),
@@ -243,20 +301,21 @@ pub fn schema_json(topic: &str) -> Result<Value, BusError> {
     )), _ => Err(unknown(topic)))
 }
 
-/// The schema name of `topic` in recordings.
-pub fn schema_name(topic: &str) -> Result<&'static str, BusError> {
-    if topic == CameraFrameTopic::NAME {
-        return Ok("agvloc.CameraFrame");
-    }
-    with_fixed_topic!(topic, T => Ok(<T as Topic>::Payload::TYPE_NAME), _ => Err(unknown(topic)))
+fn hex(bytes: &[u8]) -> String {
+    bytes
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
-/// A recorded message as JSON: `{"header": {...}, "payload": {...}}`; for frames the payload
-/// is a summary of the pixels (byte count, maximum, mean), not the pixels.
+/// A recorded message as JSON: `{"header": {...}, "payload": {...}}`. A frame's payload is a
+/// summary of its pixels (count, maximum, mean); a raw chunk's is its bytes in hex (the first
+/// 256).
 pub fn to_json(topic: &str, bytes: &[u8]) -> Result<Value, BusError> {
     let topic = topic_name(topic)?;
     if topic == CameraFrameTopic::NAME {
-        let (header, pixels) = split_frame(bytes)?;
+        let (h, pixels) = split_slice::<CameraFrameTopic>(bytes)?;
         let max = pixels.iter().copied().max().unwrap_or(0);
         let mean = if pixels.is_empty() {
             0.0
@@ -264,15 +323,27 @@ pub fn to_json(topic: &str, bytes: &[u8]) -> Result<Value, BusError> {
             pixels.iter().map(|&p| f64::from(p)).sum::<f64>() / pixels.len() as f64
         };
         return Ok(json!({
-            "header": header.msg,
+            "header": h.msg,
             "payload": {
-                "width": header.width, "height": header.height,
-                "pixel_format": header.pixel_format, "exposure_us": header.exposure_us,
-                "gain_db": header.gain_db, "camera_frame_id": header.camera_frame_id,
+                "width": h.width, "height": h.height,
+                "pixel_format": h.pixel_format, "exposure_us": h.exposure_us,
+                "gain_db": h.gain_db, "camera_frame_id": h.camera_frame_id,
                 "pixel_bytes": pixels.len(), "max_byte": max, "mean_byte": mean,
             },
         }));
     }
+    with_raw_topic!(topic, T => {
+        let (h, raw) = split_slice::<T>(bytes)?;
+        return Ok(json!({
+            "header": h.msg,
+            "payload": {
+                "direction": if h.direction == crate::payload::DIRECTION_TX { "tx" } else { "rx" },
+                "link": h.link,
+                "bytes": raw.len(),
+                "hex": hex(&raw[..raw.len().min(256)]),
+            },
+        }));
+    }, _ => ());
     with_fixed_topic!(topic, T => {
         let (header, payload) = split_fixed::<T>(bytes)?;
         Ok(json!({"header": header, "payload": payload}))
@@ -291,6 +362,7 @@ mod tests {
     fn header_sizes_match_their_recorded_form() {
         assert_eq!(MsgHeader::default().to_wire().len(), MSG_HEADER_BYTES);
         assert_eq!(FrameHeader::default().to_wire().len(), FRAME_HEADER_BYTES);
+        assert_eq!(wire_len::<FrameHeader>(), FRAME_HEADER_BYTES);
     }
 
     #[test]
@@ -313,13 +385,22 @@ mod tests {
             .unwrap();
         for topic in all_topics() {
             let mut sub = subscriber(&bus, topic).unwrap();
-            let mut publ = publisher(&bus, topic, 16).unwrap();
+            let mut publ = publisher(&bus, topic, Some(16)).unwrap();
             let header = MsgHeader {
                 seq: 41,
                 t_event_ns: 5,
                 t_publish_ns: 6,
             };
-            let bytes = if topic == CameraFrameTopic::NAME {
+            let bytes = if RAW_TOPICS.contains(&topic) {
+                let rh = RawHeader {
+                    msg: header,
+                    direction: DIRECTION_TX,
+                    link: 3,
+                };
+                let mut b = rh.to_wire();
+                b.extend([0xFFu8, 0x01, 0x00, 0x51, 0x00, 0x00, 0x52]);
+                b
+            } else if topic == CameraFrameTopic::NAME {
                 let fh = FrameHeader {
                     msg: header,
                     width: 4,
@@ -343,10 +424,13 @@ mod tests {
             assert_eq!(got.header, header, "{topic}");
             let j = to_json(topic, &got.bytes).unwrap();
             assert_eq!(j["header"]["seq"], 41);
-            assert!(
-                publ.publish_wire(&bytes[..bytes.len() - 1]).is_err(),
-                "{topic}"
-            );
+            if !RAW_TOPICS.contains(&topic) {
+                // A raw chunk may have any length; every other form has exactly one.
+                assert!(
+                    publ.publish_wire(&bytes[..bytes.len() - 1]).is_err(),
+                    "{topic}"
+                );
+            }
         }
     }
 }

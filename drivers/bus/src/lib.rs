@@ -19,11 +19,11 @@ use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
-use payload::{FrameHeader, MsgHeader};
+use payload::MsgHeader;
 use std::marker::PhantomData;
 use std::sync::Arc;
 use std::time::Duration;
-use topic::{CameraFrameTopic, Qos, Topic};
+use topic::{CameraFrameTopic, Qos, SliceTopic, Topic};
 
 pub use iceoryx2::prelude::{ipc, local};
 pub use iceoryx2::service::Service as ServiceKind;
@@ -82,9 +82,14 @@ pub enum BusError {
         /// What iceoryx2 said.
         reason: String,
     },
-    /// A frame's pixels do not match its header or exceed the publisher's capacity.
-    #[error("camera/frame: {0}")]
-    BadFrame(String),
+    /// A slice (frame, raw chunk) does not match its header or exceeds the publisher's capacity.
+    #[error("topic {topic}: {reason}")]
+    BadSlice {
+        /// The topic.
+        topic: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
     /// Services could not be listed.
     #[error("cannot list the services of domain {domain:?}: {reason}")]
     List {
@@ -239,15 +244,15 @@ impl<S: ServiceKind> Bus<S> {
             .map_err(Self::open_err(T::NAME))
     }
 
-    fn frame_service(&self) -> Result<PortFactoryOf<S, [u8], FrameHeader>, BusError> {
+    fn slice_service<T: SliceTopic>(&self) -> Result<PortFactoryOf<S, [u8], T::Header>, BusError> {
         let builder = self
             .node
-            .service_builder(&Self::service_name(CameraFrameTopic::NAME)?)
+            .service_builder(&Self::service_name(T::NAME)?)
             .publish_subscribe::<[u8]>()
-            .user_header::<FrameHeader>();
-        with_qos(builder, CameraFrameTopic::QOS)
+            .user_header::<T::Header>();
+        with_qos(builder, T::QOS)
             .open_or_create()
-            .map_err(Self::open_err(CameraFrameTopic::NAME))
+            .map_err(Self::open_err(T::NAME))
     }
 
     /// A publisher on topic `T`.
@@ -280,16 +285,19 @@ impl<S: ServiceKind> Bus<S> {
         })
     }
 
-    /// A publisher of `camera/frame` for frames of at most `max_bytes` pixel bytes.
-    pub fn frame_publisher(&self, max_bytes: usize) -> Result<FramePublisher<S>, BusError> {
-        let service = self.frame_service()?;
+    /// A publisher of the slice topic `T` for slices of at most `max_bytes`.
+    pub fn slice_publisher<T: SliceTopic>(
+        &self,
+        max_bytes: usize,
+    ) -> Result<SlicePublisher<S, T>, BusError> {
+        let service = self.slice_service::<T>()?;
         let port = service
             .publisher_builder()
             .initial_max_slice_len(max_bytes)
             .max_loaned_samples(2)
             .create()
-            .map_err(Self::port_err(CameraFrameTopic::NAME, "publisher"))?;
-        Ok(FramePublisher {
+            .map_err(Self::port_err(T::NAME, "publisher"))?;
+        Ok(SlicePublisher {
             port,
             service,
             max_bytes,
@@ -298,14 +306,24 @@ impl<S: ServiceKind> Bus<S> {
         })
     }
 
-    /// A subscriber of `camera/frame`.
-    pub fn frame_subscriber(&self) -> Result<FrameSubscriber<S>, BusError> {
+    /// A subscriber of the slice topic `T`.
+    pub fn slice_subscriber<T: SliceTopic>(&self) -> Result<SliceSubscriber<S, T>, BusError> {
         let port = self
-            .frame_service()?
+            .slice_service::<T>()?
             .subscriber_builder()
             .create()
-            .map_err(Self::port_err(CameraFrameTopic::NAME, "subscriber"))?;
-        Ok(FrameSubscriber { port })
+            .map_err(Self::port_err(T::NAME, "subscriber"))?;
+        Ok(SliceSubscriber { port })
+    }
+
+    /// A publisher of `camera/frame` for frames of at most `max_bytes` pixel bytes.
+    pub fn frame_publisher(&self, max_bytes: usize) -> Result<FramePublisher<S>, BusError> {
+        self.slice_publisher::<CameraFrameTopic>(max_bytes)
+    }
+
+    /// A subscriber of `camera/frame`.
+    pub fn frame_subscriber(&self) -> Result<FrameSubscriber<S>, BusError> {
+        self.slice_subscriber::<CameraFrameTopic>()
     }
 
     /// The services that exist in `domain`, by name.
@@ -426,82 +444,69 @@ impl<S: ServiceKind, T: Topic> Subscriber<S, T> {
     }
 }
 
-/// The publisher of `camera/frame`.
-pub struct FramePublisher<S: ServiceKind> {
-    port: IoxPublisher<S, [u8], FrameHeader>,
-    service: PortFactoryOf<S, [u8], FrameHeader>,
+/// A publisher of a slice topic (frames, raw device traffic).
+pub struct SlicePublisher<S: ServiceKind, T: SliceTopic> {
+    port: IoxPublisher<S, [u8], T::Header>,
+    service: PortFactoryOf<S, [u8], T::Header>,
     max_bytes: usize,
     seq: u64,
     clock: Arc<dyn Clock>,
 }
 
-impl<S: ServiceKind> FramePublisher<S> {
-    /// Copies `pixels` once into shared memory and publishes them with `header`; the header's
+/// The publisher of `camera/frame`.
+pub type FramePublisher<S> = SlicePublisher<S, CameraFrameTopic>;
+
+impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
+    /// Copies `bytes` once into shared memory and publishes them with `header`; the header's
     /// sequence number and publish time are filled in (the publish time is taken after the
     /// copy, just before the send). Returns the header sent.
-    pub fn publish(
-        &mut self,
-        mut header: FrameHeader,
-        pixels: &[u8],
-    ) -> Result<FrameHeader, BusError> {
-        header.msg.seq = self.seq;
-        self.publish_inner(header, pixels, true)
+    pub fn publish(&mut self, mut header: T::Header, bytes: &[u8]) -> Result<T::Header, BusError> {
+        T::msg_mut(&mut header).seq = self.seq;
+        self.publish_inner(header, bytes, true)
     }
 
     /// Publishes with a header given whole (replay).
     pub fn publish_with_header(
         &mut self,
-        header: FrameHeader,
-        pixels: &[u8],
-    ) -> Result<FrameHeader, BusError> {
-        self.publish_inner(header, pixels, false)
+        header: T::Header,
+        bytes: &[u8],
+    ) -> Result<T::Header, BusError> {
+        self.publish_inner(header, bytes, false)
     }
 
     fn publish_inner(
         &mut self,
-        mut header: FrameHeader,
-        pixels: &[u8],
+        mut header: T::Header,
+        bytes: &[u8],
         stamp: bool,
-    ) -> Result<FrameHeader, BusError> {
-        match header.frame_bytes() {
-            Some(n) if n == pixels.len() => {}
-            Some(n) => {
-                return Err(BusError::BadFrame(format!(
-                    "header says {}x{} ({n} bytes) but {} pixel bytes were given",
-                    header.width,
-                    header.height,
-                    pixels.len()
-                )))
-            }
-            None => {
-                return Err(BusError::BadFrame(format!(
-                    "unsupported pixel format 0x{:08x}",
-                    header.pixel_format
-                )))
-            }
-        }
-        if pixels.len() > self.max_bytes {
-            return Err(BusError::BadFrame(format!(
+    ) -> Result<T::Header, BusError> {
+        let bad = |reason: String| BusError::BadSlice {
+            topic: T::NAME,
+            reason,
+        };
+        T::check(&header, bytes.len()).map_err(bad)?;
+        if bytes.len() > self.max_bytes {
+            return Err(bad(format!(
                 "{} bytes exceed the publisher's capacity of {} bytes",
-                pixels.len(),
+                bytes.len(),
                 self.max_bytes
             )));
         }
         let err = |e: String| BusError::Publish {
-            topic: CameraFrameTopic::NAME,
+            topic: T::NAME,
             reason: e,
         };
         let sample = self
             .port
-            .loan_slice_uninit(pixels.len())
+            .loan_slice_uninit(bytes.len())
             .map_err(|e| err(format!("{e:?}")))?;
-        let mut sample = sample.write_from_slice(pixels);
+        let mut sample = sample.write_from_slice(bytes);
         if stamp {
-            header.msg.t_publish_ns = self.clock.now_ns();
+            T::msg_mut(&mut header).t_publish_ns = self.clock.now_ns();
         }
         *sample.user_header_mut() = header;
         sample.send().map_err(|e| err(format!("{e:?}")))?;
-        self.seq = header.msg.seq.wrapping_add(1);
+        self.seq = T::msg(&header).seq.wrapping_add(1);
         Ok(header)
     }
 
@@ -511,35 +516,45 @@ impl<S: ServiceKind> FramePublisher<S> {
     }
 }
 
-/// A frame in shared memory, borrowed until dropped.
-pub struct Frame<S: ServiceKind> {
-    sample: Sample<S, [u8], FrameHeader>,
+/// A slice message in shared memory, borrowed until dropped.
+pub struct SliceSample<S: ServiceKind, T: SliceTopic> {
+    sample: Sample<S, [u8], T::Header>,
 }
 
-impl<S: ServiceKind> Frame<S> {
-    /// The frame's header.
-    pub fn header(&self) -> &FrameHeader {
+/// A frame in shared memory, borrowed until dropped.
+pub type Frame<S> = SliceSample<S, CameraFrameTopic>;
+
+impl<S: ServiceKind, T: SliceTopic> SliceSample<S, T> {
+    /// The header.
+    pub fn header(&self) -> &T::Header {
         self.sample.user_header()
     }
-    /// The pixels, in place in shared memory.
+    /// The bytes (a frame's pixels), in place in shared memory.
+    pub fn bytes(&self) -> &[u8] {
+        self.sample.payload()
+    }
+    /// The pixels of a frame: the same as [`Self::bytes`].
     pub fn pixels(&self) -> &[u8] {
         self.sample.payload()
     }
 }
 
-/// A subscriber of `camera/frame`.
-pub struct FrameSubscriber<S: ServiceKind> {
-    port: IoxSubscriber<S, [u8], FrameHeader>,
+/// A subscriber of a slice topic.
+pub struct SliceSubscriber<S: ServiceKind, T: SliceTopic> {
+    port: IoxSubscriber<S, [u8], T::Header>,
 }
 
-impl<S: ServiceKind> FrameSubscriber<S> {
-    /// The oldest unread frame, if any, without copying it.
-    pub fn receive(&self) -> Result<Option<Frame<S>>, BusError> {
+/// A subscriber of `camera/frame`.
+pub type FrameSubscriber<S> = SliceSubscriber<S, CameraFrameTopic>;
+
+impl<S: ServiceKind, T: SliceTopic> SliceSubscriber<S, T> {
+    /// The oldest unread message, if any, without copying it.
+    pub fn receive(&self) -> Result<Option<SliceSample<S, T>>, BusError> {
         let sample = self.port.receive().map_err(|e| BusError::Receive {
-            topic: CameraFrameTopic::NAME,
+            topic: T::NAME,
             reason: format!("{e:?}"),
         })?;
-        Ok(sample.map(|sample| Frame { sample }))
+        Ok(sample.map(|sample| SliceSample { sample }))
     }
 }
 
@@ -627,7 +642,7 @@ mod tests {
 
         assert!(matches!(
             p.publish(header, &pixels[1..]),
-            Err(BusError::BadFrame(_))
+            Err(BusError::BadSlice { .. })
         ));
         let big = FrameHeader {
             width: 128,
@@ -635,7 +650,7 @@ mod tests {
         };
         assert!(matches!(
             p.publish(big, &vec![0; 128 * 32]),
-            Err(BusError::BadFrame(_))
+            Err(BusError::BadSlice { .. })
         ));
         let odd = FrameHeader {
             pixel_format: 0x1234,
@@ -643,7 +658,7 @@ mod tests {
         };
         assert!(matches!(
             p.publish(odd, &pixels),
-            Err(BusError::BadFrame(_))
+            Err(BusError::BadSlice { .. })
         ));
     }
 

@@ -67,6 +67,24 @@ impl FrameHeader {
     }
 }
 
+/// Direction of raw device traffic: bytes received from the device.
+pub const DIRECTION_RX: u32 = 0;
+/// Direction of raw device traffic: bytes sent to the device.
+pub const DIRECTION_TX: u32 = 1;
+
+wire_struct! {
+    /// The user header of the `raw/*` topics: one chunk of bytes as it crossed a device link
+    /// (a serial read, a datagram, a TCP segment), which follows as a `[u8]` slice.
+    pub struct RawHeader as "agvloc.RawHeader" {
+        /// Sequence number and times; `t_event_ns` is when the bytes were read or written.
+        pub msg: MsgHeader,
+        /// [`DIRECTION_RX`] or [`DIRECTION_TX`].
+        pub direction: u32,
+        /// Link-specific tag (0 unless the driver documents one, e.g. a TCP connection number).
+        pub link: u32,
+    }
+}
+
 wire_struct! {
     /// `platform/state`: the rotating platform's pan angle.
     pub struct PlatformState as "agvloc.PlatformState" {

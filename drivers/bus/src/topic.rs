@@ -79,27 +79,110 @@ topics! {
     HealthTopic = "health": Health, qos(16, 64);
 }
 
+/// A topic whose messages are a header and a `[u8]` slice (frames, raw device traffic).
+pub trait SliceTopic: 'static {
+    /// The service name on the bus.
+    const NAME: &'static str;
+    /// Its quality of service.
+    const QOS: Qos;
+    /// Capacity in bytes a publisher reserves when none is given.
+    const DEFAULT_MAX_BYTES: usize;
+    /// The user header.
+    type Header: Wire + ZeroCopySend + Copy + Default + Debug + Serialize + 'static;
+    /// The header's sequence number and times.
+    fn msg(header: &Self::Header) -> &MsgHeader;
+    /// The same, mutable.
+    fn msg_mut(header: &mut Self::Header) -> &mut MsgHeader;
+    /// Checks that `len` slice bytes fit `header`; the error says why not.
+    fn check(header: &Self::Header, len: usize) -> Result<(), String>;
+}
+
 /// `camera/frame`: a [`FrameHeader`] and the pixels as a zero-copy `[u8]` slice.
 #[derive(Debug, Clone, Copy)]
 pub struct CameraFrameTopic;
 
-impl CameraFrameTopic {
-    /// The service name on the bus.
-    pub const NAME: &'static str = "camera/frame";
+impl SliceTopic for CameraFrameTopic {
+    const NAME: &'static str = "camera/frame";
     /// Frames are large and only the newest matters: no history, two frames may wait, the
     /// oldest is dropped when a consumer falls behind (the sequence number shows it).
-    pub const QOS: Qos = Qos {
+    const QOS: Qos = Qos {
         history: 0,
         buffer: 2,
         safe_overflow: true,
         max_publishers: 1,
         max_subscribers: 4,
     };
-    /// Pixel bytes of a 2560×2048 Mono8 frame: the default capacity.
-    pub const DEFAULT_MAX_BYTES: usize = 2560 * 2048;
+    /// A 2560×2048 Mono8 frame.
+    const DEFAULT_MAX_BYTES: usize = 2560 * 2048;
+    type Header = FrameHeader;
+    fn msg(h: &FrameHeader) -> &MsgHeader {
+        &h.msg
+    }
+    fn msg_mut(h: &mut FrameHeader) -> &mut MsgHeader {
+        &mut h.msg
+    }
+    fn check(h: &FrameHeader, len: usize) -> Result<(), String> {
+        match h.frame_bytes() {
+            Some(n) if n == len => Ok(()),
+            Some(n) => Err(format!(
+                "header says {}x{} ({n} bytes) but {len} pixel bytes were given",
+                h.width, h.height
+            )),
+            None => Err(format!("unsupported pixel format 0x{:08x}", h.pixel_format)),
+        }
+    }
 }
 
-/// Every topic name, `camera/frame` first.
+macro_rules! raw_topics {
+    ($( $(#[$m:meta])* $marker:ident = $name:literal; )*) => {
+        $(
+            $(#[$m])*
+            #[derive(Debug, Clone, Copy)]
+            pub struct $marker;
+            impl SliceTopic for $marker {
+                const NAME: &'static str = $name;
+                /// Every chunk matters for a faithful recording: a deep buffer, no history.
+                const QOS: Qos = Qos {
+                    history: 0,
+                    buffer: 1024,
+                    safe_overflow: true,
+                    max_publishers: 2,
+                    max_subscribers: 4,
+                };
+                /// A UDP datagram at most.
+                const DEFAULT_MAX_BYTES: usize = 65_536;
+                type Header = RawHeader;
+                fn msg(h: &RawHeader) -> &MsgHeader {
+                    &h.msg
+                }
+                fn msg_mut(h: &mut RawHeader) -> &mut MsgHeader {
+                    &mut h.msg
+                }
+                fn check(h: &RawHeader, _len: usize) -> Result<(), String> {
+                    match h.direction {
+                        DIRECTION_RX | DIRECTION_TX => Ok(()),
+                        d => Err(format!("direction {d} is neither rx (0) nor tx (1)")),
+                    }
+                }
+            }
+        )*
+        /// Names of the raw device-traffic topics.
+        pub const RAW_TOPICS: &[&str] = &[$($name),*];
+    };
+}
+
+raw_topics! {
+    /// `raw/platform`: Pelco-D bytes to and from the rotating platform.
+    RawPlatformTopic = "raw/platform";
+    /// `raw/imu`: XBus bytes to and from the IMU.
+    RawImuTopic = "raw/imu";
+    /// `raw/plc`: odometry telegrams from the PLC, as received.
+    RawPlcTopic = "raw/plc";
+}
+
+/// Every topic name: `camera/frame`, the fixed-size topics, then the raw ones.
 pub fn all_topics() -> impl Iterator<Item = &'static str> {
-    std::iter::once(CameraFrameTopic::NAME).chain(FIXED_TOPICS.iter().copied())
+    std::iter::once(CameraFrameTopic::NAME)
+        .chain(FIXED_TOPICS.iter().copied())
+        .chain(RAW_TOPICS.iter().copied())
 }
