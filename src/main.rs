@@ -1,1 +1,59 @@
-fn main() {}
+//! `agvloc`: the one binary of the agvloc vision localization system.
+//!
+//! Every command has `--help`; `--json` prints exactly one JSON object on stdout.
+#![forbid(unsafe_code)]
+
+mod cli;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// Vision localization for large four-wheel-steering AGVs: an infrared LED target, a camera on
+/// a rotating platform, odometry and an IMU, fused into the AGV's pose for its PLC.
+#[derive(Debug, Parser)]
+#[command(name = "agvloc", version, propagate_version = true)]
+struct Cli {
+    #[command(flatten)]
+    global: cli::Global,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Look at the live bus: list topics, print messages, measure rates.
+    #[command(subcommand)]
+    Bus(cli::bus::BusCommand),
+    /// Record bus topics (and the raw device traffic drivers publish) to an MCAP file.
+    Record(cli::record::RecordArgs),
+    /// Re-publish a recording on the bus, with its original headers and times.
+    Replay(cli::record::ReplayArgs),
+    /// Summarise a recording: channels, message counts, time span, whether it is complete.
+    Inspect(cli::record::InspectArgs),
+    /// Benchmarks of the hot paths.
+    #[command(subcommand)]
+    Bench(cli::bench::BenchCommand),
+    /// Internal: the receiving process of `agvloc bench bus`.
+    #[command(hide = true, name = "__bench-bus-receiver")]
+    BenchBusReceiver(cli::bench::ReceiverArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    cli::init_logging(cli.global.verbose);
+    let result = match cli.command {
+        Command::Bus(c) => cli::bus::run(&cli.global, c),
+        Command::Record(a) => cli::record::record(&cli.global, a),
+        Command::Replay(a) => cli::record::replay(&cli.global, a),
+        Command::Inspect(a) => cli::record::inspect(a),
+        Command::Bench(c) => cli::bench::run(&cli.global, c),
+        Command::BenchBusReceiver(a) => cli::bench::receiver(&cli.global, a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -25,7 +25,7 @@ use std::sync::Arc;
 use std::time::Duration;
 use topic::{CameraFrameTopic, Qos, SliceTopic, Topic};
 
-pub use iceoryx2::prelude::{ipc, local};
+pub use iceoryx2::prelude::{ipc, local, set_log_level as set_iceoryx2_log_level, LogLevel};
 pub use iceoryx2::service::Service as ServiceKind;
 
 /// The domain used when none is given: `AGVLOC_BUS_DOMAIN`, else `agvloc`.

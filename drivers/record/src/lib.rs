@@ -368,6 +368,7 @@ pub enum ReadEnd {
 /// Reads a recording from start to end, one message at a time.
 pub struct Reader {
     file: File,
+    bytes_read: u64,
     path: PathBuf,
     reader: LinearReader,
     schemas: HashMap<u16, Schema>,
@@ -388,6 +389,7 @@ impl Reader {
             .with_record_length_limit(1 << 30);
         Ok(Self {
             file,
+            bytes_read: 0,
             path,
             reader: LinearReader::new_with_options(options),
             schemas: HashMap::new(),
@@ -399,6 +401,11 @@ impl Reader {
     /// How the read ended (after the iterator returned `None`).
     pub fn end(&self) -> &ReadEnd {
         &self.end
+    }
+
+    /// Bytes read from the file so far (for progress).
+    pub fn bytes_read(&self) -> u64 {
+        self.bytes_read
     }
 
     /// The channels seen so far, by id.
@@ -434,6 +441,7 @@ impl Reader {
                         source,
                     })?;
                     self.reader.notify_read(read);
+                    self.bytes_read += read as u64;
                 }
                 LinearReadEvent::Record { data, opcode } => {
                     let record =

@@ -1,0 +1,203 @@
+//! `agvloc bench …`: benchmarks of the hot paths.
+//!
+//! `bench bus` measures publish → receive latency between two processes: this process
+//! publishes, a child process (`agvloc __bench-bus-receiver`) busy-polls and measures, on the
+//! host's monotonic clock that both share, the time from a message's publish stamp (taken just
+//! before the send, after the frame was written into shared memory) to its reception.
+
+use super::{live_bus, print_json, Global};
+use agvloc_bus::clock::{Clock, MonotonicClock};
+use agvloc_bus::payload::{FrameHeader, VisionPose, PIXEL_FORMAT_MONO8};
+use agvloc_bus::topic::VisionPoseTopic;
+use anyhow::Context;
+use serde_json::json;
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+/// Benchmarks.
+#[derive(Debug, clap::Subcommand)]
+pub enum BenchCommand {
+    /// Publish → receive latency of a 2560×2048 Mono8 frame and of a pose, between two
+    /// processes.
+    Bus(BusBenchArgs),
+}
+
+/// Options of `agvloc bench bus`.
+#[derive(Debug, clap::Args)]
+pub struct BusBenchArgs {
+    /// Frames to send.
+    #[arg(long, default_value_t = 300)]
+    frames: u32,
+    /// Poses to send.
+    #[arg(long, default_value_t = 3000)]
+    poses: u32,
+    /// Frame width, pixels.
+    #[arg(long, default_value_t = 2560)]
+    width: u32,
+    /// Frame height, pixels.
+    #[arg(long, default_value_t = 2048)]
+    height: u32,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Options of the receiving process.
+#[derive(Debug, clap::Args)]
+pub struct ReceiverArgs {
+    /// Frames to expect.
+    #[arg(long)]
+    frames: u32,
+    /// Poses to expect (the last one, marked, ends the run).
+    #[arg(long)]
+    poses: u32,
+}
+
+/// Runs a `bench` subcommand.
+pub fn run(global: &Global, cmd: BenchCommand) -> anyhow::Result<()> {
+    match cmd {
+        BenchCommand::Bus(a) => bench_bus(global, a),
+    }
+}
+
+/// Marks the last pose of a run.
+const END_MARK: u32 = u32::MAX;
+
+fn percentiles(mut v: Vec<f64>) -> serde_json::Value {
+    if v.is_empty() {
+        return json!(null);
+    }
+    v.sort_by(f64::total_cmp);
+    // Nanosecond resolution is all the clock has: round to it.
+    let at = |q: f64| (v[((v.len() - 1) as f64 * q).round() as usize] * 1e3).round() * 1e-3;
+    json!({"p50": at(0.5), "p90": at(0.9), "p99": at(0.99), "min": at(0.0), "max": at(1.0), "n": v.len()})
+}
+
+fn bench_bus(global: &Global, a: BusBenchArgs) -> anyhow::Result<()> {
+    // A private domain per run, so a running system is never disturbed.
+    let domain = format!("bench{}", std::process::id());
+    let g = Global {
+        domain: domain.clone(),
+        verbose: global.verbose,
+    };
+    let bus = live_bus(&g, "bench-publisher")?;
+    let frame_bytes = (a.width as usize) * (a.height as usize);
+    let mut frames = bus.frame_publisher(frame_bytes)?;
+    let mut poses = bus.publisher::<VisionPoseTopic>()?;
+
+    let exe = std::env::current_exe().context("cannot find the agvloc executable")?;
+    let mut child = Command::new(exe)
+        .args(["--domain", &domain, "__bench-bus-receiver"])
+        .args([
+            "--frames",
+            &a.frames.to_string(),
+            "--poses",
+            &a.poses.to_string(),
+        ])
+        .stdout(Stdio::piped())
+        .stdin(Stdio::null())
+        .spawn()
+        .context("cannot start the receiving process")?;
+    let stdout = child.stdout.take().context("no stdout from the receiver")?;
+    let mut lines = BufReader::new(stdout).lines();
+    let ready = lines.next().transpose()?.unwrap_or_default();
+    anyhow::ensure!(ready == "ready", "the receiver did not start: {ready:?}");
+    while frames.subscribers() == 0 || poses.subscribers() == 0 {
+        bus.wait(Duration::from_millis(1))?;
+    }
+
+    let clock = MonotonicClock;
+    let mut pixels = vec![0u8; frame_bytes];
+    for (i, p) in pixels.iter_mut().enumerate() {
+        *p = (i % 7) as u8; // not all zero, so that no page is left untouched
+    }
+    let header = FrameHeader {
+        width: a.width,
+        height: a.height,
+        pixel_format: PIXEL_FORMAT_MONO8,
+        exposure_us: 300.0,
+        ..Default::default()
+    };
+    let bar = indicatif::ProgressBar::new(u64::from(a.frames + a.poses));
+    if a.json {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let mut copy_us = Vec::new();
+    for k in 0..a.frames {
+        pixels[0] = k as u8;
+        let t0 = clock.now_ns();
+        let mut h = header;
+        h.msg.t_event_ns = t0;
+        let sent = frames.publish(h, &pixels)?;
+        copy_us.push((sent.msg.t_publish_ns - t0) as f64 * 1e-3);
+        // 10 ms apart: a 100 Hz camera, and time for the receiver to release the sample.
+        bus.wait(Duration::from_millis(10))?;
+        bar.inc(1);
+    }
+    for k in 0..a.poses {
+        let pose = VisionPose {
+            leds_used: if k + 1 == a.poses { END_MARK } else { 16 },
+            ..Default::default()
+        };
+        poses.publish(clock.now_ns(), &pose)?;
+        bus.wait(Duration::from_micros(500))?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let report = lines
+        .next()
+        .transpose()?
+        .context("the receiver ended without a report")?;
+    let status = child.wait()?;
+    anyhow::ensure!(status.success(), "the receiver failed: {status}");
+    let mut r: serde_json::Value =
+        serde_json::from_str(&report).context("the receiver's report is not JSON")?;
+    r["frame_bytes"] = json!(frame_bytes);
+    r["frame_copy_us"] = percentiles(copy_us);
+    r["frames_sent"] = json!(a.frames);
+    r["poses_sent"] = json!(a.poses);
+    if a.json {
+        print_json(&r)
+    } else {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        Ok(())
+    }
+}
+
+/// The receiving process: busy-polls both topics and reports latencies as one JSON line.
+pub fn receiver(global: &Global, a: ReceiverArgs) -> anyhow::Result<()> {
+    let bus = live_bus(global, "bench-receiver")?;
+    let frames = bus.frame_subscriber()?;
+    let poses = bus.subscriber::<VisionPoseTopic>()?;
+    println!("ready");
+    let clock = MonotonicClock;
+    let (mut frame_us, mut pose_us) = (Vec::new(), Vec::new());
+    let mut checksum = 0u64;
+    'run: loop {
+        if let Some(f) = frames.receive()? {
+            let now = clock.now_ns();
+            frame_us.push(now.saturating_sub(f.header().msg.t_publish_ns) as f64 * 1e-3);
+            // Touch the pixels, as a consumer would (outside the timed span).
+            checksum += u64::from(f.pixels()[0]) + u64::from(f.pixels()[f.pixels().len() - 1]);
+        }
+        while let Some(p) = poses.receive()? {
+            let now = clock.now_ns();
+            pose_us.push(now.saturating_sub(p.header.t_publish_ns) as f64 * 1e-3);
+            if p.payload.leds_used == END_MARK {
+                break 'run;
+            }
+        }
+    }
+    let out = json!({
+        "frames_received": frame_us.len(),
+        "poses_received": pose_us.len(),
+        "frames_expected": a.frames,
+        "poses_expected": a.poses,
+        "frame_us": percentiles(frame_us),
+        "pose_us": percentiles(pose_us),
+        "checksum": checksum,
+    });
+    println!("{}", serde_json::to_string(&out)?);
+    Ok(())
+}

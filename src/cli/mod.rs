@@ -1,0 +1,57 @@
+//! The subcommands: thin adapters from the command line to the libraries.
+
+pub mod bench;
+pub mod bus;
+pub mod record;
+
+use agvloc_bus::clock::{Clock, MonotonicClock};
+use agvloc_bus::{ipc, Bus};
+use std::sync::Arc;
+
+/// Options every command takes.
+#[derive(Debug, clap::Args)]
+pub struct Global {
+    /// Bus domain: processes see each other only within one domain.
+    #[arg(
+        long,
+        global = true,
+        env = "AGVLOC_BUS_DOMAIN",
+        default_value = "agvloc"
+    )]
+    pub domain: String,
+    /// More log output on stderr (-v info, -vv debug); RUST_LOG overrides.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+}
+
+/// Logs go to stderr, so that `--json` output on stdout stays clean.
+pub fn init_logging(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    // iceoryx2 logs through its own logger: keep it quiet unless asked.
+    agvloc_bus::set_iceoryx2_log_level(match verbose {
+        0 | 1 => agvloc_bus::LogLevel::Error,
+        _ => agvloc_bus::LogLevel::Info,
+    });
+}
+
+/// Joins the live bus (between processes) as node `name`, on the host's monotonic clock.
+pub fn live_bus(global: &Global, name: &str) -> anyhow::Result<Bus<ipc::Service>> {
+    let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
+    Ok(Bus::open(&global.domain, name, clock)?)
+}
+
+/// Prints one JSON object on stdout.
+pub fn print_json(value: &serde_json::Value) -> anyhow::Result<()> {
+    println!("{}", serde_json::to_string(value)?);
+    Ok(())
+}

@@ -1,0 +1,303 @@
+//! `agvloc record`, `agvloc replay`, `agvloc inspect`: MCAP recordings of the bus.
+
+use super::{live_bus, print_json, Global};
+use agvloc_bus::clock::{Clock, MonotonicClock};
+use agvloc_bus::dynamic::{self, AnyPublisher, WIRE_ENCODING};
+use agvloc_bus::topic::all_topics;
+use agvloc_record::{Channel, Compression, ReadEnd, Reader, Recorder, RecorderOptions, Schema};
+use anyhow::Context;
+use serde_json::json;
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// Record bus topics to an MCAP file until Ctrl-C, --duration-s or --count.
+#[derive(Debug, clap::Args)]
+pub struct RecordArgs {
+    /// The file to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Topics to record (default: every topic, raw device traffic included).
+    topics: Vec<String>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    duration_s: Option<f64>,
+    /// Stop after this many messages in all.
+    #[arg(long)]
+    count: Option<u64>,
+    /// Chunk compression: zstd, lz4 or none.
+    #[arg(long, default_value = "zstd")]
+    compression: Compression,
+    /// Print a JSON summary on stdout at the end.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The recording channel of a bus topic (see `docs/recording.md`).
+pub fn channel_of(topic: &'static str) -> anyhow::Result<Channel> {
+    let schema = dynamic::schema_json(topic)?;
+    Ok(Channel {
+        topic: topic.to_owned(),
+        message_encoding: WIRE_ENCODING.to_owned(),
+        metadata: BTreeMap::from([("source".to_owned(), "bus".to_owned())]),
+        schema: Some(Schema {
+            name: dynamic::schema_name(topic)?.to_owned(),
+            encoding: WIRE_ENCODING.to_owned(),
+            data: serde_json::to_vec(&schema)?,
+        }),
+    })
+}
+
+/// Runs `agvloc record`.
+pub fn record(global: &Global, args: RecordArgs) -> anyhow::Result<()> {
+    let topics: Vec<&'static str> = if args.topics.is_empty() {
+        all_topics().collect()
+    } else {
+        args.topics
+            .iter()
+            .map(|t| dynamic::topic_name(t))
+            .collect::<Result<_, _>>()?
+    };
+    let bus = live_bus(global, "recorder")?;
+    let options = RecorderOptions {
+        compression: args.compression,
+        ..Default::default()
+    };
+    let mut rec = Recorder::create(&args.out, options)?;
+    let mut taps = Vec::new();
+    for &topic in &topics {
+        let channel = rec.add_channel(&channel_of(topic)?)?;
+        taps.push((dynamic::subscriber(&bus, topic)?, channel));
+    }
+    let clock = MonotonicClock;
+    let end_ns = args
+        .duration_s
+        .map(|d| clock.now_ns() + (d.max(0.0) * 1e9) as u64);
+    let mut counts: BTreeMap<&'static str, u64> = BTreeMap::new();
+    let mut total = 0u64;
+    let spinner = indicatif::ProgressBar::new_spinner();
+    spinner.set_draw_target(if args.json {
+        indicatif::ProgressDrawTarget::hidden()
+    } else {
+        indicatif::ProgressDrawTarget::stderr()
+    });
+    'outer: loop {
+        for (sub, channel) in &mut taps {
+            while let Some(m) = sub.receive()? {
+                // log time = when the message became available on the bus (its publish time);
+                // the event time stays in the header inside the data.
+                rec.write(
+                    *channel,
+                    m.header.t_publish_ns,
+                    m.header.t_publish_ns,
+                    m.bytes,
+                )?;
+                *counts.entry(m.topic).or_default() += 1;
+                total += 1;
+                if args.count.is_some_and(|c| total >= c) {
+                    break 'outer;
+                }
+            }
+        }
+        spinner.set_message(format!("{total} messages → {}", args.out.display()));
+        spinner.tick();
+        if end_ns.is_some_and(|e| clock.now_ns() >= e)
+            || bus.wait(Duration::from_millis(1)).is_err()
+        {
+            break;
+        }
+    }
+    spinner.finish_and_clear();
+    let stats = rec.finish()?;
+    let out = json!({
+        "out": args.out, "messages": stats.messages, "late": stats.late,
+        "message_bytes": stats.message_bytes, "topics": counts,
+    });
+    if args.json {
+        print_json(&out)
+    } else {
+        eprintln!(
+            "recorded {} messages ({} bytes) to {}",
+            stats.messages,
+            stats.message_bytes,
+            args.out.display()
+        );
+        Ok(())
+    }
+}
+
+/// Re-publish a recording on the bus with its original headers.
+#[derive(Debug, clap::Args)]
+pub struct ReplayArgs {
+    /// The recording.
+    file: PathBuf,
+    /// Speed relative to real time (2 = twice as fast); 0 = as fast as possible.
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// Replay only these topics (default: all in the file).
+    #[arg(long = "topic")]
+    topics: Vec<String>,
+    /// Before the first message, wait until every replayed topic has a subscriber.
+    #[arg(long)]
+    wait_for_subscribers: bool,
+    /// Print a JSON summary on stdout at the end.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `agvloc replay`.
+pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.speed.is_finite() && args.speed >= 0.0,
+        "--speed must be 0 (as fast as possible) or a positive factor, not {}",
+        args.speed
+    );
+    let only: Vec<&'static str> = args
+        .topics
+        .iter()
+        .map(|t| dynamic::topic_name(t))
+        .collect::<Result<_, _>>()?;
+    let bus = live_bus(global, "replay")?;
+    let size = std::fs::metadata(&args.file)
+        .with_context(|| format!("{}", args.file.display()))?
+        .len();
+    let mut reader = Reader::open(&args.file)?;
+    let mut publishers: HashMap<String, Box<dyn AnyPublisher>> = HashMap::new();
+    let bar = indicatif::ProgressBar::new(size);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {bytes}/{total_bytes} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    if args.json {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let clock = MonotonicClock;
+    let mut pace: Option<(u64, u64)> = None; // (first log time, host time it was replayed)
+    let mut counts: BTreeMap<String, u64> = BTreeMap::new();
+    let mut skipped = 0u64;
+    let (mut first_ns, mut last_ns) = (None, 0u64);
+    while let Some(m) = reader.next() {
+        let m = m?;
+        let topic = m.channel.topic.as_str();
+        let Ok(name) = dynamic::topic_name(topic) else {
+            skipped += 1; // a channel that is not a bus topic (foreign data in the file)
+            continue;
+        };
+        if !only.is_empty() && !only.contains(&name) {
+            continue;
+        }
+        if !publishers.contains_key(name) {
+            publishers.insert(name.to_owned(), dynamic::publisher(&bus, name, None)?);
+        }
+        if args.wait_for_subscribers {
+            if let Some(p) = publishers.get(name) {
+                while p.subscribers() == 0 {
+                    bus.wait(Duration::from_millis(5)).map_err(|_| {
+                        anyhow::anyhow!("interrupted while waiting for subscribers")
+                    })?;
+                }
+            }
+        }
+        if args.speed > 0.0 {
+            let (t0, h0) = *pace.get_or_insert((m.log_time_ns, clock.now_ns()));
+            let due = h0 + (m.log_time_ns.saturating_sub(t0) as f64 / args.speed) as u64;
+            let now = clock.now_ns();
+            if due > now {
+                bus.wait(Duration::from_nanos(due - now))
+                    .map_err(|_| anyhow::anyhow!("interrupted"))?;
+            }
+        }
+        if let Some(p) = publishers.get_mut(name) {
+            p.publish_wire(&m.data).with_context(|| {
+                format!("{}: message {} of {topic}", args.file.display(), m.sequence)
+            })?;
+        }
+        first_ns.get_or_insert(m.log_time_ns);
+        last_ns = m.log_time_ns;
+        *counts.entry(name.to_owned()).or_default() += 1;
+        bar.set_position(reader.bytes_read());
+    }
+    bar.finish_and_clear();
+    let truncated = reader.end() == &ReadEnd::Truncated;
+    if truncated {
+        eprintln!(
+            "warning: {} is cut short (a crash?); replayed up to its last complete chunk",
+            args.file.display()
+        );
+    }
+    let span_s = first_ns.map_or(0.0, |f| (last_ns - f) as f64 * 1e-9);
+    let out = json!({
+        "file": args.file, "messages": counts.values().sum::<u64>(), "topics": counts,
+        "skipped": skipped, "span_s": span_s, "truncated": truncated,
+    });
+    if args.json {
+        print_json(&out)
+    } else {
+        eprintln!(
+            "replayed {} messages spanning {span_s:.3} s",
+            out["messages"]
+        );
+        Ok(())
+    }
+}
+
+/// Summarise a recording.
+#[derive(Debug, clap::Args)]
+pub struct InspectArgs {
+    /// The recording.
+    file: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `agvloc inspect`.
+pub fn inspect(args: InspectArgs) -> anyhow::Result<()> {
+    #[derive(Default, serde::Serialize)]
+    struct Tally {
+        messages: u64,
+        bytes: u64,
+        first_log_ns: u64,
+        last_log_ns: u64,
+        schema: String,
+        encoding: String,
+    }
+    let mut reader = Reader::open(&args.file)?;
+    let mut channels: BTreeMap<String, Tally> = BTreeMap::new();
+    while let Some(m) = reader.next() {
+        let m = m?;
+        let t = channels
+            .entry(m.channel.topic.clone())
+            .or_insert_with(|| Tally {
+                first_log_ns: m.log_time_ns,
+                schema: m
+                    .channel
+                    .schema
+                    .as_ref()
+                    .map(|s| s.name.clone())
+                    .unwrap_or_default(),
+                encoding: m.channel.message_encoding.clone(),
+                ..Default::default()
+            });
+        t.messages += 1;
+        t.bytes += m.data.len() as u64;
+        t.last_log_ns = m.log_time_ns;
+    }
+    let end = match reader.end() {
+        ReadEnd::Truncated => "truncated",
+        _ => "complete",
+    };
+    let out = json!({"file": args.file, "end": end, "channels": channels});
+    if args.json {
+        return print_json(&out);
+    }
+    println!("{} ({end})", args.file.display());
+    for (topic, t) in &channels {
+        let span = (t.last_log_ns - t.first_log_ns) as f64 * 1e-9;
+        println!(
+            "  {topic:<16} {:>8} messages {:>12} bytes  {span:>9.3} s  {}",
+            t.messages, t.bytes, t.schema
+        );
+    }
+    Ok(())
+}

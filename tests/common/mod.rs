@@ -1,0 +1,69 @@
+//! Helpers of the whole-stack tests: child processes of the real `agvloc` binary, killed when
+//! a test ends however it ends, and waits with a watchdog instead of sleeps.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader, Lines};
+use std::process::{Child, ChildStdout, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// How long a condition may take before the test fails instead of hanging. Generous: it is a
+/// watchdog, not a timing assertion.
+pub const WATCHDOG: Duration = Duration::from_secs(60);
+
+/// A bus domain no other test (or running system) uses.
+pub fn domain(tag: &str) -> String {
+    format!("it{}{tag}", std::process::id())
+}
+
+/// A running `agvloc` with its stdout as lines.
+pub struct Agvloc {
+    pub child: Child,
+    pub lines: Lines<BufReader<ChildStdout>>,
+}
+
+impl Agvloc {
+    /// Starts `agvloc --domain DOMAIN ARGS…`.
+    pub fn spawn(domain: &str, args: &[&str]) -> Self {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_agvloc"))
+            .arg("--domain")
+            .arg(domain)
+            .args(args)
+            .stdout(Stdio::piped())
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("agvloc starts");
+        let lines = BufReader::new(child.stdout.take().expect("stdout")).lines();
+        Self { child, lines }
+    }
+
+    /// The next line of stdout, parsed as JSON.
+    pub fn next_json(&mut self) -> serde_json::Value {
+        let line = self
+            .lines
+            .next()
+            .expect("agvloc printed a line")
+            .expect("readable stdout");
+        serde_json::from_str(&line).unwrap_or_else(|e| panic!("not JSON ({e}): {line}"))
+    }
+
+    /// Waits for the process to end and returns whether it succeeded.
+    pub fn wait_success(&mut self) -> bool {
+        self.child.wait().expect("wait").success()
+    }
+}
+
+impl Drop for Agvloc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Polls `cond` until it holds; panics with `what` when the watchdog runs out.
+pub fn wait_until(what: &str, mut cond: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !cond() {
+        assert!(start.elapsed() < WATCHDOG, "watchdog: {what}");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
