@@ -1,6 +1,9 @@
 //! Frames and poses between processes over the real shared-memory bus (`ipc::Service`): a
 //! subscriber in another process, one that joins late, and one that dies mid-stream.
 
+// A test may panic: that is how it fails.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use agvloc_bus::clock::MonotonicClock;

@@ -2,6 +2,9 @@
 //! times; replaying the recording and recording again gives the same file content; and the
 //! `mcap` Python package reads the file from its stored schemas alone.
 
+// A test may panic: that is how it fails.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use agvloc_bus::clock::MonotonicClock;

@@ -75,6 +75,7 @@ pub fn record(global: &Global, args: RecordArgs) -> anyhow::Result<()> {
         .map(|d| clock.now_ns() + (d.max(0.0) * 1e9) as u64);
     let mut counts: BTreeMap<&'static str, u64> = BTreeMap::new();
     let mut total = 0u64;
+    let mut last_cleanup_ns = clock.now_ns();
     let spinner = indicatif::ProgressBar::new_spinner();
     spinner.set_draw_target(if args.json {
         indicatif::ProgressDrawTarget::hidden()
@@ -98,6 +99,10 @@ pub fn record(global: &Global, args: RecordArgs) -> anyhow::Result<()> {
                     break 'outer;
                 }
             }
+        }
+        if clock.now_ns() - last_cleanup_ns > 1_000_000_000 {
+            last_cleanup_ns = clock.now_ns();
+            bus.cleanup_dead_nodes(); // publishers that died leave nothing behind
         }
         spinner.set_message(format!("{total} messages → {}", args.out.display()));
         spinner.tick();
@@ -264,7 +269,7 @@ pub fn inspect(args: InspectArgs) -> anyhow::Result<()> {
     }
     let mut reader = Reader::open(&args.file)?;
     let mut channels: BTreeMap<String, Tally> = BTreeMap::new();
-    while let Some(m) = reader.next() {
+    for m in reader.by_ref() {
         let m = m?;
         let t = channels
             .entry(m.channel.topic.clone())

@@ -663,6 +663,29 @@ mod tests {
     }
 
     #[test]
+    fn a_topic_created_with_another_payload_type_is_refused_by_name() {
+        let domain = format!("t{}_type", std::process::id());
+        let b = Bus::<local::Service>::open(&domain, "t", Arc::new(ManualClock::new(0))).unwrap();
+        let name = ServiceName::new(VisionPoseTopic::NAME).unwrap();
+        let _foreign = b
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<u64>()
+            .user_header::<MsgHeader>()
+            .create()
+            .unwrap();
+        let err = b.subscriber::<VisionPoseTopic>().err().unwrap();
+        assert!(matches!(
+            err,
+            BusError::Service {
+                topic: "vision/pose",
+                ..
+            }
+        ));
+        assert!(err.to_string().contains("vision/pose"), "{err}");
+    }
+
+    #[test]
     fn invalid_domains_are_refused() {
         for d in ["", "a/b", "with space", &"x".repeat(33)] {
             assert!(matches!(

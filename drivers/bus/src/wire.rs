@@ -66,8 +66,8 @@ pub trait WireField: Sized {
     }
 }
 
-fn take_bytes<'a, const N: usize>(
-    b: &mut &'a [u8],
+fn take_bytes<const N: usize>(
+    b: &mut &[u8],
     at: &mut usize,
     type_name: &'static str,
 ) -> Result<[u8; N], WireError> {
