@@ -1,14 +1,17 @@
 //! `agvloc record`, `agvloc replay`, `agvloc inspect`: MCAP recordings of the bus.
 
 use super::{live_bus, print_json, Global};
-use agvloc_bus::clock::{Clock, MonotonicClock};
+use agvloc_bus::clock::{Clock, ManualClock, MonotonicClock};
 use agvloc_bus::dynamic::{self, AnyPublisher, WIRE_ENCODING};
 use agvloc_bus::topic::all_topics;
-use agvloc_record::{Channel, Compression, ReadEnd, Reader, Recorder, RecorderOptions, Schema};
+use agvloc_record::{
+    Channel, Compression, ReadEnd, Reader, Recorder, RecorderOptions, Replayer, Schema,
+};
 use anyhow::Context;
 use serde_json::json;
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
 
 /// Record bus topics to an MCAP file until Ctrl-C, --duration-s or --count.
@@ -166,7 +169,13 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
     let size = std::fs::metadata(&args.file)
         .with_context(|| format!("{}", args.file.display()))?
         .len();
-    let mut reader = Reader::open(&args.file)?;
+    let replay_clock = Arc::new(ManualClock::new(0));
+    let mut replayer = Replayer::new(
+        Reader::open(&args.file)?,
+        args.speed,
+        replay_clock,
+        Arc::new(MonotonicClock),
+    );
     let mut publishers: HashMap<String, Box<dyn AnyPublisher>> = HashMap::new();
     let bar = indicatif::ProgressBar::new(size);
     bar.set_style(
@@ -176,12 +185,11 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
     if args.json {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
-    let clock = MonotonicClock;
-    let mut pace: Option<(u64, u64)> = None; // (first log time, host time it was replayed)
     let mut counts: BTreeMap<String, u64> = BTreeMap::new();
     let mut skipped = 0u64;
     let (mut first_ns, mut last_ns) = (None, 0u64);
-    while let Some(m) = reader.next() {
+    let mut sleep = |d: Duration| bus.wait(d).is_ok();
+    while let Some(m) = replayer.next_message(&mut sleep) {
         let m = m?;
         let topic = m.channel.topic.as_str();
         let Ok(name) = dynamic::topic_name(topic) else {
@@ -191,39 +199,28 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
         if !only.is_empty() && !only.contains(&name) {
             continue;
         }
-        if !publishers.contains_key(name) {
-            publishers.insert(name.to_owned(), dynamic::publisher(&bus, name, None)?);
-        }
+        let publisher = match publishers.entry(name.to_owned()) {
+            std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::hash_map::Entry::Vacant(e) => {
+                e.insert(dynamic::publisher(&bus, name, None)?)
+            }
+        };
         if args.wait_for_subscribers {
-            if let Some(p) = publishers.get(name) {
-                while p.subscribers() == 0 {
-                    bus.wait(Duration::from_millis(5)).map_err(|_| {
-                        anyhow::anyhow!("interrupted while waiting for subscribers")
-                    })?;
-                }
+            while publisher.subscribers() == 0 {
+                bus.wait(Duration::from_millis(5))
+                    .map_err(|_| anyhow::anyhow!("interrupted while waiting for subscribers"))?;
             }
         }
-        if args.speed > 0.0 {
-            let (t0, h0) = *pace.get_or_insert((m.log_time_ns, clock.now_ns()));
-            let due = h0 + (m.log_time_ns.saturating_sub(t0) as f64 / args.speed) as u64;
-            let now = clock.now_ns();
-            if due > now {
-                bus.wait(Duration::from_nanos(due - now))
-                    .map_err(|_| anyhow::anyhow!("interrupted"))?;
-            }
-        }
-        if let Some(p) = publishers.get_mut(name) {
-            p.publish_wire(&m.data).with_context(|| {
-                format!("{}: message {} of {topic}", args.file.display(), m.sequence)
-            })?;
-        }
+        publisher.publish_wire(&m.data).with_context(|| {
+            format!("{}: message {} of {topic}", args.file.display(), m.sequence)
+        })?;
         first_ns.get_or_insert(m.log_time_ns);
         last_ns = m.log_time_ns;
         *counts.entry(name.to_owned()).or_default() += 1;
-        bar.set_position(reader.bytes_read());
+        bar.set_position(replayer.reader().bytes_read());
     }
     bar.finish_and_clear();
-    let truncated = reader.end() == &ReadEnd::Truncated;
+    let truncated = replayer.reader().end() == &ReadEnd::Truncated;
     if truncated {
         eprintln!(
             "warning: {} is cut short (a crash?); replayed up to its last complete chunk",

@@ -9,6 +9,7 @@
 //! documented in `docs/recording.md`.
 #![forbid(unsafe_code)]
 
+use agvloc_bus::clock::{Clock, ManualClock};
 use mcap::records::{MessageHeader, Record};
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use std::collections::{BTreeMap, BinaryHeap, HashMap};
@@ -514,6 +515,64 @@ impl Iterator for Reader {
     }
 }
 
+/// Replays a recording in time order through a replay clock: before each message is handed
+/// out, the clock is set to its log time, so that everything downstream runs on message time.
+/// At `speed` > 0 messages are also paced against the host clock (2 = twice real time); at 0
+/// they come as fast as they are asked for.
+pub struct Replayer {
+    reader: Reader,
+    speed: f64,
+    clock: Arc<ManualClock>,
+    host: Arc<dyn Clock>,
+    start: Option<(u64, u64)>,
+}
+
+impl Replayer {
+    /// Replays `reader` at `speed`, driving `clock`; pacing reads `host`.
+    pub fn new(reader: Reader, speed: f64, clock: Arc<ManualClock>, host: Arc<dyn Clock>) -> Self {
+        Self {
+            reader,
+            speed: if speed.is_finite() {
+                speed.max(0.0)
+            } else {
+                0.0
+            },
+            clock,
+            host,
+            start: None,
+        }
+    }
+
+    /// The reader (for [`Reader::end`] and [`Reader::bytes_read`]).
+    pub fn reader(&self) -> &Reader {
+        &self.reader
+    }
+
+    /// The next message, once it is due. `sleep` is called with how long to wait and returns
+    /// `false` to stop the replay (a signal).
+    pub fn next_message(
+        &mut self,
+        sleep: &mut dyn FnMut(std::time::Duration) -> bool,
+    ) -> Option<Result<Recorded, RecordError>> {
+        let m = match self.reader.next()? {
+            Ok(m) => m,
+            Err(e) => return Some(Err(e)),
+        };
+        if self.speed > 0.0 {
+            let (t0, h0) = *self
+                .start
+                .get_or_insert((m.log_time_ns, self.host.now_ns()));
+            let due = h0 + (m.log_time_ns.saturating_sub(t0) as f64 / self.speed) as u64;
+            let now = self.host.now_ns();
+            if due > now && !sleep(std::time::Duration::from_nanos(due - now)) {
+                return None;
+            }
+        }
+        self.clock.set_ns(m.log_time_ns);
+        Some(Ok(m))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -606,6 +665,62 @@ mod tests {
             std::fs::remove_file(&cut_path).unwrap();
         }
         assert!(seen_partial);
+    }
+
+    #[test]
+    fn replay_drives_the_replay_clock_and_paces_by_log_time() {
+        let path = tmp("pace.mcap");
+        let mut rec = Recorder::create(&path, RecorderOptions::default()).unwrap();
+        let a = rec.add_channel(&channel("a")).unwrap();
+        for t in [1_000_000_000u64, 1_500_000_000, 3_500_000_000] {
+            rec.write(a, t, t, vec![0]).unwrap();
+        }
+        rec.finish().unwrap();
+
+        // At twice real time against a host clock that moves only when the replay sleeps.
+        let host = Arc::new(ManualClock::new(50));
+        let clock = Arc::new(ManualClock::new(0));
+        let mut r = Replayer::new(
+            Reader::open(&path).unwrap(),
+            2.0,
+            clock.clone(),
+            host.clone(),
+        );
+        let mut slept = Vec::new();
+        let mut sleep = |d: std::time::Duration| {
+            slept.push(d.as_nanos() as u64);
+            host.advance_ns(d.as_nanos() as u64);
+            true
+        };
+        let mut seen = Vec::new();
+        while let Some(m) = r.next_message(&mut sleep) {
+            let m = m.unwrap();
+            assert_eq!(
+                clock.now_ns(),
+                m.log_time_ns,
+                "the clock stands at the message"
+            );
+            seen.push(m.log_time_ns);
+        }
+        assert_eq!(seen, [1_000_000_000, 1_500_000_000, 3_500_000_000]);
+        assert_eq!(slept, [250_000_000, 1_000_000_000], "log-time gaps halved");
+
+        // At speed 0 nothing sleeps; a `false` from sleep stops a paced replay.
+        let mut r = Replayer::new(
+            Reader::open(&path).unwrap(),
+            0.0,
+            clock.clone(),
+            host.clone(),
+        );
+        let mut never = |_: std::time::Duration| -> bool { panic!("no pacing at speed 0") };
+        assert_eq!(std::iter::from_fn(|| r.next_message(&mut never)).count(), 3);
+        let mut r = Replayer::new(Reader::open(&path).unwrap(), 1.0, clock, host);
+        let mut stop = |_: std::time::Duration| false;
+        assert!(
+            r.next_message(&mut stop).is_some(),
+            "the first message is due at once"
+        );
+        assert!(r.next_message(&mut stop).is_none());
     }
 
     #[test]
