@@ -1,0 +1,5 @@
+//! agvloc's mathematics (SPEC §3): plain functions and structs that take data and return data,
+//! knowing nothing of devices, threads, time or the bus.
+#![forbid(unsafe_code)]
+
+pub mod kinematics;
