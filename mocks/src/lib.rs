@@ -1,0 +1,8 @@
+//! Simulated devices for agvloc's tests and for people testing without hardware: each speaks
+//! its real wire protocol (Pelco-D, XBus, the PLC telegram) over a pseudo-terminal or a
+//! loopback socket, so that the real drivers run against them unchanged, and each can inject
+//! the faults a real link suffers.
+#![forbid(unsafe_code)]
+
+pub mod faults;
+pub mod pty;
