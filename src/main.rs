@@ -30,6 +30,12 @@ enum Command {
     Replay(cli::record::ReplayArgs),
     /// Summarise a recording: channels, message counts, time span, whether it is complete.
     Inspect(cli::record::InspectArgs),
+    /// The PLC odometry link: receive and check telegrams, publish wheels and twist.
+    #[command(subcommand)]
+    Plc(cli::plc::PlcCommand),
+    /// Simulated devices speaking the real protocols, for testing without hardware.
+    #[command(subcommand)]
+    Mock(cli::mock::MockCommand),
     /// Benchmarks of the hot paths.
     #[command(subcommand)]
     Bench(cli::bench::BenchCommand),
@@ -41,11 +47,14 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     cli::init_logging(cli.global.verbose);
+    cli::install_stop_handler();
     let result = match cli.command {
         Command::Bus(c) => cli::bus::run(&cli.global, c),
         Command::Record(a) => cli::record::record(&cli.global, a),
         Command::Replay(a) => cli::record::replay(&cli.global, a),
         Command::Inspect(a) => cli::record::inspect(a),
+        Command::Plc(c) => cli::plc::run(&cli.global, c),
+        Command::Mock(c) => cli::mock::run(c),
         Command::Bench(c) => cli::bench::run(&cli.global, c),
         Command::BenchBusReceiver(a) => cli::bench::receiver(&cli.global, a),
     };

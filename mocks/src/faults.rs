@@ -62,17 +62,22 @@ impl FaultPlan {
         self.at.values().filter(|&&f| f == fault).count() as u64
     }
 
-    /// Parses the command-line form `FAULT:PERIOD[,FAULT:PERIOD…]` (e.g. `corrupt:7,drop:11`),
-    /// applied to the first `until` messages.
+    /// Parses the command-line form: comma-separated `FAULT:PERIOD` (every PERIOD-th message,
+    /// e.g. `corrupt:7`) or `FAULT@INDEX` (exactly message INDEX, from 0), applied to the first
+    /// `until` messages.
     pub fn parse(s: &str, until: u64) -> Result<Self, String> {
         let mut plan = Self::none();
         for part in s.split(',').filter(|p| !p.is_empty()) {
-            let (name, period) = part
-                .split_once(':')
-                .ok_or_else(|| format!("{part:?}: expected FAULT:PERIOD"))?;
-            let period: u64 = period
+            let (name, number, exact) = if let Some((n, i)) = part.split_once('@') {
+                (n, i, true)
+            } else if let Some((n, p)) = part.split_once(':') {
+                (n, p, false)
+            } else {
+                return Err(format!("{part:?}: expected FAULT:PERIOD or FAULT@INDEX"));
+            };
+            let number: u64 = number
                 .parse()
-                .map_err(|_| format!("{part:?}: period must be a whole number"))?;
+                .map_err(|_| format!("{part:?}: {number:?} is not a whole number"))?;
             let fault = match name {
                 "drop" => Fault::Drop,
                 "duplicate" => Fault::Duplicate,
@@ -86,7 +91,11 @@ impl FaultPlan {
                     "{name:?}: faults are drop, duplicate, corrupt, reorder, garbage, truncate, range, magic"
                 )),
             };
-            plan = plan.every(fault, period, period - 1, until);
+            plan = match (exact, number) {
+                (true, i) => plan.at(i, fault),
+                (false, 0) => return Err(format!("{part:?}: the period must be at least 1")),
+                (false, p) => plan.every(fault, p, p - 1, until),
+            };
         }
         Ok(plan)
     }
@@ -104,6 +113,12 @@ mod tests {
         assert_eq!(p.count(Fault::Corrupt), 4); // 4, 9, 14, 19
         assert_eq!(p.count(Fault::Drop), 2); // 6, 13
         assert!(FaultPlan::parse("melt:3", 10).is_err());
+        assert!(FaultPlan::parse("drop:0", 10).is_err());
+        let exact = FaultPlan::parse("drop@3,garbage@5", 10).unwrap();
+        assert_eq!(
+            (exact.fault(3), exact.fault(5), exact.fault(4)),
+            (Some(Fault::Drop), Some(Fault::Garbage), None)
+        );
         assert!(FaultPlan::parse("drop", 10).is_err());
     }
 }

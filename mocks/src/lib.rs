@@ -5,4 +5,5 @@
 #![forbid(unsafe_code)]
 
 pub mod faults;
+pub mod plc;
 pub mod pty;

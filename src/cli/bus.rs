@@ -92,7 +92,8 @@ fn poll(
                 return Ok(());
             }
         }
-        if bus.wait(Duration::from_millis(1)).is_err() {
+        bus.wait(Duration::from_millis(1))?;
+        if super::stop_requested() {
             return Ok(()); // Ctrl-C: finish what was asked cleanly.
         }
     }
@@ -202,16 +203,14 @@ fn hz(
                 break;
             }
         }
+        bus.wait(Duration::from_millis(1))?;
         let now = clock.now_ns();
         if !json && now - last_report >= 1_000_000_000 {
             last_report = now;
             let s = summary(&stats.periods_ns);
             eprintln!("{topic}: {n} messages, {}", s["rate_hz"]);
         }
-        if now >= end
-            || count.is_some_and(|c| n >= c)
-            || bus.wait(Duration::from_millis(1)).is_err()
-        {
+        if now >= end || count.is_some_and(|c| n >= c) || super::stop_requested() {
             break;
         }
     }

@@ -2,6 +2,8 @@
 
 pub mod bench;
 pub mod bus;
+pub mod mock;
+pub mod plc;
 pub mod record;
 
 use agvloc_bus::clock::{Clock, MonotonicClock};
@@ -22,6 +24,20 @@ pub struct Global {
     /// More log output on stderr (-v info, -vv debug); RUST_LOG overrides.
     #[arg(short, long, global = true, action = clap::ArgAction::Count)]
     pub verbose: u8,
+}
+
+static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Installs the Ctrl-C / SIGTERM handler: long-running commands then finish what they were
+/// doing (close the recording, print their summary) and exit.
+pub fn install_stop_handler() {
+    // If a handler cannot be installed the process still stops on signals, only less tidily.
+    let _ = ctrlc::set_handler(|| STOP.store(true, std::sync::atomic::Ordering::SeqCst));
+}
+
+/// Whether the process was asked to stop.
+pub fn stop_requested() -> bool {
+    STOP.load(std::sync::atomic::Ordering::SeqCst)
 }
 
 /// Logs go to stderr, so that `--json` output on stdout stays clean.

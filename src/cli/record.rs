@@ -109,9 +109,8 @@ pub fn record(global: &Global, args: RecordArgs) -> anyhow::Result<()> {
         }
         spinner.set_message(format!("{total} messages → {}", args.out.display()));
         spinner.tick();
-        if end_ns.is_some_and(|e| clock.now_ns() >= e)
-            || bus.wait(Duration::from_millis(1)).is_err()
-        {
+        bus.wait(Duration::from_millis(1))?;
+        if end_ns.is_some_and(|e| clock.now_ns() >= e) || super::stop_requested() {
             break;
         }
     }
@@ -188,7 +187,7 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
     let mut counts: BTreeMap<String, u64> = BTreeMap::new();
     let mut skipped = 0u64;
     let (mut first_ns, mut last_ns) = (None, 0u64);
-    let mut sleep = |d: Duration| bus.wait(d).is_ok();
+    let mut sleep = |d: Duration| bus.wait(d).is_ok() && !super::stop_requested();
     while let Some(m) = replayer.next_message(&mut sleep) {
         let m = m?;
         let topic = m.channel.topic.as_str();
@@ -207,8 +206,11 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
         };
         if args.wait_for_subscribers {
             while publisher.subscribers() == 0 {
-                bus.wait(Duration::from_millis(5))
-                    .map_err(|_| anyhow::anyhow!("interrupted while waiting for subscribers"))?;
+                bus.wait(Duration::from_millis(5))?;
+                anyhow::ensure!(
+                    !super::stop_requested(),
+                    "stopped while waiting for a subscriber of {name}"
+                );
             }
         }
         publisher.publish_wire(&m.data).with_context(|| {

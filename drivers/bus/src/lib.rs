@@ -106,8 +106,8 @@ pub enum BusError {
         /// The known names.
         known: String,
     },
-    /// The process was asked to stop (SIGINT, SIGTERM).
-    #[error("interrupted by a termination signal")]
+    /// The node's wait was interrupted.
+    #[error("interrupted")]
     Interrupted,
 }
 
@@ -174,9 +174,11 @@ impl<S: ServiceKind> Bus<S> {
             reason,
         };
         let node_name = NodeName::new(name).map_err(|e| node_err(format!("node name: {e:?}")))?;
+        // Signals belong to the program, not to the bus: a process decides itself how it stops.
         let node = NodeBuilder::new()
             .config(&config)
             .name(&node_name)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<S>()
             .map_err(|e| node_err(format!("{e:?}")))?;
         Ok(Self {
@@ -196,8 +198,7 @@ impl<S: ServiceKind> Bus<S> {
         &self.clock
     }
 
-    /// Sleeps up to `timeout`, returning [`BusError::Interrupted`] once a termination signal
-    /// arrived.
+    /// Sleeps for `timeout` (iceoryx2's node wait, which also keeps the node's liveliness).
     pub fn wait(&self, timeout: Duration) -> Result<(), BusError> {
         self.node.wait(timeout).map_err(|_| BusError::Interrupted)
     }

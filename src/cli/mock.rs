@@ -1,0 +1,108 @@
+//! `agvloc mock platform|imu|plc`: simulated devices for testing without hardware.
+
+use super::print_json;
+use agvloc_fusion::kinematics::{Geometry, Twist};
+use agvloc_mocks::faults::FaultPlan;
+use agvloc_mocks::plc::{send_tcp, send_udp, SimPlc};
+use agvloc_plc::geometry;
+use agvloc_plc::receiver::Listen;
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// Simulated devices.
+#[derive(Debug, clap::Subcommand)]
+pub enum MockCommand {
+    /// A simulated PLC sending odometry telegrams to agvloc.
+    Plc(PlcArgs),
+}
+
+/// Options of `agvloc mock plc`.
+#[derive(Debug, clap::Args)]
+pub struct PlcArgs {
+    /// Where agvloc listens: udp://HOST:PORT or tcp://HOST:PORT (loopback for tests).
+    #[arg(long, default_value = "udp://127.0.0.1:30100")]
+    to: Listen,
+    /// Telegrams to send.
+    #[arg(long, default_value_t = 100)]
+    count: u64,
+    /// Telegrams per second (the PLC cycle is 100 ms: 10); 0 = as fast as possible.
+    #[arg(long, default_value_t = 10.0)]
+    rate_hz: f64,
+    /// The vehicle's body twist: vx (m/s), vy (m/s), ω (deg/s).
+    #[arg(long, default_value = "0.3,0,2", value_parser = parse_twist)]
+    twist: Twist,
+    /// Wheel positions (agv.toml); default a 4.0 m × 1.6 m rectangle.
+    #[arg(long)]
+    geometry: Option<PathBuf>,
+    /// Faults: comma-separated FAULT:PERIOD (every PERIOD-th telegram) or FAULT@INDEX (exactly
+    /// that one, from 0); FAULT is drop, duplicate, corrupt, reorder, garbage, truncate, range
+    /// or magic (e.g. corrupt:7,drop@12).
+    #[arg(long, default_value = "")]
+    faults: String,
+    /// Print one JSON object at the end.
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_twist(s: &str) -> Result<Twist, String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>().map_err(|e| format!("{x:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    match v[..] {
+        [vx, vy, w] if v.iter().all(|x| x.is_finite()) => Ok(Twist {
+            vx_mps: vx,
+            vy_mps: vy,
+            omega_radps: w.to_radians(),
+        }),
+        _ => Err(format!(
+            "{s:?}: expected three finite numbers vx,vy,omega_dps"
+        )),
+    }
+}
+
+/// Runs a `mock` subcommand.
+pub fn run(cmd: MockCommand) -> anyhow::Result<()> {
+    match cmd {
+        MockCommand::Plc(a) => plc(a),
+    }
+}
+
+/// The default simulated geometry: the wheels of a 5.66 m × 1.835 m AGV, assumed at a
+/// 4.0 m wheelbase and a 1.6 m track (the paper gives only the outline).
+pub fn default_geometry() -> anyhow::Result<Geometry> {
+    Ok(Geometry::rectangle(4.0, 1.6)?)
+}
+
+fn plc(a: PlcArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.rate_hz.is_finite() && a.rate_hz >= 0.0,
+        "--rate-hz must be 0 or positive"
+    );
+    let geometry = match &a.geometry {
+        Some(p) => geometry::load(p)?,
+        None => default_geometry()?,
+    };
+    let faults = FaultPlan::parse(&a.faults, a.count).map_err(anyhow::Error::msg)?;
+    let mut sim = SimPlc::new(geometry, faults);
+    let period = if a.rate_hz > 0.0 {
+        Duration::from_secs_f64(1.0 / a.rate_hz)
+    } else {
+        Duration::ZERO
+    };
+    if !a.json {
+        eprintln!("simulated PLC sending {} telegrams to {:?}", a.count, a.to);
+    }
+    let chunks = match a.to {
+        Listen::Udp(to) => send_udp(&mut sim, to, a.count, a.twist, period)?,
+        Listen::Tcp(to) => send_tcp(&mut sim, to, a.count, a.twist, period)?,
+    };
+    if a.json {
+        print_json(
+            &json!({"to": format!("{:?}", a.to), "telegrams": a.count, "chunks_sent": chunks}),
+        )
+    } else {
+        Ok(())
+    }
+}

@@ -1,0 +1,162 @@
+//! `agvloc plc monitor`: receive the PLC's odometry telegrams, check them, show them; with
+//! `--publish`, also the PLC driver node (`plc/wheels`, `odometry/twist`, `raw/plc`).
+
+use super::{live_bus, print_json, Global};
+use agvloc_bus::clock::{Clock, MonotonicClock};
+use agvloc_bus::payload::{RawHeader, DIRECTION_RX};
+use agvloc_bus::topic::{OdometryTwistTopic, PlcWheelsTopic, RawPlcTopic};
+use agvloc_fusion::kinematics::{Geometry, OdometryConfig};
+use agvloc_plc::receiver::{Framing, Listen};
+use agvloc_plc::{geometry, Accepted, PlcDecoder};
+use agvloc_protocols::plc_telegram::Limits;
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// The PLC odometry link.
+#[derive(Debug, clap::Subcommand)]
+pub enum PlcCommand {
+    /// Receive telegrams, check every one, print the valid ones and count the rest.
+    Monitor(MonitorArgs),
+}
+
+/// Options of `agvloc plc monitor`.
+#[derive(Debug, clap::Args)]
+pub struct MonitorArgs {
+    /// Where to receive: udp://HOST:PORT (datagrams) or tcp://HOST:PORT (the PLC connects).
+    #[arg(long, default_value = "udp://0.0.0.0:30100")]
+    listen: Listen,
+    /// Stop after this many valid telegrams.
+    #[arg(long)]
+    count: Option<u64>,
+    /// Wheel positions (agv.toml); without it no twist is computed.
+    #[arg(long)]
+    geometry: Option<PathBuf>,
+    /// Largest believable |steering angle|, degrees.
+    #[arg(long, default_value_t = 180.0)]
+    max_steer_deg: f32,
+    /// Largest believable |wheel speed|, m/s.
+    #[arg(long, default_value_t = 5.0)]
+    max_speed_mps: f32,
+    /// Publish plc/wheels, odometry/twist and raw/plc on the bus (the PLC driver node).
+    #[arg(long)]
+    publish: bool,
+    /// Print one JSON object at the end.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs a `plc` subcommand.
+pub fn run(global: &Global, cmd: PlcCommand) -> anyhow::Result<()> {
+    match cmd {
+        PlcCommand::Monitor(a) => monitor(global, a),
+    }
+}
+
+fn telegram_json(a: &Accepted, geometry: Option<&Geometry>) -> serde_json::Value {
+    let t = &a.telegram;
+    let twist = geometry.map(|g| {
+        let tw = agvloc_plc::twist(t, g, &OdometryConfig::default());
+        json!({
+            "vx_mps": tw.vx_mps, "vy_mps": tw.vy_mps, "omega_dps": tw.omega_radps.to_degrees(),
+            "residual_rms_mps": tw.residual_rms_mps, "flags": tw.flags,
+        })
+    });
+    json!({
+        "seq": t.seq, "plc_time_ms": t.plc_time_ms, "mode": t.mode, "status": t.status,
+        "steer_deg": t.steer_deg, "speed_mps": t.speed_mps, "twist": twist,
+        "t_event_ns": a.t_event_ns, "t_rx_ns": a.t_rx_ns,
+    })
+}
+
+fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
+    let geometry = a.geometry.as_deref().map(geometry::load).transpose()?;
+    let limits = Limits {
+        max_steer_deg: a.max_steer_deg,
+        max_speed_mps: a.max_speed_mps,
+    };
+    let mut receiver = a
+        .listen
+        .bind()
+        .map_err(|e| anyhow::anyhow!("cannot listen on {:?}: {e}", a.listen))?;
+    {
+        // Always on stderr (also with --json): a caller that bound port 0 learns the port.
+        eprintln!(
+            "listening on {} ({})",
+            receiver
+                .local_addr()
+                .map_or_else(|| "?".to_owned(), |x| x.to_string()),
+            if receiver.framing() == Framing::Datagram {
+                "udp"
+            } else {
+                "tcp"
+            }
+        );
+    }
+    let bus = if a.publish {
+        Some(live_bus(global, "plc")?)
+    } else {
+        None
+    };
+    let mut pubs = match &bus {
+        Some(b) => Some((
+            b.publisher::<PlcWheelsTopic>()?,
+            b.publisher::<OdometryTwistTopic>()?,
+            b.slice_publisher::<RawPlcTopic>(8192)?,
+        )),
+        None => None,
+    };
+    let clock = MonotonicClock;
+    let mut decoder = PlcDecoder::new(limits);
+    let mut listed = Vec::new();
+    let mut accepted = Vec::new();
+    while !a.count.is_some_and(|c| decoder.accepted() >= c) && !super::stop_requested() {
+        let Some(chunk) = receiver.next(Duration::from_millis(100))? else {
+            continue;
+        };
+        let t_rx = clock.now_ns();
+        accepted.clear();
+        match receiver.framing() {
+            Framing::Datagram => accepted.extend(decoder.datagram(&chunk.bytes, t_rx)),
+            Framing::Stream => decoder.stream(&chunk.bytes, t_rx, &mut accepted),
+        }
+        if let Some((wheels, twist, raw)) = pubs.as_mut() {
+            let header = RawHeader {
+                msg: agvloc_bus::payload::MsgHeader {
+                    t_event_ns: t_rx,
+                    ..Default::default()
+                },
+                direction: DIRECTION_RX,
+                link: 0,
+            };
+            raw.publish(header, &chunk.bytes)?;
+            for acc in &accepted {
+                wheels.publish(acc.t_event_ns, &agvloc_plc::wheels(&acc.telegram))?;
+                if let Some(g) = &geometry {
+                    let tw = agvloc_plc::twist(&acc.telegram, g, &OdometryConfig::default());
+                    twist.publish(acc.t_event_ns, &tw)?;
+                }
+            }
+        }
+        for acc in &accepted {
+            let j = telegram_json(acc, geometry.as_ref());
+            if a.json {
+                listed.push(j);
+            } else {
+                println!("{}", serde_json::to_string(&j)?);
+            }
+        }
+    }
+    let e = decoder.errors();
+    let errors = json!({
+        "crc": e.crc, "magic": e.magic, "length": e.length, "range": e.range,
+        "lost": e.lost, "duplicate": e.duplicate, "reordered": e.reordered,
+        "version": e.version, "restarts": e.restarts, "skipped_bytes": decoder.skipped_bytes(),
+    });
+    if a.json {
+        print_json(&json!({"telegrams": listed, "errors": errors}))
+    } else {
+        eprintln!("{} valid telegrams; errors {errors}", decoder.accepted());
+        Ok(())
+    }
+}

@@ -1,0 +1,159 @@
+//! The PLC driver against the simulated PLC over loopback UDP and TCP, with every fault of the
+//! link injected: nothing invalid is accepted, every error is counted, and the valid telegrams
+//! give exactly the values the PLC sent and the twist the kinematics says.
+
+// A test may panic: that is how it fails.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+
+const N: u64 = 50;
+
+/// Faults at indices chosen so that none interacts with another (a reordered telegram is
+/// followed by a clean one; the last telegram is clean).
+const PLAN: &[(u64, &str)] = &[
+    (5, "corrupt"),
+    (9, "duplicate"),
+    (14, "drop"),
+    (20, "reorder"),
+    (26, "garbage"),
+    (31, "truncate"),
+    (37, "range"),
+    (43, "magic"),
+];
+
+/// Telegrams that never reach the estimator: lost in one way or another, or late.
+const UNUSABLE: &[u64] = &[5, 14, 20, 31, 37, 43];
+
+fn geometry_file() -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("agvloc-plc-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("agv.toml");
+    let mut s = String::new();
+    for (name, x, y) in [
+        ("FL", 2000, 800),
+        ("FR", 2000, -800),
+        ("RL", -2000, 800),
+        ("RR", -2000, -800),
+    ] {
+        s += &format!("[[wheel]]\nname = \"{name}\"\nx_mm = {x}.0\ny_mm = {y}.0\n");
+    }
+    std::fs::write(&p, s).unwrap();
+    p
+}
+
+fn run(scheme: &str) -> serde_json::Value {
+    let geometry = geometry_file();
+    let valid = N - UNUSABLE.len() as u64;
+    let mut monitor = Command::new(env!("CARGO_BIN_EXE_agvloc"))
+        .args([
+            "plc",
+            "monitor",
+            "--listen",
+            &format!("{scheme}://127.0.0.1:0"),
+            "--json",
+        ])
+        .args(["--count", &valid.to_string(), "--geometry"])
+        .arg(&geometry)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = BufReader::new(monitor.stderr.take().unwrap());
+    let mut line = String::new();
+    stderr.read_line(&mut line).unwrap();
+    let addr = line
+        .strip_prefix("listening on ")
+        .and_then(|l| l.split_whitespace().next())
+        .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
+        .to_owned();
+
+    // The PLC's faults, in the --faults form: one fault each, at exactly its index.
+    let mut plan_args = Vec::new();
+    for (i, f) in PLAN {
+        plan_args.push(format!("{f}@{i}"));
+    }
+    let status = Command::new(env!("CARGO_BIN_EXE_agvloc"))
+        .args([
+            "mock",
+            "plc",
+            "--to",
+            &format!("{scheme}://{addr}"),
+            "--count",
+            &N.to_string(),
+        ])
+        .args([
+            "--rate-hz",
+            "0",
+            "--twist",
+            "0.3,0.05,2.5",
+            "--faults",
+            &plan_args.join(","),
+        ])
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let out = monitor.wait_with_output().unwrap();
+    assert!(out.status.success());
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn check_telegrams(out: &serde_json::Value) {
+    let telegrams = out["telegrams"].as_array().unwrap();
+    let seqs: Vec<u64> = telegrams
+        .iter()
+        .map(|t| t["seq"].as_u64().unwrap())
+        .collect();
+    let expected: Vec<u64> = (0..N).filter(|i| !UNUSABLE.contains(i)).collect();
+    assert_eq!(
+        seqs, expected,
+        "every valid telegram once, in order, nothing invalid"
+    );
+    for t in telegrams {
+        let tw = &t["twist"];
+        // The simulated PLC sends the inverse kinematics of this twist, in f32.
+        assert!((tw["vx_mps"].as_f64().unwrap() - 0.3).abs() < 1e-5, "{tw}");
+        assert!((tw["vy_mps"].as_f64().unwrap() - 0.05).abs() < 1e-5, "{tw}");
+        assert!(
+            (tw["omega_dps"].as_f64().unwrap() - 2.5).abs() < 1e-4,
+            "{tw}"
+        );
+        assert_eq!(t["plc_time_ms"], 5_000 + 100 * t["seq"].as_u64().unwrap());
+    }
+}
+
+#[test]
+fn udp_every_fault_is_counted_and_nothing_invalid_is_accepted() {
+    let out = run("udp");
+    check_telegrams(&out);
+    let e = &out["errors"];
+    // corrupt → crc; garbage → a datagram without the magic; magic → the same; truncate →
+    // length; range → range; duplicate; reorder (late, dropped, not lost); lost: the five that
+    // never arrived intact (corrupt, drop, truncate, range, magic).
+    assert_eq!(e["crc"], 1, "{e}");
+    assert_eq!(e["magic"], 2, "{e}");
+    assert_eq!(e["length"], 1, "{e}");
+    assert_eq!(e["range"], 1, "{e}");
+    assert_eq!(e["duplicate"], 1, "{e}");
+    assert_eq!(e["reordered"], 1, "{e}");
+    assert_eq!(e["lost"], 5, "{e}");
+}
+
+#[test]
+fn tcp_resynchronises_on_the_magic_and_counts_every_fault() {
+    let out = run("tcp");
+    check_telegrams(&out);
+    let e = &out["errors"];
+    // On a stream: the corrupt telegram and the cut one (which runs into the next) fail their
+    // CRC; the garbage holds a false "AGVO" that fails the version check; a telegram with a bad
+    // magic is skipped as garbage (it shows as lost).
+    assert_eq!(e["crc"], 2, "{e}");
+    assert_eq!(e["version"], 1, "{e}");
+    assert_eq!(e["range"], 1, "{e}");
+    assert_eq!(e["duplicate"], 1, "{e}");
+    assert_eq!(e["reordered"], 1, "{e}");
+    assert_eq!(e["lost"], 5, "{e}");
+    assert!(e["skipped_bytes"].as_u64().unwrap() > 0);
+}
