@@ -110,7 +110,7 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
     let mut decoder = PlcDecoder::new(limits);
     let mut listed = Vec::new();
     let mut accepted = Vec::new();
-    while !a.count.is_some_and(|c| decoder.accepted() >= c) && !super::stop_requested() {
+    while a.count.is_none_or(|c| decoder.accepted() < c) && !super::stop_requested() {
         let Some(chunk) = receiver.next(Duration::from_millis(100))? else {
             continue;
         };
