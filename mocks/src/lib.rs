@@ -5,5 +5,7 @@
 #![forbid(unsafe_code)]
 
 pub mod faults;
+pub mod platform;
 pub mod plc;
 pub mod pty;
+pub mod serial_device;

@@ -1,0 +1,285 @@
+//! Servo tracking of the LED target (SPEC §3.13, the paper's Fig. 3–4): sweep to find the
+//! target; once found, keep its centre in the middle of the image, leading the AGV's own
+//! rotation; never command beyond the platform's soft limits.
+//!
+//! Angles: the platform's pan is counter-clockwise seen from above; the image's u grows to the
+//! right, so a target right of the centre (u > cx) needs a smaller pan angle.
+
+/// Settings of the servo.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ServoConfig {
+    /// Camera focal length, pixels.
+    pub fx_px: f64,
+    /// Principal point column, pixels.
+    pub cx_px: f64,
+    /// Soft limits of the platform, degrees.
+    pub limits_deg: (f64, f64),
+    /// Blobs needed to call the target seen (the pose needs 6).
+    pub min_blobs: usize,
+    /// Without the target this long, search again, seconds.
+    pub lost_after_s: f64,
+    /// Head speed of the search sweep, 1..=63.
+    pub sweep_speed: i32,
+    /// The sweep turns back this far before a limit, degrees.
+    pub limit_margin_deg: f64,
+    /// How far ahead the AGV's rotation is led, seconds (vision latency + head response).
+    pub lookahead_s: f64,
+    /// Errors below this are left alone, degrees (no chasing of centroid noise).
+    pub deadband_deg: f64,
+}
+
+impl Default for ServoConfig {
+    /// The paper's camera (2560 px wide, 37° field of view: fx ≈ 3826 px), a full-turn head.
+    fn default() -> Self {
+        Self {
+            fx_px: 3826.0,
+            cx_px: 1280.0,
+            limits_deg: (0.0, 359.99),
+            min_blobs: 6,
+            lost_after_s: 1.0,
+            sweep_speed: 20,
+            limit_margin_deg: 2.0,
+            lookahead_s: 0.3,
+            deadband_deg: 0.05,
+        }
+    }
+}
+
+/// What the servo wants the head to do.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Action {
+    /// Move to this angle, degrees.
+    Goto(f64),
+    /// Turn at this head speed (positive counter-clockwise).
+    Turn(i32),
+    /// Leave the head where it is.
+    Hold,
+}
+
+/// What the camera saw of the target in one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sighting {
+    /// Mean column of the blobs, pixels.
+    pub mean_u_px: f64,
+    /// Number of blobs.
+    pub blobs: usize,
+}
+
+/// The servo's state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Sweeping in this direction (+1 counter-clockwise, −1 clockwise).
+    Searching(i32),
+    /// Holding the target.
+    Tracking,
+}
+
+/// The servo controller.
+#[derive(Debug, Clone)]
+pub struct Servo {
+    cfg: ServoConfig,
+    mode: Mode,
+    last_seen_ns: Option<u64>,
+    last_error_sign: f64,
+}
+
+impl Servo {
+    /// A servo that starts by searching counter-clockwise.
+    pub fn new(cfg: ServoConfig) -> Self {
+        Self {
+            cfg,
+            mode: Mode::Searching(1),
+            last_seen_ns: None,
+            last_error_sign: 1.0,
+        }
+    }
+
+    /// The current mode.
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    /// Starts a search now (an operator's or the PLC's request).
+    pub fn search(&mut self) {
+        self.mode = Mode::Searching(if self.last_error_sign < 0.0 { 1 } else { -1 });
+        self.last_seen_ns = None;
+    }
+
+    fn clamp(&self, deg: f64) -> f64 {
+        deg.clamp(self.cfg.limits_deg.0, self.cfg.limits_deg.1)
+    }
+
+    /// Decides the next action at `now_ns`, with the head at `pan_deg`, the latest sighting
+    /// (if the newest frame had one) and the AGV's yaw rate (counter-clockwise, rad/s).
+    pub fn update(
+        &mut self,
+        now_ns: u64,
+        pan_deg: f64,
+        sighting: Option<Sighting>,
+        agv_omega_radps: f64,
+    ) -> Action {
+        let seen = sighting.filter(|s| s.blobs >= self.cfg.min_blobs && s.mean_u_px.is_finite());
+        if let Some(s) = seen {
+            self.last_seen_ns = Some(now_ns);
+            self.mode = Mode::Tracking;
+            // Bearing of the target from the optical axis, counter-clockwise positive.
+            let bearing_deg = -((s.mean_u_px - self.cfg.cx_px) / self.cfg.fx_px)
+                .atan()
+                .to_degrees();
+            self.last_error_sign = bearing_deg.signum();
+            // The platform turns with the AGV: lead the AGV's rotation by turning against it.
+            let lead_deg = -agv_omega_radps.to_degrees() * self.cfg.lookahead_s;
+            let desired = self.clamp(pan_deg + bearing_deg + lead_deg);
+            if (desired - pan_deg).abs() < self.cfg.deadband_deg {
+                return Action::Hold;
+            }
+            return Action::Goto(desired);
+        }
+        if self.mode == Mode::Tracking {
+            let lost = self
+                .last_seen_ns
+                .is_none_or(|t| now_ns.saturating_sub(t) as f64 * 1e-9 > self.cfg.lost_after_s);
+            if !lost {
+                return Action::Hold;
+            }
+            // Search towards where the target was last seen going.
+            self.mode = Mode::Searching(if self.last_error_sign >= 0.0 { 1 } else { -1 });
+        }
+        let Mode::Searching(mut dir) = self.mode else {
+            return Action::Hold;
+        };
+        let (min, max) = self.cfg.limits_deg;
+        if pan_deg >= max - self.cfg.limit_margin_deg {
+            dir = -1;
+        } else if pan_deg <= min + self.cfg.limit_margin_deg {
+            dir = 1;
+        }
+        self.mode = Mode::Searching(dir);
+        Action::Turn(dir * self.cfg.sweep_speed.clamp(1, 63))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sighting(u: f64) -> Option<Sighting> {
+        Some(Sighting {
+            mean_u_px: u,
+            blobs: 16,
+        })
+    }
+
+    #[test]
+    fn a_target_right_of_centre_turns_the_platform_right_by_its_bearing() {
+        let cfg = ServoConfig::default();
+        let mut s = Servo::new(cfg);
+        let du = 200.0;
+        let a = s.update(0, 90.0, sighting(cfg.cx_px + du), 0.0);
+        let expected = 90.0 - (du / cfg.fx_px).atan().to_degrees();
+        assert_eq!(a, Action::Goto(expected));
+        assert_eq!(s.mode(), Mode::Tracking);
+        assert_eq!(
+            s.update(1, 90.0, sighting(cfg.cx_px + 1.0), 0.0),
+            Action::Hold,
+            "inside the deadband"
+        );
+    }
+
+    #[test]
+    fn the_agv_rotation_is_led() {
+        let cfg = ServoConfig::default();
+        let mut s = Servo::new(cfg);
+        // The AGV turns left at 5°/s: the platform must turn right to hold the target.
+        let a = s.update(0, 90.0, sighting(cfg.cx_px), 5f64.to_radians());
+        assert_eq!(a, Action::Goto(90.0 - 5.0 * cfg.lookahead_s));
+    }
+
+    #[test]
+    fn never_beyond_the_limits() {
+        let cfg = ServoConfig {
+            limits_deg: (30.0, 150.0),
+            ..Default::default()
+        };
+        let mut s = Servo::new(cfg);
+        assert_eq!(s.update(0, 149.0, sighting(0.0), 0.0), Action::Goto(150.0));
+        assert_eq!(s.update(1, 31.0, sighting(2559.0), 0.0), Action::Goto(30.0));
+    }
+
+    #[test]
+    fn losing_the_target_starts_a_sweep_that_turns_back_at_the_limits() {
+        let cfg = ServoConfig {
+            limits_deg: (30.0, 150.0),
+            ..Default::default()
+        };
+        let mut s = Servo::new(cfg);
+        s.update(0, 90.0, sighting(cfg.cx_px - 100.0), 0.0); // seen to the left
+        assert_eq!(
+            s.update(500_000_000, 90.0, None, 0.0),
+            Action::Hold,
+            "briefly unseen"
+        );
+        assert_eq!(
+            s.update(1_500_000_000, 90.0, None, 0.0),
+            Action::Turn(20),
+            "lost: search left"
+        );
+        assert_eq!(
+            s.update(1_600_000_000, 148.5, None, 0.0),
+            Action::Turn(-20),
+            "turn back before the limit"
+        );
+        assert_eq!(s.update(1_700_000_000, 100.0, None, 0.0), Action::Turn(-20));
+        assert_eq!(s.update(1_800_000_000, 31.0, None, 0.0), Action::Turn(20));
+        let few = Some(Sighting {
+            mean_u_px: 1280.0,
+            blobs: 3,
+        });
+        assert_eq!(
+            s.update(1_900_000_000, 60.0, few, 0.0),
+            Action::Turn(20),
+            "3 blobs are not the target"
+        );
+    }
+
+    /// Closed loop against a simple plant: a world-fixed target, an AGV rotating in place, a
+    /// head that reaches its commanded angle within the 0.1 s cycle, observations without
+    /// latency. With the lead set to the plant's delay (one cycle) the target stays centred;
+    /// with the default lead (0.3 s, for a real camera's latency) it is over-led by exactly
+    /// the difference.
+    #[test]
+    fn closed_loop_holds_a_fixed_target_while_the_agv_rotates() {
+        assert!(closed_loop_worst_deg(0.1) < 1e-9);
+        let over = closed_loop_worst_deg(0.3);
+        assert!(
+            (over - 3.0 * 0.2).abs() < 1e-9,
+            "over-led by 3°/s × 0.2 s, got {over}"
+        );
+    }
+
+    fn closed_loop_worst_deg(lookahead_s: f64) -> f64 {
+        let cfg = ServoConfig {
+            lookahead_s,
+            deadband_deg: 0.0,
+            ..Default::default()
+        };
+        let mut s = Servo::new(cfg);
+        let target_world_deg = 70.0;
+        let omega = 3f64.to_radians();
+        let mut pan = target_world_deg; // starts on target
+        let mut worst = 0.0f64;
+        for k in 0..200u64 {
+            let t = k as f64 * 0.1;
+            let yaw_deg = (omega * t).to_degrees();
+            let bearing = target_world_deg - yaw_deg - pan; // in the camera, CCW
+            let u = cfg.cx_px - cfg.fx_px * bearing.to_radians().tan();
+            if k > 5 {
+                worst = worst.max(bearing.abs());
+            }
+            if let Action::Goto(d) = s.update(k * 100_000_000, pan, sighting(u), omega) {
+                pan = d;
+            }
+        }
+        worst
+    }
+}
