@@ -30,6 +30,10 @@ enum Command {
     Replay(cli::record::ReplayArgs),
     /// Summarise a recording: channels, message counts, time span, whether it is complete.
     Inspect(cli::record::InspectArgs),
+    /// The rotating platform: read the angle, move, sweep, monitor.
+    Platform(cli::devices::PlatformArgs),
+    /// The IMU: configure, read the device id, stream samples.
+    Imu(cli::devices::ImuArgs),
     /// The PLC odometry link: receive and check telegrams, publish wheels and twist.
     #[command(subcommand)]
     Plc(cli::plc::PlcCommand),
@@ -53,6 +57,8 @@ fn main() -> ExitCode {
         Command::Record(a) => cli::record::record(&cli.global, a),
         Command::Replay(a) => cli::record::replay(&cli.global, a),
         Command::Inspect(a) => cli::record::inspect(a),
+        Command::Platform(a) => cli::devices::platform(&cli.global, a),
+        Command::Imu(a) => cli::devices::imu(&cli.global, a),
         Command::Plc(c) => cli::plc::run(&cli.global, c),
         Command::Mock(c) => cli::mock::run(c),
         Command::Bench(c) => cli::bench::run(&cli.global, c),

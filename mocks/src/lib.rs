@@ -5,6 +5,7 @@
 #![forbid(unsafe_code)]
 
 pub mod faults;
+pub mod imu;
 pub mod platform;
 pub mod plc;
 pub mod pty;

@@ -55,6 +55,11 @@ impl<D: SerialDevice> DeviceThread<D> {
                     Err(std::sync::mpsc::TryRecvError::Empty) => {}
                 }
                 let Some(pty) = port.pty().filter(|_| plugged) else {
+                    // Unplugged, the device runs on and what it sends is lost.
+                    if let Ok(mut d) = dev.lock() {
+                        out.clear();
+                        d.tick(Instant::now(), &mut out);
+                    }
                     std::thread::sleep(Duration::from_millis(2));
                     continue;
                 };

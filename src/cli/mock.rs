@@ -3,7 +3,10 @@
 use super::print_json;
 use agvloc_fusion::kinematics::{Geometry, Twist};
 use agvloc_mocks::faults::FaultPlan;
+use agvloc_mocks::imu::{ImuConfig, SimImu};
+use agvloc_mocks::platform::{HeadConfig, SimHead};
 use agvloc_mocks::plc::{send_tcp, send_udp, SimPlc};
+use agvloc_mocks::serial_device::{DeviceThread, SerialDevice};
 use agvloc_plc::geometry;
 use agvloc_plc::receiver::Listen;
 use serde_json::json;
@@ -15,6 +18,56 @@ use std::time::Duration;
 pub enum MockCommand {
     /// A simulated PLC sending odometry telegrams to agvloc.
     Plc(PlcArgs),
+    /// A simulated Pelco-D pan head on a pseudo-terminal, until Ctrl-C.
+    Platform(PlatformArgs),
+    /// A simulated Xsens IMU on a pseudo-terminal, until Ctrl-C.
+    Imu(ImuArgs),
+}
+
+/// Options of `agvloc mock platform`.
+#[derive(Debug, clap::Args)]
+pub struct PlatformArgs {
+    /// The path to make the device reachable at (a symlink to its pseudo-terminal).
+    #[arg(long, default_value = "/tmp/agvloc-mock-platform")]
+    link: PathBuf,
+    /// Pelco-D address.
+    #[arg(long, default_value_t = 1)]
+    address: u8,
+    /// The head does not acknowledge commands.
+    #[arg(long)]
+    no_ack: bool,
+    /// Speed of absolute moves, deg/s.
+    #[arg(long, default_value_t = 30.0)]
+    goto_speed_dps: f64,
+    /// Faults on the replies (the same forms as for `mock plc`).
+    #[arg(long, default_value = "")]
+    faults: String,
+    /// Print one JSON object when the device is ready.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Options of `agvloc mock imu`.
+#[derive(Debug, clap::Args)]
+pub struct ImuArgs {
+    /// The path to make the device reachable at (a symlink to its pseudo-terminal).
+    #[arg(long, default_value = "/tmp/agvloc-mock-imu")]
+    link: PathBuf,
+    /// Start measuring without being configured (for `agvloc imu --passive`).
+    #[arg(long)]
+    measuring: bool,
+    /// Output rate until configured otherwise, Hz.
+    #[arg(long, default_value_t = 60.0)]
+    rate_hz: f64,
+    /// Yaw rate the IMU measures, deg/s.
+    #[arg(long, default_value_t = 0.0)]
+    yaw_rate_dps: f64,
+    /// Faults on the MTData2 packets (the same forms as for `mock plc`).
+    #[arg(long, default_value = "")]
+    faults: String,
+    /// Print one JSON object when the device is ready.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Options of `agvloc mock plc`.
@@ -66,7 +119,59 @@ fn parse_twist(s: &str) -> Result<Twist, String> {
 pub fn run(cmd: MockCommand) -> anyhow::Result<()> {
     match cmd {
         MockCommand::Plc(a) => plc(a),
+        MockCommand::Platform(a) => platform(a),
+        MockCommand::Imu(a) => imu(a),
     }
+}
+
+/// Announces where a simulated serial device is and keeps it running until Ctrl-C.
+fn serve<D: SerialDevice>(
+    device: D,
+    link: &std::path::Path,
+    what: &str,
+    json: bool,
+) -> anyhow::Result<()> {
+    let dev = DeviceThread::spawn(device, link)?;
+    if json {
+        print_json(&json!({"device": what, "port": dev.path()}))?;
+    } else {
+        println!(
+            "simulated {what} at {} (Ctrl-C stops it)",
+            dev.path().display()
+        );
+    }
+    use std::io::Write;
+    std::io::stdout().flush()?;
+    while !super::stop_requested() {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(())
+}
+
+fn platform(a: PlatformArgs) -> anyhow::Result<()> {
+    let config = HeadConfig {
+        address: a.address,
+        acks: !a.no_ack,
+        goto_speed_dps: a.goto_speed_dps,
+        faults: FaultPlan::parse(&a.faults, 1 << 20).map_err(anyhow::Error::msg)?,
+        ..Default::default()
+    };
+    serve(SimHead::new(config), &a.link, "platform", a.json)
+}
+
+fn imu(a: ImuArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.rate_hz.is_finite() && a.rate_hz > 0.0,
+        "--rate-hz must be positive"
+    );
+    let config = ImuConfig {
+        start_measuring: a.measuring,
+        rate_hz: a.rate_hz,
+        yaw_rate_radps: a.yaw_rate_dps.to_radians(),
+        faults: FaultPlan::parse(&a.faults, 1 << 20).map_err(anyhow::Error::msg)?,
+        ..Default::default()
+    };
+    serve(SimImu::new(config), &a.link, "imu", a.json)
 }
 
 /// The default simulated geometry: the wheels of a 5.66 m × 1.835 m AGV, assumed at a

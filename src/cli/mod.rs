@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod bus;
+pub mod devices;
 pub mod mock;
 pub mod plc;
 pub mod record;

@@ -147,6 +147,10 @@ pub struct ReplayArgs {
     /// Before the first message, wait until every replayed topic has a subscriber.
     #[arg(long)]
     wait_for_subscribers: bool,
+    /// After the last message, keep the topics open until Ctrl-C: a subscriber can take a
+    /// message only while its publisher lives, so a slow consumer gets everything.
+    #[arg(long)]
+    hold: bool,
     /// Print a JSON summary on stdout at the end.
     #[arg(long)]
     json: bool,

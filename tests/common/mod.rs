@@ -4,6 +4,8 @@
 
 use std::io::{BufRead, BufReader, Lines};
 use std::process::{Child, ChildStdout, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// How long a condition may take before the test fails instead of hanging. Generous: it is a
@@ -15,10 +17,12 @@ pub fn domain(tag: &str) -> String {
     format!("it{}{tag}", std::process::id())
 }
 
-/// A running `agvloc` with its stdout as lines.
+/// A running `agvloc` with its stdout as lines. A watchdog kills it if it is still running
+/// after [`WATCHDOG`] × 2, so that a test waiting on it fails instead of hanging.
 pub struct Agvloc {
     pub child: Child,
     pub lines: Lines<BufReader<ChildStdout>>,
+    done: Arc<AtomicBool>,
 }
 
 impl Agvloc {
@@ -33,7 +37,25 @@ impl Agvloc {
             .spawn()
             .expect("agvloc starts");
         let lines = BufReader::new(child.stdout.take().expect("stdout")).lines();
-        Self { child, lines }
+        let done = Arc::new(AtomicBool::new(false));
+        let (pid, flag) = (child.id(), done.clone());
+        std::thread::spawn(move || {
+            let start = Instant::now();
+            while start.elapsed() < 2 * WATCHDOG {
+                if flag.load(Ordering::SeqCst) {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            if !flag.load(Ordering::SeqCst) {
+                eprintln!(
+                    "watchdog: killing agvloc (pid {pid}), still running after {:?}",
+                    2 * WATCHDOG
+                );
+                let _ = Command::new("kill").arg("-9").arg(pid.to_string()).status();
+            }
+        });
+        Self { child, lines, done }
     }
 
     /// The next line of stdout, parsed as JSON.
@@ -48,7 +70,9 @@ impl Agvloc {
 
     /// Waits for the process to end and returns whether it succeeded.
     pub fn wait_success(&mut self) -> bool {
-        self.child.wait().expect("wait").success()
+        let ok = self.child.wait().expect("wait").success();
+        self.done.store(true, Ordering::SeqCst);
+        ok
     }
 }
 
@@ -56,6 +80,7 @@ impl Drop for Agvloc {
     fn drop(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
+        self.done.store(true, Ordering::SeqCst);
     }
 }
 

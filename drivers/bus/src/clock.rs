@@ -140,9 +140,11 @@ impl DeviceClockMapper {
         self.last_host_ns = host_ns;
     }
 
-    /// Adds a sample (device counter `raw`, host reception time `host_ns`) and returns the
-    /// host time of the device event.
-    pub fn map(&mut self, raw: u64, host_ns: u64) -> u64 {
+    /// Adds a sample (device counter `raw`, host reception time `host_ns`) to the fit and
+    /// returns its stamp, to be carried onto the host clock by [`Self::host_time`]. Samples
+    /// read in one burst share their reception time: observe them all, then map them all, so
+    /// that each is mapped with what the whole burst says.
+    pub fn observe(&mut self, raw: u64, host_ns: u64) -> DeviceStamp {
         let raw = raw % self.cfg.wrap_ticks;
         match self.last_raw {
             None => self.restart(raw, host_ns),
@@ -166,9 +168,10 @@ impl DeviceClockMapper {
         let resid_ns = host_ns as f64 - self.origin_host_ns as f64 - dev_s * 1e9;
         if let Some(&(_, newest)) = self.window.back() {
             if (resid_ns - newest).abs() > self.cfg.reset_threshold_s * 1e9 {
+                // The host clock stepped (or the device restarted with a similar count).
                 self.resets += 1;
                 self.restart(raw, host_ns);
-                return self.map(raw, host_ns);
+                return self.observe(raw, host_ns);
             }
         }
         self.window.push_back((dev_s, resid_ns));
@@ -179,33 +182,67 @@ impl DeviceClockMapper {
                 break;
             }
         }
-        let mapped = self.origin_host_ns as f64 + dev_s * 1e9 + self.envelope_at(dev_s);
-        (mapped.max(0.0) as u64).min(host_ns)
+        DeviceStamp {
+            epoch: self.resets,
+            dev_s,
+            host_ns,
+        }
     }
 
-    /// The lower envelope of the residuals, evaluated at device time `dev_s`.
+    /// The host time of an observed stamp: never later than its reception. A stamp from
+    /// before the last restart maps to its reception time.
+    pub fn host_time(&self, stamp: DeviceStamp) -> u64 {
+        if stamp.epoch != self.resets {
+            return stamp.host_ns;
+        }
+        let mapped = self.origin_host_ns as f64 + stamp.dev_s * 1e9 + self.envelope_at(stamp.dev_s);
+        (mapped.max(0.0) as u64).min(stamp.host_ns)
+    }
+
+    /// [`Self::observe`] and [`Self::host_time`] of one sample.
+    pub fn map(&mut self, raw: u64, host_ns: u64) -> u64 {
+        let s = self.observe(raw, host_ns);
+        self.host_time(s)
+    }
+
+    /// The lower envelope of the residuals at device time `dev_s`: the smallest delay in the
+    /// window, and once the window spans 2 s, the line through the smallest delays of its two
+    /// halves (the drift), within the believable drift.
     fn envelope_at(&self, dev_s: f64) -> f64 {
         let (Some(&(t0, _)), Some(&(t1, _))) = (self.window.front(), self.window.back()) else {
             return 0.0;
         };
-        let mid = 0.5 * (t0 + t1);
-        let min_of = |early: bool| {
+        let min_of = |keep: &dyn Fn(f64) -> bool| {
             self.window
                 .iter()
-                .filter(|(t, _)| (*t < mid) == early)
+                .filter(|(t, _)| keep(*t))
                 .copied()
                 .min_by(|a, b| a.1.total_cmp(&b.1))
         };
-        match (min_of(true), min_of(false)) {
+        let Some(lowest) = min_of(&|_| true) else {
+            return 0.0;
+        };
+        if t1 - t0 < 2.0 {
+            return lowest.1;
+        }
+        let mid = 0.5 * (t0 + t1);
+        match (min_of(&|t| t < mid), min_of(&|t| t >= mid)) {
             (Some(a), Some(b)) if b.0 - a.0 > 1e-3 => {
                 let max_slope = self.cfg.max_drift_ppm * 1e-6 * 1e9;
                 let slope = ((b.1 - a.1) / (b.0 - a.0)).clamp(-max_slope, max_slope);
                 a.1 + slope * (dev_s - a.0)
             }
-            (Some(a), _) | (_, Some(a)) => a.1,
-            (None, None) => 0.0,
+            _ => lowest.1,
         }
     }
+}
+
+/// A device timestamp observed by a [`DeviceClockMapper`], not yet on the host clock.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DeviceStamp {
+    epoch: u64,
+    dev_s: f64,
+    host_ns: u64,
 }
 
 #[cfg(test)]
@@ -265,6 +302,19 @@ mod tests {
         }
         assert_eq!(m.resets(), 0);
         assert!(worst_after_fill < 3e5, "worst error {worst_after_fill} ns");
+    }
+
+    /// Ten samples 10 ms apart, read in one burst (one reception time): mapped together they
+    /// keep their spacing and end at the reception.
+    #[test]
+    fn a_burst_keeps_its_spacing_when_observed_before_it_is_mapped() {
+        let mut m = DeviceClockMapper::new(DeviceClockConfig::u32_counter(10_000.0));
+        let rx = 9_000_000_000u64;
+        let stamps: Vec<_> = (0..10u64).map(|k| m.observe(1_000 + k * 100, rx)).collect();
+        let mapped: Vec<u64> = stamps.iter().map(|&s| m.host_time(s)).collect();
+        for (k, t) in mapped.iter().enumerate() {
+            assert_eq!(*t, rx - (9 - k as u64) * 10_000_000);
+        }
     }
 
     #[test]

@@ -1,0 +1,342 @@
+//! `agvloc platform …` and `agvloc imu …`: diagnostics of the serial devices.
+
+use super::{live_bus, print_json, stop_requested, Global};
+use agvloc_bus::clock::{Clock, MonotonicClock};
+use agvloc_bus::payload::PlatformState;
+use agvloc_bus::topic::{ImuSampleTopic, PlatformStateTopic};
+use agvloc_imu::{ImuSettings, XbusImu};
+use agvloc_platform::{AckMode, HeadSettings, PanHead, PelcoHead};
+use agvloc_serial::{Link, SerialConfig, SerialLink};
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+/// Where a serial device is.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PortArgs {
+    /// Serial port (a udev symlink such as /dev/agvloc-platform is best).
+    #[arg(long)]
+    port: PathBuf,
+    /// Baud rate (8N1).
+    #[arg(long)]
+    baud: Option<u32>,
+}
+
+impl PortArgs {
+    fn open(&self, default_baud: u32) -> anyhow::Result<SerialLink> {
+        Ok(SerialLink::open(SerialConfig::new(
+            &self.port,
+            self.baud.unwrap_or(default_baud),
+        ))?)
+    }
+}
+
+/// The rotating platform (Pelco-D).
+#[derive(Debug, clap::Args)]
+pub struct PlatformArgs {
+    #[command(flatten)]
+    port: PortArgs,
+    /// Pelco-D address of the head.
+    #[arg(long, default_value_t = 1)]
+    address: u8,
+    /// Lower soft limit, degrees: nothing below it is ever commanded.
+    #[arg(long, default_value_t = 0.0)]
+    min_deg: f64,
+    /// Upper soft limit, degrees.
+    #[arg(long, default_value_t = 359.99)]
+    max_deg: f64,
+    /// The head does not acknowledge commands (default: detect it).
+    #[arg(long)]
+    no_ack: bool,
+    /// How long to wait for each reply, milliseconds.
+    #[arg(long, default_value_t = 100)]
+    reply_timeout_ms: u64,
+    /// Print one JSON object.
+    #[arg(long, global = true)]
+    json: bool,
+    #[command(subcommand)]
+    command: PlatformCommand,
+}
+
+/// What to do with the platform.
+#[derive(Debug, clap::Subcommand)]
+pub enum PlatformCommand {
+    /// Read the pan angle.
+    Info,
+    /// Move to an angle and wait until it is reached.
+    Goto {
+        /// Target angle, degrees.
+        deg: f64,
+        /// Give up after this many seconds.
+        #[arg(long, default_value_t = 30.0)]
+        timeout_s: f64,
+        /// Reached when within this many degrees.
+        #[arg(long, default_value_t = 0.01)]
+        tolerance_deg: f64,
+    },
+    /// Sweep between the soft limits once (the target search), reporting the angle.
+    Sweep {
+        /// Head speed 1–63.
+        #[arg(long, default_value_t = 20)]
+        speed: i32,
+    },
+    /// Poll the angle at 10 Hz; with --publish, publish platform/state (the platform node).
+    Monitor {
+        /// Stop after this many readings.
+        #[arg(long)]
+        count: Option<u64>,
+        /// Publish platform/state on the bus.
+        #[arg(long)]
+        publish: bool,
+    },
+}
+
+fn head(a: &PlatformArgs) -> anyhow::Result<PelcoHead<SerialLink>> {
+    anyhow::ensure!(
+        a.min_deg.is_finite()
+            && a.max_deg.is_finite()
+            && 0.0 <= a.min_deg
+            && a.min_deg < a.max_deg
+            && a.max_deg < 360.0,
+        "soft limits must satisfy 0 ≤ --min-deg < --max-deg < 360"
+    );
+    let settings = HeadSettings {
+        address: a.address,
+        ack: if a.no_ack {
+            AckMode::Never
+        } else {
+            AckMode::Auto
+        },
+        limits_deg: (a.min_deg, a.max_deg),
+        reply_timeout: Duration::from_millis(a.reply_timeout_ms.max(1)),
+    };
+    Ok(PelcoHead::new(a.port.open(9600)?, settings))
+}
+
+/// Runs `agvloc platform …`.
+pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
+    let mut h = head(&a)?;
+    match a.command {
+        PlatformCommand::Info => {
+            let pan = h.pan_deg()?;
+            if a.json {
+                return print_json(&json!({"pan_deg": pan}));
+            }
+            println!("pan {pan:.2}°");
+        }
+        PlatformCommand::Goto {
+            deg,
+            timeout_s,
+            tolerance_deg,
+        } => {
+            h.goto_deg(deg)?;
+            let deadline = Instant::now() + Duration::from_secs_f64(timeout_s.max(0.0));
+            let reached = loop {
+                let pan = h.pan_deg()?;
+                let err = ((pan - deg + 540.0).rem_euclid(360.0) - 180.0).abs();
+                if err <= tolerance_deg + 1e-9 {
+                    break pan;
+                }
+                anyhow::ensure!(
+                    Instant::now() < deadline && !stop_requested(),
+                    "pan {pan:.2}° has not reached {deg:.2}° within {timeout_s} s"
+                );
+                std::thread::sleep(Duration::from_millis(100));
+            };
+            if a.json {
+                return print_json(&json!({"target_deg": deg, "reached_deg": reached}));
+            }
+            println!("reached {reached:.2}° (target {deg:.2}°)");
+        }
+        PlatformCommand::Sweep { speed } => {
+            let (min, max) = h.limits();
+            let mut samples = Vec::new();
+            let clock = MonotonicClock;
+            // Up to the upper limit, then down to the lower one, then stop.
+            for (dir, end) in [(1, max), (-1, min)] {
+                h.turn(dir * speed.clamp(1, 63))?;
+                loop {
+                    let pan = h.pan_deg()?;
+                    samples.push(json!({"t_ns": clock.now_ns(), "pan_deg": pan}));
+                    if !a.json {
+                        println!("{pan:.2}°");
+                    }
+                    let beyond = if dir > 0 {
+                        pan >= end - 1.0
+                    } else {
+                        pan <= end + 1.0
+                    };
+                    if beyond || stop_requested() {
+                        break;
+                    }
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+            }
+            h.stop()?;
+            if a.json {
+                return print_json(&json!({"min_deg": min, "max_deg": max, "samples": samples}));
+            }
+        }
+        PlatformCommand::Monitor { count, publish } => {
+            let bus = if publish {
+                Some(live_bus(global, "platform")?)
+            } else {
+                None
+            };
+            let mut publisher = bus
+                .as_ref()
+                .map(|b| b.publisher::<PlatformStateTopic>())
+                .transpose()?;
+            let clock = MonotonicClock;
+            let mut readings = Vec::new();
+            let mut n = 0u64;
+            let mut last = None::<f64>;
+            while count.is_none_or(|c| n < c) && !stop_requested() {
+                let t = clock.now_ns();
+                let (pan, faults) = match h.pan_deg() {
+                    Ok(p) => (Some(p), 0),
+                    Err(e) => {
+                        tracing::warn!(error = %e, "no pan reading");
+                        (None, 1)
+                    }
+                };
+                if let (Some(p), Some(pub_)) = (pan, publisher.as_mut()) {
+                    let moving = last.is_some_and(|l| (l - p).abs() > 0.005);
+                    pub_.publish(
+                        t,
+                        &PlatformState {
+                            angle_deg: p,
+                            target_angle_deg: p,
+                            moving: u32::from(moving),
+                            faults,
+                        },
+                    )?;
+                }
+                if let Some(p) = pan {
+                    last = Some(p);
+                    n += 1;
+                    if a.json {
+                        readings.push(json!({"t_ns": t, "pan_deg": p}));
+                    } else {
+                        println!("{p:.2}°");
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            let s = h.stats();
+            if a.json {
+                return print_json(&json!({
+                    "readings": readings,
+                    "errors": {"timeouts": s.timeouts, "checksum": s.checksum_errors, "skipped_bytes": s.skipped_bytes},
+                    "link": {"disconnects": h.link().stats().disconnects, "reconnects": h.link().stats().reconnects},
+                }));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The IMU (Xsens XBus).
+#[derive(Debug, clap::Args)]
+pub struct ImuArgs {
+    #[command(flatten)]
+    port: PortArgs,
+    /// Do not configure: listen to a device that is already measuring.
+    #[arg(long)]
+    passive: bool,
+    /// Output rate to configure, Hz.
+    #[arg(long, default_value_t = 60)]
+    rate_hz: u16,
+    /// Print one JSON object.
+    #[arg(long, global = true)]
+    json: bool,
+    #[command(subcommand)]
+    command: ImuCommand,
+}
+
+/// What to do with the IMU.
+#[derive(Debug, clap::Subcommand)]
+pub enum ImuCommand {
+    /// Configure the device and report its id.
+    Info,
+    /// Stream samples; with --publish, publish imu/sample (the IMU node).
+    Stream {
+        /// Stop after this many samples.
+        #[arg(long)]
+        count: Option<u64>,
+        /// Publish imu/sample on the bus.
+        #[arg(long)]
+        publish: bool,
+    },
+}
+
+/// Runs `agvloc imu …`.
+pub fn imu(global: &Global, a: ImuArgs) -> anyhow::Result<()> {
+    let settings = ImuSettings {
+        configure: !a.passive,
+        rate_hz: a.rate_hz,
+        ..Default::default()
+    };
+    let mut imu = XbusImu::new(a.port.open(115_200)?, settings);
+    imu.start()?;
+    match a.command {
+        ImuCommand::Info => {
+            let id = imu.device_id().map(|d| format!("{d:08X}"));
+            if a.json {
+                return print_json(&json!({"device_id": id, "configured": !a.passive}));
+            }
+            println!(
+                "device id {}",
+                id.unwrap_or_else(|| "unknown (passive)".to_owned())
+            );
+        }
+        ImuCommand::Stream { count, publish } => {
+            let bus = if publish {
+                Some(live_bus(global, "imu")?)
+            } else {
+                None
+            };
+            let mut publisher = bus
+                .as_ref()
+                .map(|b| b.publisher::<ImuSampleTopic>())
+                .transpose()?;
+            let mut samples = Vec::new();
+            let mut batch = Vec::new();
+            let mut n = 0u64;
+            'run: while count.is_none_or(|c| n < c) && !stop_requested() {
+                batch.clear();
+                imu.poll(Duration::from_millis(100), &mut batch)?;
+                for r in &batch {
+                    if let Some(p) = publisher.as_mut() {
+                        p.publish(r.t_event_ns, &r.to_payload())?;
+                    }
+                    let j = json!({
+                        "t_ns": r.t_event_ns, "counter": r.counter,
+                        "roll_deg": r.euler_deg[0], "pitch_deg": r.euler_deg[1], "yaw_deg": r.euler_deg[2],
+                        "rate_z_dps": r.yaw_rate_radps.to_degrees(),
+                    });
+                    if a.json {
+                        samples.push(j);
+                    } else {
+                        println!("{j}");
+                    }
+                    n += 1;
+                    if count.is_some_and(|c| n >= c) {
+                        break 'run;
+                    }
+                }
+            }
+            let s = imu.stats();
+            let errors = json!({
+                "checksum": s.checksum, "resync": s.resync, "gaps": s.gaps,
+                "duplicates": s.duplicates, "invalid": s.invalid, "reconfigured": s.reconfigured,
+                "disconnects": imu.link().stats().disconnects, "reconnects": imu.link().stats().reconnects,
+            });
+            if a.json {
+                return print_json(&json!({"samples": samples, "errors": errors}));
+            }
+            eprintln!("{n} samples; errors {errors}");
+        }
+    }
+    Ok(())
+}

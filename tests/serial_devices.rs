@@ -1,0 +1,277 @@
+//! The platform and IMU drivers against their simulated devices over real pseudo-terminals:
+//! every fault of the link injected, nothing invalid published on the bus, every error
+//! counted; and each driver survives its device being unplugged and plugged in again.
+
+// A test may panic: that is how it fails.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use agvloc_bus::clock::MonotonicClock;
+use agvloc_bus::topic::{ImuSampleTopic, PlatformStateTopic};
+use agvloc_bus::{ipc, Bus};
+use agvloc_imu::{ImuSettings, XbusImu};
+use agvloc_mocks::imu::{ImuConfig, SimImu};
+use agvloc_mocks::platform::{HeadConfig, SimHead};
+use agvloc_mocks::serial_device::DeviceThread;
+use agvloc_platform::{AckMode, HeadSettings, PanHead, PelcoHead};
+use agvloc_serial::{SerialConfig, SerialLink};
+use common::{domain, wait_until, Agvloc};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Receives `T` while the driver runs (a subscriber must connect to a publisher while it is
+/// alive; iceoryx2 then keeps what it sent after it exits), and once more after it ends.
+fn drain_while_running<T: agvloc_bus::topic::Topic>(
+    sub: &agvloc_bus::Subscriber<ipc::Service, T>,
+    driver: &mut Agvloc,
+) -> Vec<agvloc_bus::Message<T::Payload>> {
+    let mut out = Vec::new();
+    wait_until("the driver ends", || {
+        while let Some(m) = sub.receive().unwrap() {
+            out.push(m);
+        }
+        driver.child.try_wait().unwrap().is_some()
+    });
+    while let Some(m) = sub.receive().unwrap() {
+        out.push(m);
+    }
+    out
+}
+
+fn port_path(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("agvloc-serial-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+#[test]
+fn imu_faults_are_counted_and_only_valid_samples_are_published() {
+    let d = domain("imu");
+    let link = port_path("imu-faults");
+    let link_s = link.to_str().unwrap();
+    // Packets (from 0 after GoToMeasurement): 3 corrupt, 6 dropped, 9 after garbage, 12 twice,
+    // 15 NaN, 18 cut short, 21 on another bus id.
+    let faults = "corrupt@3,drop@6,garbage@9,duplicate@12,range@15,truncate@18,magic@21";
+    let mut mock = Agvloc::spawn(
+        &d,
+        &[
+            "mock",
+            "imu",
+            "--link",
+            link_s,
+            "--faults",
+            faults,
+            "--yaw-rate-dps",
+            "4",
+            "--json",
+        ],
+    );
+    assert_eq!(mock.next_json()["port"], link_s);
+
+    let bus = Bus::<ipc::Service>::open(&d, "test", Arc::new(MonotonicClock)).unwrap();
+    let sub = bus.subscriber::<ImuSampleTopic>().unwrap();
+    let mut driver = Agvloc::spawn(
+        &d,
+        &[
+            "imu",
+            "--port",
+            link_s,
+            "--rate-hz",
+            "200",
+            "stream",
+            "--count",
+            "30",
+            "--publish",
+            "--json",
+        ],
+    );
+    let on_bus = drain_while_running(&sub, &mut driver);
+    let out = driver.next_json();
+    assert!(driver.wait_success());
+
+    let counters: Vec<u64> = out["samples"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["counter"].as_u64().unwrap())
+        .collect();
+    let lost = [3u64, 6, 15, 18, 21];
+    let expected: Vec<u64> = (0..35).filter(|k| !lost.contains(k)).take(30).collect();
+    assert_eq!(counters, expected);
+    let e = &out["errors"];
+    assert_eq!(e["gaps"], 5, "{e}");
+    assert_eq!(e["duplicates"], 1, "{e}");
+    assert_eq!(e["invalid"], 1, "{e}");
+    assert!(e["checksum"].as_u64().unwrap() >= 2, "{e}");
+
+    // What reached the bus: the same 30 samples, every one finite, the rate the device sent.
+    assert_eq!(
+        on_bus
+            .iter()
+            .map(|m| u64::from(m.payload.counter))
+            .collect::<Vec<_>>(),
+        expected
+    );
+    for m in &on_bus {
+        assert!(m.payload.yaw_rate_radps.is_finite());
+        assert!((m.payload.yaw_rate_radps - 4f64.to_radians()).abs() < 1e-6);
+    }
+    assert!(on_bus
+        .windows(2)
+        .all(|w| w[1].header.t_event_ns > w[0].header.t_event_ns));
+}
+
+#[test]
+fn platform_faults_are_counted_and_only_true_angles_are_published() {
+    let d = domain("plat");
+    let link = port_path("platform-faults");
+    let link_s = link.to_str().unwrap();
+    let mut mock = Agvloc::spawn(
+        &d,
+        &[
+            "mock",
+            "platform",
+            "--link",
+            link_s,
+            "--goto-speed-dps",
+            "100000",
+            "--json",
+        ],
+    );
+    mock.next_json();
+    let mut goto = Agvloc::spawn(
+        &d,
+        &["platform", "--port", link_s, "goto", "123.45", "--json"],
+    );
+    let reached = goto.next_json();
+    assert!(goto.wait_success());
+    assert_eq!(reached["reached_deg"], 123.45);
+    drop(mock);
+
+    // A head whose replies go wrong: reply 2 corrupt, 4 after garbage, 6 cut short, 8 lost,
+    // 10 twice, 12 from a bad sync byte.
+    let faults = "corrupt@2,garbage@4,truncate@6,drop@8,duplicate@10,magic@12";
+    let mut mock = Agvloc::spawn(
+        &d,
+        &[
+            "mock", "platform", "--link", link_s, "--no-ack", "--faults", faults, "--json",
+        ],
+    );
+    mock.next_json();
+    let bus = Bus::<ipc::Service>::open(&d, "test", Arc::new(MonotonicClock)).unwrap();
+    let sub = bus.subscriber::<PlatformStateTopic>().unwrap();
+    let mut monitor = Agvloc::spawn(
+        &d,
+        // Replies that come must never time out, however loaded the machine: 1 s.
+        &[
+            "platform",
+            "--port",
+            link_s,
+            "--no-ack",
+            "--reply-timeout-ms",
+            "1000",
+            "monitor",
+            "--count",
+            "12",
+            "--publish",
+            "--json",
+        ],
+    );
+    let states: Vec<_> = drain_while_running(&sub, &mut monitor)
+        .into_iter()
+        .map(|m| m.payload)
+        .collect();
+    let out = monitor.next_json();
+    assert!(monitor.wait_success());
+    let readings = out["readings"].as_array().unwrap();
+    assert_eq!(readings.len(), 12);
+    // A fresh simulated head stands at 0°: every reading, and every published state, is 0.
+    assert!(readings.iter().all(|r| r["pan_deg"] == 0.0), "{readings:?}");
+    let e = &out["errors"];
+    assert_eq!(e["timeouts"], 4, "corrupt, cut short, lost, bad sync: {e}");
+    assert!(e["checksum"].as_u64().unwrap() >= 1, "{e}");
+    assert_eq!(states.len(), 12);
+    assert!(states.iter().all(|s| s.angle_deg == 0.0 && s.faults == 0));
+}
+
+#[test]
+fn platform_driver_survives_unplug_and_replug() {
+    let dev = DeviceThread::spawn(
+        SimHead::new(HeadConfig {
+            goto_speed_dps: 1e6,
+            ..Default::default()
+        }),
+        port_path("platform-replug"),
+    )
+    .unwrap();
+    let mut cfg = SerialConfig::new(dev.path(), 9600);
+    cfg.reopen_interval = Duration::from_millis(5);
+    let settings = HeadSettings {
+        reply_timeout: Duration::from_millis(500),
+        ack: AckMode::Always,
+        ..Default::default()
+    };
+    let mut head = PelcoHead::new(SerialLink::open(cfg).unwrap(), settings);
+    head.goto_deg(200.0).unwrap();
+    // A head takes time to get there, however fast: poll until it has.
+    wait_until("the head reaches 200°", || {
+        head.pan_deg().unwrap() == 200.0
+    });
+
+    dev.unplug();
+    wait_until("the driver notices the unplug", || {
+        head.pan_deg().is_err() && !agvloc_serial::Link::connected(head.link())
+    });
+    dev.replug();
+    let mut back = None;
+    wait_until("the driver is back", || {
+        back = head.pan_deg().ok();
+        back.is_some()
+    });
+    // The head kept its position through the unplug (it is the cable that went, not the head).
+    assert_eq!(back, Some(200.0));
+    let link = agvloc_serial::Link::stats(head.link());
+    assert_eq!((link.disconnects, link.reconnects), (1, 1));
+}
+
+#[test]
+fn imu_driver_reconfigures_after_unplug_and_replug() {
+    let dev =
+        DeviceThread::spawn(SimImu::new(ImuConfig::default()), port_path("imu-replug")).unwrap();
+    let mut cfg = SerialConfig::new(dev.path(), 115_200);
+    cfg.reopen_interval = Duration::from_millis(5);
+    let settings = ImuSettings {
+        reply_timeout: Duration::from_secs(2),
+        rate_hz: 200,
+        ..Default::default()
+    };
+    let mut imu = XbusImu::new(SerialLink::open(cfg).unwrap(), settings);
+    imu.start().unwrap();
+    let mut got = Vec::new();
+    wait_until("samples before the unplug", || {
+        imu.poll(Duration::from_millis(20), &mut got).unwrap();
+        got.len() >= 20
+    });
+    dev.unplug();
+    wait_until("the driver notices", || {
+        imu.poll(Duration::from_millis(20), &mut got).unwrap();
+        !agvloc_serial::Link::connected(imu.link())
+    });
+    // The replugged device comes up in its configuration state, as after a power cycle.
+    dev.with(|d| *d = SimImu::new(ImuConfig::default()));
+    dev.replug();
+    let before = got.len();
+    wait_until("samples after the replug", || {
+        imu.poll(Duration::from_millis(20), &mut got).unwrap();
+        got.len() >= before + 20
+    });
+    assert_eq!(imu.stats().reconfigured, 1);
+    let link = agvloc_serial::Link::stats(imu.link());
+    assert_eq!((link.disconnects, link.reconnects), (1, 1));
+    assert!(got.iter().all(|r| r.yaw_rate_radps.is_finite()));
+    assert!(got
+        .windows(2)
+        .all(|w| w[1].t_event_ns >= w[0].t_event_ns || w[1].counter == 0));
+}
