@@ -5,8 +5,14 @@
 // A test may panic: that is how it fails.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
+use agvloc_bus::clock::MonotonicClock;
+use agvloc_bus::topic::RawPlcTopic;
+use agvloc_bus::{ipc, Bus};
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
+use std::sync::Arc;
 
 const N: u64 = 50;
 
@@ -124,11 +130,7 @@ fn check_telegrams(out: &serde_json::Value) {
     }
 }
 
-#[test]
-fn udp_every_fault_is_counted_and_nothing_invalid_is_accepted() {
-    let out = run("udp");
-    check_telegrams(&out);
-    let e = &out["errors"];
+fn check_udp_errors(e: &serde_json::Value) {
     // corrupt → crc; garbage → a datagram without the magic; magic → the same; truncate →
     // length; range → range; duplicate; reorder (late, dropped, not lost); lost: the five that
     // never arrived intact (corrupt, drop, truncate, range, magic).
@@ -139,6 +141,119 @@ fn udp_every_fault_is_counted_and_nothing_invalid_is_accepted() {
     assert_eq!(e["duplicate"], 1, "{e}");
     assert_eq!(e["reordered"], 1, "{e}");
     assert_eq!(e["lost"], 5, "{e}");
+}
+
+#[test]
+fn udp_every_fault_is_counted_and_nothing_invalid_is_accepted() {
+    let out = run("udp");
+    check_telegrams(&out);
+    check_udp_errors(&out["errors"]);
+}
+
+/// The driver node publishes what it received on raw/plc; a recording of it, replayed through
+/// the same checks, gives the same telegrams and the same error counts.
+#[test]
+fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
+    let domain = format!("it{}plcrec", std::process::id());
+    let dir = std::env::temp_dir().join(format!("agvloc-plc-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("plc.mcap");
+    let agvloc = || {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_agvloc"));
+        c.args(["--domain", &domain]);
+        c
+    };
+    // Datagrams the simulated PLC sends: 50, less the dropped one, plus the duplicate and the
+    // garbage datagram.
+    let chunks = 51;
+    let recorder = agvloc()
+        .args([
+            "record",
+            "--out",
+            file.to_str().unwrap(),
+            "raw/plc",
+            "--count",
+            &chunks.to_string(),
+            "--json",
+        ])
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    {
+        // Nothing may be published before the recorder listens.
+        let bus = Bus::<ipc::Service>::open(&domain, "probe", Arc::new(MonotonicClock)).unwrap();
+        let probe = bus.slice_publisher::<RawPlcTopic>(64).unwrap();
+        common::wait_until("the recorder subscribes", || probe.subscribers() == 1);
+    }
+    let mut monitor = agvloc()
+        .args([
+            "plc",
+            "monitor",
+            "--listen",
+            "udp://127.0.0.1:0",
+            "--publish",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(monitor.stderr.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line.split_whitespace().nth(2).unwrap().to_owned();
+    let plan: Vec<String> = PLAN.iter().map(|(i, f)| format!("{f}@{i}")).collect();
+    let sent = agvloc()
+        .args([
+            "mock",
+            "plc",
+            "--to",
+            &format!("udp://{addr}"),
+            "--count",
+            &N.to_string(),
+        ])
+        .args([
+            "--rate-hz",
+            "0",
+            "--twist",
+            "0.3,0.05,2.5",
+            "--faults",
+            &plan.join(","),
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    let sent: serde_json::Value = serde_json::from_slice(&sent.stdout).unwrap();
+    assert_eq!(sent["chunks_sent"], chunks);
+    // The recorder ends once it has every datagram; the monitor (a long-running node) is then
+    // stopped.
+    let rec = recorder.wait_with_output().unwrap();
+    assert!(rec.status.success());
+    let _ = monitor.kill();
+    let _ = monitor.wait();
+    let rec: serde_json::Value = serde_json::from_slice(&rec.stdout).unwrap();
+    assert_eq!(rec["topics"]["raw/plc"], chunks);
+
+    let out = agvloc()
+        .args([
+            "plc",
+            "monitor",
+            "--replay",
+            file.to_str().unwrap(),
+            "--json",
+            "--geometry",
+        ])
+        .arg(geometry_file())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    check_telegrams(&out);
+    check_udp_errors(&out["errors"]);
 }
 
 #[test]

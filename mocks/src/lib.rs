@@ -9,4 +9,5 @@ pub mod imu;
 pub mod platform;
 pub mod plc;
 pub mod pty;
+pub mod replay;
 pub mod serial_device;

@@ -2,32 +2,72 @@
 
 use super::{live_bus, print_json, stop_requested, Global};
 use agvloc_bus::clock::{Clock, MonotonicClock};
-use agvloc_bus::payload::PlatformState;
-use agvloc_bus::topic::{ImuSampleTopic, PlatformStateTopic};
+use agvloc_bus::payload::{PlatformState, RawHeader, DIRECTION_RX, DIRECTION_TX};
+use agvloc_bus::topic::{
+    ImuSampleTopic, OdometryTwistTopic, PlatformStateTopic, RawImuTopic, RawPlatformTopic,
+    SliceTopic, VisionBlobsTopic,
+};
 use agvloc_imu::{ImuSettings, XbusImu};
+use agvloc_mocks::replay::ReplayLink;
+use agvloc_platform::servo::{Action, Servo, ServoConfig, Sighting};
 use agvloc_platform::{AckMode, HeadSettings, PanHead, PelcoHead};
-use agvloc_serial::{Link, SerialConfig, SerialLink};
+use agvloc_serial::{Direction, Link, SerialConfig, SerialLink, Tapped};
 use serde_json::json;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 /// Where a serial device is.
 #[derive(Debug, Clone, clap::Args)]
+#[group(required = true, multiple = false)]
 pub struct PortArgs {
     /// Serial port (a udev symlink such as /dev/agvloc-platform is best).
     #[arg(long)]
-    port: PathBuf,
+    port: Option<PathBuf>,
+    /// Instead of a port, play back what the device sent in a recording (its raw/* channel).
+    #[arg(long)]
+    replay: Option<PathBuf>,
     /// Baud rate (8N1).
     #[arg(long)]
     baud: Option<u32>,
 }
 
 impl PortArgs {
-    fn open(&self, default_baud: u32) -> anyhow::Result<SerialLink> {
-        Ok(SerialLink::open(SerialConfig::new(
-            &self.port,
-            self.baud.unwrap_or(default_baud),
-        ))?)
+    /// The link: the port, or the recording's `raw_topic`; with a bus, every chunk is also
+    /// published on `raw_topic` (for recording).
+    fn open<'a, T: SliceTopic<Header = RawHeader>>(
+        &self,
+        default_baud: u32,
+        tap: Option<&'a agvloc_bus::Bus<agvloc_bus::ipc::Service>>,
+    ) -> anyhow::Result<Box<dyn Link + 'a>> {
+        let link: Box<dyn Link> = match (&self.port, &self.replay) {
+            (_, Some(rec)) => Box::new(ReplayLink::open(rec, T::NAME)?),
+            (Some(port), None) => Box::new(SerialLink::open(SerialConfig::new(
+                port,
+                self.baud.unwrap_or(default_baud),
+            ))?),
+            (None, None) => anyhow::bail!("give --port or --replay"),
+        };
+        let Some(bus) = tap else {
+            return Ok(link);
+        };
+        let mut raw = bus.slice_publisher::<T>(T::DEFAULT_MAX_BYTES)?;
+        let clock = MonotonicClock;
+        Ok(Box::new(Tapped::new(link, move |dir, bytes: &[u8]| {
+            let header = RawHeader {
+                msg: agvloc_bus::payload::MsgHeader {
+                    t_event_ns: clock.now_ns(),
+                    ..Default::default()
+                },
+                direction: match dir {
+                    Direction::Received => DIRECTION_RX,
+                    Direction::Sent => DIRECTION_TX,
+                },
+                link: 0,
+            };
+            if let Err(e) = raw.publish(header, bytes) {
+                tracing::warn!(error = %e, "raw traffic not published");
+            }
+        })))
     }
 }
 
@@ -80,18 +120,32 @@ pub enum PlatformCommand {
         #[arg(long, default_value_t = 20)]
         speed: i32,
     },
-    /// Poll the angle at 10 Hz; with --publish, publish platform/state (the platform node).
+    /// Poll the angle at 10 Hz; with --publish, publish platform/state and raw/platform (the
+    /// platform node); with --track, keep the target centred from vision/blobs.
     Monitor {
         /// Stop after this many readings.
         #[arg(long)]
         count: Option<u64>,
-        /// Publish platform/state on the bus.
+        /// Publish platform/state (and the raw traffic) on the bus.
         #[arg(long)]
         publish: bool,
+        /// Servo tracking: search for the target, then hold it in the image centre, leading the
+        /// AGV's rotation from odometry/twist.
+        #[arg(long, requires = "publish")]
+        track: bool,
+        /// Camera focal length for tracking, pixels.
+        #[arg(long, default_value_t = 3826.0)]
+        fx_px: f64,
+        /// Camera principal point column for tracking, pixels.
+        #[arg(long, default_value_t = 1280.0)]
+        cx_px: f64,
     },
 }
 
-fn head(a: &PlatformArgs) -> anyhow::Result<PelcoHead<SerialLink>> {
+fn head<'a>(
+    a: &PlatformArgs,
+    tap: Option<&'a agvloc_bus::Bus<agvloc_bus::ipc::Service>>,
+) -> anyhow::Result<PelcoHead<Box<dyn Link + 'a>>> {
     anyhow::ensure!(
         a.min_deg.is_finite()
             && a.max_deg.is_finite()
@@ -110,12 +164,21 @@ fn head(a: &PlatformArgs) -> anyhow::Result<PelcoHead<SerialLink>> {
         limits_deg: (a.min_deg, a.max_deg),
         reply_timeout: Duration::from_millis(a.reply_timeout_ms.max(1)),
     };
-    Ok(PelcoHead::new(a.port.open(9600)?, settings))
+    Ok(PelcoHead::new(
+        a.port.open::<RawPlatformTopic>(9600, tap)?,
+        settings,
+    ))
 }
 
 /// Runs `agvloc platform …`.
 pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
-    let mut h = head(&a)?;
+    let publishing = matches!(a.command, PlatformCommand::Monitor { publish: true, .. });
+    let bus = if publishing {
+        Some(live_bus(global, "platform")?)
+    } else {
+        None
+    };
+    let mut h = head(&a, bus.as_ref())?;
     match a.command {
         PlatformCommand::Info => {
             let pan = h.pan_deg()?;
@@ -177,16 +240,32 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                 return print_json(&json!({"min_deg": min, "max_deg": max, "samples": samples}));
             }
         }
-        PlatformCommand::Monitor { count, publish } => {
-            let bus = if publish {
-                Some(live_bus(global, "platform")?)
-            } else {
-                None
-            };
+        PlatformCommand::Monitor {
+            count,
+            publish: _,
+            track,
+            fx_px,
+            cx_px,
+        } => {
             let mut publisher = bus
                 .as_ref()
                 .map(|b| b.publisher::<PlatformStateTopic>())
                 .transpose()?;
+            let tracking = match (&bus, track) {
+                (Some(b), true) => Some((
+                    b.subscriber::<VisionBlobsTopic>()?,
+                    b.subscriber::<OdometryTwistTopic>()?,
+                )),
+                _ => None,
+            };
+            let mut servo = Servo::new(ServoConfig {
+                fx_px,
+                cx_px,
+                limits_deg: h.limits(),
+                ..Default::default()
+            });
+            let mut omega = 0.0;
+            let mut target = None::<f64>;
             let clock = MonotonicClock;
             let mut readings = Vec::new();
             let mut n = 0u64;
@@ -200,13 +279,40 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                         (None, 1)
                     }
                 };
+                if let (Some(p), Some((blobs, twist))) = (pan, tracking.as_ref()) {
+                    // The newest frame's blobs, and the newest yaw rate.
+                    let mut sighting = None;
+                    while let Some(m) = blobs.receive()? {
+                        let k = (m.payload.count as usize).min(m.payload.blobs.len());
+                        let seen = &m.payload.blobs[..k];
+                        let sum: f64 = seen.iter().map(|b| f64::from(b.u_px)).sum();
+                        sighting = Some(Sighting {
+                            mean_u_px: sum / k.max(1) as f64,
+                            blobs: k,
+                        });
+                    }
+                    while let Some(m) = twist.receive()? {
+                        omega = m.payload.omega_radps;
+                    }
+                    match servo.update(t, p, sighting, omega) {
+                        Action::Goto(d) => {
+                            h.goto_deg(d)?;
+                            target = Some(d);
+                        }
+                        Action::Turn(speed) => {
+                            h.turn(speed)?;
+                            target = None;
+                        }
+                        Action::Hold => {}
+                    }
+                }
                 if let (Some(p), Some(pub_)) = (pan, publisher.as_mut()) {
                     let moving = last.is_some_and(|l| (l - p).abs() > 0.005);
                     pub_.publish(
                         t,
                         &PlatformState {
                             angle_deg: p,
-                            target_angle_deg: p,
+                            target_angle_deg: target.unwrap_or(p),
                             moving: u32::from(moving),
                             faults,
                         },
@@ -259,12 +365,12 @@ pub struct ImuArgs {
 pub enum ImuCommand {
     /// Configure the device and report its id.
     Info,
-    /// Stream samples; with --publish, publish imu/sample (the IMU node).
+    /// Stream samples; with --publish, publish imu/sample and raw/imu (the IMU node).
     Stream {
         /// Stop after this many samples.
         #[arg(long)]
         count: Option<u64>,
-        /// Publish imu/sample on the bus.
+        /// Publish imu/sample (and the raw traffic) on the bus.
         #[arg(long)]
         publish: bool,
     },
@@ -277,7 +383,13 @@ pub fn imu(global: &Global, a: ImuArgs) -> anyhow::Result<()> {
         rate_hz: a.rate_hz,
         ..Default::default()
     };
-    let mut imu = XbusImu::new(a.port.open(115_200)?, settings);
+    let publishing = matches!(a.command, ImuCommand::Stream { publish: true, .. });
+    let bus = if publishing {
+        Some(live_bus(global, "imu")?)
+    } else {
+        None
+    };
+    let mut imu = XbusImu::new(a.port.open::<RawImuTopic>(115_200, bus.as_ref())?, settings);
     imu.start()?;
     match a.command {
         ImuCommand::Info => {
@@ -290,12 +402,7 @@ pub fn imu(global: &Global, a: ImuArgs) -> anyhow::Result<()> {
                 id.unwrap_or_else(|| "unknown (passive)".to_owned())
             );
         }
-        ImuCommand::Stream { count, publish } => {
-            let bus = if publish {
-                Some(live_bus(global, "imu")?)
-            } else {
-                None
-            };
+        ImuCommand::Stream { count, publish: _ } => {
             let mut publisher = bus
                 .as_ref()
                 .map(|b| b.publisher::<ImuSampleTopic>())
@@ -306,6 +413,9 @@ pub fn imu(global: &Global, a: ImuArgs) -> anyhow::Result<()> {
             'run: while count.is_none_or(|c| n < c) && !stop_requested() {
                 batch.clear();
                 imu.poll(Duration::from_millis(100), &mut batch)?;
+                if a.port.replay.is_some() && !imu.link().connected() && batch.is_empty() {
+                    break; // the end of the recording
+                }
                 for r in &batch {
                     if let Some(p) = publisher.as_mut() {
                         p.publish(r.t_event_ns, &r.to_payload())?;

@@ -6,7 +6,8 @@ use agvloc_bus::clock::{Clock, MonotonicClock};
 use agvloc_bus::payload::{RawHeader, DIRECTION_RX};
 use agvloc_bus::topic::{OdometryTwistTopic, PlcWheelsTopic, RawPlcTopic};
 use agvloc_fusion::kinematics::{Geometry, OdometryConfig};
-use agvloc_plc::receiver::{Framing, Listen};
+use agvloc_mocks::replay::{RawReplay, PLC_LINK_TCP, PLC_LINK_UDP};
+use agvloc_plc::receiver::{Chunk, Framing, Listen, Receiver};
 use agvloc_plc::{geometry, Accepted, PlcDecoder};
 use agvloc_protocols::plc_telegram::Limits;
 use serde_json::json;
@@ -26,6 +27,9 @@ pub struct MonitorArgs {
     /// Where to receive: udp://HOST:PORT (datagrams) or tcp://HOST:PORT (the PLC connects).
     #[arg(long, default_value = "udp://0.0.0.0:30100")]
     listen: Listen,
+    /// Instead of listening, feed the raw/plc traffic of a recording through the checks.
+    #[arg(long, conflicts_with = "listen")]
+    replay: Option<PathBuf>,
     /// Stop after this many valid telegrams.
     #[arg(long)]
     count: Option<u64>,
@@ -75,17 +79,20 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
         max_steer_deg: a.max_steer_deg,
         max_speed_mps: a.max_speed_mps,
     };
-    let mut receiver = a
-        .listen
-        .bind()
-        .map_err(|e| anyhow::anyhow!("cannot listen on {:?}: {e}", a.listen))?;
+    let mut receiver: Box<dyn Receiver> = match &a.replay {
+        Some(path) => Box::new(ReplayReceiver::open(path)?),
+        None => a
+            .listen
+            .bind()
+            .map_err(|e| anyhow::anyhow!("cannot listen on {:?}: {e}", a.listen))?,
+    };
     {
         // Always on stderr (also with --json): a caller that bound port 0 learns the port.
         eprintln!(
             "listening on {} ({})",
             receiver
                 .local_addr()
-                .map_or_else(|| "?".to_owned(), |x| x.to_string()),
+                .map_or_else(|| "a recording".to_owned(), |x| x.to_string()),
             if receiver.framing() == Framing::Datagram {
                 "udp"
             } else {
@@ -110,11 +117,14 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
     let mut decoder = PlcDecoder::new(limits);
     let mut listed = Vec::new();
     let mut accepted = Vec::new();
-    while a.count.is_none_or(|c| decoder.accepted() < c) && !super::stop_requested() {
+    while a.count.is_none_or(|c| decoder.accepted() < c)
+        && !super::stop_requested()
+        && !receiver.ended()
+    {
         let Some(chunk) = receiver.next(Duration::from_millis(100))? else {
             continue;
         };
-        let t_rx = clock.now_ns();
+        let t_rx = chunk.t_rx_ns.unwrap_or_else(|| clock.now_ns());
         accepted.clear();
         match receiver.framing() {
             Framing::Datagram => accepted.extend(decoder.datagram(&chunk.bytes, t_rx)),
@@ -127,7 +137,10 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
                     ..Default::default()
                 },
                 direction: DIRECTION_RX,
-                link: 0,
+                link: match receiver.framing() {
+                    Framing::Datagram => PLC_LINK_UDP,
+                    Framing::Stream => PLC_LINK_TCP,
+                },
             };
             raw.publish(header, &chunk.bytes)?;
             for acc in &accepted {
@@ -158,5 +171,64 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
     } else {
         eprintln!("{} valid telegrams; errors {errors}", decoder.accepted());
         Ok(())
+    }
+}
+
+/// The received chunks of a recording's `raw/plc`, framed as they were recorded.
+struct ReplayReceiver {
+    replay: RawReplay,
+    framing: Framing,
+    first: Option<agvloc_mocks::replay::RawChunk>,
+    ended: bool,
+}
+
+impl ReplayReceiver {
+    fn open(path: &std::path::Path) -> anyhow::Result<Self> {
+        let mut replay =
+            RawReplay::open(path, <RawPlcTopic as agvloc_bus::topic::SliceTopic>::NAME)?;
+        let first = replay.next_chunk().transpose()?;
+        let framing = match first.as_ref().map(|c| c.link) {
+            Some(PLC_LINK_TCP) => Framing::Stream,
+            _ => Framing::Datagram,
+        };
+        Ok(Self {
+            ended: first.is_none(),
+            replay,
+            framing,
+            first,
+        })
+    }
+}
+
+impl Receiver for ReplayReceiver {
+    fn framing(&self) -> Framing {
+        self.framing
+    }
+    fn next(&mut self, _timeout: Duration) -> std::io::Result<Option<Chunk>> {
+        let next = match self.first.take() {
+            Some(c) => Some(c),
+            None => self
+                .replay
+                .next_chunk()
+                .transpose()
+                .map_err(|e| std::io::Error::other(e.to_string()))?,
+        };
+        match next {
+            Some(c) => Ok(Some(Chunk {
+                bytes: c.bytes,
+                from: None,
+                t_rx_ns: Some(c.t_ns),
+            })),
+            None => {
+                self.ended = true;
+                Ok(None)
+            }
+        }
+    }
+    fn local_addr(&self) -> Option<std::net::SocketAddr> {
+        None
+    }
+    fn ended(&self) -> bool {
+        self.ended
     }
 }

@@ -12,6 +12,8 @@ pub struct Chunk {
     pub bytes: Vec<u8>,
     /// Who sent them.
     pub from: Option<SocketAddr>,
+    /// When they were received, host ns, if the receiver knows better than "now" (a replay).
+    pub t_rx_ns: Option<u64>,
 }
 
 /// How the telegrams are framed on this receiver.
@@ -31,6 +33,10 @@ pub trait Receiver: Send {
     fn next(&mut self, timeout: Duration) -> std::io::Result<Option<Chunk>>;
     /// The local address it listens on.
     fn local_addr(&self) -> Option<SocketAddr>;
+    /// Whether no more chunks will ever come (the end of a replay).
+    fn ended(&self) -> bool {
+        false
+    }
 }
 
 /// `udp://HOST:PORT` or `tcp://HOST:PORT`.
@@ -105,6 +111,7 @@ impl Receiver for UdpReceiver {
             Ok((n, from)) => Ok(Some(Chunk {
                 bytes: buf[..n].to_vec(),
                 from: Some(from),
+                t_rx_ns: None,
             })),
             Err(e) if timed_out(&e) => Ok(None),
             Err(e) => Err(e),
@@ -172,6 +179,7 @@ impl Receiver for TcpReceiver {
             Ok(n) => Ok(Some(Chunk {
                 bytes: buf[..n].to_vec(),
                 from: Some(*from),
+                t_rx_ns: None,
             })),
             Err(e) if timed_out(&e) => Ok(None),
             Err(e) => {

@@ -48,7 +48,7 @@ pub struct LinkStats {
 }
 
 /// A byte link to a device.
-pub trait Link: Send {
+pub trait Link {
     /// Reads what has arrived, waiting up to `timeout` for the first byte; `Ok(0)` when
     /// nothing came in time (or the device is away and could not be reopened yet).
     fn read(&mut self, buf: &mut [u8], timeout: Duration) -> Result<usize, LinkError>;
@@ -62,6 +62,76 @@ pub trait Link: Send {
     fn stats(&self) -> LinkStats;
     /// What the link is (a path), for messages.
     fn describe(&self) -> String;
+}
+
+impl<L: Link + ?Sized> Link for Box<L> {
+    fn read(&mut self, buf: &mut [u8], timeout: Duration) -> Result<usize, LinkError> {
+        (**self).read(buf, timeout)
+    }
+    fn write_all(&mut self, bytes: &[u8]) -> Result<(), LinkError> {
+        (**self).write_all(bytes)
+    }
+    fn discard_input(&mut self) {
+        (**self).discard_input()
+    }
+    fn connected(&self) -> bool {
+        (**self).connected()
+    }
+    fn stats(&self) -> LinkStats {
+        (**self).stats()
+    }
+    fn describe(&self) -> String {
+        (**self).describe()
+    }
+}
+
+/// Which way bytes went on a [`Tapped`] link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Direction {
+    /// From the device.
+    Received,
+    /// To the device.
+    Sent,
+}
+
+/// A link that reports every chunk read from or written to it (for recording raw traffic).
+pub struct Tapped<L: Link, F: FnMut(Direction, &[u8])> {
+    inner: L,
+    tap: F,
+}
+
+impl<L: Link, F: FnMut(Direction, &[u8])> Tapped<L, F> {
+    /// Wraps `inner`; `tap` sees every chunk.
+    pub fn new(inner: L, tap: F) -> Self {
+        Self { inner, tap }
+    }
+}
+
+impl<L: Link, F: FnMut(Direction, &[u8])> Link for Tapped<L, F> {
+    fn read(&mut self, buf: &mut [u8], timeout: Duration) -> Result<usize, LinkError> {
+        let n = self.inner.read(buf, timeout)?;
+        if n > 0 {
+            (self.tap)(Direction::Received, &buf[..n]);
+        }
+        Ok(n)
+    }
+    fn write_all(&mut self, bytes: &[u8]) -> Result<(), LinkError> {
+        self.inner.write_all(bytes)?;
+        (self.tap)(Direction::Sent, bytes);
+        Ok(())
+    }
+    fn discard_input(&mut self) {
+        self.inner.discard_input()
+    }
+    fn connected(&self) -> bool {
+        self.inner.connected()
+    }
+    fn stats(&self) -> LinkStats {
+        self.inner.stats()
+    }
+    fn describe(&self) -> String {
+        self.inner.describe()
+    }
 }
 
 /// Serial settings.
@@ -363,6 +433,26 @@ mod tests {
             b.read(&mut buf, Duration::from_secs(5)),
             Err(LinkError::Disconnected { .. })
         ));
+    }
+
+    #[test]
+    fn a_tapped_link_reports_both_directions() {
+        let (a, mut b) = MemoryLink::pair();
+        let mut seen = Vec::new();
+        {
+            let mut t = Tapped::new(a, |d, bytes: &[u8]| seen.push((d, bytes.to_vec())));
+            t.write_all(&[1, 2]).unwrap();
+            b.write_all(&[3]).unwrap();
+            let mut buf = [0u8; 4];
+            assert_eq!(t.read(&mut buf, Duration::from_secs(5)).unwrap(), 1);
+        }
+        assert_eq!(
+            seen,
+            vec![
+                (Direction::Sent, vec![1, 2]),
+                (Direction::Received, vec![3])
+            ]
+        );
     }
 
     #[test]
