@@ -66,6 +66,7 @@ fn run(scheme: &str) -> serde_json::Value {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    let _watchdog = common::Watchdog::guard(monitor.id());
     let mut stderr = BufReader::new(monitor.stderr.take().unwrap());
     let mut line = String::new();
     stderr.read_line(&mut line).unwrap();
@@ -107,6 +108,13 @@ fn run(scheme: &str) -> serde_json::Value {
 }
 
 fn check_telegrams(out: &serde_json::Value) {
+    // What the simulated PLC put in every telegram: the inverse kinematics of its twist, in f32.
+    let g = agvloc_fusion::kinematics::Geometry::rectangle(4.0, 1.6).unwrap();
+    let cmds = g.wheel_commands(agvloc_fusion::kinematics::Twist {
+        vx_mps: 0.3,
+        vy_mps: 0.05,
+        omega_radps: 2.5f64.to_radians(),
+    });
     let telegrams = out["telegrams"].as_array().unwrap();
     let seqs: Vec<u64> = telegrams
         .iter()
@@ -118,6 +126,14 @@ fn check_telegrams(out: &serde_json::Value) {
         "every valid telegram once, in order, nothing invalid"
     );
     for t in telegrams {
+        for i in 0..4 {
+            // Bit-exact: JSON carries an f32 widened to f64 without rounding.
+            assert_eq!(
+                t["steer_deg"][i].as_f64().unwrap() as f32,
+                cmds[i].0.to_degrees() as f32
+            );
+            assert_eq!(t["speed_mps"][i].as_f64().unwrap() as f32, cmds[i].1 as f32);
+        }
         let tw = &t["twist"];
         // The simulated PLC sends the inverse kinematics of this twist, in f32.
         assert!((tw["vx_mps"].as_f64().unwrap() - 0.3).abs() < 1e-5, "{tw}");
@@ -179,6 +195,7 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
+    let _recorder_watchdog = common::Watchdog::guard(recorder.id());
     {
         // Nothing may be published before the recorder listens.
         let bus = Bus::<ipc::Service>::open(&domain, "probe", Arc::new(MonotonicClock)).unwrap();
@@ -197,6 +214,7 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    let _monitor_watchdog = common::Watchdog::guard(monitor.id());
     let mut line = String::new();
     BufReader::new(monitor.stderr.take().unwrap())
         .read_line(&mut line)
@@ -254,6 +272,55 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
     let out: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     check_telegrams(&out);
     check_udp_errors(&out["errors"]);
+}
+
+/// The PLC drops its TCP connection and connects again (a PLC restart, a cable): the receiver
+/// takes the new connection and carries on.
+#[test]
+fn tcp_receiver_takes_the_plc_back_after_it_reconnects() {
+    let mut monitor = Command::new(env!("CARGO_BIN_EXE_agvloc"))
+        .args([
+            "plc",
+            "monitor",
+            "--listen",
+            "tcp://127.0.0.1:0",
+            "--count",
+            "20",
+            "--json",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let _watchdog = common::Watchdog::guard(monitor.id());
+    let mut line = String::new();
+    BufReader::new(monitor.stderr.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line.split_whitespace().nth(2).unwrap().to_owned();
+    for _ in 0..2 {
+        // Each connection's telegrams start at sequence 0 again: the receiver sees a restart.
+        let ok = Command::new(env!("CARGO_BIN_EXE_agvloc"))
+            .args([
+                "mock",
+                "plc",
+                "--to",
+                &format!("tcp://{addr}"),
+                "--count",
+                "10",
+                "--rate-hz",
+                "0",
+            ])
+            .stderr(Stdio::null())
+            .status()
+            .unwrap();
+        assert!(ok.success());
+    }
+    let out = monitor.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let out: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(out["telegrams"].as_array().unwrap().len(), 20);
+    assert_eq!(out["errors"]["crc"], 0);
 }
 
 #[test]

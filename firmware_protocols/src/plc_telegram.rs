@@ -255,9 +255,11 @@ pub enum Sequence {
     },
     /// The same sequence number as the last accepted one.
     Duplicate,
-    /// Older than the last accepted one: arrived late.
+    /// A little older than the last accepted one (within [`SequenceTracker::LATE_WINDOW`]):
+    /// arrived late.
     Reordered,
-    /// A jump far beyond the window: the PLC restarted; tracking starts again.
+    /// A jump forwards beyond [`SequenceTracker::LOSS_WINDOW`], or backwards beyond the late
+    /// window: the PLC restarted; tracking starts again from this telegram.
     Restart,
 }
 
@@ -268,8 +270,16 @@ pub struct SequenceTracker {
 }
 
 impl SequenceTracker {
-    /// Gaps larger than this (forwards or backwards) are a PLC restart, not loss.
-    pub const WINDOW: u32 = 1000;
+    /// A forward gap up to this many telegrams is loss (100 s at 10 Hz); beyond, a restart.
+    pub const LOSS_WINDOW: u32 = 1000;
+    /// A telegram up to this many behind the last is late (1 s at 10 Hz: no network holds a
+    /// datagram longer); further behind, the PLC restarted its count.
+    pub const LATE_WINDOW: u32 = 10;
+
+    /// Forgets the past: the next telegram is `First` (a new connection, a new stream).
+    pub fn reset(&mut self) {
+        self.last = None;
+    }
 
     /// Classifies `seq`; only `First`, `InOrder` and `Restart` telegrams should be used.
     pub fn classify(&mut self, seq: u32) -> Sequence {
@@ -281,10 +291,10 @@ impl SequenceTracker {
         let behind = last.wrapping_sub(seq);
         if ahead == 0 {
             Sequence::Duplicate
-        } else if ahead <= Self::WINDOW {
+        } else if ahead <= Self::LOSS_WINDOW {
             self.last = Some(seq);
             Sequence::InOrder { lost: ahead - 1 }
-        } else if behind <= Self::WINDOW {
+        } else if behind <= Self::LATE_WINDOW {
             Sequence::Reordered
         } else {
             self.last = Some(seq);
@@ -408,6 +418,11 @@ mod tests {
         assert_eq!(s.classify(3), Sequence::InOrder { lost: 0 });
         assert_eq!(s.classify(2_000_000), Sequence::Restart);
         assert_eq!(s.classify(2_000_001), Sequence::InOrder { lost: 0 });
+        // A PLC that restarts its count at 0: a restart, not 2 million late telegrams.
+        assert_eq!(s.classify(0), Sequence::Restart);
+        assert_eq!(s.classify(1), Sequence::InOrder { lost: 0 });
+        s.reset();
+        assert_eq!(s.classify(77), Sequence::First);
     }
 
     fn finite(max: f32) -> impl Strategy<Value = f32> {

@@ -115,6 +115,7 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
     };
     let clock = MonotonicClock;
     let mut decoder = PlcDecoder::new(limits);
+    let mut connections = 0;
     let mut listed = Vec::new();
     let mut accepted = Vec::new();
     while a.count.is_none_or(|c| decoder.accepted() < c)
@@ -124,6 +125,10 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
         let Some(chunk) = receiver.next(Duration::from_millis(100))? else {
             continue;
         };
+        if receiver.connections() != connections {
+            connections = receiver.connections();
+            decoder.new_connection();
+        }
         let t_rx = chunk.t_rx_ns.unwrap_or_else(|| clock.now_ns());
         accepted.clear();
         match receiver.framing() {

@@ -84,6 +84,43 @@ impl Drop for Agvloc {
     }
 }
 
+/// Kills a child process still running after 2 × [`WATCHDOG`], so that a test waiting on it
+/// fails instead of hanging. Dropping the guard (or setting `done`) disarms it.
+pub struct Watchdog {
+    done: Arc<AtomicBool>,
+}
+
+impl Watchdog {
+    /// Arms a watchdog for process `pid`.
+    pub fn guard(pid: u32) -> Self {
+        let done = Arc::new(AtomicBool::new(false));
+        let flag = done.clone();
+        std::thread::spawn(move || {
+            let start = Instant::now();
+            while start.elapsed() < 2 * WATCHDOG {
+                if flag.load(Ordering::SeqCst) {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            if !flag.load(Ordering::SeqCst) {
+                eprintln!(
+                    "watchdog: killing pid {pid}, still running after {:?}",
+                    2 * WATCHDOG
+                );
+                let _ = Command::new("kill").arg("-9").arg(pid.to_string()).status();
+            }
+        });
+        Self { done }
+    }
+}
+
+impl Drop for Watchdog {
+    fn drop(&mut self) {
+        self.done.store(true, Ordering::SeqCst);
+    }
+}
+
 /// Polls `cond` until it holds; panics with `what` when the watchdog runs out.
 pub fn wait_until(what: &str, mut cond: impl FnMut() -> bool) {
     let start = Instant::now();

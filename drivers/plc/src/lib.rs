@@ -129,6 +129,12 @@ impl PlcDecoder {
         })
     }
 
+    /// A new TCP connection: its stream starts afresh (no partial telegram, no sequence past).
+    pub fn new_connection(&mut self) {
+        self.stream = StreamDecoder::new(self.limits);
+        self.tracker.reset();
+    }
+
     /// One UDP datagram, received at `t_rx_ns`.
     pub fn datagram(&mut self, bytes: &[u8], t_rx_ns: u64) -> Option<Accepted> {
         let r = plc_telegram::decode(bytes, &self.limits);

@@ -37,6 +37,10 @@ pub trait Receiver: Send {
     fn ended(&self) -> bool {
         false
     }
+    /// Connections accepted so far (a stream receiver); a change means a new stream.
+    fn connections(&self) -> u64 {
+        0
+    }
 }
 
 /// `udp://HOST:PORT` or `tcp://HOST:PORT`.
@@ -191,6 +195,9 @@ impl Receiver for TcpReceiver {
     }
     fn local_addr(&self) -> Option<SocketAddr> {
         self.listener.local_addr().ok()
+    }
+    fn connections(&self) -> u64 {
+        self.connections
     }
 }
 
