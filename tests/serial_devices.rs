@@ -275,3 +275,90 @@ fn imu_driver_reconfigures_after_unplug_and_replug() {
         .windows(2)
         .all(|w| w[1].t_event_ns >= w[0].t_event_ns || w[1].counter == 0));
 }
+
+/// A recording of an IMU's raw traffic (as `imu stream --publish` puts it on raw/imu) replays
+/// through the real driver: the same samples, the same errors.
+#[test]
+fn recorded_imu_traffic_replays_through_the_driver() {
+    use agvloc_bus::payload::{MsgHeader, RawHeader, DIRECTION_RX, DIRECTION_TX};
+    use agvloc_bus::wire::Wire;
+    use agvloc_mocks::faults::{Fault, FaultPlan};
+    use agvloc_mocks::serial_device::SerialDevice;
+    use agvloc_record::{Channel, Recorder, RecorderOptions, Schema};
+    use std::time::Instant;
+
+    let file = port_path("imu.mcap");
+    let mut rec = Recorder::create(&file, RecorderOptions::default()).unwrap();
+    let schema = agvloc_bus::dynamic::schema_json("raw/imu").unwrap();
+    let ch = rec
+        .add_channel(&Channel {
+            topic: "raw/imu".to_owned(),
+            message_encoding: agvloc_bus::dynamic::WIRE_ENCODING.to_owned(),
+            metadata: Default::default(),
+            schema: Some(Schema {
+                name: "agvloc.RawHeader".to_owned(),
+                encoding: agvloc_bus::dynamic::WIRE_ENCODING.to_owned(),
+                data: serde_json::to_vec(&schema).unwrap(),
+            }),
+        })
+        .unwrap();
+    let mut write = |seq: u64, t_ns: u64, direction: u32, bytes: &[u8]| {
+        let h = RawHeader {
+            msg: MsgHeader {
+                seq,
+                t_event_ns: t_ns,
+                t_publish_ns: t_ns,
+            },
+            direction,
+            link: 0,
+        };
+        let mut data = h.to_wire();
+        data.extend_from_slice(bytes);
+        rec.write(ch, t_ns, t_ns, data).unwrap();
+    };
+    // 40 packets at 100 Hz, packet 5 corrupted; one command the driver sent is in the file too
+    // (and must be ignored by the replay).
+    let mut sim = SimImu::new(ImuConfig {
+        start_measuring: true,
+        rate_hz: 100.0,
+        faults: FaultPlan::none().at(5, Fault::Corrupt),
+        ..Default::default()
+    });
+    write(
+        0,
+        1_000_000_000,
+        DIRECTION_TX,
+        &[0xFA, 0xFF, 0x30, 0x00, 0xD1],
+    );
+    let t0 = Instant::now();
+    let mut out = Vec::new();
+    for k in 0..40u64 {
+        out.clear();
+        sim.tick(t0 + Duration::from_millis(10 * k), &mut out);
+        write(k + 1, 1_000_000_000 + k * 10_000_000, DIRECTION_RX, &out);
+    }
+    rec.finish().unwrap();
+
+    let mut driver = Agvloc::spawn(
+        &domain("imurep"),
+        &[
+            "imu",
+            "--replay",
+            file.to_str().unwrap(),
+            "--passive",
+            "stream",
+            "--json",
+        ],
+    );
+    let out = driver.next_json();
+    assert!(driver.wait_success());
+    let counters: Vec<u64> = out["samples"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["counter"].as_u64().unwrap())
+        .collect();
+    assert_eq!(counters, (0..40).filter(|&k| k != 5).collect::<Vec<_>>());
+    assert_eq!(out["errors"]["gaps"], 1);
+    assert_eq!(out["errors"]["checksum"], 1);
+}

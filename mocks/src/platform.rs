@@ -20,6 +20,8 @@ pub struct HeadConfig {
     pub max_pan_speed_dps: f64,
     /// Faults on its replies, by reply index.
     pub faults: FaultPlan,
+    /// After this many replies the head answers nothing more (a frozen device).
+    pub freeze_after: Option<u64>,
 }
 
 impl Default for HeadConfig {
@@ -30,6 +32,7 @@ impl Default for HeadConfig {
             goto_speed_dps: 30.0,
             max_pan_speed_dps: 30.0,
             faults: FaultPlan::none(),
+            freeze_after: None,
         }
     }
 }
@@ -139,6 +142,9 @@ impl SerialDevice for SimHead {
             let Some((addr, cmd, cks)) = self.decoder.push(byte) else {
                 continue;
             };
+            if self.config.freeze_after.is_some_and(|n| self.replies >= n) {
+                self.frozen = true;
+            }
             if addr != self.config.address || self.frozen {
                 continue;
             }

@@ -42,6 +42,9 @@ pub struct PlatformArgs {
     /// Faults on the replies (the same forms as for `mock plc`).
     #[arg(long, default_value = "")]
     faults: String,
+    /// Answer nothing after this many replies (a frozen head).
+    #[arg(long)]
+    freeze_after: Option<u64>,
     /// Print one JSON object when the device is ready.
     #[arg(long)]
     json: bool,
@@ -65,6 +68,9 @@ pub struct ImuArgs {
     /// Faults on the MTData2 packets (the same forms as for `mock plc`).
     #[arg(long, default_value = "")]
     faults: String,
+    /// Send nothing after this many packets (a frozen IMU).
+    #[arg(long)]
+    freeze_after: Option<u64>,
     /// Print one JSON object when the device is ready.
     #[arg(long)]
     json: bool,
@@ -154,6 +160,7 @@ fn platform(a: PlatformArgs) -> anyhow::Result<()> {
         acks: !a.no_ack,
         goto_speed_dps: a.goto_speed_dps,
         faults: FaultPlan::parse(&a.faults, 1 << 20).map_err(anyhow::Error::msg)?,
+        freeze_after: a.freeze_after,
         ..Default::default()
     };
     serve(SimHead::new(config), &a.link, "platform", a.json)
@@ -169,6 +176,7 @@ fn imu(a: ImuArgs) -> anyhow::Result<()> {
         rate_hz: a.rate_hz,
         yaw_rate_radps: a.yaw_rate_dps.to_radians(),
         faults: FaultPlan::parse(&a.faults, 1 << 20).map_err(anyhow::Error::msg)?,
+        freeze_after: a.freeze_after,
         ..Default::default()
     };
     serve(SimImu::new(config), &a.link, "imu", a.json)

@@ -396,6 +396,30 @@ mod tests {
     }
 
     #[test]
+    fn a_frozen_head_gives_timeouts_never_an_angle() {
+        let settings = HeadSettings {
+            reply_timeout: Duration::from_millis(50),
+            ack: AckMode::Never,
+            ..Default::default()
+        };
+        let config = HeadConfig {
+            freeze_after: Some(2),
+            ..Default::default()
+        };
+        let (mut h, sim) = head(config, settings);
+        h.settings.reply_timeout = Duration::from_secs(5); // answered queries: no hurry
+        assert_eq!(h.pan_deg().unwrap(), 0.0);
+        assert_eq!(h.pan_deg().unwrap(), 0.0);
+        h.settings.reply_timeout = Duration::from_millis(50); // the frozen ones cost a timeout
+        for _ in 0..3 {
+            assert!(matches!(h.pan_deg(), Err(PlatformError::Timeout { .. })));
+        }
+        assert_eq!((h.stats().positions, h.stats().timeouts), (2, 3));
+        drop(h);
+        sim.join().unwrap();
+    }
+
+    #[test]
     fn corrupt_and_garbled_replies_are_counted_and_never_taken_for_angles() {
         let faults = FaultPlan::none()
             .at(1, Fault::Corrupt)
