@@ -49,32 +49,56 @@ fn geometry_file() -> std::path::PathBuf {
     p
 }
 
-fn run(scheme: &str) -> serde_json::Value {
-    let geometry = geometry_file();
-    let valid = N - UNUSABLE.len() as u64;
-    let mut monitor = Command::new(env!("CARGO_BIN_EXE_agvloc"))
-        .args([
-            "plc",
-            "monitor",
-            "--listen",
-            &format!("{scheme}://127.0.0.1:0"),
-            "--json",
-        ])
-        .args(["--count", &valid.to_string(), "--geometry"])
-        .arg(&geometry)
-        .stdout(Stdio::piped())
+/// Starts `agvloc [--domain D] plc monitor ARGS…` and returns it with the address it listens
+/// on (it binds port 0 and says where on stderr) and its watchdog.
+fn spawn_monitor(
+    domain: Option<&str>,
+    args: &[&str],
+    stdout: Stdio,
+) -> (std::process::Child, String, common::Watchdog) {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_agvloc"));
+    if let Some(d) = domain {
+        c.args(["--domain", d]);
+    }
+    let mut monitor = c
+        .args(["plc", "monitor"])
+        .args(args)
+        .stdout(stdout)
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let _watchdog = common::Watchdog::guard(monitor.id());
-    let mut stderr = BufReader::new(monitor.stderr.take().unwrap());
+    let watchdog = common::Watchdog::guard(monitor.id());
     let mut line = String::new();
-    stderr.read_line(&mut line).unwrap();
+    BufReader::new(monitor.stderr.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
     let addr = line
         .strip_prefix("listening on ")
         .and_then(|l| l.split_whitespace().next())
         .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
         .to_owned();
+    (monitor, addr, watchdog)
+}
+
+fn run(scheme: &str) -> serde_json::Value {
+    let geometry = geometry_file();
+    let valid = N - UNUSABLE.len() as u64;
+    let listen = format!("{scheme}://127.0.0.1:0");
+    let count = valid.to_string();
+    let geometry = geometry.to_str().unwrap().to_owned();
+    let (monitor, addr, _watchdog) = spawn_monitor(
+        None,
+        &[
+            "--listen",
+            &listen,
+            "--json",
+            "--count",
+            &count,
+            "--geometry",
+            &geometry,
+        ],
+        Stdio::piped(),
+    );
 
     // The PLC's faults, in the --faults form: one fault each, at exactly its index.
     let mut plan_args = Vec::new();
@@ -202,24 +226,11 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
         let probe = bus.slice_publisher::<RawPlcTopic>(64).unwrap();
         common::wait_until("the recorder subscribes", || probe.subscribers() == 1);
     }
-    let mut monitor = agvloc()
-        .args([
-            "plc",
-            "monitor",
-            "--listen",
-            "udp://127.0.0.1:0",
-            "--publish",
-        ])
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let _monitor_watchdog = common::Watchdog::guard(monitor.id());
-    let mut line = String::new();
-    BufReader::new(monitor.stderr.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line.split_whitespace().nth(2).unwrap().to_owned();
+    let (mut monitor, addr, _monitor_watchdog) = spawn_monitor(
+        Some(&domain),
+        &["--listen", "udp://127.0.0.1:0", "--publish"],
+        Stdio::null(),
+    );
     let plan: Vec<String> = PLAN.iter().map(|(i, f)| format!("{f}@{i}")).collect();
     let sent = agvloc()
         .args([
@@ -278,26 +289,11 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
 /// takes the new connection and carries on.
 #[test]
 fn tcp_receiver_takes_the_plc_back_after_it_reconnects() {
-    let mut monitor = Command::new(env!("CARGO_BIN_EXE_agvloc"))
-        .args([
-            "plc",
-            "monitor",
-            "--listen",
-            "tcp://127.0.0.1:0",
-            "--count",
-            "20",
-            "--json",
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let _watchdog = common::Watchdog::guard(monitor.id());
-    let mut line = String::new();
-    BufReader::new(monitor.stderr.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let addr = line.split_whitespace().nth(2).unwrap().to_owned();
+    let (monitor, addr, _watchdog) = spawn_monitor(
+        None,
+        &["--listen", "tcp://127.0.0.1:0", "--count", "20", "--json"],
+        Stdio::piped(),
+    );
     for _ in 0..2 {
         // Each connection's telegrams start at sequence 0 again: the receiver sees a restart.
         let ok = Command::new(env!("CARGO_BIN_EXE_agvloc"))

@@ -40,6 +40,16 @@ fn drain_while_running<T: agvloc_bus::topic::Topic>(
     out
 }
 
+/// The packet counters of an `imu stream --json` output, in order.
+fn sample_counters(out: &serde_json::Value) -> Vec<u64> {
+    out["samples"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["counter"].as_u64().unwrap())
+        .collect()
+}
+
 fn port_path(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("agvloc-serial-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -91,12 +101,7 @@ fn imu_faults_are_counted_and_only_valid_samples_are_published() {
     let out = driver.next_json();
     assert!(driver.wait_success());
 
-    let counters: Vec<u64> = out["samples"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|s| s["counter"].as_u64().unwrap())
-        .collect();
+    let counters: Vec<u64> = sample_counters(&out);
     let lost = [3u64, 6, 15, 18, 21];
     let expected: Vec<u64> = (0..35).filter(|k| !lost.contains(k)).take(30).collect();
     assert_eq!(counters, expected);
@@ -352,12 +357,7 @@ fn recorded_imu_traffic_replays_through_the_driver() {
     );
     let out = driver.next_json();
     assert!(driver.wait_success());
-    let counters: Vec<u64> = out["samples"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|s| s["counter"].as_u64().unwrap())
-        .collect();
+    let counters: Vec<u64> = sample_counters(&out);
     assert_eq!(counters, (0..40).filter(|&k| k != 5).collect::<Vec<_>>());
     assert_eq!(out["errors"]["gaps"], 1);
     assert_eq!(out["errors"]["checksum"], 1);

@@ -109,6 +109,31 @@ impl SimPlc {
     }
 }
 
+impl SimPlc {
+    /// Sends telegrams 0..`count` of `twist` through `send`, `period` apart (zero: as fast as
+    /// the link takes them). Returns the chunks sent.
+    fn send_all(
+        &mut self,
+        count: u64,
+        twist: Twist,
+        period: Duration,
+        stream: bool,
+        mut send: impl FnMut(&[u8]) -> std::io::Result<()>,
+    ) -> std::io::Result<u64> {
+        let mut sent = 0;
+        for i in 0..count {
+            for c in self.chunks(i, twist, stream) {
+                send(&c)?;
+                sent += 1;
+            }
+            if !period.is_zero() {
+                std::thread::sleep(period);
+            }
+        }
+        Ok(sent)
+    }
+}
+
 /// Sends `count` telegrams of `twist` as UDP datagrams to `to`, `period` apart (zero: as fast as
 /// the socket takes them).
 pub fn send_udp(
@@ -118,25 +143,15 @@ pub fn send_udp(
     twist: Twist,
     period: Duration,
 ) -> std::io::Result<u64> {
-    let bind: SocketAddr = if to.is_ipv6() {
-        "[::1]:0"
+    let local = if to.is_ipv6() {
+        SocketAddr::from((std::net::Ipv6Addr::LOCALHOST, 0))
     } else {
-        "127.0.0.1:0"
-    }
-    .parse()
-    .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("{e}")))?;
-    let socket = UdpSocket::bind(bind)?;
-    let mut sent = 0;
-    for i in 0..count {
-        for c in plc.chunks(i, twist, false) {
-            socket.send_to(&c, to)?;
-            sent += 1;
-        }
-        if !period.is_zero() {
-            std::thread::sleep(period);
-        }
-    }
-    Ok(sent)
+        SocketAddr::from((std::net::Ipv4Addr::LOCALHOST, 0))
+    };
+    let socket = UdpSocket::bind(local)?;
+    plc.send_all(count, twist, period, false, |c| {
+        socket.send_to(c, to).map(|_| ())
+    })
 }
 
 /// Connects to `to` and streams `count` telegrams of `twist`, `period` apart.
@@ -149,16 +164,7 @@ pub fn send_tcp(
 ) -> std::io::Result<u64> {
     let mut s = TcpStream::connect(to)?;
     s.set_nodelay(true)?;
-    let mut sent = 0;
-    for i in 0..count {
-        for c in plc.chunks(i, twist, true) {
-            s.write_all(&c)?;
-            sent += 1;
-        }
-        if !period.is_zero() {
-            std::thread::sleep(period);
-        }
-    }
+    let sent = plc.send_all(count, twist, period, true, |c| s.write_all(c))?;
     s.flush()?;
     Ok(sent)
 }

@@ -24,12 +24,58 @@ pub enum MockCommand {
     Imu(ImuArgs),
 }
 
+/// What every simulated serial device takes.
+#[derive(Debug, clap::Args)]
+pub struct SerialMockArgs {
+    /// The path to make the device reachable at (a symlink to its pseudo-terminal); default
+    /// /tmp/agvloc-mock-DEVICE.
+    #[arg(long)]
+    link: Option<PathBuf>,
+    /// Faults on what the device sends (the same forms as for `mock plc`).
+    #[arg(long, default_value = "")]
+    faults: String,
+    /// Send nothing after this many messages (a frozen device).
+    #[arg(long)]
+    freeze_after: Option<u64>,
+    /// Print one JSON object when the device is ready.
+    #[arg(long)]
+    json: bool,
+}
+
+impl SerialMockArgs {
+    fn plan(&self) -> anyhow::Result<FaultPlan> {
+        FaultPlan::parse(&self.faults, 1 << 20).map_err(anyhow::Error::msg)
+    }
+
+    /// Announces where the device is and keeps it running until Ctrl-C.
+    fn serve<D: SerialDevice>(&self, device: D, what: &str) -> anyhow::Result<()> {
+        let link = self
+            .link
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("/tmp/agvloc-mock-{what}")));
+        let dev = DeviceThread::spawn(device, &link)?;
+        if self.json {
+            print_json(&json!({"device": what, "port": dev.path()}))?;
+        } else {
+            println!(
+                "simulated {what} at {} (Ctrl-C stops it)",
+                dev.path().display()
+            );
+        }
+        use std::io::Write;
+        std::io::stdout().flush()?;
+        while !super::stop_requested() {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        Ok(())
+    }
+}
+
 /// Options of `agvloc mock platform`.
 #[derive(Debug, clap::Args)]
 pub struct PlatformArgs {
-    /// The path to make the device reachable at (a symlink to its pseudo-terminal).
-    #[arg(long, default_value = "/tmp/agvloc-mock-platform")]
-    link: PathBuf,
+    #[command(flatten)]
+    common: SerialMockArgs,
     /// Pelco-D address.
     #[arg(long, default_value_t = 1)]
     address: u8,
@@ -39,23 +85,13 @@ pub struct PlatformArgs {
     /// Speed of absolute moves, deg/s.
     #[arg(long, default_value_t = 30.0)]
     goto_speed_dps: f64,
-    /// Faults on the replies (the same forms as for `mock plc`).
-    #[arg(long, default_value = "")]
-    faults: String,
-    /// Answer nothing after this many replies (a frozen head).
-    #[arg(long)]
-    freeze_after: Option<u64>,
-    /// Print one JSON object when the device is ready.
-    #[arg(long)]
-    json: bool,
 }
 
 /// Options of `agvloc mock imu`.
 #[derive(Debug, clap::Args)]
 pub struct ImuArgs {
-    /// The path to make the device reachable at (a symlink to its pseudo-terminal).
-    #[arg(long, default_value = "/tmp/agvloc-mock-imu")]
-    link: PathBuf,
+    #[command(flatten)]
+    common: SerialMockArgs,
     /// Start measuring without being configured (for `agvloc imu --passive`).
     #[arg(long)]
     measuring: bool,
@@ -65,15 +101,6 @@ pub struct ImuArgs {
     /// Yaw rate the IMU measures, deg/s.
     #[arg(long, default_value_t = 0.0)]
     yaw_rate_dps: f64,
-    /// Faults on the MTData2 packets (the same forms as for `mock plc`).
-    #[arg(long, default_value = "")]
-    faults: String,
-    /// Send nothing after this many packets (a frozen IMU).
-    #[arg(long)]
-    freeze_after: Option<u64>,
-    /// Print one JSON object when the device is ready.
-    #[arg(long)]
-    json: bool,
 }
 
 /// Options of `agvloc mock plc`.
@@ -130,40 +157,16 @@ pub fn run(cmd: MockCommand) -> anyhow::Result<()> {
     }
 }
 
-/// Announces where a simulated serial device is and keeps it running until Ctrl-C.
-fn serve<D: SerialDevice>(
-    device: D,
-    link: &std::path::Path,
-    what: &str,
-    json: bool,
-) -> anyhow::Result<()> {
-    let dev = DeviceThread::spawn(device, link)?;
-    if json {
-        print_json(&json!({"device": what, "port": dev.path()}))?;
-    } else {
-        println!(
-            "simulated {what} at {} (Ctrl-C stops it)",
-            dev.path().display()
-        );
-    }
-    use std::io::Write;
-    std::io::stdout().flush()?;
-    while !super::stop_requested() {
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    Ok(())
-}
-
 fn platform(a: PlatformArgs) -> anyhow::Result<()> {
     let config = HeadConfig {
         address: a.address,
         acks: !a.no_ack,
         goto_speed_dps: a.goto_speed_dps,
-        faults: FaultPlan::parse(&a.faults, 1 << 20).map_err(anyhow::Error::msg)?,
-        freeze_after: a.freeze_after,
+        faults: a.common.plan()?,
+        freeze_after: a.common.freeze_after,
         ..Default::default()
     };
-    serve(SimHead::new(config), &a.link, "platform", a.json)
+    a.common.serve(SimHead::new(config), "platform")
 }
 
 fn imu(a: ImuArgs) -> anyhow::Result<()> {
@@ -175,11 +178,11 @@ fn imu(a: ImuArgs) -> anyhow::Result<()> {
         start_measuring: a.measuring,
         rate_hz: a.rate_hz,
         yaw_rate_radps: a.yaw_rate_dps.to_radians(),
-        faults: FaultPlan::parse(&a.faults, 1 << 20).map_err(anyhow::Error::msg)?,
-        freeze_after: a.freeze_after,
+        faults: a.common.plan()?,
+        freeze_after: a.common.freeze_after,
         ..Default::default()
     };
-    serve(SimImu::new(config), &a.link, "imu", a.json)
+    a.common.serve(SimImu::new(config), "imu")
 }
 
 /// The default simulated geometry: the wheels of a 5.66 m × 1.835 m AGV, assumed at a

@@ -22,7 +22,7 @@ pub fn domain(tag: &str) -> String {
 pub struct Agvloc {
     pub child: Child,
     pub lines: Lines<BufReader<ChildStdout>>,
-    done: Arc<AtomicBool>,
+    watchdog: Watchdog,
 }
 
 impl Agvloc {
@@ -37,25 +37,12 @@ impl Agvloc {
             .spawn()
             .expect("agvloc starts");
         let lines = BufReader::new(child.stdout.take().expect("stdout")).lines();
-        let done = Arc::new(AtomicBool::new(false));
-        let (pid, flag) = (child.id(), done.clone());
-        std::thread::spawn(move || {
-            let start = Instant::now();
-            while start.elapsed() < 2 * WATCHDOG {
-                if flag.load(Ordering::SeqCst) {
-                    return;
-                }
-                std::thread::sleep(Duration::from_millis(50));
-            }
-            if !flag.load(Ordering::SeqCst) {
-                eprintln!(
-                    "watchdog: killing agvloc (pid {pid}), still running after {:?}",
-                    2 * WATCHDOG
-                );
-                let _ = Command::new("kill").arg("-9").arg(pid.to_string()).status();
-            }
-        });
-        Self { child, lines, done }
+        let watchdog = Watchdog::guard(child.id());
+        Self {
+            child,
+            lines,
+            watchdog,
+        }
     }
 
     /// The next line of stdout, parsed as JSON.
@@ -71,7 +58,7 @@ impl Agvloc {
     /// Waits for the process to end and returns whether it succeeded.
     pub fn wait_success(&mut self) -> bool {
         let ok = self.child.wait().expect("wait").success();
-        self.done.store(true, Ordering::SeqCst);
+        self.watchdog.disarm();
         ok
     }
 }
@@ -80,7 +67,7 @@ impl Drop for Agvloc {
     fn drop(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
-        self.done.store(true, Ordering::SeqCst);
+        self.watchdog.disarm();
     }
 }
 
@@ -113,11 +100,16 @@ impl Watchdog {
         });
         Self { done }
     }
+
+    /// The process ended: nothing to kill.
+    pub fn disarm(&self) {
+        self.done.store(true, Ordering::SeqCst);
+    }
 }
 
 impl Drop for Watchdog {
     fn drop(&mut self) {
-        self.done.store(true, Ordering::SeqCst);
+        self.disarm();
     }
 }
 
