@@ -8,7 +8,7 @@
 mod common;
 
 use agvloc_bus::clock::MonotonicClock;
-use agvloc_bus::topic::{ImuSampleTopic, PlatformStateTopic};
+use agvloc_bus::topic::{HealthTopic, ImuSampleTopic, PlatformStateTopic};
 use agvloc_bus::{ipc, Bus};
 use agvloc_imu::{ImuSettings, XbusImu};
 use agvloc_mocks::imu::{ImuConfig, SimImu};
@@ -21,23 +21,24 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-/// Receives `T` while the driver runs (a subscriber must connect to a publisher while it is
-/// alive; iceoryx2 then keeps what it sent after it exits), and once more after it ends.
-fn drain_while_running<T: agvloc_bus::topic::Topic>(
-    sub: &agvloc_bus::Subscriber<ipc::Service, T>,
-    driver: &mut Agvloc,
-) -> Vec<agvloc_bus::Message<T::Payload>> {
-    let mut out = Vec::new();
+/// Runs `poll` while the driver runs and once more after it ends: a subscriber must connect to
+/// a publisher while it is alive (iceoryx2 then keeps what it sent after it exits).
+fn poll_while_running(driver: &mut Agvloc, mut poll: impl FnMut()) {
     wait_until("the driver ends", || {
-        while let Some(m) = sub.receive().unwrap() {
-            out.push(m);
-        }
+        poll();
         driver.child.try_wait().unwrap().is_some()
     });
+    poll();
+}
+
+/// Everything waiting on `sub`.
+fn take_all<T: agvloc_bus::topic::Topic>(
+    sub: &agvloc_bus::Subscriber<ipc::Service, T>,
+    into: &mut Vec<agvloc_bus::Message<T::Payload>>,
+) {
     while let Some(m) = sub.receive().unwrap() {
-        out.push(m);
+        into.push(m);
     }
-    out
 }
 
 /// The packet counters of an `imu stream --json` output, in order.
@@ -97,7 +98,12 @@ fn imu_faults_are_counted_and_only_valid_samples_are_published() {
             "--json",
         ],
     );
-    let on_bus = drain_while_running(&sub, &mut driver);
+    let health_sub = bus.subscriber::<HealthTopic>().unwrap();
+    let (mut on_bus, mut health) = (Vec::new(), Vec::new());
+    poll_while_running(&mut driver, || {
+        take_all(&sub, &mut on_bus);
+        take_all(&health_sub, &mut health);
+    });
     let out = driver.next_json();
     assert!(driver.wait_success());
 
@@ -126,6 +132,10 @@ fn imu_faults_are_counted_and_only_valid_samples_are_published() {
     assert!(on_bus
         .windows(2)
         .all(|w| w[1].header.t_event_ns > w[0].header.t_event_ns));
+    // The node reports its health on the bus (once a second; this run is shorter than that).
+    let first = &health.first().expect("a health report").payload;
+    assert_eq!(first.node_name(), "imu");
+    assert_eq!(first.status, agvloc_bus::payload::HEALTH_OK);
 }
 
 #[test]
@@ -184,10 +194,9 @@ fn platform_faults_are_counted_and_only_true_angles_are_published() {
             "--json",
         ],
     );
-    let states: Vec<_> = drain_while_running(&sub, &mut monitor)
-        .into_iter()
-        .map(|m| m.payload)
-        .collect();
+    let mut received = Vec::new();
+    poll_while_running(&mut monitor, || take_all(&sub, &mut received));
+    let states: Vec<_> = received.into_iter().map(|m| m.payload).collect();
     let out = monitor.next_json();
     assert!(monitor.wait_success());
     let readings = out["readings"].as_array().unwrap();

@@ -264,6 +264,10 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                 limits_deg: h.limits(),
                 ..Default::default()
             });
+            let mut health = bus
+                .as_ref()
+                .map(|b| super::HealthReporter::new(b, "platform"))
+                .transpose()?;
             let mut omega = 0.0;
             let mut target = None::<f64>;
             let clock = MonotonicClock;
@@ -305,6 +309,16 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                         }
                         Action::Hold => {}
                     }
+                }
+                if let Some(hr) = health.as_mut() {
+                    let s = h.stats();
+                    hr.tick(
+                        t,
+                        h.link().connected(),
+                        s.positions,
+                        n,
+                        s.timeouts + s.checksum_errors,
+                    )?;
                 }
                 if let (Some(p), Some(pub_)) = (pan, publisher.as_mut()) {
                     let moving = last.is_some_and(|l| (l - p).abs() > 0.005);
@@ -407,12 +421,22 @@ pub fn imu(global: &Global, a: ImuArgs) -> anyhow::Result<()> {
                 .as_ref()
                 .map(|b| b.publisher::<ImuSampleTopic>())
                 .transpose()?;
+            let mut health = bus
+                .as_ref()
+                .map(|b| super::HealthReporter::new(b, "imu"))
+                .transpose()?;
+            let clock = MonotonicClock;
             let mut samples = Vec::new();
             let mut batch = Vec::new();
             let mut n = 0u64;
             'run: while count.is_none_or(|c| n < c) && !stop_requested() {
                 batch.clear();
                 imu.poll(Duration::from_millis(100), &mut batch)?;
+                if let Some(hr) = health.as_mut() {
+                    let s = imu.stats();
+                    let errors = s.checksum + s.gaps + s.duplicates + s.invalid;
+                    hr.tick(clock.now_ns(), imu.link().connected(), s.samples, n, errors)?;
+                }
                 if a.port.replay.is_some() && !imu.link().connected() && batch.is_empty() {
                     break; // the end of the recording
                 }

@@ -113,6 +113,10 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
         )),
         None => None,
     };
+    let mut health = bus
+        .as_ref()
+        .map(|b| super::HealthReporter::new(b, "plc"))
+        .transpose()?;
     let clock = MonotonicClock;
     let mut decoder = PlcDecoder::new(limits);
     let mut connections = 0;
@@ -122,7 +126,19 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
         && !super::stop_requested()
         && !receiver.ended()
     {
-        let Some(chunk) = receiver.next(Duration::from_millis(100))? else {
+        let next = receiver.next(Duration::from_millis(100))?;
+        if let Some(h) = health.as_mut() {
+            let e = decoder.errors();
+            let errors = e.crc + e.magic + e.length + e.version + e.range + e.lost + e.duplicate;
+            h.tick(
+                clock.now_ns(),
+                true,
+                decoder.accepted(),
+                decoder.accepted(),
+                errors,
+            )?;
+        }
+        let Some(chunk) = next else {
             continue;
         };
         if receiver.connections() != connections {
