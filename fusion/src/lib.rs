@@ -3,3 +3,5 @@
 #![forbid(unsafe_code)]
 
 pub mod kinematics;
+pub mod motion;
+pub mod sr_cdkf;

@@ -21,6 +21,23 @@ pub enum BenchCommand {
     /// Publish → receive latency of a 2560×2048 Mono8 frame and of a pose, between two
     /// processes.
     Bus(BusBenchArgs),
+    /// One SR-CDKF predict + update on the AGV's model (pose state, body-twist input, vision
+    /// pose measurement), one core.
+    Fusion(FusionBenchArgs),
+}
+
+/// Options of `agvloc bench fusion`.
+#[derive(Debug, clap::Args)]
+pub struct FusionBenchArgs {
+    /// Batches to time (each of --batch steps).
+    #[arg(long, default_value_t = 200)]
+    batches: u32,
+    /// Steps per batch.
+    #[arg(long, default_value_t = 1000)]
+    batch: u32,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Options of `agvloc bench bus`.
@@ -58,6 +75,50 @@ pub struct ReceiverArgs {
 pub fn run(global: &Global, cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Bus(a) => bench_bus(global, a),
+        BenchCommand::Fusion(a) => bench_fusion(a),
+    }
+}
+
+fn bench_fusion(a: FusionBenchArgs) -> anyhow::Result<()> {
+    use agvloc_fusion::kinematics::Twist;
+    use agvloc_fusion::motion::propagate;
+    use agvloc_fusion::sr_cdkf::SrCdkf;
+    use nalgebra::{Matrix3, Vector3};
+    anyhow::ensure!(
+        a.batches > 0 && a.batch > 0,
+        "--batches and --batch must be positive"
+    );
+    // The paper's noise (standard deviations of 2 mm, 2 mm, 0.002 rad).
+    let sq = Matrix3::from_diagonal(&Vector3::new(0.002, 0.002, 0.002));
+    let sr = sq;
+    let mut f = SrCdkf::new(Vector3::new(10.0, 5.0, 0.3), sq * 5.0, [false, false, true]);
+    let twist = Twist {
+        vx_mps: 0.5,
+        vy_mps: 0.05,
+        omega_radps: 0.05,
+    };
+    let clock = MonotonicClock;
+    let mut per_step_us = Vec::with_capacity(a.batches as usize);
+    let mut truth = f.x;
+    for _ in 0..a.batches {
+        let t0 = clock.now_ns();
+        for _ in 0..a.batch {
+            truth = propagate(&truth, &twist, 0.1, &Vector3::zeros());
+            f.predict::<3, 6, 12>(&sq, |x, w| propagate(x, &twist, 0.1, w))?;
+            f.update::<3, 3, 6, 12>(&truth, &[false, false, true], &sr, 16.0, |x, n| x + n)?;
+        }
+        per_step_us.push((clock.now_ns() - t0) as f64 * 1e-3 / f64::from(a.batch));
+    }
+    let out = json!({
+        "srcdkf_step_us": percentiles(per_step_us),
+        "steps": u64::from(a.batches) * u64::from(a.batch),
+        "final_error_m": (f.x - truth).fixed_rows::<2>(0).norm(),
+    });
+    if a.json {
+        print_json(&out)
+    } else {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        Ok(())
     }
 }
 
@@ -70,7 +131,7 @@ fn percentiles(mut v: Vec<f64>) -> serde_json::Value {
     }
     v.sort_by(f64::total_cmp);
     // Nanosecond resolution is all the clock has: round to it.
-    let at = |q: f64| (v[((v.len() - 1) as f64 * q).round() as usize] * 1e3).round() * 1e-3;
+    let at = |q: f64| (v[((v.len() - 1) as f64 * q).round() as usize] * 1e3).round() / 1e3;
     json!({"p50": at(0.5), "p90": at(0.9), "p99": at(0.99), "min": at(0.0), "max": at(1.0), "n": v.len()})
 }
 
