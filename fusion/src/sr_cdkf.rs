@@ -98,6 +98,11 @@ fn tria<const N: usize, const K: usize>(a: &SMatrix<f64, N, K>, k: usize) -> SMa
     s
 }
 
+/// Whether every diagonal entry of a triangular factor is positive (NaN is not).
+fn positive_diagonal<const D: usize>(s: &SMatrix<f64, D, D>) -> bool {
+    (0..D).all(|i| s[(i, i)] > 0.0)
+}
+
 /// The differences of angle components are wrapped; `mask[i]` says which are angles.
 fn diff<const D: usize>(
     a: &SVector<f64, D>,
@@ -245,7 +250,7 @@ impl<const N: usize> SrCdkf<N> {
             stack.set_column(W + j, &c2.column(j));
         }
         let s = tria(&stack, W2);
-        if (0..N).any(|i| !(s[(i, i)] > 0.0)) {
+        if !positive_diagonal(&s) {
             return Err(FilterError::NotPositiveDefinite("predicted"));
         }
         self.x = mean;
@@ -296,7 +301,7 @@ impl<const N: usize> SrCdkf<N> {
             stack.set_column(V + j, &c2.column(j));
         }
         let sy = tria(&stack, K3);
-        if (0..M).any(|i| !(sy[(i, i)] > 0.0)) {
+        if !positive_diagonal(&sy) {
             return Err(FilterError::NotPositiveDefinite("innovation"));
         }
         // P_xy = S⁻ · S_yx⁽¹⁾ᵀ (Eq. 24a with √W^c1): the state columns of c1.
@@ -319,7 +324,7 @@ impl<const N: usize> SrCdkf<N> {
             .solve_lower_triangular(&residual)
             .ok_or(FilterError::NotPositiveDefinite("innovation"))?;
         let mahalanobis2 = z.norm_squared();
-        if !(mahalanobis2 <= gate) {
+        if mahalanobis2.is_nan() || mahalanobis2 > gate {
             return Ok(Innovation {
                 residual,
                 mahalanobis2,
@@ -340,7 +345,7 @@ impl<const N: usize> SrCdkf<N> {
             full.set_column(V + j, &kc2.column(j));
         }
         let s = tria(&full, K3);
-        if (0..N).any(|i| !(s[(i, i)] > 0.0)) {
+        if !positive_diagonal(&s) {
             return Err(FilterError::NotPositiveDefinite("updated"));
         }
         self.x += k * residual;
