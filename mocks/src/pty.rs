@@ -17,7 +17,7 @@ use std::time::Duration;
 #[derive(Debug, thiserror::Error)]
 pub enum PtyError {
     /// The system refused a pseudo-terminal operation.
-    #[error("pseudo-terminal: {what}: {source}")]
+    #[error("pseudo-terminal: {what}")]
     Os {
         /// What was being done.
         what: &'static str,

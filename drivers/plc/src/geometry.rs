@@ -15,8 +15,8 @@ use std::path::Path;
 /// where there is one.
 #[derive(Debug, thiserror::Error)]
 pub enum GeometryFileError {
-    /// The file cannot be read.
-    #[error("{path}: {source}")]
+    /// The file cannot be read (the reason follows in the chain).
+    #[error("{path}")]
     Io {
         /// The file.
         path: String,

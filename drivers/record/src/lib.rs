@@ -26,8 +26,8 @@ pub const RAW_ENCODING: &str = "application/octet-stream";
 /// Errors of recording and reading, each naming the file.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordError {
-    /// The file could not be created, opened, read or written.
-    #[error("{path}: {source}")]
+    /// The file could not be created, opened, read or written (the reason follows in the chain).
+    #[error("{path}")]
     Io {
         /// The file.
         path: PathBuf,
