@@ -98,6 +98,19 @@ fn tria<const N: usize, const K: usize>(a: &SMatrix<f64, N, K>, k: usize) -> SMa
     s
 }
 
+/// The square-root factor of the spread `[c1 c2]` (Eq. 20d, 23d). `A2` must be `2·A`.
+fn spread<const D: usize, const A: usize, const A2: usize>(
+    c1: &SMatrix<f64, D, A>,
+    c2: &SMatrix<f64, D, A>,
+) -> SMatrix<f64, D, D> {
+    let mut stack = SMatrix::<f64, D, A2>::zeros();
+    for j in 0..A {
+        stack.set_column(j, &c1.column(j));
+        stack.set_column(A + j, &c2.column(j));
+    }
+    tria(&stack, A2)
+}
+
 /// Whether every diagonal entry of a triangular factor is positive (NaN is not).
 fn positive_diagonal<const D: usize>(s: &SMatrix<f64, D, D>) -> bool {
     (0..D).all(|i| s[(i, i)] > 0.0)
@@ -161,6 +174,41 @@ impl<const N: usize> SrCdkf<N> {
         self.s * self.s.transpose()
     }
 
+    /// The images under `g` of the augmented sigma points (Eq. 19c, 22c): the centre, and for
+    /// each of the N state directions and the E noise directions the images of ±h times that
+    /// column of the square-root factor. `A` must be `N + E`.
+    #[allow(clippy::type_complexity)]
+    fn images<const D: usize, const E: usize, const A: usize>(
+        &self,
+        sqrt_noise: &SMatrix<f64, E, E>,
+        g: impl Fn(&SVector<f64, N>, &SVector<f64, E>) -> SVector<f64, D>,
+        what: &'static str,
+    ) -> Result<(SVector<f64, D>, SMatrix<f64, D, A>, SMatrix<f64, D, A>), FilterError> {
+        let zero = SVector::<f64, E>::zeros();
+        let y0 = g(&self.x, &zero);
+        let mut plus = SMatrix::<f64, D, A>::zeros();
+        let mut minus = SMatrix::<f64, D, A>::zeros();
+        for j in 0..N {
+            let d = self.s.column(j) * H;
+            plus.set_column(j, &g(&(self.x + d), &zero));
+            minus.set_column(j, &g(&(self.x - d), &zero));
+        }
+        for j in 0..E {
+            let d = sqrt_noise.column(j) * H;
+            plus.set_column(N + j, &g(&self.x, &d.into_owned()));
+            minus.set_column(N + j, &g(&self.x, &(-d).into_owned()));
+        }
+        let finite = y0
+            .iter()
+            .chain(plus.iter())
+            .chain(minus.iter())
+            .all(|v| v.is_finite());
+        if !finite {
+            return Err(FilterError::NotFinite(what));
+        }
+        Ok((y0, plus, minus))
+    }
+
     /// The weighted mean of points around `center` (Eq. 20a/23a), angles averaged as wrapped
     /// offsets from the centre point.
     fn mean<const D: usize, const P: usize>(
@@ -221,35 +269,11 @@ impl<const N: usize> SrCdkf<N> {
         f: impl Fn(&SVector<f64, N>, &SVector<f64, Q>) -> SVector<f64, N>,
     ) -> Result<(), FilterError> {
         debug_assert!(W == N + Q && W2 == 2 * W);
-        let zero_w = SVector::<f64, Q>::zeros();
-        let y0 = f(&self.x, &zero_w);
-        let mut plus = SMatrix::<f64, N, W>::zeros();
-        let mut minus = SMatrix::<f64, N, W>::zeros();
-        for j in 0..N {
-            let d = self.s.column(j) * H;
-            plus.set_column(j, &f(&(self.x + d), &zero_w));
-            minus.set_column(j, &f(&(self.x - d), &zero_w));
-        }
-        for j in 0..Q {
-            let d = sqrt_q.column(j) * H;
-            plus.set_column(N + j, &f(&self.x, &d.into_owned()));
-            minus.set_column(N + j, &f(&self.x, &(-d).into_owned()));
-        }
-        if !(y0.iter().all(|v| v.is_finite())
-            && plus.iter().all(|v| v.is_finite())
-            && minus.iter().all(|v| v.is_finite()))
-        {
-            return Err(FilterError::NotFinite("process"));
-        }
+        let (y0, plus, minus) = self.images::<N, Q, W>(sqrt_q, f, "process")?;
         let mean = Self::mean(&y0, &plus, &minus, W, &self.angles);
         // Second-order columns are taken about the propagated centre point.
         let (c1, c2) = Self::columns(&y0, &plus, &minus, &self.angles);
-        let mut stack = SMatrix::<f64, N, W2>::zeros();
-        for j in 0..W {
-            stack.set_column(j, &c1.column(j));
-            stack.set_column(W + j, &c2.column(j));
-        }
-        let s = tria(&stack, W2);
+        let s = spread::<N, W, W2>(&c1, &c2);
         if !positive_diagonal(&s) {
             return Err(FilterError::NotPositiveDefinite("predicted"));
         }
@@ -273,34 +297,10 @@ impl<const N: usize> SrCdkf<N> {
         h: impl Fn(&SVector<f64, N>, &SVector<f64, R>) -> SVector<f64, M>,
     ) -> Result<Innovation<M>, FilterError> {
         debug_assert!(V == N + R && K3 == 2 * V);
-        let zero_n = SVector::<f64, R>::zeros();
-        let y0 = h(&self.x, &zero_n);
-        let mut plus = SMatrix::<f64, M, V>::zeros();
-        let mut minus = SMatrix::<f64, M, V>::zeros();
-        for j in 0..N {
-            let d = self.s.column(j) * H;
-            plus.set_column(j, &h(&(self.x + d), &zero_n));
-            minus.set_column(j, &h(&(self.x - d), &zero_n));
-        }
-        for j in 0..R {
-            let d = sqrt_r.column(j) * H;
-            plus.set_column(N + j, &h(&self.x, &d.into_owned()));
-            minus.set_column(N + j, &h(&self.x, &(-d).into_owned()));
-        }
-        if !(y0.iter().all(|v| v.is_finite())
-            && plus.iter().all(|v| v.is_finite())
-            && minus.iter().all(|v| v.is_finite()))
-        {
-            return Err(FilterError::NotFinite("measurement"));
-        }
+        let (y0, plus, minus) = self.images::<M, R, V>(sqrt_r, h, "measurement")?;
         let y_mean = Self::mean(&y0, &plus, &minus, V, y_angles);
         let (c1, c2) = Self::columns(&y0, &plus, &minus, y_angles);
-        let mut stack = SMatrix::<f64, M, K3>::zeros();
-        for j in 0..V {
-            stack.set_column(j, &c1.column(j));
-            stack.set_column(V + j, &c2.column(j));
-        }
-        let sy = tria(&stack, K3);
+        let sy = spread::<M, V, K3>(&c1, &c2);
         if !positive_diagonal(&sy) {
             return Err(FilterError::NotPositiveDefinite("innovation"));
         }
