@@ -80,6 +80,42 @@ fn spawn_monitor(
     (monitor, addr, watchdog)
 }
 
+/// Runs the simulated PLC: N telegrams of the test's twist with the faults of PLAN, to `to`;
+/// returns its JSON summary.
+fn mock_plc(domain: Option<&str>, to: &str) -> serde_json::Value {
+    let faults: Vec<String> = PLAN.iter().map(|(i, f)| format!("{f}@{i}")).collect();
+    let mut c = Command::new(env!("CARGO_BIN_EXE_agvloc"));
+    if let Some(d) = domain {
+        c.args(["--domain", d]);
+    }
+    let out = c
+        .args([
+            "mock",
+            "plc",
+            "--to",
+            to,
+            "--count",
+            &N.to_string(),
+            "--rate-hz",
+            "0",
+        ])
+        .args([
+            "--twist",
+            "0.3,0.05,2.5",
+            "--faults",
+            &faults.join(","),
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 fn run(scheme: &str) -> serde_json::Value {
     let geometry = geometry_file();
     let valid = N - UNUSABLE.len() as u64;
@@ -100,32 +136,7 @@ fn run(scheme: &str) -> serde_json::Value {
         Stdio::piped(),
     );
 
-    // The PLC's faults, in the --faults form: one fault each, at exactly its index.
-    let mut plan_args = Vec::new();
-    for (i, f) in PLAN {
-        plan_args.push(format!("{f}@{i}"));
-    }
-    let status = Command::new(env!("CARGO_BIN_EXE_agvloc"))
-        .args([
-            "mock",
-            "plc",
-            "--to",
-            &format!("{scheme}://{addr}"),
-            "--count",
-            &N.to_string(),
-        ])
-        .args([
-            "--rate-hz",
-            "0",
-            "--twist",
-            "0.3,0.05,2.5",
-            "--faults",
-            &plan_args.join(","),
-        ])
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(status.success());
+    mock_plc(None, &format!("{scheme}://{addr}"));
     let out = monitor.wait_with_output().unwrap();
     assert!(out.status.success());
     serde_json::from_slice(&out.stdout).unwrap()
@@ -231,28 +242,7 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
         &["--listen", "udp://127.0.0.1:0", "--publish"],
         Stdio::null(),
     );
-    let plan: Vec<String> = PLAN.iter().map(|(i, f)| format!("{f}@{i}")).collect();
-    let sent = agvloc()
-        .args([
-            "mock",
-            "plc",
-            "--to",
-            &format!("udp://{addr}"),
-            "--count",
-            &N.to_string(),
-        ])
-        .args([
-            "--rate-hz",
-            "0",
-            "--twist",
-            "0.3,0.05,2.5",
-            "--faults",
-            &plan.join(","),
-            "--json",
-        ])
-        .output()
-        .unwrap();
-    let sent: serde_json::Value = serde_json::from_slice(&sent.stdout).unwrap();
+    let sent = mock_plc(Some(&domain), &format!("udp://{addr}"));
     assert_eq!(sent["chunks_sent"], chunks);
     // The recorder ends once it has every datagram; the monitor (a long-running node) is then
     // stopped.
