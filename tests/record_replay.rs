@@ -147,6 +147,8 @@ fn record_replay_record_is_identical_and_python_reads_it() {
     // admits one publisher, as a system has one camera: the source steps aside.)
     drop((poses, imu, raw, frames));
     let mut rec_b = Agvloc::spawn(&d, &["record", "--out", b_s, "--count", &total, "--json"]);
+    // --hold keeps the replay's topics open until the recorder has taken everything: a
+    // subscriber can take messages only while their publisher lives.
     let mut replay = Agvloc::spawn(
         &d,
         &[
@@ -155,15 +157,20 @@ fn record_replay_record_is_identical_and_python_reads_it() {
             "--speed",
             "0",
             "--wait-for-subscribers",
+            "--hold",
             "--json",
         ],
     );
     let replayed = replay.next_json();
-    assert!(replay.wait_success());
     assert_eq!(replayed["messages"], TOTAL);
     assert_eq!(replayed["truncated"], false);
     assert_eq!(rec_b.next_json()["messages"], TOTAL);
     assert!(rec_b.wait_success());
+    assert!(
+        replay.child.try_wait().unwrap().is_none(),
+        "the replay holds its topics until told to stop"
+    );
+    drop(replay);
     assert_eq!(content(&b), first, "record → replay → record is identical");
 
     // Another tool reads the file from its schemas alone.

@@ -165,7 +165,7 @@ fn bench_bus(global: &Global, a: BusBenchArgs) -> anyhow::Result<()> {
     let ready = lines.next().transpose()?.unwrap_or_default();
     anyhow::ensure!(ready == "ready", "the receiver did not start: {ready:?}");
     while frames.subscribers() == 0 || poses.subscribers() == 0 {
-        bus.wait(Duration::from_millis(1))?;
+        bus.wait(Duration::from_millis(1));
     }
 
     let clock = MonotonicClock;
@@ -193,7 +193,7 @@ fn bench_bus(global: &Global, a: BusBenchArgs) -> anyhow::Result<()> {
         let sent = frames.publish(h, &pixels)?;
         copy_us.push((sent.msg.t_publish_ns - t0) as f64 * 1e-3);
         // 10 ms apart: a 100 Hz camera, and time for the receiver to release the sample.
-        bus.wait(Duration::from_millis(10))?;
+        bus.wait(Duration::from_millis(10));
         bar.inc(1);
     }
     for k in 0..a.poses {
@@ -202,7 +202,7 @@ fn bench_bus(global: &Global, a: BusBenchArgs) -> anyhow::Result<()> {
             ..Default::default()
         };
         poses.publish(clock.now_ns(), &pose)?;
-        bus.wait(Duration::from_micros(500))?;
+        bus.wait(Duration::from_micros(500));
         bar.inc(1);
     }
     bar.finish_and_clear();

@@ -92,7 +92,7 @@ fn poll(
                 return Ok(());
             }
         }
-        bus.wait(Duration::from_millis(1))?;
+        bus.wait(Duration::from_millis(1));
         if super::stop_requested() {
             return Ok(()); // Ctrl-C: finish what was asked cleanly.
         }
@@ -203,7 +203,7 @@ fn hz(
                 break;
             }
         }
-        bus.wait(Duration::from_millis(1))?;
+        bus.wait(Duration::from_millis(1));
         let now = clock.now_ns();
         if !json && now - last_report >= 1_000_000_000 {
             last_report = now;

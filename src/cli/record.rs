@@ -109,7 +109,7 @@ pub fn record(global: &Global, args: RecordArgs) -> anyhow::Result<()> {
         }
         spinner.set_message(format!("{total} messages → {}", args.out.display()));
         spinner.tick();
-        bus.wait(Duration::from_millis(1))?;
+        bus.wait(Duration::from_millis(1));
         if end_ns.is_some_and(|e| clock.now_ns() >= e) || super::stop_requested() {
             break;
         }
@@ -191,7 +191,10 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
     let mut counts: BTreeMap<String, u64> = BTreeMap::new();
     let mut skipped = 0u64;
     let (mut first_ns, mut last_ns) = (None, 0u64);
-    let mut sleep = |d: Duration| bus.wait(d).is_ok() && !super::stop_requested();
+    let mut sleep = |d: Duration| {
+        bus.wait(d);
+        !super::stop_requested()
+    };
     while let Some(m) = replayer.next_message(&mut sleep) {
         let m = m?;
         let topic = m.channel.topic.as_str();
@@ -210,7 +213,7 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
         };
         if args.wait_for_subscribers {
             while publisher.subscribers() == 0 {
-                bus.wait(Duration::from_millis(5))?;
+                bus.wait(Duration::from_millis(5));
                 anyhow::ensure!(
                     !super::stop_requested(),
                     "stopped while waiting for a subscriber of {name}"
@@ -239,14 +242,25 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
         "skipped": skipped, "span_s": span_s, "truncated": truncated,
     });
     if args.json {
-        print_json(&out)
+        print_json(&out)?;
     } else {
         eprintln!(
             "replayed {} messages spanning {span_s:.3} s",
             out["messages"]
         );
-        Ok(())
     }
+    if args.hold {
+        // The publishers stay alive, serving late joiners, until Ctrl-C / SIGTERM.
+        use std::io::Write;
+        std::io::stdout().flush()?;
+        while !super::stop_requested() {
+            for p in publishers.values() {
+                p.update_connections()?;
+            }
+            bus.wait(Duration::from_millis(10));
+        }
+    }
+    Ok(())
 }
 
 /// Summarise a recording.

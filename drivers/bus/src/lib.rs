@@ -106,9 +106,6 @@ pub enum BusError {
         /// The known names.
         known: String,
     },
-    /// The node's wait was interrupted.
-    #[error("interrupted")]
-    Interrupted,
 }
 
 fn config_for(domain: &str) -> Result<Config, BusError> {
@@ -198,9 +195,10 @@ impl<S: ServiceKind> Bus<S> {
         &self.clock
     }
 
-    /// Sleeps for `timeout` (iceoryx2's node wait, which also keeps the node's liveliness).
-    pub fn wait(&self, timeout: Duration) -> Result<(), BusError> {
-        self.node.wait(timeout).map_err(|_| BusError::Interrupted)
+    /// Sleeps for `timeout`. A signal does not cut it short or make it fail (iceoryx2's node
+    /// wait would): how a program stops on a signal is the program's decision.
+    pub fn wait(&self, timeout: Duration) {
+        std::thread::sleep(timeout);
     }
 
     /// Releases the resources of nodes whose process died (their ports, the samples they held)
