@@ -8,7 +8,7 @@
 mod common;
 
 use agvloc_bus::clock::MonotonicClock;
-use agvloc_bus::topic::RawPlcTopic;
+use agvloc_bus::topic::{PlcWheelsTopic, RawPlcTopic};
 use agvloc_bus::{ipc, Bus};
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
@@ -142,14 +142,18 @@ fn run(scheme: &str) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
-fn check_telegrams(out: &serde_json::Value) {
-    // What the simulated PLC put in every telegram: the inverse kinematics of its twist, in f32.
+/// What the simulated PLC puts in every telegram: the inverse kinematics of the test's twist.
+fn test_wheel_commands() -> [(f64, f64); 4] {
     let g = agvloc_fusion::kinematics::Geometry::rectangle(4.0, 1.6).unwrap();
-    let cmds = g.wheel_commands(agvloc_fusion::kinematics::Twist {
+    g.wheel_commands(agvloc_fusion::kinematics::Twist {
         vx_mps: 0.3,
         vy_mps: 0.05,
         omega_radps: 2.5f64.to_radians(),
-    });
+    })
+}
+
+fn check_telegrams(out: &serde_json::Value) {
+    let cmds = test_wheel_commands();
     let telegrams = out["telegrams"].as_array().unwrap();
     let seqs: Vec<u64> = telegrams
         .iter()
@@ -242,12 +246,44 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
         &["--listen", "udp://127.0.0.1:0", "--publish"],
         Stdio::null(),
     );
+    // What the driver node publishes: only valid telegrams, exactly as the PLC sent them.
+    let bus = Bus::<ipc::Service>::open(&domain, "test", Arc::new(MonotonicClock)).unwrap();
+    let wheels = bus.subscriber::<PlcWheelsTopic>().unwrap();
     let sent = mock_plc(Some(&domain), &format!("udp://{addr}"));
     assert_eq!(sent["chunks_sent"], chunks);
     // The recorder ends once it has every datagram; the monitor (a long-running node) is then
-    // stopped.
+    // stopped, after its wheels were taken from the bus (while it lives).
     let rec = recorder.wait_with_output().unwrap();
     assert!(rec.status.success());
+    // The node published one plc/wheels message per valid telegram (44: bus sequence numbers
+    // 0..=43). A burst of 44 exceeds the topic's buffer of 32, so the subscriber keeps the
+    // newest ones (safe overflow): every one of those must be valid and exact.
+    let valid = N - UNUSABLE.len() as u64;
+    let mut on_bus = Vec::new();
+    common::wait_until("the last valid telegram on plc/wheels", || {
+        while let Some(m) = wheels.receive().unwrap() {
+            on_bus.push(m);
+        }
+        on_bus.last().is_some_and(|m| m.header.seq == valid - 1)
+    });
+    let expected: Vec<u32> = (0..N as u32)
+        .filter(|i| !UNUSABLE.contains(&u64::from(*i)))
+        .collect();
+    let tail = &expected[expected.len() - on_bus.len()..];
+    assert_eq!(
+        on_bus.iter().map(|m| m.payload.plc_seq).collect::<Vec<_>>(),
+        tail
+    );
+    assert!(on_bus
+        .windows(2)
+        .all(|w| w[1].header.seq == w[0].header.seq + 1));
+    let cmds = test_wheel_commands();
+    for m in &on_bus {
+        for i in 0..4 {
+            assert_eq!(m.payload.steer_deg[i], cmds[i].0.to_degrees() as f32);
+            assert_eq!(m.payload.speed_mps[i], cmds[i].1 as f32);
+        }
+    }
     let _ = monitor.kill();
     let _ = monitor.wait();
     let rec: serde_json::Value = serde_json::from_slice(&rec.stdout).unwrap();
