@@ -279,9 +279,9 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
         .all(|w| w[1].header.seq == w[0].header.seq + 1));
     let cmds = test_wheel_commands();
     for m in &on_bus {
-        for i in 0..4 {
-            assert_eq!(m.payload.steer_deg[i], cmds[i].0.to_degrees() as f32);
-            assert_eq!(m.payload.speed_mps[i], cmds[i].1 as f32);
+        for (i, (steer_rad, speed)) in cmds.iter().enumerate() {
+            assert_eq!(m.payload.steer_deg[i], steer_rad.to_degrees() as f32);
+            assert_eq!(m.payload.speed_mps[i], *speed as f32);
         }
     }
     let _ = monitor.kill();
