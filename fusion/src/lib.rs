@@ -5,3 +5,4 @@
 pub mod kinematics;
 pub mod motion;
 pub mod sr_cdkf;
+pub mod vlpo;

@@ -22,7 +22,7 @@ pub enum BenchCommand {
     /// processes.
     Bus(BusBenchArgs),
     /// One SR-CDKF predict + update on the AGV's model (pose state, body-twist input, vision
-    /// pose measurement), one core.
+    /// pose measurement), and one 10-frame VLPO window solve, one core.
     Fusion(FusionBenchArgs),
 }
 
@@ -109,8 +109,39 @@ fn bench_fusion(a: FusionBenchArgs) -> anyhow::Result<()> {
         }
         per_step_us.push((clock.now_ns() - t0) as f64 * 1e-3 / f64::from(a.batch));
     }
+    // One 10-frame VLPO solve: a window along a curve, 2 mm vision, 0.5 mm odometry.
+    use agvloc_fusion::vlpo::{Frame, Vlpo, VlpoConfig};
+    let frames: Vec<Frame> = (0..10)
+        .map(|i| {
+            let t = f64::from(i) * 0.2;
+            let p = Vector3::new(5.0 + 0.4 * t, 2.0 + 0.1 * t * t, 3.0 + 0.15 * t);
+            let q = Vector3::new(
+                5.0 + 0.4 * (t + 0.2),
+                2.0 + 0.1 * (t + 0.2).powi(2),
+                3.0 + 0.15 * (t + 0.2),
+            );
+            let (s, c) = p[2].sin_cos();
+            let d = q - p;
+            Frame {
+                vision: p + Vector3::new(0.0015, -0.001, 0.0002) * f64::from(i % 3),
+                vision_cov: Matrix3::from_diagonal(&Vector3::new(4e-6, 4e-6, 1e-8)),
+                motion: Vector3::new(c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]),
+                motion_cov: Matrix3::from_diagonal(&Vector3::new(2.5e-7, 2.5e-7, 2.5e-9)),
+            }
+        })
+        .collect();
+    let mut vlpo = Vlpo::new(VlpoConfig::default());
+    let mut vlpo_us = Vec::with_capacity(a.batches as usize);
+    for _ in 0..a.batches {
+        let t0 = clock.now_ns();
+        let sol = vlpo.solve(&frames)?;
+        vlpo_us.push((clock.now_ns() - t0) as f64 * 1e-3);
+        anyhow::ensure!(sol.converged, "the VLPO benchmark window did not converge");
+    }
     let out = json!({
         "srcdkf_step_us": percentiles(per_step_us),
+        "vlpo_window_us": percentiles(vlpo_us),
+        "vlpo_window_frames": frames.len(),
         "steps": u64::from(a.batches) * u64::from(a.batch),
         "final_error_m": (f.x - truth).fixed_rows::<2>(0).norm(),
     });
