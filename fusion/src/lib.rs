@@ -2,6 +2,7 @@
 //! knowing nothing of devices, threads, time or the bus.
 #![forbid(unsafe_code)]
 
+pub mod estimator;
 pub mod kinematics;
 pub mod motion;
 pub mod sr_cdkf;
