@@ -133,9 +133,16 @@ fn imu_faults_are_counted_and_only_valid_samples_are_published() {
         .windows(2)
         .all(|w| w[1].header.t_event_ns > w[0].header.t_event_ns));
     // The node reports its health on the bus (once a second; this run is shorter than that).
+    // The device is there, so the status is ok, or degraded once errors were counted (which
+    // depends on how many packets the first read held: the rule is checked, not the timing).
     let first = &health.first().expect("a health report").payload;
     assert_eq!(first.node_name(), "imu");
-    assert_eq!(first.status, agvloc_bus::payload::HEALTH_OK);
+    let expected_status = if first.errors == 0 {
+        agvloc_bus::payload::HEALTH_OK
+    } else {
+        agvloc_bus::payload::HEALTH_DEGRADED
+    };
+    assert_eq!(first.status, expected_status, "{first:?}");
 }
 
 #[test]
