@@ -11,3 +11,4 @@ pub mod plc;
 pub mod pty;
 pub mod replay;
 pub mod serial_device;
+pub mod world;
