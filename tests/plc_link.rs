@@ -361,3 +361,60 @@ fn tcp_resynchronises_on_the_magic_and_counts_every_fault() {
     assert_eq!(e["lost"], 5, "{e}");
     assert!(e["skipped_bytes"].as_u64().unwrap() > 0);
 }
+
+/// The simulated PLC driven by the world simulator: the twist the driver solves from each
+/// telegram is the Fig. 15 path's true twist at that telegram's time. (Over TCP: 550 telegrams
+/// sent at once would overflow a UDP receive buffer, which may drop them.)
+#[test]
+fn the_simulated_plc_follows_the_world_simulator() {
+    let geometry = geometry_file();
+    let geometry = geometry.to_str().unwrap().to_owned();
+    let (monitor, addr, _watchdog) = spawn_monitor(
+        None,
+        &[
+            "--listen",
+            "tcp://127.0.0.1:0",
+            "--json",
+            "--count",
+            "550",
+            "--geometry",
+            &geometry,
+        ],
+        Stdio::piped(),
+    );
+    let ok = Command::new(env!("CARGO_BIN_EXE_agvloc"))
+        .args([
+            "mock",
+            "plc",
+            "--to",
+            &format!("tcp://{addr}"),
+            "--count",
+            "550",
+        ])
+        .args(["--rate-hz", "0", "--path", "fig15"])
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(ok.success());
+    let out = monitor.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let out: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let path = agvloc_mocks::world::Trajectory::paper_fig15();
+    let telegrams = out["telegrams"].as_array().unwrap();
+    assert_eq!(telegrams.len(), 550);
+    for t in telegrams {
+        let seq = t["seq"].as_u64().unwrap();
+        let truth = path.twist_at(seq as f64 * 0.1);
+        let tw = &t["twist"];
+        assert!(
+            (tw["vx_mps"].as_f64().unwrap() - truth.vx_mps).abs() < 1e-5,
+            "{seq}: {tw}"
+        );
+        assert!(
+            (tw["vy_mps"].as_f64().unwrap() - truth.vy_mps).abs() < 1e-5,
+            "{seq}: {tw}"
+        );
+        let omega = tw["omega_dps"].as_f64().unwrap().to_radians();
+        assert!((omega - truth.omega_radps).abs() < 1e-5, "{seq}: {tw}");
+    }
+}

@@ -110,19 +110,19 @@ impl SimPlc {
 }
 
 impl SimPlc {
-    /// Sends telegrams 0..`count` of `twist` through `send`, `period` apart (zero: as fast as
-    /// the link takes them). Returns the chunks sent.
+    /// Sends telegrams 0..`count` through `send`, telegram i carrying `twist(i)`, `period`
+    /// apart (zero: as fast as the link takes them). Returns the chunks sent.
     fn send_all(
         &mut self,
         count: u64,
-        twist: Twist,
+        twist: &dyn Fn(u64) -> Twist,
         period: Duration,
         stream: bool,
         mut send: impl FnMut(&[u8]) -> std::io::Result<()>,
     ) -> std::io::Result<u64> {
         let mut sent = 0;
         for i in 0..count {
-            for c in self.chunks(i, twist, stream) {
+            for c in self.chunks(i, twist(i), stream) {
                 send(&c)?;
                 sent += 1;
             }
@@ -134,13 +134,14 @@ impl SimPlc {
     }
 }
 
-/// Sends `count` telegrams of `twist` as UDP datagrams to `to`, `period` apart (zero: as fast as
+/// Sends `count` telegrams as UDP datagrams to `to`, telegram i carrying `twist(i)` (a constant
+/// twist, or the world simulator's truth at i × the PLC cycle), `period` apart (zero: as fast as
 /// the socket takes them).
 pub fn send_udp(
     plc: &mut SimPlc,
     to: SocketAddr,
     count: u64,
-    twist: Twist,
+    twist: &dyn Fn(u64) -> Twist,
     period: Duration,
 ) -> std::io::Result<u64> {
     let local = if to.is_ipv6() {
@@ -154,12 +155,13 @@ pub fn send_udp(
     })
 }
 
-/// Connects to `to` and streams `count` telegrams of `twist`, `period` apart.
+/// Connects to `to` and streams `count` telegrams, telegram i carrying `twist(i)`, `period`
+/// apart.
 pub fn send_tcp(
     plc: &mut SimPlc,
     to: SocketAddr,
     count: u64,
-    twist: Twist,
+    twist: &dyn Fn(u64) -> Twist,
     period: Duration,
 ) -> std::io::Result<u64> {
     let mut s = TcpStream::connect(to)?;

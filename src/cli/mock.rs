@@ -7,6 +7,7 @@ use agvloc_mocks::imu::{ImuConfig, SimImu};
 use agvloc_mocks::platform::{HeadConfig, SimHead};
 use agvloc_mocks::plc::{send_tcp, send_udp, SimPlc};
 use agvloc_mocks::serial_device::{DeviceThread, SerialDevice};
+use agvloc_mocks::world::Trajectory;
 use agvloc_plc::geometry;
 use agvloc_plc::receiver::Listen;
 use serde_json::json;
@@ -116,8 +117,12 @@ pub struct PlcArgs {
     #[arg(long, default_value_t = 10.0)]
     rate_hz: f64,
     /// The vehicle's body twist: vx (m/s), vy (m/s), ω (deg/s).
-    #[arg(long, default_value = "0.3,0,2", value_parser = parse_twist)]
+    #[arg(long, default_value = "0.3,0,2", value_parser = parse_twist, conflicts_with = "path")]
     twist: Twist,
+    /// Instead of a constant twist, follow a simulated path's ground truth at the PLC cycle:
+    /// `fig15` (the paper's kinematic experiment, 55 s).
+    #[arg(long)]
+    path: Option<String>,
     /// Wheel positions (agv.toml); default a 4.0 m × 1.6 m rectangle.
     #[arg(long)]
     geometry: Option<PathBuf>,
@@ -210,9 +215,19 @@ fn plc(a: PlcArgs) -> anyhow::Result<()> {
     if !a.json {
         eprintln!("simulated PLC sending {} telegrams to {:?}", a.count, a.to);
     }
+    let path = match a.path.as_deref() {
+        None => None,
+        Some("fig15") => Some(Trajectory::paper_fig15()),
+        Some(other) => anyhow::bail!("unknown path {other:?}: the paths are fig15"),
+    };
+    let cycle_s = f64::from(sim.cycle_ms) * 1e-3;
+    let twist = |i: u64| match &path {
+        Some(p) => p.twist_at(i as f64 * cycle_s),
+        None => a.twist,
+    };
     let chunks = match a.to {
-        Listen::Udp(to) => send_udp(&mut sim, to, a.count, a.twist, period)?,
-        Listen::Tcp(to) => send_tcp(&mut sim, to, a.count, a.twist, period)?,
+        Listen::Udp(to) => send_udp(&mut sim, to, a.count, &twist, period)?,
+        Listen::Tcp(to) => send_tcp(&mut sim, to, a.count, &twist, period)?,
     };
     if a.json {
         print_json(
