@@ -3,7 +3,7 @@
 //! receiver. Only what the device sent is replayed; what the driver writes goes nowhere.
 
 use agvloc_bus::payload::{RawHeader, DIRECTION_RX};
-use agvloc_bus::wire::Wire;
+use agvloc_bus::wire::{Wire, WireField};
 use agvloc_record::{Reader, RecordError};
 use agvloc_serial::{Link, LinkError, LinkStats};
 use std::path::{Path, PathBuf};
@@ -45,7 +45,7 @@ impl RawReplay {
     /// The next received chunk, or `None` at the end. Chunks the driver sent are skipped; a
     /// message whose header does not decode is an error naming the file.
     pub fn next_chunk(&mut self) -> Option<Result<RawChunk, RecordError>> {
-        const HEADER: usize = 32;
+        const HEADER: usize = <RawHeader as WireField>::WIRE_LEN;
         for m in self.reader.by_ref() {
             let m = match m {
                 Ok(m) => m,

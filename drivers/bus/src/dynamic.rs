@@ -6,7 +6,7 @@
 
 use crate::payload::MsgHeader;
 use crate::topic::*;
-use crate::wire::{FieldSpec, Wire};
+use crate::wire::{FieldSpec, Wire, WireField};
 use crate::{Bus, BusError, Publisher, ServiceKind, SlicePublisher, SliceSubscriber, Subscriber};
 use serde_json::{json, Value};
 
@@ -55,7 +55,7 @@ impl<S: ServiceKind, T: Topic> AnySubscriber for Subscriber<S, T> {
     fn receive(&mut self) -> Result<Option<WireMessage>, BusError> {
         Ok(Subscriber::receive(self)?.map(|m| {
             let mut bytes = m.header.to_wire();
-            crate::wire::WireField::put(&m.payload, &mut bytes);
+            WireField::put(&m.payload, &mut bytes);
             WireMessage {
                 topic: T::NAME,
                 header: m.header,
@@ -82,24 +82,14 @@ impl<S: ServiceKind, T: Topic> AnyPublisher for Publisher<S, T> {
 }
 
 fn split_fixed<T: Topic>(bytes: &[u8]) -> Result<(MsgHeader, T::Payload), BusError> {
-    let n = MSG_HEADER_BYTES.min(bytes.len());
+    let n = MsgHeader::WIRE_LEN.min(bytes.len());
     let header = MsgHeader::from_wire(&bytes[..n]).map_err(|e| bad_wire(T::NAME, e))?;
     let payload = T::Payload::from_wire(&bytes[n..]).map_err(|e| bad_wire(T::NAME, e))?;
     Ok((header, payload))
 }
 
-/// Bytes of a recorded [`MsgHeader`].
-pub const MSG_HEADER_BYTES: usize = 24;
-/// Bytes of a recorded [`crate::payload::FrameHeader`].
-pub const FRAME_HEADER_BYTES: usize = 48;
-
-/// Bytes of the recorded form of a header type.
-fn wire_len<H: Wire + Default>() -> usize {
-    H::default().to_wire().len()
-}
-
 fn split_slice<T: SliceTopic>(bytes: &[u8]) -> Result<(T::Header, &[u8]), BusError> {
-    let n = wire_len::<T::Header>().min(bytes.len());
+    let n = <T::Header as WireField>::WIRE_LEN.min(bytes.len());
     let header = T::Header::from_wire(&bytes[..n]).map_err(|e| bad_wire(T::NAME, e))?;
     Ok((header, &bytes[n..]))
 }
@@ -360,9 +350,18 @@ mod tests {
 
     #[test]
     fn header_sizes_match_their_recorded_form() {
-        assert_eq!(MsgHeader::default().to_wire().len(), MSG_HEADER_BYTES);
-        assert_eq!(FrameHeader::default().to_wire().len(), FRAME_HEADER_BYTES);
-        assert_eq!(wire_len::<FrameHeader>(), FRAME_HEADER_BYTES);
+        assert_eq!(MsgHeader::default().to_wire().len(), MsgHeader::WIRE_LEN);
+        assert_eq!(MsgHeader::WIRE_LEN, 24);
+        assert_eq!(
+            FrameHeader::default().to_wire().len(),
+            FrameHeader::WIRE_LEN
+        );
+        assert_eq!(FrameHeader::WIRE_LEN, 48);
+        assert_eq!(RawHeader::default().to_wire().len(), RawHeader::WIRE_LEN);
+        assert_eq!(
+            VisionBlobs::default().to_wire().len(),
+            VisionBlobs::WIRE_LEN
+        );
     }
 
     #[test]

@@ -46,6 +46,8 @@ pub struct FieldSpec {
 
 /// A value with a fixed little-endian recorded form.
 pub trait WireField: Sized {
+    /// Bytes of the recorded form.
+    const WIRE_LEN: usize;
     /// Appends the Python `struct` format codes of this type.
     fn format(out: &mut String);
     /// Appends the recorded bytes.
@@ -86,6 +88,7 @@ fn take_bytes<const N: usize>(
 macro_rules! wire_primitive {
     ($($ty:ty => $code:literal),* $(,)?) => {$(
         impl WireField for $ty {
+            const WIRE_LEN: usize = std::mem::size_of::<$ty>();
             fn format(out: &mut String) {
                 out.push_str($code);
             }
@@ -102,6 +105,7 @@ macro_rules! wire_primitive {
 wire_primitive!(u8 => "B", u16 => "H", u32 => "I", u64 => "Q", i32 => "i", i64 => "q", f32 => "f", f64 => "d");
 
 impl<T: WireField + Copy + Default, const N: usize> WireField for [T; N] {
+    const WIRE_LEN: usize = N * T::WIRE_LEN;
     fn format(out: &mut String) {
         let mut one = String::new();
         T::format(&mut one);
@@ -187,6 +191,7 @@ macro_rules! wire_struct {
         }
 
         impl $crate::wire::WireField for $name {
+            const WIRE_LEN: usize = 0 $( + <$ty as $crate::wire::WireField>::WIRE_LEN )*;
             fn format(out: &mut String) {
                 $( <$ty as $crate::wire::WireField>::format(out); )*
             }
