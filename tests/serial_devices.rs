@@ -305,23 +305,13 @@ fn recorded_imu_traffic_replays_through_the_driver() {
     use agvloc_bus::wire::Wire;
     use agvloc_mocks::faults::{Fault, FaultPlan};
     use agvloc_mocks::serial_device::SerialDevice;
-    use agvloc_record::{Channel, Recorder, RecorderOptions, Schema};
+    use agvloc_record::{Recorder, RecorderOptions};
     use std::time::Instant;
 
     let file = port_path("imu.mcap");
     let mut rec = Recorder::create(&file, RecorderOptions::default()).unwrap();
-    let schema = agvloc_bus::dynamic::schema_json("raw/imu").unwrap();
     let ch = rec
-        .add_channel(&Channel {
-            topic: "raw/imu".to_owned(),
-            message_encoding: agvloc_bus::dynamic::WIRE_ENCODING.to_owned(),
-            metadata: Default::default(),
-            schema: Some(Schema {
-                name: "agvloc.RawHeader".to_owned(),
-                encoding: agvloc_bus::dynamic::WIRE_ENCODING.to_owned(),
-                data: serde_json::to_vec(&schema).unwrap(),
-            }),
-        })
+        .add_channel(&agvloc_record::bus_channel("raw/imu").unwrap())
         .unwrap();
     let mut write = |seq: u64, t_ns: u64, direction: u32, bytes: &[u8]| {
         let h = RawHeader {

@@ -2,10 +2,10 @@
 
 use super::{live_bus, print_json, Global};
 use agvloc_bus::clock::{Clock, ManualClock, MonotonicClock};
-use agvloc_bus::dynamic::{self, AnyPublisher, WIRE_ENCODING};
+use agvloc_bus::dynamic::{self, AnyPublisher};
 use agvloc_bus::topic::all_topics;
 use agvloc_record::{
-    Channel, Compression, ReadEnd, Reader, Recorder, RecorderOptions, Replayer, Schema,
+    bus_channel, Compression, ReadEnd, Reader, Recorder, RecorderOptions, Replayer,
 };
 use anyhow::Context;
 use serde_json::json;
@@ -36,21 +36,6 @@ pub struct RecordArgs {
     json: bool,
 }
 
-/// The recording channel of a bus topic (see `docs/recording.md`).
-pub fn channel_of(topic: &'static str) -> anyhow::Result<Channel> {
-    let schema = dynamic::schema_json(topic)?;
-    Ok(Channel {
-        topic: topic.to_owned(),
-        message_encoding: WIRE_ENCODING.to_owned(),
-        metadata: BTreeMap::from([("source".to_owned(), "bus".to_owned())]),
-        schema: Some(Schema {
-            name: dynamic::schema_name(topic)?.to_owned(),
-            encoding: WIRE_ENCODING.to_owned(),
-            data: serde_json::to_vec(&schema)?,
-        }),
-    })
-}
-
 /// Runs `agvloc record`.
 pub fn record(global: &Global, args: RecordArgs) -> anyhow::Result<()> {
     let topics: Vec<&'static str> = if args.topics.is_empty() {
@@ -69,7 +54,7 @@ pub fn record(global: &Global, args: RecordArgs) -> anyhow::Result<()> {
     let mut rec = Recorder::create(&args.out, options)?;
     let mut taps = Vec::new();
     for &topic in &topics {
-        let channel = rec.add_channel(&channel_of(topic)?)?;
+        let channel = rec.add_channel(&bus_channel(topic)?)?;
         taps.push((dynamic::subscriber(&bus, topic)?, channel));
     }
     let clock = MonotonicClock;

@@ -82,6 +82,22 @@ pub struct Channel {
     pub schema: Option<Schema>,
 }
 
+/// The recording channel of a bus topic (`docs/recording.md`): message encoding and schema
+/// `agvloc.wire.v1`, the schema being the topic's layout as JSON.
+pub fn bus_channel(topic: &str) -> Result<Channel, agvloc_bus::BusError> {
+    use agvloc_bus::dynamic::{schema_json, schema_name, WIRE_ENCODING};
+    Ok(Channel {
+        topic: topic.to_owned(),
+        message_encoding: WIRE_ENCODING.to_owned(),
+        metadata: BTreeMap::from([("source".to_owned(), "bus".to_owned())]),
+        schema: Some(Schema {
+            name: schema_name(topic)?.to_owned(),
+            encoding: WIRE_ENCODING.to_owned(),
+            data: schema_json(topic)?.to_string().into_bytes(),
+        }),
+    })
+}
+
 /// Compression of chunks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Compression {
