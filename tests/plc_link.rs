@@ -80,34 +80,51 @@ fn spawn_monitor(
     (monitor, addr, watchdog)
 }
 
-/// Runs the simulated PLC: N telegrams of the test's twist with the faults of PLAN, to `to`;
-/// returns its JSON summary.
-fn mock_plc(domain: Option<&str>, to: &str) -> serde_json::Value {
-    let faults: Vec<String> = PLAN.iter().map(|(i, f)| format!("{f}@{i}")).collect();
+/// Runs `agvloc [--domain D] mock plc --to TO ARGS… --json` and returns its JSON summary.
+fn run_mock_plc(domain: Option<&str>, to: &str, args: &[&str]) -> serde_json::Value {
     let mut c = Command::new(env!("CARGO_BIN_EXE_agvloc"));
     if let Some(d) = domain {
         c.args(["--domain", d]);
     }
     let out = c
-        .args([
-            "mock",
-            "plc",
-            "--to",
-            to,
+        .args(["mock", "plc", "--to", to])
+        .args(args)
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Runs the simulated PLC: N telegrams of the test's twist with the faults of PLAN, to `to`;
+/// returns its JSON summary.
+fn mock_plc(domain: Option<&str>, to: &str) -> serde_json::Value {
+    let faults: Vec<String> = PLAN.iter().map(|(i, f)| format!("{f}@{i}")).collect();
+    let count = N.to_string();
+    let faults = faults.join(",");
+    run_mock_plc(
+        domain,
+        to,
+        &[
             "--count",
-            &N.to_string(),
+            &count,
             "--rate-hz",
             "0",
-        ])
-        .args([
             "--twist",
             "0.3,0.05,2.5",
             "--faults",
-            &faults.join(","),
-            "--json",
-        ])
-        .output()
-        .unwrap();
+            &faults,
+        ],
+    )
+}
+
+/// Waits for a child that prints one JSON object, requires success, and returns the object.
+fn exit_json(child: std::process::Child) -> serde_json::Value {
+    let out = child.wait_with_output().unwrap();
     assert!(
         out.status.success(),
         "{}",
@@ -137,9 +154,7 @@ fn run(scheme: &str) -> serde_json::Value {
     );
 
     mock_plc(None, &format!("{scheme}://{addr}"));
-    let out = monitor.wait_with_output().unwrap();
-    assert!(out.status.success());
-    serde_json::from_slice(&out.stdout).unwrap()
+    exit_json(monitor)
 }
 
 /// What the simulated PLC puts in every telegram: the inverse kinematics of the test's twist.
@@ -253,8 +268,7 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
     assert_eq!(sent["chunks_sent"], chunks);
     // The recorder ends once it has every datagram; the monitor (a long-running node) is then
     // stopped, after its wheels were taken from the bus (while it lives).
-    let rec = recorder.wait_with_output().unwrap();
-    assert!(rec.status.success());
+    let rec = exit_json(recorder);
     // The node published one plc/wheels message per valid telegram (44: bus sequence numbers
     // 0..=43). A burst of 44 exceeds the topic's buffer of 32, so the subscriber keeps the
     // newest ones (safe overflow): every one of those must be valid and exact.
@@ -286,7 +300,6 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
     }
     let _ = monitor.kill();
     let _ = monitor.wait();
-    let rec: serde_json::Value = serde_json::from_slice(&rec.stdout).unwrap();
     assert_eq!(rec["topics"]["raw/plc"], chunks);
 
     let out = agvloc()
@@ -322,25 +335,13 @@ fn tcp_receiver_takes_the_plc_back_after_it_reconnects() {
     );
     for _ in 0..2 {
         // Each connection's telegrams start at sequence 0 again: the receiver sees a restart.
-        let ok = Command::new(env!("CARGO_BIN_EXE_agvloc"))
-            .args([
-                "mock",
-                "plc",
-                "--to",
-                &format!("tcp://{addr}"),
-                "--count",
-                "10",
-                "--rate-hz",
-                "0",
-            ])
-            .stderr(Stdio::null())
-            .status()
-            .unwrap();
-        assert!(ok.success());
+        run_mock_plc(
+            None,
+            &format!("tcp://{addr}"),
+            &["--count", "10", "--rate-hz", "0"],
+        );
     }
-    let out = monitor.wait_with_output().unwrap();
-    assert!(out.status.success());
-    let out: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let out = exit_json(monitor);
     assert_eq!(out["telegrams"].as_array().unwrap().len(), 20);
     assert_eq!(out["errors"]["crc"], 0);
 }
@@ -382,23 +383,12 @@ fn the_simulated_plc_follows_the_world_simulator() {
         ],
         Stdio::piped(),
     );
-    let ok = Command::new(env!("CARGO_BIN_EXE_agvloc"))
-        .args([
-            "mock",
-            "plc",
-            "--to",
-            &format!("tcp://{addr}"),
-            "--count",
-            "550",
-        ])
-        .args(["--rate-hz", "0", "--path", "fig15"])
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(ok.success());
-    let out = monitor.wait_with_output().unwrap();
-    assert!(out.status.success());
-    let out: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    run_mock_plc(
+        None,
+        &format!("tcp://{addr}"),
+        &["--count", "550", "--rate-hz", "0", "--path", "fig15"],
+    );
+    let out = exit_json(monitor);
     let path = agvloc_mocks::world::Trajectory::paper_fig15();
     let telegrams = out["telegrams"].as_array().unwrap();
     assert_eq!(telegrams.len(), 550);
