@@ -16,8 +16,12 @@ use nalgebra::{Matrix3, Vector3};
 /// Settings of the estimator.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EstimatorConfig {
-    /// Process noise: standard deviation per √second of x, y (m) and yaw (rad). The paper's
-    /// R_w of 2 mm / 2 mm / 0.002 rad per 0.1 s step is 0.0063 per √s.
+    /// Process noise: standard deviation per √second of x, y (m) and yaw (rad). The default
+    /// comes from the sensors' error budget: a four-wheel-steering twist from four wheels at
+    /// 3 mm/s + 0.5 % speed noise per 0.1 s telegram is good to about 2.3 mm/s, 0.7 mm per √s,
+    /// rounded up to 1 mm/√s for what is not modelled; the IMU's 0.038 °/s per 60 Hz sample is
+    /// 0.09 mrad/√s, rounded up to 0.2 mrad/√s. (The paper's R_w of 2 mm / 2 mm / 0.002 rad per
+    /// 0.1 s step would be 6.3 mm and 6.3 mrad per √s.)
     pub process_sd_per_sqrt_s: [f64; 3],
     /// How long events are kept for late measurements, seconds (≥ the largest vision lag).
     pub history_s: f64,
@@ -32,19 +36,23 @@ pub struct EstimatorConfig {
     pub lost_position_sd_m: f64,
     /// The IMU's yaw rate replaces the odometry's if it is younger than this, seconds.
     pub imu_fresh_s: f64,
+    /// Time constant of the IMU bias estimate, seconds (0: no bias estimate). While the
+    /// odometry reports standstill (all wheels exactly still), the IMU's yaw rate is its bias;
+    /// the estimate follows it with this time constant and is subtracted from every rate.
+    pub imu_bias_tau_s: f64,
 }
 
 impl Default for EstimatorConfig {
     fn default() -> Self {
-        let per_step = 0.002 / 0.1f64.sqrt();
         Self {
-            process_sd_per_sqrt_s: [per_step, per_step, per_step],
+            process_sd_per_sqrt_s: [0.001, 0.001, 0.0002],
             history_s: 2.0,
             gate_chi2: 16.27,
             tracking_s: 1.0,
             lost_after_s: 5.0,
             lost_position_sd_m: 0.05,
             imu_fresh_s: 0.1,
+            imu_bias_tau_s: 2.0,
         }
     }
 }
@@ -117,6 +125,8 @@ pub struct Estimate {
     pub validity: Validity,
     /// Age of the last vision fix used, ns (`None`: none yet).
     pub age_of_last_fix_ns: Option<u64>,
+    /// The IMU yaw-rate bias estimate, rad/s.
+    pub imu_bias_radps: f64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -125,6 +135,7 @@ struct Snapshot {
     t_ns: u64,
     twist: Twist,
     imu_rate: Option<(u64, f64)>,
+    imu_bias: f64,
     last_fix_ns: Option<u64>,
 }
 
@@ -150,6 +161,7 @@ impl Estimator {
                 t_ns: 0,
                 twist: Twist::default(),
                 imu_rate: None,
+                imu_bias: 0.0,
                 last_fix_ns: None,
             },
             stats: EstimatorStats::default(),
@@ -177,7 +189,7 @@ impl Estimator {
         let mut twist = s.twist;
         if let Some((t_imu, w)) = s.imu_rate {
             if (t_ns.saturating_sub(t_imu) as f64) * 1e-9 <= self.config.imu_fresh_s {
-                twist.omega_radps = w;
+                twist.omega_radps = w - s.imu_bias;
             }
         }
         let sd = self.config.process_sd_per_sqrt_s.map(|v| v * dt.sqrt());
@@ -189,7 +201,17 @@ impl Estimator {
         self.predict_to(s, t_ns)?;
         match *input {
             Input::Twist(t) => s.twist = t,
-            Input::YawRate(w) => s.imu_rate = Some((t_ns, w)),
+            Input::YawRate(w) => {
+                let tau = self.config.imu_bias_tau_s;
+                if tau > 0.0 && s.twist == Twist::default() {
+                    if let Some((t0, _)) = s.imu_rate {
+                        let dt =
+                            (t_ns.saturating_sub(t0) as f64 * 1e-9).min(self.config.imu_fresh_s);
+                        s.imu_bias += (w - s.imu_bias) * (dt / tau).min(1.0);
+                    }
+                }
+                s.imu_rate = Some((t_ns, w));
+            }
             Input::Vision { pose, cov } => {
                 let Some(sqrt_r) = cov.cholesky().map(|c| c.l()) else {
                     self.stats.bad_vision += 1;
@@ -295,6 +317,7 @@ impl Estimator {
             twist: s.twist,
             validity,
             age_of_last_fix_ns: age,
+            imu_bias_radps: s.imu_bias,
         })
     }
 }
@@ -437,5 +460,53 @@ mod tests {
         e.add(100 * MS, vision(0.1, 0.0)).unwrap(); // 3.8 s late: beyond the history
         assert_eq!(e.stats().too_old, 1);
         assert!(wrap(est.pose[2] - truth(0.2)[2]).abs() < 0.01);
+    }
+
+    #[test]
+    fn the_imu_bias_is_learnt_at_standstill_and_taken_off_the_rate() {
+        let bias = 0.02f64.to_radians();
+        let mut e = Estimator::new(EstimatorConfig::default());
+        let cov = Matrix3::identity() * 1e-6;
+        e.add(
+            0,
+            Input::Vision {
+                pose: Vector3::zeros(),
+                cov,
+            },
+        )
+        .unwrap();
+        e.add(0, Input::Twist(Twist::default())).unwrap();
+        // 10 s still: the IMU reads only its bias.
+        for k in 1..600u64 {
+            e.add(k * 1_000_000_000 / 60, Input::YawRate(bias)).unwrap();
+        }
+        let est = e.estimate(9_990 * MS).unwrap();
+        // (While it is learnt, the yaw drifts by ∫ bias·e^(−t/τ) dt = bias·τ.)
+        let yaw0 = est.pose[2];
+        // Five time constants: within e⁻⁵ = 0.7 %.
+        assert!(
+            (est.imu_bias_radps - bias).abs() < 0.01 * bias,
+            "{}",
+            est.imu_bias_radps
+        );
+        // The rate is then taken off: 5 s of turning at 0.1 rad/s measured with the bias.
+        let turn = Twist {
+            omega_radps: 0.1,
+            ..Twist::default()
+        };
+        e.add(10_000 * MS, Input::Twist(turn)).unwrap();
+        for k in 600..=900u64 {
+            e.add(k * 1_000_000_000 / 60, Input::YawRate(0.1 + bias))
+                .unwrap();
+        }
+        let est = e.estimate(15_000 * MS).unwrap();
+        // (The uncorrected bias would be 1.7e-3 rad off by now.)
+        assert!(
+            (est.pose[2] - yaw0 - 0.5).abs() < 1e-4,
+            "{}",
+            est.pose[2] - yaw0
+        );
+        // Moving, the bias estimate is left alone.
+        assert!((est.imu_bias_radps - bias).abs() < 0.01 * bias);
     }
 }

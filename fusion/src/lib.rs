@@ -5,5 +5,9 @@
 pub mod estimator;
 pub mod kinematics;
 pub mod motion;
+pub mod mounting;
+pub mod node;
+pub mod paper;
 pub mod sr_cdkf;
+pub mod twist_log;
 pub mod vlpo;

@@ -1,0 +1,227 @@
+//! The fusion node's logic, without the bus: messages in (odometry twists, IMU yaw rates,
+//! vision poses of the rotation centre), poses of the control centre out at a fixed rate of
+//! message time. The bus node and the simulator both run this, so that the same messages
+//! always give the same poses.
+//!
+//! Timing rules:
+//! - A PLC telegram's speeds are the wheels' mean over the interval since the previous telegram
+//!   (encoder counts per interval): its twist is applied from the previous telegram's time.
+//! - Vision is applied at its exposure time, however late it arrives (the estimator's history).
+//! - The output clock is the newest odometry or IMU time: an output is due each time it
+//!   crosses the next multiple of the output period.
+
+use crate::estimator::{Estimate, Estimator, EstimatorConfig, Input};
+use crate::kinematics::Twist;
+use crate::mounting::Mounting;
+use crate::sr_cdkf::FilterError;
+use nalgebra::{Matrix3, Vector3};
+
+/// A message for the node.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Message {
+    /// A body twist from a PLC telegram sampled at `t_ns`.
+    Twist {
+        /// The telegram's time, ns.
+        t_ns: u64,
+        /// The twist.
+        twist: Twist,
+    },
+    /// An IMU yaw rate sampled at `t_ns`.
+    YawRate {
+        /// Sample time, ns.
+        t_ns: u64,
+        /// Rate, rad/s.
+        omega_radps: f64,
+    },
+    /// A vision pose of the rotation centre exposed at `t_ns`.
+    Vision {
+        /// Exposure time, ns.
+        t_ns: u64,
+        /// `[x, y, θ]` of the rotation centre.
+        pose: Vector3<f64>,
+        /// Its covariance.
+        cov: Matrix3<f64>,
+    },
+}
+
+/// Settings of the node.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NodeConfig {
+    /// The estimator's settings.
+    pub estimator: EstimatorConfig,
+    /// Where the rotation centre sits on the AGV.
+    pub mounting: Mounting,
+    /// Output period, ns (0: an output for every odometry or IMU message).
+    pub output_period_ns: u64,
+}
+
+/// Counters of the node.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct NodeStats {
+    /// Messages taken.
+    pub messages: u64,
+    /// Poses put out.
+    pub outputs: u64,
+    /// Messages the filter refused with an error.
+    pub errors: u64,
+}
+
+/// The node.
+#[derive(Debug, Clone)]
+pub struct FusionCore {
+    config: NodeConfig,
+    estimator: Estimator,
+    previous_telegram_ns: Option<u64>,
+    clock_ns: Option<u64>,
+    next_output_ns: u64,
+    stats: NodeStats,
+}
+
+impl FusionCore {
+    /// A node with no estimate yet.
+    pub fn new(config: NodeConfig) -> Self {
+        Self {
+            estimator: Estimator::new(config.estimator),
+            config,
+            previous_telegram_ns: None,
+            clock_ns: None,
+            next_output_ns: 0,
+            stats: NodeStats::default(),
+        }
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> NodeStats {
+        self.stats
+    }
+
+    /// The estimator's counters.
+    pub fn estimator(&self) -> &Estimator {
+        &self.estimator
+    }
+
+    /// Takes a message; returns a pose when one is due (none before the first vision fix).
+    pub fn push(&mut self, m: Message) -> Result<Option<Estimate>, FilterError> {
+        self.stats.messages += 1;
+        let (t_event, input, clock) = match m {
+            Message::Twist { t_ns, twist } => {
+                // Refuse to go back in time for a telegram older than the last one.
+                let start = match self.previous_telegram_ns {
+                    Some(p) if p < t_ns => p,
+                    _ => t_ns,
+                };
+                self.previous_telegram_ns =
+                    Some(self.previous_telegram_ns.map_or(t_ns, |p| p.max(t_ns)));
+                (start, Input::Twist(twist), Some(t_ns))
+            }
+            Message::YawRate { t_ns, omega_radps } => {
+                (t_ns, Input::YawRate(omega_radps), Some(t_ns))
+            }
+            Message::Vision { t_ns, pose, cov } => {
+                let (pose, cov) = self.config.mounting.to_control_centre(&pose, &cov);
+                (t_ns, Input::Vision { pose, cov }, None)
+            }
+        };
+        if let Err(e) = self.estimator.add(t_event, input) {
+            self.stats.errors += 1;
+            return Err(e);
+        }
+        let Some(c) = clock else {
+            return Ok(None);
+        };
+        let now = self.clock_ns.map_or(c, |k| k.max(c));
+        self.clock_ns = Some(now);
+        if now < self.next_output_ns {
+            return Ok(None);
+        }
+        let period = self.config.output_period_ns;
+        self.next_output_ns = match now.checked_div(period) {
+            Some(k) => (k + 1) * period,
+            None => now + 1,
+        };
+        let e = self.estimator.estimate(now)?;
+        if e.validity == crate::estimator::Validity::Initialising {
+            return Ok(None);
+        }
+        self.stats.outputs += 1;
+        Ok(Some(e))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(period_ns: u64) -> NodeConfig {
+        NodeConfig {
+            estimator: EstimatorConfig::default(),
+            mounting: Mounting::forward(2.0),
+            output_period_ns: period_ns,
+        }
+    }
+
+    #[test]
+    fn outputs_come_at_the_period_of_message_time_and_describe_the_control_centre() {
+        let mut n = FusionCore::new(config(100_000_000));
+        let cov = Matrix3::identity() * 1e-6;
+        // The rotation centre 2 m ahead of a control centre at the origin facing +y.
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        n.push(Message::Vision {
+            t_ns: 0,
+            pose: Vector3::new(0.0, 2.0, half_pi),
+            cov,
+        })
+        .unwrap();
+        let mut outs = Vec::new();
+        for k in 1..=60u64 {
+            let t_ns = k * 1_000_000_000 / 60;
+            if let Some(e) = n
+                .push(Message::YawRate {
+                    t_ns,
+                    omega_radps: 0.0,
+                })
+                .unwrap()
+            {
+                outs.push(e);
+            }
+        }
+        // One second of IMU at 60 Hz: the first sample, then one at each 0.1 s to 1 s.
+        assert_eq!(outs.len(), 11);
+        let times: Vec<u64> = outs.iter().map(|e| e.t_ns).collect();
+        assert_eq!(
+            times[1..],
+            (1..=10).map(|k| k * 100_000_000).collect::<Vec<_>>()[..]
+        );
+        assert!(outs.iter().all(|e| e.pose.fixed_rows::<2>(0).norm() < 1e-9));
+        assert!((outs[0].pose[2] - half_pi).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_telegrams_twist_covers_the_interval_before_it() {
+        // Telegrams at 0 and 0.1 s, the second saying 1 m/s: the AGV moved 0.1 m by 0.1 s.
+        let mut n = FusionCore::new(config(0));
+        n.push(Message::Vision {
+            t_ns: 0,
+            pose: Vector3::new(2.0, 0.0, 0.0),
+            cov: Matrix3::identity() * 1e-8,
+        })
+        .unwrap();
+        let v = |vx| Twist {
+            vx_mps: vx,
+            ..Twist::default()
+        };
+        n.push(Message::Twist {
+            t_ns: 0,
+            twist: v(0.0),
+        })
+        .unwrap();
+        let e = n
+            .push(Message::Twist {
+                t_ns: 100_000_000,
+                twist: v(1.0),
+            })
+            .unwrap()
+            .unwrap();
+        assert!((e.pose[0] - 0.1).abs() < 1e-6, "{}", e.pose);
+    }
+}
