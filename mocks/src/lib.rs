@@ -10,5 +10,7 @@ pub mod platform;
 pub mod plc;
 pub mod pty;
 pub mod replay;
+pub mod sensors;
 pub mod serial_device;
+pub mod sim;
 pub mod world;

@@ -86,6 +86,24 @@ impl Trajectory {
         }
     }
 
+    /// The same path after `settle_s` seconds of standstill at its start (the time an AGV
+    /// stands after power-up while its estimators initialise).
+    pub fn delayed(mut self, settle_s: f64) -> Self {
+        for s in &mut self.segments {
+            s.t0_s += settle_s;
+            s.t1_s += settle_s;
+        }
+        self.segments.insert(
+            0,
+            Segment {
+                t0_s: 0.0,
+                t1_s: settle_s,
+                twist: Twist::default(),
+            },
+        );
+        self
+    }
+
     /// Its duration, seconds.
     pub fn duration_s(&self) -> f64 {
         self.segments.last().map_or(0.0, |s| s.t1_s)

@@ -1,0 +1,526 @@
+//! The simulated hall's sensors: what the camera (through vision), the PLC's odometry, the IMU
+//! and the platform report while the AGV follows a [`Trajectory`]. Every noise and error model
+//! is stated here with where its values come from; `docs/accuracy.md` has the table. None of
+//! them is chosen for how an estimator does on it.
+//!
+//! Vision is modelled (the fast default): each camera frame gives the pose of the camera's
+//! rotation centre `[x, y, θ]` with the error the paper measured. The error has four parts:
+//!
+//! - **Size and shape** (paper Fig. 10–11, Eq. 10–11): an ellipse with its major axis along the
+//!   line of sight (depth is what PnP sees worst). Its semi-axes grow with the distance d and the
+//!   view angle α as Eq. 11 fits them, normalised so that the major semi-axis is the 2 mm the
+//!   paper measured at 6 m head-on (Fig. 10). Eq. 11 is a fit and falls to zero near 4.2 m; below
+//!   that the semi-axes follow PnP's physics instead, depth ∝ d² and lateral ∝ d, through the same
+//!   6 m values. Yaw: 0.02° at 6 m (Fig. 10), ∝ d.
+//! - **Vibration, correlated in time**: the paper traces the jitter of Fig. 10 to the AGV's
+//!   vibration. Half the variance is white (blob-centre noise), half a first-order Gauss–Markov
+//!   process with a 0.1 s correlation time (structural vibration around 1.6 Hz and below; an
+//!   assumption, the paper gives no spectrum).
+//! - **Calibration residuals**, fixed per seed: focal length 0.02 % and principal point 0.3 px
+//!   (σ, a careful OpenCV calibration), which bias the pose along and across the line of sight
+//!   in proportion to d; the rotation centre's place on the AGV 0.5 mm (σ, the control-centre
+//!   calibration of SPEC §3.6).
+//! - **The platform angle**, read to 0.01° (its step): the quantisation error enters the yaw.
+//!
+//! Vision sees the target at 3.5–10 m and within ±45° of its normal, except during occlusions.
+
+use crate::world::{Trajectory, TruthSample};
+use agvloc_fusion::kinematics::{Geometry, Twist};
+use agvloc_fusion::mounting::Mounting;
+use nalgebra::{Matrix2, Matrix3, Rotation2, Vector2, Vector3};
+use rand_chacha::rand_core::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal, StandardUniform};
+
+/// The sensors' error models. `Default` is the documented model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SensorModel {
+    /// Camera frame rate, Hz (the paper's camera; it could process 5 Hz of it).
+    pub camera_hz: f64,
+    /// Vision's major (depth) semi-axis at 6 m head-on, m (paper Fig. 10: 2 mm).
+    pub vision_major_6m_m: f64,
+    /// Vision's yaw standard deviation at 6 m, rad (paper Fig. 10: 0.02°).
+    pub vision_yaw_6m_rad: f64,
+    /// Fraction of the vision variance that is white; the rest is vibration.
+    pub vision_white_fraction: f64,
+    /// Correlation time of the vibration, s.
+    pub vibration_tau_s: f64,
+    /// Focal length calibration residual, relative σ.
+    pub focal_rel_sd: f64,
+    /// Principal point calibration residual σ, px; and the focal length in px to scale it.
+    pub principal_point_sd_px: f64,
+    /// The camera's focal length, px (SPEC §5's camera.toml).
+    pub focal_px: f64,
+    /// Rotation-centre placement residual σ per axis, m.
+    pub mounting_sd_m: f64,
+    /// The platform's angle step, rad (0.01°).
+    pub platform_step_rad: f64,
+    /// Valid camera–target distances, m.
+    pub range_m: (f64, f64),
+    /// Largest view angle off the target's normal, rad.
+    pub max_view_rad: f64,
+    /// Odometry rate, Hz (the PLC telegram, paper: 10 Hz).
+    pub odometry_hz: f64,
+    /// Wheel speed noise σ: a floor (m/s) plus a fraction of the speed. Still wheels read 0.
+    pub wheel_speed_sd: (f64, f64),
+    /// Per-wheel speed scale error σ (tyre wear and load), relative, fixed per seed.
+    pub wheel_scale_sd: f64,
+    /// Steering angle noise σ per sample, and per-wheel fixed offset σ, rad.
+    pub steer_sd_rad: (f64, f64),
+    /// Slip: mean driving time between slips, s; their duration, s; the slipping wheel's speed
+    /// excess, relative.
+    pub slip: (f64, f64, f64),
+    /// IMU rate, Hz (paper: 60 Hz).
+    pub imu_hz: f64,
+    /// Gyro noise density, rad/s/√Hz (Xsens MTi-630 datasheet: 0.007 °/s/√Hz), and the
+    /// bandwidth it is sampled over, Hz.
+    pub gyro_noise: (f64, f64),
+    /// Gyro turn-on bias σ, rad/s, fixed per seed.
+    pub gyro_bias_sd_radps: f64,
+    /// Gyro in-run bias instability σ, rad/s (MTi-630: 8 °/h), and its correlation time, s.
+    pub gyro_bias_walk: (f64, f64),
+    /// Platform angle report rate, Hz (paper: 10 Hz).
+    pub platform_hz: f64,
+}
+
+impl Default for SensorModel {
+    fn default() -> Self {
+        let deg = std::f64::consts::PI / 180.0;
+        Self {
+            camera_hz: 25.0,
+            vision_major_6m_m: 0.002,
+            vision_yaw_6m_rad: 0.02 * deg,
+            vision_white_fraction: 0.5,
+            vibration_tau_s: 0.1,
+            focal_rel_sd: 2e-4,
+            principal_point_sd_px: 0.3,
+            focal_px: 3826.0,
+            mounting_sd_m: 0.0005,
+            platform_step_rad: 0.01 * deg,
+            range_m: (3.5, 10.0),
+            max_view_rad: 45.0 * deg,
+            odometry_hz: 10.0,
+            // Assumptions (the paper gives no odometry figures): 3 mm/s + 0.5 % speed noise
+            // (encoder counts per 0.1 s), 0.2 % scale per wheel, steering 0.05° noise and
+            // 0.05° offset (14-bit absolute encoders), a 0.3 s, 3 % slip every 30 s of driving.
+            wheel_speed_sd: (0.003, 0.005),
+            wheel_scale_sd: 0.002,
+            steer_sd_rad: (0.05 * deg, 0.05 * deg),
+            slip: (30.0, 0.3, 0.03),
+            imu_hz: 60.0,
+            gyro_noise: (0.007 * deg, 30.0),
+            // Assumption: 0.05 °/s left after the IMU's own start-up.
+            gyro_bias_sd_radps: 0.05 * deg,
+            gyro_bias_walk: (8.0 / 3600.0 * deg, 100.0),
+            platform_hz: 10.0,
+        }
+    }
+}
+
+/// What a sensor reported.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Reading {
+    /// A camera frame through vision: the rotation centre's pose and the covariance vision
+    /// reports for it (the stationary noise, not the unknown calibration residuals).
+    Vision {
+        /// Frame number (25 Hz, counting frames the target was visible in or not).
+        frame: u64,
+        /// The rotation centre `[x, y, θ]`, θ the AGV's yaw.
+        pose: Vector3<f64>,
+        /// Its covariance.
+        cov: Matrix3<f64>,
+    },
+    /// The PLC's wheels, FL FR RL RR.
+    Wheels {
+        /// Steering angles, rad.
+        steer_rad: [f64; 4],
+        /// Wheel speeds, m/s.
+        speed_mps: [f64; 4],
+    },
+    /// The IMU's yaw rate, rad/s.
+    YawRate(f64),
+    /// The platform's angle, rad (quantised to its step).
+    Platform(f64),
+}
+
+/// A reading at the time of its physical event (exposure, sample), ns from the start.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Event {
+    /// Event time, ns.
+    pub t_ns: u64,
+    /// The reading.
+    pub reading: Reading,
+}
+
+/// A simulated run: ground truth at 1 ms and every sensor event in time order.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    /// Truth every millisecond from 0.
+    pub truth: Vec<TruthSample>,
+    /// The events, in event-time order.
+    pub events: Vec<Event>,
+    /// The rotation centre's place the system believes (nominal calibration).
+    pub mounting: Mounting,
+    /// The wheel geometry.
+    pub geometry: Geometry,
+}
+
+impl Recording {
+    /// The truth at `t_ns`, interpolated between the millisecond samples.
+    pub fn truth_at(&self, t_ns: u64) -> Vector3<f64> {
+        let k = (t_ns / 1_000_000) as usize;
+        let Some(a) = self.truth.get(k) else {
+            return self.truth.last().map_or(Vector3::zeros(), |s| s.pose);
+        };
+        let Some(b) = self.truth.get(k + 1) else {
+            return a.pose;
+        };
+        let f = (t_ns % 1_000_000) as f64 * 1e-6;
+        let d = b.pose - a.pose;
+        let dth = agvloc_fusion::sr_cdkf::wrap(d[2]);
+        Vector3::new(
+            a.pose[0] + f * d[0],
+            a.pose[1] + f * d[1],
+            agvloc_fusion::sr_cdkf::wrap(a.pose[2] + f * dth),
+        )
+    }
+}
+
+/// A first-order Gauss–Markov process of unit variance.
+#[derive(Debug, Clone, Copy)]
+struct GaussMarkov {
+    value: f64,
+    tau_s: f64,
+}
+
+impl GaussMarkov {
+    fn new(rng: &mut ChaCha8Rng, tau_s: f64) -> Self {
+        Self {
+            value: normal(rng),
+            tau_s,
+        }
+    }
+    fn step(&mut self, rng: &mut ChaCha8Rng, dt_s: f64) -> f64 {
+        let phi = (-dt_s / self.tau_s.max(1e-9)).exp();
+        self.value = phi * self.value + (1.0 - phi * phi).sqrt() * normal(rng);
+        self.value
+    }
+}
+
+fn normal(rng: &mut ChaCha8Rng) -> f64 {
+    StandardNormal.sample(rng)
+}
+
+fn uniform(rng: &mut ChaCha8Rng) -> f64 {
+    StandardUniform.sample(rng)
+}
+
+/// Eq. 11 of the paper: the ellipse's axes (as variances, in its units) at distance `d_m` and
+/// view angle `alpha`.
+pub fn eq11(d_m: f64, alpha: f64) -> (f64, f64) {
+    let (s, c) = alpha.sin_cos();
+    let qx = -0.05373 + 18.2 * (d_m - 12.29).exp() * ((10.0 * c).abs() + s.abs());
+    let qy = -0.01638 + 1.095 * (d_m - 9.598).exp() * (c.abs() + (10.0 * s).abs());
+    (qx, qy)
+}
+
+impl SensorModel {
+    /// Vision's standard deviations at distance `d_m` and view angle `alpha`: major (along the
+    /// line of sight) and minor semi-axes, m, and yaw, rad.
+    pub fn vision_sd(&self, d_m: f64, alpha: f64) -> (f64, f64, f64) {
+        let (qx6, qy6) = eq11(6.0, 0.0);
+        let minor_6m = self.vision_major_6m_m * (qy6 / qx6).sqrt();
+        let (qx, qy) = eq11(d_m, alpha);
+        let r = d_m / 6.0;
+        let major = (self.vision_major_6m_m * (qx.max(0.0) / qx6).sqrt())
+            .max(self.vision_major_6m_m * r * r);
+        let minor = (minor_6m * (qy.max(0.0) / qy6).sqrt()).max(minor_6m * r);
+        (major, minor, self.vision_yaw_6m_rad * r)
+    }
+}
+
+/// Where the target is and which way it faces.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Target {
+    /// Its centre, world, m.
+    pub centre_m: Vector2<f64>,
+    /// The direction of its normal (towards the hall), rad.
+    pub normal_rad: f64,
+}
+
+/// Simulates `trajectory` (with the target as given, occluded during `occlusions`, seconds)
+/// for `duration_s` seconds with the sensors of `model`, seeded.
+pub fn simulate(
+    trajectory: &Trajectory,
+    target: &Target,
+    occlusions: &[(f64, f64)],
+    duration_s: f64,
+    model: &SensorModel,
+    seed: u64,
+) -> Recording {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let geometry = Geometry::rectangle(4.0, 1.6).unwrap_or_else(|_| unreachable!());
+    let nominal = Mounting::forward(trajectory.camera_forward_m);
+    // Fixed per seed: calibration residuals, wheel scales and steering offsets, gyro bias.
+    let focal_err = model.focal_rel_sd * normal(&mut rng);
+    let pp_err = model.principal_point_sd_px * normal(&mut rng) / model.focal_px;
+    let actual = Mounting {
+        rotation_centre_body_m: nominal.rotation_centre_body_m
+            + Vector2::new(normal(&mut rng), normal(&mut rng)) * model.mounting_sd_m,
+    };
+    let scales: [f64; 4] = std::array::from_fn(|_| model.wheel_scale_sd * normal(&mut rng));
+    let offsets: [f64; 4] = std::array::from_fn(|_| model.steer_sd_rad.1 * normal(&mut rng));
+    let bias0 = model.gyro_bias_sd_radps * normal(&mut rng);
+
+    let mut tr = trajectory.clone();
+    if duration_s > tr.duration_s() {
+        tr.segments.push(crate::world::Segment {
+            t0_s: tr.duration_s(),
+            t1_s: duration_s,
+            twist: Twist::default(),
+        });
+    }
+    let truth: Vec<TruthSample> = tr
+        .sample(1e-3)
+        .into_iter()
+        .take_while(|s| s.t_s <= duration_s + 1e-9)
+        .collect();
+    let mut rec = Recording {
+        truth,
+        events: Vec::new(),
+        mounting: nominal,
+        geometry,
+    };
+    let twist_at = |t_s: f64| tr.twist_at(t_s);
+    let n = |hz: f64| (duration_s * hz).floor() as u64;
+
+    // Camera.
+    let mut vib = [0; 3].map(|_| GaussMarkov::new(&mut rng, model.vibration_tau_s));
+    let cam_dt = 1.0 / model.camera_hz;
+    for k in 0..=n(model.camera_hz) {
+        let t_s = k as f64 * cam_dt;
+        let t_ns = (t_s * 1e9).round() as u64;
+        let v: [f64; 3] = std::array::from_fn(|i| vib[i].step(&mut rng, cam_dt));
+        let white = [0; 3].map(|_| normal(&mut rng));
+        let pose = rec.truth_at(t_ns);
+        let rc = actual.to_rotation_centre(&pose);
+        let los = Vector2::new(rc[0], rc[1]) - target.centre_m;
+        let d = los.norm();
+        let bearing = los[1].atan2(los[0]);
+        let alpha = agvloc_fusion::sr_cdkf::wrap(bearing - target.normal_rad);
+        let occluded = occlusions.iter().any(|&(a, b)| t_s >= a && t_s < b);
+        if occluded
+            || d < model.range_m.0
+            || d > model.range_m.1
+            || alpha.abs() > model.max_view_rad
+        {
+            continue;
+        }
+        let (major, minor, yaw_sd) = model.vision_sd(d, alpha);
+        let w = model.vision_white_fraction.sqrt();
+        let c = (1.0 - model.vision_white_fraction).sqrt();
+        let e = |i: usize| w * white[i] + c * v[i];
+        let u = los / d;
+        let u_perp = Vector2::new(-u[1], u[0]);
+        let err = u * (major * e(0) + d * focal_err) + u_perp * (minor * e(1) + d * pp_err);
+        // The platform turns the camera to the target; its reading is quantised.
+        let platform = agvloc_fusion::sr_cdkf::wrap(bearing + std::f64::consts::PI - pose[2]);
+        let step = model.platform_step_rad;
+        let quant = (platform / step).round() * step - platform;
+        let yaw = pose[2] + yaw_sd * e(2) + pp_err - quant;
+        // Vision sees where the camera really is; the system's nominal mounting then carries
+        // the calibration residual into the control centre.
+        let seen = Vector3::new(rc[0] + err[0], rc[1] + err[1], yaw);
+        let rot = Rotation2::new(bearing).into_inner();
+        let c2 = rot * Matrix2::new(major * major, 0.0, 0.0, minor * minor) * rot.transpose();
+        let mut cov = Matrix3::zeros();
+        cov.fixed_view_mut::<2, 2>(0, 0).copy_from(&c2);
+        cov[(2, 2)] = yaw_sd * yaw_sd + step * step / 12.0;
+        rec.events.push(Event {
+            t_ns,
+            reading: Reading::Vision {
+                frame: k,
+                pose: seen,
+                cov,
+            },
+        });
+    }
+
+    // Odometry, offset from the camera's clock by 13 ms.
+    let mut slip_until = -1.0f64;
+    let mut slip_wheel = 0usize;
+    let odo_dt = 1.0 / model.odometry_hz;
+    for k in 0..=n(model.odometry_hz) {
+        let t_s = k as f64 * odo_dt + 0.013;
+        if t_s > duration_s {
+            break;
+        }
+        // Steering is read at the telegram's time; a wheel's speed is its encoder count over
+        // the telegram's interval (the mean speed over the last 0.1 s).
+        let twist = twist_at(t_s);
+        let mut cmds = geometry.wheel_commands(twist);
+        let steps = 20;
+        let mut mean = [0.0; 4];
+        let mut moving = false;
+        for j in 0..steps {
+            let tw = twist_at(t_s - odo_dt * (j as f64 + 0.5) / steps as f64);
+            moving |= tw != Twist::default();
+            // What each wheel rolled along its (present) heading.
+            for (i, w) in geometry.wheels.iter().enumerate() {
+                let vx = tw.vx_mps - tw.omega_radps * w.y_m;
+                let vy = tw.vy_mps + tw.omega_radps * w.x_m;
+                let (sd, cd) = cmds[i].0.sin_cos();
+                mean[i] += (vx * cd + vy * sd) / steps as f64;
+            }
+        }
+        for (c, m) in cmds.iter_mut().zip(mean) {
+            c.1 = m;
+        }
+        if moving && t_s >= slip_until && uniform(&mut rng) < odo_dt / model.slip.0 {
+            slip_until = t_s + model.slip.1;
+            slip_wheel = (uniform(&mut rng) * 4.0) as usize % 4;
+        }
+        let mut steer = [0.0; 4];
+        let mut speed = [0.0; 4];
+        for i in 0..4 {
+            let (a, s) = cmds[i];
+            steer[i] = a + offsets[i] + model.steer_sd_rad.0 * normal(&mut rng);
+            if moving {
+                let sd = model.wheel_speed_sd.0 + model.wheel_speed_sd.1 * s.abs();
+                let slip = if t_s < slip_until && i == slip_wheel {
+                    1.0 + model.slip.2
+                } else {
+                    1.0
+                };
+                speed[i] = s * (1.0 + scales[i]) * slip + sd * normal(&mut rng);
+            }
+        }
+        rec.events.push(Event {
+            t_ns: (t_s * 1e9).round() as u64,
+            reading: Reading::Wheels {
+                steer_rad: steer,
+                speed_mps: speed,
+            },
+        });
+    }
+
+    // IMU, offset by 5 ms.
+    let imu_dt = 1.0 / model.imu_hz;
+    let sd = model.gyro_noise.0 * model.gyro_noise.1.sqrt();
+    let mut walk = GaussMarkov::new(&mut rng, model.gyro_bias_walk.1);
+    for k in 0..=n(model.imu_hz) {
+        let t_s = k as f64 * imu_dt + 0.005;
+        if t_s > duration_s {
+            break;
+        }
+        let bias = bias0 + model.gyro_bias_walk.0 * walk.step(&mut rng, imu_dt);
+        let w = twist_at(t_s).omega_radps + bias + sd * normal(&mut rng);
+        rec.events.push(Event {
+            t_ns: (t_s * 1e9).round() as u64,
+            reading: Reading::YawRate(w),
+        });
+    }
+
+    // Platform.
+    let pf_dt = 1.0 / model.platform_hz;
+    for k in 0..=n(model.platform_hz) {
+        let t_ns = (k as f64 * pf_dt * 1e9).round() as u64;
+        let pose = rec.truth_at(t_ns);
+        let rc = actual.to_rotation_centre(&pose);
+        let bearing = (target.centre_m[1] - rc[1]).atan2(target.centre_m[0] - rc[0]);
+        let a = agvloc_fusion::sr_cdkf::wrap(bearing - pose[2]);
+        let step = model.platform_step_rad;
+        rec.events.push(Event {
+            t_ns,
+            reading: Reading::Platform((a / step).round() * step),
+        });
+    }
+    rec.events.sort_by_key(|e| e.t_ns);
+    rec
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn recording(seed: u64) -> Recording {
+        let tr = Trajectory::paper_fig15();
+        let target = Target {
+            centre_m: tr.target_m,
+            normal_rad: 0.0,
+        };
+        simulate(
+            &tr,
+            &target,
+            &[(30.0, 32.0)],
+            55.0,
+            &SensorModel::default(),
+            seed,
+        )
+    }
+
+    #[test]
+    fn the_vision_model_has_the_papers_size_and_growth() {
+        let m = SensorModel::default();
+        let (major, minor, yaw) = m.vision_sd(6.0, 0.0);
+        assert!((major - 0.002).abs() < 1e-12);
+        assert!((yaw - 0.02f64.to_radians()).abs() < 1e-12);
+        assert!(minor < major / 3.0, "depth is the worst axis: {minor}");
+        // Eq. 11 grows it with distance (beyond the d² law) and with the view angle.
+        let (far, _, _) = m.vision_sd(9.0, 0.0);
+        assert!(far > 0.002 * 2.25, "{far}");
+        let (_, oblique, _) = m.vision_sd(6.0, 40f64.to_radians());
+        assert!(oblique > minor * 2.0);
+        // Near, where Eq. 11's fit goes to zero, the physics floor holds.
+        let (near, _, _) = m.vision_sd(3.5, 0.0);
+        assert!((near - 0.002 * (3.5f64 / 6.0).powi(2)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn vision_errors_match_the_reported_covariance_and_are_correlated() {
+        let r = recording(7);
+        let mut n2 = Vec::new();
+        let mut errs = Vec::new();
+        for e in &r.events {
+            if let Reading::Vision { pose, cov, .. } = e.reading {
+                let truth = r.mounting.to_rotation_centre(&r.truth_at(e.t_ns));
+                let d = (pose - truth).fixed_rows::<2>(0).into_owned();
+                let c = cov.fixed_view::<2, 2>(0, 0).into_owned();
+                let m = (d.transpose() * c.try_inverse().unwrap() * d)[(0, 0)];
+                n2.push(m);
+                errs.push(d);
+            }
+        }
+        // 25 Hz, with 2 s occluded: 55·25 + 1 − 50 frames.
+        assert_eq!(errs.len(), 55 * 25 + 1 - 50);
+        // Mahalanobis² averages 2 (two dof), plus what the calibration residuals add.
+        let mean = n2.iter().sum::<f64>() / n2.len() as f64;
+        assert!((1.5..4.0).contains(&mean), "{mean}");
+        // Successive errors are correlated (vibration), not white; but not frozen.
+        let dm: Vec<_> = errs.windows(2).map(|w| w[1] - w[0]).collect();
+        let var_d = dm.iter().map(|d| d.norm_squared()).sum::<f64>() / dm.len() as f64;
+        let mean_e = errs.iter().sum::<Vector2<f64>>() / errs.len() as f64;
+        let var_e = errs
+            .iter()
+            .map(|e| (e - mean_e).norm_squared())
+            .sum::<f64>()
+            / errs.len() as f64;
+        // White noise would give var(Δ) = 2 var(e).
+        assert!(
+            var_d < 1.6 * var_e && var_d > 0.3 * var_e,
+            "{var_d} vs {var_e}"
+        );
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_recording_and_another_does_not() {
+        let (a, b, c) = (recording(1), recording(1), recording(2));
+        assert_eq!(a.events, b.events);
+        assert_ne!(a.events, c.events);
+        // The rates: camera 25 Hz (less 2 s), odometry 10 Hz, IMU 60 Hz, platform 10 Hz.
+        let count = |f: fn(&Reading) -> bool| a.events.iter().filter(|e| f(&e.reading)).count();
+        assert_eq!(count(|r| matches!(r, Reading::Wheels { .. })), 550);
+        assert_eq!(count(|r| matches!(r, Reading::YawRate(_))), 3300);
+        assert_eq!(count(|r| matches!(r, Reading::Platform(_))), 551);
+    }
+}
