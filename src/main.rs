@@ -40,6 +40,11 @@ enum Command {
     /// Simulated devices speaking the real protocols, for testing without hardware.
     #[command(subcommand)]
     Mock(cli::mock::MockCommand),
+    /// The main job: simulate the AGV, its sensors and the hall, run the paper's estimators
+    /// and agvloc's on the same data, and print how each did against the truth.
+    Sim(cli::sim::SimArgs),
+    /// The fusion node: odometry, IMU and vision poses from the bus in, `fusion/pose` out.
+    Fusion(cli::fusion::FusionArgs),
     /// Benchmarks of the hot paths.
     #[command(subcommand)]
     Bench(cli::bench::BenchCommand),
@@ -61,6 +66,8 @@ fn main() -> ExitCode {
         Command::Imu(a) => cli::devices::imu(&cli.global, a),
         Command::Plc(c) => cli::plc::run(&cli.global, c),
         Command::Mock(c) => cli::mock::run(c),
+        Command::Sim(a) => cli::sim::sim(&cli.global, a),
+        Command::Fusion(a) => cli::fusion::fusion(&cli.global, a),
         Command::Bench(c) => cli::bench::run(&cli.global, c),
         Command::BenchBusReceiver(a) => cli::bench::receiver(&cli.global, a),
     };

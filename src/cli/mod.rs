@@ -3,9 +3,13 @@
 pub mod bench;
 pub mod bus;
 pub mod devices;
+pub mod fusion;
 pub mod mock;
 pub mod plc;
 pub mod record;
+pub mod sim;
+pub mod simlive;
+pub mod simplot;
 
 use agvloc_bus::clock::{Clock, MonotonicClock};
 use agvloc_bus::{ipc, Bus};

@@ -1,0 +1,239 @@
+//! `agvloc fusion`: the fusion node. Subscribes `odometry/twist`, `imu/sample` and
+//! `vision/pose`, runs [`FusionCore`] (the estimator of SPEC §3.10–3.12) and publishes
+//! `fusion/pose` at a fixed rate of message time.
+//!
+//! Messages of the three topics are merged in the order they were published (their header's
+//! publish time, which a replay keeps), through a short reorder window, so that the same
+//! messages always give the same poses, live or replayed.
+
+use super::{live_bus, print_json, stop_requested, Global, HealthReporter};
+use agvloc_bus::payload::MsgHeader;
+use agvloc_bus::payload::{
+    FusionPose, OdometryTwist, VisionPose, STATE_DEAD_RECKONING, STATE_LOST, STATE_TRACKING,
+};
+use agvloc_bus::topic::{FusionPoseTopic, ImuSampleTopic, OdometryTwistTopic, VisionPoseTopic};
+use agvloc_fusion::estimator::{Estimate, EstimatorConfig, Validity};
+use agvloc_fusion::kinematics::Twist;
+use agvloc_fusion::mounting::Mounting;
+use agvloc_fusion::node::{FusionCore, Message, NodeConfig};
+use agvloc_plc::TWIST_INVALID;
+use anyhow::bail;
+use nalgebra::{Matrix3, Vector2, Vector3};
+use serde_json::json;
+use std::time::{Duration, Instant};
+
+/// Options of `agvloc fusion`.
+#[derive(Debug, clap::Args)]
+pub struct FusionArgs {
+    /// Output rate of `fusion/pose`, Hz (at least 10; up to the IMU's rate is useful).
+    #[arg(long, default_value_t = 10.0)]
+    rate_hz: f64,
+    /// The camera's rotation centre on the AGV, forward and left of the control centre, mm
+    /// (the control-centre calibration).
+    #[arg(long, default_value = "2830,0", value_name = "X_MM,Y_MM")]
+    rotation_centre_mm: String,
+    /// Stop after this many poses.
+    #[arg(long)]
+    count: Option<u64>,
+    /// At the end, print the counters as one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Parses "X,Y" millimetres into a mounting.
+pub fn parse_mounting(s: &str) -> anyhow::Result<Mounting> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [x, y] = parts[..] else {
+        bail!("--rotation-centre-mm wants X_MM,Y_MM, not `{s}`");
+    };
+    let num = |v: &str| -> anyhow::Result<f64> {
+        match v.parse::<f64>() {
+            Ok(n) if n.is_finite() && n.abs() < 20_000.0 => Ok(n / 1e3),
+            _ => bail!("--rotation-centre-mm: `{v}` is not a distance in mm within ±20 m"),
+        }
+    };
+    Ok(Mounting {
+        rotation_centre_body_m: Vector2::new(num(x)?, num(y)?),
+    })
+}
+
+fn matrix(c: &[f64; 9]) -> Matrix3<f64> {
+    Matrix3::from_row_slice(c)
+}
+
+fn row_major(m: &Matrix3<f64>) -> [f64; 9] {
+    std::array::from_fn(|i| m[(i / 3, i % 3)])
+}
+
+/// The node message of an `odometry/twist` (none if the twist is flagged invalid).
+pub fn twist_message(t_ns: u64, p: &OdometryTwist) -> Option<Message> {
+    (p.flags & TWIST_INVALID == 0).then_some(Message::Twist {
+        t_ns,
+        twist: Twist {
+            vx_mps: p.vx_mps,
+            vy_mps: p.vy_mps,
+            omega_radps: p.omega_radps,
+        },
+    })
+}
+
+/// The node message of a `vision/pose`.
+pub fn vision_message(t_ns: u64, p: &VisionPose) -> Message {
+    Message::Vision {
+        t_ns,
+        pose: Vector3::new(p.x_m, p.y_m, p.yaw_rad),
+        cov: matrix(&p.covariance),
+    }
+}
+
+/// The `vision/pose` payload of a rotation-centre pose.
+pub fn vision_payload(
+    pose: &Vector3<f64>,
+    cov: &Matrix3<f64>,
+    leds: u32,
+    frame: u32,
+) -> VisionPose {
+    VisionPose {
+        x_m: pose[0],
+        y_m: pose[1],
+        yaw_rad: pose[2],
+        covariance: row_major(cov),
+        reprojection_rms_px: 0.0,
+        leds_used: leds,
+        frame_seq: frame,
+    }
+}
+
+/// The `fusion/pose` payload of an estimate.
+pub fn pose_payload(e: &Estimate, leds_used: u32) -> FusionPose {
+    FusionPose {
+        x_m: e.pose[0],
+        y_m: e.pose[1],
+        yaw_rad: e.pose[2],
+        covariance: row_major(&e.cov),
+        vx_mps: e.twist.vx_mps,
+        vy_mps: e.twist.vy_mps,
+        omega_radps: e.twist.omega_radps,
+        age_of_last_fix_ns: e.age_of_last_fix_ns.unwrap_or(u64::MAX),
+        state: match e.validity {
+            Validity::Initialising => agvloc_bus::payload::STATE_INITIALISING,
+            Validity::Tracking => STATE_TRACKING,
+            Validity::DeadReckoning => STATE_DEAD_RECKONING,
+            Validity::Lost => STATE_LOST,
+        },
+        leds_used,
+    }
+}
+
+/// The node's settings for an output rate and mounting.
+pub fn node_config(rate_hz: f64, mounting: Mounting) -> NodeConfig {
+    NodeConfig {
+        estimator: EstimatorConfig::default(),
+        mounting,
+        output_period_ns: (1e9 / rate_hz).round() as u64,
+    }
+}
+
+/// Messages held until this much younger (publish time) than the newest, or the bus is idle.
+const REORDER_NS: u64 = 20_000_000;
+/// Idle time after which everything held is processed.
+const IDLE: Duration = Duration::from_millis(30);
+
+/// Runs the fusion node.
+pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
+    if !(a.rate_hz.is_finite() && (10.0..=1000.0).contains(&a.rate_hz)) {
+        bail!("--rate-hz must be between 10 and 1000, not {}", a.rate_hz);
+    }
+    let mounting = parse_mounting(&a.rotation_centre_mm)?;
+    let bus = live_bus(global, "fusion")?;
+    let twist_sub = bus.subscriber::<OdometryTwistTopic>()?;
+    let imu_sub = bus.subscriber::<ImuSampleTopic>()?;
+    let vision_sub = bus.subscriber::<VisionPoseTopic>()?;
+    let mut out = bus.publisher::<FusionPoseTopic>()?;
+    let mut health = HealthReporter::new(&bus, "fusion")?;
+    let mut core = FusionCore::new(node_config(a.rate_hz, mounting));
+    // (publish time, topic rank, seq) orders the merge.
+    let mut held: Vec<((u64, u8, u64), Message, u32)> = Vec::new();
+    let mut leds = 0u32;
+    let mut published = 0u64;
+    let mut skipped = 0u64;
+    let mut last_input = Instant::now();
+    let key = |h: &MsgHeader, rank: u8| (h.t_publish_ns, rank, h.seq);
+    'run: while !stop_requested() && a.count.is_none_or(|c| published < c) {
+        let mut got = false;
+        while let Some(m) = twist_sub.receive()? {
+            got = true;
+            match twist_message(m.header.t_event_ns, &m.payload) {
+                Some(msg) => held.push((key(&m.header, 0), msg, 0)),
+                None => skipped += 1,
+            }
+        }
+        while let Some(m) = imu_sub.receive()? {
+            got = true;
+            let msg = Message::YawRate {
+                t_ns: m.header.t_event_ns,
+                omega_radps: m.payload.yaw_rate_radps,
+            };
+            held.push((key(&m.header, 1), msg, 0));
+        }
+        while let Some(m) = vision_sub.receive()? {
+            got = true;
+            let msg = vision_message(m.header.t_event_ns, &m.payload);
+            held.push((key(&m.header, 2), msg, m.payload.leds_used));
+        }
+        if got {
+            last_input = Instant::now();
+        }
+        held.sort_by_key(|h| h.0);
+        let newest = held.last().map_or(0, |h| h.0 .0);
+        let idle = last_input.elapsed() >= IDLE;
+        let ready = if idle {
+            held.len()
+        } else {
+            held.partition_point(|h| h.0 .0 + REORDER_NS <= newest)
+        };
+        for (_, msg, n) in held.drain(..ready) {
+            if let Message::Vision { .. } = msg {
+                leds = n;
+            }
+            match core.push(msg) {
+                Ok(Some(e)) => {
+                    out.publish(e.t_ns, &pose_payload(&e, leds))?;
+                    published += 1;
+                    if a.count.is_some_and(|c| published >= c) {
+                        break 'run;
+                    }
+                }
+                Ok(None) => {}
+                Err(e) => tracing::warn!("fusion: {e}"),
+            }
+        }
+        let s = core.stats();
+        health.tick(
+            bus.clock().now_ns(),
+            true,
+            s.messages,
+            s.outputs,
+            s.errors + skipped,
+        )?;
+        if !got {
+            out.update_connections()?;
+            bus.wait(Duration::from_millis(1));
+        }
+    }
+    if a.json {
+        let s = core.stats();
+        let e = core.estimator().stats();
+        print_json(&json!({
+            "messages": s.messages,
+            "poses": published,
+            "errors": s.errors,
+            "invalid_twists": skipped,
+            "vision_rejected": e.rejected,
+            "late": e.late,
+            "duplicates": e.duplicates,
+            "too_old": e.too_old,
+        }))?;
+    }
+    Ok(())
+}

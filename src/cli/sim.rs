@@ -1,0 +1,236 @@
+//! `agvloc sim`: the simulated hall. Simulates the AGV on a scenario's path with the paper's
+//! sensors, runs four estimators on the same data and scores them against the ground truth
+//! (see `docs/accuracy.md`); or, with `--realtime`, plays the simulated devices onto the bus.
+
+use super::{print_json, Global};
+use agvloc_mocks::sensors::SensorModel;
+use agvloc_mocks::sim::{run, Report, Scenario, METHODS};
+use anyhow::{bail, Context};
+use serde_json::{json, Value};
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// How vision is simulated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum VisionMode {
+    /// The documented error model of the vision pose (fast).
+    Model,
+    /// Rendered LED frames through the vision library.
+    Render,
+}
+
+/// Options of `agvloc sim`.
+#[derive(Debug, clap::Args)]
+pub struct SimArgs {
+    /// The scenario: paper-kinematic (Fig. 15's path), paper-static (Table 1's 20 stations)
+    /// or target-loss (the camera blocked for 6 s while driving).
+    #[arg(long, default_value = "paper-kinematic")]
+    scenario: Scenario,
+    /// Seed of every random draw: the same seed gives the same result.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Seconds of the path to run (default: all of it; static: seconds per station).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// How vision is simulated.
+    #[arg(long, value_enum, default_value_t = VisionMode::Model)]
+    vision: VisionMode,
+    /// Write PNG plots (trajectory, errors over time, covariance ellipses) into this directory.
+    #[arg(long)]
+    plots: Option<PathBuf>,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    json: bool,
+    /// Publish the simulated devices and agvloc's fused pose on the bus at real-time pace,
+    /// as a live source for other nodes and the diagnostics.
+    #[arg(long)]
+    realtime: bool,
+}
+
+/// Runs `agvloc sim`.
+pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
+    if a.vision == VisionMode::Render {
+        bail!(
+            "--vision render needs the LED renderer and the vision library, which are not built \
+             yet; use --vision model"
+        );
+    }
+    if let Some(d) = a.duration {
+        if !(d.is_finite() && d > 0.0 && d <= 3600.0) {
+            bail!("--duration must be between 0 and 3600 s, not {d}");
+        }
+    }
+    if a.realtime {
+        return super::simlive::realtime(global, a.scenario, a.seed, a.duration);
+    }
+    let started = Instant::now();
+    let bar = if a.json {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(1000)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {percent}%")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_message(format!("simulating {}", a.scenario));
+    let report = run(
+        a.scenario,
+        a.seed,
+        a.duration,
+        &SensorModel::default(),
+        &mut |f| bar.set_position((f * 1000.0) as u64),
+    );
+    bar.finish_and_clear();
+    let runtime_s = started.elapsed().as_secs_f64();
+    let mut written = Vec::new();
+    if let Some(dir) = &a.plots {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create the plot directory {}", dir.display()))?;
+        written = super::simplot::plots(&report, dir)?;
+    }
+    if a.json {
+        let mut v = to_json(&report);
+        v["runtime_s"] = json!(runtime_s);
+        v["plots"] = json!(written
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>());
+        print_json(&v)
+    } else {
+        print!("{}", table(&report));
+        println!("runtime {runtime_s:.2} s");
+        for p in written {
+            println!("wrote {}", p.display());
+        }
+        Ok(())
+    }
+}
+
+fn num(v: f64) -> Value {
+    if v.is_finite() {
+        // Rounded to what is meaningful, so that the same seed prints the same bytes.
+        json!((v * 1e6).round() / 1e6)
+    } else {
+        Value::Null
+    }
+}
+
+/// The JSON contract of SPEC / the fusion issue (without `runtime_s`, which the caller adds).
+pub fn to_json(r: &Report) -> Value {
+    let mut methods = serde_json::Map::new();
+    for (name, m) in METHODS.iter().zip(&r.methods) {
+        methods.insert(
+            (*name).to_string(),
+            json!({
+                "position_rmse_mm": num(m.position_rmse_mm),
+                "position_max_mm": num(m.position_max_mm),
+                "yaw_rmse_deg": num(m.yaw_rmse_deg),
+                "output_rate_hz": num(m.output_rate_hz),
+            }),
+        );
+    }
+    let dead_reckoning = match &r.dead_reckoning {
+        Some(d) => json!({
+            "outage_s": num(d.outage_s),
+            "max_error_mm": num(d.max_error_mm),
+            "error_at_5s_mm": num(d.error_at_5s_mm),
+            "dead_reckoning_s": num(d.dead_reckoning_s),
+            "lost_s": num(d.lost_s),
+            "valid_past_limit": d.valid_past_limit,
+        }),
+        None => json!({"outage_s": 0.0, "max_error_mm": Value::Null}),
+    };
+    let mut v = json!({
+        "scenario": r.scenario.name(),
+        "seed": r.seed,
+        "duration_s": num(r.duration_s),
+        "methods": methods,
+        "dead_reckoning": dead_reckoning,
+        "output_rate_hz": num(r.methods[3].output_rate_hz),
+    });
+    if !r.stations.is_empty() {
+        v["stations"] = r
+            .stations
+            .iter()
+            .map(|s| {
+                let mut m = serde_json::Map::new();
+                for (name, e) in METHODS.iter().zip(&s.errors) {
+                    m.insert(
+                        (*name).to_string(),
+                        json!({"position_error_mm": num(e.0), "yaw_error_deg": num(e.1)}),
+                    );
+                }
+                json!({
+                    "x_mm": num(s.truth[0] * 1e3),
+                    "y_mm": num(s.truth[1] * 1e3),
+                    "yaw_deg": num(s.truth[2].to_degrees()),
+                    "distance_m": num(s.distance_m),
+                    "errors": m,
+                })
+            })
+            .collect();
+    }
+    v
+}
+
+/// The human-readable table.
+pub fn table(r: &Report) -> String {
+    let mut s = format!(
+        "agvloc sim: scenario {}, seed {}, {:.1} s simulated\n\n",
+        r.scenario, r.seed, r.duration_s
+    );
+    let static_ = !r.stations.is_empty();
+    if static_ {
+        s += "error of the mean pose at each of the 20 stations (the paper's Table 1)\n\n";
+        s += "station  distance_m";
+        for m in METHODS {
+            s += &format!("  {m:>15}");
+        }
+        s += "\n";
+        for (i, st) in r.stations.iter().enumerate() {
+            s += &format!("{:>7}  {:>10.2}", i + 1, st.distance_m);
+            for e in &st.errors {
+                s += &format!("  {:>6.2} mm {:>+6.3}°", e.0, e.1);
+            }
+            s += "\n";
+        }
+        s += "\n";
+    }
+    s += &format!(
+        "{:<13} {:>17} {:>16} {:>13} {:>10}\n",
+        "method",
+        if static_ {
+            "station_rms_mm"
+        } else {
+            "position_rmse_mm"
+        },
+        "position_max_mm",
+        "yaw_rmse_deg",
+        "rate_hz"
+    );
+    for (name, m) in METHODS.iter().zip(&r.methods) {
+        let rate = if static_ {
+            "-".to_string()
+        } else {
+            format!("{:.1}", m.output_rate_hz)
+        };
+        s += &format!(
+            "{:<13} {:>17.2} {:>16.2} {:>13.4} {:>10}\n",
+            name, m.position_rmse_mm, m.position_max_mm, m.yaw_rmse_deg, rate
+        );
+    }
+    if let Some(d) = &r.dead_reckoning {
+        s += &format!(
+            "\ntarget lost for {:.1} s: dead reckoning {:.2} s, max error {:.2} mm, \
+             error after 5 s {:.2} mm; then lost for {:.2} s ({} valid outputs past the limit)\n",
+            d.outage_s,
+            d.dead_reckoning_s,
+            d.max_error_mm,
+            d.error_at_5s_mm,
+            d.lost_s,
+            d.valid_past_limit
+        );
+    }
+    s
+}

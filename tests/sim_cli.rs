@@ -1,0 +1,122 @@
+//! `agvloc sim`, the main job, as a user runs it: the JSON contract, determinism, plots, bad
+//! arguments, and `--realtime` as a live source on the bus.
+
+// A test may panic: that is how it fails.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use common::{domain, Agvloc};
+use std::process::Command;
+
+fn sim(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_agvloc"))
+        .arg("sim")
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn sim_json(args: &[&str]) -> serde_json::Value {
+    let out = sim(&[args, &["--json"]].concat());
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(text.lines().count(), 1, "one JSON object: {text}");
+    serde_json::from_str(&text).unwrap()
+}
+
+#[test]
+fn the_json_contract_holds_and_the_same_seed_prints_the_same() {
+    let mut a = sim_json(&["--seed", "7"]);
+    let mut b = sim_json(&["--seed", "7"]);
+    assert!(a["runtime_s"].as_f64().unwrap() > 0.0);
+    a.as_object_mut().unwrap().remove("runtime_s");
+    b.as_object_mut().unwrap().remove("runtime_s");
+    assert_eq!(a, b);
+    assert_eq!(a["scenario"], "paper-kinematic");
+    assert_eq!(a["seed"], 7);
+    for m in ["vision_only", "srcdkf", "vlpo_srcdkf", "agvloc"] {
+        for k in ["position_rmse_mm", "position_max_mm", "yaw_rmse_deg"] {
+            let v = a["methods"][m][k].as_f64().unwrap();
+            assert!(v > 0.0 && v < 100.0, "{m}.{k} = {v}");
+        }
+    }
+    let rmse = |m: &str| a["methods"][m]["position_rmse_mm"].as_f64().unwrap();
+    assert!(rmse("agvloc") < rmse("vlpo_srcdkf") && rmse("vlpo_srcdkf") < rmse("srcdkf"));
+    assert_eq!(a["output_rate_hz"], 60.0);
+    assert_eq!(a["dead_reckoning"]["outage_s"], 0.0);
+    let c = sim_json(&["--seed", "8"]);
+    assert_ne!(a["methods"], c["methods"]);
+}
+
+#[test]
+fn target_loss_reports_dead_reckoning_and_static_reports_stations() {
+    let t = sim_json(&["--scenario", "target-loss"]);
+    let d = &t["dead_reckoning"];
+    assert_eq!(d["outage_s"], 6.0);
+    assert!(d["max_error_mm"].as_f64().unwrap() <= 10.0, "{d}");
+    assert!(d["lost_s"].as_f64().unwrap() > 0.9);
+    assert_eq!(d["valid_past_limit"], 0);
+    let s = sim_json(&["--scenario", "paper-static", "--duration", "3"]);
+    assert_eq!(s["stations"].as_array().unwrap().len(), 20);
+    assert!(s["methods"]["agvloc"]["position_rmse_mm"].as_f64().unwrap() < 3.0);
+}
+
+#[test]
+fn plots_are_written_as_png() {
+    let dir = std::env::temp_dir().join(format!("agvloc-plots-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let v = sim_json(&["--duration", "10", "--plots", dir.to_str().unwrap()]);
+    let plots = v["plots"].as_array().unwrap();
+    assert_eq!(plots.len(), 3);
+    for p in plots {
+        let bytes = std::fs::read(p.as_str().unwrap()).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+        assert!(bytes.len() > 10_000, "a plot, not an empty image");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_arguments_are_refused_clearly() {
+    for (args, says) in [
+        (&["--scenario", "nowhere"][..], "unknown scenario"),
+        (&["--duration=-3"][..], "--duration"),
+        (&["--duration", "0"][..], "--duration"),
+        (&["--vision", "render"][..], "renderer"),
+        (
+            &["--scenario", "paper-static", "--realtime"][..],
+            "driving scenario",
+        ),
+    ] {
+        let out = sim(args);
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
+}
+
+#[test]
+fn realtime_is_a_live_source_of_the_fused_pose() {
+    let d = domain("simlive");
+    let mut echo = Agvloc::spawn(
+        &d,
+        &["bus", "echo", "fusion/pose", "--count", "3", "--jsonl"],
+    );
+    // The echo may join after the first poses: it takes whatever comes next.
+    let mut live = Agvloc::spawn(&d, &["sim", "--realtime", "--duration", "1"]);
+    let mut last = 0;
+    for _ in 0..3 {
+        let m = echo.next_json();
+        let t = m["header"]["t_event_ns"].as_u64().unwrap();
+        assert!(t > last);
+        last = t;
+        assert_eq!(m["payload"]["state"], 1, "tracking: {m}");
+    }
+    assert!(echo.wait_success());
+    assert!(live.wait_success());
+}
