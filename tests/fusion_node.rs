@@ -41,7 +41,12 @@ fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
         mounting,
         output_period_ns: 100_000_000,
     });
-    let odometry = OdometryConfig::default();
+    // The twist of the wheels as they cross the bus (f32 degrees and speeds).
+    let odometry_twist = |steer_rad: [f64; 4], speed_mps: [f64; 4]| {
+        let steer = steer_rad.map(|r| f64::from(r.to_degrees() as f32).to_radians());
+        let speed = speed_mps.map(|s| f64::from(s as f32));
+        solve(&rec.geometry, steer, speed, &OdometryConfig::default()).twist
+    };
     // Base time: the bus carries host times; any offset works, the node only differences.
     let base = 1_000_000_000_000u64;
     let mut slices: Vec<Vec<(u64, Reading)>> = Vec::new();
@@ -58,16 +63,10 @@ fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
             Reading::Wheels {
                 steer_rad,
                 speed_mps,
-            } => {
-                // The node gets f32 degrees and speeds through the bus.
-                let steer = steer_rad.map(|r| f64::from(r.to_degrees() as f32).to_radians());
-                let speed = speed_mps.map(|s| f64::from(s as f32));
-                let o = solve(&rec.geometry, steer, speed, &odometry);
-                Message::Twist {
-                    t_ns,
-                    twist: o.twist,
-                }
-            }
+            } => Message::Twist {
+                t_ns,
+                twist: odometry_twist(steer_rad, speed_mps),
+            },
             Reading::YawRate(w) => Message::YawRate {
                 t_ns,
                 omega_radps: w,
@@ -102,20 +101,14 @@ fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
                     steer_rad,
                     speed_mps,
                 } => {
-                    let steer = steer_rad.map(|r| f64::from(r.to_degrees() as f32).to_radians());
-                    let speed = speed_mps.map(|s| f64::from(s as f32));
-                    let o = solve(&rec.geometry, steer, speed, &odometry);
-                    twist
-                        .publish(
-                            *t_ns,
-                            &OdometryTwist {
-                                vx_mps: o.twist.vx_mps,
-                                vy_mps: o.twist.vy_mps,
-                                omega_radps: o.twist.omega_radps,
-                                ..OdometryTwist::default()
-                            },
-                        )
-                        .unwrap();
+                    let o = odometry_twist(steer_rad, speed_mps);
+                    let p = OdometryTwist {
+                        vx_mps: o.vx_mps,
+                        vy_mps: o.vy_mps,
+                        omega_radps: o.omega_radps,
+                        ..OdometryTwist::default()
+                    };
+                    twist.publish(*t_ns, &p).unwrap();
                 }
                 Reading::YawRate(w) => {
                     imu.publish(

@@ -160,7 +160,8 @@ fn metrics(outputs: &[&Output], duration_s: f64) -> Metrics {
 pub struct DeadReckoning {
     /// The outage, s.
     pub outage_s: f64,
-    /// Largest error while reporting `dead_reckoning`, mm.
+    /// Largest error of the valid outputs during the outage (still `tracking` in its first
+    /// second, then `dead_reckoning`), mm.
     pub max_error_mm: f64,
     /// Error 5 s into the outage, mm.
     pub error_at_5s_mm: f64,
@@ -530,12 +531,12 @@ fn dead_reckoning(outputs: &[Output], outage: (f64, f64)) -> DeadReckoning {
             continue;
         }
         match o.validity {
-            Validity::DeadReckoning => {
-                dr.dead_reckoning_s += dt;
-                dr.max_error_mm = dr.max_error_mm.max(o.position_error_m() * 1e3);
-            }
+            Validity::DeadReckoning => dr.dead_reckoning_s += dt,
             Validity::Lost => dr.lost_s += dt,
             _ => {}
+        }
+        if o.validity.is_valid() {
+            dr.max_error_mm = dr.max_error_mm.max(o.position_error_m() * 1e3);
         }
         // The last fix was exposed before the outage began.
         if o.validity.is_valid() && o.t_s - outage.0 > 5.0 + 0.05 {

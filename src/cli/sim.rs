@@ -38,6 +38,10 @@ pub struct SimArgs {
     /// Write PNG plots (trajectory, errors over time, covariance ellipses) into this directory.
     #[arg(long)]
     plots: Option<PathBuf>,
+    /// Simulate a perfectly calibrated system (no camera-intrinsic or mounting residuals):
+    /// shows what the estimators reach when vision carries no bias they cannot see.
+    #[arg(long)]
+    ideal_calibration: bool,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
@@ -74,13 +78,15 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.set_message(format!("simulating {}", a.scenario));
-    let report = run(
-        a.scenario,
-        a.seed,
-        a.duration,
-        &SensorModel::default(),
-        &mut |f| bar.set_position((f * 1000.0) as u64),
-    );
+    let mut model = SensorModel::default();
+    if a.ideal_calibration {
+        model.focal_rel_sd = 0.0;
+        model.principal_point_sd_px = 0.0;
+        model.mounting_sd_m = 0.0;
+    }
+    let report = run(a.scenario, a.seed, a.duration, &model, &mut |f| {
+        bar.set_position((f * 1000.0) as u64)
+    });
     bar.finish_and_clear();
     let runtime_s = started.elapsed().as_secs_f64();
     let mut written = Vec::new();

@@ -5,6 +5,7 @@
 use agvloc_mocks::sim::{Output, Report, METHODS};
 use anyhow::anyhow;
 use nalgebra::{Matrix2, SymmetricEigen};
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
@@ -25,6 +26,57 @@ fn register_font() -> anyhow::Result<()> {
 
 fn err<E: std::fmt::Debug>(path: &Path) -> impl Fn(E) -> anyhow::Error + '_ {
     move |e| anyhow!("cannot draw {}: {e:?}", path.display())
+}
+
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// A white chart on `root` with a caption, axes from `x` and `y`, and their descriptions.
+fn chart<'a, 'b>(
+    root: &'a Area<'b>,
+    path: &Path,
+    caption: String,
+    x: (f64, f64),
+    y: (f64, f64),
+    desc: (&str, &str),
+) -> anyhow::Result<Chart<'a, 'b>> {
+    let e = err(path);
+    root.fill(&WHITE).map_err(&e)?;
+    let mut chart = ChartBuilder::on(root)
+        .caption(caption, ("sans-serif", 26))
+        .margin(15)
+        .x_label_area_size(45)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x.0..x.1, y.0..y.1)
+        .map_err(&e)?;
+    chart
+        .configure_mesh()
+        .x_desc(desc.0)
+        .y_desc(desc.1)
+        .draw()
+        .map_err(&e)?;
+    Ok(chart)
+}
+
+/// Draws the legend (if `legend`) and writes the file.
+fn finish<'a, 'b>(
+    root: &'a Area<'b>,
+    chart: &mut Chart<'a, 'b>,
+    legend: bool,
+    path: &Path,
+) -> anyhow::Result<PathBuf> {
+    let e = err(path);
+    if legend {
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(&e)?;
+    }
+    root.present().map_err(&e)?;
+    Ok(path.to_path_buf())
 }
 
 /// Writes the plots of `report` into `dir`; returns the files written.
@@ -61,24 +113,9 @@ fn bounds(points: impl Iterator<Item = (f64, f64)>, margin: f64) -> ((f64, f64),
 fn trajectory(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
     let e = err(path);
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(&e)?;
     let (xr, yr) = bounds(r.truth.iter().map(|(_, p)| (p[0], p[1])), 0.3);
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!("{}: control-centre path, seed {}", r.scenario, r.seed),
-            ("sans-serif", 26),
-        )
-        .margin(15)
-        .x_label_area_size(45)
-        .y_label_area_size(60)
-        .build_cartesian_2d(xr.0..xr.1, yr.0..yr.1)
-        .map_err(&e)?;
-    chart
-        .configure_mesh()
-        .x_desc("x (m)")
-        .y_desc("y (m)")
-        .draw()
-        .map_err(&e)?;
+    let caption = format!("{}: control-centre path, seed {}", r.scenario, r.seed);
+    let mut chart = chart(&root, path, caption, xr, yr, ("x (m)", "y (m)"))?;
     chart
         .draw_series(LineSeries::new(
             r.truth.iter().map(|(_, p)| (p[0], p[1])),
@@ -103,21 +140,12 @@ fn trajectory(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
         .map_err(&e)?
         .label("LED target")
         .legend(|(x, y)| Circle::new((x + 10, y), 5, BLACK.filled()));
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(&e)?;
-    root.present().map_err(&e)?;
-    Ok(path.to_path_buf())
+    finish(&root, &mut chart, true, path)
 }
 
 fn errors(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
     let e = err(path);
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(&e)?;
-    let t1 = r.duration_s;
     let valid = |o: &&Output| o.validity.is_valid();
     let top = r.outputs[1..]
         .iter()
@@ -125,26 +153,14 @@ fn errors(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
         .filter(valid)
         .map(|o| o.position_error_m() * 1e3)
         .fold(5.0, f64::max)
-        .min(60.0);
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!(
-                "{}: position error over time (paper Fig. 15), seed {}",
-                r.scenario, r.seed
-            ),
-            ("sans-serif", 26),
-        )
-        .margin(15)
-        .x_label_area_size(45)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0.0..t1, 0.0..top * 1.05)
-        .map_err(&e)?;
-    chart
-        .configure_mesh()
-        .x_desc("time (s)")
-        .y_desc("position error (mm)")
-        .draw()
-        .map_err(&e)?;
+        .min(60.0)
+        * 1.05;
+    let caption = format!(
+        "{}: position error over time (paper Fig. 15), seed {}",
+        r.scenario, r.seed
+    );
+    let desc = ("time (s)", "position error (mm)");
+    let mut chart = chart(&root, path, caption, (0.0, r.duration_s), (0.0, top), desc)?;
     for (i, outputs) in r.outputs.iter().enumerate() {
         let c = COLOURS[i];
         let width = if i == 0 { 1 } else { 2 };
@@ -153,21 +169,14 @@ fn errors(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
                 outputs
                     .iter()
                     .filter(valid)
-                    .map(|o| (o.t_s, (o.position_error_m() * 1e3).min(top * 1.05))),
+                    .map(|o| (o.t_s, (o.position_error_m() * 1e3).min(top))),
                 c.stroke_width(width),
             ))
             .map_err(&e)?
             .label(METHODS[i])
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(2)));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(&e)?;
-    root.present().map_err(&e)?;
-    Ok(path.to_path_buf())
+    finish(&root, &mut chart, true, path)
 }
 
 /// The 3σ ellipse of a 2×2 covariance, magnified, as a closed polygon around (x, y).
@@ -187,24 +196,9 @@ fn ellipses(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
     const MAGNIFY: f64 = 50.0;
     let e = err(path);
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(&e)?;
     let (xr, yr) = bounds(r.truth.iter().map(|(_, p)| (p[0], p[1])), 0.6);
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!("agvloc's 3σ position ellipses every 2 s, magnified {MAGNIFY}×"),
-            ("sans-serif", 26),
-        )
-        .margin(15)
-        .x_label_area_size(45)
-        .y_label_area_size(60)
-        .build_cartesian_2d(xr.0..xr.1, yr.0..yr.1)
-        .map_err(&e)?;
-    chart
-        .configure_mesh()
-        .x_desc("x (m)")
-        .y_desc("y (m)")
-        .draw()
-        .map_err(&e)?;
+    let caption = format!("agvloc's 3σ position ellipses every 2 s, magnified {MAGNIFY}×");
+    let mut chart = chart(&root, path, caption, xr, yr, ("x (m)", "y (m)"))?;
     chart
         .draw_series(LineSeries::new(
             r.truth.iter().map(|(_, p)| (p[0], p[1])),
@@ -230,14 +224,12 @@ fn ellipses(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
             )))
             .map_err(&e)?;
     }
-    root.present().map_err(&e)?;
-    Ok(path.to_path_buf())
+    finish(&root, &mut chart, false, path)
 }
 
 fn stations(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
     let e = err(path);
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(&e)?;
     let top = r
         .stations
         .iter()
@@ -245,25 +237,12 @@ fn stations(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
         .filter(|v| v.is_finite())
         .fold(1.0, f64::max);
     let n = r.stations.len() as f64;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!(
-                "paper-static: error of the mean pose per station (paper Table 1), seed {}",
-                r.seed
-            ),
-            ("sans-serif", 26),
-        )
-        .margin(15)
-        .x_label_area_size(45)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0.5..n + 0.5, 0.0..top * 1.1)
-        .map_err(&e)?;
-    chart
-        .configure_mesh()
-        .x_desc("station")
-        .y_desc("position error (mm)")
-        .draw()
-        .map_err(&e)?;
+    let caption = format!(
+        "paper-static: error of the mean pose per station (paper Table 1), seed {}",
+        r.seed
+    );
+    let desc = ("station", "position error (mm)");
+    let mut chart = chart(&root, path, caption, (0.5, n + 0.5), (0.0, top * 1.1), desc)?;
     for i in 0..4 {
         let c = COLOURS[i];
         let dx = (i as f64 - 1.5) * 0.12;
@@ -278,12 +257,5 @@ fn stations(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
             .label(METHODS[i])
             .legend(move |(x, y)| Circle::new((x + 10, y), 5, c.filled()));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(&e)?;
-    root.present().map_err(&e)?;
-    Ok(path.to_path_buf())
+    finish(&root, &mut chart, true, path)
 }
