@@ -45,6 +45,10 @@ enum Command {
     Sim(cli::sim::SimArgs),
     /// The fusion node: odometry, IMU and vision poses from the bus in, `fusion/pose` out.
     Fusion(cli::fusion::FusionArgs),
+    /// Render a frame of the LED target seen from a pose (PNG), with its truth.
+    Render(cli::vision::RenderArgs),
+    /// One image → blobs, correspondence with the target's LEDs, camera pose.
+    Locate(cli::vision::LocateArgs),
     /// Benchmarks of the hot paths.
     #[command(subcommand)]
     Bench(cli::bench::BenchCommand),
@@ -68,6 +72,8 @@ fn main() -> ExitCode {
         Command::Mock(c) => cli::mock::run(c),
         Command::Sim(a) => cli::sim::sim(&cli.global, a),
         Command::Fusion(a) => cli::fusion::fusion(&cli.global, a),
+        Command::Render(a) => cli::vision::render_cmd(a),
+        Command::Locate(a) => cli::vision::locate_cmd(a),
         Command::Bench(c) => cli::bench::run(&cli.global, c),
         Command::BenchBusReceiver(a) => cli::bench::receiver(&cli.global, a),
     };

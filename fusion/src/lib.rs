@@ -2,12 +2,18 @@
 //! knowing nothing of devices, threads, time or the bus.
 #![forbid(unsafe_code)]
 
+pub mod blobs;
+pub mod camera;
 pub mod estimator;
+pub mod files;
 pub mod kinematics;
 pub mod motion;
 pub mod mounting;
 pub mod node;
 pub mod paper;
+pub mod pnp;
 pub mod sr_cdkf;
+pub mod target;
 pub mod twist_log;
+pub mod vision;
 pub mod vlpo;

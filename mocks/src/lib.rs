@@ -9,6 +9,7 @@ pub mod imu;
 pub mod platform;
 pub mod plc;
 pub mod pty;
+pub mod render;
 pub mod replay;
 pub mod sensors;
 pub mod serial_device;

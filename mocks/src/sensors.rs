@@ -215,14 +215,7 @@ fn uniform(rng: &mut ChaCha8Rng) -> f64 {
     StandardUniform.sample(rng)
 }
 
-/// Eq. 11 of the paper: the ellipse's axes (as variances, in its units) at distance `d_m` and
-/// view angle `alpha`.
-pub fn eq11(d_m: f64, alpha: f64) -> (f64, f64) {
-    let (s, c) = alpha.sin_cos();
-    let qx = -0.05373 + 18.2 * (d_m - 12.29).exp() * ((10.0 * c).abs() + s.abs());
-    let qy = -0.01638 + 1.095 * (d_m - 9.598).exp() * (c.abs() + (10.0 * s).abs());
-    (qx, qy)
-}
+pub use agvloc_fusion::vision::eq11;
 
 impl SensorModel {
     /// Vision's standard deviations at distance `d_m` and view angle `alpha`: major (along the

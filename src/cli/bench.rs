@@ -24,6 +24,9 @@ pub enum BenchCommand {
     /// One SR-CDKF predict + update on the AGV's model (pose state, body-twist input, vision
     /// pose measurement), and one 10-frame VLPO window solve, one core.
     Fusion(FusionBenchArgs),
+    /// Blob detection (full frame and ROI), correspondence, PnP and the whole locate, one
+    /// frame, one core (pin it: `taskset -c 1`).
+    Vision(super::vision::VisionBenchArgs),
 }
 
 /// Options of `agvloc bench fusion`.
@@ -76,6 +79,7 @@ pub fn run(global: &Global, cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Bus(a) => bench_bus(global, a),
         BenchCommand::Fusion(a) => bench_fusion(a),
+        BenchCommand::Vision(a) => super::vision::bench_vision(a),
     }
 }
 

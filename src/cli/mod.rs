@@ -10,6 +10,7 @@ pub mod record;
 pub mod sim;
 pub mod simlive;
 pub mod simplot;
+pub mod vision;
 
 use agvloc_bus::clock::{Clock, MonotonicClock};
 use agvloc_bus::{ipc, Bus};

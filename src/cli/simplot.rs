@@ -19,7 +19,8 @@ const COLOURS: [RGBColor; 4] = [
 
 static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 
-fn register_font() -> anyhow::Result<()> {
+/// Registers the embedded font as plotters' "sans-serif".
+pub fn register_font() -> anyhow::Result<()> {
     plotters::style::register_font("sans-serif", FontStyle::Normal, FONT)
         .map_err(|_| anyhow!("the embedded plot font is unreadable"))
 }

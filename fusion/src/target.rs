@@ -1,0 +1,175 @@
+//! The LED target: 16 non-coplanar infrared LEDs on a 560 × 320 mm board (SPEC §1), their
+//! positions in the world frame (from the target's CMM calibration placed by the laser
+//! tracker), and the in-plane layout the correspondence search works with.
+
+use nalgebra::{Matrix3, SymmetricEigen, Vector2, Vector3};
+
+/// One LED.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Led {
+    /// Its id (as in `target.toml`).
+    pub id: u32,
+    /// Its centre, world frame, metres.
+    pub position_m: Vector3<f64>,
+}
+
+/// A target is unusable.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TargetError {
+    /// Fewer than 6 LEDs (a pose needs 6).
+    #[error("{0} LEDs: a target needs at least 6")]
+    TooFew(usize),
+    /// Two LEDs share an id.
+    #[error("LED id {0} appears twice")]
+    DuplicateId(u32),
+    /// A coordinate is not a number.
+    #[error("LED {0} has a coordinate that is not a number")]
+    NotFinite(u32),
+    /// The LEDs lie on a line (or a point): no pose can be found from them.
+    #[error("the LEDs lie on a line: their spread is {0:.1} mm across")]
+    Degenerate(f64),
+}
+
+/// A target.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Target {
+    /// Its name.
+    pub name: String,
+    /// Its LEDs.
+    pub leds: Vec<Led>,
+    /// In-plane coordinates of each LED (same order): `w` horizontal, `h` up (world z), m.
+    pub layout: Vec<Vector2<f64>>,
+    /// Each LED's offset along the normal, m (what makes the target non-coplanar).
+    pub depth: Vec<f64>,
+    /// The board's normal (unit, horizontal), world frame; its sign is a convention (x ≥ 0).
+    pub normal: Vector3<f64>,
+    /// The LEDs' centroid, world, m.
+    pub centre_m: Vector3<f64>,
+}
+
+impl Target {
+    /// A target from its LEDs; checks them.
+    pub fn new(name: String, leds: Vec<Led>) -> Result<Self, TargetError> {
+        if leds.len() < 6 {
+            return Err(TargetError::TooFew(leds.len()));
+        }
+        for (i, l) in leds.iter().enumerate() {
+            if !l.position_m.iter().all(|v| v.is_finite()) {
+                return Err(TargetError::NotFinite(l.id));
+            }
+            if leds[..i].iter().any(|o| o.id == l.id) {
+                return Err(TargetError::DuplicateId(l.id));
+            }
+        }
+        let n = leds.len() as f64;
+        let centre = leds.iter().map(|l| l.position_m).sum::<Vector3<f64>>() / n;
+        let mut cov = Matrix3::zeros();
+        for l in &leds {
+            let d = l.position_m - centre;
+            cov += d * d.transpose();
+        }
+        let eig = SymmetricEigen::new(cov / n);
+        let mut order = [0usize, 1, 2];
+        order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+        let second = eig.eigenvalues[order[1]].max(0.0).sqrt();
+        if second < 1e-3 {
+            return Err(TargetError::Degenerate(second * 2e3));
+        }
+        // The board's normal: the least spread axis, made horizontal. Which side is the
+        // front cannot be told from the LEDs alone: the sign is fixed (x ≥ 0, then y ≥ 0) and
+        // the correspondence search tries the layout both ways round.
+        let mut normal = eig.eigenvectors.column(order[2]).into_owned();
+        normal[2] = 0.0;
+        if normal.norm() < 1e-6 {
+            normal = Vector3::x();
+        }
+        normal = normal.normalize();
+        if normal[0] < -1e-12 || (normal[0].abs() <= 1e-12 && normal[1] < 0.0) {
+            normal = -normal;
+        }
+        // Seen from the front (looking along −normal), image right is (−normal) × up.
+        let right = (-normal).cross(&Vector3::z());
+        let layout = leds
+            .iter()
+            .map(|l| {
+                let d = l.position_m - centre;
+                Vector2::new(d.dot(&right), d[2])
+            })
+            .collect();
+        let depth = leds
+            .iter()
+            .map(|l| (l.position_m - centre).dot(&normal))
+            .collect();
+        Ok(Self {
+            name,
+            leds,
+            layout,
+            depth,
+            normal,
+            centre_m: centre,
+        })
+    }
+}
+
+impl Default for Target {
+    /// The project's reference target `T1`, at the world origin facing +x: 4 columns 160 mm
+    /// apart, 4 rows 80 mm apart, each column 12 mm higher than the one to its left (every LED
+    /// has its own height, for the paper's sort-by-height), and depth offsets of 0–60 mm in an
+    /// irregular pattern (non-coplanar, and no shifted subset looks the same).
+    fn default() -> Self {
+        const DEPTH_MM: [f64; 16] = [
+            0.0, 40.0, 15.0, 55.0, 30.0, 5.0, 50.0, 20.0, 45.0, 10.0, 35.0, 60.0, 25.0, 0.0, 55.0,
+            40.0,
+        ];
+        let leds = (0..16)
+            .map(|k| {
+                let (row, col) = (k / 4, k % 4);
+                // Seen from +x (looking along −x), image right is +y.
+                let y = -240.0 + 160.0 * col as f64;
+                let z = 120.0 - 80.0 * row as f64 + 12.0 * col as f64;
+                Led {
+                    id: k as u32,
+                    position_m: Vector3::new(DEPTH_MM[k] + 10.0, y, z) * 1e-3,
+                }
+            })
+            .collect();
+        Self::new("T1".to_string(), leds).unwrap_or_else(|_| unreachable!())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_reference_target_faces_plus_x_with_its_layout_upright() {
+        let t = Target::default();
+        assert_eq!(t.leds.len(), 16);
+        assert!(t.normal.dot(&Vector3::x()) > 0.99, "{}", t.normal);
+        // LED 0 (top left seen from the front) has the smallest w of the top row and the
+        // largest h of its column.
+        assert!(t.layout[0][0] < t.layout[1][0] && t.layout[0][1] > t.layout[4][1]);
+        let mut h: Vec<f64> = t.layout.iter().map(|p| p[1]).collect();
+        h.sort_by(f64::total_cmp);
+        assert!(
+            h.windows(2).all(|w| w[1] - w[0] > 0.011),
+            "distinct heights"
+        );
+    }
+
+    #[test]
+    fn bad_targets_are_refused() {
+        let line: Vec<Led> = (0..8)
+            .map(|k| Led {
+                id: k,
+                position_m: Vector3::new(0.0, k as f64 * 0.1, 0.0),
+            })
+            .collect();
+        assert!(matches!(
+            Target::new("L".into(), line),
+            Err(TargetError::Degenerate(_))
+        ));
+        let few = Target::default().leds[..5].to_vec();
+        assert_eq!(Target::new("F".into(), few), Err(TargetError::TooFew(5)));
+    }
+}
