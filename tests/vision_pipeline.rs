@@ -31,6 +31,7 @@ fn rendered_frames_give_the_right_leds_centres_and_pose() {
     let config = VisionConfig::default();
     let mut sq = 0.0;
     let mut n = 0usize;
+    let mut overlapped = 0usize;
     let views = [
         (3.5, 0.0, 0.0),
         (4.5, 30.0, -8.0),
@@ -40,11 +41,14 @@ fn rendered_frames_give_the_right_leds_centres_and_pose() {
         (10.0, -10.0, 0.0),
     ];
     for (k, &(d, bearing, roll)) in views.iter().enumerate() {
-        for busy in [false, true] {
+        // Clean; 4 LEDs occluded with 5 spurious spots; 10 occluded (6 left) with 5 spurious.
+        let hidden: [&[u32]; 3] = [&[], &[1, 6, 11, 13], &[0, 2, 3, 5, 7, 8, 10, 12, 14, 15]];
+        for (level, occluded) in hidden.iter().enumerate() {
+            let busy = level > 0;
             let pose = view(d, bearing, roll);
             let rc = RenderConfig {
-                seed: 100 + k as u64,
-                occluded: if busy { vec![1, 6, 11, 13] } else { vec![] },
+                seed: 100 + k as u64 + 10 * level as u64,
+                occluded: occluded.to_vec(),
                 reflections: if busy { 2 } else { 0 },
                 lamps: if busy { 3 } else { 0 },
                 ..RenderConfig::default()
@@ -52,8 +56,9 @@ fn rendered_frames_give_the_right_leds_centres_and_pose() {
             let frame = render(&camera, &target, &pose, &rc);
             let img = Image::new(frame.width, frame.height, &frame.pixels).unwrap();
             let blobs = detect(&img, &DetectorConfig::default());
-            let c = correspond(&camera, &target, &blobs, None, &config)
-                .unwrap_or_else(|e| panic!("{d} m {bearing}° roll {roll}° busy {busy}: {e}"));
+            let c = correspond(&camera, &target, &blobs, None, &config).unwrap_or_else(|e| {
+                panic!("{d} m {bearing}° roll {roll}° hidden {occluded:?}: {e}")
+            });
             // Every visible LED found, each with its own blob.
             assert_eq!(
                 c.pairs.len(),
@@ -63,6 +68,12 @@ fn rendered_frames_give_the_right_leds_centres_and_pose() {
             for &(led, blob) in &c.pairs {
                 let id = target.leds[led].id;
                 let truth = frame.leds.iter().find(|l| l.0 == id).unwrap().1;
+                // A spurious spot overlapping an LED's spot shifts its centre: such LEDs are
+                // counted for their ids, not for the centre accuracy.
+                if frame.spurious.iter().any(|s| (s - truth).norm() < 10.0) {
+                    overlapped += 1;
+                    continue;
+                }
                 let e = blobs[blob].centre - truth;
                 assert!(e.norm() < 0.1, "LED {id}: {e}");
                 sq += e.norm_squared();
@@ -75,7 +86,8 @@ fn rendered_frames_give_the_right_leds_centres_and_pose() {
             let m2 =
                 (e.transpose() * cov.fixed_view::<2, 2>(0, 0).try_inverse().unwrap() * e)[(0, 0)];
             eprintln!(
-                "{d} m {bearing}° {roll}° busy {busy}: {} LEDs, camera {:.2} mm off ({:.1}σ), {:.3} px RMS",
+                "{d} m {bearing}° {roll}° hidden {}: {} LEDs, camera {:.2} mm off ({:.1}σ), {:.3} px RMS",
+                occluded.len(),
                 c.pairs.len(),
                 e.norm() * 1e3,
                 m2.sqrt(),
@@ -90,6 +102,9 @@ fn rendered_frames_give_the_right_leds_centres_and_pose() {
         }
     }
     let rms = (sq / n as f64).sqrt();
-    eprintln!("blob centre RMS over {n} LEDs: {rms:.4} px");
+    eprintln!(
+        "blob centre RMS over {n} LEDs: {rms:.4} px ({overlapped} overlapped by a spurious spot)"
+    );
+    assert!(overlapped <= 2);
     assert!(rms <= 0.02, "centre RMS {rms} px");
 }

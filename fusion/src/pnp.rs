@@ -392,6 +392,11 @@ fn linearise(
     Some((ss, jtj, jtr))
 }
 
+/// The smallest blob-centre noise the covariance assumes, px. σ comes from the residuals, but
+/// with few LEDs (6 LEDs leave 6 degrees of freedom) they can say much less than the truth;
+/// the detector's measured centre noise on rendered frames is 0.0075 px RMS.
+pub const MIN_CENTRE_SD_PX: f64 = 0.01;
+
 /// Levenberg–Marquardt on the pixel reprojection error from `start`.
 pub fn refine(
     camera: &Camera,
@@ -443,7 +448,7 @@ pub fn refine(
         }
     }
     let dof = (2 * n).saturating_sub(6).max(1) as f64;
-    let sigma2 = ss / dof;
+    let sigma2 = (ss / dof).max(MIN_CENTRE_SD_PX * MIN_CENTRE_SD_PX);
     let cov = jtj.try_inverse().ok_or(PnpError::Degenerate)? * sigma2;
     Ok(PoseSolution {
         pose,
@@ -487,6 +492,24 @@ pub fn solve_pnp(
 /// A refinement from EPnP's N = 1 start that fits this well is taken (a wrong local minimum
 /// fits pixels, not hundredths of them).
 const FAST_START_RMS_PX: f64 = 0.5;
+
+/// The Cramér–Rao bound of the pose parameters `[δθ, δt]` (as [`PoseSolution::cov`]) for
+/// `world` points seen from `pose` with independent Gaussian centre noise of `sigma_px` per
+/// axis: `σ²(JᵀJ)⁻¹` at the truth. `None` if a point is behind the camera or the geometry is
+/// degenerate.
+pub fn cramer_rao(
+    camera: &Camera,
+    world: &[Vector3<f64>],
+    pose: &Pose,
+    sigma_px: f64,
+) -> Option<Matrix6<f64>> {
+    let pixels: Vec<Vector2<f64>> = world
+        .iter()
+        .map(|p| camera.project(&pose.to_camera(p)))
+        .collect::<Option<_>>()?;
+    let (_, jtj, _) = linearise(camera, world, &pixels, pose)?;
+    Some(jtj.try_inverse()? * sigma_px * sigma_px)
+}
 
 #[cfg(test)]
 mod tests {
@@ -542,6 +565,66 @@ mod tests {
                 .unwrap();
                 assert!((e.camera_centre() - truth.camera_centre()).norm() < 1e-6);
             }
+        }
+    }
+
+    /// Monte Carlo RMSE of the rotation and translation against the Cramér–Rao bound, for
+    /// `trials` draws of Gaussian centre noise.
+    pub(crate) fn efficiency(
+        camera: &Camera,
+        truth: &Pose,
+        sigma: f64,
+        trials: usize,
+        seed: u64,
+    ) -> (f64, f64) {
+        let t = Target::default();
+        let world: Vec<_> = t.leds.iter().map(|l| l.position_m).collect();
+        let clean = pixels(camera, truth, &world);
+        let crb = cramer_rao(camera, &world, truth, sigma).unwrap();
+        // A small deterministic Gaussian generator (Box–Muller on an LCG): no dev-dependency.
+        let mut state = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let mut uniform = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        };
+        let mut gauss =
+            || (-2.0 * uniform().ln()).sqrt() * (std::f64::consts::TAU * uniform()).cos();
+        let (mut er, mut et) = (0.0, 0.0);
+        for _ in 0..trials {
+            let noisy: Vec<_> = clean
+                .iter()
+                .map(|p| p + Vector2::new(gauss(), gauss()) * sigma)
+                .collect();
+            let s = solve_pnp(camera, &world, &noisy).unwrap();
+            let dr = (s.pose.r * truth.r.inverse()).scaled_axis();
+            er += dr.norm_squared();
+            et += (s.pose.t - truth.t).norm_squared();
+        }
+        let n = trials as f64;
+        let bound_r = (crb[(0, 0)] + crb[(1, 1)] + crb[(2, 2)]).sqrt();
+        let bound_t = (crb[(3, 3)] + crb[(4, 4)] + crb[(5, 5)]).sqrt();
+        ((er / n).sqrt() / bound_r, (et / n).sqrt() / bound_t)
+    }
+
+    #[test]
+    fn the_pose_is_statistically_efficient() {
+        // RMSE within 5 % of the Cramér–Rao bound (2000 trials: the RMSE itself is known to
+        // about ±1.6 %), near, oblique and far, 0.02 px centre noise.
+        let camera = Camera::default();
+        for (k, (d, a)) in [(3.5, 0.0), (6.0, 0.7), (10.0, -0.3)]
+            .into_iter()
+            .enumerate()
+        {
+            let (r, t) = efficiency(&camera, &view(d, a), 0.02, 2000, k as u64 + 1);
+            eprintln!("{d} m, {a} rad: RMSE/bound rotation {r:.4}, translation {t:.4}");
+            assert!(
+                r <= 1.05 && t <= 1.05 && r > 0.9 && t > 0.9,
+                "{d} m: rotation {r:.3}, translation {t:.3} × bound"
+            );
         }
     }
 

@@ -157,6 +157,13 @@ pub fn render_cmd(a: RenderArgs) -> anyhow::Result<()> {
         "width": f.width,
         "height": f.height,
         "camera_in_world": camera_json(&pose),
+        "camera": {
+            "fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy,
+            "distortion": camera.distortion,
+        },
+        "target": target.leds.iter().map(|l| json!({
+            "id": l.id, "x_mm": l.position_m[0] * 1e3, "y_mm": l.position_m[1] * 1e3, "z_mm": l.position_m[2] * 1e3,
+        })).collect::<Vec<_>>(),
         "leds": f.leds.iter().map(|(id, p)| json!({"id": id, "u": p[0], "v": p[1]})).collect::<Vec<_>>(),
         "spurious": f.spurious.iter().map(|p| json!({"u": p[0], "v": p[1]})).collect::<Vec<_>>(),
     });
