@@ -87,7 +87,6 @@ fn bad_arguments_are_refused_clearly() {
         (&["--scenario", "nowhere"][..], "unknown scenario"),
         (&["--duration=-3"][..], "--duration"),
         (&["--duration", "0"][..], "--duration"),
-        (&["--vision", "render"][..], "renderer"),
         (
             &["--scenario", "paper-static", "--realtime"][..],
             "driving scenario",

@@ -56,6 +56,9 @@ pub struct RenderConfig {
     pub reflections: usize,
     /// Round spurious lights.
     pub lamps: usize,
+    /// Sensor noise on every pixel (`false`: only around the spots, much faster; detection
+    /// sees the same frame, as the dark pixels' noise is far below any threshold).
+    pub noise_everywhere: bool,
 }
 
 impl Default for RenderConfig {
@@ -74,6 +77,7 @@ impl Default for RenderConfig {
             occluded: Vec::new(),
             reflections: 0,
             lamps: 0,
+            noise_everywhere: true,
         }
     }
 }
@@ -105,6 +109,20 @@ struct Spot {
 }
 
 fn add_spot(signal: &mut [f64], w: usize, h: usize, s: &Spot) {
+    spot_pixels(w, h, s, |i, v| signal[i] += v);
+}
+
+fn add_spot_sparse(
+    signal: &mut std::collections::HashMap<usize, f64>,
+    w: usize,
+    h: usize,
+    s: &Spot,
+) {
+    spot_pixels(w, h, s, |i, v| *signal.entry(i).or_insert(0.0) += v);
+}
+
+/// Calls `f(index, value)` for each pixel a spot covers (to 5σ).
+fn spot_pixels(w: usize, h: usize, s: &Spot, mut f: impl FnMut(usize, f64)) {
     let r = 5.0 * s.sx.max(s.sy);
     let (x0, x1) = (
         (s.c[0] - r).floor().max(0.0) as usize,
@@ -125,7 +143,7 @@ fn add_spot(signal: &mut [f64], w: usize, h: usize, s: &Spot) {
     for y in y0..=y1 {
         let fy = phi((y as f64 + 0.5 - s.c[1]) / s.sy) - phi((y as f64 - 0.5 - s.c[1]) / s.sy);
         for (i, x) in (x0..=x1).enumerate() {
-            signal[y * w + x] += amp * fx[i] * fy;
+            f(y * w + x, amp * fx[i] * fy);
         }
     }
 }
@@ -195,19 +213,33 @@ pub fn render(camera: &Camera, target: &Target, pose: &Pose, config: &RenderConf
             peak: config.peak_dn * (0.6 + 0.4 * uniform()),
         });
     }
-    let mut signal = vec![0.0f64; w * h];
-    for s in &spots {
-        add_spot(&mut signal, w, h, s);
-    }
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0x0015e);
-    let pixels = signal
-        .iter()
-        .map(|&s| {
-            let n: f64 = StandardNormal.sample(&mut rng);
-            let sd = (config.read_noise_dn.powi(2) + s * config.gain_dn_per_e).sqrt();
-            (config.dark_dn + s + sd * n).round().clamp(0.0, 255.0) as u8
-        })
-        .collect();
+    let mut pixel = |s: f64| {
+        let n: f64 = StandardNormal.sample(&mut rng);
+        let sd = (config.read_noise_dn.powi(2) + s * config.gain_dn_per_e).sqrt();
+        (config.dark_dn + s + sd * n).round().clamp(0.0, 255.0) as u8
+    };
+    let pixels = if config.noise_everywhere {
+        let mut signal = vec![0.0f64; w * h];
+        for s in &spots {
+            add_spot(&mut signal, w, h, s);
+        }
+        signal.iter().map(|&s| pixel(s)).collect()
+    } else {
+        // Only around the spots: the rest of the frame is the dark level (the read noise is a
+        // fraction of a DN, far below any threshold, so detection sees the same frame).
+        let mut out = vec![config.dark_dn.round() as u8; w * h];
+        let mut signal = std::collections::HashMap::<usize, f64>::new();
+        for s in &spots {
+            add_spot_sparse(&mut signal, w, h, s);
+        }
+        let mut keys: Vec<usize> = signal.keys().copied().collect();
+        keys.sort_unstable();
+        for k in keys {
+            out[k] = pixel(signal[&k]);
+        }
+        out
+    };
     Frame {
         width: w,
         height: h,

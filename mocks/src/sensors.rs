@@ -81,6 +81,8 @@ pub struct SensorModel {
     pub gyro_bias_walk: (f64, f64),
     /// Platform angle report rate, Hz (paper: 10 Hz).
     pub platform_hz: f64,
+    /// How vision is simulated.
+    pub vision: VisionMode,
 }
 
 impl Default for SensorModel {
@@ -113,7 +115,138 @@ impl Default for SensorModel {
             gyro_bias_sd_radps: 0.05 * deg,
             gyro_bias_walk: (8.0 / 3600.0 * deg, 100.0),
             platform_hz: 10.0,
+            vision: VisionMode::Model,
         }
+    }
+}
+
+/// How vision is simulated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VisionMode {
+    /// The error model above (fast).
+    Model,
+    /// Frames rendered at the (vibrating) camera's pose through the real vision library.
+    Render,
+}
+
+/// Vision through rendered frames: the LED renderer at the camera's real pose (with the real
+/// lens), then the vision library with the nominal calibration, tracking from the last pose.
+struct RenderedVision {
+    nominal: agvloc_fusion::camera::Camera,
+    actual: agvloc_fusion::camera::Camera,
+    target: agvloc_fusion::target::Target,
+    config: agvloc_fusion::vision::VisionConfig,
+    last: Option<agvloc_fusion::pnp::Pose>,
+}
+
+impl RenderedVision {
+    fn new(
+        nominal: agvloc_fusion::camera::Camera,
+        actual: agvloc_fusion::camera::Camera,
+        target: &Target,
+    ) -> Self {
+        use agvloc_fusion::target::{Led, Target as LedTarget};
+        // The reference LED target, turned to face along the target's normal.
+        let base = LedTarget::default();
+        let turn =
+            nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), target.normal_rad);
+        let leds = base
+            .leds
+            .iter()
+            .map(|l| Led {
+                id: l.id,
+                position_m: turn * l.position_m
+                    + nalgebra::Vector3::new(target.centre_m[0], target.centre_m[1], 0.0),
+            })
+            .collect();
+        Self {
+            nominal,
+            actual,
+            target: LedTarget::new(base.name.clone(), leds).unwrap_or(base),
+            config: agvloc_fusion::vision::VisionConfig::default(),
+            last: None,
+        }
+    }
+
+    /// One frame from a camera at `centre` looking along `yaw` with the platform reading
+    /// `platform`: the rotation centre's pose (AGV yaw) and its covariance, or `None` if
+    /// vision finds no pose.
+    fn frame(
+        &mut self,
+        k: u64,
+        seed: u64,
+        centre: nalgebra::Vector3<f64>,
+        yaw: f64,
+        platform: f64,
+        step: f64,
+    ) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+        use agvloc_fusion::blobs::{detect, Image};
+        let pose = agvloc_fusion::pnp::Pose::looking(centre, yaw, 0.0, 0.0);
+        let config = crate::render::RenderConfig {
+            seed: seed.wrapping_mul(1_000_003).wrapping_add(k),
+            jitter_px: 0.0,
+            noise_everywhere: false,
+            ..crate::render::RenderConfig::default()
+        };
+        let f = crate::render::render(&self.actual, &self.target, &pose, &config);
+        let img = Image::new(f.width, f.height, &f.pixels).ok()?;
+        if let Some(found) = self.last.and_then(|last| self.track(&img, &last)) {
+            return Some(self.fix(&found, platform, step));
+        }
+        self.last = None;
+        let blobs = detect(&img, &self.config.detector);
+        match agvloc_fusion::vision::correspond(
+            &self.nominal,
+            &self.target,
+            &blobs,
+            None,
+            &self.config,
+        ) {
+            Ok(c) => Some(self.fix(&c, platform, step)),
+            Err(_) => None,
+        }
+    }
+
+    /// Tracking: ROI detection around the LEDs predicted from the last pose, and the
+    /// correspondence from that pose; `None` unless it verifies as tracking.
+    fn track(
+        &self,
+        img: &agvloc_fusion::blobs::Image<'_, u8>,
+        last: &agvloc_fusion::pnp::Pose,
+    ) -> Option<agvloc_fusion::vision::Correspondence> {
+        use agvloc_fusion::blobs::{detect_in, Window};
+        let windows: Vec<Window> = self
+            .target
+            .leds
+            .iter()
+            .filter_map(|l| self.nominal.project(&last.to_camera(&l.position_m)))
+            .filter_map(|p| Window::around(p, 16.0, img.width, img.height))
+            .collect();
+        let blobs = detect_in(img, &windows, &self.config.detector);
+        agvloc_fusion::vision::correspond(
+            &self.nominal,
+            &self.target,
+            &blobs,
+            Some(last),
+            &self.config,
+        )
+        .ok()
+        .filter(|c| c.method == agvloc_fusion::vision::Method::Tracking)
+    }
+
+    fn fix(
+        &mut self,
+        c: &agvloc_fusion::vision::Correspondence,
+        platform: f64,
+        step: f64,
+    ) -> (Vector3<f64>, Matrix3<f64>) {
+        self.last = Some(c.solution.pose);
+        agvloc_fusion::vision::rotation_centre_pose(
+            &c.solution,
+            platform,
+            step / 12f64.sqrt(),
+            &agvloc_fusion::vision::Calibration::default(),
+        )
     }
 }
 
@@ -288,6 +421,21 @@ pub fn simulate(
     let n = |hz: f64| (duration_s * hz).floor() as u64;
 
     // Camera.
+    let mut renderer = (model.vision == VisionMode::Render).then(|| {
+        let nominal = agvloc_fusion::camera::Camera {
+            fx: model.focal_px,
+            fy: model.focal_px,
+            ..agvloc_fusion::camera::Camera::default()
+        };
+        // The real lens differs from its calibration by the residuals.
+        let actual = agvloc_fusion::camera::Camera {
+            fx: nominal.fx * (1.0 + focal_err),
+            fy: nominal.fy * (1.0 + focal_err),
+            cx: nominal.cx + pp_err * nominal.fx,
+            ..nominal
+        };
+        RenderedVision::new(nominal, actual, target)
+    });
     let mut vib = [0; 3].map(|_| GaussMarkov::new(&mut rng, model.vibration_tau_s));
     let cam_dt = 1.0 / model.camera_hz;
     for k in 0..=n(model.camera_hz) {
@@ -307,6 +455,10 @@ pub fn simulate(
             || d > model.range_m.1
             || alpha.abs() > model.max_view_rad
         {
+            // Nothing to track: the next frame starts from a full-frame search.
+            if let Some(r) = renderer.as_mut() {
+                r.last = None;
+            }
             continue;
         }
         let (major, minor, yaw_sd) = model.vision_sd(d, alpha);
@@ -315,10 +467,39 @@ pub fn simulate(
         let e = |i: usize| w * white[i] + c * v[i];
         let u = los / d;
         let u_perp = Vector2::new(-u[1], u[0]);
-        let err = u * (major * e(0) + d * focal_err) + u_perp * (minor * e(1) + d * pp_err);
         // The platform turns the camera to the target; its reading is quantised.
         let platform = agvloc_fusion::sr_cdkf::wrap(bearing + std::f64::consts::PI - pose[2]);
         let step = model.platform_step_rad;
+        if let Some(r) = renderer.as_mut() {
+            // The camera really moves by the vibration; the rest comes from the frame.
+            let shake = u * (major * c * v[0]) + u_perp * (minor * c * v[1]);
+            let centre = nalgebra::Vector3::new(rc[0] + shake[0], rc[1] + shake[1], 0.0);
+            let yaw = bearing + std::f64::consts::PI + yaw_sd * c * v[2];
+            let reading = (platform / step).round() * step;
+            // The vision node adds the mount's vibration to the frame's own covariance (it
+            // is common to all LEDs, so the residuals cannot see it; an integrator measures it
+            // at standstill): here the vibration part of the model above.
+            let rot = Rotation2::new(bearing).into_inner();
+            let vib = rot
+                * Matrix2::new(major * major, 0.0, 0.0, minor * minor)
+                * rot.transpose()
+                * (1.0 - model.vision_white_fraction);
+            if let Some((pose, mut cov)) = r.frame(k, seed, centre, yaw, reading, step) {
+                let mut p = cov.fixed_view_mut::<2, 2>(0, 0);
+                p += vib;
+                cov[(2, 2)] += yaw_sd * yaw_sd * (1.0 - model.vision_white_fraction);
+                rec.events.push(Event {
+                    t_ns,
+                    reading: Reading::Vision {
+                        frame: k,
+                        pose,
+                        cov,
+                    },
+                });
+            }
+            continue;
+        }
+        let err = u * (major * e(0) + d * focal_err) + u_perp * (minor * e(1) + d * pp_err);
         let quant = (platform / step).round() * step - platform;
         let yaw = pose[2] + yaw_sd * e(2) + pp_err - quant;
         // Vision sees where the camera really is; the system's nominal mounting then carries

@@ -660,6 +660,31 @@ mod tests {
     }
 
     #[test]
+    fn rendered_vision_drives_the_same_comparison() {
+        // 10 s of the path with vision from rendered frames through the vision library.
+        let model = SensorModel {
+            vision: crate::sensors::VisionMode::Render,
+            ..SensorModel::default()
+        };
+        let r = run(Scenario::PaperKinematic, 1, Some(10.0), &model, &mut |_| {});
+        let [vision, srcdkf, vlpo, agvloc] = r.methods.map(|m| m.position_rmse_mm);
+        // Every frame located (25 Hz), and no wild fix.
+        assert!(
+            (r.methods[0].output_rate_hz - 25.0).abs() < 0.2,
+            "{:?}",
+            r.methods[0]
+        );
+        assert!(r.methods[0].position_max_mm < 30.0, "{:?}", r.methods[0]);
+        // Near the target (the first 10 s), vision alone beats the paper's filters (their
+        // fixed 2 mm R and one-telegram lag); agvloc beats all.
+        assert!(
+            agvloc < 0.6 * vision && agvloc < 0.5 * vlpo.min(srcdkf),
+            "{:?}",
+            r.methods
+        );
+    }
+
+    #[test]
     fn the_same_seed_gives_the_same_report() {
         let (a, b) = (kinematic(3), kinematic(3));
         assert_eq!(a.methods, b.methods);

@@ -53,12 +53,6 @@ pub struct SimArgs {
 
 /// Runs `agvloc sim`.
 pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
-    if a.vision == VisionMode::Render {
-        bail!(
-            "--vision render needs the LED renderer and the vision library, which are not built \
-             yet; use --vision model"
-        );
-    }
     if let Some(d) = a.duration {
         if !(d.is_finite() && d > 0.0 && d <= 3600.0) {
             bail!("--duration must be between 0 and 3600 s, not {d}");
@@ -79,6 +73,9 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
     );
     bar.set_message(format!("simulating {}", a.scenario));
     let mut model = SensorModel::default();
+    if a.vision == VisionMode::Render {
+        model.vision = agvloc_mocks::sensors::VisionMode::Render;
+    }
     if a.ideal_calibration {
         model.focal_rel_sd = 0.0;
         model.principal_point_sd_px = 0.0;

@@ -11,37 +11,9 @@
 use agvloc_fusion::kinematics::Geometry;
 use std::path::Path;
 
-/// The geometry file is unreadable or wrong. Every message names the file, and the line
-/// where there is one.
-#[derive(Debug, thiserror::Error)]
-pub enum GeometryFileError {
-    /// The file cannot be read (the reason follows in the chain).
-    #[error("{path}")]
-    Io {
-        /// The file.
-        path: String,
-        /// The error.
-        source: std::io::Error,
-    },
-    /// Not valid TOML, or not the expected tables.
-    #[error("{path}:{line}: {message}")]
-    Syntax {
-        /// The file.
-        path: String,
-        /// 1-based line.
-        line: usize,
-        /// What is wrong.
-        message: String,
-    },
-    /// The wheels are not FL, FR, RL, RR once each, or their positions are unusable.
-    #[error("{path}: {message}")]
-    Content {
-        /// The file.
-        path: String,
-        /// What is wrong.
-        message: String,
-    },
-}
+/// The geometry file is unreadable or wrong: every message names the file, and the line where
+/// there is one (the same errors as the vision files').
+pub type GeometryFileError = agvloc_fusion::files::FileError;
 
 #[derive(Debug, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -59,16 +31,7 @@ struct WheelEntry {
 
 /// Parses the text of an `agv.toml`; `path` names it in errors.
 pub fn parse(text: &str, path: &str) -> Result<Geometry, GeometryFileError> {
-    let file: File = toml::from_str(text).map_err(|e| {
-        let line = e.span().map_or(1, |s| {
-            text[..s.start.min(text.len())].matches('\n').count() + 1
-        });
-        GeometryFileError::Syntax {
-            path: path.to_owned(),
-            line,
-            message: e.message().to_owned(),
-        }
-    })?;
+    let file: File = agvloc_fusion::files::parse_toml(text, path)?;
     let content = |message: String| GeometryFileError::Content {
         path: path.to_owned(),
         message,
@@ -96,10 +59,7 @@ pub fn parse(text: &str, path: &str) -> Result<Geometry, GeometryFileError> {
 /// Reads and parses `agv.toml` at `path`.
 pub fn load(path: &Path) -> Result<Geometry, GeometryFileError> {
     let name = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| GeometryFileError::Io {
-        path: name.clone(),
-        source,
-    })?;
+    let text = agvloc_fusion::files::read(path)?;
     parse(&text, &name)
 }
 
