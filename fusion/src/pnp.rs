@@ -177,6 +177,30 @@ fn epnp_system(
     Ok(EpnpSystem { ctrl, alphas, mtm })
 }
 
+/// The eigenvectors of the four smallest eigenvalues of MᵀM (ascending), by block inverse
+/// iteration and a Rayleigh–Ritz step on the 4-dimensional subspace: a few 12×12 triangular
+/// solves instead of a full eigen-decomposition.
+fn smallest_four(mtm: &SMatrix<f64, 12, 12>) -> Option<[SVector<f64, 12>; 4]> {
+    let shift = mtm.trace() * 1e-12 + 1e-300;
+    let chol = (mtm + SMatrix::<f64, 12, 12>::identity() * shift).cholesky()?;
+    // A start with a component along every direction.
+    let mut x = SMatrix::<f64, 12, 4>::from_fn(|r, c| {
+        ((r * 7 + c * 3 + 1) % 11) as f64 - 5.0 + 0.1 * c as f64
+    });
+    for _ in 0..4 {
+        let y = chol.solve(&x);
+        x = y.qr().q();
+        if !x.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+    }
+    let small = x.transpose() * mtm * x;
+    let eig = SymmetricEigen::new(small);
+    let mut idx = [0usize, 1, 2, 3];
+    idx.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+    Some(std::array::from_fn(|k| x * eig.eigenvectors.column(idx[k])))
+}
+
 /// The pose from control points in the camera frame `x` (12 values): the points in the camera
 /// frame, in front of it, aligned with the world points (Kabsch).
 fn pose_from_control(
@@ -238,11 +262,7 @@ pub fn epnp_n1(world: &[Vector3<f64>], normalised: &[Vector2<f64>]) -> Option<Po
 pub fn epnp(world: &[Vector3<f64>], normalised: &[Vector2<f64>]) -> Result<Pose, PnpError> {
     let sys = epnp_system(world, normalised)?;
     let (ctrl, mtm) = (&sys.ctrl, sys.mtm);
-    let eig = SymmetricEigen::new(mtm);
-    let mut idx: Vec<usize> = (0..12).collect();
-    idx.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
-    let v: [SVector<f64, 12>; 4] =
-        std::array::from_fn(|k| eig.eigenvectors.column(idx[k]).into_owned());
+    let v = smallest_four(&mtm).ok_or(PnpError::Degenerate)?;
     // L (6 × 10) and ρ of the control points' distances.
     const PAIRS: [(usize, usize); 6] = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)];
     let mut l = SMatrix::<f64, 6, 10>::zeros();
@@ -274,11 +294,19 @@ pub fn epnp(world: &[Vector3<f64>], normalised: &[Vector2<f64>]) -> Result<Pose,
         }
         rho[row] = (ctrl[a] - ctrl[b]).norm_squared();
     }
+    // Least squares on a few columns of L, by the normal equations (at most 5 unknowns).
     let solve_cols = |cols: &[usize]| -> Option<Vec<f64>> {
-        let a = nalgebra::DMatrix::from_fn(6, cols.len(), |r, c| l[(r, cols[c])]);
-        let b = nalgebra::DVector::from_fn(6, |r, _| rho[r]);
-        let x = a.svd(true, true).solve(&b, 1e-12).ok()?;
-        Some(x.iter().copied().collect())
+        let k = cols.len();
+        let mut ata = SMatrix::<f64, 5, 5>::identity();
+        let mut atb = SVector::<f64, 5>::zeros();
+        for i in 0..k {
+            for j in 0..k {
+                ata[(i, j)] = (0..6).map(|r| l[(r, cols[i])] * l[(r, cols[j])]).sum();
+            }
+            atb[i] = (0..6).map(|r| l[(r, cols[i])] * rho[r]).sum();
+        }
+        let x = ata.cholesky()?.solve(&atb);
+        Some(x.iter().take(k).copied().collect())
     };
     let mut candidates: Vec<[f64; 4]> = Vec::new();
     if let Some(b) = solve_cols(&[0, 1, 3, 6]) {
@@ -359,6 +387,11 @@ pub fn epnp(world: &[Vector3<f64>], normalised: &[Vector2<f64>]) -> Result<Pose,
         if err.is_finite() && best.as_ref().is_none_or(|(e, _)| err < *e) {
             best = Some((err, pose));
         }
+        // A candidate that already fits to 1e-4 (0.4 px at f = 3826 px) is good enough to
+        // start the refinement: the others are not tried.
+        if (err / world.len() as f64).sqrt() < 1e-4 {
+            break;
+        }
     }
     best.map(|b| b.1).ok_or(PnpError::Degenerate)
 }
@@ -423,6 +456,10 @@ pub fn refine(
             lambda *= 10.0;
             continue;
         };
+        // At the minimum the step vanishes (1e-11 rad or m: far below any noise).
+        if step.norm() < 1e-11 {
+            break;
+        }
         // X_c = exp(ω)·R·X + t + δt: the rotation perturbed on the left, t shifted.
         let trial = Pose {
             r: Rotation3::new(Vector3::new(step[0], step[1], step[2])) * pose.r,

@@ -17,7 +17,7 @@
 
 use crate::blobs::{detect, Blob, DetectorConfig, Image, Pixel};
 use crate::camera::Camera;
-use crate::pnp::{solve_pnp, Pose, PoseSolution};
+use crate::pnp::{refine, solve_pnp, Pose, PoseSolution};
 use crate::target::Target;
 use nalgebra::{Matrix2, Matrix3, SMatrix, Vector2, Vector3};
 use std::time::Instant;
@@ -185,13 +185,26 @@ fn pnp_on(
     target: &Target,
     blobs: &[Blob],
     pairs: &[(usize, usize)],
+    start: Option<&Pose>,
 ) -> Option<PoseSolution> {
     let world: Vec<Vector3<f64>> = pairs
         .iter()
         .map(|&(i, _)| target.leds[i].position_m)
         .collect();
     let px: Vec<Vector2<f64>> = pairs.iter().map(|&(_, j)| blobs[j].centre).collect();
+    // From a known pose (the prediction, or the last refinement) LM alone suffices when it
+    // fits; otherwise from EPnP.
+    if let Some(s) = start.and_then(|p| refine(camera, &world, &px, *p).ok()) {
+        if s.rms_px <= config_fit_px() {
+            return Some(s);
+        }
+    }
     solve_pnp(camera, &world, &px).ok()
+}
+
+/// A refinement from a known pose that fits this well is taken without EPnP.
+fn config_fit_px() -> f64 {
+    0.5
 }
 
 /// PnP on `pairs`, reassignment from the pose within the verify gate, PnP again.
@@ -201,12 +214,13 @@ fn verify(
     blobs: &[Blob],
     pairs: &[(usize, usize)],
     method: Method,
+    start: Option<&Pose>,
     config: &VisionConfig,
 ) -> Option<Correspondence> {
     if pairs.len() < config.min_leds {
         return None;
     }
-    let first = pnp_on(camera, target, blobs, pairs)?;
+    let first = pnp_on(camera, target, blobs, pairs, start)?;
     // The first pose may carry wrong pairs: reassign, generously, then tightly.
     let mut pose = first.pose;
     let mut last = None;
@@ -215,7 +229,7 @@ fn verify(
         if p.len() < config.min_leds {
             return None;
         }
-        let s = pnp_on(camera, target, blobs, &p)?;
+        let s = pnp_on(camera, target, blobs, &p, Some(&pose))?;
         pose = s.pose;
         last = Some((p, rejected, s));
     }
@@ -382,7 +396,7 @@ fn search(
             .max(3.0);
             p = predict_assign(&predicted, blobs, gate).0;
         }
-        if let Some(c) = verify(camera, target, blobs, &p, Method::Search, config) {
+        if let Some(c) = verify(camera, target, blobs, &p, Method::Search, None, config) {
             let full = c.pairs.len() == target.leds.len().min(blobs.len());
             if better(&c, &best) {
                 best = Some(c);
@@ -412,7 +426,15 @@ pub fn correspond(
     // A verified hypothesis has every LED whose reprojection has a blob: it is the answer.
     if let Some(pose) = prediction {
         let (pairs, _) = assign(camera, target, blobs, pose, config.tracking_gate_px);
-        if let Some(c) = verify(camera, target, blobs, &pairs, Method::Tracking, config) {
+        if let Some(c) = verify(
+            camera,
+            target,
+            blobs,
+            &pairs,
+            Method::Tracking,
+            Some(pose),
+            config,
+        ) {
             return Ok(c);
         }
     }
@@ -424,7 +446,15 @@ pub fn correspond(
             target.leds[b].position_m[2].total_cmp(&target.leds[a].position_m[2])
         });
         let pairs: Vec<(usize, usize)> = by_z.into_iter().zip(by_v).collect();
-        if let Some(c) = verify(camera, target, blobs, &pairs, Method::SortByHeight, config) {
+        if let Some(c) = verify(
+            camera,
+            target,
+            blobs,
+            &pairs,
+            Method::SortByHeight,
+            None,
+            config,
+        ) {
             return Ok(c);
         }
     }
@@ -539,7 +569,7 @@ pub fn locate<P: Pixel>(
     let pnp_us = match &correspondence {
         Ok(c) => {
             let t = Instant::now();
-            let _ = pnp_on(camera, target, &blobs, &c.pairs);
+            let _ = pnp_on(camera, target, &blobs, &c.pairs, None);
             t.elapsed().as_secs_f64() * 1e6
         }
         Err(_) => 0.0,
