@@ -489,6 +489,20 @@ mod tests {
         assert_eq!(r[0].centre, b[0].centre);
     }
 
+    proptest::proptest! {
+        /// Any pixels (device data) give blobs inside the image with sane areas, never a panic.
+        #[test]
+        fn any_frame_is_handled(w in 1usize..40, data in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..1600)) {
+            let h = data.len() / w;
+            let img = Image::new(w, h, &data[..w * h]).unwrap();
+            for b in detect(&img, &DetectorConfig::default()) {
+                proptest::prop_assert!(b.centre[0] >= 0.0 && b.centre[0] <= (w - 1) as f64);
+                proptest::prop_assert!(b.centre[1] >= 0.0 && b.centre[1] <= (h.max(1) - 1) as f64);
+                proptest::prop_assert!(b.pixels >= 1 && b.inertia_ratio >= 0.0 && b.inertia_ratio <= 1.0 + 1e-9);
+            }
+        }
+    }
+
     #[test]
     fn wrong_sizes_are_refused_and_16_bit_works() {
         assert!(Image::new(10, 10, &[0u8; 99]).is_err());
