@@ -39,6 +39,9 @@ pub struct VisionConfig {
     pub range_m: (f64, f64),
     /// Largest image roll the search considers, rad.
     pub max_roll_rad: f64,
+    /// The search considers at most this many blobs (the most repeatable, then brightest):
+    /// its cost grows with the square of the blobs, and a frame full of glare must not stall.
+    pub max_search_blobs: usize,
 }
 
 impl Default for VisionConfig {
@@ -51,6 +54,7 @@ impl Default for VisionConfig {
             min_leds: 6,
             range_m: (3.0, 11.0),
             max_roll_rad: 20f64.to_radians(),
+            max_search_blobs: 40,
         }
     }
 }
@@ -458,7 +462,37 @@ pub fn correspond(
             return Ok(c);
         }
     }
-    search(camera, target, blobs, config).ok_or(VisionError::NoCorrespondence {
+    let found = if blobs.len() > config.max_search_blobs {
+        // The most LED-like blobs, searched; the pairs then index the full list.
+        let mut order: Vec<usize> = (0..blobs.len()).collect();
+        order.sort_by(|&a, &b| {
+            (blobs[b].repeatability, blobs[b].peak).cmp(&(blobs[a].repeatability, blobs[a].peak))
+        });
+        order.truncate(config.max_search_blobs);
+        let subset: Vec<Blob> = order.iter().map(|&i| blobs[i]).collect();
+        search(camera, target, &subset, config).and_then(|c| {
+            // Re-verify against all blobs from the pose found.
+            let (pairs, _) = assign(
+                camera,
+                target,
+                blobs,
+                &c.solution.pose,
+                config.verify_gate_px,
+            );
+            verify(
+                camera,
+                target,
+                blobs,
+                &pairs,
+                Method::Search,
+                Some(&c.solution.pose),
+                config,
+            )
+        })
+    } else {
+        search(camera, target, blobs, config)
+    };
+    found.ok_or(VisionError::NoCorrespondence {
         blobs: blobs.len(),
         best_leds: 0,
         best_rms_px: f64::INFINITY,
@@ -651,6 +685,30 @@ mod tests {
         .unwrap();
         assert_eq!(t.method, Method::Tracking);
         assert_eq!(t.pairs, c.pairs);
+    }
+
+    #[test]
+    fn a_frame_full_of_glare_is_searched_by_its_most_led_like_blobs() {
+        let camera = Camera::default();
+        let target = Target::default();
+        let truth = view(7.0, 0.3, 0.1);
+        let mut blobs = blobs_at(&camera, &target, &truth, &[]);
+        // 150 glints, seen at fewer thresholds than the LEDs.
+        for k in 0..150u32 {
+            blobs.push(Blob {
+                centre: Vector2::new(
+                    100.0 + f64::from(k * 37 % 2300),
+                    80.0 + f64::from(k * 53 % 1900),
+                ),
+                pixels: 20,
+                peak: 250,
+                inertia_ratio: 0.9,
+                repeatability: 2,
+            });
+        }
+        let c = correspond(&camera, &target, &blobs, None, &VisionConfig::default()).unwrap();
+        assert_eq!(c.pairs.len(), 16);
+        assert!((c.solution.pose.camera_centre() - truth.camera_centre()).norm() < 1e-6);
     }
 
     #[test]
