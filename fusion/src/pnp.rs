@@ -406,21 +406,30 @@ fn linearise(
     let mut jtj = Matrix6::zeros();
     let mut jtr = Vector6::zeros();
     let mut ss = 0.0;
+    let r = pose.r.matrix();
     for (p, px) in world.iter().zip(pixels) {
-        let rp = pose.r * p;
+        let rp = r * p;
         let c = rp + pose.t;
         let (proj, jp) = camera.project_with_jacobian(&c)?;
-        let r = proj - px;
-        ss += r.norm_squared();
-        // d c / d[ω, t] = [−[R p]×, I]
-        let mut dc = SMatrix::<f64, 3, 6>::zeros();
-        dc.fixed_view_mut::<3, 3>(0, 0)
-            .copy_from(&(-rp.cross_matrix()));
-        dc.fixed_view_mut::<3, 3>(0, 3)
-            .copy_from(&Matrix3::identity());
-        let j = jp * dc;
-        jtj += j.transpose() * j;
-        jtr += j.transpose() * r;
+        let res = proj - px;
+        ss += res.norm_squared();
+        // J = jp · [−[R p]×, I]: the rotation columns are jp's rows crossed with R p.
+        for row in 0..2 {
+            let a = Vector3::new(jp[(row, 0)], jp[(row, 1)], jp[(row, 2)]);
+            let w = rp.cross(&a);
+            let j = [w[0], w[1], w[2], a[0], a[1], a[2]];
+            for i in 0..6 {
+                jtr[i] += j[i] * res[row];
+                for k in i..6 {
+                    jtj[(i, k)] += j[i] * j[k];
+                }
+            }
+        }
+    }
+    for i in 0..6 {
+        for k in 0..i {
+            jtj[(i, k)] = jtj[(k, i)];
+        }
     }
     Some((ss, jtj, jtr))
 }
