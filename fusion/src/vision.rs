@@ -337,6 +337,7 @@ fn search(
     let s_min = 0.5 * camera.fx / config.range_m.1;
     let s_max = 1.2 * camera.fx / config.range_m.0;
     let mut hypotheses: Vec<Hypothesis> = Vec::new();
+    let mut best_score = 0usize;
     for (mirror, beta) in views() {
         let lay = seen_layout(target, mirror, beta);
         let led_nb = neighbours(&lay, k);
@@ -355,16 +356,32 @@ fn search(
                             continue;
                         }
                         let (c, sn) = (th.cos() * s, th.sin() * s);
+                        let predict = |q: &Vector2<f64>| {
+                            let d = q - lay[a];
+                            img[i] + Vector2::new(c * d[0] - sn * d[1], sn * d[0] + c * d[1])
+                        };
+                        let gate = (0.3 * s * min_spacing).max(4.0);
+                        // Score first (LEDs with a blob within the gate; no allocation), and
+                        // assign only the hypotheses that may win.
+                        let g2 = gate * gate;
+                        let score = lay
+                            .iter()
+                            .filter(|q| {
+                                let p = predict(q);
+                                img.iter().any(|b| (b - p).norm_squared() <= g2)
+                            })
+                            .count();
+                        if score < 4 || score + 2 < best_score {
+                            continue;
+                        }
+                        best_score = best_score.max(score);
                         let predicted: Vec<Option<Vector2<f64>>> = lay
                             .iter()
                             .map(|q| {
-                                let d = q - lay[a];
-                                let p = img[i]
-                                    + Vector2::new(c * d[0] - sn * d[1], sn * d[0] + c * d[1]);
+                                let p = predict(q);
                                 Some(Vector2::new(p[0], -p[1]))
                             })
                             .collect();
-                        let gate = (0.3 * s * min_spacing).max(4.0);
                         let (pairs, _) = predict_assign(&predicted, blobs, gate);
                         if pairs.len() >= 4 {
                             hypotheses.push((pairs.len(), (mirror, beta), pairs));
