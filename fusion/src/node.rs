@@ -53,6 +53,10 @@ pub struct NodeConfig {
     pub mounting: Mounting,
     /// Output period, ns (0: an output for every odometry or IMU message).
     pub output_period_ns: u64,
+    /// Added to every vision covariance (rotation-centre x, y, yaw; SI): the mount's vibration,
+    /// which a frame's own covariance cannot see (it moves all LEDs together). Measure it with
+    /// the AGV standing, as the spread of `vision/pose` beyond what its covariance says.
+    pub vision_extra_cov: Matrix3<f64>,
 }
 
 /// Counters of the node.
@@ -118,6 +122,7 @@ impl FusionCore {
                 (t_ns, Input::YawRate(omega_radps), Some(t_ns))
             }
             Message::Vision { t_ns, pose, cov } => {
+                let cov = cov + self.config.vision_extra_cov;
                 let (pose, cov) = self.config.mounting.to_control_centre(&pose, &cov);
                 (t_ns, Input::Vision { pose, cov }, None)
             }
@@ -157,6 +162,7 @@ mod tests {
             estimator: EstimatorConfig::default(),
             mounting: Mounting::forward(2.0),
             output_period_ns: period_ns,
+            vision_extra_cov: Matrix3::zeros(),
         }
     }
 

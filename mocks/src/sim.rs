@@ -323,6 +323,7 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines) -> [Vec<Output>; 4] {
         estimator: EstimatorConfig::default(),
         mounting: rec.mounting,
         output_period_ns: 0,
+        vision_extra_cov: nalgebra::Matrix3::zeros(),
     });
     let mut agvloc = Vec::new();
     for (_, t_ns, m) in arrivals(rec, None, pipelines, false) {

@@ -32,6 +32,13 @@ pub struct FusionArgs {
     /// (the control-centre calibration).
     #[arg(long, default_value = "2830,0", value_name = "X_MM,Y_MM")]
     rotation_centre_mm: String,
+    /// The mount's vibration, position σ in mm, added to every vision covariance (measure it
+    /// with the AGV standing: the spread of vision/pose beyond its own covariance).
+    #[arg(long, default_value_t = 0.0)]
+    vision_vibration_mm: f64,
+    /// The mount's vibration, yaw σ in degrees, added likewise.
+    #[arg(long, default_value_t = 0.0)]
+    vision_vibration_deg: f64,
     /// Stop after this many poses.
     #[arg(long)]
     count: Option<u64>,
@@ -125,12 +132,13 @@ pub fn pose_payload(e: &Estimate, leds_used: u32) -> FusionPose {
     }
 }
 
-/// The node's settings for an output rate and mounting.
-pub fn node_config(rate_hz: f64, mounting: Mounting) -> NodeConfig {
+/// The node's settings for an output rate, mounting and vision vibration (σ: m, m, rad).
+pub fn node_config(rate_hz: f64, mounting: Mounting, vibration_sd: [f64; 3]) -> NodeConfig {
     NodeConfig {
         estimator: EstimatorConfig::default(),
         mounting,
         output_period_ns: (1e9 / rate_hz).round() as u64,
+        vision_extra_cov: Matrix3::from_diagonal(&Vector3::from(vibration_sd.map(|s| s * s))),
     }
 }
 
@@ -145,13 +153,26 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
         bail!("--rate-hz must be between 10 and 1000, not {}", a.rate_hz);
     }
     let mounting = parse_mounting(&a.rotation_centre_mm)?;
+    for (name, v) in [
+        ("--vision-vibration-mm", a.vision_vibration_mm),
+        ("--vision-vibration-deg", a.vision_vibration_deg),
+    ] {
+        if !(v.is_finite() && (0.0..=1000.0).contains(&v)) {
+            bail!("{name} must be between 0 and 1000, not {v}");
+        }
+    }
+    let vib_m = a.vision_vibration_mm * 1e-3;
     let bus = live_bus(global, "fusion")?;
     let twist_sub = bus.subscriber::<OdometryTwistTopic>()?;
     let imu_sub = bus.subscriber::<ImuSampleTopic>()?;
     let vision_sub = bus.subscriber::<VisionPoseTopic>()?;
     let mut out = bus.publisher::<FusionPoseTopic>()?;
     let mut health = HealthReporter::new(&bus, "fusion")?;
-    let mut core = FusionCore::new(node_config(a.rate_hz, mounting));
+    let mut core = FusionCore::new(node_config(
+        a.rate_hz,
+        mounting,
+        [vib_m, vib_m, a.vision_vibration_deg.to_radians()],
+    ));
     // (publish time, topic rank, seq) orders the merge.
     let mut held: Vec<((u64, u8, u64), Message, u32)> = Vec::new();
     let mut leds = 0u32;

@@ -51,6 +51,7 @@ pub fn realtime(
         estimator: EstimatorConfig::default(),
         mounting: rec.mounting,
         output_period_ns: 0,
+        vision_extra_cov: nalgebra::Matrix3::zeros(),
     });
     let odometry = OdometryConfig::default();
     let clock = bus.clock().clone();
