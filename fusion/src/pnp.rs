@@ -474,7 +474,8 @@ pub fn refine(
             r: Rotation3::new(Vector3::new(step[0], step[1], step[2])) * pose.r,
             t: pose.t + Vector3::new(step[3], step[4], step[5]),
         };
-        match linearise(camera, world, pixels, &trial) {
+        let next = linearise(camera, world, pixels, &trial);
+        match next {
             Some((s2, j2, r2)) if s2 < ss => {
                 let done = (ss - s2) <= 1e-10 * ss || step.norm() < 1e-12;
                 pose = trial;
@@ -485,8 +486,13 @@ pub fn refine(
                 }
             }
             _ => {
-                // No decrease: at the minimum already, or the step is too long.
-                lambda *= 10.0;
+                // No decrease. A tiny step that does not lower the cost (by more than rounding)
+                // means the minimum is reached; otherwise the step was too long: damp.
+                let flat = next.is_some_and(|(s2, _, _)| s2 - ss <= 1e-10 * ss);
+                if step.norm() < 1e-8 || flat {
+                    break;
+                }
+                lambda = lambda.max(1e-4) * 10.0;
                 if lambda > 1e4 {
                     break;
                 }
