@@ -107,6 +107,23 @@ fn a_rendered_frame_is_located_with_the_json_contract() {
     assert!(v["timing_us"]["detect"].as_f64().unwrap() > 0.0);
     let png = std::fs::read(&ann).unwrap();
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    // The same frame as Mono16 (a camera's 16-bit mode) gives the same LEDs.
+    let grey = image::open(&frame).unwrap().to_luma8();
+    let wide: Vec<u16> = grey.as_raw().iter().map(|&v| u16::from(v) * 256).collect();
+    let f16 = d.join("f16.png");
+    image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(grey.width(), grey.height(), wide)
+        .unwrap()
+        .save(&f16)
+        .unwrap();
+    let out = agvloc(&["locate", "--image", s(&f16), "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let w: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(w["matched"], 14);
+    assert_eq!(w["led_ids"], v["led_ids"]);
     let _ = std::fs::remove_dir_all(&d);
 }
 
