@@ -223,6 +223,9 @@ fn pose_from_control(
     kabsch(world, &cam)
 }
 
+/// The six pairs of EPnP's four control points.
+const PAIRS: [(usize, usize); 6] = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)];
+
 /// EPnP's N = 1 solution alone, its null vector found by inverse iteration (a few 12×12
 /// triangular solves instead of a full eigen-decomposition): the fast start for a
 /// non-coplanar target. `None` if the iteration does not settle.
@@ -240,7 +243,6 @@ pub fn epnp_n1(world: &[Vector3<f64>], normalised: &[Vector2<f64>]) -> Option<Po
         v = w / norm;
     }
     // Scale from the control points' distances.
-    const PAIRS: [(usize, usize); 6] = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)];
     let (mut num, mut den) = (0.0, 0.0);
     for (a, b) in PAIRS {
         let dv = Vector3::new(
@@ -264,7 +266,6 @@ pub fn epnp(world: &[Vector3<f64>], normalised: &[Vector2<f64>]) -> Result<Pose,
     let (ctrl, mtm) = (&sys.ctrl, sys.mtm);
     let v = smallest_four(&mtm).ok_or(PnpError::Degenerate)?;
     // L (6 × 10) and ρ of the control points' distances.
-    const PAIRS: [(usize, usize); 6] = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)];
     let mut l = SMatrix::<f64, 6, 10>::zeros();
     let mut rho = SVector::<f64, 6>::zeros();
     for (row, &(a, b)) in PAIRS.iter().enumerate() {
@@ -516,6 +517,17 @@ pub fn solve_pnp(
     world: &[Vector3<f64>],
     pixels: &[Vector2<f64>],
 ) -> Result<PoseSolution, PnpError> {
+    solve_pnp_from(camera, world, pixels, None)
+}
+
+/// [`solve_pnp`] that first refines from `start` (a prediction, or the pose of the last
+/// refinement) and needs no EPnP when that fits.
+pub fn solve_pnp_from(
+    camera: &Camera,
+    world: &[Vector3<f64>],
+    pixels: &[Vector2<f64>],
+    start: Option<&Pose>,
+) -> Result<PoseSolution, PnpError> {
     if world.len() < 6 || pixels.len() != world.len() {
         return Err(PnpError::TooFew(world.len().min(pixels.len()), 6));
     }
@@ -529,9 +541,11 @@ pub fn solve_pnp(
             camera.undistort(p).ok_or(PnpError::BadPixel(i))
         })
         .collect::<Result<Vec<_>, _>>()?;
-    // The fast start first; the full EPnP if it does not fit (a near-planar view, say).
-    if let Some(start) = epnp_n1(world, &normalised) {
-        if let Ok(s) = refine(camera, world, pixels, start) {
+    // The given start, then the fast N = 1 start; the full EPnP if neither fits (a
+    // near-planar view, say).
+    let fast = std::iter::once_with(|| epnp_n1(world, &normalised)).flatten();
+    for s in start.copied().into_iter().chain(fast) {
+        if let Ok(s) = refine(camera, world, pixels, s) {
             if s.rms_px <= FAST_START_RMS_PX {
                 return Ok(s);
             }
@@ -541,8 +555,8 @@ pub fn solve_pnp(
     refine(camera, world, pixels, start)
 }
 
-/// A refinement from EPnP's N = 1 start that fits this well is taken (a wrong local minimum
-/// fits pixels, not hundredths of them).
+/// A refinement from a start (given, or EPnP's N = 1) that fits this well is taken (a wrong
+/// local minimum fits pixels, not hundredths of them).
 const FAST_START_RMS_PX: f64 = 0.5;
 
 /// The Cramér–Rao bound of the pose parameters `[δθ, δt]` (as [`PoseSolution::cov`]) for

@@ -17,7 +17,7 @@
 
 use crate::blobs::{detect, Blob, DetectorConfig, Image, Pixel};
 use crate::camera::Camera;
-use crate::pnp::{refine, solve_pnp, Pose, PoseSolution};
+use crate::pnp::{solve_pnp_from, Pose, PoseSolution};
 use crate::target::Target;
 use nalgebra::{Matrix2, Matrix3, SMatrix, Vector2, Vector3};
 use std::time::Instant;
@@ -196,19 +196,7 @@ fn pnp_on(
         .map(|&(i, _)| target.leds[i].position_m)
         .collect();
     let px: Vec<Vector2<f64>> = pairs.iter().map(|&(_, j)| blobs[j].centre).collect();
-    // From a known pose (the prediction, or the last refinement) LM alone suffices when it
-    // fits; otherwise from EPnP.
-    if let Some(s) = start.and_then(|p| refine(camera, &world, &px, *p).ok()) {
-        if s.rms_px <= config_fit_px() {
-            return Some(s);
-        }
-    }
-    solve_pnp(camera, &world, &px).ok()
-}
-
-/// A refinement from a known pose that fits this well is taken without EPnP.
-fn config_fit_px() -> f64 {
-    0.5
+    solve_pnp_from(camera, &world, &px, start).ok()
 }
 
 /// PnP on `pairs`, reassignment from the pose within the verify gate, PnP again.
