@@ -470,54 +470,47 @@ pub fn simulate(
         // The platform turns the camera to the target; its reading is quantised.
         let platform = agvloc_fusion::sr_cdkf::wrap(bearing + std::f64::consts::PI - pose[2]);
         let step = model.platform_step_rad;
-        if let Some(r) = renderer.as_mut() {
+        let reading = (platform / step).round() * step;
+        // The error ellipse, major axis along the line of sight.
+        let rot = Rotation2::new(bearing).into_inner();
+        let ellipse = rot * Matrix2::new(major * major, 0.0, 0.0, minor * minor) * rot.transpose();
+        let vision = if let Some(r) = renderer.as_mut() {
             // The camera really moves by the vibration; the rest comes from the frame.
             let shake = u * (major * c * v[0]) + u_perp * (minor * c * v[1]);
             let centre = nalgebra::Vector3::new(rc[0] + shake[0], rc[1] + shake[1], 0.0);
             let yaw = bearing + std::f64::consts::PI + yaw_sd * c * v[2];
-            let reading = (platform / step).round() * step;
             // The vision node adds the mount's vibration to the frame's own covariance (it
             // is common to all LEDs, so the residuals cannot see it; an integrator measures it
             // at standstill): here the vibration part of the model above.
-            let rot = Rotation2::new(bearing).into_inner();
-            let vib = rot
-                * Matrix2::new(major * major, 0.0, 0.0, minor * minor)
-                * rot.transpose()
-                * (1.0 - model.vision_white_fraction);
-            if let Some((pose, mut cov)) = r.frame(k, seed, centre, yaw, reading, step) {
-                let mut p = cov.fixed_view_mut::<2, 2>(0, 0);
-                p += vib;
-                cov[(2, 2)] += yaw_sd * yaw_sd * (1.0 - model.vision_white_fraction);
-                rec.events.push(Event {
-                    t_ns,
-                    reading: Reading::Vision {
-                        frame: k,
-                        pose,
-                        cov,
-                    },
-                });
-            }
-            continue;
+            let vibration = 1.0 - model.vision_white_fraction;
+            r.frame(k, seed, centre, yaw, reading, step)
+                .map(|(pose, mut cov)| {
+                    let mut p = cov.fixed_view_mut::<2, 2>(0, 0);
+                    p += ellipse * vibration;
+                    cov[(2, 2)] += yaw_sd * yaw_sd * vibration;
+                    (pose, cov)
+                })
+        } else {
+            let err = u * (major * e(0) + d * focal_err) + u_perp * (minor * e(1) + d * pp_err);
+            let yaw = pose[2] + yaw_sd * e(2) + pp_err - (reading - platform);
+            // Vision sees where the camera really is; the system's nominal mounting then
+            // carries the calibration residual into the control centre.
+            let seen = Vector3::new(rc[0] + err[0], rc[1] + err[1], yaw);
+            let mut cov = Matrix3::zeros();
+            cov.fixed_view_mut::<2, 2>(0, 0).copy_from(&ellipse);
+            cov[(2, 2)] = yaw_sd * yaw_sd + step * step / 12.0;
+            Some((seen, cov))
+        };
+        if let Some((pose, cov)) = vision {
+            rec.events.push(Event {
+                t_ns,
+                reading: Reading::Vision {
+                    frame: k,
+                    pose,
+                    cov,
+                },
+            });
         }
-        let err = u * (major * e(0) + d * focal_err) + u_perp * (minor * e(1) + d * pp_err);
-        let quant = (platform / step).round() * step - platform;
-        let yaw = pose[2] + yaw_sd * e(2) + pp_err - quant;
-        // Vision sees where the camera really is; the system's nominal mounting then carries
-        // the calibration residual into the control centre.
-        let seen = Vector3::new(rc[0] + err[0], rc[1] + err[1], yaw);
-        let rot = Rotation2::new(bearing).into_inner();
-        let c2 = rot * Matrix2::new(major * major, 0.0, 0.0, minor * minor) * rot.transpose();
-        let mut cov = Matrix3::zeros();
-        cov.fixed_view_mut::<2, 2>(0, 0).copy_from(&c2);
-        cov[(2, 2)] = yaw_sd * yaw_sd + step * step / 12.0;
-        rec.events.push(Event {
-            t_ns,
-            reading: Reading::Vision {
-                frame: k,
-                pose: seen,
-                cov,
-            },
-        });
     }
 
     // Odometry, offset from the camera's clock by 13 ms.
