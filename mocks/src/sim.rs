@@ -80,6 +80,8 @@ impl fmt::Display for Scenario {
 pub const SETTLE_S: f64 = 5.0;
 /// The target-loss scenario's outage, path time, s (backing along the curve).
 pub const OUTAGE_PATH_S: (f64, f64) = (8.0, 14.0);
+/// The same outage in simulation time, s.
+const OUTAGE_S: (f64, f64) = (OUTAGE_PATH_S.0 + SETTLE_S, OUTAGE_PATH_S.1 + SETTLE_S);
 /// Time at each static station, s (after the settling), and the part averaged, s.
 pub const STATION_S: (f64, f64) = (10.0, 8.0);
 /// Stations of the static scenario (the paper's Table 1).
@@ -212,7 +214,7 @@ pub struct Pipelines {
     pub paper_vision: (u64, f64),
     /// agvloc's vision: every frame, ready after this long, s.
     pub agvloc_vision_s: f64,
-    /// PLC telegram and IMU transport latency, s.
+    /// PLC telegram transport latency, s.
     pub odometry_s: f64,
     /// IMU transport latency, s.
     pub imu_s: f64,
@@ -370,9 +372,8 @@ pub fn kinematic_recording(
 ) -> (Recording, f64) {
     let path = Trajectory::paper_fig15().delayed(SETTLE_S);
     let end = duration_s.map_or(path.duration_s(), |d| d + SETTLE_S);
-    let outage = (OUTAGE_PATH_S.0 + SETTLE_S, OUTAGE_PATH_S.1 + SETTLE_S);
     let occlusions = if scenario == Scenario::TargetLoss {
-        vec![outage]
+        vec![OUTAGE_S]
     } else {
         Vec::new()
     };
@@ -407,12 +408,11 @@ pub fn run(
         Scenario::PaperKinematic | Scenario::TargetLoss => {
             progress(0.0);
             let (rec, end) = kinematic_recording(scenario, seed, duration_s, model);
-            let outage = (OUTAGE_PATH_S.0 + SETTLE_S, OUTAGE_PATH_S.1 + SETTLE_S);
             progress(0.4);
             let outputs = run_methods(&rec, &pipelines);
             progress(1.0);
             let dead_reckoning =
-                (scenario == Scenario::TargetLoss).then(|| dead_reckoning(&outputs[3], outage));
+                (scenario == Scenario::TargetLoss).then(|| dead_reckoning(&outputs[3], OUTAGE_S));
             Report {
                 scenario,
                 seed,
