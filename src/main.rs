@@ -49,6 +49,9 @@ enum Command {
     Render(cli::vision::RenderArgs),
     /// One image → blobs, correspondence with the target's LEDs, camera pose.
     Locate(cli::vision::LocateArgs),
+    /// The calibrations: target placement, rotation centre, control centre (docs/calibration.md).
+    #[command(subcommand)]
+    Calibrate(cli::calibrate::CalibrateCommand),
     /// Benchmarks of the hot paths.
     #[command(subcommand)]
     Bench(cli::bench::BenchCommand),
@@ -74,6 +77,7 @@ fn main() -> ExitCode {
         Command::Fusion(a) => cli::fusion::fusion(&cli.global, a),
         Command::Render(a) => cli::vision::render_cmd(a),
         Command::Locate(a) => cli::vision::locate_cmd(a),
+        Command::Calibrate(c) => cli::calibrate::run(c),
         Command::Bench(c) => cli::bench::run(&cli.global, c),
         Command::BenchBusReceiver(a) => cli::bench::receiver(&cli.global, a),
     };

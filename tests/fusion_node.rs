@@ -15,6 +15,7 @@ use agvloc_fusion::estimator::EstimatorConfig;
 use agvloc_fusion::kinematics::{solve, OdometryConfig};
 use agvloc_fusion::mounting::Mounting;
 use agvloc_fusion::node::{FusionCore, Message, NodeConfig};
+use agvloc_mocks::calibration::{calibrated_agv, Method, Procedure};
 use agvloc_mocks::sensors::{Reading, SensorModel};
 use agvloc_mocks::sim::{arrival_ns, kinematic_recording, Pipelines, Scenario};
 use common::{domain, wait_until, Agvloc, WATCHDOG};
@@ -23,12 +24,15 @@ use std::time::Instant;
 
 #[test]
 fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
-    let (rec, _) = kinematic_recording(
-        Scenario::PaperKinematic,
-        5,
-        Some(2.0),
+    // The AGV as drawn (ideal hardware), so that the node's --rotation-centre-mm is exact.
+    let agv = calibrated_agv(
         &SensorModel::default(),
-    );
+        Method::Ideal,
+        &Procedure::default(),
+        5,
+    )
+    .unwrap();
+    let (rec, _) = kinematic_recording(Scenario::PaperKinematic, &agv, Some(2.0));
     let p = Pipelines::default();
     let mut schedule: Vec<_> = rec.events.iter().map(|e| (arrival_ns(e, &p), e)).collect();
     schedule.sort_by_key(|s| s.0);

@@ -81,7 +81,9 @@ fn rendered_frames_give_the_right_leds_centres_and_pose() {
             }
             // The camera's place within 4σ of the covariance PnP reports for it (at 10 m
             // head-on a lateral shift and a turn look alike: σ is large there, and says so).
-            let (x, cov) = rotation_centre_pose(&c.solution, 0.0, 0.0, &Calibration::default());
+            let origin = Vector2::zeros();
+            let (x, cov) =
+                rotation_centre_pose(&c.solution, 0.0, 0.0, &Calibration::default(), &origin);
             let e = Vector2::new(x[0], x[1]) - pose.camera_centre().fixed_rows::<2>(0);
             let m2 =
                 (e.transpose() * cov.fixed_view::<2, 2>(0, 0).try_inverse().unwrap() * e)[(0, 0)];

@@ -4,6 +4,7 @@
 
 use crate::camera::Camera;
 use crate::target::{Led, Target};
+use crate::vision::Calibration;
 use nalgebra::Vector3;
 use serde::de::DeserializeOwned;
 use std::path::Path;
@@ -12,12 +13,12 @@ use std::path::Path;
 #[derive(Debug, thiserror::Error)]
 pub enum FileError {
     /// The file cannot be read.
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         /// The file.
         path: String,
-        /// The error.
-        source: std::io::Error,
+        /// The error (in the message, not repeated as a cause).
+        error: std::io::Error,
     },
     /// Not valid TOML, or not the expected keys.
     #[error("{path}:{line}: {message}")]
@@ -55,9 +56,9 @@ pub fn parse_toml<T: DeserializeOwned>(text: &str, path: &str) -> Result<T, File
 
 /// Reads a file as text.
 pub fn read(path: &Path) -> Result<String, FileError> {
-    std::fs::read_to_string(path).map_err(|source| FileError::Io {
+    std::fs::read_to_string(path).map_err(|error| FileError::Io {
         path: path.display().to_string(),
-        source,
+        error,
     })
 }
 
@@ -178,6 +179,151 @@ pub fn camera_toml(c: &Camera) -> String {
     )
 }
 
+/// Parses CSV text with a header line into rows of `T` (columns by header name; extra columns
+/// are an error, so that a misspelt unit does not pass silently). `path` names it in errors,
+/// with the line.
+pub fn parse_csv<T: DeserializeOwned>(text: &str, path: &str) -> Result<Vec<T>, FileError> {
+    let mut reader = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .comment(Some(b'#'))
+        .from_reader(text.as_bytes());
+    let mut rows = Vec::new();
+    for r in reader.deserialize() {
+        let row: T = r.map_err(|e| {
+            let line = e
+                .position()
+                .map_or(1, |p| usize::try_from(p.line()).unwrap_or(usize::MAX));
+            let message = match e.kind() {
+                csv::ErrorKind::Deserialize { err, .. } => match err.field() {
+                    Some(k) => format!("column {}: {}", k + 1, err.kind()),
+                    None => err.kind().to_string(),
+                },
+                other => format!("{other:?}"),
+            };
+            FileError::Syntax {
+                path: path.to_owned(),
+                line,
+                message,
+            }
+        })?;
+        rows.push(row);
+    }
+    if rows.is_empty() {
+        return Err(FileError::Content {
+            path: path.to_owned(),
+            message: "no rows below the header".into(),
+        });
+    }
+    Ok(rows)
+}
+
+/// Reads a CSV file (see [`parse_csv`]).
+pub fn load_csv<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, FileError> {
+    parse_csv(&read(path)?, &path.display().to_string())
+}
+
+/// `calibration.toml`: what the calibrations of SPEC §3.5–3.7 found. Every key is optional;
+/// a missing one is neutral (the camera centre as rotation centre, no offsets, no correction).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct CalibrationFile {
+    /// The vision side: rotation centre in the camera, yaw offset, correction.
+    pub vision: Calibration,
+    /// The rotation centre on the AGV (body frame of the control centre), m, if calibrated.
+    pub rotation_centre_body_m: Option<nalgebra::Vector2<f64>>,
+}
+
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CalibrationKeys {
+    rotation_centre_cam_mm: Option<[f64; 3]>,
+    yaw_offset_deg: Option<f64>,
+    rotation_centre_body_mm: Option<[f64; 2]>,
+    range_scale: Option<f64>,
+    bearing_offset_deg: Option<f64>,
+}
+
+/// Parses a `calibration.toml`.
+pub fn parse_calibration(text: &str, path: &str) -> Result<CalibrationFile, FileError> {
+    let k: CalibrationKeys = parse_toml(text, path)?;
+    let bad = |message: String| FileError::Content {
+        path: path.to_owned(),
+        message,
+    };
+    let finite = |name: &str, v: &[f64]| {
+        if v.iter().all(|x| x.is_finite()) {
+            Ok(())
+        } else {
+            Err(bad(format!("{name} has a value that is not a number")))
+        }
+    };
+    let mut f = CalibrationFile::default();
+    if let Some(v) = k.rotation_centre_cam_mm {
+        finite("rotation_centre_cam_mm", &v)?;
+        f.vision.rotation_centre_cam_m = Vector3::from(v) * 1e-3;
+    }
+    if let Some(v) = k.yaw_offset_deg {
+        finite("yaw_offset_deg", &[v])?;
+        f.vision.yaw_offset_rad = v.to_radians();
+    }
+    if let Some(v) = k.rotation_centre_body_mm {
+        finite("rotation_centre_body_mm", &v)?;
+        f.rotation_centre_body_m = Some(nalgebra::Vector2::from(v) * 1e-3);
+    }
+    if let Some(v) = k.range_scale {
+        if !(v.is_finite() && (0.9..=1.1).contains(&v)) {
+            return Err(bad(format!(
+                "range_scale = {v}: a correction near 1 (0.9–1.1) is expected"
+            )));
+        }
+        f.vision.correction.range_scale = v;
+    }
+    if let Some(v) = k.bearing_offset_deg {
+        if !(v.is_finite() && v.abs() <= 5.0) {
+            return Err(bad(format!(
+                "bearing_offset_deg = {v}: a correction within ±5° is expected"
+            )));
+        }
+        f.vision.correction.bearing_offset_rad = v.to_radians();
+    }
+    Ok(f)
+}
+
+/// Reads a `calibration.toml`.
+pub fn load_calibration(path: &Path) -> Result<CalibrationFile, FileError> {
+    parse_calibration(&read(path)?, &path.display().to_string())
+}
+
+/// The text of a `calibration.toml`.
+pub fn calibration_toml(c: &CalibrationFile) -> String {
+    let v = &c.vision;
+    let p = v.rotation_centre_cam_m * 1e3;
+    let mut s = format!(
+        "# agvloc calibration (docs/calibration.md)\n\
+         # the platform's rotation centre in the camera frame (calibrate rotation-centre)\n\
+         rotation_centre_cam_mm = [{:.4}, {:.4}, {:.4}]\n\
+         # AGV yaw = camera yaw - platform angle - yaw_offset_deg (calibrate control-centre)\n\
+         yaw_offset_deg = {:.9}\n\
+         # vision's distance from the target x range_scale, turned by bearing_offset_deg\n\
+         range_scale = {:.10}\n\
+         bearing_offset_deg = {:.9}\n",
+        p[0],
+        p[1],
+        p[2],
+        v.yaw_offset_rad.to_degrees(),
+        v.correction.range_scale,
+        v.correction.bearing_offset_rad.to_degrees()
+    );
+    if let Some(b) = c.rotation_centre_body_m {
+        s += &format!(
+            "# the rotation centre from the control centre, AGV frame (x forward, y left)\n\
+             rotation_centre_body_mm = [{:.4}, {:.4}]\n",
+            b[0] * 1e3,
+            b[1] * 1e3
+        );
+    }
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -220,5 +366,72 @@ mod tests {
             load_camera(Path::new("/nonexistent/camera.toml")),
             Err(FileError::Io { .. })
         ));
+    }
+
+    #[test]
+    fn calibration_files_round_trip_and_name_their_errors() {
+        let mut c = CalibrationFile::default();
+        c.vision.rotation_centre_cam_m = Vector3::new(0.012, -0.1, -0.085);
+        c.vision.yaw_offset_rad = 0.0021;
+        c.vision.correction.range_scale = 1.000_213;
+        c.vision.correction.bearing_offset_rad = -7.5e-5;
+        c.rotation_centre_body_m = Some(nalgebra::Vector2::new(2.8312, -0.0154));
+        let back = parse_calibration(&calibration_toml(&c), "c.toml").unwrap();
+        assert!((back.vision.rotation_centre_cam_m - c.vision.rotation_centre_cam_m).norm() < 1e-9);
+        assert!((back.vision.yaw_offset_rad - 0.0021).abs() < 1e-9);
+        assert!((back.vision.correction.range_scale - 1.000_213).abs() < 1e-9);
+        assert!((back.vision.correction.bearing_offset_rad + 7.5e-5).abs() < 1e-9);
+        assert!(
+            (back.rotation_centre_body_m.unwrap() - c.rotation_centre_body_m.unwrap()).norm()
+                < 1e-9
+        );
+        assert_eq!(
+            parse_calibration("", "c.toml").unwrap(),
+            CalibrationFile::default()
+        );
+        let e = parse_calibration("range_scale = 1.5\n", "c.toml").unwrap_err();
+        assert!(
+            e.to_string().starts_with("c.toml: range_scale = 1.5"),
+            "{e}"
+        );
+        let e = parse_calibration("\nyaw_offset = 1\n", "c.toml").unwrap_err();
+        assert!(e.to_string().starts_with("c.toml:2:"), "{e}");
+    }
+
+    #[derive(Debug, serde::Deserialize, PartialEq)]
+    #[serde(deny_unknown_fields)]
+    struct Row {
+        id: u32,
+        x_mm: f64,
+        note: Option<f64>,
+    }
+
+    #[test]
+    fn csv_rows_parse_by_header_and_errors_give_the_line() {
+        let rows: Vec<Row> =
+            parse_csv("# LEDs\nid, x_mm, note\n1, 2.5,\n2, -1, 3\n", "l.csv").unwrap();
+        assert_eq!(
+            rows,
+            vec![
+                Row {
+                    id: 1,
+                    x_mm: 2.5,
+                    note: None
+                },
+                Row {
+                    id: 2,
+                    x_mm: -1.0,
+                    note: Some(3.0)
+                }
+            ]
+        );
+        let e = parse_csv::<Row>("id,x_mm,note\n1,2,\n2,two,\n", "l.csv").unwrap_err();
+        assert!(e.to_string().starts_with("l.csv:3: column 2"), "{e}");
+        let e = parse_csv::<Row>("id,x_m,note\n1,2,\n", "l.csv").unwrap_err();
+        assert!(e.to_string().contains("x_m"), "{e}");
+        let e = parse_csv::<Row>("id,x_mm,note\n", "l.csv").unwrap_err();
+        assert!(e.to_string().contains("no rows"), "{e}");
+        let e = parse_csv::<Row>("id,x_mm,note\n1,2\n", "l.csv").unwrap_err();
+        assert!(e.to_string().starts_with("l.csv:2:"), "{e}");
     }
 }

@@ -3,6 +3,7 @@
 #![forbid(unsafe_code)]
 
 pub mod blobs;
+pub mod calibration;
 pub mod camera;
 pub mod estimator;
 pub mod files;

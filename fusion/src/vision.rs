@@ -512,6 +512,8 @@ pub struct Calibration {
     pub rotation_centre_cam_m: Vector3<f64>,
     /// The platform's mounting offset in yaw, rad.
     pub yaw_offset_rad: f64,
+    /// The similarity about the target the control-centre calibration fitted.
+    pub correction: crate::calibration::VisionCorrection,
 }
 
 impl Default for Calibration {
@@ -519,19 +521,22 @@ impl Default for Calibration {
         Self {
             rotation_centre_cam_m: Vector3::zeros(),
             yaw_offset_rad: 0.0,
+            correction: crate::calibration::VisionCorrection::default(),
         }
     }
 }
 
 /// The rotation centre's pose `[x, y, θ]` in the world with θ the AGV's yaw: the rotation
 /// centre `Rᵀ(X_cen_cam − t)`, and the AGV's yaw = the optical axis's yaw − the platform
-/// angle − the mounting offset. With its covariance from the PnP covariance (and the platform
-/// angle's variance).
+/// angle − the mounting offset; then the calibration's correction about the target's centre
+/// `target_m` (world, m). With its covariance from the PnP covariance (and the platform angle's
+/// variance).
 pub fn rotation_centre_pose(
     solution: &PoseSolution,
     platform_rad: f64,
     platform_sd_rad: f64,
     calibration: &Calibration,
+    target_m: &Vector2<f64>,
 ) -> (Vector3<f64>, Matrix3<f64>) {
     let f = |pose: &Pose| {
         let c = pose.r.inverse() * (calibration.rotation_centre_cam_m - pose.t);
@@ -559,7 +564,7 @@ pub fn rotation_centre_pose(
     }
     let mut cov = j * solution.cov * j.transpose();
     cov[(2, 2)] += platform_sd_rad * platform_sd_rad;
-    (x, cov)
+    calibration.correction.apply(&x, &cov, target_m)
 }
 
 /// Eq. 11 of the paper: the axes of its error ellipse (Fig. 11) at camera–target distance
@@ -747,13 +752,30 @@ mod tests {
         };
         let cal = Calibration {
             rotation_centre_cam_m: Vector3::new(0.0, 0.0, -0.1),
-            yaw_offset_rad: 0.0,
+            ..Calibration::default()
         };
+        let origin = Vector2::zeros();
         // The platform turned 0.3 rad: the AGV faces 0.3 rad less than the camera.
-        let (x, cov) = rotation_centre_pose(&s, 0.3, 1e-4, &cal);
+        let (x, cov) = rotation_centre_pose(&s, 0.3, 1e-4, &cal, &origin);
         // 0.1 m behind the camera centre along its optical axis (−x): x = 6.1.
         assert!((x[0] - 6.1).abs() < 1e-9 && x[1].abs() < 1e-9, "{x}");
         assert!((crate::sr_cdkf::wrap(x[2] - (std::f64::consts::PI - 0.3))).abs() < 1e-9);
         assert!(cov[(2, 2)] > 1e-8 && cov.symmetric_eigenvalues().iter().all(|&v| v > 0.0));
+        // The control-centre calibration's correction scales distances from the target's
+        // centre and turns them about it.
+        let scaled = Calibration {
+            correction: crate::calibration::VisionCorrection {
+                range_scale: 1.001,
+                bearing_offset_rad: 1e-3,
+            },
+            ..cal
+        };
+        let (y, _) = rotation_centre_pose(&s, 0.3, 1e-4, &scaled, &Vector2::new(1.0, 0.0));
+        let expect = Vector2::new(1.0, 0.0)
+            + nalgebra::Rotation2::new(1e-3) * Vector2::new(5.1 * 1.001, 0.0);
+        assert!(
+            (y.fixed_rows::<2>(0) - expect).norm() < 1e-9 && y[2] == x[2],
+            "{y}"
+        );
     }
 }

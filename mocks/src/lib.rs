@@ -4,6 +4,7 @@
 //! the faults a real link suffers.
 #![forbid(unsafe_code)]
 
+pub mod calibration;
 pub mod faults;
 pub mod imu;
 pub mod platform;

@@ -16,10 +16,13 @@
 //!   vibration. Half the variance is white (blob-centre noise), half a first-order Gauss–Markov
 //!   process with a 0.1 s correlation time (structural vibration around 1.6 Hz and below; an
 //!   assumption, the paper gives no spectrum).
-//! - **Calibration residuals**, fixed per seed: focal length 0.02 % and principal point 0.3 px
-//!   (σ, a careful OpenCV calibration), which bias the pose along and across the line of sight
-//!   in proportion to d; the rotation centre's place on the AGV 0.5 mm (σ, the control-centre
-//!   calibration of SPEC §3.6).
+//! - **The hardware as built** ([`Hardware`]), fixed per seed: the camera's focal length and
+//!   principal point differ from its lab calibration by 0.02 % and 0.3 px (σ, a careful OpenCV
+//!   calibration), which bias the pose along and across the line of sight in proportion to d;
+//!   the rotation centre sits 5 mm (σ per axis) from where the drawings put it, and the
+//!   platform's zero is 0.1° (σ) off the AGV's axis. What the system believes of these
+//!   ([`Belief`]) comes from the calibration procedure (`crate::calibration`), which this
+//!   simulator also runs.
 //! - **The platform angle**, read to 0.01° (its step): the quantisation error enters the yaw.
 //!
 //! Vision sees the target at 3.5–10 m and within ±45° of its normal, except during occlusions.
@@ -51,8 +54,10 @@ pub struct SensorModel {
     pub principal_point_sd_px: f64,
     /// The camera's focal length, px (SPEC §5's camera.toml).
     pub focal_px: f64,
-    /// Rotation-centre placement residual σ per axis, m.
+    /// The rotation centre's place on the AGV, as built against the drawings, σ per axis, m.
     pub mounting_sd_m: f64,
+    /// The platform's zero against the AGV's axis, as mounted, σ, rad.
+    pub platform_zero_sd_rad: f64,
     /// The platform's angle step, rad (0.01°).
     pub platform_step_rad: f64,
     /// Valid camera–target distances, m.
@@ -97,7 +102,10 @@ impl Default for SensorModel {
             focal_rel_sd: 2e-4,
             principal_point_sd_px: 0.3,
             focal_px: 3826.0,
-            mounting_sd_m: 0.0005,
+            // Assumptions: a bracket welded to drawing tolerance (±10 mm), a platform bolted
+            // on by eye along the AGV's axis (±0.2°). The calibration measures both.
+            mounting_sd_m: 0.005,
+            platform_zero_sd_rad: 0.1 * deg,
             platform_step_rad: 0.01 * deg,
             range_m: (3.5, 10.0),
             max_view_rad: 45.0 * deg,
@@ -129,12 +137,93 @@ pub enum VisionMode {
     Render,
 }
 
+/// The AGV's sensors as built: how they differ from their nominal values, fixed for one AGV
+/// (one seed).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hardware {
+    /// The real focal length over the lab-calibrated one, minus 1.
+    pub focal_err: f64,
+    /// The real principal point's offset from the lab-calibrated one, over the focal length
+    /// (rad, horizontal).
+    pub pp_err: f64,
+    /// Where the rotation centre really is on the AGV.
+    pub mounting: Mounting,
+    /// The platform's zero: it reads its true angle from the AGV's axis minus this, rad.
+    pub platform_zero_rad: f64,
+    /// Per-wheel speed scale errors (FL FR RL RR), relative.
+    pub wheel_scales: [f64; 4],
+    /// Per-wheel steering offsets, rad.
+    pub steer_offsets_rad: [f64; 4],
+    /// The gyro's turn-on bias, rad/s.
+    pub gyro_bias_radps: f64,
+}
+
+impl Hardware {
+    /// Draws the hardware of `model` for an AGV whose rotation centre the drawings put at
+    /// `drawn`.
+    pub fn draw(model: &SensorModel, drawn: &Mounting, rng: &mut ChaCha8Rng) -> Self {
+        let focal_err = model.focal_rel_sd * normal(rng);
+        let pp_err = model.principal_point_sd_px * normal(rng) / model.focal_px;
+        let mounting = Mounting {
+            rotation_centre_body_m: drawn.rotation_centre_body_m
+                + Vector2::new(normal(rng), normal(rng)) * model.mounting_sd_m,
+        };
+        let wheel_scales = std::array::from_fn(|_| model.wheel_scale_sd * normal(rng));
+        let steer_offsets_rad = std::array::from_fn(|_| model.steer_sd_rad.1 * normal(rng));
+        let gyro_bias_radps = model.gyro_bias_sd_radps * normal(rng);
+        let platform_zero_rad = model.platform_zero_sd_rad * normal(rng);
+        Self {
+            focal_err,
+            pp_err,
+            mounting,
+            platform_zero_rad,
+            wheel_scales,
+            steer_offsets_rad,
+            gyro_bias_radps,
+        }
+    }
+}
+
+impl Hardware {
+    /// Modelled vision's bias from the lens as built, with the rotation centre at `los` from
+    /// the target's centre (world, m): the focal length's error along the line of sight and
+    /// the principal point's across it, both ∝ distance; and the yaw's (rad; the platform's
+    /// zero enters through the platform's reading).
+    pub fn vision_bias(&self, los: &Vector2<f64>) -> (Vector2<f64>, f64) {
+        let perp = Vector2::new(-los[1], los[0]);
+        (los * self.focal_err + perp * self.pp_err, self.pp_err)
+    }
+}
+
+/// What the system believes of its hardware: the calibration it runs with.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Belief {
+    /// The rotation centre's place on the AGV.
+    pub mounting: Mounting,
+    /// The vision calibration (yaw offset and correction; the rotation centre in the camera is
+    /// the camera centre in this simulator).
+    pub vision: agvloc_fusion::vision::Calibration,
+}
+
+impl Belief {
+    /// The uncalibrated system: the drawings' mounting, no corrections.
+    pub fn nominal(drawn: &Mounting) -> Self {
+        Self {
+            mounting: *drawn,
+            vision: agvloc_fusion::vision::Calibration::default(),
+        }
+    }
+}
+
 /// Vision through rendered frames: the LED renderer at the camera's real pose (with the real
-/// lens), then the vision library with the nominal calibration, tracking from the last pose.
+/// lens), then the vision library with the lab calibration and what the system believes,
+/// tracking from the last pose.
 struct RenderedVision {
     nominal: agvloc_fusion::camera::Camera,
     actual: agvloc_fusion::camera::Camera,
     target: agvloc_fusion::target::Target,
+    target_centre_m: Vector2<f64>,
+    calibration: agvloc_fusion::vision::Calibration,
     config: agvloc_fusion::vision::VisionConfig,
     last: Option<agvloc_fusion::pnp::Pose>,
 }
@@ -144,6 +233,7 @@ impl RenderedVision {
         nominal: agvloc_fusion::camera::Camera,
         actual: agvloc_fusion::camera::Camera,
         target: &Target,
+        calibration: agvloc_fusion::vision::Calibration,
     ) -> Self {
         use agvloc_fusion::target::{Led, Target as LedTarget};
         // The reference LED target, turned to face along the target's normal.
@@ -163,6 +253,8 @@ impl RenderedVision {
             nominal,
             actual,
             target: LedTarget::new(base.name.clone(), leds).unwrap_or(base),
+            target_centre_m: target.centre_m,
+            calibration,
             config: agvloc_fusion::vision::VisionConfig::default(),
             last: None,
         }
@@ -245,7 +337,8 @@ impl RenderedVision {
             &c.solution,
             platform,
             step / 12f64.sqrt(),
-            &agvloc_fusion::vision::Calibration::default(),
+            &self.calibration,
+            &self.target_centre_m,
         )
     }
 }
@@ -292,8 +385,10 @@ pub struct Recording {
     pub truth: Vec<TruthSample>,
     /// The events, in event-time order.
     pub events: Vec<Event>,
-    /// The rotation centre's place the system believes (nominal calibration).
+    /// The rotation centre's place the system believes (its calibration).
     pub mounting: Mounting,
+    /// The hardware as it really is.
+    pub hardware: Hardware,
     /// The wheel geometry.
     pub geometry: Geometry,
 }
@@ -375,7 +470,8 @@ pub struct Target {
 }
 
 /// Simulates `trajectory` (with the target as given, occluded during `occlusions`, seconds)
-/// for `duration_s` seconds with the sensors of `model`, seeded.
+/// for `duration_s` seconds with the sensors of `model`, seeded: the hardware drawn from the
+/// seed, the system uncalibrated (it believes the drawings).
 pub fn simulate(
     trajectory: &Trajectory,
     target: &Target,
@@ -385,18 +481,37 @@ pub fn simulate(
     seed: u64,
 ) -> Recording {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let drawn = Mounting::forward(trajectory.camera_forward_m);
+    let hardware = Hardware::draw(model, &drawn, &mut rng);
+    simulate_with(
+        trajectory,
+        target,
+        occlusions,
+        duration_s,
+        model,
+        &hardware,
+        &Belief::nominal(&drawn),
+        &mut rng,
+    )
+}
+
+/// [`simulate`] for given hardware and what the system believes of it, with the noise drawn
+/// from `rng`.
+#[allow(clippy::too_many_arguments)]
+pub fn simulate_with(
+    trajectory: &Trajectory,
+    target: &Target,
+    occlusions: &[(f64, f64)],
+    duration_s: f64,
+    model: &SensorModel,
+    hardware: &Hardware,
+    belief: &Belief,
+    rng: &mut ChaCha8Rng,
+) -> Recording {
     let geometry = Geometry::rectangle(4.0, 1.6).unwrap_or_else(|_| unreachable!());
-    let nominal = Mounting::forward(trajectory.camera_forward_m);
-    // Fixed per seed: calibration residuals, wheel scales and steering offsets, gyro bias.
-    let focal_err = model.focal_rel_sd * normal(&mut rng);
-    let pp_err = model.principal_point_sd_px * normal(&mut rng) / model.focal_px;
-    let actual = Mounting {
-        rotation_centre_body_m: nominal.rotation_centre_body_m
-            + Vector2::new(normal(&mut rng), normal(&mut rng)) * model.mounting_sd_m,
-    };
-    let scales: [f64; 4] = std::array::from_fn(|_| model.wheel_scale_sd * normal(&mut rng));
-    let offsets: [f64; 4] = std::array::from_fn(|_| model.steer_sd_rad.1 * normal(&mut rng));
-    let bias0 = model.gyro_bias_sd_radps * normal(&mut rng);
+    let hw = *hardware;
+    let (focal_err, pp_err, actual) = (hw.focal_err, hw.pp_err, hw.mounting);
+    let (scales, offsets, bias0) = (hw.wheel_scales, hw.steer_offsets_rad, hw.gyro_bias_radps);
 
     let mut tr = trajectory.clone();
     if duration_s > tr.duration_s() {
@@ -414,13 +529,20 @@ pub fn simulate(
     let mut rec = Recording {
         truth,
         events: Vec::new(),
-        mounting: nominal,
+        mounting: belief.mounting,
+        hardware: hw,
         geometry,
     };
     let twist_at = |t_s: f64| tr.twist_at(t_s);
     let n = |hz: f64| (duration_s * hz).floor() as u64;
 
     // Camera.
+    // The renderer's noise: its own stream, drawn only when frames are rendered.
+    let render_seed = if model.vision == VisionMode::Render {
+        rand_chacha::rand_core::Rng::next_u64(rng)
+    } else {
+        0
+    };
     let mut renderer = (model.vision == VisionMode::Render).then(|| {
         let nominal = agvloc_fusion::camera::Camera {
             fx: model.focal_px,
@@ -434,15 +556,15 @@ pub fn simulate(
             cx: nominal.cx + pp_err * nominal.fx,
             ..nominal
         };
-        RenderedVision::new(nominal, actual, target)
+        RenderedVision::new(nominal, actual, target, belief.vision)
     });
-    let mut vib = [0; 3].map(|_| GaussMarkov::new(&mut rng, model.vibration_tau_s));
+    let mut vib = [0; 3].map(|_| GaussMarkov::new(rng, model.vibration_tau_s));
     let cam_dt = 1.0 / model.camera_hz;
     for k in 0..=n(model.camera_hz) {
         let t_s = k as f64 * cam_dt;
         let t_ns = (t_s * 1e9).round() as u64;
-        let v: [f64; 3] = std::array::from_fn(|i| vib[i].step(&mut rng, cam_dt));
-        let white = [0; 3].map(|_| normal(&mut rng));
+        let v: [f64; 3] = std::array::from_fn(|i| vib[i].step(rng, cam_dt));
+        let white = [0; 3].map(|_| normal(rng));
         let pose = rec.truth_at(t_ns);
         let rc = actual.to_rotation_centre(&pose);
         let los = Vector2::new(rc[0], rc[1]) - target.centre_m;
@@ -467,10 +589,11 @@ pub fn simulate(
         let e = |i: usize| w * white[i] + c * v[i];
         let u = los / d;
         let u_perp = Vector2::new(-u[1], u[0]);
-        // The platform turns the camera to the target; its reading is quantised.
+        // The platform turns the camera to the target; its reading is off by its zero, and
+        // quantised.
         let platform = agvloc_fusion::sr_cdkf::wrap(bearing + std::f64::consts::PI - pose[2]);
         let step = model.platform_step_rad;
-        let reading = (platform / step).round() * step;
+        let reading = ((platform - hw.platform_zero_rad) / step).round() * step;
         // The error ellipse, major axis along the line of sight.
         let rot = Rotation2::new(bearing).into_inner();
         let ellipse = rot * Matrix2::new(major * major, 0.0, 0.0, minor * minor) * rot.transpose();
@@ -483,7 +606,7 @@ pub fn simulate(
             // is common to all LEDs, so the residuals cannot see it; an integrator measures it
             // at standstill): here the vibration part of the model above.
             let vibration = 1.0 - model.vision_white_fraction;
-            r.frame(k, seed, centre, yaw, reading, step)
+            r.frame(k, render_seed, centre, yaw, reading, step)
                 .map(|(pose, mut cov)| {
                     let mut p = cov.fixed_view_mut::<2, 2>(0, 0);
                     p += ellipse * vibration;
@@ -491,15 +614,24 @@ pub fn simulate(
                     (pose, cov)
                 })
         } else {
-            let err = u * (major * e(0) + d * focal_err) + u_perp * (minor * e(1) + d * pp_err);
-            let yaw = pose[2] + yaw_sd * e(2) + pp_err - (reading - platform);
-            // Vision sees where the camera really is; the system's nominal mounting then
-            // carries the calibration residual into the control centre.
+            let (bias, yaw_bias) = hw.vision_bias(&los);
+            let err = u * (major * e(0)) + u_perp * (minor * e(1)) + bias;
+            let yaw = pose[2] + yaw_sd * e(2) + yaw_bias
+                - (reading - platform)
+                - belief.vision.yaw_offset_rad;
+            // Vision sees where the camera really is, through the lens as built; the system
+            // corrects it as calibrated, and its mounting carries what is left into the
+            // control centre.
             let seen = Vector3::new(rc[0] + err[0], rc[1] + err[1], yaw);
             let mut cov = Matrix3::zeros();
             cov.fixed_view_mut::<2, 2>(0, 0).copy_from(&ellipse);
             cov[(2, 2)] = yaw_sd * yaw_sd + step * step / 12.0;
-            Some((seen, cov))
+            Some(
+                belief
+                    .vision
+                    .correction
+                    .apply(&seen, &cov, &target.centre_m),
+            )
         };
         if let Some((pose, cov)) = vision {
             rec.events.push(Event {
@@ -543,15 +675,15 @@ pub fn simulate(
         for (c, m) in cmds.iter_mut().zip(mean) {
             c.1 = m;
         }
-        if moving && t_s >= slip_until && uniform(&mut rng) < odo_dt / model.slip.0 {
+        if moving && t_s >= slip_until && uniform(rng) < odo_dt / model.slip.0 {
             slip_until = t_s + model.slip.1;
-            slip_wheel = (uniform(&mut rng) * 4.0) as usize % 4;
+            slip_wheel = (uniform(rng) * 4.0) as usize % 4;
         }
         let mut steer = [0.0; 4];
         let mut speed = [0.0; 4];
         for i in 0..4 {
             let (a, s) = cmds[i];
-            steer[i] = a + offsets[i] + model.steer_sd_rad.0 * normal(&mut rng);
+            steer[i] = a + offsets[i] + model.steer_sd_rad.0 * normal(rng);
             if moving {
                 let sd = model.wheel_speed_sd.0 + model.wheel_speed_sd.1 * s.abs();
                 let slip = if t_s < slip_until && i == slip_wheel {
@@ -559,7 +691,7 @@ pub fn simulate(
                 } else {
                     1.0
                 };
-                speed[i] = s * (1.0 + scales[i]) * slip + sd * normal(&mut rng);
+                speed[i] = s * (1.0 + scales[i]) * slip + sd * normal(rng);
             }
         }
         rec.events.push(Event {
@@ -574,14 +706,14 @@ pub fn simulate(
     // IMU, offset by 5 ms.
     let imu_dt = 1.0 / model.imu_hz;
     let sd = model.gyro_noise.0 * model.gyro_noise.1.sqrt();
-    let mut walk = GaussMarkov::new(&mut rng, model.gyro_bias_walk.1);
+    let mut walk = GaussMarkov::new(rng, model.gyro_bias_walk.1);
     for k in 0..=n(model.imu_hz) {
         let t_s = k as f64 * imu_dt + 0.005;
         if t_s > duration_s {
             break;
         }
-        let bias = bias0 + model.gyro_bias_walk.0 * walk.step(&mut rng, imu_dt);
-        let w = twist_at(t_s).omega_radps + bias + sd * normal(&mut rng);
+        let bias = bias0 + model.gyro_bias_walk.0 * walk.step(rng, imu_dt);
+        let w = twist_at(t_s).omega_radps + bias + sd * normal(rng);
         rec.events.push(Event {
             t_ns: (t_s * 1e9).round() as u64,
             reading: Reading::YawRate(w),
@@ -599,7 +731,7 @@ pub fn simulate(
         let step = model.platform_step_rad;
         rec.events.push(Event {
             t_ns,
-            reading: Reading::Platform((a / step).round() * step),
+            reading: Reading::Platform(((a - hw.platform_zero_rad) / step).round() * step),
         });
     }
     rec.events.sort_by_key(|e| e.t_ns);
@@ -650,7 +782,7 @@ mod tests {
         let mut errs = Vec::new();
         for e in &r.events {
             if let Reading::Vision { pose, cov, .. } = e.reading {
-                let truth = r.mounting.to_rotation_centre(&r.truth_at(e.t_ns));
+                let truth = r.hardware.mounting.to_rotation_centre(&r.truth_at(e.t_ns));
                 let d = (pose - truth).fixed_rows::<2>(0).into_owned();
                 let c = cov.fixed_view::<2, 2>(0, 0).into_owned();
                 let m = (d.transpose() * c.try_inverse().unwrap() * d)[(0, 0)];

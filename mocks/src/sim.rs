@@ -13,8 +13,9 @@
 //! Each estimator's output is scored at the time it describes, from the end of the scenario's
 //! settling time on. Everything is a function of the seed.
 
-use crate::sensors::{simulate, Reading, Recording, SensorModel, Target};
-use crate::world::{Segment, Trajectory};
+use crate::calibration::{hall_target, station, Agv};
+use crate::sensors::{simulate_with, Reading, Recording};
+use crate::world::Trajectory;
 use agvloc_fusion::estimator::{EstimatorConfig, Validity};
 use agvloc_fusion::kinematics::{solve, OdometryConfig, Twist};
 use agvloc_fusion::node::{FusionCore, Message, NodeConfig};
@@ -205,6 +206,8 @@ pub struct Report {
     pub outputs: [Vec<Output>; 4],
     /// The truth every 0.1 s, for plots.
     pub truth: Vec<(f64, Vector3<f64>)>,
+    /// The simulated AGV: its hardware and its calibration.
+    pub agv: Agv,
 }
 
 /// Latencies and rates of the pipelines.
@@ -345,13 +348,6 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines) -> [Vec<Output>; 4] {
     [vision_only, paper(false), paper(true), agvloc]
 }
 
-fn target() -> Target {
-    Target {
-        centre_m: Vector2::zeros(),
-        normal_rad: 0.0,
-    }
-}
-
 fn score(outputs: &[Vec<Output>; 4], from_s: f64, to_s: f64) -> [Metrics; 4] {
     std::array::from_fn(|i| {
         let scored: Vec<&Output> = outputs[i]
@@ -362,13 +358,12 @@ fn score(outputs: &[Vec<Output>; 4], from_s: f64, to_s: f64) -> [Metrics; 4] {
     })
 }
 
-/// The simulated sensors of a kinematic scenario (the static one is taken as
+/// The simulated sensors of a kinematic scenario on `agv` (the static one is taken as
 /// paper-kinematic), and its end, s.
 pub fn kinematic_recording(
     scenario: Scenario,
-    seed: u64,
+    agv: &Agv,
     duration_s: Option<f64>,
-    model: &SensorModel,
 ) -> (Recording, f64) {
     let path = Trajectory::paper_fig15().delayed(SETTLE_S);
     let end = duration_s.map_or(path.duration_s(), |d| d + SETTLE_S);
@@ -377,10 +372,18 @@ pub fn kinematic_recording(
     } else {
         Vec::new()
     };
-    (
-        simulate(&path, &target(), &occlusions, end, model, seed),
+    let mut rng = agv.rng.clone();
+    let rec = simulate_with(
+        &path,
+        &hall_target(),
+        &occlusions,
         end,
-    )
+        &agv.model,
+        &agv.hardware,
+        &agv.belief,
+        &mut rng,
+    );
+    (rec, end)
 }
 
 /// When an event reaches the bus in agvloc's pipelines, ns after the start.
@@ -394,20 +397,21 @@ pub fn arrival_ns(e: &crate::sensors::Event, p: &Pipelines) -> u64 {
     e.t_ns + (latency * NS).round() as u64
 }
 
-/// Runs a scenario. `duration_s` shortens (or lengthens, standing still) the kinematic
-/// scenarios' path; `progress` is told the fraction done.
+/// Runs a scenario on a calibrated AGV ([`crate::calibration::calibrated_agv`]). `duration_s`
+/// shortens (or lengthens, standing still) the kinematic scenarios' path; `progress` is told
+/// the fraction done.
 pub fn run(
     scenario: Scenario,
-    seed: u64,
+    agv: &Agv,
     duration_s: Option<f64>,
-    model: &SensorModel,
     progress: &mut dyn FnMut(f64),
 ) -> Report {
     let pipelines = Pipelines::default();
+    let seed = agv.seed;
     match scenario {
         Scenario::PaperKinematic | Scenario::TargetLoss => {
             progress(0.0);
-            let (rec, end) = kinematic_recording(scenario, seed, duration_s, model);
+            let (rec, end) = kinematic_recording(scenario, agv, duration_s);
             progress(0.4);
             let outputs = run_methods(&rec, &pipelines);
             progress(1.0);
@@ -427,6 +431,7 @@ pub fn run(
                     .map(|s| (s.t_s, s.pose))
                     .collect(),
                 outputs,
+                agv: agv.clone(),
             }
         }
         Scenario::PaperStatic => {
@@ -435,30 +440,21 @@ pub fn run(
             let end = SETTLE_S + duration_s.unwrap_or(STATION_S.0);
             let mut stations = Vec::with_capacity(STATIONS);
             for k in 0..STATIONS {
-                // A station: the camera 4–9.5 m from the target, within ±40° of its normal,
-                // the AGV turned up to ±30° from facing it.
-                let d = 4.0 + 5.5 * u();
-                let bearing = (u() * 2.0 - 1.0) * 40f64.to_radians();
-                let yaw = std::f64::consts::PI + bearing + (u() * 2.0 - 1.0) * 30f64.to_radians();
+                let (start, d) = station(&mut u);
                 let forward = Trajectory::paper_fig15().camera_forward_m;
-                let cam = Vector2::new(d * bearing.cos(), d * bearing.sin());
-                let start = Vector3::new(
-                    cam[0] - forward * yaw.cos(),
-                    cam[1] - forward * yaw.sin(),
-                    wrap(yaw),
+                let tr = Trajectory::standing(start, end, forward);
+                // The same AGV at every station; the noise of each its own.
+                let mut noise = ChaCha8Rng::seed_from_u64(seed.wrapping_add(k as u64));
+                let rec = simulate_with(
+                    &tr,
+                    &hall_target(),
+                    &[],
+                    end,
+                    &agv.model,
+                    &agv.hardware,
+                    &agv.belief,
+                    &mut noise,
                 );
-                let tr = Trajectory {
-                    start,
-                    segments: vec![Segment {
-                        t0_s: 0.0,
-                        t1_s: end,
-                        twist: Twist::default(),
-                    }],
-                    ramp_s: 1.0,
-                    target_m: Vector2::zeros(),
-                    camera_forward_m: forward,
-                };
-                let rec = simulate(&tr, &target(), &[], end, model, seed.wrapping_add(k as u64));
                 let outputs = run_methods(&rec, &pipelines);
                 let from = end - STATION_S.1.min(end - SETTLE_S);
                 let errors = std::array::from_fn(|i| {
@@ -496,6 +492,7 @@ pub fn run(
                 stations,
                 outputs: Default::default(),
                 truth: Vec::new(),
+                agv: agv.clone(),
             }
         }
     }
@@ -555,15 +552,16 @@ fn dead_reckoning(outputs: &[Output], outage: (f64, f64)) -> DeadReckoning {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::calibration::{calibrated_agv, Method, Procedure};
+    use crate::sensors::SensorModel;
+
+    fn agv(model: &SensorModel, method: Method, seed: u64) -> Agv {
+        calibrated_agv(model, method, &Procedure::default(), seed).unwrap()
+    }
 
     fn kinematic(seed: u64) -> Report {
-        run(
-            Scenario::PaperKinematic,
-            seed,
-            None,
-            &SensorModel::default(),
-            &mut |_| {},
-        )
+        let a = agv(&SensorModel::default(), Method::Agvloc, seed);
+        run(Scenario::PaperKinematic, &a, None, &mut |_| {})
     }
 
     #[test]
@@ -574,17 +572,6 @@ mod tests {
         }
         let e = "paper".parse::<Scenario>().unwrap_err();
         assert!(e.contains("paper-kinematic"), "{e}");
-    }
-
-    /// The sensor model without calibration residuals: what the estimators can reach when
-    /// vision has no bias they cannot see.
-    fn ideal_calibration() -> SensorModel {
-        SensorModel {
-            focal_rel_sd: 0.0,
-            principal_point_sd_px: 0.0,
-            mounting_sd_m: 0.0,
-            ..SensorModel::default()
-        }
     }
 
     #[test]
@@ -602,28 +589,15 @@ mod tests {
             assert!(agvloc < 0.75 * vlpo, "seed {seed}: {agvloc} vs {vlpo}");
             assert!(r.methods[3].output_rate_hz > 59.0);
             assert!((r.methods[2].output_rate_hz - 10.0).abs() < 0.1);
-            // Without calibration residuals (a bias no estimator sees) at most half.
-            let i = run(
-                Scenario::PaperKinematic,
-                seed,
-                None,
-                &ideal_calibration(),
-                &mut |_| {},
-            );
-            let (vlpo, agvloc) = (i.methods[2].position_rmse_mm, i.methods[3].position_rmse_mm);
+            // Calibrated by agvloc's procedure, at most half.
             assert!(agvloc <= 0.5 * vlpo, "seed {seed}: {agvloc} vs {vlpo}");
         }
     }
 
     #[test]
     fn without_the_target_agvloc_reckons_then_says_lost() {
-        let r = run(
-            Scenario::TargetLoss,
-            1,
-            None,
-            &SensorModel::default(),
-            &mut |_| {},
-        );
+        let a = agv(&SensorModel::default(), Method::Agvloc, 1);
+        let r = run(Scenario::TargetLoss, &a, None, &mut |_| {});
         let d = r.dead_reckoning.unwrap();
         assert_eq!(d.outage_s, 6.0);
         // The paper's claim: within 10 mm after 5 s without the target.
@@ -644,13 +618,8 @@ mod tests {
 
     #[test]
     fn static_stations_are_within_the_specs_3_mm() {
-        let r = run(
-            Scenario::PaperStatic,
-            1,
-            Some(4.0),
-            &SensorModel::default(),
-            &mut |_| {},
-        );
+        let a = agv(&SensorModel::default(), Method::Agvloc, 1);
+        let r = run(Scenario::PaperStatic, &a, Some(4.0), &mut |_| {});
         assert_eq!(r.stations.len(), STATIONS);
         let m = r.methods[3];
         assert!(m.position_rmse_mm <= 3.0 && m.yaw_rmse_deg <= 0.02, "{m:?}");
@@ -667,7 +636,8 @@ mod tests {
             vision: crate::sensors::VisionMode::Render,
             ..SensorModel::default()
         };
-        let r = run(Scenario::PaperKinematic, 1, Some(10.0), &model, &mut |_| {});
+        let a = agv(&model, Method::Agvloc, 1);
+        let r = run(Scenario::PaperKinematic, &a, Some(10.0), &mut |_| {});
         let [vision, srcdkf, vlpo, agvloc] = r.methods.map(|m| m.position_rmse_mm);
         // Every frame located (25 Hz), and no wild fix.
         assert!(

@@ -57,6 +57,22 @@ fn blend(a: &Twist, b: &Twist, w: f64) -> Twist {
 }
 
 impl Trajectory {
+    /// Standing still at `start` for `duration_s`, the camera `camera_forward_m` ahead of the
+    /// control centre, the target at the origin.
+    pub fn standing(start: Vector3<f64>, duration_s: f64, camera_forward_m: f64) -> Self {
+        Self {
+            start,
+            segments: vec![Segment {
+                t0_s: 0.0,
+                t1_s: duration_s,
+                twist: Twist::default(),
+            }],
+            ramp_s: 1.0,
+            target_m: Vector2::zeros(),
+            camera_forward_m,
+        }
+    }
+
     /// The paper's Fig. 15 path. Assumptions: the target stands at the origin; the camera is
     /// 2.83 m forward of the control centre (the front of a 5.66 m AGV); the AGV starts facing
     /// the target with the camera 4.2 m from it; it backs at 0.25 m/s while turning at

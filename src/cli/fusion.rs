@@ -30,8 +30,17 @@ pub struct FusionArgs {
     rate_hz: f64,
     /// The camera's rotation centre on the AGV, forward and left of the control centre, mm
     /// (the control-centre calibration).
-    #[arg(long, default_value = "2830,0", value_name = "X_MM,Y_MM")]
+    #[arg(
+        long,
+        default_value = "2830,0",
+        value_name = "X_MM,Y_MM",
+        conflicts_with = "calibration"
+    )]
     rotation_centre_mm: String,
+    /// Or: calibration.toml from `agvloc calibrate control-centre`, whose
+    /// `rotation_centre_body_mm` is the rotation centre's place.
+    #[arg(long)]
+    calibration: Option<std::path::PathBuf>,
     /// The mount's vibration, position σ in mm, added to every vision covariance (measure it
     /// with the AGV standing: the spread of vision/pose beyond its own covariance).
     #[arg(long, default_value_t = 0.0)]
@@ -152,7 +161,18 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
     if !(a.rate_hz.is_finite() && (10.0..=1000.0).contains(&a.rate_hz)) {
         bail!("--rate-hz must be between 10 and 1000, not {}", a.rate_hz);
     }
-    let mounting = parse_mounting(&a.rotation_centre_mm)?;
+    let mounting = match &a.calibration {
+        Some(p) => match agvloc_fusion::files::load_calibration(p)?.rotation_centre_body_m {
+            Some(b) => Mounting {
+                rotation_centre_body_m: b,
+            },
+            None => bail!(
+                "{}: no rotation_centre_body_mm (run `agvloc calibrate control-centre` first)",
+                p.display()
+            ),
+        },
+        None => parse_mounting(&a.rotation_centre_mm)?,
+    };
     for (name, v) in [
         ("--vision-vibration-mm", a.vision_vibration_mm),
         ("--vision-vibration-deg", a.vision_vibration_deg),

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod bus;
+pub mod calibrate;
 pub mod devices;
 pub mod fusion;
 pub mod mock;

@@ -3,6 +3,7 @@
 //! (see `docs/accuracy.md`); or, with `--realtime`, plays the simulated devices onto the bus.
 
 use super::{print_json, Global};
+use agvloc_mocks::calibration::{calibrated_agv, residuals, working_bias, Method, Procedure};
 use agvloc_mocks::sensors::SensorModel;
 use agvloc_mocks::sim::{run, Report, Scenario, METHODS};
 use anyhow::{bail, Context};
@@ -17,6 +18,27 @@ pub enum VisionMode {
     Model,
     /// Rendered LED frames through the vision library.
     Render,
+}
+
+/// How the simulated AGV is calibrated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum CalibrationArg {
+    /// agvloc's control-centre calibration.
+    Agvloc,
+    /// The paper's Eq. 9.
+    Paper,
+    /// None needed: ideal hardware.
+    Ideal,
+}
+
+impl From<CalibrationArg> for Method {
+    fn from(c: CalibrationArg) -> Self {
+        match c {
+            CalibrationArg::Agvloc => Method::Agvloc,
+            CalibrationArg::Paper => Method::Paper,
+            CalibrationArg::Ideal => Method::Ideal,
+        }
+    }
 }
 
 /// Options of `agvloc sim`.
@@ -38,10 +60,12 @@ pub struct SimArgs {
     /// Write PNG plots (trajectory, errors over time, covariance ellipses) into this directory.
     #[arg(long)]
     plots: Option<PathBuf>,
-    /// Simulate a perfectly calibrated system (no camera-intrinsic or mounting residuals):
-    /// shows what the estimators reach when vision carries no bias they cannot see.
-    #[arg(long)]
-    ideal_calibration: bool,
+    /// How the simulated AGV is calibrated before the run: `agvloc` (the control-centre
+    /// calibration with range scale and bearing, docs/calibration.md), `paper` (Eq. 9's offset
+    /// only, with the yaw offset), or `ideal` (hardware exactly as drawn: no bias for any
+    /// estimator to see).
+    #[arg(long, value_enum, default_value_t = CalibrationArg::Agvloc)]
+    calibration: CalibrationArg,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
@@ -76,12 +100,9 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
     if a.vision == VisionMode::Render {
         model.vision = agvloc_mocks::sensors::VisionMode::Render;
     }
-    if a.ideal_calibration {
-        model.focal_rel_sd = 0.0;
-        model.principal_point_sd_px = 0.0;
-        model.mounting_sd_m = 0.0;
-    }
-    let report = run(a.scenario, a.seed, a.duration, &model, &mut |f| {
+    let agv = calibrated_agv(&model, a.calibration.into(), &Procedure::default(), a.seed)
+        .context("the simulated calibration failed")?;
+    let report = run(a.scenario, &agv, a.duration, &mut |f| {
         bar.set_position((f * 1000.0) as u64)
     });
     bar.finish_and_clear();
@@ -151,6 +172,7 @@ pub fn to_json(r: &Report) -> Value {
         "methods": methods,
         "dead_reckoning": dead_reckoning,
         "output_rate_hz": num(r.methods[3].output_rate_hz),
+        "calibration": calibration_json(r),
     });
     if !r.stations.is_empty() {
         v["stations"] = r
@@ -175,6 +197,42 @@ pub fn to_json(r: &Report) -> Value {
             .collect();
     }
     v
+}
+
+/// The simulated AGV's calibration: what was fitted, what the hardware really is, and what
+/// is left (to first order in the modelled vision).
+fn calibration_json(r: &Report) -> Value {
+    let agv = &r.agv;
+    let h = &agv.hardware;
+    let b = &agv.belief;
+    let (range, bearing, mounting, yaw) = residuals(agv);
+    let (bias_rms, bias_max) = working_bias(agv);
+    let mm = |v: nalgebra::Vector2<f64>| json!([num(v[0] * 1e3), num(v[1] * 1e3)]);
+    json!({
+        "method": agv.method.name(),
+        "stations": agv.fit.as_ref().map_or(0, |f| f.residuals_m.len()),
+        "station_rms_mm": agv.fit.as_ref().map_or(Value::Null, |f| num(f.rms_m * 1e3)),
+        "fitted": {
+            "rotation_centre_body_mm": mm(b.mounting.rotation_centre_body_m),
+            "yaw_offset_deg": num(b.vision.yaw_offset_rad.to_degrees()),
+            "range_scale": num(b.vision.correction.range_scale),
+            "bearing_offset_deg": num(b.vision.correction.bearing_offset_rad.to_degrees()),
+        },
+        "hardware": {
+            "rotation_centre_body_mm": mm(h.mounting.rotation_centre_body_m),
+            "platform_zero_deg": num(h.platform_zero_rad.to_degrees()),
+            "focal_length_error_ppm": num(h.focal_err * 1e6),
+            "principal_point_error_px": num(h.pp_err * agv.model.focal_px),
+        },
+        "residual": {
+            "range_ppm": num(range * 1e6),
+            "bearing_urad": num(bearing * 1e6),
+            "rotation_centre_mm": num(mounting * 1e3),
+            "yaw_deg": num(yaw.to_degrees()),
+            "working_area_bias_rms_mm": num(bias_rms * 1e3),
+            "working_area_bias_max_mm": num(bias_max * 1e3),
+        },
+    })
 }
 
 /// The human-readable table.
@@ -223,6 +281,20 @@ pub fn table(r: &Report) -> String {
             name, m.position_rmse_mm, m.position_max_mm, m.yaw_rmse_deg, rate
         );
     }
+    let (range, bearing, mounting, yaw) = residuals(&r.agv);
+    let (bias_rms, bias_max) = working_bias(&r.agv);
+    s += &format!(
+        "\ncalibration {}: left {:+.1} ppm of range, {:+.1} µrad of bearing, {:.2} mm of \
+         rotation centre, {:+.4}° of yaw; vision's bias over the working area {:.2} mm RMS, \
+         {:.2} mm at most\n",
+        r.agv.method.name(),
+        range * 1e6,
+        bearing * 1e6,
+        mounting * 1e3,
+        yaw.to_degrees(),
+        bias_rms * 1e3,
+        bias_max * 1e3
+    );
     if let Some(d) = &r.dead_reckoning {
         s += &format!(
             "\ntarget lost for {:.1} s: dead reckoning {:.2} s, max error {:.2} mm, \

@@ -14,6 +14,7 @@ use agvloc_bus::topic::{
 use agvloc_fusion::estimator::EstimatorConfig;
 use agvloc_fusion::kinematics::OdometryConfig;
 use agvloc_fusion::node::{FusionCore, Message, NodeConfig};
+use agvloc_mocks::calibration::{calibrated_agv, Method, Procedure};
 use agvloc_mocks::sensors::{Reading, SensorModel};
 use agvloc_mocks::sim::{arrival_ns, kinematic_recording, Pipelines, Scenario};
 use agvloc_protocols::plc_telegram::Telegram;
@@ -30,7 +31,14 @@ pub fn realtime(
     if scenario == Scenario::PaperStatic {
         bail!("--realtime plays a driving scenario: paper-kinematic or target-loss");
     }
-    let (rec, end_s) = kinematic_recording(scenario, seed, duration_s, &SensorModel::default());
+    // The AGV calibrated by agvloc's procedure, as deployed.
+    let agv = calibrated_agv(
+        &SensorModel::default(),
+        Method::Agvloc,
+        &Procedure::default(),
+        seed,
+    )?;
+    let (rec, end_s) = kinematic_recording(scenario, &agv, duration_s);
     let pipelines = Pipelines::default();
     let mut schedule: Vec<_> = rec
         .events

@@ -4,7 +4,7 @@
 use super::print_json;
 use agvloc_fusion::blobs::{detect, detect_in, Blob, Image, Window};
 use agvloc_fusion::camera::Camera;
-use agvloc_fusion::files::{self, parse_toml};
+use agvloc_fusion::files;
 use agvloc_fusion::pnp::{epnp, epnp_n1, refine, solve_pnp, Pose};
 use agvloc_fusion::target::Target;
 use agvloc_fusion::vision::{
@@ -210,8 +210,8 @@ pub struct LocateArgs {
     /// The platform's angle at the exposure, degrees.
     #[arg(long, default_value_t = 0.0)]
     platform_deg: f64,
-    /// Calibration TOML: `rotation_centre_cam_mm = [x, y, z]`, `yaw_offset_deg = a` (default:
-    /// the camera centre, no offset).
+    /// calibration.toml (`agvloc calibrate …`, docs/calibration.md): the rotation centre in the
+    /// camera, the yaw offset and the vision correction (default: the camera centre, none).
     #[arg(long)]
     calibration: Option<PathBuf>,
     /// The covariance of the rotation-centre pose.
@@ -223,27 +223,6 @@ pub struct LocateArgs {
     /// Print one JSON object (SPEC §5's contract).
     #[arg(long)]
     json: bool,
-}
-
-#[derive(Debug, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-struct CalibrationFile {
-    #[serde(default)]
-    rotation_centre_cam_mm: [f64; 3],
-    #[serde(default)]
-    yaw_offset_deg: f64,
-}
-
-fn load_calibration(path: &Path) -> anyhow::Result<Calibration> {
-    let name = path.display().to_string();
-    let f: CalibrationFile = parse_toml(&files::read(path)?, &name)?;
-    if f.rotation_centre_cam_mm.iter().any(|v| !v.is_finite()) || !f.yaw_offset_deg.is_finite() {
-        bail!("{name}: a value is not a number");
-    }
-    Ok(Calibration {
-        rotation_centre_cam_m: Vector3::from(f.rotation_centre_cam_mm) * 1e-3,
-        yaw_offset_rad: f.yaw_offset_deg.to_radians(),
-    })
 }
 
 /// A frame read from a file.
@@ -281,7 +260,7 @@ pub fn read_frame(path: &Path, camera: &Camera) -> anyhow::Result<Frame> {
 pub fn locate_cmd(a: LocateArgs) -> anyhow::Result<()> {
     let (camera, target) = a.setup.load()?;
     let calibration = match &a.calibration {
-        Some(p) => load_calibration(p)?,
+        Some(p) => files::load_calibration(p)?.vision,
         None => Calibration::default(),
     };
     if !a.platform_deg.is_finite() {
@@ -309,6 +288,7 @@ pub fn locate_cmd(a: LocateArgs) -> anyhow::Result<()> {
         platform,
         0.01f64.to_radians() / 12f64.sqrt(),
         &calibration,
+        &target.centre_m.xy(),
     );
     if a.covariance == CovarianceModel::Paper {
         let los = Vector2::new(rc[0], rc[1]) - target.centre_m.fixed_rows::<2>(0);
@@ -345,6 +325,8 @@ pub fn locate_cmd(a: LocateArgs) -> anyhow::Result<()> {
             "x_mm": rc[0] * 1e3, "y_mm": rc[1] * 1e3, "agv_yaw_deg": rc[2].to_degrees(),
             "sd_x_mm": cov[(0, 0)].sqrt() * 1e3, "sd_y_mm": cov[(1, 1)].sqrt() * 1e3,
             "sd_yaw_deg": cov[(2, 2)].sqrt().to_degrees(),
+            "cov_xx_mm2": cov[(0, 0)] * 1e6, "cov_xy_mm2": cov[(0, 1)] * 1e6, "cov_yy_mm2": cov[(1, 1)] * 1e6,
+            "target_x_mm": target.centre_m[0] * 1e3, "target_y_mm": target.centre_m[1] * 1e3,
             "covariance_model": match a.covariance { CovarianceModel::Analytic => "analytic", CovarianceModel::Paper => "paper" },
         },
         "reprojection_rms_px": c.solution.rms_px,

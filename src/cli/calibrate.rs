@@ -1,0 +1,406 @@
+//! `agvloc calibrate target|rotation-centre|control-centre`: the three calibrations of SPEC
+//! §3.4–3.7 from CSV measurements (header line with units) to TOML (docs/calibration.md).
+
+use super::print_json;
+use agvloc_fusion::calibration::{
+    control_centre, place_target, rotation_centre, ControlFit, ControlStation,
+};
+use agvloc_fusion::files::{self, CalibrationFile};
+use agvloc_fusion::pnp::Pose;
+use agvloc_fusion::target::{Led, Target};
+use anyhow::{bail, Context};
+use nalgebra::{Rotation3, Vector2, Vector3};
+use serde_json::json;
+use std::path::{Path, PathBuf};
+
+/// The calibrations.
+#[derive(Debug, clap::Subcommand)]
+pub enum CalibrateCommand {
+    /// Place a target's LEDs in the world: CMM coordinates + ball seats measured by CMM and
+    /// laser tracker → target.toml.
+    Target(TargetArgs),
+    /// The platform's rotation centre in the camera frame from views of two targets at
+    /// several AGV stations (paper Eq. 2–8) → calibration.toml.
+    RotationCentre(RotationCentreArgs),
+    /// The rotation centre's place on the AGV, the yaw offset and the vision correction from
+    /// stations with laser-tracker truth (paper Eq. 9, extended) → calibration.toml.
+    ControlCentre(ControlCentreArgs),
+}
+
+/// Options of `calibrate target`.
+#[derive(Debug, clap::Args)]
+pub struct TargetArgs {
+    /// The LEDs in the CMM frame: CSV with columns `id,x_mm,y_mm,z_mm`.
+    #[arg(long)]
+    leds: PathBuf,
+    /// The ball seats in both frames: CSV with columns
+    /// `ball,cmm_x_mm,cmm_y_mm,cmm_z_mm,world_x_mm,world_y_mm,world_z_mm` (≥ 3, not in a line).
+    #[arg(long)]
+    balls: PathBuf,
+    /// The target's name in target.toml.
+    #[arg(long, default_value = "T1")]
+    name: String,
+    /// Refuse the result if a ball misses by more than this, mm (a seat measured wrong).
+    #[arg(long, default_value_t = 0.2)]
+    max_residual_mm: f64,
+    /// Where to write target.toml (the LEDs in the world frame).
+    #[arg(long)]
+    out: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Options of `calibrate rotation-centre`.
+#[derive(Debug, clap::Args)]
+pub struct RotationCentreArgs {
+    /// Camera poses, world → camera as `agvloc locate` prints them: CSV with columns
+    /// `station,rvec_x_rad,rvec_y_rad,rvec_z_rad,tvec_x_mm,tvec_y_mm,tvec_z_mm`; ≥ 2 views per
+    /// station (two targets, or one from two platform angles), the AGV still.
+    #[arg(long)]
+    views: PathBuf,
+    /// calibration.toml to write; its other keys are kept if it exists.
+    #[arg(long)]
+    out: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// What `calibrate control-centre` fits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum FitArg {
+    /// The offset, the yaw offset, and the range scale and bearing about the target.
+    Full,
+    /// The paper's Eq. 9: the offset (and the yaw offset with truth yaw).
+    Offset,
+}
+
+/// Options of `calibrate control-centre`.
+#[derive(Debug, clap::Args)]
+pub struct ControlCentreArgs {
+    /// Stations: CSV with columns
+    /// `station,rc_x_mm,rc_y_mm,agv_yaw_deg,target_x_mm,target_y_mm,truth_x_mm,truth_y_mm,truth_yaw_deg`:
+    /// the rotation centre and AGV yaw `agvloc locate --calibration OUT` reports (the mean
+    /// while the AGV stands), the centre of the target it saw, and the laser tracker's control
+    /// centre and yaw (`truth_yaw_deg` may be empty); optionally `cov_xx_mm2,cov_xy_mm2,cov_yy_mm2`,
+    /// the covariance `locate` reports for the rotation centre, to weight the stations.
+    #[arg(long)]
+    stations: PathBuf,
+    /// What to fit.
+    #[arg(long, value_enum, default_value_t = FitArg::Full)]
+    fit: FitArg,
+    /// calibration.toml: the stations were recorded with it (its yaw offset and correction
+    /// are undone before the fit); the result is written back, other keys kept.
+    #[arg(long)]
+    out: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `agvloc calibrate …`.
+pub fn run(c: CalibrateCommand) -> anyhow::Result<()> {
+    match c {
+        CalibrateCommand::Target(a) => target(a),
+        CalibrateCommand::RotationCentre(a) => rotation_centre_cmd(a),
+        CalibrateCommand::ControlCentre(a) => control_centre_cmd(a),
+    }
+}
+
+/// Writes `text` to `path` through a temporary file, so that a failure never leaves half a file.
+fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
+    let tmp = path.with_extension("toml.tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// The existing calibration.toml at `path`, or the neutral one if there is none.
+fn existing(path: &Path) -> anyhow::Result<CalibrationFile> {
+    if path.exists() {
+        Ok(files::load_calibration(path)?)
+    } else {
+        Ok(CalibrationFile::default())
+    }
+}
+
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LedRow {
+    id: u32,
+    x_mm: f64,
+    y_mm: f64,
+    z_mm: f64,
+}
+
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct BallRow {
+    ball: String,
+    cmm_x_mm: f64,
+    cmm_y_mm: f64,
+    cmm_z_mm: f64,
+    world_x_mm: f64,
+    world_y_mm: f64,
+    world_z_mm: f64,
+}
+
+fn target(a: TargetArgs) -> anyhow::Result<()> {
+    let leds: Vec<LedRow> = files::load_csv(&a.leds)?;
+    let balls: Vec<BallRow> = files::load_csv(&a.balls)?;
+    let pairs: Vec<_> = balls
+        .iter()
+        .map(|b| {
+            (
+                Vector3::new(b.cmm_x_mm, b.cmm_y_mm, b.cmm_z_mm) * 1e-3,
+                Vector3::new(b.world_x_mm, b.world_y_mm, b.world_z_mm) * 1e-3,
+            )
+        })
+        .collect();
+    let p = place_target(&pairs).map_err(|e| anyhow::anyhow!("{}: {e}", a.balls.display()))?;
+    for (b, r) in balls.iter().zip(&p.residuals_m) {
+        if r * 1e3 > a.max_residual_mm {
+            bail!(
+                "{}: ball {} misses by {:.3} mm after the fit (limit {} mm): re-measure its seat",
+                a.balls.display(),
+                b.ball,
+                r * 1e3,
+                a.max_residual_mm
+            );
+        }
+    }
+    let placed: Vec<Led> = leds
+        .iter()
+        .map(|l| Led {
+            id: l.id,
+            position_m: p
+                .transform
+                .apply(&(Vector3::new(l.x_mm, l.y_mm, l.z_mm) * 1e-3)),
+        })
+        .collect();
+    let t = Target::new(a.name.clone(), placed)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", a.leds.display()))?;
+    write_atomic(&a.out, &files::target_toml(&t))?;
+    let (roll, pitch, yaw) = p.transform.r.euler_angles();
+    if a.json {
+        print_json(&json!({
+            "balls": balls.iter().zip(&p.residuals_m).map(|(b, r)| json!({
+                "ball": b.ball, "residual_mm": r * 1e3,
+            })).collect::<Vec<_>>(),
+            "rms_mm": p.rms_m * 1e3,
+            "rotation_rpy_deg": [roll.to_degrees(), pitch.to_degrees(), yaw.to_degrees()],
+            "translation_mm": (p.transform.t * 1e3).as_slice(),
+            "leds": t.leds.len(),
+            "out": a.out.display().to_string(),
+        }))
+    } else {
+        for (b, r) in balls.iter().zip(&p.residuals_m) {
+            println!("ball {:>6}: residual {:.3} mm", b.ball, r * 1e3);
+        }
+        println!(
+            "RMS {:.3} mm over {} balls; {} LEDs written to {}",
+            p.rms_m * 1e3,
+            balls.len(),
+            t.leds.len(),
+            a.out.display()
+        );
+        Ok(())
+    }
+}
+
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ViewRow {
+    station: String,
+    rvec_x_rad: f64,
+    rvec_y_rad: f64,
+    rvec_z_rad: f64,
+    tvec_x_mm: f64,
+    tvec_y_mm: f64,
+    tvec_z_mm: f64,
+}
+
+/// Rows grouped by their `station`, in order of first appearance.
+fn grouped<T>(rows: &[T], key: impl Fn(&T) -> &str) -> Vec<(String, Vec<&T>)> {
+    let mut out: Vec<(String, Vec<&T>)> = Vec::new();
+    for r in rows {
+        match out.iter_mut().find(|(k, _)| k == key(r)) {
+            Some((_, v)) => v.push(r),
+            None => out.push((key(r).to_owned(), vec![r])),
+        }
+    }
+    out
+}
+
+fn rotation_centre_cmd(a: RotationCentreArgs) -> anyhow::Result<()> {
+    let rows: Vec<ViewRow> = files::load_csv(&a.views)?;
+    let stations = grouped(&rows, |r| &r.station);
+    let poses: Vec<Vec<Pose>> = stations
+        .iter()
+        .map(|(_, v)| {
+            v.iter()
+                .map(|r| Pose {
+                    r: Rotation3::new(Vector3::new(r.rvec_x_rad, r.rvec_y_rad, r.rvec_z_rad)),
+                    t: Vector3::new(r.tvec_x_mm, r.tvec_y_mm, r.tvec_z_mm) * 1e-3,
+                })
+                .collect()
+        })
+        .collect();
+    let f = rotation_centre(&poses).map_err(|e| anyhow::anyhow!("{}: {e}", a.views.display()))?;
+    let mut cal = existing(&a.out)?;
+    cal.vision.rotation_centre_cam_m = f.rotation_centre_cam_m;
+    write_atomic(&a.out, &files::calibration_toml(&cal))?;
+    let x = f.rotation_centre_cam_m * 1e3;
+    if a.json {
+        print_json(&json!({
+            "rotation_centre_cam_mm": x.as_slice(),
+            "free_axis": f.free_axis.map(|v| v.as_slice().to_vec()),
+            "stations": stations.iter().zip(&f.residuals_m).map(|((s, v), r)| json!({
+                "station": s, "views": v.len(), "residual_mm": r * 1e3,
+            })).collect::<Vec<_>>(),
+            "rms_mm": f.rms_m * 1e3,
+            "out": a.out.display().to_string(),
+        }))
+    } else {
+        for ((s, v), r) in stations.iter().zip(&f.residuals_m) {
+            println!(
+                "station {s:>6}: {} views agree within {:.3} mm",
+                v.len(),
+                r * 1e3
+            );
+        }
+        println!(
+            "rotation centre in the camera: [{:.2}, {:.2}, {:.2}] mm (horizontal RMS {:.3} mm)",
+            x[0],
+            x[1],
+            x[2],
+            f.rms_m * 1e3
+        );
+        if let Some(ax) = f.free_axis {
+            println!(
+                "the platform's axis [{:.3}, {:.3}, {:.3}] is not fixed by panning: the point \
+                 nearest the camera centre is taken",
+                ax[0], ax[1], ax[2]
+            );
+        }
+        println!("written to {}", a.out.display());
+        Ok(())
+    }
+}
+
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StationRow {
+    station: String,
+    rc_x_mm: f64,
+    rc_y_mm: f64,
+    agv_yaw_deg: f64,
+    target_x_mm: f64,
+    target_y_mm: f64,
+    truth_x_mm: f64,
+    truth_y_mm: f64,
+    truth_yaw_deg: Option<f64>,
+    #[serde(default)]
+    cov_xx_mm2: Option<f64>,
+    #[serde(default)]
+    cov_xy_mm2: Option<f64>,
+    #[serde(default)]
+    cov_yy_mm2: Option<f64>,
+}
+
+fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
+    let rows: Vec<StationRow> = files::load_csv(&a.stations)?;
+    let mut cal = existing(&a.out)?;
+    // Undo what the stations were recorded with, so that the fit starts from raw vision.
+    let old = cal.vision;
+    let undo = old
+        .correction
+        .matrix()
+        .try_inverse()
+        .context("the existing correction cannot be undone")?;
+    let stations: Vec<ControlStation> = rows
+        .iter()
+        .map(|r| {
+            let t = Vector2::new(r.target_x_mm, r.target_y_mm) * 1e-3;
+            let rc = Vector2::new(r.rc_x_mm, r.rc_y_mm) * 1e-3;
+            ControlStation {
+                rotation_centre_m: t + undo * (rc - t),
+                yaw_rad: r.agv_yaw_deg.to_radians() + old.yaw_offset_rad,
+                target_m: t,
+                truth_m: Vector2::new(r.truth_x_mm, r.truth_y_mm) * 1e-3,
+                truth_yaw_rad: r.truth_yaw_deg.map(f64::to_radians),
+                cov_m2: match (r.cov_xx_mm2, r.cov_xy_mm2, r.cov_yy_mm2) {
+                    (Some(xx), xy, Some(yy)) => {
+                        let xy = xy.unwrap_or(0.0);
+                        Some(nalgebra::Matrix2::new(xx, xy, xy, yy) * 1e-6)
+                    }
+                    _ => None,
+                },
+            }
+        })
+        .collect();
+    let fit = match a.fit {
+        FitArg::Full => ControlFit::Full,
+        FitArg::Offset => ControlFit::Offset,
+    };
+    let f = control_centre(&stations, fit)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", a.stations.display()))?;
+    cal.vision.yaw_offset_rad = f.yaw_offset_rad;
+    cal.vision.correction = f.correction;
+    cal.rotation_centre_body_m = Some(f.mounting.rotation_centre_body_m);
+    write_atomic(&a.out, &files::calibration_toml(&cal))?;
+    let b = f.mounting.rotation_centre_body_m * 1e3;
+    let (rho, theta) = f.polar();
+    if a.json {
+        print_json(&json!({
+            "fit": match a.fit { FitArg::Full => "full", FitArg::Offset => "offset" },
+            "rotation_centre_body_mm": [b[0], b[1]],
+            "rho_mm": rho * 1e3,
+            "theta_t_deg": theta.to_degrees(),
+            "yaw_offset_deg": f.yaw_offset_rad.to_degrees(),
+            "range_scale": f.correction.range_scale,
+            "bearing_offset_deg": f.correction.bearing_offset_rad.to_degrees(),
+            "stations": rows.iter().zip(f.residuals_m.iter().zip(&f.yaw_residuals_rad)).map(|(r, (e, y))| json!({
+                "station": r.station,
+                "residual_x_mm": e[0] * 1e3,
+                "residual_y_mm": e[1] * 1e3,
+                "residual_yaw_deg": y.map(f64::to_degrees),
+            })).collect::<Vec<_>>(),
+            "rms_mm": f.rms_m * 1e3,
+            "out": a.out.display().to_string(),
+        }))
+    } else {
+        for (r, (e, y)) in rows
+            .iter()
+            .zip(f.residuals_m.iter().zip(&f.yaw_residuals_rad))
+        {
+            print!(
+                "station {:>6}: residual {:+.3}, {:+.3} mm",
+                r.station,
+                e[0] * 1e3,
+                e[1] * 1e3
+            );
+            match y {
+                Some(y) => println!(", yaw {:+.4}°", y.to_degrees()),
+                None => println!(),
+            }
+        }
+        println!(
+            "rotation centre on the AGV: [{:.2}, {:.2}] mm (ρ_t {:.2} mm, θ_t {:.4}°)",
+            b[0],
+            b[1],
+            rho * 1e3,
+            theta.to_degrees()
+        );
+        println!(
+            "yaw offset {:.5}°, range scale {:.6}, bearing offset {:.5}°; RMS {:.3} mm over {} stations",
+            f.yaw_offset_rad.to_degrees(),
+            f.correction.range_scale,
+            f.correction.bearing_offset_rad.to_degrees(),
+            f.rms_m * 1e3,
+            rows.len()
+        );
+        println!("written to {}", a.out.display());
+        Ok(())
+    }
+}
