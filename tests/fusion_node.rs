@@ -45,6 +45,7 @@ fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
         mounting,
         output_period_ns: 100_000_000,
         vision_extra_cov: nalgebra::Matrix3::zeros(),
+        vision_correlation: agvloc_fusion::node::VisionCorrelation::default(),
     });
     // The twist of the wheels as they cross the bus (f32 degrees and speeds).
     let odometry_twist = |steer_rad: [f64; 4], speed_mps: [f64; 4]| {

@@ -57,6 +57,37 @@ pub struct NodeConfig {
     /// which a frame's own covariance cannot see (it moves all LEDs together). Measure it with
     /// the AGV standing, as the spread of `vision/pose` beyond what its covariance says.
     pub vision_extra_cov: Matrix3<f64>,
+    /// How vision's errors are correlated from frame to frame.
+    pub vision_correlation: VisionCorrelation,
+}
+
+/// Vision's errors are not independent from frame to frame: the mount's vibration moves the
+/// camera slowly compared with 25 frames a second. A filter that takes every frame as
+/// independent then counts the same error several times and trusts vision too much. With a
+/// `share` of each frame's variance following a first-order Gauss–Markov process of time
+/// constant `tau_s` (measure both with the AGV standing: the autocorrelation of `vision/pose`),
+/// each frame's covariance is multiplied by the factor that makes a run of frames carry the
+/// information it really does: `(1 − share) + share·(1 + φ)/(1 − φ)`, `φ = exp(−Δt/τ)` for
+/// frames Δt apart. The default (share 0) leaves covariances as they are.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct VisionCorrelation {
+    /// Share of the variance that is correlated, 0..1.
+    pub share: f64,
+    /// Its correlation time, s.
+    pub tau_s: f64,
+}
+
+impl VisionCorrelation {
+    /// The covariance factor for frames `interval_s` apart (1 without correlation, or for a
+    /// frame after a gap of many τ, or for an interval that is not positive).
+    pub fn factor(&self, interval_s: f64) -> f64 {
+        let share = self.share.clamp(0.0, 1.0);
+        if share == 0.0 || !(self.tau_s > 0.0 && interval_s > 0.0 && interval_s.is_finite()) {
+            return 1.0;
+        }
+        let phi = (-interval_s / self.tau_s).exp();
+        (1.0 - share) + share * (1.0 + phi) / (1.0 - phi)
+    }
 }
 
 /// Counters of the node.
@@ -78,6 +109,7 @@ pub struct FusionCore {
     previous_telegram_ns: Option<u64>,
     clock_ns: Option<u64>,
     next_output_ns: u64,
+    last_vision_ns: Option<u64>,
     stats: NodeStats,
 }
 
@@ -90,6 +122,7 @@ impl FusionCore {
             previous_telegram_ns: None,
             clock_ns: None,
             next_output_ns: 0,
+            last_vision_ns: None,
             stats: NodeStats::default(),
         }
     }
@@ -122,7 +155,12 @@ impl FusionCore {
                 (t_ns, Input::YawRate(omega_radps), Some(t_ns))
             }
             Message::Vision { t_ns, pose, cov } => {
-                let cov = cov + self.config.vision_extra_cov;
+                let interval_s = self
+                    .last_vision_ns
+                    .map_or(f64::INFINITY, |p| t_ns.abs_diff(p) as f64 * 1e-9);
+                self.last_vision_ns = Some(t_ns);
+                let factor = self.config.vision_correlation.factor(interval_s);
+                let cov = (cov + self.config.vision_extra_cov) * factor;
                 let (pose, cov) = self.config.mounting.to_control_centre(&pose, &cov);
                 (t_ns, Input::Vision { pose, cov }, None)
             }
@@ -163,7 +201,28 @@ mod tests {
             mounting: Mounting::forward(2.0),
             output_period_ns: period_ns,
             vision_extra_cov: Matrix3::zeros(),
+            vision_correlation: VisionCorrelation::default(),
         }
+    }
+
+    #[test]
+    fn correlated_vision_counts_for_less() {
+        let c = VisionCorrelation {
+            share: 0.5,
+            tau_s: 0.1,
+        };
+        // 25 Hz: φ = e^−0.4, half the variance counts (1 + φ)/(1 − φ) ≈ 5.06 times.
+        let phi = (-0.4f64).exp();
+        assert!((c.factor(0.04) - (0.5 + 0.5 * (1.0 + phi) / (1.0 - phi))).abs() < 1e-12);
+        assert!((c.factor(0.04) - 3.03).abs() < 0.01);
+        // Frames far apart are independent; no correlation, or no interval, changes nothing.
+        assert!((c.factor(5.0) - 1.0).abs() < 1e-12);
+        assert_eq!(VisionCorrelation::default().factor(0.04), 1.0);
+        assert_eq!(c.factor(0.0), 1.0);
+        assert_eq!(c.factor(f64::INFINITY), 1.0);
+        // Fully correlated at 5 Hz (the paper's rate): 1.31.
+        let full = VisionCorrelation { share: 1.0, ..c };
+        assert!((full.factor(0.2) - 1.313).abs() < 1e-3);
     }
 
     #[test]

@@ -18,7 +18,7 @@ use crate::sensors::{simulate_with, Reading, Recording};
 use crate::world::Trajectory;
 use agvloc_fusion::estimator::{EstimatorConfig, Validity};
 use agvloc_fusion::kinematics::{solve, OdometryConfig, Twist};
-use agvloc_fusion::node::{FusionCore, Message, NodeConfig};
+use agvloc_fusion::node::{FusionCore, Message, NodeConfig, VisionCorrelation};
 use agvloc_fusion::paper::{PaperConfig, PaperFusion};
 use agvloc_fusion::sr_cdkf::wrap;
 use nalgebra::{Matrix3, Vector2, Vector3};
@@ -221,6 +221,22 @@ pub struct Pipelines {
     pub odometry_s: f64,
     /// IMU transport latency, s.
     pub imu_s: f64,
+    /// How agvloc's node takes vision's correlation in time (as measured at standstill: here
+    /// the sensor model's vibration share and time constant).
+    pub agvloc_vision_correlation: VisionCorrelation,
+}
+
+impl Pipelines {
+    /// The pipelines for an AGV with the sensors of `model`.
+    pub fn for_model(model: &crate::sensors::SensorModel) -> Self {
+        Self {
+            agvloc_vision_correlation: VisionCorrelation {
+                share: 1.0 - model.vision_white_fraction,
+                tau_s: model.vibration_tau_s,
+            },
+            ..Self::default()
+        }
+    }
 }
 
 impl Default for Pipelines {
@@ -230,6 +246,7 @@ impl Default for Pipelines {
             agvloc_vision_s: 0.02,
             odometry_s: 0.01,
             imu_s: 0.002,
+            agvloc_vision_correlation: VisionCorrelation::default(),
         }
     }
 }
@@ -329,6 +346,7 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines) -> [Vec<Output>; 4] {
         mounting: rec.mounting,
         output_period_ns: 0,
         vision_extra_cov: nalgebra::Matrix3::zeros(),
+        vision_correlation: pipelines.agvloc_vision_correlation,
     });
     let mut agvloc = Vec::new();
     for (_, t_ns, m) in arrivals(rec, None, pipelines, false) {
@@ -406,7 +424,7 @@ pub fn run(
     duration_s: Option<f64>,
     progress: &mut dyn FnMut(f64),
 ) -> Report {
-    let pipelines = Pipelines::default();
+    let pipelines = Pipelines::for_model(&agv.model);
     let seed = agv.seed;
     match scenario {
         Scenario::PaperKinematic | Scenario::TargetLoss => {

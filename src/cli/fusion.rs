@@ -15,7 +15,7 @@ use agvloc_bus::topic::{FusionPoseTopic, ImuSampleTopic, OdometryTwistTopic, Vis
 use agvloc_fusion::estimator::{Estimate, EstimatorConfig, Validity};
 use agvloc_fusion::kinematics::Twist;
 use agvloc_fusion::mounting::Mounting;
-use agvloc_fusion::node::{FusionCore, Message, NodeConfig};
+use agvloc_fusion::node::{FusionCore, Message, NodeConfig, VisionCorrelation};
 use agvloc_plc::TWIST_INVALID;
 use anyhow::bail;
 use nalgebra::{Matrix3, Vector2, Vector3};
@@ -48,6 +48,12 @@ pub struct FusionArgs {
     /// The mount's vibration, yaw σ in degrees, added likewise.
     #[arg(long, default_value_t = 0.0)]
     vision_vibration_deg: f64,
+    /// How vision's errors are correlated in time: the SHARE (0..1) of a frame's variance that
+    /// follows a Gauss–Markov process with time constant TAU_S (measure both with the AGV
+    /// standing, from the autocorrelation of vision/pose; docs/fusion.md). Frames then count
+    /// for what they are worth together. Default: independent frames.
+    #[arg(long, default_value = "0,0", value_name = "SHARE,TAU_S")]
+    vision_correlation: String,
     /// Stop after this many poses.
     #[arg(long)]
     count: Option<u64>,
@@ -71,6 +77,25 @@ pub fn parse_mounting(s: &str) -> anyhow::Result<Mounting> {
     Ok(Mounting {
         rotation_centre_body_m: Vector2::new(num(x)?, num(y)?),
     })
+}
+
+/// Parses "SHARE,TAU_S".
+pub fn parse_correlation(s: &str) -> anyhow::Result<VisionCorrelation> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| anyhow::anyhow!("--vision-correlation wants SHARE,TAU_S, not `{s}`"))?;
+    match v[..] {
+        [share, tau_s]
+            if (0.0..=1.0).contains(&share)
+                && tau_s.is_finite()
+                && (0.0..=60.0).contains(&tau_s) =>
+        {
+            Ok(VisionCorrelation { share, tau_s })
+        }
+        _ => bail!("--vision-correlation wants SHARE (0..1),TAU_S (0..60 s), not `{s}`"),
+    }
 }
 
 fn matrix(c: &[f64; 9]) -> Matrix3<f64> {
@@ -142,8 +167,14 @@ pub fn pose_payload(e: &Estimate, leds_used: u32) -> FusionPose {
 }
 
 /// The node's settings for an output rate, mounting and vision vibration (σ: m, m, rad).
-pub fn node_config(rate_hz: f64, mounting: Mounting, vibration_sd: [f64; 3]) -> NodeConfig {
+pub fn node_config(
+    rate_hz: f64,
+    mounting: Mounting,
+    vibration_sd: [f64; 3],
+    vision_correlation: VisionCorrelation,
+) -> NodeConfig {
     NodeConfig {
+        vision_correlation,
         estimator: EstimatorConfig::default(),
         mounting,
         output_period_ns: (1e9 / rate_hz).round() as u64,
@@ -192,6 +223,7 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
         a.rate_hz,
         mounting,
         [vib_m, vib_m, a.vision_vibration_deg.to_radians()],
+        parse_correlation(&a.vision_correlation)?,
     ));
     // (publish time, topic rank, seq) orders the merge.
     let mut held: Vec<((u64, u8, u64), Message, u32)> = Vec::new();

@@ -60,6 +60,7 @@ pub fn realtime(
         mounting: rec.mounting,
         output_period_ns: 0,
         vision_extra_cov: nalgebra::Matrix3::zeros(),
+        vision_correlation: agvloc_fusion::node::VisionCorrelation::default(),
     });
     let odometry = OdometryConfig::default();
     let clock = bus.clock().clone();
