@@ -658,6 +658,60 @@ mod tests {
         assert_eq!(e.to_string(), "station 4 is not a number");
     }
 
+    proptest::proptest! {
+        /// Any numbers, sensible or not, give a result or an error, never a panic; a result
+        /// is finite.
+        #[test]
+        fn any_input_is_solved_or_refused(
+            v in proptest::collection::vec(-1e4f64..1e4, 0..80),
+            specials in proptest::collection::vec(0usize..80, 0..3),
+        ) {
+            let mut v = v;
+            for &k in &specials {
+                if k < v.len() {
+                    v[k] = [f64::NAN, f64::INFINITY, 0.0][k % 3];
+                }
+            }
+            let balls: Vec<_> = v
+                .chunks_exact(6)
+                .map(|c| (Vector3::new(c[0], c[1], c[2]), Vector3::new(c[3], c[4], c[5])))
+                .collect();
+            if let Ok(p) = place_target(&balls) {
+                proptest::prop_assert!(p.rms_m.is_finite());
+            }
+            let poses: Vec<Vec<Pose>> = v
+                .chunks_exact(12)
+                .map(|c| {
+                    c.chunks_exact(6)
+                        .map(|p| Pose {
+                            r: Rotation3::new(Vector3::new(p[0], p[1], p[2]) * 1e-3),
+                            t: Vector3::new(p[3], p[4], p[5]),
+                        })
+                        .collect()
+                })
+                .collect();
+            if let Ok(f) = rotation_centre(&poses) {
+                proptest::prop_assert!(f.rotation_centre_cam_m.iter().all(|x| x.is_finite()));
+            }
+            let stations: Vec<ControlStation> = v
+                .chunks_exact(8)
+                .map(|c| ControlStation {
+                    rotation_centre_m: Vector2::new(c[0], c[1]),
+                    yaw_rad: c[2],
+                    target_m: Vector2::new(c[3], c[4]),
+                    truth_m: Vector2::new(c[5], c[6]),
+                    truth_yaw_rad: (c[7] > 0.0).then_some(c[7]),
+                    cov_m2: (c[7] < -5e3).then(|| Matrix2::new(c[7], 0.0, 0.0, 1.0)),
+                })
+                .collect();
+            for fit in [ControlFit::Offset, ControlFit::Full] {
+                if let Ok(f) = control_centre(&stations, fit) {
+                    proptest::prop_assert!(f.rms_m.is_finite() && f.correction.range_scale.is_finite());
+                }
+            }
+        }
+    }
+
     fn s_first(s: &ControlStation) -> ControlStation {
         ControlStation {
             rotation_centre_m: Vector2::new(6.0, 0.0),

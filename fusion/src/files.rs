@@ -406,6 +406,18 @@ mod tests {
         note: Option<f64>,
     }
 
+    proptest::proptest! {
+        /// Whatever the text, parsing says yes or says what is wrong: it never panics.
+        #[test]
+        fn any_text_is_parsed_or_refused(text in "\\PC{0,200}", csv in "[a-z_,0-9. \\n#-]{0,200}") {
+            let _ = parse_calibration(&text, "c.toml");
+            let _ = parse_camera(&text, "camera.toml");
+            let _ = parse_target(&text, "target.toml");
+            let _ = parse_csv::<Row>(&csv, "r.csv");
+            let _ = parse_csv::<Row>(&format!("id,x_mm,note\n{csv}"), "r.csv");
+        }
+    }
+
     #[test]
     fn csv_rows_parse_by_header_and_errors_give_the_line() {
         let rows: Vec<Row> =
