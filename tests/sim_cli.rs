@@ -51,6 +51,47 @@ fn the_json_contract_holds_and_the_same_seed_prints_the_same() {
     assert_eq!(a["dead_reckoning"]["outage_s"], 0.0);
     let c = sim_json(&["--seed", "8"]);
     assert_ne!(a["methods"], c["methods"]);
+    // The AGV was calibrated before the run: what was fitted is near the hardware's truth,
+    // and little bias is left over the working area.
+    let cal = &a["calibration"];
+    assert_eq!(cal["method"], "agvloc");
+    assert_eq!(cal["stations"], 12);
+    let f = |k: &str| {
+        cal["fitted"]["rotation_centre_body_mm"][k.parse::<usize>().unwrap()]
+            .as_f64()
+            .unwrap()
+    };
+    let h = |k: &str| {
+        cal["hardware"]["rotation_centre_body_mm"][k.parse::<usize>().unwrap()]
+            .as_f64()
+            .unwrap()
+    };
+    assert!(
+        (f("0") - h("0")).abs() < 2.0 && (f("1") - h("1")).abs() < 2.0,
+        "{cal}"
+    );
+    assert!(
+        cal["residual"]["working_area_bias_rms_mm"]
+            .as_f64()
+            .unwrap()
+            < 0.5,
+        "{cal}"
+    );
+}
+
+#[test]
+fn the_calibration_is_chosen_and_the_paper_one_leaves_more_bias() {
+    let bias = |c: &str| {
+        let v = sim_json(&["--seed", "9", "--duration", "5", "--calibration", c]);
+        assert_eq!(v["calibration"]["method"], c);
+        v["calibration"]["residual"]["working_area_bias_rms_mm"]
+            .as_f64()
+            .unwrap()
+    };
+    let (agvloc, paper, ideal) = (bias("agvloc"), bias("paper"), bias("ideal"));
+    assert_eq!(ideal, 0.0);
+    // Seed 9's lens is 0.037 % off: Eq. 9 alone cannot take that out.
+    assert!(agvloc < 0.5 && paper > 2.0 * agvloc, "{agvloc} {paper}");
 }
 
 #[test]
@@ -87,6 +128,7 @@ fn bad_arguments_are_refused_clearly() {
         (&["--scenario", "nowhere"][..], "unknown scenario"),
         (&["--duration=-3"][..], "--duration"),
         (&["--duration", "0"][..], "--duration"),
+        (&["--calibration", "guess"][..], "--calibration"),
         (
             &["--scenario", "paper-static", "--realtime"][..],
             "driving scenario",
