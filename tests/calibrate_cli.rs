@@ -12,14 +12,11 @@ use agvloc_fusion::target::Target;
 use nalgebra::{Matrix3, Rotation2, Rotation3, Vector2, Vector3};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn agvloc(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_agvloc"))
-        .args(args)
-        .output()
-        .unwrap()
-}
+mod common;
+
+use common::run as agvloc;
 
 fn ok_json(out: &Output) -> serde_json::Value {
     assert!(
@@ -38,10 +35,7 @@ fn failure(out: &Output) -> String {
 }
 
 fn dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("agvloc-cal-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::scratch_dir(&format!("cal-{tag}"))
 }
 
 fn s(p: &Path) -> &str {
@@ -252,16 +246,16 @@ fn the_control_centre_calibration_recovers_what_the_stations_were_made_with() {
     // The stations are recorded with an earlier calibration (the command undoes it).
     let earlier = (1.0001f64, -2e-5f64, 0.001f64);
     let cal = d.join("calibration.toml");
-    std::fs::write(
-        &cal,
-        format!(
+    let write_earlier = || {
+        let text = format!(
             "range_scale = {}\nbearing_offset_deg = {}\nyaw_offset_deg = {}\n",
             earlier.0,
             earlier.1.to_degrees(),
             earlier.2.to_degrees()
-        ),
-    )
-    .unwrap();
+        );
+        std::fs::write(&cal, text).unwrap();
+    };
+    write_earlier();
     let true_map = Rotation2::new(bearing).into_inner() * scale;
     let earlier_map = Rotation2::new(earlier.1).into_inner() * earlier.0;
     let mut csv = String::from(
@@ -332,16 +326,7 @@ fn the_control_centre_calibration_recovers_what_the_stations_were_made_with() {
 
     // Eq. 9 alone, on the same stations (recorded with the earlier calibration, as before):
     // the lens's scale stays in the residuals.
-    std::fs::write(
-        &cal,
-        format!(
-            "range_scale = {}\nbearing_offset_deg = {}\nyaw_offset_deg = {}\n",
-            earlier.0,
-            earlier.1.to_degrees(),
-            earlier.2.to_degrees()
-        ),
-    )
-    .unwrap();
+    write_earlier();
     let v = ok_json(&run("offset"));
     assert!(v["rms_mm"].as_f64().unwrap() > 0.1, "{v}");
     assert_eq!(v["range_scale"], 1.0);

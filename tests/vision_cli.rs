@@ -6,20 +6,13 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
-fn agvloc(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_agvloc"))
-        .args(args)
-        .output()
-        .unwrap()
-}
+mod common;
+
+use common::run as agvloc;
 
 fn dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("agvloc-vision-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    common::scratch_dir(&format!("vision-{tag}"))
 }
 
 fn s(p: &Path) -> &str {

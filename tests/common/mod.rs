@@ -12,6 +12,22 @@ use std::time::{Duration, Instant};
 /// watchdog, not a timing assertion.
 pub const WATCHDOG: Duration = Duration::from_secs(60);
 
+/// Runs `agvloc ARGS…` to its end.
+pub fn run(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_agvloc"))
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run agvloc: {e}"))
+}
+
+/// An empty directory of this test process's own, `tag` telling tests apart.
+pub fn scratch_dir(tag: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("agvloc-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("cannot create {}: {e}", d.display()));
+    d
+}
+
 /// A bus domain no other test (or running system) uses.
 pub fn domain(tag: &str) -> String {
     format!("it{}{tag}", std::process::id())
