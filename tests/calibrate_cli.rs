@@ -356,3 +356,63 @@ fn the_control_centre_calibration_recovers_what_the_stations_were_made_with() {
         "{e}"
     );
 }
+
+#[test]
+fn the_simulators_stations_give_the_simulators_calibration() {
+    // `sim` calibrates its AGV with the library; the same stations through the command (CSV
+    // in, TOML out) must give the same result, and a plot of them.
+    let d = dir("simulated");
+    let csv = d.join("stations.csv");
+    let v = ok_json(&agvloc(&[
+        "sim",
+        "--seed",
+        "4",
+        "--duration",
+        "2",
+        "--write-stations",
+        s(&csv),
+        "--json",
+    ]));
+    let fitted = &v["calibration"]["fitted"];
+    let cal = d.join("calibration.toml");
+    let png = d.join("stations.png");
+    let out = ok_json(&agvloc(&[
+        "calibrate",
+        "control-centre",
+        "--stations",
+        s(&csv),
+        "--out",
+        s(&cal),
+        "--plot",
+        s(&png),
+        "--json",
+    ]));
+    assert_eq!(out["stations"].as_array().unwrap().len(), 12);
+    let f = files::load_calibration(&cal).unwrap();
+    let b = f.rotation_centre_body_m.unwrap() * 1e3;
+    let near = |a: f64, b: &serde_json::Value, tol: f64| (a - b.as_f64().unwrap()).abs() < tol;
+    assert!(
+        near(b[0], &fitted["rotation_centre_body_mm"][0], 1e-3),
+        "{b} {fitted}"
+    );
+    assert!(
+        near(b[1], &fitted["rotation_centre_body_mm"][1], 1e-3),
+        "{b} {fitted}"
+    );
+    assert!(
+        near(
+            f.vision.correction.range_scale,
+            &fitted["range_scale"],
+            1e-6
+        ),
+        "{fitted}"
+    );
+    assert!(near(
+        f.vision.yaw_offset_rad.to_degrees(),
+        &fitted["yaw_offset_deg"],
+        1e-5
+    ));
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    assert!(bytes.len() > 10_000, "a plot, not an empty image");
+}

@@ -91,6 +91,8 @@ pub struct Agv {
     pub method: Method,
     /// The control-centre fit (not for [`Method::Ideal`]).
     pub fit: Option<ControlCentreFit>,
+    /// The stations it was fitted to, as measured (empty for [`Method::Ideal`]).
+    pub stations: Vec<ControlStation>,
     /// The noise of whatever runs next on this AGV (continues the hardware's draws).
     pub rng: ChaCha8Rng,
     /// The seed it was drawn from.
@@ -172,8 +174,8 @@ pub fn calibrated_agv(
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let hardware = Hardware::draw(&model, &drawn, &mut rng);
     let nominal = Belief::nominal(&drawn);
-    let fit = match method {
-        Method::Ideal => None,
+    let (fit, stations) = match method {
+        Method::Ideal => (None, Vec::new()),
         Method::Agvloc | Method::Paper => {
             let stations = measure_stations(&model, &hardware, &nominal, procedure, seed);
             let how = if method == Method::Agvloc {
@@ -181,7 +183,7 @@ pub fn calibrated_agv(
             } else {
                 ControlFit::Offset
             };
-            Some(control_centre(&stations, how)?)
+            (Some(control_centre(&stations, how)?), stations)
         }
     };
     let belief = match &fit {
@@ -201,6 +203,7 @@ pub fn calibrated_agv(
         belief,
         method,
         fit,
+        stations,
         rng,
         seed,
     })

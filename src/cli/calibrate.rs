@@ -94,6 +94,9 @@ pub struct ControlCentreArgs {
     /// are undone before the fit); the result is written back, other keys kept.
     #[arg(long)]
     out: PathBuf,
+    /// Also draw the stations and their residuals (PNG).
+    #[arg(long)]
+    plot: Option<PathBuf>,
     /// Print one JSON object.
     #[arg(long)]
     json: bool,
@@ -349,6 +352,24 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
     cal.vision.correction = f.correction;
     cal.rotation_centre_body_m = Some(f.mounting.rotation_centre_body_m);
     write_atomic(&a.out, &files::calibration_toml(&cal))?;
+    if let Some(p) = &a.plot {
+        let points: Vec<_> = rows
+            .iter()
+            .zip(&stations)
+            .zip(&f.residuals_m)
+            .map(|((r, s), e)| {
+                (
+                    r.station.clone(),
+                    (s.truth_m[0], s.truth_m[1]),
+                    (e[0], e[1]),
+                )
+            })
+            .collect();
+        let t = stations
+            .first()
+            .map_or((0.0, 0.0), |s| (s.target_m[0], s.target_m[1]));
+        super::simplot::residual_map(p, "control-centre calibration", &points, t)?;
+    }
     let b = f.mounting.rotation_centre_body_m * 1e3;
     let (rho, theta) = f.polar();
     if a.json {

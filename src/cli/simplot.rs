@@ -260,3 +260,73 @@ fn stations(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
     }
     finish(&root, &mut chart, true, path)
 }
+
+/// A calibration station on a map: its name, its place (m) and its residual (m).
+pub type MapStation = (String, (f64, f64), (f64, f64));
+
+/// A map of calibration stations: each station's place with its residual drawn as an arrow,
+/// magnified so that the largest is a tenth of the map; the target at `target`.
+pub fn residual_map(
+    path: &Path,
+    title: &str,
+    stations: &[MapStation],
+    target: (f64, f64),
+) -> anyhow::Result<PathBuf> {
+    register_font()?;
+    let e = err(path);
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    let points = stations.iter().map(|s| s.1).chain(std::iter::once(target));
+    let (xr, _) = bounds(points, 0.8);
+    let largest = stations
+        .iter()
+        .map(|s| s.2 .0.hypot(s.2 .1))
+        .filter(|v| v.is_finite())
+        .fold(1e-9, f64::max);
+    let magnify = ((xr.1 - xr.0) / 10.0 / largest).max(1.0).round();
+    // The map holds the arrows' tips too.
+    let tips = stations
+        .iter()
+        .map(|s| (s.1 .0 + s.2 .0 * magnify, s.1 .1 + s.2 .1 * magnify));
+    let all = stations
+        .iter()
+        .map(|s| s.1)
+        .chain(tips)
+        .chain(std::iter::once(target));
+    let (xr, yr) = bounds(all.filter(|p| p.0.is_finite() && p.1.is_finite()), 0.8);
+    let caption = format!(
+        "{title}: residual per station, ×{magnify:.0} (largest {:.2} mm)",
+        largest * 1e3
+    );
+    let mut chart = chart(&root, path, caption, xr, yr, ("x (m)", "y (m)"))?;
+    chart
+        .draw_series(stations.iter().map(|s| Circle::new(s.1, 4, BLUE.filled())))
+        .map_err(&e)?
+        .label("station (truth)")
+        .legend(|(x, y)| Circle::new((x + 10, y), 4, BLUE.filled()));
+    chart
+        .draw_series(stations.iter().map(|s| {
+            let (x, y) = s.1;
+            PathElement::new(
+                [(x, y), (x + s.2 .0 * magnify, y + s.2 .1 * magnify)],
+                RED.stroke_width(3),
+            )
+        }))
+        .map_err(&e)?
+        .label("residual (vision − truth)")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], RED.stroke_width(3)));
+    chart
+        .draw_series(stations.iter().map(|s| {
+            Text::new(
+                s.0.clone(),
+                (s.1 .0 + (xr.1 - xr.0) * 0.008, s.1 .1),
+                ("sans-serif", 14).into_font(),
+            )
+        }))
+        .map_err(&e)?;
+    chart
+        .draw_series(std::iter::once(Circle::new(target, 6, BLACK.filled())))
+        .map_err(&e)?
+        .label("LED target")
+        .legend(|(x, y)| Circle::new((x + 10, y), 5, BLACK.filled()));
+    finish(&root, &mut chart, true, path)
+}
