@@ -2,10 +2,12 @@
 //! the world frame, millimetres). Every error names the file, the line where there is one, and
 //! what is wrong.
 
+use crate::calibration::ControlStation;
 use crate::camera::Camera;
+use crate::pnp::Pose;
 use crate::target::{Led, Target};
 use crate::vision::Calibration;
-use nalgebra::Vector3;
+use nalgebra::{Rotation3, Vector3};
 use serde::de::DeserializeOwned;
 use std::path::Path;
 
@@ -220,6 +222,150 @@ pub fn parse_csv<T: DeserializeOwned>(text: &str, path: &str) -> Result<Vec<T>, 
 /// Reads a CSV file (see [`parse_csv`]).
 pub fn load_csv<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, FileError> {
     parse_csv(&read(path)?, &path.display().to_string())
+}
+
+/// Reads `path` and parses it with `parse` (one of this module's `parse_…`).
+pub fn load_with<T>(
+    path: &Path,
+    parse: fn(&str, &str) -> Result<T, FileError>,
+) -> Result<T, FileError> {
+    parse(&read(path)?, &path.display().to_string())
+}
+
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LedRow {
+    id: u32,
+    x_mm: f64,
+    y_mm: f64,
+    z_mm: f64,
+}
+
+/// LEDs measured by the CMM: CSV `id,x_mm,y_mm,z_mm`.
+pub fn parse_leds_csv(text: &str, path: &str) -> Result<Vec<Led>, FileError> {
+    Ok(parse_csv::<LedRow>(text, path)?
+        .into_iter()
+        .map(|l| Led {
+            id: l.id,
+            position_m: Vector3::new(l.x_mm, l.y_mm, l.z_mm) * 1e-3,
+        })
+        .collect())
+}
+
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct BallRow {
+    ball: String,
+    cmm_x_mm: f64,
+    cmm_y_mm: f64,
+    cmm_z_mm: f64,
+    world_x_mm: f64,
+    world_y_mm: f64,
+    world_z_mm: f64,
+}
+
+/// A ball seat of a target, measured by the CMM and by the laser tracker.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ball {
+    /// Its name.
+    pub name: String,
+    /// Its centre in the CMM frame, m.
+    pub cmm_m: Vector3<f64>,
+    /// Its centre in the world (laser tracker) frame, m.
+    pub world_m: Vector3<f64>,
+}
+
+/// Ball seats: CSV `ball,cmm_x_mm,cmm_y_mm,cmm_z_mm,world_x_mm,world_y_mm,world_z_mm`.
+pub fn parse_balls_csv(text: &str, path: &str) -> Result<Vec<Ball>, FileError> {
+    Ok(parse_csv::<BallRow>(text, path)?
+        .into_iter()
+        .map(|b| Ball {
+            name: b.ball,
+            cmm_m: Vector3::new(b.cmm_x_mm, b.cmm_y_mm, b.cmm_z_mm) * 1e-3,
+            world_m: Vector3::new(b.world_x_mm, b.world_y_mm, b.world_z_mm) * 1e-3,
+        })
+        .collect())
+}
+
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ViewRow {
+    station: String,
+    rvec_x_rad: f64,
+    rvec_y_rad: f64,
+    rvec_z_rad: f64,
+    tvec_x_mm: f64,
+    tvec_y_mm: f64,
+    tvec_z_mm: f64,
+}
+
+/// Camera poses (world → camera, as `agvloc locate` prints them) grouped by station, in order
+/// of first appearance: CSV
+/// `station,rvec_x_rad,rvec_y_rad,rvec_z_rad,tvec_x_mm,tvec_y_mm,tvec_z_mm`.
+pub fn parse_views_csv(text: &str, path: &str) -> Result<Vec<(String, Vec<Pose>)>, FileError> {
+    let mut out: Vec<(String, Vec<Pose>)> = Vec::new();
+    for r in parse_csv::<ViewRow>(text, path)? {
+        let pose = Pose {
+            r: Rotation3::new(Vector3::new(r.rvec_x_rad, r.rvec_y_rad, r.rvec_z_rad)),
+            t: Vector3::new(r.tvec_x_mm, r.tvec_y_mm, r.tvec_z_mm) * 1e-3,
+        };
+        match out.iter_mut().find(|(k, _)| *k == r.station) {
+            Some((_, v)) => v.push(pose),
+            None => out.push((r.station, vec![pose])),
+        }
+    }
+    Ok(out)
+}
+
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StationRow {
+    station: String,
+    rc_x_mm: f64,
+    rc_y_mm: f64,
+    agv_yaw_deg: f64,
+    target_x_mm: f64,
+    target_y_mm: f64,
+    truth_x_mm: f64,
+    truth_y_mm: f64,
+    truth_yaw_deg: Option<f64>,
+    #[serde(default)]
+    cov_xx_mm2: Option<f64>,
+    #[serde(default)]
+    cov_xy_mm2: Option<f64>,
+    #[serde(default)]
+    cov_yy_mm2: Option<f64>,
+}
+
+/// Control-centre stations, named: CSV
+/// `station,rc_x_mm,rc_y_mm,agv_yaw_deg,target_x_mm,target_y_mm,truth_x_mm,truth_y_mm,truth_yaw_deg`
+/// and optionally `cov_xx_mm2,cov_xy_mm2,cov_yy_mm2` (docs/calibration.md). The values are as
+/// recorded (with whatever calibration vision had then).
+pub fn parse_stations_csv(
+    text: &str,
+    path: &str,
+) -> Result<Vec<(String, ControlStation)>, FileError> {
+    Ok(parse_csv::<StationRow>(text, path)?
+        .into_iter()
+        .map(|r| {
+            let cov_m2 = match (r.cov_xx_mm2, r.cov_xy_mm2, r.cov_yy_mm2) {
+                (Some(xx), xy, Some(yy)) => {
+                    let xy = xy.unwrap_or(0.0);
+                    Some(nalgebra::Matrix2::new(xx, xy, xy, yy) * 1e-6)
+                }
+                _ => None,
+            };
+            let station = ControlStation {
+                rotation_centre_m: nalgebra::Vector2::new(r.rc_x_mm, r.rc_y_mm) * 1e-3,
+                yaw_rad: r.agv_yaw_deg.to_radians(),
+                target_m: nalgebra::Vector2::new(r.target_x_mm, r.target_y_mm) * 1e-3,
+                truth_m: nalgebra::Vector2::new(r.truth_x_mm, r.truth_y_mm) * 1e-3,
+                truth_yaw_rad: r.truth_yaw_deg.map(f64::to_radians),
+                cov_m2,
+            };
+            (r.station, station)
+        })
+        .collect())
 }
 
 /// `calibration.toml`: what the calibrations of SPEC §3.5–3.7 found. Every key is optional;

@@ -9,7 +9,7 @@ use agvloc_fusion::files::{self, CalibrationFile};
 use agvloc_fusion::pnp::Pose;
 use agvloc_fusion::target::{Led, Target};
 use anyhow::{bail, Context};
-use nalgebra::{Rotation3, Vector2, Vector3};
+
 use serde_json::json;
 use std::path::{Path, PathBuf};
 
@@ -127,46 +127,17 @@ fn existing(path: &Path) -> anyhow::Result<CalibrationFile> {
     }
 }
 
-#[derive(Debug, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-struct LedRow {
-    id: u32,
-    x_mm: f64,
-    y_mm: f64,
-    z_mm: f64,
-}
-
-#[derive(Debug, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-struct BallRow {
-    ball: String,
-    cmm_x_mm: f64,
-    cmm_y_mm: f64,
-    cmm_z_mm: f64,
-    world_x_mm: f64,
-    world_y_mm: f64,
-    world_z_mm: f64,
-}
-
 fn target(a: TargetArgs) -> anyhow::Result<()> {
-    let leds: Vec<LedRow> = files::load_csv(&a.leds)?;
-    let balls: Vec<BallRow> = files::load_csv(&a.balls)?;
-    let pairs: Vec<_> = balls
-        .iter()
-        .map(|b| {
-            (
-                Vector3::new(b.cmm_x_mm, b.cmm_y_mm, b.cmm_z_mm) * 1e-3,
-                Vector3::new(b.world_x_mm, b.world_y_mm, b.world_z_mm) * 1e-3,
-            )
-        })
-        .collect();
+    let leds = files::load_with(&a.leds, files::parse_leds_csv)?;
+    let balls = files::load_with(&a.balls, files::parse_balls_csv)?;
+    let pairs: Vec<_> = balls.iter().map(|b| (b.cmm_m, b.world_m)).collect();
     let p = place_target(&pairs).map_err(|e| anyhow::anyhow!("{}: {e}", a.balls.display()))?;
     for (b, r) in balls.iter().zip(&p.residuals_m) {
         if r * 1e3 > a.max_residual_mm {
             bail!(
                 "{}: ball {} misses by {:.3} mm after the fit (limit {} mm): re-measure its seat",
                 a.balls.display(),
-                b.ball,
+                b.name,
                 r * 1e3,
                 a.max_residual_mm
             );
@@ -176,9 +147,7 @@ fn target(a: TargetArgs) -> anyhow::Result<()> {
         .iter()
         .map(|l| Led {
             id: l.id,
-            position_m: p
-                .transform
-                .apply(&(Vector3::new(l.x_mm, l.y_mm, l.z_mm) * 1e-3)),
+            position_m: p.transform.apply(&l.position_m),
         })
         .collect();
     let t = Target::new(a.name.clone(), placed)
@@ -188,7 +157,7 @@ fn target(a: TargetArgs) -> anyhow::Result<()> {
     if a.json {
         print_json(&json!({
             "balls": balls.iter().zip(&p.residuals_m).map(|(b, r)| json!({
-                "ball": b.ball, "residual_mm": r * 1e3,
+                "ball": b.name, "residual_mm": r * 1e3,
             })).collect::<Vec<_>>(),
             "rms_mm": p.rms_m * 1e3,
             "rotation_rpy_deg": [roll.to_degrees(), pitch.to_degrees(), yaw.to_degrees()],
@@ -198,7 +167,7 @@ fn target(a: TargetArgs) -> anyhow::Result<()> {
         }))
     } else {
         for (b, r) in balls.iter().zip(&p.residuals_m) {
-            println!("ball {:>6}: residual {:.3} mm", b.ball, r * 1e3);
+            println!("ball {:>6}: residual {:.3} mm", b.name, r * 1e3);
         }
         println!(
             "RMS {:.3} mm over {} balls; {} LEDs written to {}",
@@ -211,44 +180,9 @@ fn target(a: TargetArgs) -> anyhow::Result<()> {
     }
 }
 
-#[derive(Debug, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-struct ViewRow {
-    station: String,
-    rvec_x_rad: f64,
-    rvec_y_rad: f64,
-    rvec_z_rad: f64,
-    tvec_x_mm: f64,
-    tvec_y_mm: f64,
-    tvec_z_mm: f64,
-}
-
-/// Rows grouped by their `station`, in order of first appearance.
-fn grouped<T>(rows: &[T], key: impl Fn(&T) -> &str) -> Vec<(String, Vec<&T>)> {
-    let mut out: Vec<(String, Vec<&T>)> = Vec::new();
-    for r in rows {
-        match out.iter_mut().find(|(k, _)| k == key(r)) {
-            Some((_, v)) => v.push(r),
-            None => out.push((key(r).to_owned(), vec![r])),
-        }
-    }
-    out
-}
-
 fn rotation_centre_cmd(a: RotationCentreArgs) -> anyhow::Result<()> {
-    let rows: Vec<ViewRow> = files::load_csv(&a.views)?;
-    let stations = grouped(&rows, |r| &r.station);
-    let poses: Vec<Vec<Pose>> = stations
-        .iter()
-        .map(|(_, v)| {
-            v.iter()
-                .map(|r| Pose {
-                    r: Rotation3::new(Vector3::new(r.rvec_x_rad, r.rvec_y_rad, r.rvec_z_rad)),
-                    t: Vector3::new(r.tvec_x_mm, r.tvec_y_mm, r.tvec_z_mm) * 1e-3,
-                })
-                .collect()
-        })
-        .collect();
+    let stations = files::load_with(&a.views, files::parse_views_csv)?;
+    let poses: Vec<Vec<Pose>> = stations.iter().map(|(_, v)| v.clone()).collect();
     let f = rotation_centre(&poses).map_err(|e| anyhow::anyhow!("{}: {e}", a.views.display()))?;
     let mut cal = existing(&a.out)?;
     cal.vision.rotation_centre_cam_m = f.rotation_centre_cam_m;
@@ -291,28 +225,8 @@ fn rotation_centre_cmd(a: RotationCentreArgs) -> anyhow::Result<()> {
     }
 }
 
-#[derive(Debug, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-struct StationRow {
-    station: String,
-    rc_x_mm: f64,
-    rc_y_mm: f64,
-    agv_yaw_deg: f64,
-    target_x_mm: f64,
-    target_y_mm: f64,
-    truth_x_mm: f64,
-    truth_y_mm: f64,
-    truth_yaw_deg: Option<f64>,
-    #[serde(default)]
-    cov_xx_mm2: Option<f64>,
-    #[serde(default)]
-    cov_xy_mm2: Option<f64>,
-    #[serde(default)]
-    cov_yy_mm2: Option<f64>,
-}
-
 fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
-    let rows: Vec<StationRow> = files::load_csv(&a.stations)?;
+    let rows = files::load_with(&a.stations, files::parse_stations_csv)?;
     let mut cal = existing(&a.out)?;
     // Undo what the stations were recorded with, so that the fit starts from raw vision.
     let old = cal.vision;
@@ -323,23 +237,10 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
         .context("the existing correction cannot be undone")?;
     let stations: Vec<ControlStation> = rows
         .iter()
-        .map(|r| {
-            let t = Vector2::new(r.target_x_mm, r.target_y_mm) * 1e-3;
-            let rc = Vector2::new(r.rc_x_mm, r.rc_y_mm) * 1e-3;
-            ControlStation {
-                rotation_centre_m: t + undo * (rc - t),
-                yaw_rad: r.agv_yaw_deg.to_radians() + old.yaw_offset_rad,
-                target_m: t,
-                truth_m: Vector2::new(r.truth_x_mm, r.truth_y_mm) * 1e-3,
-                truth_yaw_rad: r.truth_yaw_deg.map(f64::to_radians),
-                cov_m2: match (r.cov_xx_mm2, r.cov_xy_mm2, r.cov_yy_mm2) {
-                    (Some(xx), xy, Some(yy)) => {
-                        let xy = xy.unwrap_or(0.0);
-                        Some(nalgebra::Matrix2::new(xx, xy, xy, yy) * 1e-6)
-                    }
-                    _ => None,
-                },
-            }
+        .map(|(_, r)| ControlStation {
+            rotation_centre_m: r.target_m + undo * (r.rotation_centre_m - r.target_m),
+            yaw_rad: r.yaw_rad + old.yaw_offset_rad,
+            ..*r
         })
         .collect();
     let fit = match a.fit {
@@ -357,13 +258,7 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
             .iter()
             .zip(&stations)
             .zip(&f.residuals_m)
-            .map(|((r, s), e)| {
-                (
-                    r.station.clone(),
-                    (s.truth_m[0], s.truth_m[1]),
-                    (e[0], e[1]),
-                )
-            })
+            .map(|((r, s), e)| (r.0.clone(), (s.truth_m[0], s.truth_m[1]), (e[0], e[1])))
             .collect();
         let t = stations
             .first()
@@ -382,7 +277,7 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
             "range_scale": f.correction.range_scale,
             "bearing_offset_deg": f.correction.bearing_offset_rad.to_degrees(),
             "stations": rows.iter().zip(f.residuals_m.iter().zip(&f.yaw_residuals_rad)).map(|(r, (e, y))| json!({
-                "station": r.station,
+                "station": r.0,
                 "residual_x_mm": e[0] * 1e3,
                 "residual_y_mm": e[1] * 1e3,
                 "residual_yaw_deg": y.map(f64::to_degrees),
@@ -397,7 +292,7 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
         {
             print!(
                 "station {:>6}: residual {:+.3}, {:+.3} mm",
-                r.station,
+                r.0,
                 e[0] * 1e3,
                 e[1] * 1e3
             );
