@@ -45,7 +45,11 @@ fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
         mounting,
         output_period_ns: 100_000_000,
         vision_extra_cov: nalgebra::Matrix3::zeros(),
-        vision_correlation: agvloc_fusion::node::VisionCorrelation::default(),
+        // As `--vision-correlation 0.5,0.1` below: the simulator's vibration.
+        vision_correlation: agvloc_fusion::node::VisionCorrelation {
+            share: 0.5,
+            tau_s: 0.1,
+        },
     });
     // The twist of the wheels as they cross the bus (f32 degrees and speeds).
     let odometry_twist = |steer_rad: [f64; 4], speed_mps: [f64; 4]| {
@@ -95,7 +99,17 @@ fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
     let mut vision = bus.publisher::<VisionPoseTopic>().unwrap();
     let poses = bus.subscriber::<FusionPoseTopic>().unwrap();
     let count = total.to_string();
-    let mut node = Agvloc::spawn(&d, &["fusion", "--count", &count, "--json"]);
+    let mut node = Agvloc::spawn(
+        &d,
+        &[
+            "fusion",
+            "--vision-correlation",
+            "0.5,0.1",
+            "--count",
+            &count,
+            "--json",
+        ],
+    );
     wait_until("the node subscribes", || {
         twist.subscribers() == 1 && imu.subscribers() == 1 && vision.subscribers() == 1
     });
@@ -175,4 +189,39 @@ fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
     assert_eq!(summary["poses"], total);
     assert_eq!(summary["errors"], 0);
     assert!(node.wait_success());
+}
+
+#[test]
+fn bad_settings_are_refused_before_the_node_starts() {
+    let dir = common::scratch_dir("fusion-settings");
+    let cal = dir.join("calibration.toml");
+    // A calibration without the control-centre step has no mounting to give.
+    std::fs::write(&cal, "yaw_offset_deg = 0.1\n").unwrap();
+    let cal = cal.to_str().unwrap().to_owned();
+    for (args, says) in [
+        (
+            vec!["fusion", "--calibration", cal.as_str()],
+            "no rotation_centre_body_mm",
+        ),
+        (
+            vec!["fusion", "--calibration", "/nonexistent/calibration.toml"],
+            "/nonexistent/calibration.toml",
+        ),
+        (
+            vec!["fusion", "--vision-correlation", "2,0.1"],
+            "SHARE (0..1)",
+        ),
+        (
+            vec!["fusion", "--vision-correlation", "half"],
+            "SHARE,TAU_S",
+        ),
+    ] {
+        let out = common::run(&args);
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains(says) && !err.contains("panicked"),
+            "{args:?}: {err}"
+        );
+    }
 }
