@@ -416,3 +416,105 @@ fn the_simulators_stations_give_the_simulators_calibration() {
     assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
     assert!(bytes.len() > 10_000, "a plot, not an empty image");
 }
+
+/// Records the simulated vision of `rec` as `vision/pose` into an MCAP file.
+fn record_vision(rec: &agvloc_mocks::sensors::Recording, path: &Path) {
+    use agvloc_bus::payload::{MsgHeader, VisionPose};
+    use agvloc_bus::wire::Wire;
+    let mut r =
+        agvloc_record::Recorder::create(path, agvloc_record::RecorderOptions::default()).unwrap();
+    let ch = r
+        .add_channel(&agvloc_record::bus_channel("vision/pose").unwrap())
+        .unwrap();
+    let base = 5_000_000_000u64;
+    for (seq, e) in rec.events.iter().enumerate() {
+        if let agvloc_mocks::sensors::Reading::Vision { pose, cov, .. } = e.reading {
+            let t = base + e.t_ns;
+            let h = MsgHeader {
+                seq: seq as u64,
+                t_event_ns: t,
+                t_publish_ns: t + 20_000_000,
+            };
+            let p = VisionPose {
+                x_m: pose[0],
+                y_m: pose[1],
+                yaw_rad: pose[2],
+                covariance: std::array::from_fn(|i| cov[(i / 3, i % 3)]),
+                leds_used: 16,
+                ..VisionPose::default()
+            };
+            let mut data = h.to_wire();
+            data.extend(p.to_wire());
+            r.write(ch, t + 20_000_000, t + 20_000_000, data).unwrap();
+        }
+    }
+    r.finish().unwrap();
+}
+
+#[test]
+fn the_vibration_is_measured_from_a_standstill_recording() {
+    use agvloc_mocks::calibration::{calibrated_agv, hall_target, Method, Procedure};
+    use agvloc_mocks::sensors::{simulate_with, SensorModel};
+    use agvloc_mocks::world::Trajectory;
+    let d = dir("vibration");
+    let model = SensorModel::default();
+    let agv = calibrated_agv(&model, Method::Agvloc, &Procedure::default(), 2).unwrap();
+    let standing = Trajectory::standing(Vector3::new(8.83, 0.5, std::f64::consts::PI), 90.0, 2.83);
+    let mut rng = agv.rng.clone();
+    let rec = simulate_with(
+        &standing,
+        &hall_target(),
+        &[],
+        90.0,
+        &agv.model,
+        &agv.hardware,
+        &agv.belief,
+        &mut rng,
+    );
+    let mcap = d.join("standing.mcap");
+    record_vision(&rec, &mcap);
+    let v = ok_json(&agvloc(&[
+        "calibrate",
+        "vibration",
+        "--recording",
+        s(&mcap),
+        "--json",
+    ]));
+    eprintln!("{v}");
+    assert_eq!(v["frames"], 2251);
+    // The simulator's vibration: half the variance, 0.1 s; the covariance it reports is whole.
+    let share = v["correlation_share"].as_f64().unwrap();
+    let tau = v["correlation_tau_s"].as_f64().unwrap();
+    assert!((share - 0.5).abs() < 0.1 && (tau - 0.1).abs() < 0.03, "{v}");
+    assert!(v["vision_vibration_mm"].as_f64().unwrap() < 0.3, "{v}");
+    assert!(v["fusion_flags"]
+        .as_str()
+        .unwrap()
+        .contains("--vision-correlation 0."));
+
+    // A recording of the AGV driving is refused.
+    let driving = agvloc_mocks::sim::kinematic_recording(
+        agvloc_mocks::sim::Scenario::PaperKinematic,
+        &agv,
+        Some(20.0),
+    )
+    .0;
+    let moving = d.join("driving.mcap");
+    record_vision(&driving, &moving);
+    let e = failure(&agvloc(&[
+        "calibrate",
+        "vibration",
+        "--recording",
+        s(&moving),
+    ]));
+    assert!(e.contains("not standing still"), "{e}");
+    // Nor is a file that is not a recording taken for one.
+    std::fs::write(d.join("junk.mcap"), b"not an mcap file").unwrap();
+    let e = failure(&agvloc(&[
+        "calibrate",
+        "vibration",
+        "--recording",
+        s(&d.join("junk.mcap")),
+    ]));
+    assert!(e.contains("junk.mcap"), "{e}");
+}

@@ -493,6 +493,145 @@ pub fn control_centre(
     })
 }
 
+/// One vision result, for the vibration measurement.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VisionSample {
+    /// Exposure time, s.
+    pub t_s: f64,
+    /// The rotation-centre pose `[x, y, θ]` (m, m, rad).
+    pub pose: Vector3<f64>,
+    /// The covariance vision reported with it.
+    pub cov: Matrix3<f64>,
+}
+
+/// What vision does while the AGV stands: how much it spreads beyond the covariance it
+/// reports, and how its errors are correlated from frame to frame — the fusion node's
+/// `--vision-vibration-mm/-deg` and `--vision-correlation`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VibrationFit {
+    /// Frames used.
+    pub frames: usize,
+    /// Their typical interval (median), s.
+    pub interval_s: f64,
+    /// The spread of the poses: standard deviation of x, y (m) and yaw (rad).
+    pub spread_sd: [f64; 3],
+    /// What vision reported: the root of the mean reported variance, same units.
+    pub reported_sd: [f64; 3],
+    /// The spread beyond the reported covariance (0 where vision reports enough).
+    pub extra_sd: [f64; 3],
+    /// The autocorrelation of the position errors at lags of 1, 2, … frames.
+    pub autocorrelation: Vec<f64>,
+    /// The fitted correlation: `autocorrelation[k−1] ≈ share·φ^k`, φ = exp(−interval/τ).
+    pub correlation: crate::node::VisionCorrelation,
+}
+
+/// Lags the vibration's autocorrelation is fitted over.
+const VIBRATION_LAGS: usize = 10;
+
+/// Measures vision's vibration from ≥ 100 frames taken while the AGV stands still: the spread
+/// beyond the reported covariance, and a first-order Gauss–Markov fit of the autocorrelation
+/// of the position errors (lags 1–10; frames whose spacing is not k intervals are skipped).
+pub fn vibration(samples: &[VisionSample]) -> Result<VibrationFit, CalibrationError> {
+    if samples.len() < 100 {
+        return Err(CalibrationError::TooFew {
+            what: "frames",
+            got: samples.len(),
+            need: 100,
+        });
+    }
+    for (i, s) in samples.iter().enumerate() {
+        if !(s.t_s.is_finite()
+            && s.pose.iter().all(|v| v.is_finite())
+            && s.cov.iter().all(|v| v.is_finite()))
+        {
+            return Err(CalibrationError::NotFinite(format!("frame {}", i + 1)));
+        }
+    }
+    let mut dt: Vec<f64> = samples.windows(2).map(|w| w[1].t_s - w[0].t_s).collect();
+    dt.sort_by(f64::total_cmp);
+    let interval_s = dt[dt.len() / 2];
+    if interval_s <= 0.0 {
+        return Err(CalibrationError::Degenerate(
+            "the frames are not in time order, or share their times".into(),
+        ));
+    }
+    let n = samples.len() as f64;
+    let mean_xy = samples.iter().map(|s| s.pose.xy()).sum::<Vector2<f64>>() / n;
+    let (sn, cs) = samples.iter().fold((0.0, 0.0), |(a, b), s| {
+        (a + s.pose[2].sin(), b + s.pose[2].cos())
+    });
+    let mean_yaw = sn.atan2(cs);
+    let residual = |s: &VisionSample| {
+        let d = s.pose.xy() - mean_xy;
+        [d[0], d[1], wrap(s.pose[2] - mean_yaw)]
+    };
+    let r: Vec<[f64; 3]> = samples.iter().map(residual).collect();
+    let var: [f64; 3] = std::array::from_fn(|j| r.iter().map(|e| e[j] * e[j]).sum::<f64>() / n);
+    let reported: [f64; 3] =
+        std::array::from_fn(|j| samples.iter().map(|s| s.cov[(j, j)]).sum::<f64>() / n);
+    let autocorrelation: Vec<f64> = (1..=VIBRATION_LAGS)
+        .map(|k| {
+            let (mut sum, mut count) = (0.0, 0usize);
+            for i in 0..samples.len().saturating_sub(k) {
+                let gap = samples[i + k].t_s - samples[i].t_s;
+                if (gap - k as f64 * interval_s).abs() < 0.5 * interval_s {
+                    for j in 0..2 {
+                        if var[j] > 0.0 {
+                            sum += r[i][j] * r[i + k][j] / var[j] / 2.0;
+                        }
+                    }
+                    count += 1;
+                }
+            }
+            if count == 0 {
+                0.0
+            } else {
+                sum / count as f64
+            }
+        })
+        .collect();
+    // share·φ^k by least squares: for each φ on a fine grid the best share is linear.
+    let mut best = (f64::INFINITY, 0.0, 0.0);
+    for g in 1..1000 {
+        let phi = g as f64 / 1000.0;
+        let powers: Vec<f64> = (1..=VIBRATION_LAGS).map(|k| phi.powi(k as i32)).collect();
+        let num: f64 = powers
+            .iter()
+            .zip(&autocorrelation)
+            .map(|(p, a)| p * a)
+            .sum();
+        let den: f64 = powers.iter().map(|p| p * p).sum();
+        let share = (num / den).clamp(0.0, 1.0);
+        let sse: f64 = powers
+            .iter()
+            .zip(&autocorrelation)
+            .map(|(p, a)| (a - share * p).powi(2))
+            .sum();
+        if sse < best.0 {
+            best = (sse, share, phi);
+        }
+    }
+    let (_, share, phi) = best;
+    // Below 0.05 of correlation between neighbouring frames there is nothing to correct.
+    let correlation = if share * phi < 0.05 {
+        crate::node::VisionCorrelation::default()
+    } else {
+        crate::node::VisionCorrelation {
+            share,
+            tau_s: -interval_s / phi.ln(),
+        }
+    };
+    Ok(VibrationFit {
+        frames: samples.len(),
+        interval_s,
+        spread_sd: var.map(f64::sqrt),
+        reported_sd: reported.map(f64::sqrt),
+        extra_sd: std::array::from_fn(|j| (var[j] - reported[j]).max(0.0).sqrt()),
+        autocorrelation,
+        correlation,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -710,6 +849,60 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_vibration_of_a_synthetic_sequence_is_recovered() {
+        // 25 Hz for 200 s: white noise plus a Gauss–Markov process (τ 0.1 s) of equal
+        // variance; vision reports only the white half.
+        let mut state = 11u64;
+        let mut gauss = || {
+            // Sum of 12 uniforms: near enough to normal for a test of second moments.
+            (0..12).map(|_| lcg(&mut state) * 0.5).sum::<f64>() / 1.0
+        };
+        let dt = 0.04;
+        let phi = (-dt / 0.1f64).exp();
+        let mut g = [0.0; 3];
+        let sd = [1e-3, 0.5e-3, 1e-4];
+        let samples: Vec<VisionSample> = (0..5000)
+            .map(|i| {
+                let mut p = Vector3::new(6.0, 1.0, 3.0);
+                for j in 0..3 {
+                    g[j] = phi * g[j] + (1.0 - phi * phi).sqrt() * gauss();
+                    p[j] += sd[j] * std::f64::consts::FRAC_1_SQRT_2 * (gauss() + g[j]);
+                }
+                let cov = Matrix3::from_diagonal(&Vector3::from(sd.map(|s| s * s * 0.5)));
+                VisionSample {
+                    t_s: i as f64 * dt,
+                    pose: p,
+                    cov,
+                }
+            })
+            .collect();
+        let f = vibration(&samples).unwrap();
+        assert!((f.interval_s - 0.04).abs() < 1e-9);
+        let c = f.correlation;
+        assert!((c.share - 0.5).abs() < 0.08, "{f:?}");
+        assert!((c.tau_s - 0.1).abs() < 0.025, "{f:?}");
+        // The spread beyond the white half is the correlated half.
+        for (j, sd) in sd.iter().enumerate() {
+            let want = sd * std::f64::consts::FRAC_1_SQRT_2;
+            assert!((f.extra_sd[j] / want - 1.0).abs() < 0.15, "{j}: {f:?}");
+        }
+        // White noise alone has no correlation to speak of.
+        let white: Vec<VisionSample> = samples
+            .iter()
+            .map(|s| VisionSample {
+                pose: Vector3::new(6.0 + 1e-3 * gauss(), 1.0 + 1e-3 * gauss(), 3.0),
+                ..*s
+            })
+            .collect();
+        let w = vibration(&white).unwrap();
+        assert!(w.correlation.share < 0.05, "{w:?}");
+        assert!(matches!(
+            vibration(&samples[..50]),
+            Err(CalibrationError::TooFew { got: 50, .. })
+        ));
     }
 
     fn s_first(s: &ControlStation) -> ControlStation {

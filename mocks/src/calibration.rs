@@ -349,6 +349,46 @@ mod tests {
     }
 
     #[test]
+    fn the_simulated_vibration_is_measured_at_standstill() {
+        // 120 s standing 6 m from the target: the fit finds the sensor model's vibration
+        // (half the variance, τ 0.1 s), and no spread beyond the covariance it reports.
+        let model = SensorModel::default();
+        let agv = calibrated_agv(&model, Method::Ideal, &Procedure::default(), 3).unwrap();
+        let start = Vector3::new(6.0 + 2.83, 0.0, std::f64::consts::PI);
+        let tr = Trajectory::standing(start, 120.0, 2.83);
+        let mut rng = agv.rng.clone();
+        let rec = simulate_with(
+            &tr,
+            &hall_target(),
+            &[],
+            120.0,
+            &agv.model,
+            &agv.hardware,
+            &agv.belief,
+            &mut rng,
+        );
+        let samples: Vec<_> = rec
+            .events
+            .iter()
+            .filter_map(|e| match e.reading {
+                Reading::Vision { pose, cov, .. } => {
+                    Some(agvloc_fusion::calibration::VisionSample {
+                        t_s: e.t_ns as f64 * 1e-9,
+                        pose,
+                        cov,
+                    })
+                }
+                _ => None,
+            })
+            .collect();
+        let f = agvloc_fusion::calibration::vibration(&samples).unwrap();
+        let c = f.correlation;
+        assert!((c.share - 0.5).abs() < 0.1, "{f:?}");
+        assert!((c.tau_s - model.vibration_tau_s).abs() < 0.03, "{f:?}");
+        assert!(f.extra_sd[0] < 0.3 * f.reported_sd[0], "{f:?}");
+    }
+
+    #[test]
     fn ideal_hardware_needs_no_calibration() {
         let agv = calibrated_agv(
             &SensorModel::default(),

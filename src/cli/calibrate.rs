@@ -3,7 +3,8 @@
 
 use super::print_json;
 use agvloc_fusion::calibration::{
-    control_centre, place_target, rotation_centre, ControlFit, ControlStation,
+    control_centre, place_target, rotation_centre, vibration, ControlFit, ControlStation,
+    VisionSample,
 };
 use agvloc_fusion::files::{self, CalibrationFile};
 use agvloc_fusion::pnp::Pose;
@@ -25,6 +26,21 @@ pub enum CalibrateCommand {
     /// The rotation centre's place on the AGV, the yaw offset and the vision correction from
     /// stations with laser-tracker truth (paper Eq. 9, extended) → calibration.toml.
     ControlCentre(ControlCentreArgs),
+    /// Vision's vibration from a recording made while the AGV stands: the fusion node's
+    /// --vision-vibration-mm/-deg and --vision-correlation.
+    Vibration(VibrationArgs),
+}
+
+/// Options of `calibrate vibration`.
+#[derive(Debug, clap::Args)]
+pub struct VibrationArgs {
+    /// An MCAP recording (`agvloc record`) with `vision/pose`, the AGV standing still for a
+    /// minute or more, the target in view.
+    #[arg(long)]
+    recording: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Options of `calibrate target`.
@@ -108,6 +124,7 @@ pub fn run(c: CalibrateCommand) -> anyhow::Result<()> {
         CalibrateCommand::Target(a) => target(a),
         CalibrateCommand::RotationCentre(a) => rotation_centre_cmd(a),
         CalibrateCommand::ControlCentre(a) => control_centre_cmd(a),
+        CalibrateCommand::Vibration(a) => vibration_cmd(a),
     }
 }
 
@@ -317,6 +334,98 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
             rows.len()
         );
         println!("written to {}", a.out.display());
+        Ok(())
+    }
+}
+
+/// The `vision/pose` messages of a recording as vibration samples.
+fn vision_samples(path: &Path) -> anyhow::Result<Vec<VisionSample>> {
+    use agvloc_bus::payload::{MsgHeader, VisionPose};
+    use agvloc_bus::topic::{Topic, VisionPoseTopic};
+    use agvloc_bus::wire::{Wire, WireField};
+    let reader = agvloc_record::Reader::open(path)?;
+    let mut out = Vec::new();
+    for m in reader {
+        let m = m?;
+        if m.channel.topic != VisionPoseTopic::NAME {
+            continue;
+        }
+        let n = MsgHeader::WIRE_LEN.min(m.data.len());
+        let bad = |e| {
+            anyhow::anyhow!(
+                "{}: a vision/pose message does not decode: {e}",
+                path.display()
+            )
+        };
+        let h = MsgHeader::from_wire(&m.data[..n]).map_err(bad)?;
+        let p = VisionPose::from_wire(&m.data[n..]).map_err(bad)?;
+        out.push(VisionSample {
+            t_s: h.t_event_ns as f64 * 1e-9,
+            pose: nalgebra::Vector3::new(p.x_m, p.y_m, p.yaw_rad),
+            cov: nalgebra::Matrix3::from_row_slice(&p.covariance),
+        });
+    }
+    out.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+    Ok(out)
+}
+
+fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
+    let samples = vision_samples(&a.recording)?;
+    let f = vibration(&samples).map_err(|e| anyhow::anyhow!("{}: {e}", a.recording.display()))?;
+    // A moving AGV is not a vibration: refuse what a standstill cannot explain.
+    if f.spread_sd[0].hypot(f.spread_sd[1]) > 0.05 {
+        bail!(
+            "{}: vision spreads {:.0} mm: the AGV was not standing still (record at standstill)",
+            a.recording.display(),
+            f.spread_sd[0].hypot(f.spread_sd[1]) * 1e3
+        );
+    }
+    let extra_mm = (f.extra_sd[0].powi(2) + f.extra_sd[1].powi(2)).sqrt() / 2f64.sqrt() * 1e3;
+    let extra_deg = f.extra_sd[2].to_degrees();
+    let c = f.correlation;
+    let flags = format!(
+        "--vision-vibration-mm {extra_mm:.3} --vision-vibration-deg {extra_deg:.5} \
+         --vision-correlation {:.2},{:.3}",
+        c.share, c.tau_s
+    );
+    if a.json {
+        print_json(&json!({
+            "frames": f.frames,
+            "interval_s": f.interval_s,
+            "spread_sd_mm": [f.spread_sd[0] * 1e3, f.spread_sd[1] * 1e3],
+            "spread_sd_deg": f.spread_sd[2].to_degrees(),
+            "reported_sd_mm": [f.reported_sd[0] * 1e3, f.reported_sd[1] * 1e3],
+            "reported_sd_deg": f.reported_sd[2].to_degrees(),
+            "vision_vibration_mm": extra_mm,
+            "vision_vibration_deg": extra_deg,
+            "autocorrelation": f.autocorrelation,
+            "correlation_share": c.share,
+            "correlation_tau_s": c.tau_s,
+            "fusion_flags": flags,
+        }))
+    } else {
+        println!(
+            "{} frames, {:.1} ms apart: vision spreads {:.3} / {:.3} mm and {:.5}° (it reports {:.3} / {:.3} mm, {:.5}°)",
+            f.frames,
+            f.interval_s * 1e3,
+            f.spread_sd[0] * 1e3,
+            f.spread_sd[1] * 1e3,
+            f.spread_sd[2].to_degrees(),
+            f.reported_sd[0] * 1e3,
+            f.reported_sd[1] * 1e3,
+            f.reported_sd[2].to_degrees()
+        );
+        let ac: Vec<String> = f
+            .autocorrelation
+            .iter()
+            .map(|v| format!("{v:.2}"))
+            .collect();
+        println!("autocorrelation at lags 1..{}: {}", ac.len(), ac.join(" "));
+        println!(
+            "correlated share {:.2}, time constant {:.3} s; for the fusion node:",
+            c.share, c.tau_s
+        );
+        println!("  agvloc fusion {flags}");
         Ok(())
     }
 }
