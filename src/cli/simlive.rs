@@ -39,7 +39,7 @@ pub fn realtime(
         seed,
     )?;
     let (rec, end_s) = kinematic_recording(scenario, &agv, duration_s);
-    let pipelines = Pipelines::default();
+    let pipelines = Pipelines::for_model(&agv.model);
     let mut schedule: Vec<_> = rec
         .events
         .iter()
@@ -60,7 +60,7 @@ pub fn realtime(
         mounting: rec.mounting,
         output_period_ns: 0,
         vision_extra_cov: nalgebra::Matrix3::zeros(),
-        vision_correlation: agvloc_fusion::node::VisionCorrelation::default(),
+        vision_correlation: pipelines.agvloc_vision_correlation,
     });
     let odometry = OdometryConfig::default();
     let clock = bus.clock().clone();
