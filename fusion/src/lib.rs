@@ -17,4 +17,5 @@ pub mod sr_cdkf;
 pub mod target;
 pub mod twist_log;
 pub mod vision;
+pub mod vision_node;
 pub mod vlpo;

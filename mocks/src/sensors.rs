@@ -30,6 +30,7 @@
 use crate::world::{Trajectory, TruthSample};
 use agvloc_fusion::kinematics::{Geometry, Twist};
 use agvloc_fusion::mounting::Mounting;
+use agvloc_fusion::vision_node::VisionCore;
 use nalgebra::{Matrix2, Matrix3, Rotation2, Vector2, Vector3};
 use rand_chacha::rand_core::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -216,16 +217,12 @@ impl Belief {
 }
 
 /// Vision through rendered frames: the LED renderer at the camera's real pose (with the real
-/// lens), then the vision library with the lab calibration and what the system believes,
-/// tracking from the last pose.
+/// lens), then the vision node's logic ([`VisionCore`]) with the lab calibration and what the
+/// system believes, tracking from the last pose.
 struct RenderedVision {
-    nominal: agvloc_fusion::camera::Camera,
     actual: agvloc_fusion::camera::Camera,
     target: agvloc_fusion::target::Target,
-    target_centre_m: Vector2<f64>,
-    calibration: agvloc_fusion::vision::Calibration,
-    config: agvloc_fusion::vision::VisionConfig,
-    last: Option<agvloc_fusion::pnp::Pose>,
+    core: VisionCore,
 }
 
 impl RenderedVision {
@@ -234,6 +231,7 @@ impl RenderedVision {
         actual: agvloc_fusion::camera::Camera,
         target: &Target,
         calibration: agvloc_fusion::vision::Calibration,
+        platform_step_rad: f64,
     ) -> Self {
         use agvloc_fusion::target::{Led, Target as LedTarget};
         // The reference LED target, turned to face along the target's normal.
@@ -249,97 +247,50 @@ impl RenderedVision {
                     + nalgebra::Vector3::new(target.centre_m[0], target.centre_m[1], 0.0),
             })
             .collect();
-        Self {
+        let led_target = LedTarget::new(base.name.clone(), leds).unwrap_or(base);
+        let mut core = VisionCore::new(
             nominal,
-            actual,
-            target: LedTarget::new(base.name.clone(), leds).unwrap_or(base),
-            target_centre_m: target.centre_m,
+            led_target.clone(),
             calibration,
-            config: agvloc_fusion::vision::VisionConfig::default(),
-            last: None,
+            agvloc_fusion::vision::VisionConfig::default(),
+            platform_step_rad,
+        );
+        // The simulated calibration measured about the hall's target centre.
+        core.target_centre_m = target.centre_m;
+        Self {
+            actual,
+            target: led_target,
+            core,
         }
     }
 
-    /// One frame from a camera at `centre` looking along `yaw` with the platform reading
-    /// `platform`: the rotation centre's pose (AGV yaw) and its covariance, or `None` if
-    /// vision finds no pose.
+    /// One frame, exposed at `t_ns`, from a camera at `centre` looking along `yaw` with the
+    /// platform reading `platform`: the rotation centre's pose (AGV yaw) and its covariance, or
+    /// `None` if vision finds no pose.
     fn frame(
         &mut self,
-        k: u64,
-        seed: u64,
+        t_ns: u64,
+        noise_seed: u64,
         centre: nalgebra::Vector3<f64>,
         yaw: f64,
         platform: f64,
-        step: f64,
     ) -> Option<(Vector3<f64>, Matrix3<f64>)> {
-        use agvloc_fusion::blobs::{detect, Image};
+        use agvloc_fusion::blobs::Image;
         let pose = agvloc_fusion::pnp::Pose::looking(centre, yaw, 0.0, 0.0);
         let config = crate::render::RenderConfig {
-            seed: seed.wrapping_mul(1_000_003).wrapping_add(k),
+            seed: noise_seed,
             jitter_px: 0.0,
             noise_everywhere: false,
             ..crate::render::RenderConfig::default()
         };
         let f = crate::render::render(&self.actual, &self.target, &pose, &config);
         let img = Image::new(f.width, f.height, &f.pixels).ok()?;
-        if let Some(found) = self.last.and_then(|last| self.track(&img, &last)) {
-            return Some(self.fix(&found, platform, step));
-        }
-        self.last = None;
-        let blobs = detect(&img, &self.config.detector);
-        match agvloc_fusion::vision::correspond(
-            &self.nominal,
-            &self.target,
-            &blobs,
-            None,
-            &self.config,
-        ) {
-            Ok(c) => Some(self.fix(&c, platform, step)),
-            Err(_) => None,
-        }
-    }
-
-    /// Tracking: ROI detection around the LEDs predicted from the last pose, and the
-    /// correspondence from that pose; `None` unless it verifies as tracking.
-    fn track(
-        &self,
-        img: &agvloc_fusion::blobs::Image<'_, u8>,
-        last: &agvloc_fusion::pnp::Pose,
-    ) -> Option<agvloc_fusion::vision::Correspondence> {
-        use agvloc_fusion::blobs::{detect_in, Window};
-        let windows: Vec<Window> = self
-            .target
-            .leds
-            .iter()
-            .filter_map(|l| self.nominal.project(&last.to_camera(&l.position_m)))
-            .filter_map(|p| Window::around(p, 16.0, img.width, img.height))
-            .collect();
-        let blobs = detect_in(img, &windows, &self.config.detector);
-        agvloc_fusion::vision::correspond(
-            &self.nominal,
-            &self.target,
-            &blobs,
-            Some(last),
-            &self.config,
-        )
-        .ok()
-        .filter(|c| c.method == agvloc_fusion::vision::Method::Tracking)
-    }
-
-    fn fix(
-        &mut self,
-        c: &agvloc_fusion::vision::Correspondence,
-        platform: f64,
-        step: f64,
-    ) -> (Vector3<f64>, Matrix3<f64>) {
-        self.last = Some(c.solution.pose);
-        agvloc_fusion::vision::rotation_centre_pose(
-            &c.solution,
-            platform,
-            step / 12f64.sqrt(),
-            &self.calibration,
-            &self.target_centre_m,
-        )
+        self.core.platform(t_ns, platform);
+        let out = self.core.frame(t_ns, &img);
+        out.into_iter()
+            .find(|o| o.t_ns == t_ns)
+            .and_then(|o| o.fix.ok())
+            .map(|fix| (fix.pose, fix.cov))
     }
 }
 
@@ -556,7 +507,13 @@ pub fn simulate_with(
             cx: nominal.cx + pp_err * nominal.fx,
             ..nominal
         };
-        RenderedVision::new(nominal, actual, target, belief.vision)
+        RenderedVision::new(
+            nominal,
+            actual,
+            target,
+            belief.vision,
+            model.platform_step_rad,
+        )
     });
     let mut vib = [0; 3].map(|_| GaussMarkov::new(rng, model.vibration_tau_s));
     let cam_dt = 1.0 / model.camera_hz;
@@ -579,7 +536,7 @@ pub fn simulate_with(
         {
             // Nothing to track: the next frame starts from a full-frame search.
             if let Some(r) = renderer.as_mut() {
-                r.last = None;
+                r.core.lose_track();
             }
             continue;
         }
@@ -606,7 +563,8 @@ pub fn simulate_with(
             // is common to all LEDs, so the residuals cannot see it; an integrator measures it
             // at standstill): here the vibration part of the model above.
             let vibration = 1.0 - model.vision_white_fraction;
-            r.frame(k, render_seed, centre, yaw, reading, step)
+            let noise_seed = render_seed.wrapping_mul(1_000_003).wrapping_add(k);
+            r.frame(t_ns, noise_seed, centre, yaw, reading)
                 .map(|(pose, mut cov)| {
                     let mut p = cov.fixed_view_mut::<2, 2>(0, 0);
                     p += ellipse * vibration;

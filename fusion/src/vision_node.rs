@@ -1,0 +1,377 @@
+//! The vision node's logic without the bus (`agvloc vision` and the simulator's rendered vision
+//! both run it): camera frames and platform angles in, blobs and the rotation centre's pose
+//! out, each stamped with the frame's exposure time.
+//!
+//! - **Tracking.** After a fix, the next frame is searched only in windows around the LEDs
+//!   the last pose predicts (SPEC §3.1's ROI mode) and matched from that pose; when that does
+//!   not verify, the whole frame is searched and matched from nothing.
+//! - **Platform angle at the exposure.** The platform reports at 10 Hz, the camera exposes at
+//!   25 Hz: the angle is interpolated between the readings around the exposure (wrapping at a
+//!   turn). A frame is held until a reading after its exposure has come, or until
+//!   [`VisionCore::MAX_WAIT_NS`] of message time has passed; then the angle is carried on from
+//!   the last two readings. Without any reading within 0.5 s of the exposure the frame gives no
+//!   pose ([`FrameError::NoPlatformAngle`]).
+
+use crate::blobs::{detect, detect_in, Blob, Image, Pixel, Window};
+use crate::camera::Camera;
+use crate::pnp::Pose;
+use crate::sr_cdkf::wrap;
+use crate::target::Target;
+use crate::vision::{correspond, rotation_centre_pose, Calibration, Method, VisionConfig};
+use nalgebra::{Matrix3, Vector2, Vector3};
+use std::collections::VecDeque;
+
+/// A pose from one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fix {
+    /// The rotation centre `[x, y, θ]` in the world, θ the AGV's yaw.
+    pub pose: Vector3<f64>,
+    /// Its covariance.
+    pub cov: Matrix3<f64>,
+    /// LEDs used.
+    pub leds_used: usize,
+    /// Their reprojection RMS, px.
+    pub rms_px: f64,
+    /// How the LEDs were matched.
+    pub method: Method,
+    /// The platform angle used, rad.
+    pub platform_rad: f64,
+}
+
+/// Why a frame gave no pose.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FrameError {
+    /// Vision found no pose in the image.
+    #[error(transparent)]
+    Vision(#[from] crate::vision::VisionError),
+    /// No platform reading near the exposure.
+    #[error("no platform angle within 0.5 s of the exposure")]
+    NoPlatformAngle,
+}
+
+/// What one frame gave.
+#[derive(Debug, Clone)]
+pub struct FrameOutput {
+    /// Its exposure time, ns.
+    pub t_ns: u64,
+    /// The blobs found.
+    pub blobs: Vec<Blob>,
+    /// The pose, or why there is none.
+    pub fix: Result<Fix, FrameError>,
+}
+
+/// A frame whose blobs and correspondence are known, waiting for its platform angle.
+type Pending = (
+    u64,
+    Vec<Blob>,
+    Result<crate::vision::Correspondence, crate::vision::VisionError>,
+);
+
+/// The vision node.
+#[derive(Debug, Clone)]
+pub struct VisionCore {
+    camera: Camera,
+    target: Target,
+    /// The centre the calibration's correction turns about (default: the LEDs' centroid).
+    pub target_centre_m: Vector2<f64>,
+    calibration: Calibration,
+    config: VisionConfig,
+    platform_sd_rad: f64,
+    last: Option<Pose>,
+    platform: VecDeque<(u64, f64)>,
+    /// Blobs found, kept while a frame waits for its platform angle.
+    pending: VecDeque<Pending>,
+}
+
+impl VisionCore {
+    /// How long a frame waits for a platform reading after its exposure, ns (message time).
+    pub const MAX_WAIT_NS: u64 = 150_000_000;
+    /// ROI half-size around a predicted LED, px.
+    const ROI_PX: f64 = 16.0;
+
+    /// A node for `camera` watching `target`, with `calibration`; the platform reads in steps
+    /// of `platform_step_rad` (its quantisation enters the yaw's variance).
+    pub fn new(
+        camera: Camera,
+        target: Target,
+        calibration: Calibration,
+        config: VisionConfig,
+        platform_step_rad: f64,
+    ) -> Self {
+        Self {
+            target_centre_m: target.centre_m.xy(),
+            camera,
+            target,
+            calibration,
+            config,
+            platform_sd_rad: platform_step_rad / 12f64.sqrt(),
+            last: None,
+            platform: VecDeque::new(),
+            pending: VecDeque::new(),
+        }
+    }
+
+    /// The camera.
+    pub fn camera(&self) -> &Camera {
+        &self.camera
+    }
+
+    /// Forgets the last pose: the next frame is searched whole.
+    pub fn lose_track(&mut self) {
+        self.last = None;
+    }
+
+    /// A platform reading (its time, its angle in rad); returns the frames it completes.
+    pub fn platform(&mut self, t_ns: u64, angle_rad: f64) -> Vec<FrameOutput> {
+        if !angle_rad.is_finite() {
+            return Vec::new();
+        }
+        let at = self.platform.partition_point(|(t, _)| *t <= t_ns);
+        if at > 0 && self.platform[at - 1].0 == t_ns {
+            return self.flush(t_ns, false);
+        }
+        self.platform.insert(at, (t_ns, angle_rad));
+        // Two seconds are enough for any frame still to come.
+        while self
+            .platform
+            .front()
+            .is_some_and(|(t, _)| t_ns.saturating_sub(*t) > 2_000_000_000)
+        {
+            self.platform.pop_front();
+        }
+        self.flush(t_ns, false)
+    }
+
+    /// A frame exposed at `t_ns`: its blobs are found now; it is finished (pose and all) as
+    /// soon as the platform's angle at its exposure is known. Returns the frames finished.
+    pub fn frame<P: Pixel>(&mut self, t_ns: u64, image: &Image<'_, P>) -> Vec<FrameOutput> {
+        let tracked = self.last.and_then(|last| self.track(image, &last));
+        let (blobs, c) = match tracked {
+            Some((blobs, c)) => (blobs, Ok(c)),
+            None => {
+                let blobs = detect(image, &self.config.detector);
+                let c = correspond(&self.camera, &self.target, &blobs, None, &self.config);
+                (blobs, c)
+            }
+        };
+        self.last = c.as_ref().ok().map(|c| c.solution.pose);
+        self.pending.push_back((t_ns, blobs, c));
+        self.flush(t_ns, false)
+    }
+
+    /// Finishes every frame still waiting, with the angles known now.
+    pub fn finish(&mut self) -> Vec<FrameOutput> {
+        self.flush(u64::MAX, true)
+    }
+
+    /// Tracking: ROI detection around the LEDs predicted from `last`, matched from it;
+    /// `None` unless it verifies as tracking.
+    fn track<P: Pixel>(
+        &self,
+        image: &Image<'_, P>,
+        last: &Pose,
+    ) -> Option<(Vec<Blob>, crate::vision::Correspondence)> {
+        let windows: Vec<Window> = self
+            .target
+            .leds
+            .iter()
+            .filter_map(|l| self.camera.project(&last.to_camera(&l.position_m)))
+            .filter_map(|p| Window::around(p, Self::ROI_PX, image.width, image.height))
+            .collect();
+        let blobs = detect_in(image, &windows, &self.config.detector);
+        let c = correspond(&self.camera, &self.target, &blobs, Some(last), &self.config).ok()?;
+        (c.method == Method::Tracking).then_some((blobs, c))
+    }
+
+    /// The platform's angle at `t_ns`: interpolated between the readings around it, or carried
+    /// on from the last two when `force` (or the newest is past the wait); `None` when it
+    /// cannot be known yet (or ever).
+    fn angle_at(&self, t_ns: u64, now_ns: u64, force: bool) -> Option<Result<f64, FrameError>> {
+        let at = self.platform.partition_point(|(t, _)| *t <= t_ns);
+        let near = |t: u64| t.abs_diff(t_ns) <= 500_000_000;
+        match (
+            at.checked_sub(1).map(|i| self.platform[i]),
+            self.platform.get(at),
+        ) {
+            (Some((t0, a0)), Some(&(t1, a1))) if near(t0) && near(t1) => {
+                let f = (t_ns - t0) as f64 / (t1 - t0).max(1) as f64;
+                Some(Ok(wrap(a0 + f * wrap(a1 - a0))))
+            }
+            (Some((t0, a0)), _) if t0 == t_ns => Some(Ok(a0)),
+            _ if !(force || now_ns.saturating_sub(t_ns) >= Self::MAX_WAIT_NS) => None,
+            (Some((t0, a0)), _) if near(t0) => {
+                // Carried on from the last two readings.
+                let rate = at
+                    .checked_sub(2)
+                    .map(|i| self.platform[i])
+                    .filter(|(tp, _)| t0 > *tp && t0 - tp <= 500_000_000)
+                    .map_or(0.0, |(tp, ap)| wrap(a0 - ap) / ((t0 - tp) as f64));
+                Some(Ok(wrap(a0 + rate * (t_ns - t0) as f64)))
+            }
+            (_, Some(&(t1, a1))) if near(t1) => Some(Ok(a1)),
+            _ => Some(Err(FrameError::NoPlatformAngle)),
+        }
+    }
+
+    fn flush(&mut self, now_ns: u64, force: bool) -> Vec<FrameOutput> {
+        let mut out = Vec::new();
+        while let Some((t_ns, _, c)) = self.pending.front() {
+            let t_ns = *t_ns;
+            let fix = match c {
+                Err(e) => Err(FrameError::Vision(e.clone())),
+                Ok(c) => match self.angle_at(t_ns, now_ns, force) {
+                    None => break,
+                    Some(Err(e)) => Err(e),
+                    Some(Ok(platform_rad)) => {
+                        let (pose, cov) = rotation_centre_pose(
+                            &c.solution,
+                            platform_rad,
+                            self.platform_sd_rad,
+                            &self.calibration,
+                            &self.target_centre_m,
+                        );
+                        Ok(Fix {
+                            pose,
+                            cov,
+                            leds_used: c.pairs.len(),
+                            rms_px: c.solution.rms_px,
+                            method: c.method,
+                            platform_rad,
+                        })
+                    }
+                },
+            };
+            if let Some((t_ns, blobs, _)) = self.pending.pop_front() {
+                out.push(FrameOutput { t_ns, blobs, fix });
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A frame with a round spot at each LED the camera sees from `pose`.
+    fn spots(camera: &Camera, target: &Target, pose: &Pose) -> Vec<u8> {
+        let (w, h) = (camera.width as usize, camera.height as usize);
+        let mut img = vec![0u8; w * h];
+        for l in &target.leds {
+            let Some(c) = camera.project(&pose.to_camera(&l.position_m)) else {
+                continue;
+            };
+            let (cx, cy) = (c[0].round() as i64, c[1].round() as i64);
+            for y in cy - 6..=cy + 6 {
+                for x in cx - 6..=cx + 6 {
+                    if x < 0 || y < 0 || x >= w as i64 || y >= h as i64 {
+                        continue;
+                    }
+                    let r2 = (x as f64 - c[0]).powi(2) + (y as f64 - c[1]).powi(2);
+                    let v = 220.0 * (-r2 / 8.0).exp();
+                    let p = &mut img[y as usize * w + x as usize];
+                    *p = (*p).max(v as u8);
+                }
+            }
+        }
+        img
+    }
+
+    fn core() -> VisionCore {
+        VisionCore::new(
+            Camera::default(),
+            Target::default(),
+            Calibration::default(),
+            VisionConfig::default(),
+            0.01f64.to_radians(),
+        )
+    }
+
+    #[test]
+    fn the_platform_angle_is_interpolated_waited_for_and_carried_on() {
+        let mut c = core();
+        let ms = 1_000_000u64;
+        c.platform(0, 0.1);
+        c.platform(100 * ms, 0.2);
+        let a = |c: &VisionCore, t: u64, now: u64| c.angle_at(t, now, false);
+        assert!((a(&c, 40 * ms, 100 * ms).unwrap().unwrap() - 0.14).abs() < 1e-12);
+        // After the newest reading: wait, then carry the turn on.
+        assert_eq!(a(&c, 150 * ms, 160 * ms), None);
+        let carried = a(&c, 150 * ms, 300 * ms).unwrap().unwrap();
+        assert!((carried - 0.25).abs() < 1e-12, "{carried}");
+        // Across the half turn: the short way round.
+        let mut w = core();
+        w.platform(0, std::f64::consts::PI - 0.01);
+        w.platform(100 * ms, -std::f64::consts::PI + 0.01);
+        let mid = a(&w, 50 * ms, 100 * ms).unwrap().unwrap();
+        assert!(wrap(mid - std::f64::consts::PI).abs() < 1e-9, "{mid}");
+        // Nothing near the exposure: no angle, said so.
+        assert_eq!(
+            a(&c, 2_000 * ms, 2_500 * ms),
+            Some(Err(FrameError::NoPlatformAngle))
+        );
+    }
+
+    #[test]
+    fn frames_wait_for_the_platform_then_track() {
+        let camera = Camera::default();
+        let target = Target::default();
+        let mut c = core();
+        let ms = 1_000_000u64;
+        c.platform(0, 0.3);
+        let mut outs = Vec::new();
+        // The camera 6 m in front of the target, moving 2 mm a frame; frames every 40 ms.
+        for k in 0..4u64 {
+            let pose = Pose::looking(
+                Vector3::new(6.0, 0.002 * k as f64, target.centre_m[2]),
+                std::f64::consts::PI,
+                0.0,
+                0.0,
+            );
+            let img = spots(&camera, &target, &pose);
+            let image = Image::new(camera.width as usize, camera.height as usize, &img).unwrap();
+            let t = 20 * ms + 40 * ms * k;
+            outs.extend(c.frame(t, &image));
+            if k == 1 {
+                // No reading after the first two exposures yet: both wait.
+                assert!(outs.is_empty());
+                outs.extend(c.platform(100 * ms, 0.3));
+                assert_eq!(outs.len(), 2);
+            }
+        }
+        outs.extend(c.finish());
+        assert_eq!(outs.len(), 4);
+        for (k, o) in outs.iter().enumerate() {
+            let fix = o.fix.as_ref().unwrap();
+            assert_eq!(fix.leds_used, 16);
+            // The camera centre is the rotation centre here: 6 m out, 2 mm a frame.
+            assert!((fix.pose[0] - 6.0).abs() < 2e-3, "{k}: {}", fix.pose);
+            assert!(
+                (fix.pose[1] - 0.002 * k as f64).abs() < 1e-3,
+                "{k}: {}",
+                fix.pose
+            );
+            assert!((fix.platform_rad - 0.3).abs() < 1e-12);
+            // The first frame is searched whole, the others tracked.
+            assert_eq!(
+                fix.method == Method::Tracking,
+                k > 0,
+                "{k}: {:?}",
+                fix.method
+            );
+        }
+        // A dark frame gives no pose, says why, and the next frame is searched whole.
+        let dark = vec![0u8; (camera.width * camera.height) as usize];
+        let image = Image::new(camera.width as usize, camera.height as usize, &dark).unwrap();
+        // (It needs no platform angle: it is out at once.)
+        let o = c.frame(500 * ms, &image);
+        assert_eq!(o.len(), 1);
+        assert!(matches!(
+            o[0].fix,
+            Err(FrameError::Vision(
+                crate::vision::VisionError::TooFewBlobs { .. }
+            ))
+        ));
+        assert!(c.last.is_none());
+    }
+}
