@@ -45,6 +45,9 @@ enum Command {
     Sim(cli::sim::SimArgs),
     /// The fusion node: odometry, IMU and vision poses from the bus in, `fusion/pose` out.
     Fusion(cli::fusion::FusionArgs),
+    /// The vision node: camera frames and platform angles from the bus in, `vision/blobs` and
+    /// `vision/pose` out.
+    Vision(cli::visionnode::VisionNodeArgs),
     /// Render a frame of the LED target seen from a pose (PNG), with its truth.
     Render(cli::vision::RenderArgs),
     /// One image → blobs, correspondence with the target's LEDs, camera pose.
@@ -75,6 +78,7 @@ fn main() -> ExitCode {
         Command::Mock(c) => cli::mock::run(c),
         Command::Sim(a) => cli::sim::sim(&cli.global, a),
         Command::Fusion(a) => cli::fusion::fusion(&cli.global, a),
+        Command::Vision(a) => cli::visionnode::vision_node(&cli.global, a),
         Command::Render(a) => cli::vision::render_cmd(a),
         Command::Locate(a) => cli::vision::locate_cmd(a),
         Command::Calibrate(c) => cli::calibrate::run(c),

@@ -17,17 +17,21 @@ use nalgebra::Vector2;
 pub trait Pixel: Copy + Ord + Into<u32> + Send + Sync {
     /// The darkest value.
     const ZERO: Self;
+    /// Bits per pixel (8 for Mono8, 16 for Mono16).
+    const BITS: u32;
     /// `v` as a pixel value, saturating.
     fn saturate(v: u32) -> Self;
 }
 impl Pixel for u8 {
     const ZERO: Self = 0;
+    const BITS: u32 = 8;
     fn saturate(v: u32) -> Self {
         v.min(u32::from(u8::MAX)) as u8
     }
 }
 impl Pixel for u16 {
     const ZERO: Self = 0;
+    const BITS: u32 = 16;
     fn saturate(v: u32) -> Self {
         v.min(u32::from(u16::MAX)) as u16
     }

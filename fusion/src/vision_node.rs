@@ -76,6 +76,8 @@ pub struct VisionCore {
     pub target_centre_m: Vector2<f64>,
     calibration: Calibration,
     config: VisionConfig,
+    /// The detector for 16-bit frames (the thresholds scaled).
+    detector16: crate::blobs::DetectorConfig,
     platform_sd_rad: f64,
     last: Option<Pose>,
     platform: VecDeque<(u64, f64)>,
@@ -90,7 +92,8 @@ impl VisionCore {
     const ROI_PX: f64 = 16.0;
 
     /// A node for `camera` watching `target`, with `calibration`; the platform reads in steps
-    /// of `platform_step_rad` (its quantisation enters the yaw's variance).
+    /// of `platform_step_rad` (its quantisation enters the yaw's variance). `config`'s detector
+    /// is for 8-bit frames; 16-bit frames are detected with its thresholds scaled by 256.
     pub fn new(
         camera: Camera,
         target: Target,
@@ -103,6 +106,7 @@ impl VisionCore {
             camera,
             target,
             calibration,
+            detector16: config.detector.for_mono16(),
             config,
             platform_sd_rad: platform_step_rad / 12f64.sqrt(),
             last: None,
@@ -114,6 +118,14 @@ impl VisionCore {
     /// The camera.
     pub fn camera(&self) -> &Camera {
         &self.camera
+    }
+
+    fn detector<P: Pixel>(&self) -> &crate::blobs::DetectorConfig {
+        if P::BITS > 8 {
+            &self.detector16
+        } else {
+            &self.config.detector
+        }
     }
 
     /// Forgets the last pose: the next frame is searched whole.
@@ -149,7 +161,7 @@ impl VisionCore {
         let (blobs, c) = match tracked {
             Some((blobs, c)) => (blobs, Ok(c)),
             None => {
-                let blobs = detect(image, &self.config.detector);
+                let blobs = detect(image, self.detector::<P>());
                 let c = correspond(&self.camera, &self.target, &blobs, None, &self.config);
                 (blobs, c)
             }
@@ -178,7 +190,7 @@ impl VisionCore {
             .filter_map(|l| self.camera.project(&last.to_camera(&l.position_m)))
             .filter_map(|p| Window::around(p, Self::ROI_PX, image.width, image.height))
             .collect();
-        let blobs = detect_in(image, &windows, &self.config.detector);
+        let blobs = detect_in(image, &windows, self.detector::<P>());
         let c = correspond(&self.camera, &self.target, &blobs, Some(last), &self.config).ok()?;
         (c.method == Method::Tracking).then_some((blobs, c))
     }

@@ -12,6 +12,7 @@ pub mod sim;
 pub mod simlive;
 pub mod simplot;
 pub mod vision;
+pub mod visionnode;
 
 use agvloc_bus::clock::{Clock, MonotonicClock};
 use agvloc_bus::{ipc, Bus};

@@ -30,7 +30,7 @@ pub struct Setup {
 }
 
 impl Setup {
-    fn load(&self) -> anyhow::Result<(Camera, Target)> {
+    pub fn load(&self) -> anyhow::Result<(Camera, Target)> {
         let camera = match &self.camera {
             Some(p) => files::load_camera(p)?,
             None => Camera::default(),
