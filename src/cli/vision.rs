@@ -502,6 +502,26 @@ pub fn bench_vision(a: VisionBenchArgs) -> anyhow::Result<()> {
     let locate_us = time(n, || {
         locate(&camera, &target, &img, None, &config).blobs.len()
     });
+    // The vision node on a tracked frame: frame in (ROI detection, tracking, PnP), then the
+    // platform reading after it, pose out.
+    let mut core = agvloc_fusion::vision_node::VisionCore::new(
+        camera,
+        target.clone(),
+        Calibration::default(),
+        config.clone(),
+        0.01f64.to_radians(),
+    );
+    let frame_ns = |k: u64| 40_000_000 * k;
+    core.platform(0, 0.0);
+    core.frame(frame_ns(0) + 20_000_000, &img);
+    core.platform(frame_ns(1), 0.0);
+    let mut k = 1u64;
+    let node_us = time(n, || {
+        let mut out = core.frame(frame_ns(k) + 20_000_000, &img);
+        k += 1;
+        out.extend(core.platform(frame_ns(k), 0.0));
+        out.iter().filter(|o| o.fix.is_ok()).count()
+    });
     let v = json!({
         "frame": {"width": w, "height": h, "blobs": blobs.len(), "matched": c.pairs.len(), "method": c.method.name()},
         "iterations": n,
@@ -514,6 +534,7 @@ pub fn bench_vision(a: VisionBenchArgs) -> anyhow::Result<()> {
         "epnp_n1_us": stats(epnp_n1_us),
         "refine_us": stats(refine_us),
         "locate_us": stats(locate_us),
+        "node_tracked_frame_us": stats(node_us),
     });
     if a.json {
         print_json(&v)
@@ -534,9 +555,10 @@ pub fn bench_vision(a: VisionBenchArgs) -> anyhow::Result<()> {
             "epnp_n1_us",
             "refine_us",
             "locate_us",
+            "node_tracked_frame_us",
         ] {
             println!(
-                "  {k:<15} {:>9.1}  ({:.1}–{:.1})",
+                "  {k:<22} {:>9.1}  ({:.1}–{:.1})",
                 v[k]["median"].as_f64().unwrap_or(0.0),
                 v[k]["min"].as_f64().unwrap_or(0.0),
                 v[k]["max"].as_f64().unwrap_or(0.0)
