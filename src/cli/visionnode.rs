@@ -193,14 +193,22 @@ pub fn vision_node(global: &Global, a: VisionNodeArgs) -> anyhow::Result<()> {
     };
     while !stop_requested() && !done(&out.n) {
         let mut got = false;
-        // Platform readings first: a frame waits for the one after its exposure.
-        while let Some(m) = platform.receive()? {
-            got = true;
-            let angle = m.payload.angle_deg.to_radians();
-            out.publish(core.platform(m.header.t_event_ns, angle))?;
-        }
+        // Every platform reading published before a frame is taken before that frame: the
+        // queue is drained again after each frame arrives (a reading published before the
+        // frame is in its queue by then), so a replay gives the same poses at any speed.
+        let readings = |core: &mut VisionCore, out: &mut Outputs| -> anyhow::Result<bool> {
+            let mut any = false;
+            while let Some(m) = platform.receive()? {
+                any = true;
+                let angle = m.payload.angle_deg.to_radians();
+                out.publish(core.platform(m.header.t_event_ns, angle))?;
+            }
+            Ok(any)
+        };
+        got |= readings(&mut core, &mut out)?;
         while let Some(s) = frames.receive()? {
             got = true;
+            readings(&mut core, &mut out)?;
             out.n.frames += 1;
             let h = *s.header();
             out.seqs.push_back((h.msg.t_event_ns, h.msg.seq as u32));
