@@ -32,10 +32,14 @@ const PLAN: &[(u64, &str)] = &[
 /// Telegrams that never reach the estimator: lost in one way or another, or late.
 const UNUSABLE: &[u64] = &[5, 14, 20, 31, 37, 43];
 
+/// An agv.toml of its own for each caller: tests run in parallel, and one rewriting a shared
+/// file while another's child reads it made the reader see it empty.
 fn geometry_file() -> std::path::PathBuf {
+    static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
     let dir = std::env::temp_dir().join(format!("agvloc-plc-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let p = dir.join("agv.toml");
+    let p = dir.join(format!("agv-{k}.toml"));
     let mut s = String::new();
     for (name, x, y) in [
         ("FL", 2000, 800),
