@@ -1,0 +1,104 @@
+//! Where agvloc's error comes from, seed by seed: the same simulated AGV and path
+//! (`agvloc sim`'s paper-kinematic) run again with one error source of the sensor model
+//! switched off at a time, and once with agvloc's estimator told that vision is white. Prints
+//! position RMSE (mm) of the paper's VLPO + SR-CDKF and of agvloc, and their ratio.
+//!
+//! ```sh
+//! cargo run --release -p agvloc-mocks --example error_budget -- 13 1
+//! ```
+//!
+//! It changes nothing in what `agvloc sim` measures; it is the instrument behind the
+//! "beyond seed 10" paragraph of `docs/accuracy.md`.
+
+use agvloc_fusion::node::VisionCorrelation;
+use agvloc_mocks::calibration::{calibrated_agv, Method, Procedure};
+use agvloc_mocks::sensors::SensorModel;
+use agvloc_mocks::sim::{kinematic_recording, run_methods, Output, Pipelines, Scenario, SETTLE_S};
+
+type Variant = (&'static str, fn(&mut SensorModel), bool);
+
+/// The variants: a name, what it switches off, whether agvloc is told vision is white. (The
+/// hardware as drawn, with no calibration to leave residuals, is `agvloc sim --calibration
+/// ideal`.)
+const VARIANTS: [Variant; 6] = [
+    ("as simulated", |_| {}, false),
+    (
+        "vision white (no vibration)",
+        |m| m.vision_white_fraction = 1.0,
+        false,
+    ),
+    (
+        "odometry ideal",
+        |m| {
+            m.wheel_speed_sd = (0.0, 0.0);
+            m.wheel_scale_sd = 0.0;
+            m.steer_sd_rad = (0.0, 0.0);
+            m.slip.2 = 0.0;
+        },
+        false,
+    ),
+    (
+        "gyro ideal",
+        |m| {
+            m.gyro_noise.0 = 0.0;
+            m.gyro_bias_sd_radps = 0.0;
+            m.gyro_bias_walk.0 = 0.0;
+        },
+        false,
+    ),
+    (
+        "platform unquantised",
+        |m| m.platform_step_rad = 1e-12,
+        false,
+    ),
+    ("agvloc told vision is white", |_| {}, true),
+];
+
+fn rmse_mm(outputs: &[Output]) -> f64 {
+    let e: Vec<f64> = outputs
+        .iter()
+        .filter(|o| o.t_s >= SETTLE_S && o.validity.is_valid())
+        .map(|o| o.position_error_m().powi(2))
+        .collect();
+    (e.iter().sum::<f64>() / e.len().max(1) as f64).sqrt() * 1e3
+}
+
+fn main() {
+    let seeds: Result<Vec<u64>, _> = std::env::args().skip(1).map(|s| s.parse()).collect();
+    let seeds = match seeds {
+        Ok(s) if !s.is_empty() => s,
+        Ok(_) => vec![1],
+        Err(e) => {
+            eprintln!("error_budget: seeds are whole numbers ({e})");
+            std::process::exit(2);
+        }
+    };
+    println!(
+        "{:>4}  {:<28} {:>12} {:>10} {:>7}",
+        "seed", "variant", "vlpo_srcdkf", "agvloc", "ratio"
+    );
+    for seed in seeds {
+        for (name, switch_off, told_white) in VARIANTS {
+            let mut model = SensorModel::default();
+            switch_off(&mut model);
+            let agv = match calibrated_agv(&model, Method::Agvloc, &Procedure::default(), seed) {
+                Ok(a) => a,
+                Err(e) => {
+                    eprintln!("error_budget: seed {seed}, {name}: calibration failed: {e}");
+                    continue;
+                }
+            };
+            let (rec, _) = kinematic_recording(Scenario::PaperKinematic, &agv, None);
+            let mut pipelines = Pipelines::for_model(&model);
+            if told_white {
+                pipelines.agvloc_vision_correlation = VisionCorrelation::default();
+            }
+            let outputs = run_methods(&rec, &pipelines);
+            let (paper, ours) = (rmse_mm(&outputs[2]), rmse_mm(&outputs[3]));
+            println!(
+                "{seed:>4}  {name:<28} {paper:>12.2} {ours:>10.2} {:>7.3}",
+                ours / paper
+            );
+        }
+    }
+}
