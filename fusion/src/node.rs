@@ -225,6 +225,80 @@ mod tests {
         assert!((full.factor(0.2) - 1.313).abs() < 1e-3);
     }
 
+    /// One axis of the filter at steady state: a random walk `x` (variance `q` per frame),
+    /// seen every frame with an error that is white (`sw2`) plus a first-order Gauss–Markov
+    /// vibration (`sv2`, `phi` from frame to frame). Returns the true variance of the error
+    /// of a Kalman filter that takes each frame as independent with variance `r`, and the
+    /// variance the filter itself claims.
+    fn as_independent(q: f64, r: f64, sw2: f64, sv2: f64, phi: f64) -> (f64, f64) {
+        let mut p = r;
+        for _ in 0..20_000 {
+            let m = p + q;
+            p = m * r / (m + r);
+        }
+        let k = (p + q) / (p + q + r);
+        // The error e = x − x̂ and the vibration b evolve together: e' = (1−k)(e + w) −
+        // k(φb + u) − kn, b' = φb + u, with w, u, n the three noises.
+        let a = nalgebra::Matrix2::new(1.0 - k, -k * phi, 0.0, phi);
+        let b = nalgebra::Matrix2x3::new(1.0 - k, -k, -k, 0.0, 1.0, 0.0);
+        let noise = Matrix3::from_diagonal(&Vector3::new(q, sv2 * (1.0 - phi * phi), sw2));
+        let n = b * noise * b.transpose();
+        let mut s = nalgebra::Matrix2::zeros();
+        for _ in 0..20_000 {
+            s = a * s * a.transpose() + n;
+        }
+        (s[(0, 0)], p)
+    }
+
+    /// The same axis under the optimal filter, which carries the vibration as a second state
+    /// (Bryson–Henrikson): its error variance, the least any filter can reach.
+    fn vibration_as_a_state(q: f64, sw2: f64, sv2: f64, phi: f64) -> f64 {
+        let f = nalgebra::Matrix2::new(1.0, 0.0, 0.0, phi);
+        let qm = nalgebra::Matrix2::new(q, 0.0, 0.0, sv2 * (1.0 - phi * phi));
+        let h = nalgebra::RowVector2::new(1.0, 1.0);
+        let mut p = nalgebra::Matrix2::new(1.0, 0.0, 0.0, sv2);
+        for _ in 0..20_000 {
+            let m = f * p * f.transpose() + qm;
+            let k = m * h.transpose() / ((h * m * h.transpose())[(0, 0)] + sw2);
+            p = (nalgebra::Matrix2::identity() - k * h) * m;
+        }
+        p[(0, 0)]
+    }
+
+    #[test]
+    fn the_correlation_factor_is_as_good_as_carrying_the_vibration_as_a_state() {
+        // The depth axis at 9 m: 12 mm per frame at 25 Hz, half of it vibration of 0.1 s, and
+        // the estimator's 1 mm/√s of process noise.
+        let dt = 0.04;
+        let q = 1e-6 * dt;
+        let sigma2 = 0.012f64.powi(2);
+        let c = VisionCorrelation {
+            share: 0.5,
+            tau_s: 0.1,
+        };
+        let phi = (-dt / c.tau_s).exp();
+        let (sw2, sv2) = (sigma2 * (1.0 - c.share), sigma2 * c.share);
+        let best = vibration_as_a_state(q, sw2, sv2, phi).sqrt();
+        let (inflated, inflated_claim) = as_independent(q, sigma2 * c.factor(dt), sw2, sv2, phi);
+        let (white, white_claim) = as_independent(q, sigma2, sw2, sv2, phi);
+        let (inflated, inflated_claim) = (inflated.sqrt(), inflated_claim.sqrt());
+        let (white, white_claim) = (white.sqrt(), white_claim.sqrt());
+        eprintln!(
+            "error sd, mm: optimal {:.3}; factor {:.3} (claims {:.3}); white {:.3} (claims {:.3})",
+            best * 1e3,
+            inflated * 1e3,
+            inflated_claim * 1e3,
+            white * 1e3,
+            white_claim * 1e3
+        );
+        // The factor loses less than 1 % against the optimal filter, and says what it does.
+        assert!(inflated >= best && inflated < 1.01 * best);
+        assert!((inflated_claim / inflated - 1.0).abs() < 0.02);
+        // Taking the frames as independent loses more, and claims a third less than it does.
+        assert!(white > 1.05 * best);
+        assert!(white_claim < 0.75 * white);
+    }
+
     #[test]
     fn outputs_come_at_the_period_of_message_time_and_describe_the_control_centre() {
         let mut n = FusionCore::new(config(100_000_000));
