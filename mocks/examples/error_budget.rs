@@ -5,14 +5,18 @@
 //!
 //! ```sh
 //! cargo run --release -p agvloc-mocks --example error_budget -- 13 1
+//! cargo run --release -p agvloc-mocks --example error_budget -- --render 27
 //! ```
+//!
+//! `--render` renders every frame through the vision library (`agvloc sim --vision render`),
+//! about 4 s per variant and seed.
 //!
 //! It changes nothing in what `agvloc sim` measures; it is the instrument behind the
 //! "beyond seed 10" paragraph of `docs/accuracy.md`.
 
 use agvloc_fusion::node::VisionCorrelation;
 use agvloc_mocks::calibration::{calibrated_agv, Method, Procedure};
-use agvloc_mocks::sensors::SensorModel;
+use agvloc_mocks::sensors::{SensorModel, VisionMode};
 use agvloc_mocks::sim::{kinematic_recording, run_methods, Output, Pipelines, Scenario, SETTLE_S};
 
 type Variant = (&'static str, fn(&mut SensorModel), bool);
@@ -64,12 +68,17 @@ fn rmse_mm(outputs: &[Output]) -> f64 {
 }
 
 fn main() {
-    let seeds: Result<Vec<u64>, _> = std::env::args().skip(1).map(|s| s.parse()).collect();
+    let mut args: Vec<String> = std::env::args().skip(1).collect();
+    let render = args.first().is_some_and(|a| a == "--render");
+    if render {
+        args.remove(0);
+    }
+    let seeds: Result<Vec<u64>, _> = args.iter().map(|s| s.parse()).collect();
     let seeds = match seeds {
         Ok(s) if !s.is_empty() => s,
         Ok(_) => vec![1],
         Err(e) => {
-            eprintln!("error_budget: seeds are whole numbers ({e})");
+            eprintln!("error_budget: [--render] SEED...: seeds are whole numbers ({e})");
             std::process::exit(2);
         }
     };
@@ -80,6 +89,9 @@ fn main() {
     for seed in seeds {
         for (name, switch_off, told_white) in VARIANTS {
             let mut model = SensorModel::default();
+            if render {
+                model.vision = VisionMode::Render;
+            }
             switch_off(&mut model);
             let agv = match calibrated_agv(&model, Method::Agvloc, &Procedure::default(), seed) {
                 Ok(a) => a,
