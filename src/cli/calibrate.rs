@@ -340,9 +340,7 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
 
 /// The `vision/pose` messages of a recording as vibration samples.
 fn vision_samples(path: &Path) -> anyhow::Result<Vec<VisionSample>> {
-    use agvloc_bus::payload::{MsgHeader, VisionPose};
     use agvloc_bus::topic::{Topic, VisionPoseTopic};
-    use agvloc_bus::wire::{Wire, WireField};
     let reader = agvloc_record::Reader::open(path)?;
     let mut out = Vec::new();
     for m in reader {
@@ -350,15 +348,12 @@ fn vision_samples(path: &Path) -> anyhow::Result<Vec<VisionSample>> {
         if m.channel.topic != VisionPoseTopic::NAME {
             continue;
         }
-        let n = MsgHeader::WIRE_LEN.min(m.data.len());
-        let bad = |e| {
+        let (h, p) = agvloc_bus::dynamic::decode::<VisionPoseTopic>(&m.data).map_err(|e| {
             anyhow::anyhow!(
                 "{}: a vision/pose message does not decode: {e}",
                 path.display()
             )
-        };
-        let h = MsgHeader::from_wire(&m.data[..n]).map_err(bad)?;
-        let p = VisionPose::from_wire(&m.data[n..]).map_err(bad)?;
+        })?;
         out.push(VisionSample {
             t_s: h.t_event_ns as f64 * 1e-9,
             pose: nalgebra::Vector3::new(p.x_m, p.y_m, p.yaw_rad),

@@ -6,7 +6,7 @@
 
 use crate::payload::MsgHeader;
 use crate::topic::*;
-use crate::wire::{FieldSpec, Wire, WireField};
+use crate::wire::{FieldSpec, Wire, WireError, WireField};
 use crate::{Bus, BusError, Publisher, ServiceKind, SlicePublisher, SliceSubscriber, Subscriber};
 use serde_json::{json, Value};
 
@@ -81,11 +81,17 @@ impl<S: ServiceKind, T: Topic> AnyPublisher for Publisher<S, T> {
     }
 }
 
-fn split_fixed<T: Topic>(bytes: &[u8]) -> Result<(MsgHeader, T::Payload), BusError> {
+/// A message of a fixed-size topic from its recorded form (an MCAP message's data, a
+/// [`WireMessage`]'s bytes): its header and its payload.
+pub fn decode<T: Topic>(bytes: &[u8]) -> Result<(MsgHeader, T::Payload), WireError> {
     let n = MsgHeader::WIRE_LEN.min(bytes.len());
-    let header = MsgHeader::from_wire(&bytes[..n]).map_err(|e| bad_wire(T::NAME, e))?;
-    let payload = T::Payload::from_wire(&bytes[n..]).map_err(|e| bad_wire(T::NAME, e))?;
+    let header = MsgHeader::from_wire(&bytes[..n])?;
+    let payload = T::Payload::from_wire(&bytes[n..])?;
     Ok((header, payload))
+}
+
+fn split_fixed<T: Topic>(bytes: &[u8]) -> Result<(MsgHeader, T::Payload), BusError> {
+    decode::<T>(bytes).map_err(|e| bad_wire(T::NAME, e))
 }
 
 fn split_slice<T: SliceTopic>(bytes: &[u8]) -> Result<(T::Header, &[u8]), BusError> {
