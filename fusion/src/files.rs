@@ -149,12 +149,12 @@ pub fn parse_target(text: &str, path: &str) -> Result<Target, FileError> {
 
 /// Reads a `camera.toml`.
 pub fn load_camera(path: &Path) -> Result<Camera, FileError> {
-    parse_camera(&read(path)?, &path.display().to_string())
+    load_with(path, parse_camera)
 }
 
 /// Reads a `target.toml`.
 pub fn load_target(path: &Path) -> Result<Target, FileError> {
-    parse_target(&read(path)?, &path.display().to_string())
+    load_with(path, parse_target)
 }
 
 /// The text of a `target.toml` for `target`.
@@ -219,12 +219,8 @@ pub fn parse_csv<T: DeserializeOwned>(text: &str, path: &str) -> Result<Vec<T>, 
     Ok(rows)
 }
 
-/// Reads a CSV file (see [`parse_csv`]).
-pub fn load_csv<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, FileError> {
-    parse_csv(&read(path)?, &path.display().to_string())
-}
-
-/// Reads `path` and parses it with `parse` (one of this module's `parse_…`).
+/// Reads `path` and parses it with `parse` (one of this module's `parse_…`, or
+/// `parse_csv::<Row>` for a CSV of rows `Row`).
 pub fn load_with<T>(
     path: &Path,
     parse: fn(&str, &str) -> Result<T, FileError>,
@@ -436,7 +432,7 @@ pub fn parse_calibration(text: &str, path: &str) -> Result<CalibrationFile, File
 
 /// Reads a `calibration.toml`.
 pub fn load_calibration(path: &Path) -> Result<CalibrationFile, FileError> {
-    parse_calibration(&read(path)?, &path.display().to_string())
+    load_with(path, parse_calibration)
 }
 
 /// The text of a `calibration.toml`.
