@@ -364,6 +364,35 @@ pub fn parse_stations_csv(
         .collect())
 }
 
+/// The text of a stations CSV ([`parse_stations_csv`] reads it) for `stations`, named 1, 2, …
+/// in order, with their covariance (zeros where a station has none).
+pub fn stations_csv(stations: &[ControlStation]) -> String {
+    let mut s = String::from(
+        "station,rc_x_mm,rc_y_mm,agv_yaw_deg,target_x_mm,target_y_mm,truth_x_mm,truth_y_mm,\
+         truth_yaw_deg,cov_xx_mm2,cov_xy_mm2,cov_yy_mm2\n",
+    );
+    for (i, st) in stations.iter().enumerate() {
+        let c = st.cov_m2.unwrap_or_else(nalgebra::Matrix2::zeros) * 1e6;
+        s += &format!(
+            "{},{:.6},{:.6},{:.9},{:.6},{:.6},{:.6},{:.6},{},{:.9},{:.9},{:.9}\n",
+            i + 1,
+            st.rotation_centre_m[0] * 1e3,
+            st.rotation_centre_m[1] * 1e3,
+            st.yaw_rad.to_degrees(),
+            st.target_m[0] * 1e3,
+            st.target_m[1] * 1e3,
+            st.truth_m[0] * 1e3,
+            st.truth_m[1] * 1e3,
+            st.truth_yaw_rad
+                .map_or(String::new(), |y| format!("{:.9}", y.to_degrees())),
+            c[(0, 0)],
+            c[(0, 1)],
+            c[(1, 1)],
+        );
+    }
+    s
+}
+
 /// `calibration.toml`: what the calibrations of SPEC §3.5–3.7 found. Every key is optional;
 /// a missing one is neutral (the camera centre as rotation centre, no offsets, no correction).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -480,6 +509,39 @@ mod tests {
         for (a, b) in t.leds.iter().zip(&back.leds) {
             assert_eq!(a.id, b.id);
             assert!((a.position_m - b.position_m).norm() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn stations_round_trip_through_their_csv() {
+        let v = nalgebra::Vector2::new;
+        let a = ControlStation {
+            rotation_centre_m: v(6.123456, -1.5),
+            yaw_rad: 3.0,
+            target_m: v(0.0, 0.25),
+            truth_m: v(3.3, -1.45),
+            truth_yaw_rad: Some(-3.1),
+            cov_m2: Some(nalgebra::Matrix2::new(4e-6, 1e-7, 1e-7, 1e-6)),
+        };
+        let b = ControlStation {
+            truth_yaw_rad: None,
+            ..a
+        };
+        let back = parse_stations_csv(&stations_csv(&[a, b]), "s.csv").unwrap();
+        assert_eq!(back.len(), 2);
+        assert_eq!((back[0].0.as_str(), back[1].0.as_str()), ("1", "2"));
+        for ((_, got), want) in back.iter().zip([a, b]) {
+            // Written to the micrometre (positions) and the nano-degree (yaw).
+            assert!((got.rotation_centre_m - want.rotation_centre_m).norm() < 1e-9);
+            assert!((got.truth_m - want.truth_m).norm() < 1e-9);
+            assert!((got.target_m - want.target_m).norm() < 1e-9);
+            assert!((got.yaw_rad - want.yaw_rad).abs() < 1e-10);
+            match (got.truth_yaw_rad, want.truth_yaw_rad) {
+                (Some(g), Some(w)) => assert!((g - w).abs() < 1e-10),
+                (g, w) => assert_eq!(g, w),
+            }
+            let (g, w) = (got.cov_m2.unwrap(), want.cov_m2.unwrap());
+            assert!((g - w).norm() < 1e-14);
         }
     }
 

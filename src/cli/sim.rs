@@ -107,7 +107,7 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
     let agv = calibrated_agv(&model, a.calibration.into(), &Procedure::default(), a.seed)
         .context("the simulated calibration failed")?;
     if let Some(p) = &a.write_stations {
-        std::fs::write(p, stations_csv(&agv.stations))
+        std::fs::write(p, agvloc_fusion::files::stations_csv(&agv.stations))
             .with_context(|| format!("cannot write {}", p.display()))?;
     }
     let report = run(a.scenario, &agv, a.duration, &mut |f| {
@@ -137,34 +137,6 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
         }
         Ok(())
     }
-}
-
-/// The stations as `calibrate control-centre` reads them.
-pub fn stations_csv(stations: &[agvloc_fusion::calibration::ControlStation]) -> String {
-    let mut s = String::from(
-        "station,rc_x_mm,rc_y_mm,agv_yaw_deg,target_x_mm,target_y_mm,truth_x_mm,truth_y_mm,\
-         truth_yaw_deg,cov_xx_mm2,cov_xy_mm2,cov_yy_mm2\n",
-    );
-    for (i, st) in stations.iter().enumerate() {
-        let c = st.cov_m2.unwrap_or_else(nalgebra::Matrix2::zeros) * 1e6;
-        s += &format!(
-            "{},{:.6},{:.6},{:.9},{:.6},{:.6},{:.6},{:.6},{},{:.9},{:.9},{:.9}\n",
-            i + 1,
-            st.rotation_centre_m[0] * 1e3,
-            st.rotation_centre_m[1] * 1e3,
-            st.yaw_rad.to_degrees(),
-            st.target_m[0] * 1e3,
-            st.target_m[1] * 1e3,
-            st.truth_m[0] * 1e3,
-            st.truth_m[1] * 1e3,
-            st.truth_yaw_rad
-                .map_or(String::new(), |y| format!("{:.9}", y.to_degrees())),
-            c[(0, 0)],
-            c[(0, 1)],
-            c[(1, 1)],
-        );
-    }
-    s
 }
 
 fn num(v: f64) -> Value {
