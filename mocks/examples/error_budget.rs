@@ -17,7 +17,7 @@
 use agvloc_fusion::node::VisionCorrelation;
 use agvloc_mocks::calibration::{calibrated_agv, Method, Procedure};
 use agvloc_mocks::sensors::{SensorModel, VisionMode};
-use agvloc_mocks::sim::{kinematic_recording, run_methods, Output, Pipelines, Scenario, SETTLE_S};
+use agvloc_mocks::sim::{kinematic_recording, run_methods, score, Pipelines, Scenario, SETTLE_S};
 
 type Variant = (&'static str, fn(&mut SensorModel), bool);
 
@@ -58,15 +58,6 @@ const VARIANTS: [Variant; 6] = [
     ("agvloc told vision is white", |_| {}, true),
 ];
 
-fn rmse_mm(outputs: &[Output]) -> f64 {
-    let e: Vec<f64> = outputs
-        .iter()
-        .filter(|o| o.t_s >= SETTLE_S && o.validity.is_valid())
-        .map(|o| o.position_error_m().powi(2))
-        .collect();
-    (e.iter().sum::<f64>() / e.len().max(1) as f64).sqrt() * 1e3
-}
-
 fn main() {
     let mut args: Vec<String> = std::env::args().skip(1).collect();
     let render = args.first().is_some_and(|a| a == "--render");
@@ -100,13 +91,13 @@ fn main() {
                     continue;
                 }
             };
-            let (rec, _) = kinematic_recording(Scenario::PaperKinematic, &agv, None);
+            let (rec, end_s) = kinematic_recording(Scenario::PaperKinematic, &agv, None);
             let mut pipelines = Pipelines::for_model(&model);
             if told_white {
                 pipelines.agvloc_vision_correlation = VisionCorrelation::default();
             }
-            let outputs = run_methods(&rec, &pipelines);
-            let (paper, ours) = (rmse_mm(&outputs[2]), rmse_mm(&outputs[3]));
+            let m = score(&run_methods(&rec, &pipelines), SETTLE_S, end_s);
+            let (paper, ours) = (m[2].position_rmse_mm, m[3].position_rmse_mm);
             println!(
                 "{seed:>4}  {name:<28} {paper:>12.2} {ours:>10.2} {:>7.3}",
                 ours / paper

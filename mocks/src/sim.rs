@@ -366,7 +366,9 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines) -> [Vec<Output>; 4] {
     [vision_only, paper(false), paper(true), agvloc]
 }
 
-fn score(outputs: &[Vec<Output>; 4], from_s: f64, to_s: f64) -> [Metrics; 4] {
+/// Each estimator's metrics over its valid outputs from `from_s` to `to_s` (what
+/// [`run`] reports).
+pub fn score(outputs: &[Vec<Output>; 4], from_s: f64, to_s: f64) -> [Metrics; 4] {
     std::array::from_fn(|i| {
         let scored: Vec<&Output> = outputs[i]
             .iter()
