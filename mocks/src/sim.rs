@@ -18,6 +18,7 @@ use crate::sensors::{simulate_with, Reading, Recording};
 use crate::world::Trajectory;
 use agvloc_fusion::estimator::{EstimatorConfig, Validity};
 use agvloc_fusion::kinematics::{solve, OdometryConfig, Twist};
+use agvloc_fusion::mounting::Mounting;
 use agvloc_fusion::node::{FusionCore, Message, NodeConfig, VisionCorrelation};
 use agvloc_fusion::paper::{PaperConfig, PaperFusion};
 use agvloc_fusion::sr_cdkf::wrap;
@@ -237,6 +238,19 @@ impl Pipelines {
             ..Self::default()
         }
     }
+
+    /// agvloc's fusion node as the simulator runs it on a recording whose calibration puts
+    /// the rotation centre at `mounting`: the estimator's defaults, a pose for every odometry
+    /// or IMU message, vision weighed for its correlation.
+    pub fn agvloc_node(&self, mounting: Mounting) -> NodeConfig {
+        NodeConfig {
+            estimator: EstimatorConfig::default(),
+            mounting,
+            output_period_ns: 0,
+            vision_extra_cov: nalgebra::Matrix3::zeros(),
+            vision_correlation: self.agvloc_vision_correlation,
+        }
+    }
 }
 
 impl Default for Pipelines {
@@ -341,13 +355,7 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines) -> [Vec<Output>; 4] {
         }
         outs
     };
-    let mut node = FusionCore::new(NodeConfig {
-        estimator: EstimatorConfig::default(),
-        mounting: rec.mounting,
-        output_period_ns: 0,
-        vision_extra_cov: nalgebra::Matrix3::zeros(),
-        vision_correlation: pipelines.agvloc_vision_correlation,
-    });
+    let mut node = FusionCore::new(pipelines.agvloc_node(rec.mounting));
     let mut agvloc = Vec::new();
     for (_, t_ns, m) in arrivals(rec, None, pipelines, false) {
         let is_imu = matches!(m, Msg::Yaw(_));

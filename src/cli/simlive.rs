@@ -11,9 +11,8 @@ use agvloc_bus::topic::{
     FusionPoseTopic, ImuSampleTopic, OdometryTwistTopic, PlatformStateTopic, PlcWheelsTopic,
     VisionPoseTopic,
 };
-use agvloc_fusion::estimator::EstimatorConfig;
 use agvloc_fusion::kinematics::OdometryConfig;
-use agvloc_fusion::node::{FusionCore, Message, NodeConfig};
+use agvloc_fusion::node::{FusionCore, Message};
 use agvloc_mocks::calibration::{calibrated_agv, Method, Procedure};
 use agvloc_mocks::sensors::{Reading, SensorModel};
 use agvloc_mocks::sim::{arrival_ns, kinematic_recording, Pipelines, Scenario};
@@ -55,13 +54,7 @@ pub fn realtime(
     let mut vision = bus.publisher::<VisionPoseTopic>()?;
     let mut fused = bus.publisher::<FusionPoseTopic>()?;
     let mut health = HealthReporter::new(&bus, "sim")?;
-    let mut core = FusionCore::new(NodeConfig {
-        estimator: EstimatorConfig::default(),
-        mounting: rec.mounting,
-        output_period_ns: 0,
-        vision_extra_cov: nalgebra::Matrix3::zeros(),
-        vision_correlation: pipelines.agvloc_vision_correlation,
-    });
+    let mut core = FusionCore::new(pipelines.agvloc_node(rec.mounting));
     let odometry = OdometryConfig::default();
     let clock = bus.clock().clone();
     let t0 = clock.now_ns();
