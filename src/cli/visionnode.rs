@@ -51,14 +51,10 @@ struct Counters {
 /// The `vision/pose` payload of a fix.
 pub fn pose_payload(o: &FrameOutput, frame_seq: u32) -> Option<VisionPose> {
     let f = o.fix.as_ref().ok()?;
+    let leds = u32::try_from(f.leds_used).unwrap_or(u32::MAX);
     Some(VisionPose {
-        x_m: f.pose[0],
-        y_m: f.pose[1],
-        yaw_rad: f.pose[2],
-        covariance: std::array::from_fn(|i| f.cov[(i / 3, i % 3)]),
         reprojection_rms_px: f.rms_px,
-        leds_used: u32::try_from(f.leds_used).unwrap_or(u32::MAX),
-        frame_seq,
+        ..super::fusion::vision_payload(&f.pose, &f.cov, leds, frame_seq)
     })
 }
 
