@@ -118,15 +118,20 @@ pub fn station(u: &mut dyn FnMut() -> f64) -> (Vector3<f64>, f64) {
     let d = 4.0 + 5.5 * u();
     let bearing = (u() * 2.0 - 1.0) * 40f64.to_radians();
     let yaw = std::f64::consts::PI + bearing + (u() * 2.0 - 1.0) * 30f64.to_radians();
-    let forward = Trajectory::paper_fig15().camera_forward_m;
+    let mut pose = agv_seeing(d, bearing, yaw);
+    pose[2] = wrap(pose[2]);
+    (pose, d)
+}
+
+/// The control centre's pose `[x, y, yaw]` (yaw as given) of an AGV at `yaw` whose camera, where
+/// the drawings put it, is `d` m from the hall's target at `bearing` off its normal.
+fn agv_seeing(d: f64, bearing: f64, yaw: f64) -> Vector3<f64> {
+    let forward = drawn_mounting().rotation_centre_body_m[0];
     let cam = Vector2::new(d * bearing.cos(), d * bearing.sin());
-    (
-        Vector3::new(
-            cam[0] - forward * yaw.cos(),
-            cam[1] - forward * yaw.sin(),
-            wrap(yaw),
-        ),
-        d,
+    Vector3::new(
+        cam[0] - forward * yaw.cos(),
+        cam[1] - forward * yaw.sin(),
+        yaw,
     )
 }
 
@@ -272,7 +277,6 @@ pub fn residuals(agv: &Agv) -> (f64, f64, f64, f64) {
 /// steps), the AGV turned −30°..30° from facing it (15° steps). RMS and largest, m.
 pub fn working_bias(agv: &Agv) -> (f64, f64) {
     let target = hall_target().centre_m;
-    let forward = drawn_mounting().rotation_centre_body_m[0];
     let (mut sum2, mut max, mut n) = (0.0, 0.0f64, 0usize);
     for i in 0..12 {
         let d = 4.0 + 0.5 * i as f64;
@@ -280,12 +284,7 @@ pub fn working_bias(agv: &Agv) -> (f64, f64) {
             let bearing = (10.0 * j as f64).to_radians();
             for k in -2..=2 {
                 let yaw = std::f64::consts::PI + bearing + (15.0 * k as f64).to_radians();
-                let cam = Vector2::new(d * bearing.cos(), d * bearing.sin());
-                let truth = Vector3::new(
-                    cam[0] - forward * yaw.cos(),
-                    cam[1] - forward * yaw.sin(),
-                    yaw,
-                );
+                let truth = agv_seeing(d, bearing, yaw);
                 let rc = agv.hardware.mounting.to_rotation_centre(&truth);
                 let los = rc.fixed_rows::<2>(0) - target;
                 let (bias, yaw_bias) = agv.hardware.vision_bias(&los);
