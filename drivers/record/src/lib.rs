@@ -1,20 +1,23 @@
 //! Recordings of agvloc: bus messages and raw device traffic with their times, in MCAP files.
 //!
 //! [`Recorder`] writes chunked, compressed MCAP, holding messages for a short reorder window so
-//! that the file is in log-time order even when several sources are polled in turn. Every
-//! `flush_interval` it closes the current chunk and flushes it to the file, so a recording cut
-//! short by a crash stays readable up to its last complete chunk. [`Reader`] streams a file
-//! record by record (a multi-gigabyte recording is never loaded whole) and stops cleanly at the
-//! end of the last complete chunk of a truncated file. The layout of agvloc's channels is
-//! documented in `docs/recording.md`.
+//! that the file is in log-time order even when several sources are polled in turn. It is
+//! crash-safe: every chunk is built in memory and written whole (no length placeholder is ever
+//! left in the file), and at least every `flush_interval` of log time (or of host time, through
+//! [`Recorder::tick`]) the current chunk is closed, written and `fsync`ed, so a `kill -9` or a
+//! power cut loses at most that interval plus the reorder window. [`Reader`] streams a file record
+//! by record (a multi-gigabyte recording is never loaded whole), stops cleanly after the last
+//! complete chunk of a file cut short, and skips (and counts) damaged chunks instead of giving up
+//! on the rest of the file; [`recover`] writes a clean, indexed copy of a damaged file. The layout
+//! of agvloc's channels is documented in `docs/recording.md`.
 #![forbid(unsafe_code)]
 
 use agvloc_bus::clock::{Clock, ManualClock};
-use mcap::records::{MessageHeader, Record};
+use mcap::records::{op, MessageHeader, Record};
 use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
-use std::collections::{BTreeMap, BinaryHeap, HashMap};
+use std::collections::{BTreeMap, BinaryHeap, HashMap, VecDeque};
 use std::fs::File;
-use std::io::{BufWriter, Read};
+use std::io::{BufReader, BufWriter, Cursor, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -185,6 +188,8 @@ impl PartialOrd for Pending {
 /// Writes a recording.
 pub struct Recorder {
     writer: mcap::Writer<BufWriter<File>>,
+    /// The same file, to `fsync` it after each chunk.
+    file: File,
     path: PathBuf,
     options: RecorderOptions,
     sequences: HashMap<u16, u32>,
@@ -200,10 +205,12 @@ impl Recorder {
     /// Creates (or replaces) the file at `path`.
     pub fn create(path: impl AsRef<Path>, options: RecorderOptions) -> Result<Self, RecordError> {
         let path = path.as_ref().to_path_buf();
-        let file = File::create(&path).map_err(|source| RecordError::Io {
+        let io = |source| RecordError::Io {
             path: path.clone(),
             source,
-        })?;
+        };
+        let file = File::create(&path).map_err(io)?;
+        let sync_handle = file.try_clone().map_err(io)?;
         let compression = match options.compression {
             Compression::Zstd => Some(mcap::Compression::Zstd),
             Compression::Lz4 => Some(mcap::Compression::Lz4),
@@ -214,14 +221,19 @@ impl Recorder {
             .library(concat!("agvloc-record ", env!("CARGO_PKG_VERSION")))
             .compression(compression)
             .chunk_size(Some(options.chunk_bytes))
+            // Build each chunk in memory and write it whole: with seeking, the writer streams a
+            // chunk behind a placeholder length and patches it at the end, and a crash in
+            // between leaves a record no reader can step over.
+            .disable_seeking(true)
             .create(BufWriter::new(file))
             .map_err(|e| RecordError::Mcap {
                 path: path.clone(),
                 what: "cannot start the file",
                 reason: e.to_string(),
             })?;
-        Ok(Self {
+        let mut rec = Self {
             writer,
+            file: sync_handle,
             path,
             options,
             sequences: HashMap::new(),
@@ -231,7 +243,11 @@ impl Recorder {
             last_written_ns: 0,
             last_flush_ns: None,
             stats: RecordStats::default(),
-        })
+        };
+        // The magic and the header are on disk before anything else happens: a recorder killed
+        // at once still leaves a file that reads as an empty, truncated recording.
+        rec.flush_chunk()?;
+        Ok(rec)
     }
 
     fn mcap_err(&self, what: &'static str) -> impl Fn(mcap::McapError) -> RecordError + '_ {
@@ -258,6 +274,9 @@ impl Recorder {
             &channel.metadata,
         );
         let id = r.map_err(self.mcap_err("cannot add a channel"))?;
+        // Declarations go to the file at once, in a chunk of their own, ahead of the messages
+        // that need them.
+        self.flush_chunk()?;
         Ok(ChannelId(id))
     }
 
@@ -324,10 +343,39 @@ impl Recorder {
         Ok(())
     }
 
-    /// Closes the current chunk and pushes it to the file.
+    /// Closes the current chunk, pushes it to the file and `fsync`s the file.
     fn flush_chunk(&mut self) -> Result<(), RecordError> {
         let r = self.writer.flush();
-        r.map_err(self.mcap_err("cannot flush"))
+        r.map_err(self.mcap_err("cannot flush"))?;
+        self.file.sync_data().map_err(|source| RecordError::Io {
+            path: self.path.clone(),
+            source,
+        })
+    }
+
+    /// Called regularly with the time (host ns, the clock log times are on) when no message may
+    /// be coming: writes out what has waited longer than the reorder window and, once the flush
+    /// interval has passed, closes and syncs the chunk, so that a quiet recording is as safe
+    /// as a busy one.
+    pub fn tick(&mut self, now_ns: u64) -> Result<(), RecordError> {
+        let horizon = now_ns.saturating_sub(self.options.reorder_window_ns);
+        while self
+            .pending
+            .peek()
+            .is_some_and(|p| p.log_time_ns <= horizon)
+        {
+            if let Some(p) = self.pending.pop() {
+                self.write_now(p)?;
+            }
+        }
+        let due = self
+            .last_flush_ns
+            .is_some_and(|t| now_ns.saturating_sub(t) >= self.options.flush_interval_ns);
+        if due {
+            self.last_flush_ns = Some(now_ns);
+            self.flush_chunk()?;
+        }
+        Ok(())
     }
 
     /// Writes everything still held and flushes it to the file (messages still within the
@@ -346,12 +394,18 @@ impl Recorder {
         r.map_err(self.mcap_err("cannot finish the file"))?;
         let Self {
             writer,
+            file,
             path,
             stats,
             ..
         } = self;
         let mut inner = writer.into_inner();
-        std::io::Write::flush(&mut inner).map_err(|source| RecordError::Io { path, source })?;
+        let io = |source| RecordError::Io {
+            path: path.clone(),
+            source,
+        };
+        std::io::Write::flush(&mut inner).map_err(io)?;
+        file.sync_all().map_err(io)?;
         Ok(stats)
     }
 }
@@ -376,42 +430,125 @@ pub struct Recorded {
 pub enum ReadEnd {
     /// Still reading.
     NotYet,
-    /// The file ended properly (footer and end magic).
+    /// The file ended properly (its data section closed by a DataEnd or footer record).
     Complete,
-    /// The file was cut short (a crash): everything up to the last complete chunk was read.
+    /// The file was cut short (a crash, a power cut, or a recording still being written):
+    /// everything up to the last complete chunk was read.
     Truncated,
 }
 
+/// What a read had to skip: damage found inside the file (a flipped bit, a torn write), as
+/// opposed to a file that merely ends early ([`ReadEnd::Truncated`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct Damage {
+    /// Chunks whose CRC, compression or records were wrong: skipped whole.
+    pub bad_chunks: u64,
+    /// Records outside chunks that did not parse, or whose header was impossible.
+    pub bad_records: u64,
+    /// Bytes skipped while looking for the next intact record after damage.
+    pub skipped_bytes: u64,
+    /// Messages of a channel whose declaration was lost with a damaged chunk: skipped.
+    pub orphaned_messages: u64,
+}
+
+impl Damage {
+    /// Whether anything was skipped.
+    pub fn any(&self) -> bool {
+        *self != Self::default()
+    }
+}
+
+/// The largest record (and the largest decompressed chunk) a reader accepts: larger than any
+/// chunk agvloc writes (a few MiB, or one camera frame), small enough that a corrupt length
+/// cannot make it allocate without bound.
+pub const MAX_RECORD_BYTES: u64 = 256 << 20;
+
+/// Anything a recording can be read from: a file, or bytes in memory.
+pub trait Source: Read + Seek + Send {}
+impl<T: Read + Seek + Send> Source for T {}
+
+/// Opcode + length prefix of every MCAP record.
+const RECORD_PREFIX: u64 = 9;
+
 /// Reads a recording from start to end, one message at a time.
+///
+/// The reader walks the file record by record itself (rather than trusting the file to be
+/// whole): a chunk that fails its CRC or does not decompress is skipped and counted in
+/// [`Damage`], the reader resynchronises on the next intact chunk after a damaged record header,
+/// and a file that simply stops (a crash mid-write) ends as [`ReadEnd::Truncated`] after its last
+/// complete chunk. Memory stays bounded by [`MAX_RECORD_BYTES`] whatever the bytes say.
 pub struct Reader {
-    file: File,
-    bytes_read: u64,
+    source: Box<dyn Source>,
+    len: u64,
+    pos: u64,
     path: PathBuf,
-    reader: LinearReader,
     schemas: HashMap<u16, Schema>,
     channels: HashMap<u16, Arc<Channel>>,
+    queue: VecDeque<Recorded>,
     end: ReadEnd,
+    damage: Damage,
 }
 
 impl Reader {
-    /// Opens the file at `path`.
+    /// Opens the file at `path`. An empty file (or `/dev/null`) or one that does not start with
+    /// the MCAP magic is an error naming it.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, RecordError> {
         let path = path.as_ref().to_path_buf();
-        let file = File::open(&path).map_err(|source| RecordError::Io {
+        let io = |source| RecordError::Io {
             path: path.clone(),
             source,
-        })?;
-        let options = LinearReaderOptions::default()
-            .with_prevalidate_chunk_crcs(true)
-            .with_record_length_limit(1 << 30);
+        };
+        let file = File::open(&path).map_err(io)?;
+        let meta = file.metadata().map_err(io)?;
+        if !meta.is_file() {
+            return Err(RecordError::Mcap {
+                path,
+                what: "not a recording",
+                reason: "not a regular file".to_owned(),
+            });
+        }
+        Self::from_source(Box::new(BufReader::new(file)), meta.len(), path)
+    }
+
+    /// Reads a recording held in memory; `name` stands for it in errors.
+    pub fn from_bytes(bytes: Vec<u8>, name: &str) -> Result<Self, RecordError> {
+        let len = bytes.len() as u64;
+        Self::from_source(Box::new(Cursor::new(bytes)), len, PathBuf::from(name))
+    }
+
+    fn from_source(
+        mut source: Box<dyn Source>,
+        len: u64,
+        path: PathBuf,
+    ) -> Result<Self, RecordError> {
+        if len == 0 {
+            return Err(RecordError::Mcap {
+                path,
+                what: "not a recording",
+                reason: "the file is empty".to_owned(),
+            });
+        }
+        let mut magic = [0u8; 8];
+        if len < magic.len() as u64
+            || source.read_exact(&mut magic).is_err()
+            || magic[..] != *mcap::MAGIC
+        {
+            return Err(RecordError::Mcap {
+                path,
+                what: "not a recording",
+                reason: "it does not start with the MCAP magic".to_owned(),
+            });
+        }
         Ok(Self {
-            file,
-            bytes_read: 0,
+            source,
+            len,
+            pos: magic.len() as u64,
             path,
-            reader: LinearReader::new_with_options(options),
             schemas: HashMap::new(),
             channels: HashMap::new(),
+            queue: VecDeque::new(),
             end: ReadEnd::NotYet,
+            damage: Damage::default(),
         })
     }
 
@@ -420,9 +557,14 @@ impl Reader {
         &self.end
     }
 
-    /// Bytes read from the file so far (for progress).
+    /// What was skipped so far.
+    pub fn damage(&self) -> Damage {
+        self.damage
+    }
+
+    /// Bytes of the file walked so far (for progress).
     pub fn bytes_read(&self) -> u64 {
-        self.bytes_read
+        self.pos.min(self.len)
     }
 
     /// The channels seen so far, by id.
@@ -430,86 +572,199 @@ impl Reader {
         self.channels.values()
     }
 
-    fn next_message(&mut self) -> Result<Option<Recorded>, RecordError> {
-        loop {
-            let event = match self.reader.next_event() {
-                None => {
-                    self.end = ReadEnd::Complete;
-                    return Ok(None);
-                }
-                Some(Err(mcap::McapError::UnexpectedEof)) => {
-                    self.end = ReadEnd::Truncated;
-                    return Ok(None);
-                }
-                Some(Err(e)) => {
-                    return Err(RecordError::Mcap {
-                        path: self.path.clone(),
-                        what: "invalid MCAP data",
-                        reason: e.to_string(),
-                    })
-                }
-                Some(Ok(ev)) => ev,
-            };
-            match event {
-                LinearReadEvent::ReadRequest(n) => {
-                    let buf = self.reader.insert(n);
-                    let read = self.file.read(buf).map_err(|source| RecordError::Io {
-                        path: self.path.clone(),
-                        source,
-                    })?;
-                    self.reader.notify_read(read);
-                    self.bytes_read += read as u64;
-                }
-                LinearReadEvent::Record { data, opcode } => {
-                    let record =
-                        mcap::parse_record(opcode, data).map_err(|e| RecordError::Mcap {
-                            path: self.path.clone(),
-                            what: "invalid record",
-                            reason: e.to_string(),
-                        })?;
-                    match record {
-                        Record::Schema { header, data } => {
-                            self.schemas.insert(
-                                header.id,
-                                Schema {
-                                    name: header.name,
-                                    encoding: header.encoding,
-                                    data: data.into_owned(),
-                                },
-                            );
-                        }
-                        Record::Channel(c) => {
-                            let schema = self.schemas.get(&c.schema_id).cloned();
-                            self.channels.insert(
-                                c.id,
-                                Arc::new(Channel {
-                                    topic: c.topic,
-                                    message_encoding: c.message_encoding,
-                                    metadata: c.metadata,
-                                    schema,
-                                }),
-                            );
-                        }
-                        Record::Message { header, data } => {
-                            let Some(channel) = self.channels.get(&header.channel_id) else {
-                                return Err(RecordError::UnknownChannel {
-                                    path: self.path.clone(),
-                                    channel: header.channel_id,
-                                    sequence: header.sequence,
-                                });
-                            };
-                            return Ok(Some(Recorded {
-                                channel: channel.clone(),
-                                sequence: header.sequence,
-                                log_time_ns: header.log_time,
-                                publish_time_ns: header.publish_time,
-                                data: data.into_owned(),
-                            }));
-                        }
-                        _ => {}
-                    }
+    fn io_err(&self, source: std::io::Error) -> RecordError {
+        RecordError::Io {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    /// Reads `n` bytes at `at` (bounded by the file's length, checked by the caller).
+    fn read_at(&mut self, at: u64, n: u64) -> Result<Vec<u8>, RecordError> {
+        self.source
+            .seek(SeekFrom::Start(at))
+            .map_err(|e| self.io_err(e))?;
+        let mut buf = vec![0u8; n as usize];
+        self.source
+            .read_exact(&mut buf)
+            .map_err(|e| self.io_err(e))?;
+        Ok(buf)
+    }
+
+    /// The opcode and length of the record at `at`, if the file holds a whole prefix there.
+    fn prefix_at(&mut self, at: u64) -> Result<Option<(u8, u64)>, RecordError> {
+        if self.len.saturating_sub(at) < RECORD_PREFIX {
+            return Ok(None);
+        }
+        let p = self.read_at(at, RECORD_PREFIX)?;
+        let mut len = [0u8; 8];
+        len.copy_from_slice(&p[1..9]);
+        Ok(Some((p[0], u64::from_le_bytes(len))))
+    }
+
+    /// Whether a record of `len` bytes fits in the file after its prefix at `at`.
+    fn fits(&self, at: u64, len: u64) -> bool {
+        len <= MAX_RECORD_BYTES && at + RECORD_PREFIX + len <= self.len
+    }
+
+    /// One step: the record at `pos`.
+    fn step(&mut self) -> Result<(), RecordError> {
+        let Some((opcode, len)) = self.prefix_at(self.pos)? else {
+            self.end = ReadEnd::Truncated;
+            return Ok(());
+        };
+        if !(op::HEADER..=op::DATA_END).contains(&opcode) || !self.fits(self.pos, len) {
+            return self.resync();
+        }
+        let body = self.read_at(self.pos + RECORD_PREFIX, len)?;
+        self.pos += RECORD_PREFIX + len;
+        match opcode {
+            op::CHUNK => {
+                if self.chunk(opcode, len, &body).is_err() {
+                    self.damage.bad_chunks += 1;
                 }
             }
+            op::SCHEMA | op::CHANNEL | op::MESSAGE => match mcap::parse_record(opcode, &body) {
+                Ok(r) => self.record(r),
+                Err(_) => self.damage.bad_records += 1,
+            },
+            op::DATA_END | op::FOOTER => self.end = ReadEnd::Complete,
+            _ => {} // header, indexes, statistics, metadata, attachments: not needed to replay
+        }
+        Ok(())
+    }
+
+    /// After a record prefix that cannot be right: look for the next intact chunk (or the end
+    /// of the data section). If there is none, the file was cut in its last record.
+    fn resync(&mut self) -> Result<(), RecordError> {
+        const WINDOW: u64 = 1 << 20;
+        let from = self.pos;
+        let mut at = from + 1;
+        while at + RECORD_PREFIX <= self.len {
+            let block = self.read_at(at, WINDOW.min(self.len - at))?;
+            for (i, &b) in block.iter().enumerate() {
+                if !matches!(b, op::CHUNK | op::DATA_END) {
+                    continue;
+                }
+                let cand = at + i as u64;
+                let Some((opcode, len)) = self.prefix_at(cand)? else {
+                    break;
+                };
+                if !self.fits(cand, len) || (opcode == op::DATA_END && len != 4) {
+                    continue;
+                }
+                let found = if opcode == op::CHUNK {
+                    let body = self.read_at(cand + RECORD_PREFIX, len)?;
+                    self.chunk(opcode, len, &body).is_ok()
+                } else {
+                    true
+                };
+                if found {
+                    self.damage.bad_records += 1;
+                    self.damage.skipped_bytes += cand - from;
+                    self.pos = cand + RECORD_PREFIX + len;
+                    if opcode == op::DATA_END {
+                        self.end = ReadEnd::Complete;
+                    }
+                    return Ok(());
+                }
+            }
+            at += block.len() as u64;
+        }
+        self.end = ReadEnd::Truncated;
+        Ok(())
+    }
+
+    /// Decodes one chunk record (checking its CRC before anything in it is used) and queues its
+    /// messages. Nothing of a chunk that fails is kept.
+    fn chunk(&mut self, opcode: u8, len: u64, body: &[u8]) -> Result<(), ()> {
+        let options = LinearReaderOptions::default()
+            .with_skip_start_magic(true)
+            .with_skip_end_magic(true)
+            .with_prevalidate_chunk_crcs(true)
+            .with_record_length_limit(MAX_RECORD_BYTES as usize);
+        let mut reader = LinearReader::new_with_options(options);
+        let mut prefix = [0u8; RECORD_PREFIX as usize];
+        prefix[0] = opcode;
+        prefix[1..].copy_from_slice(&len.to_le_bytes());
+        let mut input = prefix.iter().chain(body.iter()).copied();
+        let mut records = Vec::new();
+        while let Some(event) = reader.next_event() {
+            match event.map_err(|_| ())? {
+                LinearReadEvent::ReadRequest(n) => {
+                    let buf = reader.insert(n);
+                    let mut k = 0;
+                    for slot in buf.iter_mut() {
+                        match input.next() {
+                            Some(b) => *slot = b,
+                            None => break,
+                        }
+                        k += 1;
+                    }
+                    reader.notify_read(k);
+                }
+                LinearReadEvent::Record { data, opcode } => {
+                    let r = mcap::parse_record(opcode, data).map_err(|_| ())?;
+                    records.push(r.into_owned());
+                }
+            }
+        }
+        for r in records {
+            self.record(r);
+        }
+        Ok(())
+    }
+
+    fn record(&mut self, record: Record<'_>) {
+        match record {
+            Record::Schema { header, data } => {
+                self.schemas.insert(
+                    header.id,
+                    Schema {
+                        name: header.name,
+                        encoding: header.encoding,
+                        data: data.into_owned(),
+                    },
+                );
+            }
+            Record::Channel(c) => {
+                let schema = self.schemas.get(&c.schema_id).cloned();
+                self.channels.insert(
+                    c.id,
+                    Arc::new(Channel {
+                        topic: c.topic,
+                        message_encoding: c.message_encoding,
+                        metadata: c.metadata,
+                        schema,
+                    }),
+                );
+            }
+            Record::Message { header, data } => {
+                let Some(channel) = self.channels.get(&header.channel_id) else {
+                    self.damage.orphaned_messages += 1;
+                    return;
+                };
+                self.queue.push_back(Recorded {
+                    channel: channel.clone(),
+                    sequence: header.sequence,
+                    log_time_ns: header.log_time,
+                    publish_time_ns: header.publish_time,
+                    data: data.into_owned(),
+                });
+            }
+            _ => {}
+        }
+    }
+
+    fn next_message(&mut self) -> Result<Option<Recorded>, RecordError> {
+        loop {
+            if let Some(m) = self.queue.pop_front() {
+                return Ok(Some(m));
+            }
+            if self.end != ReadEnd::NotYet {
+                return Ok(None);
+            }
+            self.step()?;
         }
     }
 }
@@ -517,18 +772,88 @@ impl Reader {
 impl Iterator for Reader {
     type Item = Result<Recorded, RecordError>;
     fn next(&mut self) -> Option<Self::Item> {
-        if self.end != ReadEnd::NotYet {
-            return None;
-        }
         match self.next_message() {
             Ok(Some(m)) => Some(Ok(m)),
             Ok(None) => None,
             Err(e) => {
-                self.end = ReadEnd::Complete;
+                // An I/O error: nothing more can be read.
+                self.queue.clear();
+                self.end = ReadEnd::Truncated;
                 Some(Err(e))
             }
         }
     }
+}
+
+/// What [`recover`] found and wrote.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct Recovery {
+    /// Messages written to the clean file.
+    pub messages: u64,
+    /// Whether the damaged file ended properly.
+    pub was_complete: bool,
+    /// What had to be skipped.
+    pub damage: Damage,
+}
+
+/// Writes a clean, indexed, finished recording at `out` from whatever of `input` can be read
+/// (a file cut short by a crash, or one with damaged chunks). The new file is written beside
+/// `out` and renamed over it only once it is complete, so `out` is never left half-written.
+pub fn recover(input: &Path, out: &Path) -> Result<Recovery, RecordError> {
+    let mut reader = Reader::open(input)?;
+    let tmp = temporary_beside(out);
+    let result = (|| {
+        let mut rec = Recorder::create(
+            &tmp,
+            RecorderOptions {
+                reorder_window_ns: 0,
+                ..Default::default()
+            },
+        )?;
+        let mut ids: HashMap<*const Channel, ChannelId> = HashMap::new();
+        let mut messages = 0u64;
+        for m in reader.by_ref() {
+            let m = m?;
+            let key = Arc::as_ptr(&m.channel);
+            let id = match ids.get(&key) {
+                Some(id) => *id,
+                None => {
+                    let id = rec.add_channel(&m.channel)?;
+                    ids.insert(key, id);
+                    id
+                }
+            };
+            rec.write(id, m.log_time_ns, m.publish_time_ns, m.data)?;
+            messages += 1;
+        }
+        rec.finish()?;
+        Ok::<_, RecordError>(messages)
+    })();
+    let messages = match result {
+        Ok(n) => n,
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e);
+        }
+    };
+    std::fs::rename(&tmp, out).map_err(|source| RecordError::Io {
+        path: out.to_path_buf(),
+        source,
+    })?;
+    Ok(Recovery {
+        messages,
+        was_complete: reader.end() == &ReadEnd::Complete,
+        damage: reader.damage(),
+    })
+}
+
+/// A temporary name in the same folder as `path` (so that a rename over `path` is atomic).
+fn temporary_beside(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "recording".to_owned());
+    path.with_file_name(format!(".{name}.{}.tmp", std::process::id()))
 }
 
 /// Replays a recording in time order through a replay clock: before each message is handed
@@ -662,7 +987,7 @@ mod tests {
         let (all, _) = read_all(&path);
         assert_eq!(all.len(), 100);
         let mut seen_partial = false;
-        for cut in (0..full.len()).step_by(97) {
+        for cut in (8..full.len()).step_by(97) {
             let cut_path = tmp(&format!("cut-{cut}.mcap"));
             std::fs::write(&cut_path, &full[..cut]).unwrap();
             let mut r = Reader::open(&cut_path).unwrap();
@@ -676,7 +1001,9 @@ mod tests {
                     Err(e) => panic!("cut at {cut}: {e}"),
                 }
             }
-            assert_eq!(r.end(), &ReadEnd::Truncated, "cut at {cut}");
+            // A cut in the summary, after the data section closed, loses nothing.
+            let whole = r.end() == &ReadEnd::Complete && n == 100;
+            assert!(whole || r.end() == &ReadEnd::Truncated, "cut at {cut}");
             seen_partial |= n > 0 && n < 100;
             std::fs::remove_file(&cut_path).unwrap();
         }
@@ -740,14 +1067,141 @@ mod tests {
     }
 
     #[test]
-    fn garbage_is_an_error_naming_the_file() {
+    fn garbage_and_empty_files_are_errors_naming_the_file() {
         let path = tmp("garbage.mcap");
         std::fs::write(&path, b"this is not an mcap file at all").unwrap();
-        let mut r = Reader::open(&path).unwrap();
-        let e = r.next().unwrap().unwrap_err();
+        let e = Reader::open(&path).err().unwrap();
         assert!(e.to_string().contains("garbage.mcap"), "{e}");
-        assert!(r.next().is_none());
         let missing = Reader::open(tmp("missing.mcap")).err().unwrap();
         assert!(missing.to_string().contains("missing.mcap"));
+        let empty = tmp("empty.mcap");
+        std::fs::write(&empty, b"").unwrap();
+        let e = Reader::open(&empty).err().unwrap().to_string();
+        assert!(e.contains("empty.mcap") && e.contains("empty"), "{e}");
+        let e = Reader::open("/dev/null").err().unwrap().to_string();
+        assert!(e.contains("/dev/null") && e.contains("regular file"), "{e}");
+    }
+
+    /// A recording of `n` messages of 1000 bytes each on two channels, one chunk per 10.
+    fn chunky(name: &str, n: u64) -> (PathBuf, Vec<(String, u64, Vec<u8>)>) {
+        let path = tmp(name);
+        let opts = RecorderOptions {
+            flush_interval_ns: 95,
+            reorder_window_ns: 0,
+            ..Default::default()
+        };
+        let mut rec = Recorder::create(&path, opts).unwrap();
+        let a = rec.add_channel(&channel("a")).unwrap();
+        let b = rec.add_channel(&channel("b")).unwrap();
+        for k in 0..n {
+            let data: Vec<u8> = (0..1000).map(|i| (i as u64 * 7 + k) as u8).collect();
+            rec.write(if k % 2 == 0 { a } else { b }, k * 10, k * 10, data)
+                .unwrap();
+        }
+        rec.finish().unwrap();
+        let (all, end) = read_all(&path);
+        assert_eq!((all.len() as u64, end), (n, ReadEnd::Complete));
+        (path, all)
+    }
+
+    #[test]
+    fn a_flipped_bit_costs_one_chunk_not_the_file() {
+        let (path, all) = chunky("flip.mcap", 200);
+        let full = std::fs::read(&path).unwrap();
+        let mut rng = 0x2545_f491_4f6c_dd1du64;
+        let mut partial = 0;
+        for _ in 0..60 {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            let bit = rng % (full.len() as u64 * 8);
+            let mut bytes = full.clone();
+            bytes[(bit / 8) as usize] ^= 1 << (bit % 8);
+            let mut r = Reader::from_bytes(bytes, "flipped.mcap").unwrap();
+            let got: Vec<_> = r.by_ref().map(|m| m.unwrap()).collect();
+            // What comes out is the original's messages, in order, unchanged (a subsequence).
+            let mut it = all.iter();
+            for m in &got {
+                assert!(
+                    it.any(|(t, l, d)| *t == m.channel.topic
+                        && *l == m.log_time_ns
+                        && *d == m.data),
+                    "bit {bit}: a message that was not recorded"
+                );
+            }
+            // At most the damaged chunk (10 or 11 messages) is lost, or the file's channel
+            // declarations if the bit hit them.
+            let d = r.damage();
+            if got.len() < all.len() {
+                partial += 1;
+                assert!(
+                    all.len() - got.len() <= 11 || d.orphaned_messages > 0,
+                    "bit {bit}: lost {} messages, damage {d:?}",
+                    all.len() - got.len()
+                );
+            }
+        }
+        assert!(partial > 0, "some flips hit message chunks");
+    }
+
+    #[test]
+    fn a_half_written_chunk_ends_the_read_cleanly_after_the_last_whole_one() {
+        // A chunk torn by a crash (its length is right but its bytes stop) behaves like a cut.
+        let (path, all) = chunky("torn.mcap", 100);
+        let full = std::fs::read(&path).unwrap();
+        for cut in (8..full.len()).step_by(131) {
+            let mut r = Reader::from_bytes(full[..cut].to_vec(), "torn.mcap").unwrap();
+            let got: Vec<_> = r.by_ref().map(|m| m.unwrap()).collect();
+            // Cut in the summary, after the data section closed: everything is there.
+            let whole = r.end() == &ReadEnd::Complete && got.len() == all.len();
+            assert!(whole || r.end() == &ReadEnd::Truncated, "cut at {cut}");
+            assert!(!r.damage().any(), "a cut is not damage: {:?}", r.damage());
+            for (m, want) in got.iter().zip(&all) {
+                assert_eq!(m.data, want.2);
+            }
+        }
+    }
+
+    #[test]
+    fn recover_writes_a_complete_file_with_everything_readable() {
+        let (path, all) = chunky("damaged.mcap", 100);
+        let full = std::fs::read(&path).unwrap();
+        let cut = tmp("damaged-cut.mcap");
+        std::fs::write(&cut, &full[..full.len() * 2 / 3]).unwrap();
+        let (before, end) = read_all(&cut);
+        assert_eq!(end, ReadEnd::Truncated);
+        let out = tmp("recovered.mcap");
+        let r = recover(&cut, &out).unwrap();
+        assert_eq!(r.messages, before.len() as u64);
+        assert!(!r.was_complete);
+        let (after, end) = read_all(&out);
+        assert_eq!((after, end), (before.clone(), ReadEnd::Complete));
+        assert!(before.len() > 10 && before.len() < all.len());
+    }
+
+    #[test]
+    fn a_quiet_recording_is_flushed_by_tick() {
+        let path = tmp("quiet.mcap");
+        let opts = RecorderOptions {
+            flush_interval_ns: 1_000,
+            reorder_window_ns: 100,
+            ..Default::default()
+        };
+        let mut rec = Recorder::create(&path, opts).unwrap();
+        let a = rec.add_channel(&channel("a")).unwrap();
+        rec.write(a, 10, 10, vec![1; 10]).unwrap();
+        rec.write(a, 20, 20, vec![2; 10]).unwrap();
+        // Without a tick both are still held (the reorder window, the open chunk).
+        let (seen, _) = read_all(&path);
+        assert!(seen.is_empty());
+        rec.tick(2_000).unwrap();
+        let (seen, end) = read_all(&path);
+        assert_eq!(
+            (seen.len(), end),
+            (2, ReadEnd::Truncated),
+            "on disk, before finish"
+        );
+        std::mem::forget(rec); // as a crash would: no finish, the buffers lost
+        assert_eq!(read_all(&path).0.len(), 2);
     }
 }
