@@ -23,7 +23,7 @@ pub struct RecordArgs {
     /// Topics to record (default: every topic, raw device traffic included).
     topics: Vec<String>,
     /// Stop after this many seconds.
-    #[arg(long)]
+    #[arg(long, value_parser = super::args::positive_f64)]
     duration_s: Option<f64>,
     /// Stop after this many messages in all.
     #[arg(long)]
@@ -58,9 +58,11 @@ pub fn record(global: &Global, args: RecordArgs) -> anyhow::Result<()> {
         taps.push((dynamic::subscriber(&bus, topic)?, channel));
     }
     let clock = MonotonicClock;
-    let end_ns = args
-        .duration_s
-        .map(|d| clock.now_ns() + (d.max(0.0) * 1e9) as u64);
+    let end_ns = args.duration_s.map(|d| {
+        clock
+            .now_ns()
+            .saturating_add((d * 1e9).min(u64::MAX as f64) as u64)
+    });
     let mut counts: BTreeMap<&'static str, u64> = BTreeMap::new();
     let mut total = 0u64;
     let mut last_cleanup_ns = clock.now_ns();
@@ -92,6 +94,8 @@ pub fn record(global: &Global, args: RecordArgs) -> anyhow::Result<()> {
             last_cleanup_ns = clock.now_ns();
             bus.cleanup_dead_nodes(); // publishers that died leave nothing behind
         }
+        // Quiet topics are on disk within the flush interval too (crash safety).
+        rec.tick(clock.now_ns())?;
         spinner.set_message(format!("{total} messages → {}", args.out.display()));
         spinner.tick();
         bus.wait(Duration::from_millis(1));
@@ -124,7 +128,7 @@ pub struct ReplayArgs {
     /// The recording.
     file: PathBuf,
     /// Speed relative to real time (2 = twice as fast); 0 = as fast as possible.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 1.0)]
     speed: f64,
     /// Replay only these topics (default: all in the file).
     #[arg(long = "topic")]
@@ -187,6 +191,7 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
             skipped += 1; // a channel that is not a bus topic (foreign data in the file)
             continue;
         };
+        check_schema(&args.file, &m.channel, name)?;
         if !only.is_empty() && !only.contains(&name) {
             continue;
         }
@@ -208,23 +213,33 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
         publisher.publish_wire(&m.data).with_context(|| {
             format!("{}: message {} of {topic}", args.file.display(), m.sequence)
         })?;
-        first_ns.get_or_insert(m.log_time_ns);
-        last_ns = m.log_time_ns;
+        first_ns = Some(first_ns.map_or(m.log_time_ns, |f: u64| f.min(m.log_time_ns)));
+        last_ns = last_ns.max(m.log_time_ns);
         *counts.entry(name.to_owned()).or_default() += 1;
         bar.set_position(replayer.reader().bytes_read());
     }
     bar.finish_and_clear();
     let truncated = replayer.reader().end() == &ReadEnd::Truncated;
+    let damage = replayer.reader().damage();
     if truncated {
         eprintln!(
             "warning: {} is cut short (a crash?); replayed up to its last complete chunk",
             args.file.display()
         );
     }
-    let span_s = first_ns.map_or(0.0, |f| (last_ns - f) as f64 * 1e-9);
+    if damage.any() {
+        eprintln!(
+            "warning: {} is damaged; skipped {} bad chunks, {} bad records, {} messages of lost channels",
+            args.file.display(),
+            damage.bad_chunks,
+            damage.bad_records,
+            damage.orphaned_messages
+        );
+    }
+    let span_s = first_ns.map_or(0.0, |f| last_ns.saturating_sub(f) as f64 * 1e-9);
     let out = json!({
         "file": args.file, "messages": counts.values().sum::<u64>(), "topics": counts,
-        "skipped": skipped, "span_s": span_s, "truncated": truncated,
+        "skipped": skipped, "span_s": span_s, "truncated": truncated, "damage": damage,
     });
     if args.json {
         print_json(&out)?;
@@ -253,9 +268,33 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
 pub struct InspectArgs {
     /// The recording.
     file: PathBuf,
+    /// Write a clean, indexed, finished copy of what can be read (after a crash, or from a
+    /// damaged file) to this path; the original is left as it is.
+    #[arg(long, value_name = "OUT.mcap")]
+    recover: Option<PathBuf>,
     /// Print one JSON object.
     #[arg(long)]
     json: bool,
+}
+
+/// Refuses a channel whose schema is not its topic's: replaying it would publish bytes laid out
+/// for another type.
+fn check_schema(
+    file: &std::path::Path,
+    channel: &agvloc_record::Channel,
+    topic: &'static str,
+) -> anyhow::Result<()> {
+    let want = dynamic::schema_name(topic)?;
+    let have = channel.schema.as_ref().map(|s| s.name.as_str());
+    anyhow::ensure!(
+        have == Some(want) && channel.message_encoding == dynamic::WIRE_ENCODING,
+        "{}: channel {topic} carries schema {:?} in encoding {:?}, but {topic} is {want:?} in {:?}",
+        file.display(),
+        have.unwrap_or("(none)"),
+        channel.message_encoding,
+        dynamic::WIRE_ENCODING
+    );
+    Ok(())
 }
 
 /// Runs `agvloc inspect`.
@@ -269,14 +308,43 @@ pub fn inspect(args: InspectArgs) -> anyhow::Result<()> {
         schema: String,
         encoding: String,
     }
+    if let Some(out) = &args.recover {
+        anyhow::ensure!(
+            out != &args.file,
+            "--recover must name a new file, not the recording itself"
+        );
+        let r = agvloc_record::recover(&args.file, out)?;
+        let j = json!({
+            "file": args.file, "out": out, "messages": r.messages,
+            "end": if r.was_complete { "complete" } else { "truncated" }, "damage": r.damage,
+        });
+        if args.json {
+            return print_json(&j);
+        }
+        println!(
+            "{}: {} messages recovered to {} ({})",
+            args.file.display(),
+            r.messages,
+            out.display(),
+            if r.was_complete {
+                "the original was complete"
+            } else {
+                "the original was cut short"
+            }
+        );
+        return Ok(());
+    }
     let mut reader = Reader::open(&args.file)?;
     let mut channels: BTreeMap<String, Tally> = BTreeMap::new();
+    let mut messages = 0u64;
     for m in reader.by_ref() {
         let m = m?;
+        messages += 1;
         let t = channels
             .entry(m.channel.topic.clone())
             .or_insert_with(|| Tally {
                 first_log_ns: m.log_time_ns,
+                last_log_ns: m.log_time_ns,
                 schema: m
                     .channel
                     .schema
@@ -288,19 +356,36 @@ pub fn inspect(args: InspectArgs) -> anyhow::Result<()> {
             });
         t.messages += 1;
         t.bytes += m.data.len() as u64;
-        t.last_log_ns = m.log_time_ns;
+        t.first_log_ns = t.first_log_ns.min(m.log_time_ns);
+        t.last_log_ns = t.last_log_ns.max(m.log_time_ns);
     }
     let end = match reader.end() {
         ReadEnd::Truncated => "truncated",
         _ => "complete",
     };
-    let out = json!({"file": args.file, "end": end, "channels": channels});
+    let damage = reader.damage();
+    let out = json!({
+        "file": args.file, "end": end, "messages": messages, "damage": damage,
+        "channels": channels,
+    });
     if args.json {
         return print_json(&out);
     }
-    println!("{} ({end})", args.file.display());
+    println!("{} ({end}, {messages} messages)", args.file.display());
+    if damage.any() {
+        println!(
+            "  damaged: {} bad chunks and {} bad records skipped ({} bytes), {} messages of lost channels",
+            damage.bad_chunks, damage.bad_records, damage.skipped_bytes, damage.orphaned_messages
+        );
+    }
+    if end == "truncated" {
+        println!(
+            "  cut short: `agvloc inspect {} --recover OUT.mcap` writes a clean copy",
+            args.file.display()
+        );
+    }
     for (topic, t) in &channels {
-        let span = (t.last_log_ns - t.first_log_ns) as f64 * 1e-9;
+        let span = t.last_log_ns.saturating_sub(t.first_log_ns) as f64 * 1e-9;
         println!(
             "  {topic:<16} {:>8} messages {:>12} bytes  {span:>9.3} s  {}",
             t.messages, t.bytes, t.schema
