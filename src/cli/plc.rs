@@ -37,10 +37,10 @@ pub struct MonitorArgs {
     #[arg(long)]
     geometry: Option<PathBuf>,
     /// Largest believable |steering angle|, degrees.
-    #[arg(long, default_value_t = 180.0)]
+    #[arg(value_parser = super::args::positive_f32, long, default_value_t = 180.0)]
     max_steer_deg: f32,
     /// Largest believable |wheel speed|, m/s.
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(value_parser = super::args::positive_f32, long, default_value_t = 5.0)]
     max_speed_mps: f32,
     /// Publish plc/wheels, odometry/twist and raw/plc on the bus (the PLC driver node).
     #[arg(long)]
@@ -129,10 +129,20 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
         let next = receiver.next(Duration::from_millis(100))?;
         if let Some(h) = health.as_mut() {
             let e = decoder.errors();
-            let errors = e.crc + e.magic + e.length + e.version + e.range + e.lost + e.duplicate;
+            let errors = e.crc
+                + e.magic
+                + e.length
+                + e.version
+                + e.range
+                + e.lost
+                + e.duplicate
+                + e.stale
+                + e.clock_frozen
+                + e.clock_drift;
+            // A PLC clock that is stopped or drifting is a fault of the link.
             h.tick(
                 clock.now_ns(),
-                true,
+                decoder.clock_fault().is_none(),
                 decoder.accepted(),
                 decoder.accepted(),
                 errors,
@@ -186,9 +196,14 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
         "crc": e.crc, "magic": e.magic, "length": e.length, "range": e.range,
         "lost": e.lost, "duplicate": e.duplicate, "reordered": e.reordered,
         "version": e.version, "restarts": e.restarts, "skipped_bytes": decoder.skipped_bytes(),
+        "stale": e.stale, "clock_frozen": e.clock_frozen, "clock_drift": e.clock_drift,
     });
+    let connections = receiver.connection_stats();
     if a.json {
-        print_json(&json!({"telegrams": listed, "errors": errors}))
+        print_json(&json!({
+            "telegrams": listed, "errors": errors, "connections": connections,
+            "clock_fault": decoder.clock_fault(),
+        }))
     } else {
         eprintln!("{} valid telegrams; errors {errors}", decoder.accepted());
         Ok(())

@@ -3,7 +3,7 @@
 
 use std::io::Read;
 use std::net::{SocketAddr, TcpListener, TcpStream, UdpSocket};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// Bytes as they arrived.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -40,6 +40,10 @@ pub trait Receiver: Send {
     /// Connections accepted so far (a stream receiver); a change means a new stream.
     fn connections(&self) -> u64 {
         0
+    }
+    /// What happened to a stream receiver's connections.
+    fn connection_stats(&self) -> ConnectionStats {
+        ConnectionStats::default()
     }
 }
 
@@ -126,15 +130,33 @@ impl Receiver for UdpReceiver {
     }
 }
 
-/// Telegrams over TCP: the PLC connects (TSEND_C as active partner) and streams; when the
-/// connection drops, the next connection is accepted.
+/// Counters of a stream receiver's connections.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ConnectionStats {
+    /// Connections accepted.
+    pub accepted: u64,
+    /// Connections dropped because a newer one arrived (a PLC that rebooted without closing).
+    pub superseded: u64,
+    /// Connections closed after [`TcpReceiver::idle_timeout`] without a byte.
+    pub idle_closed: u64,
+}
+
+/// Telegrams over TCP: the PLC connects (TSEND_C as active partner) and streams.
+///
+/// One connection is served at a time, and it is always the newest: a PLC that reboots opens a
+/// new connection while the old one may still look alive (no FIN was sent), and a client that
+/// connects and stays silent must not block the PLC. A connection silent for longer than the
+/// idle timeout is closed; TCP keepalive finds a peer that vanished.
 #[derive(Debug)]
 pub struct TcpReceiver {
     listener: TcpListener,
-    conn: Option<(TcpStream, SocketAddr)>,
-    /// Connections accepted so far.
-    pub connections: u64,
+    conn: Option<(TcpStream, SocketAddr, Instant)>,
+    idle_timeout: Duration,
+    stats: ConnectionStats,
 }
+
+/// The default idle timeout: ten PLC cycles.
+pub const TCP_IDLE_TIMEOUT: Duration = Duration::from_secs(1);
 
 impl TcpReceiver {
     /// Listens on `addr`.
@@ -144,8 +166,55 @@ impl TcpReceiver {
         Ok(Self {
             listener,
             conn: None,
-            connections: 0,
+            idle_timeout: TCP_IDLE_TIMEOUT,
+            stats: ConnectionStats::default(),
         })
+    }
+
+    /// Sets how long a connection may stay silent before it is closed.
+    pub fn with_idle_timeout(mut self, timeout: Duration) -> Self {
+        self.idle_timeout = timeout;
+        self
+    }
+
+    /// How long a connection may stay silent before it is closed.
+    pub fn idle_timeout(&self) -> Duration {
+        self.idle_timeout
+    }
+
+    /// Takes every connection waiting in the backlog; the newest is kept.
+    fn accept_pending(&mut self) -> std::io::Result<()> {
+        loop {
+            match self.listener.accept() {
+                Ok((s, from)) => {
+                    s.set_nonblocking(false)?;
+                    keepalive(&s);
+                    self.stats.accepted += 1;
+                    if let Some((_, old, _)) = self.conn.take() {
+                        self.stats.superseded += 1;
+                        tracing::warn!(%old, new = %from, "a newer PLC connection replaces the old one");
+                    } else {
+                        tracing::info!(%from, "PLC connected");
+                    }
+                    self.conn = Some((s, from, Instant::now()));
+                }
+                Err(e) if timed_out(&e) => return Ok(()),
+                Err(e) => return Err(e),
+            }
+        }
+    }
+}
+
+/// TCP keepalive after 1 s of silence, probing every second, given up after 3: a PLC that lost
+/// power is noticed within about 4 s even where the idle timeout is long. Best effort: a socket
+/// that refuses it still works.
+fn keepalive(s: &TcpStream) {
+    let k = socket2::TcpKeepalive::new()
+        .with_time(Duration::from_secs(1))
+        .with_interval(Duration::from_secs(1))
+        .with_retries(3);
+    if let Err(e) = socket2::SockRef::from(s).set_tcp_keepalive(&k) {
+        tracing::debug!(error = %e, "TCP keepalive not set");
     }
 }
 
@@ -154,25 +223,16 @@ impl Receiver for TcpReceiver {
         Framing::Stream
     }
     fn next(&mut self, timeout: Duration) -> std::io::Result<Option<Chunk>> {
-        if self.conn.is_none() {
-            match self.listener.accept() {
-                Ok((s, from)) => {
-                    s.set_nonblocking(false)?;
-                    self.connections += 1;
-                    tracing::info!(%from, "PLC connected");
-                    self.conn = Some((s, from));
-                }
-                Err(e) if timed_out(&e) => {
-                    std::thread::sleep(timeout.min(Duration::from_millis(5)));
-                    return Ok(None);
-                }
-                Err(e) => return Err(e),
-            }
-        }
-        let Some((stream, from)) = self.conn.as_mut() else {
+        self.accept_pending()?;
+        let idle_timeout = self.idle_timeout;
+        let Some((stream, from, last)) = self.conn.as_mut() else {
+            std::thread::sleep(timeout.min(Duration::from_millis(5)));
             return Ok(None);
         };
-        stream.set_read_timeout(Some(timeout.max(Duration::from_millis(1))))?;
+        // Short reads, so that a new connection waiting behind a silent one is taken soon.
+        stream.set_read_timeout(Some(
+            timeout.clamp(Duration::from_millis(1), Duration::from_millis(50)),
+        ))?;
         let mut buf = [0u8; 4096];
         match stream.read(&mut buf) {
             Ok(0) => {
@@ -180,12 +240,22 @@ impl Receiver for TcpReceiver {
                 self.conn = None;
                 Ok(None)
             }
-            Ok(n) => Ok(Some(Chunk {
-                bytes: buf[..n].to_vec(),
-                from: Some(*from),
-                t_rx_ns: None,
-            })),
-            Err(e) if timed_out(&e) => Ok(None),
+            Ok(n) => {
+                *last = Instant::now();
+                Ok(Some(Chunk {
+                    bytes: buf[..n].to_vec(),
+                    from: Some(*from),
+                    t_rx_ns: None,
+                }))
+            }
+            Err(e) if timed_out(&e) => {
+                if last.elapsed() > idle_timeout {
+                    tracing::warn!(from = %from, "PLC connection silent: closed");
+                    self.stats.idle_closed += 1;
+                    self.conn = None;
+                }
+                Ok(None)
+            }
             Err(e) => {
                 tracing::warn!(error = %e, "PLC connection failed");
                 self.conn = None;
@@ -197,7 +267,10 @@ impl Receiver for TcpReceiver {
         self.listener.local_addr().ok()
     }
     fn connections(&self) -> u64 {
-        self.connections
+        self.stats.accepted
+    }
+    fn connection_stats(&self) -> ConnectionStats {
+        self.stats
     }
 }
 
