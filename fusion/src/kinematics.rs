@@ -38,7 +38,35 @@ pub enum GeometryError {
     /// All wheels on one point or one line through the centre: ω is not observable.
     #[error("the wheels do not span the plane: ω cannot be observed from them")]
     Degenerate,
+    /// A wheel further from the control centre than any AGV is long.
+    #[error(
+        "wheel {wheel}: ({x_m} m, {y_m} m) is more than {max} m from the control centre; positions are in millimetres",
+        max = MAX_WHEEL_DISTANCE_M
+    )]
+    TooFar {
+        /// The wheel.
+        wheel: &'static str,
+        /// Its x, m.
+        x_m: f64,
+        /// Its y, m.
+        y_m: f64,
+    },
+    /// Every wheel within a few centimetres of the control centre: a file written in metres.
+    #[error(
+        "the wheels are at most {span_m} m from the control centre, less than {min} m: is the file in metres? positions are in millimetres (x_mm = 2830.0 for 2.83 m)",
+        min = MIN_WHEEL_SPAN_M
+    )]
+    TooSmall {
+        /// The largest distance of a wheel from the centre, m.
+        span_m: f64,
+    },
 }
+
+/// No wheel of a real AGV is further than this from its control centre (the agvloc AGV's are
+/// about 2.9 m): beyond it the geometry is a typo or a unit error.
+pub const MAX_WHEEL_DISTANCE_M: f64 = 50.0;
+/// Some wheel of a real AGV is further than this from its control centre.
+pub const MIN_WHEEL_SPAN_M: f64 = 0.1;
 
 impl Geometry {
     /// A geometry from four (x, y) positions in metres, FL, FR, RL, RR.
@@ -53,16 +81,31 @@ impl Geometry {
             if !x.is_finite() || !y.is_finite() {
                 return Err(GeometryError::NotFinite(NAMES[i]));
             }
+            if x.hypot(y) > MAX_WHEEL_DISTANCE_M {
+                return Err(GeometryError::TooFar {
+                    wheel: NAMES[i],
+                    x_m: x,
+                    y_m: y,
+                });
+            }
             wheels[i] = Wheel {
                 name: NAMES[i],
                 x_m: x,
                 y_m: y,
             };
         }
+        let span_m = wheels
+            .iter()
+            .map(|w| w.x_m.hypot(w.y_m))
+            .fold(0.0, f64::max);
+        if span_m < MIN_WHEEL_SPAN_M {
+            return Err(GeometryError::TooSmall { span_m });
+        }
         let g = Self { wheels };
         // AᵀA must be well conditioned; its determinant is 16·Σ(r_i²) − 4·(Σx)² − 4·(Σy)².
         let n = g.normal_matrix();
-        if n.determinant() < 1e-9 {
+        let det = n.determinant();
+        if !det.is_finite() || det < 1e-9 {
             return Err(GeometryError::Degenerate);
         }
         Ok(g)
@@ -262,6 +305,15 @@ mod tests {
             Geometry::new([(f64::NAN, 0.0), (1.0, 1.0), (1.0, -1.0), (-1.0, 0.0)]),
             Err(GeometryError::NotFinite("FL"))
         );
+        // A typo of 1e300 mm used to give NaN twists with no error.
+        let e = Geometry::new([(1e297, 0.8), (2.0, -0.8), (-2.0, 0.8), (-2.0, -0.8)]);
+        assert!(
+            matches!(e, Err(GeometryError::TooFar { wheel: "FL", .. })),
+            "{e:?}"
+        );
+        // An agv.toml in metres (x_mm = 2.0): 2 mm from the centre.
+        let e = Geometry::rectangle(0.004, 0.0016).unwrap_err();
+        assert!(e.to_string().contains("metres"), "{e}");
     }
 
     proptest! {

@@ -26,7 +26,7 @@ use std::time::{Duration, Instant};
 #[derive(Debug, clap::Args)]
 pub struct FusionArgs {
     /// Output rate of `fusion/pose`, Hz (at least 10; up to the IMU's rate is useful).
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(value_parser = super::args::positive_f64, long, default_value_t = 10.0)]
     rate_hz: f64,
     /// The camera's rotation centre on the AGV, forward and left of the control centre, mm
     /// (the control-centre calibration).
@@ -43,10 +43,10 @@ pub struct FusionArgs {
     calibration: Option<std::path::PathBuf>,
     /// The mount's vibration, position σ in mm, added to every vision covariance (measure it
     /// with the AGV standing: the spread of vision/pose beyond its own covariance).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 0.0)]
     vision_vibration_mm: f64,
     /// The mount's vibration, yaw σ in degrees, added likewise.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 0.0)]
     vision_vibration_deg: f64,
     /// How vision's errors are correlated in time: the SHARE (0..1) of a frame's variance that
     /// follows a Gauss–Markov process with time constant TAU_S (measure both with the AGV
@@ -107,8 +107,10 @@ fn row_major(m: &Matrix3<f64>) -> [f64; 9] {
 }
 
 /// The node message of an `odometry/twist` (none if the twist is flagged invalid).
+/// `None` for a twist flagged invalid or holding a NaN/∞ (from a publisher that did not check).
 pub fn twist_message(t_ns: u64, p: &OdometryTwist) -> Option<Message> {
-    (p.flags & TWIST_INVALID == 0).then_some(Message::Twist {
+    use agvloc_bus::wire::WireField;
+    (p.flags & TWIST_INVALID == 0 && p.is_finite()).then_some(Message::Twist {
         t_ns,
         twist: Twist {
             vx_mps: p.vx_mps,
@@ -230,6 +232,7 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
     let mut leds = 0u32;
     let mut published = 0u64;
     let mut skipped = 0u64;
+    let (mut invalid_imu, mut invalid_vision) = (0u64, 0u64);
     let mut last_input = Instant::now();
     let key = |h: &MsgHeader, rank: u8| (h.t_publish_ns, rank, h.seq);
     'run: while !stop_requested() && a.count.is_none_or(|c| published < c) {
@@ -243,6 +246,10 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
         }
         while let Some(m) = imu_sub.receive()? {
             got = true;
+            if !m.payload.yaw_rate_radps.is_finite() {
+                invalid_imu += 1;
+                continue;
+            }
             let msg = Message::YawRate {
                 t_ns: m.header.t_event_ns,
                 omega_radps: m.payload.yaw_rate_radps,
@@ -251,6 +258,10 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
         }
         while let Some(m) = vision_sub.receive()? {
             got = true;
+            if !agvloc_bus::wire::WireField::is_finite(&m.payload) {
+                invalid_vision += 1;
+                continue;
+            }
             let msg = vision_message(m.header.t_event_ns, &m.payload);
             held.push((key(&m.header, 2), msg, m.payload.leds_used));
         }
@@ -287,7 +298,7 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
             true,
             s.messages,
             s.outputs,
-            s.errors + skipped,
+            s.errors + skipped + invalid_imu + invalid_vision,
         )?;
         if !got {
             out.update_connections()?;
@@ -302,6 +313,8 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
             "poses": published,
             "errors": s.errors,
             "invalid_twists": skipped,
+            "invalid_imu": invalid_imu,
+            "invalid_vision": invalid_vision,
             "vision_rejected": e.rejected,
             "late": e.late,
             "duplicates": e.duplicates,

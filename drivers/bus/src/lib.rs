@@ -74,6 +74,15 @@ pub enum BusError {
         /// What iceoryx2 said.
         reason: String,
     },
+    /// A message holds a NaN or an infinity: it is not published (a consumer would take it as
+    /// a number), the publisher must flag the value invalid instead.
+    #[error("topic {topic}: not published: field {field} is not a finite number")]
+    NotFinite {
+        /// The topic.
+        topic: &'static str,
+        /// The first field found holding a NaN or ∞.
+        field: &'static str,
+    },
     /// A message could not be received.
     #[error("topic {topic}: receive failed: {reason}")]
     Receive {
@@ -392,6 +401,13 @@ impl<S: ServiceKind, T: Topic> Publisher<S, T> {
         header: MsgHeader,
         payload: &T::Payload,
     ) -> Result<(), BusError> {
+        use crate::wire::WireField;
+        if !payload.is_finite() {
+            return Err(BusError::NotFinite {
+                topic: T::NAME,
+                field: payload.first_non_finite().unwrap_or("?"),
+            });
+        }
         let err = |e: String| BusError::Publish {
             topic: T::NAME,
             reason: e,
@@ -484,6 +500,12 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
             reason,
         };
         T::check(&header, bytes.len()).map_err(bad)?;
+        if !crate::wire::WireField::is_finite(&header) {
+            return Err(BusError::NotFinite {
+                topic: T::NAME,
+                field: crate::wire::WireField::first_non_finite(&header).unwrap_or("?"),
+            });
+        }
         if bytes.len() > self.max_bytes {
             return Err(bad(format!(
                 "{} bytes exceed the publisher's capacity of {} bytes",

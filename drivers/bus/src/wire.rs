@@ -55,6 +55,15 @@ pub trait WireField: Sized {
     /// Reads a value from the front of `b`, advancing it. `at` is the offset of `b` in the
     /// whole message, for error messages.
     fn take(b: &mut &[u8], at: &mut usize, type_name: &'static str) -> Result<Self, WireError>;
+    /// Whether every floating-point number in the value is finite (no NaN, no ∞): what a
+    /// publisher checks before anything goes on the bus.
+    fn is_finite(&self) -> bool {
+        true
+    }
+    /// The name of the first field holding a NaN or ∞, if any (for the error).
+    fn first_non_finite(&self) -> Option<&'static str> {
+        None
+    }
     /// The description of a field of this type called `name`.
     fn spec(name: &'static str) -> FieldSpec {
         let mut format = String::new();
@@ -102,7 +111,29 @@ macro_rules! wire_primitive {
     )*};
 }
 
-wire_primitive!(u8 => "B", u16 => "H", u32 => "I", u64 => "Q", i32 => "i", i64 => "q", f32 => "f", f64 => "d");
+wire_primitive!(u8 => "B", u16 => "H", u32 => "I", u64 => "Q", i32 => "i", i64 => "q");
+
+macro_rules! wire_float {
+    ($($ty:ty => $code:literal),* $(,)?) => {$(
+        impl WireField for $ty {
+            const WIRE_LEN: usize = std::mem::size_of::<$ty>();
+            fn format(out: &mut String) {
+                out.push_str($code);
+            }
+            fn put(&self, out: &mut Vec<u8>) {
+                out.extend_from_slice(&self.to_le_bytes());
+            }
+            fn take(b: &mut &[u8], at: &mut usize, type_name: &'static str) -> Result<Self, WireError> {
+                Ok(<$ty>::from_le_bytes(take_bytes(b, at, type_name)?))
+            }
+            fn is_finite(&self) -> bool {
+                <$ty>::is_finite(*self)
+            }
+        }
+    )*};
+}
+
+wire_float!(f32 => "f", f64 => "d");
 
 impl<T: WireField + Copy + Default, const N: usize> WireField for [T; N] {
     const WIRE_LEN: usize = N * T::WIRE_LEN;
@@ -121,6 +152,9 @@ impl<T: WireField + Copy + Default, const N: usize> WireField for [T; N] {
         for v in self {
             v.put(out);
         }
+    }
+    fn is_finite(&self) -> bool {
+        self.iter().all(WireField::is_finite)
     }
     fn take(b: &mut &[u8], at: &mut usize, type_name: &'static str) -> Result<Self, WireError> {
         let mut a = [T::default(); N];
@@ -197,6 +231,20 @@ macro_rules! wire_struct {
             }
             fn put(&self, out: &mut Vec<u8>) {
                 $( $crate::wire::WireField::put(&self.$field, out); )*
+            }
+            fn is_finite(&self) -> bool {
+                true $( && $crate::wire::WireField::is_finite(&self.$field) )*
+            }
+            fn first_non_finite(&self) -> Option<&'static str> {
+                $(
+                    if !$crate::wire::WireField::is_finite(&self.$field) {
+                        return Some(
+                            $crate::wire::WireField::first_non_finite(&self.$field)
+                                .unwrap_or(stringify!($field)),
+                        );
+                    }
+                )*
+                None
             }
             fn take(
                 b: &mut &[u8],

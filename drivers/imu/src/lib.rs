@@ -57,6 +57,10 @@ pub struct ImuStats {
     pub reconfigured: u64,
 }
 
+/// StatusWord bit 1: the device's orientation filter is valid (cleared on `imu/sample` when the
+/// sample carries no orientation).
+pub const STATUS_FILTER_VALID: u32 = 1 << 1;
+
 /// One IMU measurement.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ImuReading {
@@ -75,15 +79,23 @@ pub struct ImuReading {
 }
 
 impl ImuReading {
-    /// The `imu/sample` payload.
+    /// The `imu/sample` payload. A sample without orientation (the device sends no Euler
+    /// angles) carries zeros there with the status word's "filter valid" bit cleared, never a
+    /// NaN: every number on the bus is finite.
     pub fn to_payload(&self) -> ImuSample {
+        let oriented = self.euler_deg.iter().all(|a| a.is_finite());
+        let angle = |deg: f64| if oriented { deg.to_radians() } else { 0.0 };
         ImuSample {
             yaw_rate_radps: self.yaw_rate_radps,
-            yaw_rad: self.euler_deg[2].to_radians(),
-            roll_rad: self.euler_deg[0].to_radians(),
-            pitch_rad: self.euler_deg[1].to_radians(),
+            yaw_rad: angle(self.euler_deg[2]),
+            roll_rad: angle(self.euler_deg[0]),
+            pitch_rad: angle(self.euler_deg[1]),
             counter: u32::from(self.counter),
-            status: self.status,
+            status: if oriented {
+                self.status
+            } else {
+                self.status & !STATUS_FILTER_VALID
+            },
         }
     }
 }
