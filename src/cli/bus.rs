@@ -36,7 +36,7 @@ pub enum BusCommand {
         /// The topic.
         topic: String,
         /// Measure over this many seconds.
-        #[arg(long, default_value_t = 5.0)]
+        #[arg(value_parser = super::args::positive_f64, long, default_value_t = 5.0)]
         duration_s: f64,
         /// Or stop after this many messages.
         #[arg(long)]

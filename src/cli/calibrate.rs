@@ -57,7 +57,7 @@ pub struct TargetArgs {
     #[arg(long, default_value = "T1")]
     name: String,
     /// Refuse the result if a ball misses by more than this, mm (a seat measured wrong).
-    #[arg(long, default_value_t = 0.2)]
+    #[arg(value_parser = super::args::positive_f64, long, default_value_t = 0.2)]
     max_residual_mm: f64,
     /// Where to write target.toml (the LEDs in the world frame).
     #[arg(long)]

@@ -80,10 +80,10 @@ pub struct PlatformArgs {
     #[arg(long, default_value_t = 1)]
     address: u8,
     /// Lower soft limit, degrees: nothing below it is ever commanded.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(value_parser = super::args::angle_deg, long, default_value_t = 0.0)]
     min_deg: f64,
     /// Upper soft limit, degrees.
-    #[arg(long, default_value_t = 359.99)]
+    #[arg(value_parser = super::args::angle_deg, long, default_value_t = 359.99)]
     max_deg: f64,
     /// The head does not acknowledge commands (default: detect it).
     #[arg(long)]
@@ -106,12 +106,13 @@ pub enum PlatformCommand {
     /// Move to an angle and wait until it is reached.
     Goto {
         /// Target angle, degrees.
+        #[arg(value_parser = super::args::angle_deg, allow_negative_numbers = true)]
         deg: f64,
         /// Give up after this many seconds.
-        #[arg(long, default_value_t = 30.0)]
+        #[arg(value_parser = super::args::positive_f64, long, default_value_t = 30.0)]
         timeout_s: f64,
         /// Reached when within this many degrees.
-        #[arg(long, default_value_t = 0.01)]
+        #[arg(value_parser = super::args::positive_f64, long, default_value_t = 0.01)]
         tolerance_deg: f64,
     },
     /// Sweep between the soft limits once (the target search), reporting the angle.
@@ -134,10 +135,10 @@ pub enum PlatformCommand {
         #[arg(long, requires = "publish")]
         track: bool,
         /// Camera focal length for tracking, pixels.
-        #[arg(long, default_value_t = 3826.0)]
+        #[arg(value_parser = super::args::positive_f64, long, default_value_t = 3826.0)]
         fx_px: f64,
         /// Camera principal point column for tracking, pixels.
-        #[arg(long, default_value_t = 1280.0)]
+        #[arg(value_parser = super::args::finite_f64, long, default_value_t = 1280.0)]
         cx_px: f64,
     },
 }

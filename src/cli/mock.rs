@@ -84,7 +84,7 @@ pub struct PlatformArgs {
     #[arg(long)]
     no_ack: bool,
     /// Speed of absolute moves, deg/s.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(value_parser = super::args::positive_f64, long, default_value_t = 30.0)]
     goto_speed_dps: f64,
 }
 
@@ -97,10 +97,10 @@ pub struct ImuArgs {
     #[arg(long)]
     measuring: bool,
     /// Output rate until configured otherwise, Hz.
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(value_parser = super::args::positive_f64, long, default_value_t = 60.0)]
     rate_hz: f64,
     /// Yaw rate the IMU measures, deg/s.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(value_parser = super::args::finite_f64, long, default_value_t = 0.0)]
     yaw_rate_dps: f64,
 }
 
@@ -114,7 +114,7 @@ pub struct PlcArgs {
     #[arg(long, default_value_t = 100)]
     count: u64,
     /// Telegrams per second (the PLC cycle is 100 ms: 10); 0 = as fast as possible.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(value_parser = super::args::positive_f64, long, default_value_t = 10.0)]
     rate_hz: f64,
     /// The vehicle's body twist: vx (m/s), vy (m/s), ω (deg/s).
     #[arg(long, default_value = "0.3,0,2", value_parser = parse_twist, conflicts_with = "path")]

@@ -1,5 +1,6 @@
 //! The subcommands: thin adapters from the command line to the libraries.
 
+pub mod args;
 pub mod bench;
 pub mod bus;
 pub mod calibrate;

@@ -52,7 +52,7 @@ pub struct SimArgs {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Seconds of the path to run (default: all of it; static: seconds per station).
-    #[arg(long)]
+    #[arg(long, value_parser = super::args::positive_f64)]
     duration: Option<f64>,
     /// How vision is simulated.
     #[arg(long, value_enum, default_value_t = VisionMode::Model)]

@@ -121,10 +121,10 @@ pub struct RenderArgs {
     #[arg(long, default_value_t = 0)]
     lamps: usize,
     /// Dust attenuation factor (1 clean, 0.5 half the light).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 1.0)]
     dust: f64,
     /// Vibration jitter of the whole image, σ in px.
-    #[arg(long, default_value_t = 0.1)]
+    #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 0.1)]
     jitter_px: f64,
     /// Print the truth (each LED's image centre, the spurious spots) as one JSON object.
     #[arg(long)]
@@ -208,7 +208,7 @@ pub struct LocateArgs {
     #[command(flatten)]
     setup: Setup,
     /// The platform's angle at the exposure, degrees.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(value_parser = super::args::angle_deg, long, default_value_t = 0.0)]
     platform_deg: f64,
     /// calibration.toml (`agvloc calibrate …`, docs/calibration.md): the rotation centre in the
     /// camera, the yaw offset and the vision correction (default: the camera centre, none).

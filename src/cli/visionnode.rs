@@ -27,7 +27,7 @@ pub struct VisionNodeArgs {
     #[arg(long)]
     calibration: Option<PathBuf>,
     /// The platform's angle step, degrees (its quantisation enters the yaw's variance).
-    #[arg(long, default_value_t = 0.01)]
+    #[arg(value_parser = super::args::positive_f64, long, default_value_t = 0.01)]
     platform_step_deg: f64,
     /// Stop after this many frames.
     #[arg(long)]
