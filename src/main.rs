@@ -64,7 +64,24 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    // `--json` promises one JSON object on stdout, also when the command fails.
+    let json = std::env::args_os().any(|a| a == "--json");
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) if json && e.use_stderr() => {
+            let detail = e.render().to_string();
+            let message = detail
+                .lines()
+                .next()
+                .unwrap_or_default()
+                .trim_start_matches("error: ")
+                .to_owned();
+            let j = serde_json::json!({"error": {"message": message, "usage": detail}});
+            let _ = std::io::Write::write_all(&mut std::io::stdout(), format!("{j}\n").as_bytes());
+            return ExitCode::from(2);
+        }
+        Err(e) => e.exit(),
+    };
     cli::init_logging(cli.global.verbose);
     cli::install_stop_handler();
     let result = match cli.command {
@@ -87,7 +104,13 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if cli::is_broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {
+            if json {
+                let j = cli::error_json(&e);
+                let _ =
+                    std::io::Write::write_all(&mut std::io::stdout(), format!("{j}\n").as_bytes());
+            }
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }

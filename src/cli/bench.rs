@@ -152,7 +152,7 @@ fn bench_fusion(a: FusionBenchArgs) -> anyhow::Result<()> {
     if a.json {
         print_json(&out)
     } else {
-        println!("{}", serde_json::to_string_pretty(&out)?);
+        outln!("{}", serde_json::to_string_pretty(&out)?);
         Ok(())
     }
 }
@@ -256,7 +256,7 @@ fn bench_bus(global: &Global, a: BusBenchArgs) -> anyhow::Result<()> {
     if a.json {
         print_json(&r)
     } else {
-        println!("{}", serde_json::to_string_pretty(&r)?);
+        outln!("{}", serde_json::to_string_pretty(&r)?);
         Ok(())
     }
 }
@@ -266,7 +266,7 @@ pub fn receiver(global: &Global, a: ReceiverArgs) -> anyhow::Result<()> {
     let bus = live_bus(global, "bench-receiver")?;
     let frames = bus.frame_subscriber()?;
     let poses = bus.subscriber::<VisionPoseTopic>()?;
-    println!("ready");
+    outln!("ready");
     let clock = MonotonicClock;
     let (mut frame_us, mut pose_us) = (Vec::new(), Vec::new());
     let mut checksum = 0u64;
@@ -294,6 +294,6 @@ pub fn receiver(global: &Global, a: ReceiverArgs) -> anyhow::Result<()> {
         "pose_us": percentiles(pose_us),
         "checksum": checksum,
     });
-    println!("{}", serde_json::to_string(&out)?);
+    outln!("{}", serde_json::to_string(&out)?);
     Ok(())
 }

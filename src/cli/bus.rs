@@ -72,10 +72,10 @@ fn list(global: &Global, json: bool) -> anyhow::Result<()> {
         return print_json(&json!({"domain": global.domain, "topics": topics}));
     }
     if topics.is_empty() {
-        println!("no topics in domain {:?}", global.domain);
+        outln!("no topics in domain {:?}", global.domain);
     }
     for t in topics {
-        println!("{:<16} {:<22} {} node(s)", t.name, t.payload_type, t.nodes);
+        outln!("{:<16} {:<22} {} node(s)", t.name, t.payload_type, t.nodes);
     }
     Ok(())
 }
@@ -116,9 +116,9 @@ fn echo(
         if json {
             all.push(value);
         } else if jsonl {
-            println!("{}", serde_json::to_string(&value)?);
+            outln!("{}", serde_json::to_string(&value)?);
         } else {
-            println!("{topic} {}", serde_json::to_string_pretty(&value)?);
+            outln!("{topic} {}", serde_json::to_string_pretty(&value)?);
         }
         n += 1;
         Ok(count.is_none_or(|c| n < c))
@@ -224,7 +224,7 @@ fn hz(
     if json {
         print_json(&out)
     } else {
-        println!("{}", serde_json::to_string_pretty(&out)?);
+        outln!("{}", serde_json::to_string_pretty(&out)?);
         Ok(())
     }
 }

@@ -184,9 +184,9 @@ fn target(a: TargetArgs) -> anyhow::Result<()> {
         }))
     } else {
         for (b, r) in balls.iter().zip(&p.residuals_m) {
-            println!("ball {:>6}: residual {:.3} mm", b.name, r * 1e3);
+            outln!("ball {:>6}: residual {:.3} mm", b.name, r * 1e3);
         }
-        println!(
+        outln!(
             "RMS {:.3} mm over {} balls; {} LEDs written to {}",
             p.rms_m * 1e3,
             balls.len(),
@@ -217,13 +217,13 @@ fn rotation_centre_cmd(a: RotationCentreArgs) -> anyhow::Result<()> {
         }))
     } else {
         for ((s, v), r) in stations.iter().zip(&f.residuals_m) {
-            println!(
+            outln!(
                 "station {s:>6}: {} views agree within {:.3} mm",
                 v.len(),
                 r * 1e3
             );
         }
-        println!(
+        outln!(
             "rotation centre in the camera: [{:.2}, {:.2}, {:.2}] mm (horizontal RMS {:.3} mm)",
             x[0],
             x[1],
@@ -231,13 +231,15 @@ fn rotation_centre_cmd(a: RotationCentreArgs) -> anyhow::Result<()> {
             f.rms_m * 1e3
         );
         if let Some(ax) = f.free_axis {
-            println!(
+            outln!(
                 "the platform's axis [{:.3}, {:.3}, {:.3}] is not fixed by panning: the point \
                  nearest the camera centre is taken",
-                ax[0], ax[1], ax[2]
+                ax[0],
+                ax[1],
+                ax[2]
             );
         }
-        println!("written to {}", a.out.display());
+        outln!("written to {}", a.out.display());
         Ok(())
     }
 }
@@ -307,25 +309,25 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
             .iter()
             .zip(f.residuals_m.iter().zip(&f.yaw_residuals_rad))
         {
-            print!(
+            out!(
                 "station {:>6}: residual {:+.3}, {:+.3} mm",
                 r.0,
                 e[0] * 1e3,
                 e[1] * 1e3
             );
             match y {
-                Some(y) => println!(", yaw {:+.4}°", y.to_degrees()),
-                None => println!(),
+                Some(y) => outln!(", yaw {:+.4}°", y.to_degrees()),
+                None => outln!(),
             }
         }
-        println!(
+        outln!(
             "rotation centre on the AGV: [{:.2}, {:.2}] mm (ρ_t {:.2} mm, θ_t {:.4}°)",
             b[0],
             b[1],
             rho * 1e3,
             theta.to_degrees()
         );
-        println!(
+        outln!(
             "yaw offset {:.5}°, range scale {:.6}, bearing offset {:.5}°; RMS {:.3} mm over {} stations",
             f.yaw_offset_rad.to_degrees(),
             f.correction.range_scale,
@@ -333,7 +335,7 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
             f.rms_m * 1e3,
             rows.len()
         );
-        println!("written to {}", a.out.display());
+        outln!("written to {}", a.out.display());
         Ok(())
     }
 }
@@ -399,7 +401,7 @@ fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
             "fusion_flags": flags,
         }))
     } else {
-        println!(
+        outln!(
             "{} frames, {:.1} ms apart: vision spreads {:.3} / {:.3} mm and {:.5}° (it reports {:.3} / {:.3} mm, {:.5}°)",
             f.frames,
             f.interval_s * 1e3,
@@ -415,12 +417,13 @@ fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
             .iter()
             .map(|v| format!("{v:.2}"))
             .collect();
-        println!("autocorrelation at lags 1..{}: {}", ac.len(), ac.join(" "));
-        println!(
+        outln!("autocorrelation at lags 1..{}: {}", ac.len(), ac.join(" "));
+        outln!(
             "correlated share {:.2}, time constant {:.3} s; for the fusion node:",
-            c.share, c.tau_s
+            c.share,
+            c.tau_s
         );
-        println!("  agvloc fusion {flags}");
+        outln!("  agvloc fusion {flags}");
         Ok(())
     }
 }

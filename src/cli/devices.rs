@@ -186,7 +186,7 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
             if a.json {
                 return print_json(&json!({"pan_deg": pan}));
             }
-            println!("pan {pan:.2}°");
+            outln!("pan {pan:.2}°");
         }
         PlatformCommand::Goto {
             deg,
@@ -210,7 +210,7 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
             if a.json {
                 return print_json(&json!({"target_deg": deg, "reached_deg": reached}));
             }
-            println!("reached {reached:.2}° (target {deg:.2}°)");
+            outln!("reached {reached:.2}° (target {deg:.2}°)");
         }
         PlatformCommand::Sweep { speed } => {
             let (min, max) = h.limits();
@@ -223,7 +223,7 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                     let pan = h.pan_deg()?;
                     samples.push(json!({"t_ns": clock.now_ns(), "pan_deg": pan}));
                     if !a.json {
-                        println!("{pan:.2}°");
+                        outln!("{pan:.2}°");
                     }
                     let beyond = if dir > 0 {
                         pan >= end - 1.0
@@ -339,7 +339,7 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                     if a.json {
                         readings.push(json!({"t_ns": t, "pan_deg": p}));
                     } else {
-                        println!("{p:.2}°");
+                        outln!("{p:.2}°");
                     }
                 }
                 std::thread::sleep(Duration::from_millis(100));
@@ -412,7 +412,7 @@ pub fn imu(global: &Global, a: ImuArgs) -> anyhow::Result<()> {
             if a.json {
                 return print_json(&json!({"device_id": id, "configured": !a.passive}));
             }
-            println!(
+            outln!(
                 "device id {}",
                 id.unwrap_or_else(|| "unknown (passive)".to_owned())
             );
@@ -453,7 +453,7 @@ pub fn imu(global: &Global, a: ImuArgs) -> anyhow::Result<()> {
                     if a.json {
                         samples.push(j);
                     } else {
-                        println!("{j}");
+                        outln!("{j}");
                     }
                     n += 1;
                     if count.is_some_and(|c| n >= c) {

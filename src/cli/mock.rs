@@ -58,7 +58,7 @@ impl SerialMockArgs {
         if self.json {
             print_json(&json!({"device": what, "port": dev.path()}))?;
         } else {
-            println!(
+            outln!(
                 "simulated {what} at {} (Ctrl-C stops it)",
                 dev.path().display()
             );

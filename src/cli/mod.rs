@@ -1,5 +1,22 @@
 //! The subcommands: thin adapters from the command line to the libraries.
 
+/// `println!` that returns an error instead of panicking when stdout is closed (`agvloc bus
+/// echo … | head -1`); `main` ends such a command quietly.
+macro_rules! outln {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout(), $($t)*).map_err(anyhow::Error::from)?
+    }};
+}
+
+/// `print!` that returns an error instead of panicking when stdout is closed.
+macro_rules! out {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        write!(std::io::stdout(), $($t)*).map_err(anyhow::Error::from)?
+    }};
+}
+
 pub mod args;
 pub mod bench;
 pub mod bus;
@@ -58,9 +75,12 @@ pub fn init_logging(verbose: u8) {
     };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    // Colours only for a person at a terminal, never escape codes in a log file or the journal.
+    use std::io::IsTerminal;
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
         .init();
     // iceoryx2 logs through its own logger: keep it quiet unless asked.
     agvloc_bus::set_iceoryx2_log_level(match verbose {
@@ -77,8 +97,25 @@ pub fn live_bus(global: &Global, name: &str) -> anyhow::Result<Bus<ipc::Service>
 
 /// Prints one JSON object on stdout.
 pub fn print_json(value: &serde_json::Value) -> anyhow::Result<()> {
-    println!("{}", serde_json::to_string(value)?);
+    outln!("{}", serde_json::to_string(value)?);
     Ok(())
+}
+
+/// Whether an error comes from stdout being closed (the reader of a pipe went away): not a
+/// failure of the command, which then ends quietly.
+pub fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
+/// The `--json` form of an error: one object `{"error": {"message", "causes"}}`.
+pub fn error_json(e: &anyhow::Error) -> serde_json::Value {
+    serde_json::json!({"error": {
+        "message": format!("{e:#}"),
+        "causes": e.chain().map(|c| c.to_string()).collect::<Vec<_>>(),
+    }})
 }
 
 /// Publishes a node's `health` once a second: `ok`, `degraded` once errors grow, `fault` when

@@ -187,7 +187,7 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
             if a.json {
                 listed.push(j);
             } else {
-                println!("{}", serde_json::to_string(&j)?);
+                outln!("{}", serde_json::to_string(&j)?);
             }
         }
     }

@@ -321,7 +321,7 @@ pub fn inspect(args: InspectArgs) -> anyhow::Result<()> {
         if args.json {
             return print_json(&j);
         }
-        println!(
+        outln!(
             "{}: {} messages recovered to {} ({})",
             args.file.display(),
             r.messages,
@@ -371,24 +371,26 @@ pub fn inspect(args: InspectArgs) -> anyhow::Result<()> {
     if args.json {
         return print_json(&out);
     }
-    println!("{} ({end}, {messages} messages)", args.file.display());
+    outln!("{} ({end}, {messages} messages)", args.file.display());
     if damage.any() {
-        println!(
+        outln!(
             "  damaged: {} bad chunks and {} bad records skipped ({} bytes), {} messages of lost channels",
             damage.bad_chunks, damage.bad_records, damage.skipped_bytes, damage.orphaned_messages
         );
     }
     if end == "truncated" {
-        println!(
+        outln!(
             "  cut short: `agvloc inspect {} --recover OUT.mcap` writes a clean copy",
             args.file.display()
         );
     }
     for (topic, t) in &channels {
         let span = t.last_log_ns.saturating_sub(t.first_log_ns) as f64 * 1e-9;
-        println!(
+        outln!(
             "  {topic:<16} {:>8} messages {:>12} bytes  {span:>9.3} s  {}",
-            t.messages, t.bytes, t.schema
+            t.messages,
+            t.bytes,
+            t.schema
         );
     }
     Ok(())

@@ -130,10 +130,10 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
             .collect::<Vec<_>>());
         print_json(&v)
     } else {
-        print!("{}", table(&report));
-        println!("runtime {runtime_s:.2} s");
+        out!("{}", table(&report));
+        outln!("runtime {runtime_s:.2} s");
         for p in written {
-            println!("wrote {}", p.display());
+            outln!("wrote {}", p.display());
         }
         Ok(())
     }

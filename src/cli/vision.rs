@@ -170,7 +170,7 @@ pub fn render_cmd(a: RenderArgs) -> anyhow::Result<()> {
     if a.json {
         print_json(&truth)
     } else {
-        println!(
+        outln!(
             "wrote {} ({}×{}): {} LEDs visible, {} spurious spots",
             a.out.display(),
             f.width,
@@ -336,21 +336,21 @@ pub fn locate_cmd(a: LocateArgs) -> anyhow::Result<()> {
         print_json(&v)
     } else {
         let cw = c.solution.pose.camera_centre();
-        println!(
+        outln!(
             "{} blobs, {} LEDs matched ({}), reprojection {:.3} px RMS",
             located.blobs.len(),
             c.pairs.len(),
             c.method.name(),
             c.solution.rms_px
         );
-        println!(
+        outln!(
             "camera at x {:.1} mm, y {:.1} mm, z {:.1} mm, optical axis yaw {:.4}°",
             cw[0] * 1e3,
             cw[1] * 1e3,
             cw[2] * 1e3,
             c.solution.pose.optical_axis_yaw().to_degrees()
         );
-        println!(
+        outln!(
             "rotation centre x {:.1} mm, y {:.1} mm, AGV yaw {:.4}° (σ {:.2} mm, {:.2} mm, {:.4}°)",
             rc[0] * 1e3,
             rc[1] * 1e3,
@@ -360,7 +360,7 @@ pub fn locate_cmd(a: LocateArgs) -> anyhow::Result<()> {
             cov[(2, 2)].sqrt().to_degrees()
         );
         for (i, r) in &c.rejected {
-            println!("LED {} not used: {r:?}", target.leds[*i].id);
+            outln!("LED {} not used: {r:?}", target.leds[*i].id);
         }
         Ok(())
     }
@@ -539,7 +539,7 @@ pub fn bench_vision(a: VisionBenchArgs) -> anyhow::Result<()> {
     if a.json {
         print_json(&v)
     } else {
-        println!(
+        outln!(
             "{w}×{h}, {} blobs, {} matched ({}); µs median (min–max) over {n}:",
             blobs.len(),
             c.pairs.len(),
@@ -557,7 +557,7 @@ pub fn bench_vision(a: VisionBenchArgs) -> anyhow::Result<()> {
             "locate_us",
             "node_tracked_frame_us",
         ] {
-            println!(
+            outln!(
                 "  {k:<22} {:>9.1}  ({:.1}–{:.1})",
                 v[k]["median"].as_f64().unwrap_or(0.0),
                 v[k]["min"].as_f64().unwrap_or(0.0),
