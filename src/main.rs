@@ -63,6 +63,20 @@ enum Command {
     BenchBusReceiver(cli::bench::ReceiverArgs),
 }
 
+impl Command {
+    /// Whether the command loops until it is stopped (and checks for the stop request).
+    fn runs_until_stopped(&self) -> bool {
+        !matches!(
+            self,
+            Command::Inspect(_)
+                | Command::Render(_)
+                | Command::Locate(_)
+                | Command::Calibrate(_)
+                | Command::Bench(_)
+        ) && !matches!(self, Command::Sim(a) if !a.realtime())
+    }
+}
+
 fn main() -> ExitCode {
     // `--json` promises one JSON object on stdout, also when the command fails.
     let json = std::env::args_os().any(|a| a == "--json");
@@ -83,7 +97,11 @@ fn main() -> ExitCode {
         Err(e) => e.exit(),
     };
     cli::init_logging(cli.global.verbose);
-    cli::install_stop_handler();
+    // Commands that run until stopped finish cleanly on Ctrl-C / SIGTERM (close the recording,
+    // print their summary); the others keep the default, so that a signal ends them at once.
+    if cli.command.runs_until_stopped() {
+        cli::install_stop_handler();
+    }
     let result = match cli.command {
         Command::Bus(c) => cli::bus::run(&cli.global, c),
         Command::Record(a) => cli::record::record(&cli.global, a),

@@ -518,3 +518,71 @@ fn the_vibration_is_measured_from_a_standstill_recording() {
     ]));
     assert!(e.contains("junk.mcap"), "{e}");
 }
+
+#[test]
+fn a_fit_its_readers_would_refuse_is_not_written_and_the_good_file_stays() {
+    // Yaw in radians instead of degrees used to exit 0 and write range_scale 1.92 (RMS
+    // 2086 mm), losing the good keys of the file.
+    let d = dir("refused");
+    let csv = d.join("stations.csv");
+    ok_json(&agvloc(&[
+        "sim",
+        "--seed",
+        "4",
+        "--duration",
+        "2",
+        "--write-stations",
+        s(&csv),
+        "--json",
+    ]));
+    let cal = d.join("calibration.toml");
+    ok_json(&agvloc(&[
+        "calibrate",
+        "control-centre",
+        "--stations",
+        s(&csv),
+        "--out",
+        s(&cal),
+        "--json",
+    ]));
+    let good = std::fs::read(&cal).unwrap();
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let yaw_cols: Vec<usize> = header
+        .iter()
+        .enumerate()
+        .filter(|(_, h)| h.ends_with("yaw_deg"))
+        .map(|(i, _)| i)
+        .collect();
+    assert!(!yaw_cols.is_empty(), "{header:?}");
+    let mut radians = vec![header.join(",")];
+    for l in lines {
+        let mut f: Vec<String> = l.split(',').map(str::to_owned).collect();
+        for &i in &yaw_cols {
+            if let Ok(v) = f[i].parse::<f64>() {
+                f[i] = format!("{}", v.to_radians());
+            }
+        }
+        radians.push(f.join(","));
+    }
+    let bad = d.join("radians.csv");
+    std::fs::write(&bad, radians.join("\n") + "\n").unwrap();
+    let out = agvloc(&[
+        "calibrate",
+        "control-centre",
+        "--stations",
+        s(&bad),
+        "--out",
+        s(&cal),
+        "--json",
+    ]);
+    assert!(!out.status.success(), "a nonsense fit must fail");
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("not written"), "{e}");
+    assert_eq!(
+        std::fs::read(&cal).unwrap(),
+        good,
+        "the good file is untouched"
+    );
+}

@@ -406,3 +406,40 @@ fn replay_refuses_a_channel_with_another_topics_schema() {
         "{e}"
     );
 }
+
+/// `bus list` used to show a `kill -9`'d publisher's topics until another process opened
+/// them: it cleans up dead nodes before listing now.
+#[test]
+fn bus_list_forgets_a_killed_publisher() {
+    let d = domain("deadlist");
+    let list = |d: &str| {
+        let out = run(&["--domain", d, "bus", "list", "--json"]);
+        assert!(out.status.success());
+        json_of(&out)["topics"].as_array().unwrap().len()
+    };
+    let mut sim = Agvloc::spawn(&d, &["sim", "--realtime"]);
+    wait_until("the simulation's topics are listed", || list(&d) > 0);
+    sim.child.kill().unwrap(); // SIGKILL: no chance to close its ports
+    sim.child.wait().unwrap();
+    assert_eq!(list(&d), 0, "a dead process's topics are not listed");
+}
+
+/// A command that does not loop used to ignore SIGTERM (the stop handler swallowed it) and run
+/// on for minutes; now the signal ends it.
+#[test]
+fn sigterm_ends_a_long_computation() {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_agvloc"))
+        .args(["sim", "--duration", "100000", "--json"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let watchdog = common::Watchdog::guard(child.id());
+    let _ = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status();
+    let status = child.wait().unwrap();
+    watchdog.disarm();
+    use std::os::unix::process::ExitStatusExt;
+    assert_eq!(status.signal(), Some(15), "ended by the signal: {status:?}");
+}

@@ -185,16 +185,31 @@ pub fn camera_toml(c: &Camera) -> String {
 /// are an error, so that a misspelt unit does not pass silently). `path` names it in errors,
 /// with the line.
 pub fn parse_csv<T: DeserializeOwned>(text: &str, path: &str) -> Result<Vec<T>, FileError> {
+    Ok(parse_csv_lines(text, path)?
+        .into_iter()
+        .map(|(_, r)| r)
+        .collect())
+}
+
+/// [`parse_csv`], each row with the line of the file it came from.
+pub fn parse_csv_lines<T: DeserializeOwned>(
+    text: &str,
+    path: &str,
+) -> Result<Vec<(usize, T)>, FileError> {
     let mut reader = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
         .comment(Some(b'#'))
         .from_reader(text.as_bytes());
     let mut rows = Vec::new();
-    for r in reader.deserialize() {
+    let mut records = reader.deserialize();
+    loop {
+        let line_of = |p: Option<&csv::Position>| {
+            p.map_or(1, |p| usize::try_from(p.line()).unwrap_or(usize::MAX))
+        };
+        let Some(r) = records.next() else { break };
+        let at = line_of(Some(records.reader().position()));
         let row: T = r.map_err(|e| {
-            let line = e
-                .position()
-                .map_or(1, |p| usize::try_from(p.line()).unwrap_or(usize::MAX));
+            let line = line_of(e.position());
             let message = match e.kind() {
                 csv::ErrorKind::Deserialize { err, .. } => match err.field() {
                     Some(k) => format!("column {}: {}", k + 1, err.kind()),
@@ -208,7 +223,7 @@ pub fn parse_csv<T: DeserializeOwned>(text: &str, path: &str) -> Result<Vec<T>, 
                 message,
             }
         })?;
-        rows.push(row);
+        rows.push((at.saturating_sub(1).max(2), row));
     }
     if rows.is_empty() {
         return Err(FileError::Content {
@@ -273,14 +288,31 @@ pub struct Ball {
 
 /// Ball seats: CSV `ball,cmm_x_mm,cmm_y_mm,cmm_z_mm,world_x_mm,world_y_mm,world_z_mm`.
 pub fn parse_balls_csv(text: &str, path: &str) -> Result<Vec<Ball>, FileError> {
-    Ok(parse_csv::<BallRow>(text, path)?
+    parse_csv_lines::<BallRow>(text, path)?
         .into_iter()
-        .map(|b| Ball {
-            name: b.ball,
-            cmm_m: Vector3::new(b.cmm_x_mm, b.cmm_y_mm, b.cmm_z_mm) * 1e-3,
-            world_m: Vector3::new(b.world_x_mm, b.world_y_mm, b.world_z_mm) * 1e-3,
+        .map(|(line, b)| {
+            let v = [
+                b.cmm_x_mm,
+                b.cmm_y_mm,
+                b.cmm_z_mm,
+                b.world_x_mm,
+                b.world_y_mm,
+                b.world_z_mm,
+            ];
+            if !v.iter().all(|x| x.is_finite() && x.abs() < 1e9) {
+                return Err(FileError::Syntax {
+                    path: path.to_owned(),
+                    line,
+                    message: format!("ball {}: a coordinate is not a finite number of mm", b.ball),
+                });
+            }
+            Ok(Ball {
+                name: b.ball,
+                cmm_m: Vector3::new(b.cmm_x_mm, b.cmm_y_mm, b.cmm_z_mm) * 1e-3,
+                world_m: Vector3::new(b.world_x_mm, b.world_y_mm, b.world_z_mm) * 1e-3,
+            })
         })
-        .collect())
+        .collect()
 }
 
 #[derive(Debug, serde::Deserialize)]
@@ -420,24 +452,30 @@ pub fn parse_calibration(text: &str, path: &str) -> Result<CalibrationFile, File
         path: path.to_owned(),
         message,
     };
-    let finite = |name: &str, v: &[f64]| {
-        if v.iter().all(|x| x.is_finite()) {
-            Ok(())
-        } else {
+    // Finite and of a physical size: the rotation centre lies within a metre or two of the
+    // camera, the AGV is 5.7 m long; anything far beyond is a unit error or a broken fit.
+    let finite = |name: &str, v: &[f64], limit: f64| {
+        if !v.iter().all(|x| x.is_finite()) {
             Err(bad(format!("{name} has a value that is not a number")))
+        } else if v.iter().any(|x| x.abs() > limit) {
+            Err(bad(format!(
+                "{name} = {v:?}: beyond ±{limit} is not a calibration of this hardware"
+            )))
+        } else {
+            Ok(())
         }
     };
     let mut f = CalibrationFile::default();
     if let Some(v) = k.rotation_centre_cam_mm {
-        finite("rotation_centre_cam_mm", &v)?;
+        finite("rotation_centre_cam_mm", &v, 5_000.0)?;
         f.vision.rotation_centre_cam_m = Vector3::from(v) * 1e-3;
     }
     if let Some(v) = k.yaw_offset_deg {
-        finite("yaw_offset_deg", &[v])?;
+        finite("yaw_offset_deg", &[v], 360.0)?;
         f.vision.yaw_offset_rad = v.to_radians();
     }
     if let Some(v) = k.rotation_centre_body_mm {
-        finite("rotation_centre_body_mm", &v)?;
+        finite("rotation_centre_body_mm", &v, 20_000.0)?;
         f.rotation_centre_body_m = Some(nalgebra::Vector2::from(v) * 1e-3);
     }
     if let Some(v) = k.range_scale {
@@ -497,6 +535,19 @@ pub fn calibration_toml(c: &CalibrationFile) -> String {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn a_nan_in_a_ball_names_the_ball_and_its_line() {
+        let text = "ball,cmm_x_mm,cmm_y_mm,cmm_z_mm,world_x_mm,world_y_mm,world_z_mm\n\
+                    B0,0,0,0,1,1,1\n\
+                    B1,NaN,0,0,1,1,1\n";
+        let e = parse_balls_csv(text, "balls.csv").unwrap_err().to_string();
+        assert!(
+            e.starts_with("balls.csv:3:") && e.contains("ball B1"),
+            "{e}"
+        );
+    }
+
     use super::*;
 
     #[test]
@@ -592,6 +643,13 @@ mod tests {
         assert_eq!(
             parse_calibration("", "c.toml").unwrap(),
             CalibrationFile::default()
+        );
+        let e = parse_calibration("rotation_centre_cam_mm = [1e300, 0.0, 0.0]\n", "c.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("rotation_centre_cam_mm") && e.contains("beyond"),
+            "{e}"
         );
         let e = parse_calibration("range_scale = 1.5\n", "c.toml").unwrap_err();
         assert!(

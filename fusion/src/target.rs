@@ -4,6 +4,10 @@
 
 use nalgebra::{Matrix3, SymmetricEigen, Vector2, Vector3};
 
+/// The most LEDs a target may have (agvloc's has 16; a 20 000-LED file once ran for 11 minutes
+/// in the correspondence search).
+pub const MAX_LEDS: usize = 64;
+
 /// One LED.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Led {
@@ -19,6 +23,12 @@ pub enum TargetError {
     /// Fewer than 6 LEDs (a pose needs 6).
     #[error("{0} LEDs: a target needs at least 6")]
     TooFew(usize),
+    /// More LEDs than any target has: the correspondence search grows with their number.
+    #[error("{0} LEDs: a target has at most {max}", max = MAX_LEDS)]
+    TooMany(usize),
+    /// An LED further than a kilometre from the world origin: a unit error.
+    #[error("LED {0} is more than 1 km from the origin: coordinates are in millimetres")]
+    TooFar(u32),
     /// Two LEDs share an id.
     #[error("LED id {0} appears twice")]
     DuplicateId(u32),
@@ -53,9 +63,15 @@ impl Target {
         if leds.len() < 6 {
             return Err(TargetError::TooFew(leds.len()));
         }
+        if leds.len() > MAX_LEDS {
+            return Err(TargetError::TooMany(leds.len()));
+        }
         for (i, l) in leds.iter().enumerate() {
             if !l.position_m.iter().all(|v| v.is_finite()) {
                 return Err(TargetError::NotFinite(l.id));
+            }
+            if l.position_m.norm() > 1000.0 {
+                return Err(TargetError::TooFar(l.id));
             }
             if leds[..i].iter().any(|o| o.id == l.id) {
                 return Err(TargetError::DuplicateId(l.id));

@@ -67,6 +67,9 @@ pub fn run(global: &Global, cmd: BusCommand) -> anyhow::Result<()> {
 }
 
 fn list(global: &Global, json: bool) -> anyhow::Result<()> {
+    // Processes that died (kill -9) leave their ports behind until a node cleans them up:
+    // clean up first, so that only live topics are listed.
+    live_bus(global, "lister")?.cleanup_dead_nodes();
     let topics = Bus::<ipc::Service>::list(&global.domain)?;
     if json {
         return print_json(&json!({"domain": global.domain, "topics": topics}));

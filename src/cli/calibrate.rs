@@ -128,12 +128,39 @@ pub fn run(c: CalibrateCommand) -> anyhow::Result<()> {
     }
 }
 
-/// Writes `text` to `path` through a temporary file, so that a failure never leaves half a file.
-fn write_atomic(path: &Path, text: &str) -> anyhow::Result<()> {
-    let tmp = path.with_extension("toml.tmp");
-    std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+/// Writes `text` to `path` only if `check` (the file's own reader) accepts it, through a
+/// temporary file in the same folder that is synced and then renamed over `path`: a refused
+/// result, a crash or a full disk never destroys the good file that was there.
+fn write_checked<T>(
+    path: &Path,
+    text: &str,
+    check: impl Fn(&str, &str) -> Result<T, files::FileError>,
+) -> anyhow::Result<()> {
+    use std::io::Write as _;
+    let name = path.display().to_string();
+    check(text, &name)
+        .map_err(|e| anyhow::anyhow!("not written, its readers would refuse it: {e}"))?;
+    let file_name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".to_owned());
+    let tmp = path.with_file_name(format!(".{file_name}.{}.tmp", std::process::id()));
+    let result = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(text.as_bytes())?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result.with_context(|| format!("cannot write {name}"))
 }
+
+/// The largest RMS residual a control-centre fit may leave and still be written: the
+/// procedure's stations agree within a few millimetres; metres of residual mean wrong units
+/// (yaw in radians, positions in metres) or mixed-up columns.
+const MAX_CONTROL_RMS_MM: f64 = 50.0;
 
 /// The existing calibration.toml at `path`, or the neutral one if there is none.
 fn existing(path: &Path) -> anyhow::Result<CalibrationFile> {
@@ -169,7 +196,7 @@ fn target(a: TargetArgs) -> anyhow::Result<()> {
         .collect();
     let t = Target::new(a.name.clone(), placed)
         .map_err(|e| anyhow::anyhow!("{}: {e}", a.leds.display()))?;
-    write_atomic(&a.out, &files::target_toml(&t))?;
+    write_checked(&a.out, &files::target_toml(&t), files::parse_target)?;
     let (roll, pitch, yaw) = p.transform.r.euler_angles();
     if a.json {
         print_json(&json!({
@@ -203,7 +230,11 @@ fn rotation_centre_cmd(a: RotationCentreArgs) -> anyhow::Result<()> {
     let f = rotation_centre(&poses).map_err(|e| anyhow::anyhow!("{}: {e}", a.views.display()))?;
     let mut cal = existing(&a.out)?;
     cal.vision.rotation_centre_cam_m = f.rotation_centre_cam_m;
-    write_atomic(&a.out, &files::calibration_toml(&cal))?;
+    write_checked(
+        &a.out,
+        &files::calibration_toml(&cal),
+        files::parse_calibration,
+    )?;
     let x = f.rotation_centre_cam_m * 1e3;
     if a.json {
         print_json(&json!({
@@ -271,7 +302,20 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
     cal.vision.yaw_offset_rad = f.yaw_offset_rad;
     cal.vision.correction = f.correction;
     cal.rotation_centre_body_m = Some(f.mounting.rotation_centre_body_m);
-    write_atomic(&a.out, &files::calibration_toml(&cal))?;
+    if !(f.rms_m * 1e3 <= MAX_CONTROL_RMS_MM) {
+        bail!(
+            "{}: the fit leaves {:.1} mm RMS (limit {MAX_CONTROL_RMS_MM} mm): check the units of \
+             the columns (yaw in degrees, positions in millimetres); {} not written",
+            a.stations.display(),
+            f.rms_m * 1e3,
+            a.out.display()
+        );
+    }
+    write_checked(
+        &a.out,
+        &files::calibration_toml(&cal),
+        files::parse_calibration,
+    )?;
     if let Some(p) = &a.plot {
         let points: Vec<_> = rows
             .iter()

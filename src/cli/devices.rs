@@ -318,7 +318,7 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                         h.link().connected(),
                         s.positions,
                         n,
-                        s.timeouts + s.checksum_errors,
+                        s.timeouts + s.invalid_replies + s.checksum_errors,
                     )?;
                 }
                 if let (Some(p), Some(pub_)) = (pan, publisher.as_mut()) {
@@ -348,7 +348,7 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
             if a.json {
                 return print_json(&json!({
                     "readings": readings,
-                    "errors": {"timeouts": s.timeouts, "checksum": s.checksum_errors, "skipped_bytes": s.skipped_bytes},
+                    "errors": {"timeouts": s.timeouts, "invalid_replies": s.invalid_replies, "checksum": s.checksum_errors, "skipped_bytes": s.skipped_bytes},
                     "link": {"disconnects": h.link().stats().disconnects, "reconnects": h.link().stats().reconnects},
                 }));
             }

@@ -79,6 +79,13 @@ pub struct SimArgs {
     realtime: bool,
 }
 
+impl SimArgs {
+    /// Whether this is `sim --realtime` (a node that runs until stopped).
+    pub fn realtime(&self) -> bool {
+        self.realtime
+    }
+}
+
 /// Runs `agvloc sim`.
 pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
     if let Some(d) = a.duration {

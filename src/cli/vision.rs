@@ -235,6 +235,21 @@ pub enum Frame {
 
 /// Reads a PNG (or other format the `image` crate reads) as a camera frame.
 pub fn read_frame(path: &Path, camera: &Camera) -> anyhow::Result<Frame> {
+    // The size first, from the header: a frame larger than the camera's is refused before a
+    // byte of it is decoded (a crafted PNG may claim gigapixels).
+    let (w, h) = image::io::Reader::open(path)
+        .and_then(|r| r.with_guessed_format())
+        .map_err(image::ImageError::IoError)
+        .and_then(|r| r.into_dimensions())
+        .with_context(|| format!("cannot read the image {}", path.display()))?;
+    if (w, h) != (camera.width, camera.height) {
+        bail!(
+            "{} is {w}×{h}, but the camera is {}×{}",
+            path.display(),
+            camera.width,
+            camera.height
+        );
+    }
     let img =
         image::open(path).with_context(|| format!("cannot read the image {}", path.display()))?;
     let (w, h) = (img.width() as usize, img.height() as usize);

@@ -22,6 +22,16 @@ pub enum PlatformError {
         /// The timeout.
         timeout_ms: u64,
     },
+    /// The head answered, but not with anything usable.
+    #[error("{port}: invalid reply to {what}: {reason}")]
+    InvalidReply {
+        /// The port.
+        port: String,
+        /// The command.
+        what: &'static str,
+        /// What was wrong.
+        reason: String,
+    },
     /// A move beyond the soft limits was refused before anything was sent.
     #[error("pan {requested_deg:.2}° is outside the soft limits [{min_deg:.2}°, {max_deg:.2}°]")]
     Limit {
@@ -51,6 +61,9 @@ pub struct PlatformStats {
     pub acks: u64,
     /// Replies that did not come in time.
     pub timeouts: u64,
+    /// Replies that came, checksum right, but with an angle outside 0–359.99° (360.00°,
+    /// 655.35°): the head's answer is wrong, not late.
+    pub invalid_replies: u64,
     /// Reply candidates with a bad checksum.
     pub checksum_errors: u64,
     /// Bytes skipped while looking for a reply.
@@ -244,12 +257,23 @@ impl<L: Link> PanHead for PelcoHead<L> {
                 self.stats.positions += 1;
                 Ok(f64::from(hundredths) / 100.0)
             }
-            _ => {
-                self.stats.timeouts += 1;
-                Err(PlatformError::Timeout {
+            Some(Reply::Position { hundredths, .. }) => {
+                self.stats.invalid_replies += 1;
+                Err(PlatformError::InvalidReply {
                     port: self.link.describe(),
-                    what: "pan query (reply out of range)",
-                    timeout_ms: self.settings.reply_timeout.as_millis() as u64,
+                    what: "pan query",
+                    reason: format!(
+                        "angle {:.2}° is outside 0–359.99°",
+                        f64::from(hundredths) / 100.0
+                    ),
+                })
+            }
+            _ => {
+                self.stats.invalid_replies += 1;
+                Err(PlatformError::InvalidReply {
+                    port: self.link.describe(),
+                    what: "pan query",
+                    reason: "the reply is not a pan position".to_owned(),
                 })
             }
         }
@@ -391,6 +415,31 @@ mod tests {
         assert_eq!(h.stats().timeouts, 3, "three misses, then it stops waiting");
         h.settings.reply_timeout = Duration::from_secs(5);
         assert_eq!(h.pan_deg().unwrap(), 45.0);
+        drop(h);
+        sim.join().unwrap();
+    }
+
+    #[test]
+    fn an_angle_out_of_range_is_an_invalid_reply_not_a_timeout() {
+        // A head answering 360.00° and 655.35°: well-formed, checksum right, angle impossible.
+        let (a, mut b) = MemoryLink::pair();
+        let sim = std::thread::spawn(move || {
+            let mut buf = [0u8; 64];
+            for hundredths in [36_000u16, 65_535] {
+                // Wait for the query, then answer it.
+                while b.read(&mut buf, Duration::from_millis(20)).unwrap_or(0) == 0 {}
+                let [hi, lo] = hundredths.to_be_bytes();
+                let cks = (1u16 + 0x59 + u16::from(hi) + u16::from(lo)) as u8;
+                b.write_all(&[0xFF, 0x01, 0x00, 0x59, hi, lo, cks]).unwrap();
+            }
+            b
+        });
+        let mut h = PelcoHead::new(a, generous());
+        for _ in 0..2 {
+            let e = h.pan_deg().unwrap_err();
+            assert!(matches!(e, PlatformError::InvalidReply { .. }), "{e}");
+        }
+        assert_eq!((h.stats().invalid_replies, h.stats().timeouts), (2, 0));
         drop(h);
         sim.join().unwrap();
     }
