@@ -114,7 +114,7 @@ pub struct PlcArgs {
     #[arg(long, default_value_t = 100)]
     count: u64,
     /// Telegrams per second (the PLC cycle is 100 ms: 10); 0 = as fast as possible.
-    #[arg(value_parser = super::args::positive_f64, long, default_value_t = 10.0)]
+    #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 10.0)]
     rate_hz: f64,
     /// The vehicle's body twist: vx (m/s), vy (m/s), ω (deg/s).
     #[arg(long, default_value = "0.3,0,2", value_parser = parse_twist, conflicts_with = "path")]

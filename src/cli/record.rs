@@ -137,7 +137,9 @@ pub struct ReplayArgs {
     #[arg(long)]
     wait_for_subscribers: bool,
     /// After the last message, keep the topics open until Ctrl-C: a subscriber can take a
-    /// message only while its publisher lives, so a slow consumer gets everything.
+    /// message only while its publisher lives. It does not slow the replay down to a slow
+    /// consumer: one that falls more than its buffer behind (at --speed 0) loses its oldest
+    /// messages, and the sequence numbers show the gap.
     #[arg(long)]
     hold: bool,
     /// Print a JSON summary on stdout at the end.

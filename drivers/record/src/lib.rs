@@ -620,9 +620,8 @@ impl Reader {
         self.pos += RECORD_PREFIX + len;
         match opcode {
             op::CHUNK => {
-                if self.chunk(opcode, len, &body).is_err() {
-                    self.damage.bad_chunks += 1;
-                }
+                let bad = self.chunk(opcode, len, &body).is_err();
+                self.damage.bad_chunks += u64::from(bad);
             }
             op::SCHEMA | op::CHANNEL | op::MESSAGE => match mcap::parse_record(opcode, &body) {
                 Ok(r) => self.record(r),
