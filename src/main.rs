@@ -129,7 +129,10 @@ fn main() -> ExitCode {
                 let _ =
                     std::io::Write::write_all(&mut std::io::stdout(), format!("{j}\n").as_bytes());
             }
-            eprintln!("error: {e:#}");
+            let _ = std::io::Write::write_all(
+                &mut std::io::stderr(),
+                format!("error: {e:#}\n").as_bytes(),
+            );
             ExitCode::FAILURE
         }
     }

@@ -81,6 +81,9 @@ pub fn init_logging(verbose: u8) {
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal())
+        // A closed stderr must not end the program: tracing's own complaint about it would
+        // go to that same stderr, through a panicking `eprintln!`.
+        .log_internal_errors(false)
         .init();
     // iceoryx2 logs through its own logger: keep it quiet unless asked.
     agvloc_bus::set_iceoryx2_log_level(match verbose {

@@ -136,7 +136,6 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
                 + e.range
                 + e.lost
                 + e.duplicate
-                + e.stale
                 + e.clock_frozen
                 + e.clock_drift;
             // A PLC clock that is stopped or drifting is a fault of the link.
@@ -196,7 +195,7 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
         "crc": e.crc, "magic": e.magic, "length": e.length, "range": e.range,
         "lost": e.lost, "duplicate": e.duplicate, "reordered": e.reordered,
         "version": e.version, "restarts": e.restarts, "skipped_bytes": decoder.skipped_bytes(),
-        "stale": e.stale, "clock_frozen": e.clock_frozen, "clock_drift": e.clock_drift,
+        "backlog": e.backlog, "clock_frozen": e.clock_frozen, "clock_drift": e.clock_drift,
     });
     let connections = receiver.connection_stats();
     if a.json {

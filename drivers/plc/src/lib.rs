@@ -34,9 +34,10 @@ pub struct PlcErrors {
     pub reordered: u64,
     /// Sequence restarts (a PLC reboot).
     pub restarts: u64,
-    /// Telegrams that arrived long after they were sent (a TCP backlog released at once): not
-    /// accepted, since their reception time says nothing about when they were measured.
-    pub stale: u64,
+    /// Telegrams that arrived in one read more than [`STALE_MS`] (PLC time) behind the newest of
+    /// that read: a TCP backlog released at once. They are accepted, stamped back by their
+    /// distance from the newest, never with the read's reception time.
+    pub backlog: u64,
     /// Episodes of a PLC clock that stopped advancing while telegrams kept coming.
     pub clock_frozen: u64,
     /// Episodes of a PLC clock running at a rate off the host's by more than
@@ -44,8 +45,8 @@ pub struct PlcErrors {
     pub clock_drift: u64,
 }
 
-/// A telegram older than this (PLC time) than the newest telegram of the same TCP read is a
-/// backlog: it is not accepted as a fresh measurement.
+/// A telegram older than this (PLC time) than the newest telegram of the same TCP read was
+/// part of a backlog (counted as such).
 pub const STALE_MS: u32 = 250;
 /// A PLC clock whose rate differs from the host's by more than this (over
 /// [`CLOCK_WINDOW_NS`]) is faulty: 2 %, where a real PLC's oscillator is off by ppm and
@@ -207,12 +208,7 @@ impl PlcDecoder {
         }
     }
 
-    fn accept(
-        &mut self,
-        r: Result<Telegram, TelegramError>,
-        t_rx_ns: u64,
-        stale: bool,
-    ) -> Option<Accepted> {
+    fn accept(&mut self, r: Result<Telegram, TelegramError>, t_rx_ns: u64) -> Option<Accepted> {
         let t = match r {
             Ok(t) => t,
             Err(e) => {
@@ -221,15 +217,7 @@ impl PlcDecoder {
                 return None;
             }
         };
-        let class = self.tracker.classify(t.seq);
-        if stale && !matches!(class, Sequence::Duplicate | Sequence::Reordered) {
-            if let Sequence::InOrder { lost } = class {
-                self.errors.lost += u64::from(lost);
-            }
-            self.errors.stale += 1;
-            return None;
-        }
-        match class {
+        match self.tracker.classify(t.seq) {
             Sequence::Duplicate => {
                 self.errors.duplicate += 1;
                 return None;
@@ -284,15 +272,15 @@ impl PlcDecoder {
     /// One UDP datagram, received at `t_rx_ns`.
     pub fn datagram(&mut self, bytes: &[u8], t_rx_ns: u64) -> Option<Accepted> {
         let r = plc_telegram::decode(bytes, &self.limits);
-        self.accept(r, t_rx_ns, false)
+        self.accept(r, t_rx_ns)
     }
 
     /// TCP bytes received at `t_rx_ns`; accepted telegrams are appended to `out`.
     ///
     /// One read can return many telegrams (a backlog: the PLC's data waited in the kernel while
     /// the receiver served another connection). They all share one reception time, which is
-    /// true only of the newest: older ones are stamped earlier by their PLC-time distance, and
-    /// those more than [`STALE_MS`] older are counted `stale` and not accepted.
+    /// true only of the newest: older ones are stamped earlier by their PLC-time distance (those
+    /// more than [`STALE_MS`] older are counted as `backlog`).
     pub fn stream(&mut self, bytes: &[u8], t_rx_ns: u64, out: &mut Vec<Accepted>) {
         let mut decoded = Vec::new();
         for &b in bytes {
@@ -305,7 +293,7 @@ impl PlcDecoder {
             .filter_map(|r| r.as_ref().ok().map(|t| t.plc_time_ms))
             .max_by_key(|&ms| ms.wrapping_sub(decoded_first_ms(&decoded)));
         for r in decoded {
-            let (t_rx, stale) = match (&r, newest) {
+            let (t_rx, backlog) = match (&r, newest) {
                 (Ok(t), Some(n)) => {
                     let behind = n.wrapping_sub(t.plc_time_ms);
                     let behind = if behind > u32::MAX / 2 { 0 } else { behind };
@@ -316,7 +304,8 @@ impl PlcDecoder {
                 }
                 _ => (t_rx_ns, false),
             };
-            if let Some(a) = self.accept(r, t_rx, stale) {
+            self.errors.backlog += u64::from(backlog);
+            if let Some(a) = self.accept(r, t_rx) {
                 out.push(a);
             }
         }
@@ -499,15 +488,15 @@ mod tests {
         }
         let mut out = Vec::new();
         d.stream(&bytes, 10_000_000_000, &mut out);
-        // Only the telegrams within STALE_MS of the newest (49: 4.9 s) are accepted, each
-        // stamped earlier by its distance from the newest.
-        assert_eq!(
-            out.iter().map(|a| a.telegram.seq).collect::<Vec<_>>(),
-            vec![47, 48, 49]
-        );
-        assert_eq!(out[0].t_rx_ns, 10_000_000_000 - 200_000_000);
-        assert_eq!(d.errors().stale, 47);
-        assert_eq!(d.errors().lost, 0, "stale is not lost");
+        // Each is stamped earlier by its PLC-time distance from the newest (49): the first
+        // 4.9 s before the read, never all at the read's time.
+        assert_eq!(out.len(), 50);
+        for a in &out {
+            let behind = u64::from(49 - a.telegram.seq) * 100_000_000;
+            assert_eq!(a.t_rx_ns, 10_000_000_000 - behind);
+            assert!(a.t_event_ns <= a.t_rx_ns);
+        }
+        assert_eq!(d.errors().backlog, 47, "more than 250 ms behind the newest");
     }
 
     #[test]

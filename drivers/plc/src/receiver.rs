@@ -155,8 +155,10 @@ pub struct TcpReceiver {
     stats: ConnectionStats,
 }
 
-/// The default idle timeout: ten PLC cycles.
-pub const TCP_IDLE_TIMEOUT: Duration = Duration::from_secs(1);
+/// The default idle timeout: a hundred PLC cycles. A silent connection never blocks the PLC
+/// (the newest connection is served): the timeout only frees a connection that went quiet,
+/// and keepalive finds one whose peer vanished.
+pub const TCP_IDLE_TIMEOUT: Duration = Duration::from_secs(10);
 
 impl TcpReceiver {
     /// Listens on `addr`.
