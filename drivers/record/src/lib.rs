@@ -198,6 +198,9 @@ pub struct Recorder {
     newest_ns: u64,
     last_written_ns: u64,
     last_flush_ns: Option<u64>,
+    order_at_tick: u64,
+    last_arrival_ns: u64,
+    last_tick_flush_ns: Option<u64>,
     stats: RecordStats,
 }
 
@@ -242,6 +245,9 @@ impl Recorder {
             newest_ns: 0,
             last_written_ns: 0,
             last_flush_ns: None,
+            order_at_tick: 0,
+            last_arrival_ns: 0,
+            last_tick_flush_ns: None,
             stats: RecordStats::default(),
         };
         // The magic and the header are on disk before anything else happens: a recorder killed
@@ -353,26 +359,24 @@ impl Recorder {
         })
     }
 
-    /// Called regularly with the time (host ns, the clock log times are on) when no message may
-    /// be coming: writes out what has waited longer than the reorder window and, once the flush
-    /// interval has passed, closes and syncs the chunk, so that a quiet recording is as safe
-    /// as a busy one.
+    /// Called regularly with the host time (any clock that moves with real time) whether or
+    /// not messages came: once no message has arrived for a reorder window, what is held is
+    /// written; at least every flush interval the chunk is closed, written and synced. So a
+    /// quiet recording is as safe as a busy one. (Log times are not compared with `now_ns`: a
+    /// replay's messages carry times from the past.)
     pub fn tick(&mut self, now_ns: u64) -> Result<(), RecordError> {
-        let horizon = now_ns.saturating_sub(self.options.reorder_window_ns);
-        while self
-            .pending
-            .peek()
-            .is_some_and(|p| p.log_time_ns <= horizon)
-        {
-            if let Some(p) = self.pending.pop() {
+        if self.order != self.order_at_tick {
+            self.order_at_tick = self.order;
+            self.last_arrival_ns = now_ns;
+        }
+        if now_ns.saturating_sub(self.last_arrival_ns) >= self.options.reorder_window_ns {
+            while let Some(p) = self.pending.pop() {
                 self.write_now(p)?;
             }
         }
-        let due = self
-            .last_flush_ns
-            .is_some_and(|t| now_ns.saturating_sub(t) >= self.options.flush_interval_ns);
-        if due {
-            self.last_flush_ns = Some(now_ns);
+        let last = *self.last_tick_flush_ns.get_or_insert(now_ns);
+        if now_ns.saturating_sub(last) >= self.options.flush_interval_ns {
+            self.last_tick_flush_ns = Some(now_ns);
             self.flush_chunk()?;
         }
         Ok(())
@@ -1179,6 +1183,24 @@ mod tests {
     }
 
     #[test]
+    fn tick_keeps_the_order_of_messages_from_the_past() {
+        // A replay's messages carry log times long before the host's now: ticking between
+        // them must not write them out before the reorder window has had its chance.
+        let path = tmp("past.mcap");
+        let mut rec = Recorder::create(&path, RecorderOptions::default()).unwrap();
+        let a = rec.add_channel(&channel("a")).unwrap();
+        let now = 1_000_000_000_000u64;
+        rec.write(a, 2_000, 2_000, vec![2]).unwrap();
+        rec.tick(now).unwrap();
+        rec.write(a, 1_000, 1_000, vec![1]).unwrap();
+        rec.tick(now + 1_000).unwrap();
+        let stats = rec.finish().unwrap();
+        assert_eq!(stats.late, 0);
+        let (msgs, _) = read_all(&path);
+        assert_eq!(msgs.iter().map(|m| m.2[0]).collect::<Vec<_>>(), [1, 2]);
+    }
+
+    #[test]
     fn a_quiet_recording_is_flushed_by_tick() {
         let path = tmp("quiet.mcap");
         let opts = RecorderOptions {
@@ -1193,7 +1215,12 @@ mod tests {
         // Without a tick both are still held (the reorder window, the open chunk).
         let (seen, _) = read_all(&path);
         assert!(seen.is_empty());
-        rec.tick(2_000).unwrap();
+        rec.tick(2_000).unwrap(); // they arrived by now: nothing older may still come...
+        rec.tick(2_050).unwrap();
+        assert!(read_all(&path).0.is_empty(), "...for a reorder window");
+        rec.tick(2_100).unwrap(); // quiet for a window: written, but the chunk is open
+        assert!(read_all(&path).0.is_empty());
+        rec.tick(3_000).unwrap(); // a flush interval since the first tick
         let (seen, end) = read_all(&path);
         assert_eq!(
             (seen.len(), end),
