@@ -10,6 +10,7 @@ mod common;
 use agvloc_bus::clock::MonotonicClock;
 use agvloc_bus::payload::{ImuSample, OdometryTwist, VisionPose};
 use agvloc_bus::topic::{FusionPoseTopic, ImuSampleTopic, OdometryTwistTopic, VisionPoseTopic};
+use agvloc_bus::wire::Wire;
 use agvloc_bus::{ipc, Bus};
 use agvloc_fusion::estimator::EstimatorConfig;
 use agvloc_fusion::kinematics::{solve, OdometryConfig};
@@ -22,8 +23,22 @@ use common::{domain, wait_until, Agvloc, WATCHDOG};
 use std::sync::Arc;
 use std::time::Instant;
 
-#[test]
-fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
+/// A message of the simulated sensors as it crosses the bus.
+#[derive(Clone, Copy)]
+enum Payload {
+    Twist(OdometryTwist),
+    Imu(ImuSample),
+    Vision(VisionPose),
+}
+
+/// One message: arrival ns from the start, event ns on the bus clock, payload, and whether
+/// the library publishes a pose once it has taken it.
+type Simulated = (u64, u64, Payload, bool);
+
+/// The simulator's odometry, IMU and vision messages of a 2 s kinematic run, in arrival order,
+/// and the poses the fusion library computes from them in that order (the node's
+/// `--vision-correlation 0.5,0.1`).
+fn simulated_messages() -> (Vec<Simulated>, Vec<[f64; 3]>) {
     // The AGV as drawn (ideal hardware), so that the node's --rotation-centre-mm is exact.
     let agv = calibrated_agv(
         &SensorModel::default(),
@@ -36,16 +51,12 @@ fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
     let p = Pipelines::default();
     let mut schedule: Vec<_> = rec.events.iter().map(|e| (arrival_ns(e, &p), e)).collect();
     schedule.sort_by_key(|s| s.0);
-
-    // The reference: the library fed the messages in the same order, in 0.1 s slices of
-    // arrival time (the test publishes a slice, then waits for its poses).
-    let mounting = Mounting::forward(2.83);
     let mut reference = FusionCore::new(NodeConfig {
         estimator: EstimatorConfig::default(),
-        mounting,
+        mounting: Mounting::forward(2.83),
         output_period_ns: 100_000_000,
         vision_extra_cov: nalgebra::Matrix3::zeros(),
-        // As `--vision-correlation 0.5,0.1` below: the simulator's vibration.
+        // As `--vision-correlation 0.5,0.1`: the simulator's vibration.
         vision_correlation: agvloc_fusion::node::VisionCorrelation {
             share: 0.5,
             tau_s: 0.1,
@@ -59,46 +70,93 @@ fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
     };
     // Base time: the bus carries host times; any offset works, the node only differences.
     let base = 1_000_000_000_000u64;
-    let mut slices: Vec<Vec<(u64, Reading)>> = Vec::new();
-    let mut expected: Vec<Vec<[f64; 3]>> = Vec::new();
+    let mut messages = Vec::new();
+    let mut expected = Vec::new();
     for (arrival, e) in &schedule {
-        let k = (arrival / 100_000_000) as usize;
-        while slices.len() <= k {
-            slices.push(Vec::new());
-            expected.push(Vec::new());
-        }
-        slices[k].push((base + e.t_ns, e.reading));
         let t_ns = base + e.t_ns;
-        let m = match e.reading {
+        let (m, payload) = match e.reading {
             Reading::Wheels {
                 steer_rad,
                 speed_mps,
-            } => Message::Twist {
-                t_ns,
-                twist: odometry_twist(steer_rad, speed_mps),
-            },
-            Reading::YawRate(w) => Message::YawRate {
-                t_ns,
-                omega_radps: w,
-            },
-            Reading::Vision { pose, cov, .. } => Message::Vision { t_ns, pose, cov },
+            } => {
+                let twist = odometry_twist(steer_rad, speed_mps);
+                let p = OdometryTwist {
+                    vx_mps: twist.vx_mps,
+                    vy_mps: twist.vy_mps,
+                    omega_radps: twist.omega_radps,
+                    ..OdometryTwist::default()
+                };
+                (Message::Twist { t_ns, twist }, Payload::Twist(p))
+            }
+            Reading::YawRate(w) => (
+                Message::YawRate {
+                    t_ns,
+                    omega_radps: w,
+                },
+                Payload::Imu(ImuSample {
+                    yaw_rate_radps: w,
+                    ..ImuSample::default()
+                }),
+            ),
+            Reading::Vision { pose, cov, .. } => (
+                Message::Vision { t_ns, pose, cov },
+                Payload::Vision(VisionPose {
+                    x_m: pose[0],
+                    y_m: pose[1],
+                    yaw_rad: pose[2],
+                    covariance: std::array::from_fn(|i| cov[(i / 3, i % 3)]),
+                    leds_used: 16,
+                    ..VisionPose::default()
+                }),
+            ),
             Reading::Platform(_) => continue,
         };
-        if let Some(est) = reference.push(m).unwrap() {
-            expected[k].push([est.pose[0], est.pose[1], est.pose[2]]);
+        let est = reference.push(m).unwrap();
+        if let Some(est) = &est {
+            expected.push([est.pose[0], est.pose[1], est.pose[2]]);
+        }
+        messages.push((*arrival, t_ns, payload, est.is_some()));
+    }
+    // 7 s of message time at 10 Hz, from the first vision fix on.
+    assert!((69..=71).contains(&expected.len()), "{}", expected.len());
+    (messages, expected)
+}
+
+/// The node's poses, taken from `poses` until `n` have come.
+fn take_poses(
+    poses: &agvloc_bus::Subscriber<ipc::Service, FusionPoseTopic>,
+    n: usize,
+    got: &mut Vec<(u64, agvloc_bus::payload::FusionPose)>,
+) {
+    let start = Instant::now();
+    let want = got.len() + n;
+    while got.len() < want {
+        assert!(start.elapsed() < WATCHDOG, "watchdog: the node's poses");
+        match poses.receive().unwrap() {
+            Some(m) => got.push((m.header.t_event_ns, m.payload)),
+            None => std::thread::sleep(std::time::Duration::from_millis(1)),
         }
     }
-    let total: usize = expected.iter().map(Vec::len).sum();
-    // 7 s of message time at 10 Hz, from the first vision fix on.
-    assert!((69..=71).contains(&total), "{total}");
+}
 
+fn assert_poses_are(got: &[(u64, agvloc_bus::payload::FusionPose)], want: &[[f64; 3]]) {
+    assert_eq!(got.len(), want.len());
+    for ((t, p), w) in got.iter().zip(want) {
+        assert_eq!([p.x_m, p.y_m, p.yaw_rad], *w, "pose at {t}");
+        assert!(p.is_valid());
+    }
+}
+
+#[test]
+fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
+    let (messages, want) = simulated_messages();
     let d = domain("fusion");
     let bus = Bus::<ipc::Service>::open(&d, "test-sources", Arc::new(MonotonicClock)).unwrap();
     let mut twist = bus.publisher::<OdometryTwistTopic>().unwrap();
     let mut imu = bus.publisher::<ImuSampleTopic>().unwrap();
     let mut vision = bus.publisher::<VisionPoseTopic>().unwrap();
     let poses = bus.subscriber::<FusionPoseTopic>().unwrap();
-    let count = total.to_string();
+    let count = want.len().to_string();
     let mut node = Agvloc::spawn(
         &d,
         &[
@@ -113,82 +171,123 @@ fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
     wait_until("the node subscribes", || {
         twist.subscribers() == 1 && imu.subscribers() == 1 && vision.subscribers() == 1
     });
+    // In 0.1 s slices of arrival time, each slice's poses awaited before the next (the
+    // node's buffers hold a second of messages; this keeps them far from full).
     let mut got = Vec::new();
-    for (slice, want) in slices.iter().zip(&expected) {
-        for (t_ns, r) in slice {
-            match *r {
-                Reading::Wheels {
-                    steer_rad,
-                    speed_mps,
-                } => {
-                    let o = odometry_twist(steer_rad, speed_mps);
-                    let p = OdometryTwist {
-                        vx_mps: o.vx_mps,
-                        vy_mps: o.vy_mps,
-                        omega_radps: o.omega_radps,
-                        ..OdometryTwist::default()
-                    };
-                    twist.publish(*t_ns, &p).unwrap();
-                }
-                Reading::YawRate(w) => {
-                    imu.publish(
-                        *t_ns,
-                        &ImuSample {
-                            yaw_rate_radps: w,
-                            ..ImuSample::default()
-                        },
-                    )
-                    .unwrap();
-                }
-                Reading::Vision { pose, cov, .. } => {
-                    let covariance = std::array::from_fn(|i| cov[(i / 3, i % 3)]);
-                    vision
-                        .publish(
-                            *t_ns,
-                            &VisionPose {
-                                x_m: pose[0],
-                                y_m: pose[1],
-                                yaw_rad: pose[2],
-                                covariance,
-                                leds_used: 16,
-                                ..VisionPose::default()
-                            },
-                        )
-                        .unwrap();
-                }
-                Reading::Platform(_) => {}
+    let mut k = 0;
+    while k < messages.len() {
+        let slice = messages[k].0 / 100_000_000;
+        let mut due = 0;
+        while k < messages.len() && messages[k].0 / 100_000_000 == slice {
+            let (_, t_ns, payload, pose) = messages[k];
+            match payload {
+                Payload::Twist(p) => twist.publish(t_ns, &p).map(drop).unwrap(),
+                Payload::Imu(p) => imu.publish(t_ns, &p).map(drop).unwrap(),
+                Payload::Vision(p) => vision.publish(t_ns, &p).map(drop).unwrap(),
             }
+            due += usize::from(pose);
+            k += 1;
         }
-        // Wait for this slice's poses before the next slice (the node's buffers hold a
-        // second of messages; this keeps them far from full).
-        let start = Instant::now();
-        let mut n = 0;
-        while n < want.len() {
-            assert!(start.elapsed() < WATCHDOG, "watchdog: poses of a slice");
-            match poses.receive().unwrap() {
-                Some(m) => {
-                    got.push((m.header.t_event_ns, m.payload));
-                    n += 1;
-                }
-                None => std::thread::sleep(std::time::Duration::from_millis(1)),
-            }
-        }
+        take_poses(&poses, due, &mut got);
     }
-    let want: Vec<[f64; 3]> = expected.into_iter().flatten().collect();
-    assert_eq!(got.len(), want.len());
-    for ((t, p), w) in got.iter().zip(&want) {
-        assert_eq!([p.x_m, p.y_m, p.yaw_rad], *w, "pose at {t}");
-        assert!(p.is_valid());
-    }
+    assert_poses_are(&got, &want);
     // Outputs 0.1 s apart in message time (at the first IMU sample past each tick).
     for pair in got.windows(2).skip(1) {
         let dt = pair[1].0 - pair[0].0;
         assert!((80_000_000..=120_000_000).contains(&dt), "{dt}");
     }
     let summary = node.next_json();
-    assert_eq!(summary["poses"], total);
+    assert_eq!(summary["poses"], want.len());
     assert_eq!(summary["errors"], 0);
     assert!(node.wait_success());
+}
+
+/// A recording replayed as fast as possible reaches a real consumer whole: `agvloc fusion`
+/// fed by `agvloc replay --speed 0` publishes exactly the poses it publishes at `--speed 1`
+/// (both the library's, bit for bit), although the recording is many times the node's
+/// buffers (it used to receive 8–29 % of the messages at `--speed 0`).
+#[test]
+fn replay_as_fast_as_possible_loses_nothing_for_the_fusion_node() {
+    let (messages, want) = simulated_messages();
+    let dir = common::scratch_dir("lossless");
+    let file = dir.join("sensors.mcap");
+    let mut rec =
+        agvloc_record::Recorder::create(&file, agvloc_record::RecorderOptions::default()).unwrap();
+    let channels = ["odometry/twist", "imu/sample", "vision/pose"].map(|t| {
+        rec.add_channel(&agvloc_record::bus_channel(t).unwrap())
+            .unwrap()
+    });
+    let base = 2_000_000_000_000u64;
+    let mut seq = [0u64; 3];
+    for (k, (arrival, t_ns, payload, _)) in messages.iter().enumerate() {
+        // Publish times strictly in the order the library took them.
+        let t_publish = base + arrival + k as u64;
+        let (i, body) = match payload {
+            Payload::Twist(p) => (0, p.to_wire()),
+            Payload::Imu(p) => (1, p.to_wire()),
+            Payload::Vision(p) => (2, p.to_wire()),
+        };
+        let header = agvloc_bus::payload::MsgHeader {
+            seq: seq[i],
+            t_event_ns: *t_ns,
+            t_publish_ns: t_publish,
+        };
+        seq[i] += 1;
+        let mut bytes = header.to_wire();
+        bytes.extend_from_slice(&body);
+        rec.write(channels[i], t_publish, t_publish, bytes).unwrap();
+    }
+    rec.finish().unwrap();
+    assert!(
+        seq[1] > 4 * 64,
+        "more IMU samples than the topic's buffer holds many times"
+    );
+    let f = file.to_str().unwrap();
+    let count = want.len().to_string();
+    for speed in ["0", "1"] {
+        let d = domain(&format!("lossless{speed}"));
+        // The replay first: it creates the topics, without overflow.
+        let mut replay = Agvloc::spawn(
+            &d,
+            &[
+                "replay",
+                f,
+                "--speed",
+                speed,
+                "--wait-for-subscribers",
+                "--json",
+            ],
+        );
+        wait_until("the replay's topics exist", || {
+            Bus::<ipc::Service>::list(&d).unwrap().len() >= 3
+        });
+        let bus = Bus::<ipc::Service>::open(&d, "test", Arc::new(MonotonicClock)).unwrap();
+        let poses = bus.subscriber::<FusionPoseTopic>().unwrap();
+        let mut node = Agvloc::spawn(
+            &d,
+            &[
+                "fusion",
+                "--vision-correlation",
+                "0.5,0.1",
+                "--count",
+                &count,
+                "--json",
+            ],
+        );
+        let mut got = Vec::new();
+        take_poses(&poses, want.len(), &mut got);
+        assert_poses_are(&got, &want);
+        let summary = node.next_json();
+        assert_eq!(summary["poses"], want.len(), "speed {speed}");
+        // Every message up to the one that gave the last pose reached the node.
+        let upto = messages.iter().rposition(|m| m.3).unwrap() + 1;
+        assert_eq!(summary["messages"], upto, "speed {speed}: every message");
+        assert!(node.wait_success());
+        let replayed = replay.next_json();
+        assert_eq!(replayed["messages"], messages.len());
+        assert_eq!(replayed["overflowing_topics"].as_array().unwrap().len(), 0);
+        assert!(replay.wait_success());
+    }
 }
 
 #[test]

@@ -299,6 +299,11 @@ mod tests {
     fn degenerate_geometry_is_refused() {
         assert_eq!(
             Geometry::new([(0.0, 0.0); 4]),
+            Err(GeometryError::TooSmall { span_m: 0.0 })
+        );
+        // All four on one line through the centre: ω is not observable.
+        assert_eq!(
+            Geometry::new([(2.0, 0.0), (1.0, 0.0), (-1.0, 0.0), (-2.0, 0.0)]),
             Err(GeometryError::Degenerate)
         );
         assert_eq!(

@@ -234,6 +234,7 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
     let mut skipped = 0u64;
     let (mut invalid_imu, mut invalid_vision) = (0u64, 0u64);
     let mut last_input = Instant::now();
+    let mut seen_ns = 0u64;
     let key = |h: &MsgHeader, rank: u8| (h.t_publish_ns, rank, h.seq);
     'run: while !stop_requested() && a.count.is_none_or(|c| published < c) {
         let mut got = false;
@@ -269,12 +270,19 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
             last_input = Instant::now();
         }
         held.sort_by_key(|h| h.0);
-        let newest = held.last().map_or(0, |h| h.0 .0);
+        // Safe to release: what is REORDER_NS older than the newest message (sources publish
+        // from several processes), and never newer than the newest seen by the previous pass.
+        // Every message published before that one was in its queue when this pass began and
+        // has been taken now, whatever the speed of the publisher (a replay as fast as
+        // possible publishes many "milliseconds" of publish time in one pass).
+        let newest = seen_ns.max(held.last().map_or(0, |h| h.0 .0));
+        let horizon = newest.saturating_sub(REORDER_NS).min(seen_ns);
+        seen_ns = newest;
         let idle = last_input.elapsed() >= IDLE;
         let ready = if idle {
             held.len()
         } else {
-            held.partition_point(|h| h.0 .0 + REORDER_NS <= newest)
+            held.partition_point(|h| h.0 .0 <= horizon)
         };
         for (_, msg, n) in held.drain(..ready) {
             if let Message::Vision { .. } = msg {

@@ -4,6 +4,7 @@ use super::{live_bus, print_json, Global};
 use agvloc_bus::clock::{Clock, ManualClock, MonotonicClock};
 use agvloc_bus::dynamic::{self, AnyPublisher};
 use agvloc_bus::topic::all_topics;
+use agvloc_bus::Delivery;
 use agvloc_record::{
     bus_channel, Compression, ReadEnd, Reader, Recorder, RecorderOptions, Replayer,
 };
@@ -127,19 +128,21 @@ pub fn record(global: &Global, args: RecordArgs) -> anyhow::Result<()> {
 pub struct ReplayArgs {
     /// The recording.
     file: PathBuf,
-    /// Speed relative to real time (2 = twice as fast); 0 = as fast as possible.
+    /// Speed relative to real time (2 = twice as fast); 0 = as fast as the slowest subscriber
+    /// takes the messages (start the replay before its consumers, so that it creates the
+    /// topics without overflow).
     #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 1.0)]
     speed: f64,
     /// Replay only these topics (default: all in the file).
     #[arg(long = "topic")]
     topics: Vec<String>,
-    /// Before the first message, wait until every replayed topic has a subscriber.
+    /// Before each topic's first message, wait until it has a subscriber.
     #[arg(long)]
     wait_for_subscribers: bool,
     /// After the last message, keep the topics open until Ctrl-C: a subscriber can take a
-    /// message only while its publisher lives. It does not slow the replay down to a slow
-    /// consumer: one that falls more than its buffer behind (at --speed 0) loses its oldest
-    /// messages, and the sequence numbers show the gap.
+    /// message only while its publisher lives. (A slow consumer does not lose messages while
+    /// the replay runs: the replay creates its topics without overflow and waits for it; see
+    /// docs/recording.md.)
     #[arg(long)]
     hold: bool,
     /// Print a JSON summary on stdout at the end.
@@ -170,7 +173,39 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
         replay_clock,
         Arc::new(MonotonicClock),
     );
+    // Every topic of the file is created before anything is published, without overflow
+    // (unless a consumer created it first): a slow consumer then holds the replay up instead of
+    // losing messages. The channels are declared at the start of agvloc's recordings.
     let mut publishers: HashMap<String, Box<dyn AnyPublisher>> = HashMap::new();
+    {
+        let mut scan = Reader::open(&args.file)?;
+        let _ = scan.next();
+        let mut declared: Vec<_> = scan.channels().cloned().collect();
+        declared.sort_by(|a, b| a.topic.cmp(&b.topic));
+        for c in declared {
+            let Ok(name) = dynamic::topic_name(&c.topic) else {
+                continue;
+            };
+            check_schema(&args.file, &c, name)?;
+            if only.is_empty() || only.contains(&name) {
+                let p = dynamic::publisher(&bus, name, None, Delivery::Lossless)?;
+                publishers.insert(name.to_owned(), p);
+            }
+        }
+    }
+    let lossy: Vec<&str> = publishers
+        .iter()
+        .filter(|(_, p)| p.overflows())
+        .map(|(t, _)| t.as_str())
+        .collect();
+    if !lossy.is_empty() {
+        eprintln!(
+            "warning: {} already existed with overflow (a consumer started first): a slow \
+             consumer of them loses messages; start the replay before its consumers",
+            lossy.join(", ")
+        );
+    }
+    let lossy: Vec<String> = lossy.into_iter().map(str::to_owned).collect();
     let bar = indicatif::ProgressBar::new(size);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:40} {bytes}/{total_bytes} {msg}")
@@ -180,6 +215,9 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
     let mut counts: BTreeMap<String, u64> = BTreeMap::new();
+    // Topics whose first message has gone (only before it does the replay wait for a
+    // subscriber: a consumer that ends early must not hold the rest of the replay).
+    let mut started = std::collections::HashSet::new();
     let mut skipped = 0u64;
     let (mut first_ns, mut last_ns) = (None, 0u64);
     let mut sleep = |d: Duration| {
@@ -200,10 +238,10 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
         let publisher = match publishers.entry(name.to_owned()) {
             std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
             std::collections::hash_map::Entry::Vacant(e) => {
-                e.insert(dynamic::publisher(&bus, name, None)?)
+                e.insert(dynamic::publisher(&bus, name, None, Delivery::Lossless)?)
             }
         };
-        if args.wait_for_subscribers {
+        if args.wait_for_subscribers && started.insert(name) {
             while publisher.subscribers() == 0 {
                 bus.wait(Duration::from_millis(5));
                 anyhow::ensure!(
@@ -218,6 +256,10 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
         first_ns = Some(first_ns.map_or(m.log_time_ns, |f: u64| f.min(m.log_time_ns)));
         last_ns = last_ns.max(m.log_time_ns);
         *counts.entry(name.to_owned()).or_default() += 1;
+        if counts.values().sum::<u64>() % 1024 == 0 {
+            // A consumer that died must not hold the replay for LOSSLESS_PATIENCE each time.
+            bus.cleanup_dead_nodes();
+        }
         bar.set_position(replayer.reader().bytes_read());
     }
     bar.finish_and_clear();
@@ -242,6 +284,7 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
     let out = json!({
         "file": args.file, "messages": counts.values().sum::<u64>(), "topics": counts,
         "skipped": skipped, "span_s": span_s, "truncated": truncated, "damage": damage,
+        "overflowing_topics": lossy,
     });
     if args.json {
         print_json(&out)?;

@@ -37,6 +37,8 @@ pub trait AnyPublisher {
     fn publish_wire(&mut self, bytes: &[u8]) -> Result<(), BusError>;
     /// Subscribers connected now.
     fn subscribers(&self) -> usize;
+    /// Whether the topic drops a full subscriber's oldest messages instead of waiting.
+    fn overflows(&self) -> bool;
     /// Serves late joiners their history.
     fn update_connections(&self) -> Result<(), BusError>;
 }
@@ -75,6 +77,9 @@ impl<S: ServiceKind, T: Topic> AnyPublisher for Publisher<S, T> {
     }
     fn subscribers(&self) -> usize {
         Publisher::subscribers(self)
+    }
+    fn overflows(&self) -> bool {
+        Publisher::overflows(self)
     }
     fn update_connections(&self) -> Result<(), BusError> {
         Publisher::update_connections(self)
@@ -127,6 +132,9 @@ impl<S: ServiceKind, T: SliceTopic> AnyPublisher for SlicePublisher<S, T> {
     }
     fn subscribers(&self) -> usize {
         SlicePublisher::subscribers(self)
+    }
+    fn overflows(&self) -> bool {
+        SlicePublisher::overflows(self)
     }
     fn update_connections(&self) -> Result<(), BusError> {
         // Slice topics keep no history: nothing to hand a late joiner.
@@ -231,18 +239,19 @@ pub fn subscriber<S: ServiceKind + 'static>(
     with_fixed_topic!(topic, T => Ok(Box::new(bus.subscriber::<T>()?)), _ => Err(unknown(topic)))
 }
 
-/// A publisher of `topic`; slices (frames, raw chunks) of at most `max_slice_bytes`, or the
-/// topic's default capacity when `None`.
+/// A publisher of `topic` with `delivery`; slices (frames, raw chunks) of at most
+/// `max_slice_bytes`, or the topic's default capacity when `None`.
 pub fn publisher<S: ServiceKind + 'static>(
     bus: &Bus<S>,
     topic: &str,
     max_slice_bytes: Option<usize>,
+    delivery: crate::Delivery,
 ) -> Result<Box<dyn AnyPublisher>, BusError> {
     with_slice_topic!(topic, T => {
         let max = max_slice_bytes.unwrap_or(T::DEFAULT_MAX_BYTES);
-        return Ok(Box::new(bus.slice_publisher::<T>(max)?));
+        return Ok(Box::new(bus.slice_publisher_with::<T>(max, delivery)?));
     }, _ => ());
-    with_fixed_topic!(topic, T => Ok(Box::new(bus.publisher::<T>()?)), _ => Err(unknown(topic)))
+    with_fixed_topic!(topic, T => Ok(Box::new(bus.publisher_with::<T>(delivery)?)), _ => Err(unknown(topic)))
 }
 
 fn schema_doc(
@@ -390,7 +399,7 @@ mod tests {
             .unwrap();
         for topic in all_topics() {
             let mut sub = subscriber(&bus, topic).unwrap();
-            let mut publ = publisher(&bus, topic, Some(16)).unwrap();
+            let mut publ = publisher(&bus, topic, Some(16), crate::Delivery::Live).unwrap();
             let header = MsgHeader {
                 seq: 41,
                 t_event_ns: 5,

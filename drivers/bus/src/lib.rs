@@ -28,6 +28,28 @@ use topic::{CameraFrameTopic, Qos, SliceTopic, Topic};
 pub use iceoryx2::prelude::{ipc, local, set_log_level as set_iceoryx2_log_level, LogLevel};
 pub use iceoryx2::service::Service as ServiceKind;
 
+/// What a publisher does when a subscriber's buffer is full.
+///
+/// A topic's overflow mode is fixed when its service is created, by whichever process creates
+/// it first; others join it as it is. Live nodes create topics with safe overflow (a slow
+/// subscriber loses its *oldest* messages, the sequence numbers show the gap, and no driver is
+/// ever held up by a consumer). A replay creates the topics it publishes *without* overflow and
+/// waits for slow subscribers instead, so that a recording replayed as fast as possible reaches
+/// every consumer whole (start the replay before its consumers).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Delivery {
+    /// Never wait (drivers, nodes): on a topic without overflow, a full subscriber misses the
+    /// new message instead.
+    #[default]
+    Live,
+    /// Wait until every subscriber has room (replay). A subscriber that takes nothing for
+    /// [`LOSSLESS_PATIENCE`] (a process that hangs or died) is skipped for that message.
+    Lossless,
+}
+
+/// How long a [`Delivery::Lossless`] publisher waits for one subscriber to make room.
+pub const LOSSLESS_PATIENCE: Duration = Duration::from_secs(10);
+
 /// The domain used when none is given: `AGVLOC_BUS_DOMAIN`, else `agvloc`.
 pub fn default_domain() -> String {
     std::env::var("AGVLOC_BUS_DOMAIN").unwrap_or_else(|_| "agvloc".to_owned())
@@ -153,6 +175,101 @@ where
         .subscriber_max_borrowed_samples(2)
 }
 
+/// A publisher builder set for `delivery`, every setting stated.
+fn with_delivery<P, H, S>(
+    b: iceoryx2::service::port_factory::publisher::PortFactoryPublisher<'_, S, P, H>,
+    delivery: Delivery,
+) -> iceoryx2::service::port_factory::publisher::PortFactoryPublisher<'_, S, P, H>
+where
+    P: std::fmt::Debug + IceoryxSend + ?Sized,
+    H: std::fmt::Debug + ZeroCopySend,
+    S: ServiceKind,
+{
+    use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+    match delivery {
+        Delivery::Live => b.backpressure_strategy(BackpressureStrategy::DiscardData),
+        Delivery::Lossless => b
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(|info: &BackpressureInfo| {
+                if info.elapsed_time > LOSSLESS_PATIENCE {
+                    BackpressureAction::DiscardData
+                } else {
+                    BackpressureAction::Retry
+                }
+            }),
+    }
+}
+
+/// The QoS a joiner requires of an existing service: everything but its overflow mode, which
+/// its creator chose (see [`Delivery`]).
+fn with_qos_joining<P, H, S>(
+    b: iceoryx2::service::builder::publish_subscribe::Builder<P, H, S>,
+    qos: Qos,
+) -> iceoryx2::service::builder::publish_subscribe::Builder<P, H, S>
+where
+    P: std::fmt::Debug + IceoryxSend + ?Sized,
+    H: std::fmt::Debug + ZeroCopySend,
+    S: ServiceKind,
+{
+    b.history_size(qos.history)
+        .subscriber_max_buffer_size(qos.buffer)
+        .max_publishers(qos.max_publishers)
+        .max_subscribers(qos.max_subscribers)
+        .subscriber_max_borrowed_samples(2)
+}
+
+/// Opens a topic's service as it exists, or creates it with the topic's QoS (without overflow
+/// for a [`Delivery::Lossless`] creator). `$make` builds a fresh service builder (a macro, as
+/// iceoryx2's builders for sized and slice payloads are different impls).
+macro_rules! join_or_create {
+    ($topic:expr, $qos:expr, $delivery:expr, $make:expr) => {{
+        use iceoryx2::service::builder::publish_subscribe::{
+            PublishSubscribeCreateError as C, PublishSubscribeOpenError as O,
+        };
+        let (topic, qos): (&'static str, Qos) = ($topic, $qos);
+        let create_qos = Qos {
+            safe_overflow: qos.safe_overflow && $delivery == Delivery::Live,
+            ..qos
+        };
+        let mut result = Err(BusError::Service {
+            topic,
+            reason: "the service could be neither opened nor created".to_owned(),
+        });
+        // Creation races with other processes: rounds of open, else create.
+        for _ in 0..1000 {
+            match with_qos_joining($make, qos).open() {
+                Ok(f) => {
+                    result = Ok(f);
+                    break;
+                }
+                Err(O::DoesNotExist) => {}
+                Err(O::HangsInCreation | O::IsMarkedForDestruction) => {
+                    std::thread::sleep(Duration::from_millis(1));
+                    continue;
+                }
+                Err(e) => {
+                    result = Err(Self::open_err(topic)(e));
+                    break;
+                }
+            }
+            match with_qos($make, create_qos).create() {
+                Ok(f) => {
+                    result = Ok(f);
+                    break;
+                }
+                Err(C::AlreadyExists | C::IsBeingCreatedByAnotherInstance) => {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                Err(e) => {
+                    result = Err(Self::open_err(topic)(e));
+                    break;
+                }
+            }
+        }
+        result
+    }};
+}
+
 /// A topic as `agvloc bus list` shows it.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
 pub struct TopicInfo {
@@ -241,33 +358,44 @@ impl<S: ServiceKind> Bus<S> {
         }
     }
 
-    fn fixed_service<T: Topic>(&self) -> Result<PortFactoryOf<S, T::Payload, MsgHeader>, BusError> {
-        let builder = self
-            .node
-            .service_builder(&Self::service_name(T::NAME)?)
-            .publish_subscribe::<T::Payload>()
-            .user_header::<MsgHeader>();
-        with_qos(builder, T::QOS)
-            .open_or_create()
-            .map_err(Self::open_err(T::NAME))
+    fn fixed_service<T: Topic>(
+        &self,
+        delivery: Delivery,
+    ) -> Result<PortFactoryOf<S, T::Payload, MsgHeader>, BusError> {
+        let name = Self::service_name(T::NAME)?;
+        join_or_create!(T::NAME, T::QOS, delivery, {
+            self.node
+                .service_builder(&name)
+                .publish_subscribe::<T::Payload>()
+                .user_header::<MsgHeader>()
+        })
     }
 
-    fn slice_service<T: SliceTopic>(&self) -> Result<PortFactoryOf<S, [u8], T::Header>, BusError> {
-        let builder = self
-            .node
-            .service_builder(&Self::service_name(T::NAME)?)
-            .publish_subscribe::<[u8]>()
-            .user_header::<T::Header>();
-        with_qos(builder, T::QOS)
-            .open_or_create()
-            .map_err(Self::open_err(T::NAME))
+    fn slice_service<T: SliceTopic>(
+        &self,
+        delivery: Delivery,
+    ) -> Result<PortFactoryOf<S, [u8], T::Header>, BusError> {
+        let name = Self::service_name(T::NAME)?;
+        join_or_create!(T::NAME, T::QOS, delivery, {
+            self.node
+                .service_builder(&name)
+                .publish_subscribe::<[u8]>()
+                .user_header::<T::Header>()
+        })
     }
 
-    /// A publisher on topic `T`.
+    /// A publisher on topic `T` that never waits ([`Delivery::Live`]).
     pub fn publisher<T: Topic>(&self) -> Result<Publisher<S, T>, BusError> {
-        let service = self.fixed_service::<T>()?;
-        let port = service
-            .publisher_builder()
+        self.publisher_with::<T>(Delivery::Live)
+    }
+
+    /// A publisher on topic `T` with the given delivery.
+    pub fn publisher_with<T: Topic>(
+        &self,
+        delivery: Delivery,
+    ) -> Result<Publisher<S, T>, BusError> {
+        let service = self.fixed_service::<T>(delivery)?;
+        let port = with_delivery(service.publisher_builder(), delivery)
             .max_loaned_samples(2)
             .create()
             .map_err(Self::port_err(T::NAME, "publisher"))?;
@@ -283,7 +411,7 @@ impl<S: ServiceKind> Bus<S> {
     /// A subscriber on topic `T`; it receives the topic's history on joining.
     pub fn subscriber<T: Topic>(&self) -> Result<Subscriber<S, T>, BusError> {
         let port = self
-            .fixed_service::<T>()?
+            .fixed_service::<T>(Delivery::Live)?
             .subscriber_builder()
             .create()
             .map_err(Self::port_err(T::NAME, "subscriber"))?;
@@ -293,14 +421,22 @@ impl<S: ServiceKind> Bus<S> {
         })
     }
 
-    /// A publisher of the slice topic `T` for slices of at most `max_bytes`.
+    /// A publisher of the slice topic `T` for slices of at most `max_bytes` that never waits.
     pub fn slice_publisher<T: SliceTopic>(
         &self,
         max_bytes: usize,
     ) -> Result<SlicePublisher<S, T>, BusError> {
-        let service = self.slice_service::<T>()?;
-        let port = service
-            .publisher_builder()
+        self.slice_publisher_with::<T>(max_bytes, Delivery::Live)
+    }
+
+    /// A publisher of the slice topic `T` with the given delivery.
+    pub fn slice_publisher_with<T: SliceTopic>(
+        &self,
+        max_bytes: usize,
+        delivery: Delivery,
+    ) -> Result<SlicePublisher<S, T>, BusError> {
+        let service = self.slice_service::<T>(delivery)?;
+        let port = with_delivery(service.publisher_builder(), delivery)
             .initial_max_slice_len(max_bytes)
             .max_loaned_samples(2)
             .create()
@@ -317,7 +453,7 @@ impl<S: ServiceKind> Bus<S> {
     /// A subscriber of the slice topic `T`.
     pub fn slice_subscriber<T: SliceTopic>(&self) -> Result<SliceSubscriber<S, T>, BusError> {
         let port = self
-            .slice_service::<T>()?
+            .slice_service::<T>(Delivery::Live)?
             .subscriber_builder()
             .create()
             .map_err(Self::port_err(T::NAME, "subscriber"))?;
@@ -425,6 +561,12 @@ impl<S: ServiceKind, T: Topic> Publisher<S, T> {
     /// Subscribers currently connected to the topic.
     pub fn subscribers(&self) -> usize {
         self.service.dynamic_config().number_of_subscribers()
+    }
+
+    /// Whether the topic drops a full subscriber's oldest messages (created by a live node)
+    /// rather than holding a [`Delivery::Lossless`] publisher until it has room.
+    pub fn overflows(&self) -> bool {
+        self.service.static_config().has_safe_overflow()
     }
 
     /// Connects subscribers that joined since the last send and hands them the history; a
@@ -535,6 +677,11 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
     pub fn subscribers(&self) -> usize {
         self.service.dynamic_config().number_of_subscribers()
     }
+
+    /// Whether the topic drops a full subscriber's oldest messages (see [`Publisher::overflows`]).
+    pub fn overflows(&self) -> bool {
+        self.service.static_config().has_safe_overflow()
+    }
 }
 
 /// A slice message in shared memory, borrowed until dropped.
@@ -589,6 +736,50 @@ mod tests {
     fn bus(domain: &str, clock: Arc<ManualClock>) -> Bus<local::Service> {
         let domain = format!("t{}_{domain}", std::process::id());
         Bus::open(&domain, "test", clock).unwrap()
+    }
+
+    #[test]
+    fn a_lossless_publisher_waits_for_a_slow_subscriber_and_loses_nothing() {
+        // The publisher creates the topic (without overflow); a subscriber in another thread
+        // takes its messages slowly; four buffers' worth all arrive, in order.
+        let b = bus("lossless", Arc::new(ManualClock::new(0)));
+        let domain = b.domain().to_owned();
+        let mut p = b
+            .publisher_with::<FusionPoseTopic>(Delivery::Lossless)
+            .unwrap();
+        assert!(!p.overflows());
+        let n = 4 * FusionPoseTopic::QOS.buffer as u64;
+        let reader = std::thread::spawn(move || {
+            let b = Bus::<local::Service>::open(&domain, "slow", Arc::new(ManualClock::new(0)))
+                .unwrap();
+            let s = b.subscriber::<FusionPoseTopic>().unwrap();
+            let mut seqs = Vec::new();
+            while (seqs.len() as u64) < n {
+                match s.receive().unwrap() {
+                    Some(m) => seqs.push(m.header.seq),
+                    None => std::thread::yield_now(),
+                }
+                std::thread::sleep(Duration::from_micros(50));
+            }
+            seqs
+        });
+        while p.subscribers() == 0 {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        for k in 0..n {
+            p.publish(k, &FusionPose::default()).unwrap();
+        }
+        let seqs = reader.join().unwrap();
+        assert_eq!(seqs, (0..n).collect::<Vec<_>>());
+        // A live node joining the topic takes it as it is.
+        let live = b.publisher::<FusionPoseTopic>().unwrap();
+        assert!(!live.overflows());
+        // A topic a live node created first overflows, whoever joins later.
+        let l = b.publisher::<ImuSampleTopic>().unwrap();
+        let r = b
+            .publisher_with::<ImuSampleTopic>(Delivery::Lossless)
+            .unwrap();
+        assert!(l.overflows() && r.overflows());
     }
 
     #[test]
