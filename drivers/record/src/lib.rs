@@ -1230,4 +1230,51 @@ mod tests {
         std::mem::forget(rec); // as a crash would: no finish, the buffers lost
         assert_eq!(read_all(&path).0.len(), 2);
     }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+        /// What a SIGKILL or a power cut leaves is a prefix of the bytes written: any prefix of
+        /// a recording of any messages reads back as a prefix of its messages, unchanged, with
+        /// no error and nothing counted as damage; and once the recorder has ticked a flush
+        /// interval past the last message, all of them are on disk while it is still open.
+        #[test]
+        fn any_prefix_of_a_recording_reads_as_a_prefix_of_its_messages(
+            msgs in proptest::collection::vec((0u8..3, 0u64..400_000_000, 0usize..3000), 1..80),
+            cuts in proptest::collection::vec(0.0f64..1.0, 8),
+        ) {
+            let path = tmp(&format!("prop-{}.mcap", msgs.len() * 7919 + msgs[0].2));
+            let mut rec = Recorder::create(&path, RecorderOptions {
+                flush_interval_ns: 50_000_000,
+                ..Default::default()
+            }).unwrap();
+            let ids: Vec<_> = ["a", "b", "c"].iter().map(|t| rec.add_channel(&channel(t)).unwrap()).collect();
+            let mut t = 0u64;
+            for (i, (ch, dt, len)) in msgs.iter().enumerate() {
+                t += dt;
+                let data: Vec<u8> = (0..*len).map(|k| (k + i) as u8).collect();
+                rec.write(ids[*ch as usize], t, t, data).unwrap();
+            }
+            rec.tick(0).unwrap();
+            rec.tick(10_000_000_000).unwrap();
+            rec.tick(20_000_000_000).unwrap();
+            let (on_disk, end) = read_all(&path);
+            proptest::prop_assert_eq!(on_disk.len(), msgs.len(), "all on disk before finish");
+            proptest::prop_assert_eq!(end, ReadEnd::Truncated);
+            rec.finish().unwrap();
+            let full = std::fs::read(&path).unwrap();
+            let (all, _) = read_all(&path);
+            for c in cuts {
+                let cut = 8 + ((full.len() - 8) as f64 * c) as usize;
+                let mut r = Reader::from_bytes(full[..cut].to_vec(), "cut.mcap").unwrap();
+                let got: Vec<_> = r.by_ref().collect::<Result<Vec<_>, _>>().unwrap();
+                proptest::prop_assert!(!r.damage().any(), "{:?}", r.damage());
+                proptest::prop_assert!(got.len() <= all.len());
+                for (m, w) in got.iter().zip(&all) {
+                    proptest::prop_assert_eq!(&m.data, &w.2);
+                    proptest::prop_assert_eq!(m.log_time_ns, w.1);
+                }
+            }
+            let _ = std::fs::remove_file(&path);
+        }
+    }
 }
