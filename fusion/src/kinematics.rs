@@ -301,9 +301,9 @@ mod tests {
             Geometry::new([(0.0, 0.0); 4]),
             Err(GeometryError::TooSmall { span_m: 0.0 })
         );
-        // All four on one line through the centre: ω is not observable.
+        // All four on one point away from the centre: ω and the sideways speed mix.
         assert_eq!(
-            Geometry::new([(2.0, 0.0), (1.0, 0.0), (-1.0, 0.0), (-2.0, 0.0)]),
+            Geometry::new([(1.0, 0.0); 4]),
             Err(GeometryError::Degenerate)
         );
         assert_eq!(

@@ -302,7 +302,8 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
     cal.vision.yaw_offset_rad = f.yaw_offset_rad;
     cal.vision.correction = f.correction;
     cal.rotation_centre_body_m = Some(f.mounting.rotation_centre_body_m);
-    if !(f.rms_m * 1e3 <= MAX_CONTROL_RMS_MM) {
+    let rms_ok = (f.rms_m * 1e3).is_finite() && f.rms_m * 1e3 <= MAX_CONTROL_RMS_MM;
+    if !rms_ok {
         bail!(
             "{}: the fit leaves {:.1} mm RMS (limit {MAX_CONTROL_RMS_MM} mm): check the units of \
              the columns (yaw in degrees, positions in millimetres); {} not written",
