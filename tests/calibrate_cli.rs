@@ -357,11 +357,8 @@ fn the_control_centre_calibration_recovers_what_the_stations_were_made_with() {
     );
 }
 
-#[test]
-fn the_simulators_stations_give_the_simulators_calibration() {
-    // `sim` calibrates its AGV with the library; the same stations through the command (CSV
-    // in, TOML out) must give the same result, and a plot of them.
-    let d = dir("simulated");
+/// The stations of `sim --seed 4`'s calibration procedure, as the CSV in `d`, and sim's JSON.
+fn simulated_stations(d: &Path) -> (PathBuf, serde_json::Value) {
     let csv = d.join("stations.csv");
     let v = ok_json(&agvloc(&[
         "sim",
@@ -373,6 +370,15 @@ fn the_simulators_stations_give_the_simulators_calibration() {
         s(&csv),
         "--json",
     ]));
+    (csv, v)
+}
+
+#[test]
+fn the_simulators_stations_give_the_simulators_calibration() {
+    // `sim` calibrates its AGV with the library; the same stations through the command (CSV
+    // in, TOML out) must give the same result, and a plot of them.
+    let d = dir("simulated");
+    let (csv, v) = simulated_stations(&d);
     let fitted = &v["calibration"]["fitted"];
     let cal = d.join("calibration.toml");
     let png = d.join("stations.png");
@@ -524,17 +530,7 @@ fn a_fit_its_readers_would_refuse_is_not_written_and_the_good_file_stays() {
     // Yaw in radians instead of degrees used to exit 0 and write range_scale 1.92 (RMS
     // 2086 mm), losing the good keys of the file.
     let d = dir("refused");
-    let csv = d.join("stations.csv");
-    ok_json(&agvloc(&[
-        "sim",
-        "--seed",
-        "4",
-        "--duration",
-        "2",
-        "--write-stations",
-        s(&csv),
-        "--json",
-    ]));
+    let (csv, _) = simulated_stations(&d);
     let cal = d.join("calibration.toml");
     ok_json(&agvloc(&[
         "calibrate",

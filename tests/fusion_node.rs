@@ -122,6 +122,22 @@ fn simulated_messages() -> (Vec<Simulated>, Vec<[f64; 3]>) {
     (messages, expected)
 }
 
+/// `agvloc fusion` as the library reference is configured, ending after `poses` poses.
+fn spawn_node(domain: &str, poses: usize) -> Agvloc {
+    let count = poses.to_string();
+    Agvloc::spawn(
+        domain,
+        &[
+            "fusion",
+            "--vision-correlation",
+            "0.5,0.1",
+            "--count",
+            &count,
+            "--json",
+        ],
+    )
+}
+
 /// The node's poses, taken from `poses` until `n` have come.
 fn take_poses(
     poses: &agvloc_bus::Subscriber<ipc::Service, FusionPoseTopic>,
@@ -156,18 +172,7 @@ fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
     let mut imu = bus.publisher::<ImuSampleTopic>().unwrap();
     let mut vision = bus.publisher::<VisionPoseTopic>().unwrap();
     let poses = bus.subscriber::<FusionPoseTopic>().unwrap();
-    let count = want.len().to_string();
-    let mut node = Agvloc::spawn(
-        &d,
-        &[
-            "fusion",
-            "--vision-correlation",
-            "0.5,0.1",
-            "--count",
-            &count,
-            "--json",
-        ],
-    );
+    let mut node = spawn_node(&d, want.len());
     wait_until("the node subscribes", || {
         twist.subscribers() == 1 && imu.subscribers() == 1 && vision.subscribers() == 1
     });
@@ -243,7 +248,6 @@ fn replay_as_fast_as_possible_loses_nothing_for_the_fusion_node() {
         "more IMU samples than the topic's buffer holds many times"
     );
     let f = file.to_str().unwrap();
-    let count = want.len().to_string();
     for speed in ["0", "1"] {
         let d = domain(&format!("lossless{speed}"));
         // The replay first: it creates the topics, without overflow.
@@ -263,17 +267,7 @@ fn replay_as_fast_as_possible_loses_nothing_for_the_fusion_node() {
         });
         let bus = Bus::<ipc::Service>::open(&d, "test", Arc::new(MonotonicClock)).unwrap();
         let poses = bus.subscriber::<FusionPoseTopic>().unwrap();
-        let mut node = Agvloc::spawn(
-            &d,
-            &[
-                "fusion",
-                "--vision-correlation",
-                "0.5,0.1",
-                "--count",
-                &count,
-                "--json",
-            ],
-        );
+        let mut node = spawn_node(&d, want.len());
         let mut got = Vec::new();
         take_poses(&poses, want.len(), &mut got);
         assert_poses_are(&got, &want);

@@ -167,12 +167,7 @@ where
     H: std::fmt::Debug + ZeroCopySend,
     S: ServiceKind,
 {
-    b.history_size(qos.history)
-        .subscriber_max_buffer_size(qos.buffer)
-        .enable_safe_overflow(qos.safe_overflow)
-        .max_publishers(qos.max_publishers)
-        .max_subscribers(qos.max_subscribers)
-        .subscriber_max_borrowed_samples(2)
+    with_qos_joining(b, qos).enable_safe_overflow(qos.safe_overflow)
 }
 
 /// A publisher builder set for `delivery`, every setting stated.
@@ -780,6 +775,45 @@ mod tests {
             .publisher_with::<ImuSampleTopic>(Delivery::Lossless)
             .unwrap();
         assert!(l.overflows() && r.overflows());
+    }
+
+    #[test]
+    fn a_nan_or_infinity_is_never_published() {
+        let b = bus("nan", Arc::new(ManualClock::new(0)));
+        let mut p = b.publisher::<FusionPoseTopic>().unwrap();
+        let s = b.subscriber::<FusionPoseTopic>().unwrap();
+        let mut pose = FusionPose::default();
+        pose.covariance[4] = f64::NAN;
+        let e = p.publish(1, &pose).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                BusError::NotFinite {
+                    topic: "fusion/pose",
+                    field: "covariance"
+                }
+            ),
+            "{e}"
+        );
+        pose.covariance[4] = 0.0;
+        pose.omega_radps = f64::INFINITY;
+        assert!(p.publish(2, &pose).is_err());
+        assert!(s.receive().unwrap().is_none(), "nothing went out");
+        let mut f = b.frame_publisher(16).unwrap();
+        let header = FrameHeader {
+            width: 4,
+            height: 4,
+            pixel_format: PIXEL_FORMAT_MONO8,
+            exposure_us: f32::NAN,
+            ..Default::default()
+        };
+        assert!(matches!(
+            f.publish(header, &[0; 16]),
+            Err(BusError::NotFinite {
+                field: "exposure_us",
+                ..
+            })
+        ));
     }
 
     #[test]

@@ -95,7 +95,7 @@ fn take_bytes<const N: usize>(
 }
 
 macro_rules! wire_primitive {
-    ($($ty:ty => $code:literal),* $(,)?) => {$(
+    ($($ty:ty => $code:literal $(, finite: $finite:path)?);* $(;)?) => {$(
         impl WireField for $ty {
             const WIRE_LEN: usize = std::mem::size_of::<$ty>();
             fn format(out: &mut String) {
@@ -107,33 +107,19 @@ macro_rules! wire_primitive {
             fn take(b: &mut &[u8], at: &mut usize, type_name: &'static str) -> Result<Self, WireError> {
                 Ok(<$ty>::from_le_bytes(take_bytes(b, at, type_name)?))
             }
+            $(
+                fn is_finite(&self) -> bool {
+                    $finite(*self)
+                }
+            )?
         }
     )*};
 }
 
-wire_primitive!(u8 => "B", u16 => "H", u32 => "I", u64 => "Q", i32 => "i", i64 => "q");
-
-macro_rules! wire_float {
-    ($($ty:ty => $code:literal),* $(,)?) => {$(
-        impl WireField for $ty {
-            const WIRE_LEN: usize = std::mem::size_of::<$ty>();
-            fn format(out: &mut String) {
-                out.push_str($code);
-            }
-            fn put(&self, out: &mut Vec<u8>) {
-                out.extend_from_slice(&self.to_le_bytes());
-            }
-            fn take(b: &mut &[u8], at: &mut usize, type_name: &'static str) -> Result<Self, WireError> {
-                Ok(<$ty>::from_le_bytes(take_bytes(b, at, type_name)?))
-            }
-            fn is_finite(&self) -> bool {
-                <$ty>::is_finite(*self)
-            }
-        }
-    )*};
-}
-
-wire_float!(f32 => "f", f64 => "d");
+wire_primitive!(
+    u8 => "B"; u16 => "H"; u32 => "I"; u64 => "Q"; i32 => "i"; i64 => "q";
+    f32 => "f", finite: f32::is_finite; f64 => "d", finite: f64::is_finite;
+);
 
 impl<T: WireField + Copy + Default, const N: usize> WireField for [T; N] {
     const WIRE_LEN: usize = N * T::WIRE_LEN;
