@@ -43,6 +43,9 @@ enum Command {
     /// The main job: simulate the AGV, its sensors and the hall, run the paper's estimators
     /// and agvloc's on the same data, and print how each did against the truth.
     Sim(cli::sim::SimArgs),
+    /// The field-bus gateway: the pose to the PLC over Modbus TCP (register map v1).
+    #[command(subcommand)]
+    Gateway(cli::gateway::GatewayCommand),
     /// The fusion node: odometry, IMU and vision poses from the bus in, `fusion/pose` out.
     Fusion(cli::fusion::FusionArgs),
     /// The vision node: camera frames and platform angles from the bus in, `vision/blobs` and
@@ -113,6 +116,7 @@ fn main() -> ExitCode {
         Command::Mock(c) => cli::mock::run(c),
         Command::Sim(a) => cli::sim::sim(&cli.global, a),
         Command::Fusion(a) => cli::fusion::fusion(&cli.global, a),
+        Command::Gateway(c) => cli::gateway::run(&cli.global, c),
         Command::Vision(a) => cli::visionnode::vision_node(&cli.global, a),
         Command::Render(a) => cli::vision::render_cmd(a),
         Command::Locate(a) => cli::vision::locate_cmd(a),

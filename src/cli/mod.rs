@@ -23,6 +23,7 @@ pub mod bus;
 pub mod calibrate;
 pub mod devices;
 pub mod fusion;
+pub mod gateway;
 pub mod mock;
 pub mod plc;
 pub mod record;

@@ -211,6 +211,10 @@ macro_rules! with_fixed_topic {
                 type $T = HealthTopic;
                 $body
             }
+            GatewayCommandTopic::NAME => {
+                type $T = GatewayCommandTopic;
+                $body
+            }
             _ => $else,
         }
     };

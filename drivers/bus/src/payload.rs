@@ -261,6 +261,30 @@ impl FusionPose {
     }
 }
 
+/// `gateway/command`: set the pose to (x, y, yaw).
+pub const COMMAND_SET_POSE: u32 = 1;
+/// `gateway/command`: reset the filter (it starts again from the next vision fix).
+pub const COMMAND_RESET_FILTER: u32 = 2;
+/// `gateway/command`: sweep the platform to search for the target.
+pub const COMMAND_START_SEARCH: u32 = 3;
+
+wire_struct! {
+    /// `gateway/command`: a command the PLC wrote into the command block (registers 100–108),
+    /// forwarded by the gateway once per new sequence value.
+    pub struct GatewayCommand as "agvloc.GatewayCommand" {
+        /// `COMMAND_*`.
+        pub command: u32,
+        /// The sequence value of register 107 that executed it.
+        pub sequence: u32,
+        /// For `COMMAND_SET_POSE`: x, metres, world frame.
+        pub x_m: f64,
+        /// For `COMMAND_SET_POSE`: y, metres.
+        pub y_m: f64,
+        /// For `COMMAND_SET_POSE`: yaw, radians.
+        pub yaw_rad: f64,
+    }
+}
+
 /// Capacity of a node name in [`Health`].
 pub const NODE_NAME_BYTES: usize = 32;
 

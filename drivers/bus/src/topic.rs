@@ -77,6 +77,8 @@ topics! {
     FusionPoseTopic = "fusion/pose": FusionPose, qos(1, 128);
     /// `health`, 1 Hz per node: a late subscriber sees the last reports of several nodes.
     HealthTopic = "health": Health, qos(16, 64);
+    /// `gateway/command`: what the PLC asked for through the command block; rare.
+    GatewayCommandTopic = "gateway/command": GatewayCommand, qos(0, 16);
 }
 
 /// A topic whose messages are a header and a `[u8]` slice (frames, raw device traffic).

@@ -1,0 +1,93 @@
+//! The field-bus gateway: `fusion/pose` and `health` from the bus, register map v1 to the PLC
+//! over Modbus TCP (docs/gateway.md). [`map`] turns one snapshot into registers (pure),
+//! [`server`] serves them (tokio-modbus, hardened), [`bridge`] connects the bus: poses and
+//! health in, commands of the command block out on `gateway/command`.
+#![forbid(unsafe_code)]
+
+pub mod config;
+pub mod map;
+pub mod server;
+
+pub use config::GatewayConfig;
+pub use server::{Shared, Stats, StatsSnapshot};
+
+/// The bus side of the gateway.
+pub mod bridge {
+    use crate::map::{result, Command, COMMAND_START, RESULT_REGISTER};
+    use crate::server::Shared;
+    use agvloc_bus::payload::{
+        GatewayCommand, COMMAND_RESET_FILTER, COMMAND_SET_POSE, COMMAND_START_SEARCH,
+    };
+    use agvloc_bus::topic::{FusionPoseTopic, GatewayCommandTopic, HealthTopic};
+    use agvloc_bus::{Bus, BusError, ServiceKind};
+    use std::sync::Arc;
+    use std::time::{Duration, Instant};
+
+    /// The `gateway/command` payload of a command.
+    pub fn command_payload(c: &Command, sequence: u16) -> GatewayCommand {
+        let mut p = GatewayCommand {
+            sequence: u32::from(sequence),
+            ..Default::default()
+        };
+        match *c {
+            Command::SetPose { x_m, y_m, yaw_rad } => {
+                p.command = COMMAND_SET_POSE;
+                p.x_m = x_m;
+                p.y_m = y_m;
+                p.yaw_rad = yaw_rad;
+            }
+            Command::ResetFilter => p.command = COMMAND_RESET_FILTER,
+            Command::StartTargetSearch => p.command = COMMAND_START_SEARCH,
+        }
+        p
+    }
+
+    /// Moves poses and health into `shared` and its commands onto the bus until `stop` says
+    /// so; `poll` is how long one round waits when nothing came.
+    pub fn run<S: ServiceKind>(
+        bus: &Bus<S>,
+        shared: &Arc<Shared>,
+        stop: &dyn Fn() -> bool,
+        poll: Duration,
+    ) -> Result<(), BusError> {
+        let poses = bus.subscriber::<FusionPoseTopic>()?;
+        let health = bus.subscriber::<HealthTopic>()?;
+        let mut commands = bus.publisher::<GatewayCommandTopic>()?;
+        while !stop() {
+            let mut got = false;
+            while let Some(m) = poses.receive()? {
+                got = true;
+                let mut s = shared.state.lock().unwrap_or_else(|p| p.into_inner());
+                s.pose = Some((m.payload, m.header.t_event_ns, Instant::now()));
+                s.poses_received += 1;
+            }
+            while let Some(m) = health.receive()? {
+                got = true;
+                let mut s = shared.state.lock().unwrap_or_else(|p| p.into_inner());
+                s.health
+                    .insert(m.payload.node_name(), (m.payload.status, Instant::now()));
+            }
+            let outbox = {
+                let mut s = shared.state.lock().unwrap_or_else(|p| p.into_inner());
+                std::mem::take(&mut s.outbox)
+            };
+            for (c, seq) in outbox {
+                let delivered = commands.subscribers() > 0;
+                commands.publish(bus.clock().now_ns(), &command_payload(&c, seq))?;
+                let mut s = shared.state.lock().unwrap_or_else(|p| p.into_inner());
+                let i = (RESULT_REGISTER - COMMAND_START) as usize;
+                s.command[i] = if delivered {
+                    result::OK
+                } else {
+                    result::NOT_DELIVERED
+                };
+                tracing::info!(?c, seq, delivered, "gateway command");
+            }
+            if !got {
+                commands.update_connections()?;
+                bus.wait(poll);
+            }
+        }
+        Ok(())
+    }
+}

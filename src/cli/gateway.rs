@@ -1,0 +1,216 @@
+//! `agvloc gateway serve` (the Modbus TCP gateway to the PLC) and `agvloc gateway read` (a
+//! diagnostic client that decodes register map v1). See docs/gateway.md.
+
+use super::{live_bus, print_json, Global};
+use agvloc_gateway::map::{decode_pose_block, WordOrder, POSE_BLOCK_LEN};
+use agvloc_gateway::{GatewayConfig, Shared};
+use anyhow::Context;
+use serde_json::json;
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// The field-bus gateway.
+#[derive(Debug, clap::Subcommand)]
+pub enum GatewayCommand {
+    /// Serve register map v1 over Modbus TCP from `fusion/pose` and `health`.
+    Serve(ServeArgs),
+    /// Read and decode registers 0–23 of a gateway (or of any server of map v1).
+    Read(ReadArgs),
+}
+
+/// Options of `agvloc gateway serve`.
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    /// Listening address (overrides `bind` of the configuration; default 0.0.0.0:502).
+    #[arg(long)]
+    bind: Option<SocketAddr>,
+    /// gateway.toml (docs/gateway.md); without it, the defaults.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Print the gateway's counters as one JSON line a second on stdout.
+    #[arg(long)]
+    json_status: bool,
+}
+
+/// Options of `agvloc gateway read`.
+#[derive(Debug, clap::Args)]
+pub struct ReadArgs {
+    /// The gateway, HOST:PORT.
+    #[arg(long)]
+    connect: SocketAddr,
+    /// Modbus unit id.
+    #[arg(long, default_value_t = 1)]
+    unit: u8,
+    /// Word order of the f32 block (as the gateway is configured).
+    #[arg(long, value_enum, default_value = "high-first")]
+    word_order: WordOrderArg,
+    /// Read ten times a second until Ctrl-C, a line each.
+    #[arg(long)]
+    watch: bool,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// `--word-order`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum WordOrderArg {
+    /// High word first (Siemens).
+    HighFirst,
+    /// Low word first.
+    LowFirst,
+}
+
+/// Runs a `gateway` subcommand.
+pub fn run(global: &Global, cmd: GatewayCommand) -> anyhow::Result<()> {
+    match cmd {
+        GatewayCommand::Serve(a) => serve(global, a),
+        GatewayCommand::Read(a) => read(a),
+    }
+}
+
+fn serve(global: &Global, a: ServeArgs) -> anyhow::Result<()> {
+    let mut config = match &a.config {
+        Some(p) => {
+            let text = agvloc_fusion::files::read(p)?;
+            agvloc_gateway::config::parse(&text, &p.display().to_string())?
+        }
+        None => GatewayConfig::default(),
+    };
+    if let Some(b) = a.bind {
+        config.bind = b;
+    }
+    let config = Arc::new(config);
+    let shared = Arc::new(Shared::default());
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the gateway's runtime")?;
+    let listener = runtime
+        .block_on(tokio::net::TcpListener::bind(config.bind))
+        .with_context(|| format!("cannot listen on {}", config.bind))?;
+    // Always on stderr: a caller that bound port 0 learns the port.
+    eprintln!(
+        "serving Modbus TCP on {}",
+        listener.local_addr().map_or(config.bind, |a| a)
+    );
+    let bus_shared = shared.clone();
+    let domain = global.domain.clone();
+    let verbose = global.verbose;
+    let bridge = std::thread::spawn(move || -> anyhow::Result<()> {
+        let g = Global { domain, verbose };
+        let bus = live_bus(&g, "gateway")?;
+        agvloc_gateway::bridge::run(
+            &bus,
+            &bus_shared,
+            &super::stop_requested,
+            Duration::from_millis(1),
+        )?;
+        Ok(())
+    });
+    let stop = async {
+        while !super::stop_requested() {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    };
+    let status_shared = shared.clone();
+    let json_status = a.json_status;
+    let result = runtime.block_on(async move {
+        let status = tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                if json_status {
+                    let j = json!({"stats": status_shared.stats.snapshot()});
+                    if writeln!(std::io::stdout(), "{j}").is_err() {
+                        break;
+                    }
+                }
+            }
+        });
+        let r = agvloc_gateway::server::serve(listener, config, shared.clone(), stop).await;
+        status.abort();
+        r
+    });
+    let bridged = bridge
+        .join()
+        .map_err(|_| anyhow::anyhow!("the gateway's bus thread panicked"))?;
+    result.context("the Modbus server failed")?;
+    bridged
+}
+
+/// Reads `count` holding registers at `addr` with function code 03.
+fn read_holding(
+    s: &mut TcpStream,
+    tid: u16,
+    unit: u8,
+    addr: u16,
+    count: u16,
+) -> anyhow::Result<Vec<u16>> {
+    let mut req = Vec::with_capacity(12);
+    req.extend_from_slice(&tid.to_be_bytes());
+    req.extend_from_slice(&[0, 0, 0, 6, unit, 0x03]);
+    req.extend_from_slice(&addr.to_be_bytes());
+    req.extend_from_slice(&count.to_be_bytes());
+    s.write_all(&req)?;
+    let mut head = [0u8; 9];
+    s.read_exact(&mut head)?;
+    anyhow::ensure!(
+        head[..2] == tid.to_be_bytes(),
+        "reply to another transaction"
+    );
+    if head[7] & 0x80 != 0 {
+        anyhow::bail!("exception {:#04x} from the server", head[8]);
+    }
+    let n = usize::from(head[8]);
+    anyhow::ensure!(n == 2 * usize::from(count), "reply of {n} bytes");
+    let mut data = vec![0u8; n];
+    s.read_exact(&mut data)?;
+    Ok(data
+        .chunks_exact(2)
+        .map(|c| u16::from_be_bytes([c[0], c[1]]))
+        .collect())
+}
+
+fn read(a: ReadArgs) -> anyhow::Result<()> {
+    let order = match a.word_order {
+        WordOrderArg::HighFirst => WordOrder::HighFirst,
+        WordOrderArg::LowFirst => WordOrder::LowFirst,
+    };
+    let mut s = TcpStream::connect_timeout(&a.connect, Duration::from_secs(3))
+        .with_context(|| format!("cannot connect to {}", a.connect))?;
+    s.set_read_timeout(Some(Duration::from_secs(3)))?;
+    let mut tid = 0u16;
+    loop {
+        tid = tid.wrapping_add(1);
+        let regs = read_holding(&mut s, tid, a.unit, 0, POSE_BLOCK_LEN)
+            .with_context(|| format!("reading {}", a.connect))?;
+        let mut r = [0u16; POSE_BLOCK_LEN as usize];
+        r.copy_from_slice(&regs);
+        let d = decode_pose_block(&r, order);
+        if a.json {
+            print_json(&json!({"registers": regs, "decoded": d}))?;
+        } else {
+            outln!(
+                "{:<14} valid {} hb {:>5}  x {:>11.2} mm  y {:>11.2} mm  yaw {:>9.4}°  σ {:.2}/{:.2} mm  age {} ms  leds {}  fault {}",
+                d.state_name,
+                u8::from(d.pose_valid),
+                d.heartbeat,
+                d.x_mm,
+                d.y_mm,
+                d.yaw_deg,
+                d.sigma_x_mm,
+                d.sigma_y_mm,
+                d.age_of_last_fix_ms,
+                d.leds_used,
+                d.fault_code
+            );
+        }
+        if !a.watch || super::stop_requested() {
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
