@@ -384,3 +384,30 @@ fn hostile_clients_are_closed_and_counted_while_a_poller_is_served() {
         s["malformed"].as_u64().unwrap() >= 2 && s["idle_closed"].as_u64().unwrap() >= 1
     });
 }
+
+/// Command 2 of the command block resets the fusion node's filter: the PLC's write reaches it
+/// once through `gateway/command`.
+#[test]
+fn a_reset_command_reaches_the_fusion_node() {
+    let d = domain("gwreset");
+    let mut node = Agvloc::spawn(&d, &["fusion", "--json"]);
+    let gw = Gateway::start(&d, "writes_enabled = true\nwrite_allow = [\"127.0.0.1\"]\n");
+    wait_until(
+        "the fusion node and the gateway meet on gateway/command",
+        || {
+            Bus::<ipc::Service>::list(&d)
+                .unwrap()
+                .iter()
+                .any(|t| t.name == "gateway/command" && t.nodes >= 2)
+        },
+    );
+    let r = &python(&[&"127.0.0.1"[..], gw.port(), "command", "2", "41", "2"])[0];
+    assert_eq!(r["result"], 0, "delivered: {r}");
+    // The fusion node ends on SIGINT and prints its summary.
+    let _ = Command::new("kill")
+        .args(["-INT", &node.child.id().to_string()])
+        .status();
+    let summary = node.next_json();
+    assert_eq!(summary["resets"], 1, "{summary}");
+    assert!(node.wait_success());
+}

@@ -4,6 +4,7 @@
 //! health in, commands of the command block out on `gateway/command`.
 #![forbid(unsafe_code)]
 
+pub mod bench;
 pub mod config;
 pub mod map;
 pub mod server;

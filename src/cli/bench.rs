@@ -24,9 +24,26 @@ pub enum BenchCommand {
     /// One SR-CDKF predict + update on the AGV's model (pose state, body-twist input, vision
     /// pose measurement), and one 10-frame VLPO window solve, one core.
     Fusion(FusionBenchArgs),
+    /// The gateway: request → response latency of the register map and the age of the pose
+    /// it serves, for a 10 Hz poller alone and with 100 idle and 10 aggressive clients.
+    Gateway(GatewayBenchArgs),
     /// Blob detection (full frame and ROI), correspondence, PnP and the whole locate, one
     /// frame, one core (pin it: `taskset -c 1`).
     Vision(super::vision::VisionBenchArgs),
+}
+
+/// Options of `agvloc bench gateway`.
+#[derive(Debug, clap::Args)]
+pub struct GatewayBenchArgs {
+    /// Polls per scenario.
+    #[arg(long, default_value_t = 100)]
+    requests: u32,
+    /// The poller's rate, Hz.
+    #[arg(long, value_parser = super::args::positive_f64, default_value_t = 10.0)]
+    poll_hz: f64,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Options of `agvloc bench fusion`.
@@ -78,6 +95,7 @@ pub struct ReceiverArgs {
 pub fn run(global: &Global, cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Bus(a) => bench_bus(global, a),
+        BenchCommand::Gateway(a) => bench_gateway(a),
         BenchCommand::Fusion(a) => bench_fusion(a),
         BenchCommand::Vision(a) => super::vision::bench_vision(a),
     }
@@ -168,6 +186,27 @@ fn percentiles(mut v: Vec<f64>) -> serde_json::Value {
     // Nanosecond resolution is all the clock has: round to it.
     let at = |q: f64| (v[((v.len() - 1) as f64 * q).round() as usize] * 1e3).round() / 1e3;
     json!({"p50": at(0.5), "p90": at(0.9), "p99": at(0.99), "min": at(0.0), "max": at(1.0), "n": v.len()})
+}
+
+fn bench_gateway(a: GatewayBenchArgs) -> anyhow::Result<()> {
+    let r = agvloc_gateway::bench::run(a.requests, a.poll_hz)
+        .context("the gateway benchmark failed")?;
+    if a.json {
+        return print_json(&serde_json::to_value(r)?);
+    }
+    for (name, s) in [("alone", r.alone), ("loaded", r.loaded)] {
+        outln!(
+            "{name:<7} latency p50 {:>7.1} µs  p99 {:>7.1} µs  max {:>8.1} µs | pose age p50 {:>8.1} µs  p99 {:>8.1} µs | aggressive {:.0}/s ({:.0}/s busy)",
+            s.latency.p50_us,
+            s.latency.p99_us,
+            s.latency.max_us,
+            s.pose_age.p50_us,
+            s.pose_age.p99_us,
+            s.aggressive_answered_per_s,
+            s.aggressive_busy_per_s
+        );
+    }
+    Ok(())
 }
 
 fn bench_bus(global: &Global, a: BusBenchArgs) -> anyhow::Result<()> {

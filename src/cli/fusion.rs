@@ -221,12 +221,16 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
     let vision_sub = bus.subscriber::<VisionPoseTopic>()?;
     let mut out = bus.publisher::<FusionPoseTopic>()?;
     let mut health = HealthReporter::new(&bus, "fusion")?;
-    let mut core = FusionCore::new(node_config(
+    let config = node_config(
         a.rate_hz,
         mounting,
         [vib_m, vib_m, a.vision_vibration_deg.to_radians()],
         parse_correlation(&a.vision_correlation)?,
-    ));
+    );
+    let mut core = FusionCore::new(config);
+    // The PLC's commands through the gateway's command block (docs/gateway.md).
+    let commands = bus.subscriber::<agvloc_bus::topic::GatewayCommandTopic>()?;
+    let mut resets = 0u64;
     // (publish time, topic rank, seq) orders the merge.
     let mut held: Vec<((u64, u8, u64), Message, u32)> = Vec::new();
     let mut leds = 0u32;
@@ -238,6 +242,19 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
     let key = |h: &MsgHeader, rank: u8| (h.t_publish_ns, rank, h.seq);
     'run: while !stop_requested() && a.count.is_none_or(|c| published < c) {
         let mut got = false;
+        while let Some(m) = commands.receive()? {
+            match m.payload.command {
+                agvloc_bus::payload::COMMAND_RESET_FILTER => {
+                    // Everything held or filtered so far is dropped: the filter starts again
+                    // from the next vision fix, as at start.
+                    tracing::warn!(seq = m.payload.sequence, "gateway: filter reset");
+                    core = FusionCore::new(config);
+                    held.clear();
+                    resets += 1;
+                }
+                other => tracing::info!(command = other, "gateway command not for the fusion node"),
+            }
+        }
         while let Some(m) = twist_sub.receive()? {
             got = true;
             match twist_message(m.header.t_event_ns, &m.payload) {
@@ -323,6 +340,7 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
             "invalid_twists": skipped,
             "invalid_imu": invalid_imu,
             "invalid_vision": invalid_vision,
+            "resets": resets,
             "vision_rejected": e.rejected,
             "late": e.late,
             "duplicates": e.duplicates,
