@@ -411,3 +411,43 @@ fn a_reset_command_reaches_the_fusion_node() {
     assert_eq!(summary["resets"], 1, "{summary}");
     assert!(node.wait_success());
 }
+
+/// During the target-loss scenario (no vision from 13 s to 19 s of simulation time) the PLC
+/// reads tracking → dead_reckoning → lost → tracking, and "lost" is never marked valid.
+#[test]
+fn the_plc_sees_a_target_loss_as_its_states() {
+    let d = domain("gwloss");
+    let _sim = Agvloc::spawn(
+        &d,
+        &[
+            "sim",
+            "--realtime",
+            "--scenario",
+            "target-loss",
+            "--duration",
+            "600",
+        ],
+    );
+    let gw = Gateway::start(&d, "");
+    let mut states: Vec<u16> = Vec::new();
+    let start = std::time::Instant::now();
+    while !(states.contains(&3) && states.last() == Some(&1)) {
+        assert!(
+            start.elapsed() < 2 * common::WATCHDOG,
+            "watchdog: states {states:?}"
+        );
+        for r in python(&[&"127.0.0.1"[..], gw.port(), "poll", "20"]) {
+            let d = decode(&r["regs"]);
+            assert_eq!(d.pose_valid, d.state == 1 || d.state == 2, "{d:?}");
+            if d.state == 3 {
+                assert_eq!(d.fault_code, 4);
+            }
+            if states.last() != Some(&d.state) {
+                states.push(d.state);
+            }
+        }
+    }
+    // Before the first fix the gateway may say "no pose" (4) or initialising (0).
+    let from_tracking: Vec<u16> = states.iter().copied().skip_while(|s| *s != 1).collect();
+    assert_eq!(from_tracking, vec![1, 2, 3, 1], "{states:?}");
+}
