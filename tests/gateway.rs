@@ -451,3 +451,73 @@ fn the_plc_sees_a_target_loss_as_its_states() {
     let from_tracking: Vec<u16> = states.iter().copied().skip_while(|s| *s != 1).collect();
     assert_eq!(from_tracking, vec![1, 2, 3, 1], "{states:?}");
 }
+
+/// Command 1 sets the pose: PLC → gateway → `gateway/command` → fusion node → `fusion/pose`
+/// → gateway → PLC. Without vision the pose is dead reckoning from where the PLC put it.
+#[test]
+fn a_set_pose_command_comes_back_as_the_pose_the_plc_reads() {
+    let d = domain("gwsetpose");
+    let _node = Agvloc::spawn(&d, &["fusion"]);
+    let gw = Gateway::start(
+        &d,
+        "writes_enabled = true\nwrite_allow = [\"127.0.0.1\"]\nstale_ms = 2000\n",
+    );
+    wait_until(
+        "the fusion node and the gateway meet on gateway/command",
+        || {
+            Bus::<ipc::Service>::list(&d)
+                .unwrap()
+                .iter()
+                .any(|t| t.name == "gateway/command" && t.nodes >= 2)
+        },
+    );
+    // x = 12 345.67 mm, y = −2 000.00 mm, yaw = 90.0000°, written with function 16.
+    let x = 1_234_567i32 as u32;
+    let y = (-200_000i32) as u32;
+    let yaw = 900_000i32 as u32;
+    let regs = [
+        1,
+        (x >> 16) as u16,
+        x as u16,
+        (y >> 16) as u16,
+        y as u16,
+        (yaw >> 16) as u16,
+        yaw as u16,
+        77,
+    ];
+    let mut s = TcpStream::connect(&gw.addr).unwrap();
+    s.set_read_timeout(Some(common::WATCHDOG)).unwrap();
+    let mut req = vec![0, 1, 0, 0, 0, 7 + 16, 1, 0x10, 0, 100, 0, 8, 16];
+    for r in regs {
+        req.extend_from_slice(&r.to_be_bytes());
+    }
+    s.write_all(&req).unwrap();
+    let mut reply = [0u8; 12];
+    s.read_exact(&mut reply).unwrap();
+    assert_eq!(reply[7], 0x10, "written: {reply:?}");
+    // The node outputs on its inputs' time: a standing AGV's IMU samples from now on.
+    let bus = Bus::<ipc::Service>::open(&d, "test-imu", Arc::new(MonotonicClock)).unwrap();
+    let mut imu = bus
+        .publisher::<agvloc_bus::topic::ImuSampleTopic>()
+        .unwrap();
+    let clock = MonotonicClock;
+    let mut seen = None;
+    wait_until("the set pose comes back", || {
+        use agvloc_bus::clock::Clock;
+        imu.publish(clock.now_ns(), &agvloc_bus::payload::ImuSample::default())
+            .unwrap();
+        let r = python(&[&"127.0.0.1"[..], gw.port(), "poll", "1"]);
+        let dec = decode(&r[0]["regs"]);
+        seen = Some(dec);
+        dec.state == 2
+    });
+    let dec = seen.unwrap();
+    assert!(dec.pose_valid, "{dec:?}");
+    assert!((dec.x_mm - 12_345.67).abs() < 0.05, "{dec:?}");
+    assert!((dec.y_mm + 2_000.0).abs() < 0.05, "{dec:?}");
+    assert!((dec.yaw_deg - 90.0).abs() < 0.001, "{dec:?}");
+    assert!(
+        (dec.sigma_x_mm - 10.0).abs() < 0.5,
+        "the set pose's 10 mm: {dec:?}"
+    );
+}

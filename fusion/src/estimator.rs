@@ -91,6 +91,15 @@ pub enum Input {
         /// Its covariance.
         cov: Matrix3<f64>,
     },
+    /// The control centre is here (an operator or the PLC says so, e.g. from a laser tracker):
+    /// the filter starts again from this pose and covariance. It is not a vision fix: the
+    /// estimate is dead reckoning from it until vision confirms it.
+    SetPose {
+        /// The pose.
+        pose: Vector3<f64>,
+        /// Its covariance.
+        cov: Matrix3<f64>,
+    },
 }
 
 /// Counters.
@@ -212,6 +221,16 @@ impl Estimator {
                 }
                 s.imu_rate = Some((t_ns, w));
             }
+            Input::SetPose { pose, cov } => {
+                let Some(sqrt_p) = cov.cholesky().map(|c| c.l()) else {
+                    self.stats.bad_vision += 1;
+                    return Ok(());
+                };
+                s.filter = Some(SrCdkf::new(pose, sqrt_p, [false, false, true]));
+                // Valid (dead reckoning from a known pose), never "tracking" without vision.
+                let not_tracking = (self.config.tracking_s * 1e9) as u64 + 1;
+                s.last_fix_ns = Some(t_ns.saturating_sub(not_tracking));
+            }
             Input::Vision { pose, cov } => {
                 let Some(sqrt_r) = cov.cholesky().map(|c| c.l()) else {
                     self.stats.bad_vision += 1;
@@ -326,6 +345,40 @@ impl Estimator {
 mod tests {
     use super::*;
     use crate::sr_cdkf::wrap;
+
+    #[test]
+    fn a_set_pose_starts_the_filter_there_as_dead_reckoning() {
+        let mut e = Estimator::new(EstimatorConfig::default());
+        let pose = Vector3::new(12.0, -3.0, 0.7);
+        let cov = Matrix3::from_diagonal(&Vector3::new(1e-4, 1e-4, 1e-6));
+        e.add(1_000 * MS, Input::Twist(Twist::default())).unwrap();
+        assert_eq!(
+            e.estimate(1_000 * MS).unwrap().validity,
+            Validity::Initialising
+        );
+        e.add(1_100 * MS, Input::SetPose { pose, cov }).unwrap();
+        let est = e.estimate(1_200 * MS).unwrap();
+        assert_eq!(est.validity, Validity::DeadReckoning);
+        assert!(
+            (est.pose - pose).norm() < 1e-9,
+            "standing still, it stays there"
+        );
+        assert!((est.cov[(0, 0)] - 1e-4).abs() < 1e-5);
+        // A bad covariance is refused, not a NaN state.
+        let mut e2 = Estimator::new(EstimatorConfig::default());
+        e2.add(
+            1_000 * MS,
+            Input::SetPose {
+                pose,
+                cov: Matrix3::zeros() - Matrix3::identity(),
+            },
+        )
+        .unwrap();
+        assert_eq!(
+            e2.estimate(1_000 * MS).unwrap().validity,
+            Validity::Initialising
+        );
+    }
 
     const MS: u64 = 1_000_000;
 

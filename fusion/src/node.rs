@@ -42,6 +42,15 @@ pub enum Message {
         /// Its covariance.
         cov: Matrix3<f64>,
     },
+    /// The control centre is at `pose` at `t_ns` (the PLC's "set pose" command).
+    SetPose {
+        /// When, ns.
+        t_ns: u64,
+        /// `[x, y, θ]` of the control centre.
+        pose: Vector3<f64>,
+        /// Its covariance.
+        cov: Matrix3<f64>,
+    },
 }
 
 /// Settings of the node.
@@ -164,6 +173,7 @@ impl FusionCore {
                 let (pose, cov) = self.config.mounting.to_control_centre(&pose, &cov);
                 (t_ns, Input::Vision { pose, cov }, None)
             }
+            Message::SetPose { t_ns, pose, cov } => (t_ns, Input::SetPose { pose, cov }, None),
         };
         if let Err(e) = self.estimator.add(t_event, input) {
             self.stats.errors += 1;

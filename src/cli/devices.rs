@@ -256,6 +256,7 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                 (Some(b), true) => Some((
                     b.subscriber::<VisionBlobsTopic>()?,
                     b.subscriber::<OdometryTwistTopic>()?,
+                    b.subscriber::<agvloc_bus::topic::GatewayCommandTopic>()?,
                 )),
                 _ => None,
             };
@@ -284,7 +285,16 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                         (None, 1)
                     }
                 };
-                if let (Some(p), Some((blobs, twist))) = (pan, tracking.as_ref()) {
+                if let Some((_, _, commands)) = tracking.as_ref() {
+                    // The PLC's "start target search" through the gateway (docs/gateway.md).
+                    while let Some(m) = commands.receive()? {
+                        if m.payload.command == agvloc_bus::payload::COMMAND_START_SEARCH {
+                            tracing::warn!(seq = m.payload.sequence, "gateway: target search");
+                            servo.search();
+                        }
+                    }
+                }
+                if let (Some(p), Some((blobs, twist, _))) = (pan, tracking.as_ref()) {
                     // The newest frame's blobs, and the newest yaw rate.
                     let mut sighting = None;
                     while let Some(m) = blobs.receive()? {

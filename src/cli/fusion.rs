@@ -184,6 +184,12 @@ pub fn node_config(
     }
 }
 
+/// The uncertainty a pose set by the PLC's command is given: 10 mm, 0.1° (the PLC says where
+/// the AGV is, not how well it knows it).
+const SET_POSE_SD_M: f64 = 0.010;
+/// See [`SET_POSE_SD_M`].
+const SET_POSE_SD_RAD: f64 = 0.1 * std::f64::consts::PI / 180.0;
+
 /// Messages held until this much younger (publish time) than the newest, or the bus is idle.
 const REORDER_NS: u64 = 20_000_000;
 /// Idle time after which everything held is processed.
@@ -230,7 +236,7 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
     let mut core = FusionCore::new(config);
     // The PLC's commands through the gateway's command block (docs/gateway.md).
     let commands = bus.subscriber::<agvloc_bus::topic::GatewayCommandTopic>()?;
-    let mut resets = 0u64;
+    let (mut resets, mut set_poses) = (0u64, 0u64);
     // (publish time, topic rank, seq) orders the merge.
     let mut held: Vec<((u64, u8, u64), Message, u32)> = Vec::new();
     let mut leds = 0u32;
@@ -251,6 +257,29 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
                     core = FusionCore::new(config);
                     held.clear();
                     resets += 1;
+                }
+                agvloc_bus::payload::COMMAND_SET_POSE => {
+                    let c = m.payload;
+                    let pose = Vector3::new(c.x_m, c.y_m, c.yaw_rad);
+                    if pose.iter().all(|v| v.is_finite()) {
+                        tracing::warn!(
+                            seq = c.sequence,
+                            x_m = c.x_m,
+                            y_m = c.y_m,
+                            "gateway: set pose"
+                        );
+                        let msg = Message::SetPose {
+                            t_ns: m.header.t_event_ns,
+                            pose,
+                            cov: Matrix3::from_diagonal(&Vector3::new(
+                                SET_POSE_SD_M * SET_POSE_SD_M,
+                                SET_POSE_SD_M * SET_POSE_SD_M,
+                                SET_POSE_SD_RAD * SET_POSE_SD_RAD,
+                            )),
+                        };
+                        held.push((key(&m.header, 3), msg, 0));
+                        set_poses += 1;
+                    }
                 }
                 other => tracing::info!(command = other, "gateway command not for the fusion node"),
             }
@@ -341,6 +370,7 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
             "invalid_imu": invalid_imu,
             "invalid_vision": invalid_vision,
             "resets": resets,
+            "set_poses": set_poses,
             "vision_rejected": e.rejected,
             "late": e.late,
             "duplicates": e.duplicates,
