@@ -82,6 +82,13 @@ impl Gateway {
         self.addr.rsplit(':').next().unwrap()
     }
 
+    /// Runs the pymodbus client against this gateway (`args` after HOST PORT).
+    fn client(&self, args: &[&str]) -> Vec<serde_json::Value> {
+        let mut all = vec!["127.0.0.1", self.port()];
+        all.extend_from_slice(args);
+        python(&all)
+    }
+
     /// Waits until the gateway's counters satisfy `cond`.
     fn wait_stats(&self, what: &str, cond: impl Fn(&serde_json::Value) -> bool) {
         let start = std::time::Instant::now();
@@ -166,7 +173,7 @@ fn pymodbus_and_mbpoll_read_the_pose_the_bus_carries_and_a_dead_source_is_a_faul
     });
     // pymodbus at 10 Hz: every valid pose it reads is a pose the bus carried, within the
     // registers' scaling, and the heartbeat advances.
-    let reads = python(&[&"127.0.0.1"[..], gw.port(), "poll", "20"]);
+    let reads = gw.client(&["poll", "20"]);
     assert_eq!(reads.len(), 20);
     let mut matched = 0;
     let mut beats = Vec::new();
@@ -233,13 +240,13 @@ fn pymodbus_and_mbpoll_read_the_pose_the_bus_carries_and_a_dead_source_is_a_faul
     sim.child.wait().unwrap();
     let mut last = None;
     wait_until("the registers show the fault", || {
-        let r = python(&[&"127.0.0.1"[..], gw.port(), "poll", "1"]);
+        let r = gw.client(&["poll", "1"]);
         let d = decode(&r[0]["regs"]);
         last = Some(d);
         d.state == 4 && d.fault_code == 1 && !d.pose_valid
     });
     let before = last.unwrap().heartbeat;
-    for r in python(&[&"127.0.0.1"[..], gw.port(), "poll", "5"]) {
+    for r in gw.client(&["poll", "5"]) {
         let d = decode(&r["regs"]);
         assert!(!d.pose_valid && d.state == 4 && d.fault_code == 1);
         assert_eq!(d.heartbeat, before, "the heartbeat has stopped");
@@ -250,7 +257,7 @@ fn pymodbus_and_mbpoll_read_the_pose_the_bus_carries_and_a_dead_source_is_a_faul
 fn exceptions_of_the_map_and_the_write_allow_list() {
     let d = domain("gwexc");
     let gw = Gateway::start(&d, "");
-    let p = &python(&[&"127.0.0.1"[..], gw.port(), "probe"])[0];
+    let p = &gw.client(&["probe"])[0];
     assert_eq!(p["holding_0_24"], serde_json::Value::Null, "{p}");
     assert_eq!(p["input_0_24"], serde_json::Value::Null);
     assert_eq!(
@@ -270,7 +277,7 @@ fn exceptions_of_the_map_and_the_write_allow_list() {
 
     // Writes enabled, but this client is not on the allow-list: nothing changes.
     let gw = Gateway::start(&d, "writes_enabled = true\nwrite_allow = [\"127.0.0.2\"]\n");
-    let r = &python(&[&"127.0.0.1"[..], gw.port(), "command", "2", "5"])[0];
+    let r = &gw.client(&["command", "2", "5"])[0];
     assert_eq!(r["writes"][0], 1, "{r}");
     assert_eq!(r["result"], 0xFFFF, "nothing executed: {r}");
     drop(gw);
@@ -285,7 +292,7 @@ fn exceptions_of_the_map_and_the_write_allow_list() {
             .iter()
             .any(|t| t.name == "gateway/command" && t.nodes >= 2)
     });
-    let r = &python(&[&"127.0.0.1"[..], gw.port(), "command", "2", "5", "3"])[0];
+    let r = &gw.client(&["command", "2", "5", "3"])[0];
     assert_eq!(r["writes"], serde_json::json!([null, null, null]), "{r}");
     assert_eq!(r["result"], 0, "delivered: {r}");
     let mut got = Vec::new();
@@ -295,7 +302,7 @@ fn exceptions_of_the_map_and_the_write_allow_list() {
         }
         !got.is_empty()
     });
-    let r = &python(&[&"127.0.0.1"[..], gw.port(), "command", "9", "6"])[0];
+    let r = &gw.client(&["command", "9", "6"])[0];
     assert_eq!(r["writes"][0], 3, "an unknown command: {r}");
     assert_eq!(r["result"], 1, "{r}");
     std::thread::sleep(Duration::from_millis(50));
@@ -401,7 +408,7 @@ fn a_reset_command_reaches_the_fusion_node() {
                 .any(|t| t.name == "gateway/command" && t.nodes >= 2)
         },
     );
-    let r = &python(&[&"127.0.0.1"[..], gw.port(), "command", "2", "41", "2"])[0];
+    let r = &gw.client(&["command", "2", "41", "2"])[0];
     assert_eq!(r["result"], 0, "delivered: {r}");
     // The fusion node ends on SIGINT and prints its summary.
     let _ = Command::new("kill")
@@ -436,7 +443,7 @@ fn the_plc_sees_a_target_loss_as_its_states() {
             start.elapsed() < 2 * common::WATCHDOG,
             "watchdog: states {states:?}"
         );
-        for r in python(&[&"127.0.0.1"[..], gw.port(), "poll", "20"]) {
+        for r in gw.client(&["poll", "20"]) {
             let d = decode(&r["regs"]);
             assert_eq!(d.pose_valid, d.state == 1 || d.state == 2, "{d:?}");
             if d.state == 3 {
@@ -506,7 +513,7 @@ fn a_set_pose_command_comes_back_as_the_pose_the_plc_reads() {
         use agvloc_bus::clock::Clock;
         imu.publish(clock.now_ns(), &agvloc_bus::payload::ImuSample::default())
             .unwrap();
-        let r = python(&[&"127.0.0.1"[..], gw.port(), "poll", "1"]);
+        let r = gw.client(&["poll", "1"]);
         let dec = decode(&r[0]["regs"]);
         seen = Some(dec);
         dec.state == 2
