@@ -73,16 +73,21 @@ pub mod bridge {
                 std::mem::take(&mut s.outbox)
             };
             for (c, seq) in outbox {
-                let delivered = commands.subscribers() > 0;
-                commands.publish(bus.clock().now_ns(), &command_payload(&c, seq))?;
+                let published = commands.publish(bus.clock().now_ns(), &command_payload(&c, seq));
+                let delivered = published.is_ok() && commands.subscribers() > 0;
                 let mut s = shared.state.lock().unwrap_or_else(|p| p.into_inner());
-                let i = (RESULT_REGISTER - COMMAND_START) as usize;
-                s.command[i] = if delivered {
-                    result::OK
-                } else {
-                    result::NOT_DELIVERED
-                };
+                // Only the newest command's result: a newer one may have been written since.
+                if s.executed_sequence == Some(seq) {
+                    let i = (RESULT_REGISTER - COMMAND_START) as usize;
+                    s.command[i] = if delivered {
+                        result::OK
+                    } else {
+                        result::NOT_DELIVERED
+                    };
+                }
+                drop(s);
                 tracing::info!(?c, seq, delivered, "gateway command");
+                published?;
             }
             if !got {
                 commands.update_connections()?;

@@ -233,13 +233,19 @@ impl Connection {
             Err(e)
         };
         let count = u16::try_from(values.len()).unwrap_or(u16::MAX);
-        let in_pose = addr < POSE_BLOCK_LEN;
+        let in_pose = within(addr, count, 0, POSE_BLOCK_LEN);
         let in_cmd = within(addr, count, COMMAND_START, COMMAND_LEN);
         if !in_pose && !in_cmd {
             return refuse(ExceptionCode::IllegalDataAddress);
         }
+        // An IPv4 PLC reaching a dual-stack socket shows as ::ffff:a.b.c.d.
+        let peer = self.peer.ip().to_canonical();
         if !self.config.writes_enabled
-            || !self.config.write_allow.contains(&self.peer.ip())
+            || !self
+                .config
+                .write_allow
+                .iter()
+                .any(|a| a.to_canonical() == peer)
             || in_pose
             || addr + count > RESULT_REGISTER
         {
@@ -360,13 +366,18 @@ pub struct MbapGuard {
 }
 
 impl MbapGuard {
-    /// Takes the next bytes of the stream; `Err` describes the first bad header.
-    pub fn feed(&mut self, mut bytes: &[u8]) -> Result<(), String> {
+    /// Takes the next bytes of the stream and returns how many frames they completed; `Err`
+    /// describes the first bad header.
+    pub fn feed(&mut self, mut bytes: &[u8]) -> Result<usize, String> {
+        let mut frames = 0;
         while !bytes.is_empty() {
             if self.body_left > 0 {
                 let n = self.body_left.min(bytes.len());
                 self.body_left -= n;
                 bytes = &bytes[n..];
+                if self.body_left == 0 {
+                    frames += 1;
+                }
                 continue;
             }
             let n = (6 - self.have).min(bytes.len());
@@ -386,7 +397,7 @@ impl MbapGuard {
                 self.body_left = usize::from(len);
             }
         }
-        Ok(())
+        Ok(frames)
     }
 }
 
@@ -411,31 +422,45 @@ impl AsyncRead for IdleStream {
         match Pin::new(&mut self.inner).poll_read(cx, buf) {
             Poll::Ready(r) => {
                 if buf.filled().len() > before {
-                    let next = tokio::time::Instant::now() + self.idle;
-                    self.deadline.as_mut().reset(next);
                     let fresh = buf.filled()[before..].to_vec();
-                    if let Err(e) = self.guard.feed(&fresh) {
-                        return Poll::Ready(Err(std::io::Error::new(
-                            std::io::ErrorKind::InvalidData,
-                            e,
-                        )));
+                    match self.guard.feed(&fresh) {
+                        // Only a whole request counts as activity: a byte now and then (a
+                        // slowloris) does not keep a connection open.
+                        Ok(frames) if frames > 0 => {
+                            let next = tokio::time::Instant::now() + self.idle;
+                            self.deadline.as_mut().reset(next);
+                        }
+                        Ok(_) => {}
+                        Err(e) => {
+                            return Poll::Ready(Err(std::io::Error::new(
+                                std::io::ErrorKind::InvalidData,
+                                e,
+                            )))
+                        }
                     }
                 }
                 Poll::Ready(r)
             }
-            Poll::Pending => match self.deadline.as_mut().poll(cx) {
-                Poll::Ready(()) => {
-                    self.shared
-                        .stats
-                        .idle_closed
-                        .fetch_add(1, Ordering::Relaxed);
-                    Poll::Ready(Err(std::io::Error::new(
-                        std::io::ErrorKind::TimedOut,
-                        "idle connection closed",
-                    )))
-                }
-                Poll::Pending => Poll::Pending,
-            },
+            Poll::Pending => self.poll_idle(cx).map(Err),
+        }
+    }
+}
+
+impl IdleStream {
+    /// `Ready(error)` once the connection has gone without a request for the idle timeout.
+    fn poll_idle(&mut self, cx: &mut Context<'_>) -> Poll<std::io::Error> {
+        match self.deadline.as_mut().poll(cx) {
+            Poll::Ready(()) => {
+                self.shared
+                    .stats
+                    .idle_closed
+                    .fetch_add(1, Ordering::Relaxed);
+                Poll::Ready(std::io::Error::new(
+                    std::io::ErrorKind::TimedOut,
+                    "idle connection closed",
+                ))
+            }
+            Poll::Pending => Poll::Pending,
         }
     }
 }
@@ -446,10 +471,18 @@ impl AsyncWrite for IdleStream {
         cx: &mut Context<'_>,
         buf: &[u8],
     ) -> Poll<std::io::Result<usize>> {
-        Pin::new(&mut self.inner).poll_write(cx, buf)
+        // A client that sends requests but never reads the answers stalls the write: the
+        // idle deadline ends it too, or it would hold its slot for good.
+        match Pin::new(&mut self.inner).poll_write(cx, buf) {
+            Poll::Pending => self.poll_idle(cx).map(Err),
+            r => r,
+        }
     }
     fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
-        Pin::new(&mut self.inner).poll_flush(cx)
+        match Pin::new(&mut self.inner).poll_flush(cx) {
+            Poll::Pending => self.poll_idle(cx).map(Err),
+            r => r,
+        }
     }
     fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
         Pin::new(&mut self.inner).poll_shutdown(cx)
@@ -525,10 +558,16 @@ mod tests {
     fn the_mbap_guard_refuses_what_no_client_sends() {
         let mut g = MbapGuard::default();
         let frame = [0, 1, 0, 0, 0, 6, 1, 3, 0, 0, 0, 24];
+        let mut frames = 0;
         for b in frame.iter().chain(&frame) {
-            assert!(g.feed(&[*b]).is_ok(), "byte by byte");
+            frames += g.feed(&[*b]).unwrap();
         }
-        assert!(g.feed(&frame).is_ok());
+        assert_eq!(frames, 2, "byte by byte");
+        assert_eq!(
+            g.feed(&[&frame[..], &frame[..], &frame[..3]].concat()),
+            Ok(2)
+        );
+        assert_eq!(g.feed(&frame[3..]), Ok(1));
         assert!(MbapGuard::default()
             .feed(&[0, 1, 0, 7, 0, 6])
             .unwrap_err()

@@ -192,6 +192,8 @@ const SET_POSE_SD_RAD: f64 = 0.1 * std::f64::consts::PI / 180.0;
 
 /// Messages held until this much younger (publish time) than the newest, or the bus is idle.
 const REORDER_NS: u64 = 20_000_000;
+/// Publish times this far behind the newest seen mean a new stream, not late messages.
+const RESTART_NS: u64 = 10_000_000_000;
 /// Idle time after which everything held is processed.
 const IDLE: Duration = Duration::from_millis(30);
 
@@ -249,6 +251,7 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
     'run: while !stop_requested() && a.count.is_none_or(|c| published < c) {
         let mut got = false;
         while let Some(m) = commands.receive()? {
+            got = true;
             match m.payload.command {
                 agvloc_bus::payload::COMMAND_RESET_FILTER => {
                     // Everything held or filtered so far is dropped: the filter starts again
@@ -256,6 +259,7 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
                     tracing::warn!(seq = m.payload.sequence, "gateway: filter reset");
                     core = FusionCore::new(config);
                     held.clear();
+                    seen_ns = 0;
                     resets += 1;
                 }
                 agvloc_bus::payload::COMMAND_SET_POSE => {
@@ -321,7 +325,13 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
         // Every message published before that one was in its queue when this pass began and
         // has been taken now, whatever the speed of the publisher (a replay as fast as
         // possible publishes many "milliseconds" of publish time in one pass).
-        let newest = seen_ns.max(held.last().map_or(0, |h| h.0 .0));
+        let held_newest = held.last().map_or(0, |h| h.0 .0);
+        if held_newest > 0 && held_newest.saturating_add(RESTART_NS) < seen_ns {
+            // Publish times far behind what was seen: a new source (a second replay), or the
+            // seen time came from an outlier. Judge from what comes now.
+            seen_ns = held_newest;
+        }
+        let newest = seen_ns.max(held_newest);
         let horizon = newest.saturating_sub(REORDER_NS).min(seen_ns);
         seen_ns = newest;
         let idle = last_input.elapsed() >= IDLE;

@@ -467,6 +467,10 @@ impl Damage {
 /// cannot make it allocate without bound.
 pub const MAX_RECORD_BYTES: u64 = 256 << 20;
 
+/// The most chunk candidates one resynchronisation decodes before it gives the rest of the
+/// file up as unreadable (crafted input could otherwise make it decode forever).
+pub const RESYNC_TRIES: u32 = 4096;
+
 /// Anything a recording can be read from: a file, or bytes in memory.
 pub trait Source: Read + Seek + Send {}
 impl<T: Read + Seek + Send> Source for T {}
@@ -618,35 +622,69 @@ impl Reader {
             return Ok(());
         };
         if !(op::HEADER..=op::DATA_END).contains(&opcode) || !self.fits(self.pos, len) {
-            return self.resync();
+            if self.resync()? {
+                self.damage.bad_records += 1;
+            }
+            return Ok(());
         }
         let body = self.read_at(self.pos + RECORD_PREFIX, len)?;
-        self.pos += RECORD_PREFIX + len;
-        match opcode {
+        // A record that fails is not stepped over by its own length (the length may be what
+        // was damaged): the reader looks for the next intact chunk after its start.
+        let good = match opcode {
             op::CHUNK => {
-                let bad = self.chunk(opcode, len, &body).is_err();
-                self.damage.bad_chunks += u64::from(bad);
+                let ok = self.chunk(opcode, len, &body).is_ok();
+                self.damage.bad_chunks += u64::from(!ok);
+                ok
             }
             op::SCHEMA | op::CHANNEL | op::MESSAGE => match mcap::parse_record(opcode, &body) {
-                Ok(r) => self.record(r),
-                Err(_) => self.damage.bad_records += 1,
+                Ok(r) => {
+                    self.record(r);
+                    true
+                }
+                Err(_) => {
+                    self.damage.bad_records += 1;
+                    false
+                }
             },
-            op::DATA_END | op::FOOTER => self.end = ReadEnd::Complete,
-            _ => {} // header, indexes, statistics, metadata, attachments: not needed to replay
+            op::DATA_END | op::FOOTER => {
+                self.end = ReadEnd::Complete;
+                true
+            }
+            _ => true, // header, indexes, statistics, metadata, attachments: not needed
+        };
+        if good {
+            self.pos += RECORD_PREFIX + len;
+        } else {
+            self.resync()?;
         }
         Ok(())
     }
 
-    /// After a record prefix that cannot be right: look for the next intact chunk (or the end
-    /// of the data section). If there is none, the file was cut in its last record.
-    fn resync(&mut self) -> Result<(), RecordError> {
+    /// Whether the file ends with a footer record and the end magic (a finished recording).
+    fn has_footer(&mut self) -> Result<bool, RecordError> {
+        const FOOTER_RECORD: u64 = RECORD_PREFIX + 20;
+        let tail = FOOTER_RECORD + 8;
+        if self.len < tail {
+            return Ok(false);
+        }
+        let b = self.read_at(self.len - tail, tail)?;
+        Ok(b[0] == op::FOOTER && b[1..9] == 20u64.to_le_bytes() && b[29..] == *mcap::MAGIC)
+    }
+
+    /// After a record that cannot be right: look for the next intact chunk (or, in a finished
+    /// file, the end of the data section). Returns whether one was found; if none, the file
+    /// was cut in its last record. The work is bounded: at most [`RESYNC_TRIES`] candidates are
+    /// decoded, and a chunk without a CRC is not taken for an intact one.
+    fn resync(&mut self) -> Result<bool, RecordError> {
         const WINDOW: u64 = 1 << 20;
         let from = self.pos;
         let mut at = from + 1;
-        while at + RECORD_PREFIX <= self.len {
+        let mut tries = 0;
+        let finished = self.has_footer()?;
+        while at + RECORD_PREFIX <= self.len && tries < RESYNC_TRIES {
             let block = self.read_at(at, WINDOW.min(self.len - at))?;
             for (i, &b) in block.iter().enumerate() {
-                if !matches!(b, op::CHUNK | op::DATA_END) {
+                if !(b == op::CHUNK || (b == op::DATA_END && finished)) {
                     continue;
                 }
                 let cand = at + i as u64;
@@ -657,30 +695,55 @@ impl Reader {
                     continue;
                 }
                 let found = if opcode == op::CHUNK {
+                    // Chunk header: start, end, uncompressed size (u64 each), then the CRC.
+                    if len < 28 {
+                        continue;
+                    }
+                    tries += 1;
+                    if tries > RESYNC_TRIES {
+                        break;
+                    }
                     let body = self.read_at(cand + RECORD_PREFIX, len)?;
-                    self.chunk(opcode, len, &body).is_ok()
+                    body[24..28] != [0, 0, 0, 0] && self.chunk(opcode, len, &body).is_ok()
                 } else {
                     true
                 };
                 if found {
-                    self.damage.bad_records += 1;
                     self.damage.skipped_bytes += cand - from;
                     self.pos = cand + RECORD_PREFIX + len;
                     if opcode == op::DATA_END {
                         self.end = ReadEnd::Complete;
                     }
-                    return Ok(());
+                    return Ok(true);
                 }
             }
             at += block.len() as u64;
         }
         self.end = ReadEnd::Truncated;
-        Ok(())
+        Ok(false)
     }
 
     /// Decodes one chunk record (checking its CRC before anything in it is used) and queues its
     /// messages. Nothing of a chunk that fails is kept.
     fn chunk(&mut self, opcode: u8, len: u64, body: &[u8]) -> Result<(), ()> {
+        // The chunk's own layout must fill its record exactly: start, end, uncompressed size
+        // (u64 each), CRC (u32), compression (u32-prefixed string), records (u64-prefixed).
+        // A record length that was damaged would otherwise carry the bytes after it along.
+        let u32_at = |i: usize| {
+            body.get(i..i + 4)
+                .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        };
+        let clen = u32_at(28).ok_or(())? as u64;
+        let at = 32 + clen;
+        let records = body
+            .get(at as usize..at as usize + 8)
+            .ok_or(())?
+            .iter()
+            .rev()
+            .fold(0u64, |a, b| (a << 8) | u64::from(*b));
+        if at.checked_add(8).and_then(|v| v.checked_add(records)) != Some(len) {
+            return Err(());
+        }
         let options = LinearReaderOptions::default()
             .with_skip_start_magic(true)
             .with_skip_end_magic(true)
@@ -1145,6 +1208,42 @@ mod tests {
             }
         }
         assert!(partial > 0, "some flips hit message chunks");
+    }
+
+    #[test]
+    fn a_damaged_chunk_length_costs_that_chunk_only() {
+        // A length made longer (but still inside the file) must not swallow the chunks it
+        // now spans: the reader resynchronises after the bad chunk's start.
+        let (path, all) = chunky("length.mcap", 200);
+        let mut bytes = std::fs::read(&path).unwrap();
+        let mut at = 8usize;
+        let mut chunks = Vec::new();
+        while at + 9 <= bytes.len() {
+            let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+            if bytes[at] == op::CHUNK {
+                chunks.push(at);
+            }
+            at += 9 + len;
+        }
+        let c = chunks[4];
+        let len = u64::from_le_bytes(bytes[c + 1..c + 9].try_into().unwrap());
+        bytes[c + 1..c + 9].copy_from_slice(&(len + 3000).to_le_bytes());
+        let mut r = Reader::from_bytes(bytes, "length.mcap").unwrap();
+        let got: Vec<_> = r.by_ref().map(|m| m.unwrap()).collect();
+        assert!(r.damage().any());
+        assert!(
+            all.len() - got.len() <= 11,
+            "lost {}",
+            all.len() - got.len()
+        );
+        // In order, unchanged, nothing twice.
+        let mut it = all.iter();
+        for m in &got {
+            assert!(
+                it.any(|(t, l, d)| *t == m.channel.topic && *l == m.log_time_ns && *d == m.data)
+            );
+        }
+        assert_eq!(r.end(), &ReadEnd::Complete);
     }
 
     #[test]
