@@ -113,6 +113,19 @@ impl Drop for Gateway {
     }
 }
 
+/// Waits until the gateway and a subscriber share `gateway/command` in domain `d`.
+fn wait_for_command_subscriber(d: &str) {
+    wait_until(
+        "the gateway and a subscriber meet on gateway/command",
+        || {
+            Bus::<ipc::Service>::list(d)
+                .unwrap()
+                .iter()
+                .any(|t| t.name == "gateway/command" && t.nodes >= 2)
+        },
+    );
+}
+
 fn python(args: &[&str]) -> Vec<serde_json::Value> {
     let out = Command::new("python3")
         .arg(concat!(
@@ -286,12 +299,7 @@ fn exceptions_of_the_map_and_the_write_allow_list() {
     let gw = Gateway::start(&d, "writes_enabled = true\nwrite_allow = [\"127.0.0.1\"]\n");
     let bus = Bus::<ipc::Service>::open(&d, "test-commands", Arc::new(MonotonicClock)).unwrap();
     let commands = bus.subscriber::<GatewayCommandTopic>().unwrap();
-    wait_until("the gateway's command publisher is up", || {
-        Bus::<ipc::Service>::list(&d)
-            .unwrap()
-            .iter()
-            .any(|t| t.name == "gateway/command" && t.nodes >= 2)
-    });
+    wait_for_command_subscriber(&d);
     let r = &gw.client(&["command", "2", "5", "3"])[0];
     assert_eq!(r["writes"], serde_json::json!([null, null, null]), "{r}");
     assert_eq!(r["result"], 0, "delivered: {r}");
@@ -399,15 +407,7 @@ fn a_reset_command_reaches_the_fusion_node() {
     let d = domain("gwreset");
     let mut node = Agvloc::spawn(&d, &["fusion", "--json"]);
     let gw = Gateway::start(&d, "writes_enabled = true\nwrite_allow = [\"127.0.0.1\"]\n");
-    wait_until(
-        "the fusion node and the gateway meet on gateway/command",
-        || {
-            Bus::<ipc::Service>::list(&d)
-                .unwrap()
-                .iter()
-                .any(|t| t.name == "gateway/command" && t.nodes >= 2)
-        },
-    );
+    wait_for_command_subscriber(&d);
     let r = &gw.client(&["command", "2", "41", "2"])[0];
     assert_eq!(r["result"], 0, "delivered: {r}");
     // The fusion node ends on SIGINT and prints its summary.
@@ -469,15 +469,7 @@ fn a_set_pose_command_comes_back_as_the_pose_the_plc_reads() {
         &d,
         "writes_enabled = true\nwrite_allow = [\"127.0.0.1\"]\nstale_ms = 2000\n",
     );
-    wait_until(
-        "the fusion node and the gateway meet on gateway/command",
-        || {
-            Bus::<ipc::Service>::list(&d)
-                .unwrap()
-                .iter()
-                .any(|t| t.name == "gateway/command" && t.nodes >= 2)
-        },
-    );
+    wait_for_command_subscriber(&d);
     // x = 12 345.67 mm, y = −2 000.00 mm, yaw = 90.0000°, written with function 16.
     let x = 1_234_567i32 as u32;
     let y = (-200_000i32) as u32;
