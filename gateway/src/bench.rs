@@ -11,7 +11,6 @@ use agvloc_bus::payload::{FusionPose, STATE_TRACKING};
 use agvloc_bus::topic::FusionPoseTopic;
 use agvloc_bus::{ipc, Bus};
 use std::collections::HashMap;
-use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -68,26 +67,9 @@ pub struct Report {
     pub loaded: Scenario,
 }
 
-fn request(tid: u16) -> [u8; 12] {
-    let [a, b] = tid.to_be_bytes();
-    [a, b, 0, 0, 0, 6, 1, 3, 0, 0, 0, POSE_BLOCK_LEN as u8]
-}
-
-/// Sends one read of 0–23 and returns (registers, or None for an exception).
+/// One read of 0–23 from unit 1: the registers, or `None` for an exception.
 fn read_block(s: &mut TcpStream, tid: u16) -> std::io::Result<Option<Vec<u16>>> {
-    s.write_all(&request(tid))?;
-    let mut head = [0u8; 9];
-    s.read_exact(&mut head)?;
-    if head[7] & 0x80 != 0 {
-        return Ok(None);
-    }
-    let mut data = vec![0u8; usize::from(head[8])];
-    s.read_exact(&mut data)?;
-    Ok(Some(
-        data.chunks_exact(2)
-            .map(|c| u16::from_be_bytes([c[0], c[1]]))
-            .collect(),
-    ))
+    Ok(crate::client::read_holding(s, tid, 1, 0, POSE_BLOCK_LEN)?.ok())
 }
 
 /// Runs both scenarios, `requests` polls each at `poll_hz`.

@@ -5,6 +5,7 @@
 #![forbid(unsafe_code)]
 
 pub mod bench;
+pub mod client;
 pub mod config;
 pub mod map;
 pub mod server;

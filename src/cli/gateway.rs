@@ -6,7 +6,7 @@ use agvloc_gateway::map::{decode_pose_block, WordOrder, POSE_BLOCK_LEN};
 use agvloc_gateway::{GatewayConfig, Shared};
 use anyhow::Context;
 use serde_json::json;
-use std::io::{Read, Write};
+use std::io::Write;
 use std::net::{SocketAddr, TcpStream};
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -141,39 +141,6 @@ fn serve(global: &Global, a: ServeArgs) -> anyhow::Result<()> {
     bridged
 }
 
-/// Reads `count` holding registers at `addr` with function code 03.
-fn read_holding(
-    s: &mut TcpStream,
-    tid: u16,
-    unit: u8,
-    addr: u16,
-    count: u16,
-) -> anyhow::Result<Vec<u16>> {
-    let mut req = Vec::with_capacity(12);
-    req.extend_from_slice(&tid.to_be_bytes());
-    req.extend_from_slice(&[0, 0, 0, 6, unit, 0x03]);
-    req.extend_from_slice(&addr.to_be_bytes());
-    req.extend_from_slice(&count.to_be_bytes());
-    s.write_all(&req)?;
-    let mut head = [0u8; 9];
-    s.read_exact(&mut head)?;
-    anyhow::ensure!(
-        head[..2] == tid.to_be_bytes(),
-        "reply to another transaction"
-    );
-    if head[7] & 0x80 != 0 {
-        anyhow::bail!("exception {:#04x} from the server", head[8]);
-    }
-    let n = usize::from(head[8]);
-    anyhow::ensure!(n == 2 * usize::from(count), "reply of {n} bytes");
-    let mut data = vec![0u8; n];
-    s.read_exact(&mut data)?;
-    Ok(data
-        .chunks_exact(2)
-        .map(|c| u16::from_be_bytes([c[0], c[1]]))
-        .collect())
-}
-
 fn read(a: ReadArgs) -> anyhow::Result<()> {
     let order = match a.word_order {
         WordOrderArg::HighFirst => WordOrder::HighFirst,
@@ -185,8 +152,9 @@ fn read(a: ReadArgs) -> anyhow::Result<()> {
     let mut tid = 0u16;
     loop {
         tid = tid.wrapping_add(1);
-        let regs = read_holding(&mut s, tid, a.unit, 0, POSE_BLOCK_LEN)
-            .with_context(|| format!("reading {}", a.connect))?;
+        let regs = agvloc_gateway::client::read_holding(&mut s, tid, a.unit, 0, POSE_BLOCK_LEN)
+            .with_context(|| format!("reading {}", a.connect))?
+            .map_err(|code| anyhow::anyhow!("{}: exception {code:#04x}", a.connect))?;
         let mut r = [0u16; POSE_BLOCK_LEN as usize];
         r.copy_from_slice(&regs);
         let d = decode_pose_block(&r, order);
