@@ -66,7 +66,7 @@ fn simulated_messages() -> (Vec<Simulated>, Vec<[f64; 3]>) {
     let odometry_twist = |steer_rad: [f64; 4], speed_mps: [f64; 4]| {
         let steer = steer_rad.map(|r| f64::from(r.to_degrees() as f32).to_radians());
         let speed = speed_mps.map(|s| f64::from(s as f32));
-        solve(&rec.geometry, steer, speed, &OdometryConfig::default()).twist
+        solve(&rec.geometry, steer, speed, &OdometryConfig::default())
     };
     // Base time: the bus carries host times; any offset works, the node only differences.
     let base = 1_000_000_000_000u64;
@@ -79,14 +79,25 @@ fn simulated_messages() -> (Vec<Simulated>, Vec<[f64; 3]>) {
                 steer_rad,
                 speed_mps,
             } => {
-                let twist = odometry_twist(steer_rad, speed_mps);
+                let o = odometry_twist(steer_rad, speed_mps);
+                let twist = o.twist;
                 let p = OdometryTwist {
                     vx_mps: twist.vx_mps,
                     vy_mps: twist.vy_mps,
                     omega_radps: twist.omega_radps,
+                    covariance: std::array::from_fn(|i| o.covariance[(i / 3, i % 3)]),
+                    flags: u32::from(o.slip),
                     ..OdometryTwist::default()
                 };
-                (Message::Twist { t_ns, twist }, Payload::Twist(p))
+                (
+                    Message::Twist {
+                        t_ns,
+                        twist,
+                        cov: o.covariance,
+                        slip: o.slip,
+                    },
+                    Payload::Twist(p),
+                )
             }
             Reading::YawRate(w) => (
                 Message::YawRate {

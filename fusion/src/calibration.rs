@@ -523,6 +523,33 @@ pub struct VibrationFit {
     pub autocorrelation: Vec<f64>,
     /// The fitted correlation: `autocorrelation[k−1] ≈ share·φ^k`, φ = exp(−interval/τ).
     pub correlation: crate::node::VisionCorrelation,
+    /// Frames left out as outliers: beyond [`OUTLIER_SIGMAS`] robust standard deviations
+    /// (1.4826 × the median absolute deviation) of the median pose on any axis.
+    pub outliers: usize,
+    /// RMS of the autocorrelation's misfit to `share·φ^k` over the fitted lags.
+    pub fit_rms: f64,
+    /// The fit is not to be trusted: its misfit is above [`POOR_FIT_RMS`], or more than 5 % of
+    /// the frames were outliers.
+    pub poor_fit: bool,
+}
+
+/// A frame this many robust standard deviations from the median on any axis is an outlier.
+pub const OUTLIER_SIGMAS: f64 = 5.0;
+/// An autocorrelation misfit above this (RMS over the lags) makes the fit poor.
+pub const POOR_FIT_RMS: f64 = 0.1;
+
+/// The median of `v` (NaN for none).
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
 }
 
 /// Lags the vibration's autocorrelation is fitted over.
@@ -531,6 +558,8 @@ const VIBRATION_LAGS: usize = 10;
 /// Measures vision's vibration from ≥ 100 frames taken while the AGV stands still: the spread
 /// beyond the reported covariance, and a first-order Gauss–Markov fit of the autocorrelation
 /// of the position errors (lags 1–10; frames whose spacing is not k intervals are skipped).
+/// Robust: frames far from the median (a wrong correspondence, a reflection) are left out
+/// first, by the median absolute deviation, which such outliers cannot inflate.
 pub fn vibration(samples: &[VisionSample]) -> Result<VibrationFit, CalibrationError> {
     if samples.len() < 100 {
         return Err(CalibrationError::TooFew {
@@ -555,6 +584,42 @@ pub fn vibration(samples: &[VisionSample]) -> Result<VibrationFit, CalibrationEr
             "the frames are not in time order, or share their times".into(),
         ));
     }
+    // Outliers out, by robust statistics: the median pose and the MAD per axis.
+    let (sn, cs) = samples.iter().fold((0.0, 0.0), |(a, b), s| {
+        (a + s.pose[2].sin(), b + s.pose[2].cos())
+    });
+    let yaw0 = sn.atan2(cs);
+    let centre: [f64; 3] = [
+        median(samples.iter().map(|s| s.pose[0]).collect()),
+        median(samples.iter().map(|s| s.pose[1]).collect()),
+        yaw0 + median(samples.iter().map(|s| wrap(s.pose[2] - yaw0)).collect()),
+    ];
+    let dev = |s: &VisionSample| {
+        [
+            s.pose[0] - centre[0],
+            s.pose[1] - centre[1],
+            wrap(s.pose[2] - centre[2]),
+        ]
+    };
+    let robust_sd: [f64; 3] =
+        std::array::from_fn(|j| 1.4826 * median(samples.iter().map(|s| dev(s)[j].abs()).collect()));
+    let inliers: Vec<VisionSample> = samples
+        .iter()
+        .filter(|s| {
+            let d = dev(s);
+            (0..3).all(|j| robust_sd[j] <= 0.0 || d[j].abs() <= OUTLIER_SIGMAS * robust_sd[j])
+        })
+        .copied()
+        .collect();
+    let outliers = samples.len() - inliers.len();
+    if inliers.len() < 100 {
+        return Err(CalibrationError::TooFew {
+            what: "frames that are not outliers",
+            got: inliers.len(),
+            need: 100,
+        });
+    }
+    let samples = &inliers[..];
     let n = samples.len() as f64;
     let mean_xy = samples.iter().map(|s| s.pose.xy()).sum::<Vector2<f64>>() / n;
     let (sn, cs) = samples.iter().fold((0.0, 0.0), |(a, b), s| {
@@ -611,7 +676,8 @@ pub fn vibration(samples: &[VisionSample]) -> Result<VibrationFit, CalibrationEr
             best = (sse, share, phi);
         }
     }
-    let (_, share, phi) = best;
+    let (sse, share, phi) = best;
+    let fit_rms = (sse / VIBRATION_LAGS as f64).sqrt();
     // Below 0.05 of correlation between neighbouring frames there is nothing to correct.
     let correlation = if share * phi < 0.05 {
         crate::node::VisionCorrelation::default()
@@ -629,6 +695,10 @@ pub fn vibration(samples: &[VisionSample]) -> Result<VibrationFit, CalibrationEr
         extra_sd: std::array::from_fn(|j| (var[j] - reported[j]).max(0.0).sqrt()),
         autocorrelation,
         correlation,
+        outliers,
+        fit_rms,
+        poor_fit: fit_rms > POOR_FIT_RMS
+            || outliers as f64 > 0.05 * (samples.len() + outliers) as f64,
     })
 }
 
@@ -903,6 +973,41 @@ mod tests {
             vibration(&samples[..50]),
             Err(CalibrationError::TooFew { got: 50, .. })
         ));
+        assert!(!f.poor_fit && f.outliers == 0 && f.fit_rms < 0.05, "{f:?}");
+        // 1 % outliers (a wrong correspondence: 2–20 cm off) change nothing that matters.
+        let mut dirty = samples.clone();
+        for (k, s) in dirty.iter_mut().enumerate().filter(|(k, _)| k % 100 == 37) {
+            let size = 0.02 + 0.18 * ((k * 7919) % 100) as f64 / 100.0;
+            s.pose[0] += size;
+            s.pose[1] -= 0.5 * size;
+            s.pose[2] += 0.01;
+        }
+        let d = vibration(&dirty).unwrap();
+        assert_eq!(d.outliers, 50, "{d:?}");
+        assert!(!d.poor_fit, "{d:?}");
+        assert!((d.correlation.share - c.share).abs() < 0.02, "{d:?}");
+        assert!((d.correlation.tau_s - c.tau_s).abs() < 0.01, "{d:?}");
+        for j in 0..3 {
+            assert!(
+                (d.extra_sd[j] / f.extra_sd[j] - 1.0).abs() < 0.05,
+                "{j}: {d:?}"
+            );
+        }
+        // A spread that is no Gauss–Markov process (alternating frames) is said to fit
+        // poorly.
+        let odd: Vec<VisionSample> = samples
+            .iter()
+            .enumerate()
+            .map(|(i, s)| VisionSample {
+                pose: Vector3::new(
+                    6.0 + if i % 2 == 0 { 1e-3 } else { -1e-3 } + 1e-4 * gauss(),
+                    1.0,
+                    3.0,
+                ),
+                ..*s
+            })
+            .collect();
+        assert!(vibration(&odd).unwrap().poor_fit);
     }
 
     fn s_first(s: &ControlStation) -> ControlStation {

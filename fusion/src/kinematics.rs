@@ -183,11 +183,12 @@ pub struct OdometryConfig {
 }
 
 impl Default for OdometryConfig {
-    /// 1 cm/s per component (a wheel encoder's speed noise at AGV speeds), slip at 5 cm/s RMS,
-    /// a bad wheel at 20 cm/s.
+    /// A floor of 2 mm/s per component (it only keeps four wheels that happen to agree from
+    /// being taken as exact: the covariance comes from the residual, and the fusion node
+    /// averages that over the run), slip at 5 cm/s RMS, a bad wheel at 20 cm/s.
     fn default() -> Self {
         Self {
-            wheel_sigma_mps: 0.01,
+            wheel_sigma_mps: 0.002,
             slip_residual_mps: 0.05,
             bad_wheel_residual_mps: 0.20,
         }

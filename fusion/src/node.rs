@@ -10,7 +10,7 @@
 //! - The output clock is the newest odometry or IMU time: an output is due each time it
 //!   crosses the next multiple of the output period.
 
-use crate::estimator::{Estimate, Estimator, EstimatorConfig, Input};
+use crate::estimator::{Estimate, Estimator, EstimatorConfig, Input, Odometry};
 use crate::kinematics::Twist;
 use crate::mounting::Mounting;
 use crate::sr_cdkf::FilterError;
@@ -25,6 +25,11 @@ pub enum Message {
         t_ns: u64,
         /// The twist.
         twist: Twist,
+        /// Its covariance as the odometry reports it (vx, vy, ω; SI units squared; zero:
+        /// taken as exact).
+        cov: Matrix3<f64>,
+        /// The odometry flags slip or a bad wheel.
+        slip: bool,
     },
     /// An IMU yaw rate sampled at `t_ns`.
     YawRate {
@@ -119,8 +124,15 @@ pub struct FusionCore {
     clock_ns: Option<u64>,
     next_output_ns: u64,
     last_vision_ns: Option<u64>,
+    twist_cov_level: Option<Matrix3<f64>>,
     stats: NodeStats,
 }
+
+/// Telegrams the odometry's noise level is averaged over (while moving).
+const TWIST_LEVEL_TELEGRAMS: f64 = 50.0;
+/// A telegram whose own covariance is this many times the level is beyond chance (a
+/// 5-dof residual: χ²₅/5 > 4.1 has 0.1 % probability) and taken at its own.
+const TWIST_BEYOND_LEVEL: f64 = 4.1;
 
 impl FusionCore {
     /// A node with no estimate yet.
@@ -132,6 +144,7 @@ impl FusionCore {
             clock_ns: None,
             next_output_ns: 0,
             last_vision_ns: None,
+            twist_cov_level: None,
             stats: NodeStats::default(),
         }
     }
@@ -150,7 +163,12 @@ impl FusionCore {
     pub fn push(&mut self, m: Message) -> Result<Option<Estimate>, FilterError> {
         self.stats.messages += 1;
         let (t_event, input, clock) = match m {
-            Message::Twist { t_ns, twist } => {
+            Message::Twist {
+                t_ns,
+                twist,
+                cov,
+                slip,
+            } => {
                 // Refuse to go back in time for a telegram older than the last one.
                 let start = match self.previous_telegram_ns {
                     Some(p) if p < t_ns => p,
@@ -158,7 +176,29 @@ impl FusionCore {
                 };
                 self.previous_telegram_ns =
                     Some(self.previous_telegram_ns.map_or(t_ns, |p| p.max(t_ns)));
-                (start, Input::Twist(twist), Some(t_ns))
+                // The odometry's noise, measured online: each telegram's covariance comes from
+                // its own five-dof residual and scatters; the level averaged over the run is
+                // the better measure, unless this telegram's is beyond chance (a re-steer, a
+                // slip), which is then taken as it is.
+                let cov = if twist == Twist::default() || !cov.iter().all(|v| v.is_finite()) {
+                    cov
+                } else {
+                    let level = self.twist_cov_level.get_or_insert(cov);
+                    let used = if cov.trace() > TWIST_BEYOND_LEVEL * level.trace() {
+                        cov
+                    } else {
+                        *level
+                    };
+                    *level += (cov - *level) / TWIST_LEVEL_TELEGRAMS;
+                    used
+                };
+                let odometry = Odometry {
+                    twist,
+                    cov,
+                    interval_s: (t_ns - start) as f64 * 1e-9,
+                    slip,
+                };
+                (start, Input::Twist(odometry), Some(t_ns))
             }
             Message::YawRate { t_ns, omega_radps } => {
                 (t_ns, Input::YawRate(omega_radps), Some(t_ns))
@@ -207,7 +247,10 @@ mod tests {
 
     fn config(period_ns: u64) -> NodeConfig {
         NodeConfig {
-            estimator: EstimatorConfig::default(),
+            estimator: EstimatorConfig {
+                init_frames: 1,
+                ..EstimatorConfig::default()
+            },
             mounting: Mounting::forward(2.0),
             output_period_ns: period_ns,
             vision_extra_cov: Matrix3::zeros(),
@@ -362,12 +405,16 @@ mod tests {
         n.push(Message::Twist {
             t_ns: 0,
             twist: v(0.0),
+            cov: Matrix3::zeros(),
+            slip: false,
         })
         .unwrap();
         let e = n
             .push(Message::Twist {
                 t_ns: 100_000_000,
                 twist: v(1.0),
+                cov: Matrix3::zeros(),
+                slip: false,
             })
             .unwrap()
             .unwrap();

@@ -13,6 +13,7 @@
 //! `R_w` per step.
 
 use crate::kinematics::Twist;
+use crate::node::VisionCorrelation;
 use crate::sr_cdkf::{FilterError, SrCdkf};
 use crate::twist_log::{compose, TwistLog};
 use crate::vlpo::{Frame, Vlpo, VlpoConfig};
@@ -21,6 +22,16 @@ use std::collections::VecDeque;
 
 /// A pose `[x, y, θ]` and its covariance.
 pub type PoseCov = (Vector3<f64>, Matrix3<f64>);
+
+/// How the filter weighs a vision frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum VisionNoise {
+    /// The paper's fixed `R_n`: standard deviations (m, m, rad), whatever the distance.
+    Fixed([f64; 3]),
+    /// The covariance vision reports for the frame, inflated for vision's correlation in time
+    /// (as agvloc's node does).
+    Reported(VisionCorrelation),
+}
 
 /// Settings of the paper's fusion.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -33,8 +44,18 @@ pub struct PaperConfig {
     pub step_s: f64,
     /// Process noise `R_w`, standard deviations per step (m, m, rad).
     pub process_sd: [f64; 3],
-    /// Measurement noise `R_n`, standard deviations (m, m, rad).
-    pub vision_sd: [f64; 3],
+    /// Further position noise per step, as a fraction of the distance moved in it (the
+    /// odometry's scale uncertainty; 0 in the paper).
+    pub process_speed_fraction: f64,
+    /// Measurement noise `R_n`.
+    pub vision: VisionNoise,
+    /// A telegram's speeds are the mean over the cycle before it (the PLC's definition,
+    /// `docs/protocols.md`): the filter step from the previous telegram to this one uses
+    /// them. False: the paper read literally, the speeds drive the step after the telegram.
+    pub speeds_over_previous_cycle: bool,
+    /// Time constant of a gyro-bias estimate learnt while the wheels stand still, s (0: none,
+    /// as in the paper).
+    pub gyro_bias_tau_s: f64,
 }
 
 impl Default for PaperConfig {
@@ -44,7 +65,10 @@ impl Default for PaperConfig {
             window: 10,
             step_s: 0.1,
             process_sd: [0.002, 0.002, 0.002],
-            vision_sd: [0.002, 0.002, 0.002],
+            process_speed_fraction: 0.0,
+            vision: VisionNoise::Fixed([0.002, 0.002, 0.002]),
+            speeds_over_previous_cycle: true,
+            gyro_bias_tau_s: 0.0,
         }
     }
 }
@@ -57,9 +81,11 @@ pub struct PaperFusion {
     log: TwistLog,
     last_step_ns: Option<u64>,
     odometry: Twist,
-    imu_rate: Option<f64>,
+    imu_rate: Option<(u64, f64)>,
+    gyro_bias: f64,
     window: VecDeque<(u64, Vector3<f64>, Matrix3<f64>)>,
-    pending: Option<(u64, Vector3<f64>)>,
+    last_vision_ns: Option<u64>,
+    pending: Option<(u64, Vector3<f64>, Matrix3<f64>)>,
     vlpo: Vlpo,
 }
 
@@ -77,7 +103,9 @@ impl PaperFusion {
             last_step_ns: None,
             odometry: Twist::default(),
             imu_rate: None,
+            gyro_bias: 0.0,
             window: VecDeque::new(),
+            last_vision_ns: None,
             pending: None,
             vlpo: Vlpo::new(VlpoConfig::default()),
         }
@@ -85,39 +113,66 @@ impl PaperFusion {
 
     fn input(&self) -> Twist {
         let mut t = self.odometry;
-        if let Some(w) = self.imu_rate {
-            t.omega_radps = w;
+        if let Some((_, w)) = self.imu_rate {
+            t.omega_radps = w - self.gyro_bias;
         }
         t
     }
 
+    /// Process noise standard deviations over `dt` seconds moving `distance_m`.
+    fn process(&self, dt: f64, distance_m: f64) -> Matrix3<f64> {
+        let c = &self.config;
+        let steps = (dt / c.step_s).max(0.0);
+        let extra = c.process_speed_fraction * distance_m;
+        let sd = [
+            (c.process_sd[0].powi(2) * steps + extra * extra).sqrt(),
+            (c.process_sd[1].powi(2) * steps + extra * extra).sqrt(),
+            c.process_sd[2] * steps.sqrt(),
+        ];
+        diag(sd, 1.0)
+    }
+
     /// The IMU's newest yaw rate, rad/s.
     pub fn on_yaw_rate(&mut self, t_ns: u64, omega_radps: f64) {
-        self.imu_rate = Some(omega_radps);
+        let tau = self.config.gyro_bias_tau_s;
+        if tau > 0.0 && self.odometry == Twist::default() {
+            if let Some((t0, _)) = self.imu_rate {
+                let dt = (t_ns.saturating_sub(t0) as f64 * 1e-9).min(0.1);
+                self.gyro_bias += (omega_radps - self.gyro_bias) * (dt / tau).min(1.0);
+            }
+        }
+        self.imu_rate = Some((t_ns, omega_radps));
         self.log.push(t_ns, self.input());
     }
 
     /// A vision pose of the control centre at its exposure time, with the covariance vision
     /// reports (used by VLPO; the filter uses `R_n`).
     pub fn on_vision(&mut self, t_exposure_ns: u64, pose: Vector3<f64>, cov: Matrix3<f64>) {
+        let cov = match self.config.vision {
+            VisionNoise::Fixed(_) => cov,
+            VisionNoise::Reported(c) => {
+                let interval = self
+                    .last_vision_ns
+                    .map_or(f64::INFINITY, |t| t_exposure_ns.abs_diff(t) as f64 * 1e-9);
+                cov * c.factor(interval)
+            }
+        };
+        self.last_vision_ns = Some(t_exposure_ns);
         self.window.push_back((t_exposure_ns, pose, cov));
         while self.window.len() > self.config.window.max(1) {
             self.window.pop_front();
         }
-        let mut newest = pose;
+        let mut newest = (pose, cov);
         if self.config.use_vlpo && self.window.len() >= 2 {
             let frames: Vec<Frame> = (0..self.window.len())
                 .map(|i| {
                     let (t, p, c) = self.window[i];
                     let (motion, motion_cov) = match self.window.get(i + 1) {
                         Some(next) => {
-                            let steps = (next.0.saturating_sub(t) as f64 * 1e-9
-                                / self.config.step_s)
-                                .max(1e-3);
-                            (
-                                self.log.motion(t, next.0),
-                                diag(self.config.process_sd.map(|v| v * v), steps),
-                            )
+                            let motion = self.log.motion(t, next.0);
+                            let dt = next.0.saturating_sub(t) as f64 * 1e-9;
+                            let sd = self.process(dt.max(1e-4), motion.xy().norm());
+                            (motion, sd * sd)
                         }
                         None => (Vector3::zeros(), Matrix3::identity()),
                     };
@@ -131,33 +186,56 @@ impl PaperFusion {
                 .collect();
             if let Ok(s) = self.vlpo.solve(&frames) {
                 if let Some(p) = s.poses.last() {
-                    newest = *p;
+                    newest.0 = *p;
                 }
             }
         }
-        self.pending = Some((t_exposure_ns, newest));
+        self.pending = Some((t_exposure_ns, newest.0, newest.1));
     }
 
     /// The odometry's body twist at `t_ns`: one filter step (predict, and update with the
     /// newest vision frame carried to `t_ns`). Returns the pose and covariance after it, or
     /// `None` before the first vision frame.
     pub fn on_odometry(&mut self, t_ns: u64, twist: Twist) -> Result<Option<PoseCov>, FilterError> {
-        let input = self.input();
-        let dt = self
-            .last_step_ns
-            .map_or(0.0, |t0| t_ns.saturating_sub(t0) as f64 * 1e-9);
+        let previous = self.last_step_ns;
         self.last_step_ns = Some(t_ns);
+        let from = previous.unwrap_or(t_ns).min(t_ns);
+        if self.config.speeds_over_previous_cycle {
+            // The telegram's speeds held over the cycle that ended now: restate it.
+            self.log.restate(from, t_ns, |mut t| {
+                t.vx_mps = twist.vx_mps;
+                t.vy_mps = twist.vy_mps;
+                if self.imu_rate.is_none() {
+                    t.omega_radps = twist.omega_radps;
+                }
+                t
+            });
+            self.odometry = twist;
+            self.log.push(t_ns, self.input());
+        }
+        // The step from the previous telegram: the motion the log says happened (the paper
+        // read literally: the input held since the previous telegram).
+        let motion = self.log.motion(from, t_ns);
+        let dt = t_ns.saturating_sub(from) as f64 * 1e-9;
+        let sqrt_q = self.process(dt, motion.xy().norm());
         if let Some(f) = self.filter.as_mut() {
             if dt > 0.0 {
-                let sqrt_q = diag(self.config.process_sd, (dt / self.config.step_s).sqrt());
-                f.predict::<3, 6, 12>(&sqrt_q, |x, w| crate::motion::propagate(x, &input, dt, w))?;
+                f.predict::<3, 6, 12>(&sqrt_q, |x, w| compose(x, &motion) + w)?;
             }
         }
-        self.odometry = twist;
-        self.log.push(t_ns, self.input());
-        if let Some((t_exp, pose)) = self.pending.take() {
+        if !self.config.speeds_over_previous_cycle {
+            self.odometry = twist;
+            self.log.push(t_ns, self.input());
+        }
+        if let Some((t_exp, pose, cov)) = self.pending.take() {
             let y = compose(&pose, &self.log.motion(t_exp, t_ns));
-            let sqrt_r = diag(self.config.vision_sd, 1.0);
+            let sqrt_r = match self.config.vision {
+                VisionNoise::Fixed(sd) => diag(sd, 1.0),
+                VisionNoise::Reported(_) => match cov.cholesky() {
+                    Some(c) => c.l(),
+                    None => return Ok(self.filter.as_ref().map(|f| (f.x, f.covariance()))),
+                },
+            };
             match self.filter.as_mut() {
                 None => self.filter = Some(SrCdkf::new(y, sqrt_r, [false, false, true])),
                 Some(f) => {
@@ -186,6 +264,7 @@ mod tests {
         // must land 0.1 m ahead of where it was exposed.
         let mut p = PaperFusion::new(PaperConfig {
             use_vlpo: false,
+            speeds_over_previous_cycle: false,
             ..PaperConfig::default()
         });
         let v = Twist {

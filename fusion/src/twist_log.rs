@@ -39,6 +39,22 @@ impl TwistLog {
         }
     }
 
+    /// Restates what was in force from `from_ns` to `to_ns`: every stretch of it is passed
+    /// through `f` (a telegram that says what the speeds were over the interval before it).
+    pub fn restate(&mut self, from_ns: u64, to_ns: u64, f: impl Fn(Twist) -> Twist) {
+        if to_ns <= from_ns {
+            return;
+        }
+        let (a, b) = (self.at(from_ns), self.at(to_ns));
+        self.push(from_ns, a);
+        self.push(to_ns, b);
+        for e in self.entries.iter_mut() {
+            if e.0 >= from_ns && e.0 < to_ns {
+                e.1 = f(e.1);
+            }
+        }
+    }
+
     /// The twist in force at `t_ns` (standstill before the first entry).
     pub fn at(&self, t_ns: u64) -> Twist {
         let i = self.entries.partition_point(|e| e.0 <= t_ns);

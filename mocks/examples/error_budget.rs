@@ -17,14 +17,16 @@
 use agvloc_fusion::node::VisionCorrelation;
 use agvloc_mocks::calibration::{calibrated_agv, Method, Procedure};
 use agvloc_mocks::sensors::{SensorModel, VisionMode};
-use agvloc_mocks::sim::{kinematic_recording, run_methods, score, Pipelines, Scenario, SETTLE_S};
+use agvloc_mocks::sim::{
+    kinematic_recording, run_methods, score, Pipelines, Scenario, AGVLOC, PAPER, SETTLE_S,
+};
 
 type Variant = (&'static str, fn(&mut SensorModel), bool);
 
 /// The variants: a name, what it switches off, whether agvloc is told vision is white. (The
 /// hardware as drawn, with no calibration to leave residuals, is `agvloc sim --calibration
 /// ideal`.)
-const VARIANTS: [Variant; 6] = [
+const VARIANTS: [Variant; 7] = [
     ("as simulated", |_| {}, false),
     (
         "vision white (no vibration)",
@@ -38,7 +40,13 @@ const VARIANTS: [Variant; 6] = [
             m.wheel_scale_sd = 0.0;
             m.steer_sd_rad = (0.0, 0.0);
             m.slip.2 = 0.0;
+            m.tyre_scale_range = 0.0;
         },
+        false,
+    ),
+    (
+        "tyres exact (no scale error)",
+        |m| m.tyre_scale_range = 0.0,
         false,
     ),
     (
@@ -75,7 +83,7 @@ fn main() {
     };
     println!(
         "{:>4}  {:<28} {:>12} {:>10} {:>7}",
-        "seed", "variant", "vlpo_srcdkf", "agvloc", "ratio"
+        "seed", "variant", "paper", "agvloc", "ratio"
     );
     for seed in seeds {
         for (name, switch_off, told_white) in VARIANTS {
@@ -92,12 +100,16 @@ fn main() {
                 }
             };
             let (rec, end_s) = kinematic_recording(Scenario::PaperKinematic, &agv, None);
-            let mut pipelines = Pipelines::for_model(&model);
+            let mut pipelines = Pipelines::for_agv(&agv);
             if told_white {
                 pipelines.agvloc_vision_correlation = VisionCorrelation::default();
             }
-            let m = score(&run_methods(&rec, &pipelines), SETTLE_S, end_s);
-            let (paper, ours) = (m[2].position_rmse_mm, m[3].position_rmse_mm);
+            let m = score(
+                &run_methods(&rec, &pipelines, &agv.model).outputs,
+                SETTLE_S,
+                end_s,
+            );
+            let (paper, ours) = (m[PAPER].position_rmse_mm, m[AGVLOC].position_rmse_mm);
             println!(
                 "{seed:>4}  {name:<28} {paper:>12.2} {ours:>10.2} {:>7.3}",
                 ours / paper

@@ -14,7 +14,8 @@
 use crate::sensors::{simulate_with, Belief, Hardware, Reading, Recording, SensorModel, Target};
 use crate::world::Trajectory;
 use agvloc_fusion::calibration::{
-    control_centre, CalibrationError, ControlCentreFit, ControlFit, ControlStation,
+    control_centre, vibration, CalibrationError, ControlCentreFit, ControlFit, ControlStation,
+    VibrationFit, VisionSample,
 };
 use agvloc_fusion::mounting::Mounting;
 use agvloc_fusion::sr_cdkf::wrap;
@@ -95,6 +96,10 @@ pub struct Agv {
     pub stations: Vec<ControlStation>,
     /// The noise of whatever runs next on this AGV (continues the hardware's draws).
     pub rng: ChaCha8Rng,
+    /// Vision's vibration as `calibrate vibration` measures it from a standstill recording
+    /// (the fusion node's `--vision-correlation` and `--vision-vibration-mm/-deg`), or the
+    /// error if the fit failed.
+    pub vibration: Result<VibrationFit, CalibrationError>,
     /// The seed it was drawn from.
     pub seed: u64,
 }
@@ -202,6 +207,7 @@ pub fn calibrated_agv(
             },
         },
     };
+    let vibration = measure_vibration(&model, &hardware, &belief, seed);
     Ok(Agv {
         model,
         hardware,
@@ -211,7 +217,50 @@ pub fn calibrated_agv(
         stations,
         rng,
         seed,
+        vibration,
     })
+}
+
+/// Seconds of the standstill recording `calibrate vibration` is run on, and the camera's
+/// distance from the target during it, m (docs/fusion.md: 90 s at a station).
+pub const VIBRATION_STANDSTILL: (f64, f64) = (90.0, 6.0);
+
+/// The integrator's vibration measurement, simulated: the AGV stands 6 m in front of the
+/// target for 90 s and `calibrate vibration`'s fit runs on what vision reported. Its own noise
+/// stream; the fit sees only vision's output, never the model's values.
+pub fn measure_vibration(
+    model: &SensorModel,
+    hardware: &Hardware,
+    belief: &Belief,
+    seed: u64,
+) -> Result<VibrationFit, CalibrationError> {
+    let (duration, d) = VIBRATION_STANDSTILL;
+    let pose = agv_seeing(d, 0.0, std::f64::consts::PI);
+    let tr = Trajectory::standing(pose, duration, drawn_mounting().rotation_centre_body_m[0]);
+    let mut noise = ChaCha8Rng::seed_from_u64(seed ^ 0x5649_4252_4154_494f);
+    let rec = simulate_with(
+        &tr,
+        &hall_target(),
+        &[],
+        duration,
+        model,
+        hardware,
+        belief,
+        &mut noise,
+    );
+    let samples: Vec<VisionSample> = rec
+        .events
+        .iter()
+        .filter_map(|e| match e.reading {
+            Reading::Vision { pose, cov, .. } => Some(VisionSample {
+                t_s: e.t_ns as f64 * 1e-9,
+                pose,
+                cov,
+            }),
+            _ => None,
+        })
+        .collect();
+    vibration(&samples)
 }
 
 /// The stations of the procedure, measured with the uncalibrated system.

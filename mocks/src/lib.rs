@@ -7,6 +7,7 @@
 pub mod calibration;
 pub mod faults;
 pub mod imu;
+pub mod limit;
 pub mod platform;
 pub mod plc;
 pub mod pty;

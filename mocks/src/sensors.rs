@@ -89,6 +89,41 @@ pub struct SensorModel {
     pub platform_hz: f64,
     /// How vision is simulated.
     pub vision: VisionMode,
+    /// The tyres' common scale error, fixed per run, drawn uniformly within ± this (tyre wear,
+    /// load and pressure; about ±3 %): every wheel reports `1 + e` times its true speed.
+    pub tyre_scale_range: f64,
+    /// The hall's harder error sources (all off by default; `paper-hard` turns them on).
+    pub hard: HardErrors,
+}
+
+/// Error sources of a real hall beyond the paper's, each switchable (zero: off). The values of
+/// [`HardErrors::on`] are assumptions, each with its reasoning in `docs/accuracy.md`.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct HardErrors {
+    /// Vision outliers: the fraction of frames whose pose is wrong (a wrong LED
+    /// correspondence, a reflection merged into a blob), the range of their position error
+    /// (m, uniform, in a random direction) and their largest yaw error (rad, uniform ±).
+    pub outliers: (f64, (f64, f64), f64),
+    /// The platform angle's time against the exposure: a fixed offset and a jitter σ, s (the
+    /// angle used for a frame was read that much later than the exposure).
+    pub platform_timing_s: (f64, f64),
+    /// The camera's exposure timestamp against the true mid-exposure: jitter σ, s.
+    pub exposure_jitter_s: f64,
+    /// The PLC telegram's timestamp on the PC against its true sampling time: a fixed offset
+    /// (s), a drift (relative: 50e-6 is 50 ppm) and a reception jitter σ (s).
+    pub plc_stamp: (f64, f64, f64),
+}
+
+impl HardErrors {
+    /// All of them on, at the documented sizes.
+    pub fn on() -> Self {
+        Self {
+            outliers: (0.01, (0.02, 0.20), 1f64.to_radians()),
+            platform_timing_s: (0.002, 0.002),
+            exposure_jitter_s: 0.0005,
+            plc_stamp: (0.005, 50e-6, 0.002),
+        }
+    }
 }
 
 impl Default for SensorModel {
@@ -125,6 +160,8 @@ impl Default for SensorModel {
             gyro_bias_walk: (8.0 / 3600.0 * deg, 100.0),
             platform_hz: 10.0,
             vision: VisionMode::Model,
+            tyre_scale_range: 0.03,
+            hard: HardErrors::default(),
         }
     }
 }
@@ -157,6 +194,8 @@ pub struct Hardware {
     pub steer_offsets_rad: [f64; 4],
     /// The gyro's turn-on bias, rad/s.
     pub gyro_bias_radps: f64,
+    /// The tyres' common scale error: every wheel reports `1 + tyre_scale` times its speed.
+    pub tyre_scale: f64,
 }
 
 impl Hardware {
@@ -173,7 +212,9 @@ impl Hardware {
         let steer_offsets_rad = std::array::from_fn(|_| model.steer_sd_rad.1 * normal(rng));
         let gyro_bias_radps = model.gyro_bias_sd_radps * normal(rng);
         let platform_zero_rad = model.platform_zero_sd_rad * normal(rng);
+        let tyre_scale = model.tyre_scale_range * (2.0 * uniform(rng) - 1.0);
         Self {
+            tyre_scale,
             focal_err,
             pp_err,
             mounting,
@@ -522,7 +563,12 @@ pub fn simulate_with(
         let t_ns = (t_s * 1e9).round() as u64;
         let v: [f64; 3] = std::array::from_fn(|i| vib[i].step(rng, cam_dt));
         let white = [0; 3].map(|_| normal(rng));
-        let pose = rec.truth_at(t_ns);
+        let hard = model.hard;
+        // The frame is stamped t_ns; it was exposed a jitter away.
+        let jitter = |sd: f64, rng: &mut ChaCha8Rng| if sd > 0.0 { sd * normal(rng) } else { 0.0 };
+        let exposed_s = t_s + jitter(hard.exposure_jitter_s, rng);
+        let at = |t: f64| (t.max(0.0) * 1e9).round() as u64;
+        let pose = rec.truth_at(at(exposed_s));
         let rc = actual.to_rotation_centre(&pose);
         let los = Vector2::new(rc[0], rc[1]) - target.centre_m;
         let d = los.norm();
@@ -550,7 +596,17 @@ pub fn simulate_with(
         // quantised.
         let platform = agvloc_fusion::sr_cdkf::wrap(bearing + std::f64::consts::PI - pose[2]);
         let step = model.platform_step_rad;
-        let reading = ((platform - hw.platform_zero_rad) / step).round() * step;
+        // The angle used for this frame was read a little after the exposure.
+        let read_s = exposed_s + hard.platform_timing_s.0 + jitter(hard.platform_timing_s.1, rng);
+        let read_angle = if read_s == exposed_s {
+            platform
+        } else {
+            let p = rec.truth_at(at(read_s));
+            let rc = actual.to_rotation_centre(&p);
+            let l = Vector2::new(rc[0], rc[1]) - target.centre_m;
+            agvloc_fusion::sr_cdkf::wrap(l[1].atan2(l[0]) + std::f64::consts::PI - p[2])
+        };
+        let reading = ((read_angle - hw.platform_zero_rad) / step).round() * step;
         // The error ellipse, major axis along the line of sight.
         let rot = Rotation2::new(bearing).into_inner();
         let ellipse = rot * Matrix2::new(major * major, 0.0, 0.0, minor * minor) * rot.transpose();
@@ -573,8 +629,17 @@ pub fn simulate_with(
                 })
         } else {
             let (bias, yaw_bias) = hw.vision_bias(&los);
-            let err = u * (major * e(0)) + u_perp * (minor * e(1)) + bias;
-            let yaw = pose[2] + yaw_sd * e(2) + yaw_bias
+            let mut err = u * (major * e(0)) + u_perp * (minor * e(1)) + bias;
+            let mut yaw_err = 0.0;
+            let (rate, (near, far), yaw_max) = hard.outliers;
+            if rate > 0.0 && uniform(rng) < rate {
+                // A wrong correspondence: the pose is off, the covariance does not know it.
+                let dir = uniform(rng) * std::f64::consts::TAU;
+                let size = near + (far - near) * uniform(rng);
+                err += Vector2::new(dir.cos(), dir.sin()) * size;
+                yaw_err = yaw_max * (2.0 * uniform(rng) - 1.0);
+            }
+            let yaw = pose[2] + yaw_sd * e(2) + yaw_bias + yaw_err
                 - (reading - platform)
                 - belief.vision.yaw_offset_rad;
             // Vision sees where the camera really is, through the lens as built; the system
@@ -649,11 +714,19 @@ pub fn simulate_with(
                 } else {
                     1.0
                 };
-                speed[i] = s * (1.0 + scales[i]) * slip + sd * normal(rng);
+                speed[i] = s * (1.0 + scales[i]) * (1.0 + hw.tyre_scale) * slip + sd * normal(rng);
             }
         }
+        // What the PC believes the telegram's time is.
+        let (offset, drift, jitter_sd) = model.hard.plc_stamp;
+        let jitter = if jitter_sd > 0.0 {
+            jitter_sd * normal(rng)
+        } else {
+            0.0
+        };
+        let stamp_s = (t_s + offset + drift * t_s + jitter).max(0.0);
         rec.events.push(Event {
-            t_ns: (t_s * 1e9).round() as u64,
+            t_ns: (stamp_s * 1e9).round() as u64,
             reading: Reading::Wheels {
                 steer_rad: steer,
                 speed_mps: speed,

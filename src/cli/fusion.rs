@@ -117,6 +117,8 @@ pub fn twist_message(t_ns: u64, p: &OdometryTwist) -> Option<Message> {
             vy_mps: p.vy_mps,
             omega_radps: p.omega_radps,
         },
+        cov: matrix(&p.covariance),
+        slip: p.flags & agvloc_plc::TWIST_SLIP != 0,
     })
 }
 

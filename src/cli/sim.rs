@@ -5,7 +5,7 @@
 use super::{print_json, Global};
 use agvloc_mocks::calibration::{calibrated_agv, residuals, working_bias, Method, Procedure};
 use agvloc_mocks::sensors::SensorModel;
-use agvloc_mocks::sim::{run, Report, Scenario, METHODS};
+use agvloc_mocks::sim::{run, Report, Scenario, AGVLOC, LIMIT, METHODS, PAPER, PAPER_TUNED};
 use anyhow::{bail, Context};
 use serde_json::{json, Value};
 use std::path::PathBuf;
@@ -70,6 +70,11 @@ pub struct SimArgs {
     /// control-centre --stations` reads (a worked example of the procedure).
     #[arg(long, value_name = "F.csv")]
     write_stations: Option<PathBuf>,
+    /// The mount vibration's time constant, s (0.01–5; default: the documented 0.1 s, or for
+    /// paper-hard one drawn per seed within 0.05–1 s). agvloc is not told it: it measures it
+    /// from a simulated standstill through `calibrate vibration`.
+    #[arg(long, value_parser = super::args::positive_f64, value_name = "S")]
+    vibration_tau: Option<f64>,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
@@ -107,7 +112,13 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.set_message(format!("simulating {}", a.scenario));
-    let mut model = SensorModel::default();
+    let mut model = a.scenario.model(&SensorModel::default(), a.seed);
+    if let Some(tau) = a.vibration_tau {
+        if !(0.01..=5.0).contains(&tau) {
+            bail!("--vibration-tau must be between 0.01 and 5 s, not {tau}");
+        }
+        model.vibration_tau_s = tau;
+    }
     if a.vision == VisionMode::Render {
         model.vision = agvloc_mocks::sensors::VisionMode::Render;
     }
@@ -135,15 +146,32 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
             .iter()
             .map(|p| p.display().to_string())
             .collect::<Vec<_>>());
-        print_json(&v)
+        print_json(&v)?;
     } else {
         out!("{}", table(&report));
         outln!("runtime {runtime_s:.2} s");
         for p in written {
             outln!("wrote {}", p.display());
         }
-        Ok(())
     }
+    // A result that is not one fails the command, loudly (after printing it).
+    if let Some(why) = report.methods[AGVLOC].failure {
+        bail!(
+            "agvloc failed on {} seed {}: {why}",
+            report.scenario,
+            report.seed
+        );
+    }
+    Ok(())
+}
+
+/// `a / b`, or null where either is not a result.
+fn ratio(r: &Report, a: usize, b: usize) -> Value {
+    let (ma, mb) = (&r.methods[a], &r.methods[b]);
+    if ma.failure.is_some() || mb.failure.is_some() {
+        return Value::Null;
+    }
+    num(ma.position_rmse_mm / mb.position_rmse_mm)
 }
 
 fn num(v: f64) -> Value {
@@ -166,27 +194,61 @@ pub fn to_json(r: &Report) -> Value {
                 "position_max_mm": num(m.position_max_mm),
                 "yaw_rmse_deg": num(m.yaw_rmse_deg),
                 "output_rate_hz": num(m.output_rate_hz),
+                "availability": num(m.availability),
+                "nees_median": num(m.nees_median),
+                "failed": m.failure,
             }),
         );
     }
-    let dead_reckoning = match &r.dead_reckoning {
-        Some(d) => json!({
+    let outage = |d: &agvloc_mocks::sim::DeadReckoning| {
+        json!({
             "outage_s": num(d.outage_s),
             "max_error_mm": num(d.max_error_mm),
             "error_at_5s_mm": num(d.error_at_5s_mm),
             "dead_reckoning_s": num(d.dead_reckoning_s),
             "lost_s": num(d.lost_s),
             "valid_past_limit": d.valid_past_limit,
-        }),
+            "back_to_tracking_s": num(d.back_to_tracking_s),
+        })
+    };
+    let dead_reckoning = match r.dead_reckoning() {
+        Some(d) => outage(d),
         None => json!({"outage_s": 0.0, "max_error_mm": Value::Null}),
+    };
+    let st = &r.agvloc_stats;
+    let vibration = match &r.agv.vibration {
+        Ok(f) => json!({
+            "correlation_share": num(f.correlation.share),
+            "correlation_tau_s": num(f.correlation.tau_s),
+            "fit_rms": num(f.fit_rms),
+            "poor_fit": f.poor_fit,
+            "outliers": f.outliers,
+            "true_tau_s": num(r.agv.model.vibration_tau_s),
+            "true_share": num(1.0 - r.agv.model.vision_white_fraction),
+        }),
+        Err(e) => json!({"error": e.to_string()}),
     };
     let mut v = json!({
         "scenario": r.scenario.name(),
         "seed": r.seed,
         "duration_s": num(r.duration_s),
         "methods": methods,
+        "ratios": {
+            "agvloc_to_paper": ratio(r, AGVLOC, PAPER),
+            "agvloc_to_paper_tuned": ratio(r, AGVLOC, PAPER_TUNED),
+            "agvloc_to_limit": ratio(r, AGVLOC, LIMIT),
+        },
         "dead_reckoning": dead_reckoning,
-        "output_rate_hz": num(r.methods[3].output_rate_hz),
+        "outages": r.outages.iter().map(outage).collect::<Vec<_>>(),
+        "agvloc": {
+            "vision_rejected": st.rejected,
+            "reinitialisations": st.reinitialisations,
+            "odometry_scale": num(r.agvloc_scale.0),
+            "odometry_scale_sd": num(r.agvloc_scale.1),
+            "true_tyre_scale": num(r.agv.hardware.tyre_scale),
+        },
+        "vibration_calibration": vibration,
+        "output_rate_hz": num(r.methods[AGVLOC].output_rate_hz),
         "calibration": calibration_json(r),
     });
     if !r.stations.is_empty() {
@@ -274,7 +336,7 @@ pub fn table(r: &Report) -> String {
         s += "\n";
     }
     s += &format!(
-        "{:<13} {:>17} {:>16} {:>13} {:>10}\n",
+        "{:<13} {:>17} {:>16} {:>13} {:>8} {:>13} {:>5}\n",
         "method",
         if static_ {
             "station_rms_mm"
@@ -283,7 +345,9 @@ pub fn table(r: &Report) -> String {
         },
         "position_max_mm",
         "yaw_rmse_deg",
-        "rate_hz"
+        "rate_hz",
+        "availability",
+        "NEES"
     );
     for (name, m) in METHODS.iter().zip(&r.methods) {
         let rate = if static_ {
@@ -291,9 +355,40 @@ pub fn table(r: &Report) -> String {
         } else {
             format!("{:.1}", m.output_rate_hz)
         };
+        if let Some(why) = m.failure {
+            s += &format!(
+                "{name:<13} FAILED: {why} (availability {:.3})\n",
+                m.availability
+            );
+            continue;
+        }
         s += &format!(
-            "{:<13} {:>17.2} {:>16.2} {:>13.4} {:>10}\n",
-            name, m.position_rmse_mm, m.position_max_mm, m.yaw_rmse_deg, rate
+            "{:<13} {:>17.2} {:>16.2} {:>13.4} {:>8} {:>13.3} {:>5.1}\n",
+            name,
+            m.position_rmse_mm,
+            m.position_max_mm,
+            m.yaw_rmse_deg,
+            rate,
+            m.availability,
+            m.nees_median
+        );
+    }
+    if !static_ {
+        let f = |a: usize, b: usize| {
+            let v = ratio(r, a, b);
+            v.as_f64().map_or("-".to_string(), |x| format!("{x:.2}"))
+        };
+        s += &format!(
+            "\nagvloc ÷ paper {}, ÷ paper_tuned {}, ÷ limit {}; {} frames rejected, {} \
+             re-initialisations; odometry scale {:+.2} % (σ {:.2} %, tyres {:+.2} %)\n",
+            f(AGVLOC, PAPER),
+            f(AGVLOC, PAPER_TUNED),
+            f(AGVLOC, LIMIT),
+            r.agvloc_stats.rejected,
+            r.agvloc_stats.reinitialisations,
+            r.agvloc_scale.0 * 100.0,
+            r.agvloc_scale.1 * 100.0,
+            r.agv.hardware.tyre_scale * 100.0
         );
     }
     let (range, bearing, mounting, yaw) = residuals(&r.agv);
@@ -310,16 +405,18 @@ pub fn table(r: &Report) -> String {
         bias_rms * 1e3,
         bias_max * 1e3
     );
-    if let Some(d) = &r.dead_reckoning {
+    for d in &r.outages {
         s += &format!(
             "\ntarget lost for {:.1} s: dead reckoning {:.2} s, max error {:.2} mm, \
-             error after 5 s {:.2} mm; then lost for {:.2} s ({} valid outputs past the limit)\n",
+             error after 5 s {:.2} mm; then lost for {:.2} s ({} valid outputs past the limit); \
+             tracking again {:.2} s after it\n",
             d.outage_s,
             d.dead_reckoning_s,
             d.max_error_mm,
             d.error_at_5s_mm,
             d.lost_s,
-            d.valid_past_limit
+            d.valid_past_limit,
+            d.back_to_tracking_s
         );
     }
     s

@@ -32,13 +32,13 @@ pub fn realtime(
     }
     // The AGV calibrated by agvloc's procedure, as deployed.
     let agv = calibrated_agv(
-        &SensorModel::default(),
+        &scenario.model(&SensorModel::default(), seed),
         Method::Agvloc,
         &Procedure::default(),
         seed,
     )?;
     let (rec, end_s) = kinematic_recording(scenario, &agv, duration_s);
-    let pipelines = Pipelines::for_model(&agv.model);
+    let pipelines = Pipelines::for_agv(&agv);
     let mut schedule: Vec<_> = rec
         .events
         .iter()

@@ -2,7 +2,7 @@
 //! over time (as the paper's Fig. 15), agvloc's covariance ellipses along the path, and for
 //! the static scenario the error at each station (as the paper's Table 1).
 
-use agvloc_mocks::sim::{Output, Report, METHODS};
+use agvloc_mocks::sim::{Output, Report, AGVLOC, METHODS, N_METHODS, PAPER};
 use anyhow::anyhow;
 use nalgebra::{Matrix2, SymmetricEigen};
 use plotters::coord::types::RangedCoordf64;
@@ -10,10 +10,14 @@ use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
 const SIZE: (u32, u32) = (1200, 800);
-const COLOURS: [RGBColor; 4] = [
+/// One colour per method, in METHODS order.
+const COLOURS: [RGBColor; N_METHODS] = [
     RGBColor(150, 150, 150),
     RGBColor(230, 120, 20),
     RGBColor(200, 30, 60),
+    RGBColor(240, 170, 200),
+    RGBColor(130, 60, 170),
+    RGBColor(30, 150, 60),
     RGBColor(20, 90, 220),
 ];
 
@@ -125,7 +129,7 @@ fn trajectory(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
         .map_err(&e)?
         .label("truth")
         .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLACK.stroke_width(3)));
-    for i in [2, 3] {
+    for i in [PAPER, AGVLOC] {
         let c = COLOURS[i];
         chart
             .draw_series(LineSeries::new(
@@ -207,14 +211,14 @@ fn ellipses(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
         ))
         .map_err(&e)?;
     let mut next = 0.0;
-    for o in &r.outputs[3] {
+    for o in &r.outputs[AGVLOC] {
         if o.t_s < next {
             continue;
         }
         next = o.t_s + 2.0;
         let c2 = o.cov.fixed_view::<2, 2>(0, 0).into_owned();
         let colour = if o.validity.is_valid() {
-            COLOURS[3]
+            COLOURS[AGVLOC]
         } else {
             RED
         };
@@ -244,9 +248,9 @@ fn stations(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
     );
     let desc = ("station", "position error (mm)");
     let mut chart = chart(&root, path, caption, (0.5, n + 0.5), (0.0, top * 1.1), desc)?;
-    for i in 0..4 {
+    for i in 0..N_METHODS {
         let c = COLOURS[i];
-        let dx = (i as f64 - 1.5) * 0.12;
+        let dx = (i as f64 - 3.0) * 0.1;
         chart
             .draw_series(
                 r.stations
