@@ -128,7 +128,7 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) if cli::is_broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {
-            if json {
+            if json && e.downcast_ref::<cli::Reported>().is_none() {
                 let j = cli::error_json(&e);
                 let _ =
                     std::io::Write::write_all(&mut std::io::stdout(), format!("{j}\n").as_bytes());

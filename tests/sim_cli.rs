@@ -39,14 +39,42 @@ fn the_json_contract_holds_and_the_same_seed_prints_the_same() {
     assert_eq!(a, b);
     assert_eq!(a["scenario"], "paper-kinematic");
     assert_eq!(a["seed"], 7);
-    for m in ["vision_only", "srcdkf", "vlpo_srcdkf", "agvloc"] {
+    let methods = [
+        "vision_only",
+        "srcdkf",
+        "paper",
+        "paper_literal",
+        "paper_tuned",
+        "limit",
+        "agvloc",
+    ];
+    for m in methods {
         for k in ["position_rmse_mm", "position_max_mm", "yaw_rmse_deg"] {
             let v = a["methods"][m][k].as_f64().unwrap();
             assert!(v > 0.0 && v < 100.0, "{m}.{k} = {v}");
         }
+        assert_eq!(a["methods"][m]["availability"], 1.0, "{m}");
+        assert!(a["methods"][m]["failed"].is_null(), "{m}");
+        let nees = a["methods"][m]["nees_median"].as_f64().unwrap();
+        assert!(nees > 0.0 && nees < 20.0, "{m}: NEES {nees}");
     }
     let rmse = |m: &str| a["methods"][m]["position_rmse_mm"].as_f64().unwrap();
-    assert!(rmse("agvloc") < rmse("vlpo_srcdkf") && rmse("vlpo_srcdkf") < rmse("srcdkf"));
+    assert!(rmse("agvloc") < rmse("paper") && rmse("paper") < rmse("srcdkf"));
+    // The ratios are those of the rows.
+    let r = &a["ratios"];
+    for (k, m) in [
+        ("agvloc_to_paper", "paper"),
+        ("agvloc_to_paper_tuned", "paper_tuned"),
+        ("agvloc_to_limit", "limit"),
+    ] {
+        let want = rmse("agvloc") / rmse(m);
+        assert!((r[k].as_f64().unwrap() - want).abs() < 1e-5, "{k}: {r}");
+    }
+    // agvloc's vibration settings were measured, not told: near the model's, not equal.
+    let v = &a["vibration_calibration"];
+    let tau = v["correlation_tau_s"].as_f64().unwrap();
+    assert!((tau - 0.1).abs() < 0.05, "{v}");
+    assert_eq!(v["poor_fit"], false);
     assert_eq!(a["output_rate_hz"], 60.0);
     assert_eq!(a["dead_reckoning"]["outage_s"], 0.0);
     let c = sim_json(&["--seed", "8"]);
@@ -102,6 +130,17 @@ fn target_loss_reports_dead_reckoning_and_static_reports_stations() {
     assert!(d["max_error_mm"].as_f64().unwrap() <= 10.0, "{d}");
     assert!(d["lost_s"].as_f64().unwrap() > 0.9);
     assert_eq!(d["valid_past_limit"], 0);
+    assert!(d["back_to_tracking_s"].as_f64().unwrap() <= 2.0, "{d}");
+    // Vision alone has no output without the target: it fails the availability rule, loudly.
+    assert!(t["methods"]["vision_only"]["failed"].is_string(), "{t}");
+    assert!(t["methods"]["agvloc"]["failed"].is_null());
+    let h = sim_json(&["--scenario", "paper-hard", "--seed", "3"]);
+    assert_eq!(h["outages"].as_array().unwrap().len(), 2);
+    assert!(
+        h["methods"]["agvloc"]["availability"].as_f64().unwrap() >= 0.99,
+        "{h}"
+    );
+    assert!(h["agvloc"]["vision_rejected"].as_u64().unwrap() > 0, "{h}");
     let s = sim_json(&["--scenario", "paper-static", "--duration", "3"]);
     assert_eq!(s["stations"].as_array().unwrap().len(), 20);
     assert!(s["methods"]["agvloc"]["position_rmse_mm"].as_f64().unwrap() < 3.0);

@@ -75,6 +75,49 @@ pub struct NodeConfig {
     pub vision_correlation: VisionCorrelation,
 }
 
+/// The fusion node's settings as an integrator writes them (`agvloc fusion`'s flags): the
+/// rotation centre in mm, the mount's vibration σ in mm and degrees, vision's correlation, the
+/// output rate. [`NodeSettings::config`] turns them into a [`NodeConfig`] by one rule, so that
+/// the node and the simulator given the same settings run the same filter, bit for bit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NodeSettings {
+    /// Output rate, Hz.
+    pub rate_hz: f64,
+    /// Where the rotation centre sits on the AGV (see [`mounting_from_mm`]).
+    pub mounting: Mounting,
+    /// The mount's vibration beyond vision's covariance: position σ, mm.
+    pub vision_vibration_mm: f64,
+    /// … and yaw σ, degrees.
+    pub vision_vibration_deg: f64,
+    /// Vision's correlation in time.
+    pub vision_correlation: VisionCorrelation,
+    /// The estimator.
+    pub estimator: EstimatorConfig,
+}
+
+impl NodeSettings {
+    /// The node's configuration.
+    pub fn config(&self) -> NodeConfig {
+        let m = self.vision_vibration_mm * 1e-3;
+        let r = self.vision_vibration_deg.to_radians();
+        NodeConfig {
+            estimator: self.estimator,
+            mounting: self.mounting,
+            output_period_ns: (1e9 / self.rate_hz).round() as u64,
+            vision_extra_cov: Matrix3::from_diagonal(&Vector3::new(m * m, m * m, r * r)),
+            vision_correlation: self.vision_correlation,
+        }
+    }
+}
+
+/// The rotation centre `x_mm` forward and `y_mm` left of the control centre, as the node reads
+/// it from its flags or a calibration file.
+pub fn mounting_from_mm(x_mm: f64, y_mm: f64) -> Mounting {
+    Mounting {
+        rotation_centre_body_m: nalgebra::Vector2::new(x_mm / 1e3, y_mm / 1e3),
+    }
+}
+
 /// Vision's errors are not independent from frame to frame: the mount's vibration moves the
 /// camera slowly compared with 25 frames a second. A filter that takes every frame as
 /// independent then counts the same error several times and trusts vision too much. With a

@@ -25,7 +25,7 @@ use crate::world::Trajectory;
 use agvloc_fusion::estimator::{EstimatorConfig, EstimatorStats, Validity};
 use agvloc_fusion::kinematics::{solve, OdometryConfig};
 use agvloc_fusion::mounting::Mounting;
-use agvloc_fusion::node::{FusionCore, Message, NodeConfig, VisionCorrelation};
+use agvloc_fusion::node::{FusionCore, Message, NodeConfig, NodeSettings, VisionCorrelation};
 use agvloc_fusion::paper::{PaperConfig, PaperFusion, VisionNoise};
 use agvloc_fusion::sr_cdkf::wrap;
 use nalgebra::{Matrix3, Vector2, Vector3};
@@ -331,6 +331,14 @@ impl Report {
     }
 }
 
+/// agvloc's output rate in the simulator, Hz (the IMU's).
+pub const AGVLOC_RATE_HZ: f64 = 60.0;
+
+/// `v` as it reads back once printed with `decimals` decimals (what a file or a flag holds).
+pub fn written(v: f64, decimals: usize) -> f64 {
+    format!("{v:.decimals$}").parse().unwrap_or(v)
+}
+
 /// Latencies and rates of the pipelines.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pipelines {
@@ -343,10 +351,11 @@ pub struct Pipelines {
     /// IMU transport latency, s.
     pub imu_s: f64,
     /// How agvloc's node takes vision's correlation in time, as `calibrate vibration`
-    /// measured it on a standstill recording.
+    /// measured it on a standstill recording and printed it for the node's flags.
     pub agvloc_vision_correlation: VisionCorrelation,
-    /// The vibration beyond what vision reports, σ (m, m, rad), as measured likewise.
-    pub agvloc_vision_extra_sd: [f64; 3],
+    /// The vibration beyond what vision reports, as printed likewise: position σ (mm) and
+    /// yaw σ (degrees).
+    pub agvloc_vision_vibration: (f64, f64),
     /// The tyres' documented scale range, relative (what an integrator knows of them).
     pub tyre_scale_range: f64,
 }
@@ -355,36 +364,71 @@ impl Pipelines {
     /// The pipelines of `agv`: its measured vibration (independent frames if the
     /// measurement failed).
     pub fn for_agv(agv: &Agv) -> Self {
-        let (correlation, extra) = match &agv.vibration {
+        // As `calibrate vibration` prints them for the node's flags.
+        let (correlation, vibration) = match &agv.vibration {
             Ok(f) => {
                 let e = (f.extra_sd[0].powi(2) + f.extra_sd[1].powi(2)).sqrt() / 2f64.sqrt();
-                (f.correlation, [e, e, f.extra_sd[2]])
+                (
+                    VisionCorrelation {
+                        share: written(f.correlation.share, 2),
+                        tau_s: written(f.correlation.tau_s, 3),
+                    },
+                    (written(e * 1e3, 3), written(f.extra_sd[2].to_degrees(), 5)),
+                )
             }
-            Err(_) => (VisionCorrelation::default(), [0.0; 3]),
+            Err(_) => (VisionCorrelation::default(), (0.0, 0.0)),
         };
         Self {
             agvloc_vision_correlation: correlation,
-            agvloc_vision_extra_sd: extra,
+            agvloc_vision_vibration: vibration,
+            tyre_scale_range: agv.model.tyre_scale_range,
             ..Self::default()
         }
     }
 
-    /// agvloc's fusion node as the simulator runs it on a recording whose calibration puts
-    /// the rotation centre at `mounting`: the estimator's defaults, a pose for every odometry
-    /// or IMU message, vision weighed for its measured vibration.
-    pub fn agvloc_node(&self, mounting: Mounting) -> NodeConfig {
-        let e = self.agvloc_vision_extra_sd;
-        NodeConfig {
-            estimator: EstimatorConfig::default(),
-            mounting,
-            output_period_ns: 0,
-            vision_extra_cov: Matrix3::from_diagonal(&Vector3::new(
-                e[0] * e[0],
-                e[1] * e[1],
-                e[2] * e[2],
-            )),
+    /// agvloc's fusion node as the simulator runs it, and as `agvloc fusion` runs with
+    /// [`Pipelines::agvloc_flags`]: the rotation centre as the calibration file writes it
+    /// (`mounting`, to 0.1 µm), vision weighed for its measured vibration, the estimator's
+    /// defaults, poses at 60 Hz of message time.
+    pub fn agvloc_settings(&self, mounting: Mounting) -> NodeSettings {
+        let (x, y) = Self::mounting_mm(mounting);
+        NodeSettings {
+            rate_hz: AGVLOC_RATE_HZ,
+            mounting: agvloc_fusion::node::mounting_from_mm(x, y),
+            vision_vibration_mm: self.agvloc_vision_vibration.0,
+            vision_vibration_deg: self.agvloc_vision_vibration.1,
             vision_correlation: self.agvloc_vision_correlation,
+            estimator: EstimatorConfig::default(),
         }
+    }
+
+    fn mounting_mm(mounting: Mounting) -> (f64, f64) {
+        let b = mounting.rotation_centre_body_m * 1e3;
+        (written(b[0], 4), written(b[1], 4))
+    }
+
+    /// The node's configuration ([`Pipelines::agvloc_settings`]).
+    pub fn agvloc_node(&self, mounting: Mounting) -> NodeConfig {
+        self.agvloc_settings(mounting).config()
+    }
+
+    /// The `agvloc fusion` flags that run the same node.
+    pub fn agvloc_flags(&self, mounting: Mounting) -> Vec<String> {
+        let (x, y) = Self::mounting_mm(mounting);
+        let c = self.agvloc_vision_correlation;
+        let (mm, deg) = self.agvloc_vision_vibration;
+        vec![
+            "--rate-hz".into(),
+            format!("{AGVLOC_RATE_HZ}"),
+            "--rotation-centre-mm".into(),
+            format!("{x},{y}"),
+            "--vision-vibration-mm".into(),
+            format!("{mm}"),
+            "--vision-vibration-deg".into(),
+            format!("{deg}"),
+            "--vision-correlation".into(),
+            format!("{},{}", c.share, c.tau_s),
+        ]
     }
 
     /// `paper_tuned`: the paper's structure with agvloc's knowledge. Process noise per 0.1 s
@@ -412,7 +456,7 @@ impl Default for Pipelines {
             odometry_s: 0.01,
             imu_s: 0.002,
             agvloc_vision_correlation: VisionCorrelation::default(),
-            agvloc_vision_extra_sd: [0.0; 3],
+            agvloc_vision_vibration: (0.0, 0.0),
             tyre_scale_range: SensorModel::default().tyre_scale_range,
         }
     }
@@ -459,8 +503,14 @@ fn arrivals(
             Reading::Platform(_) => {}
         }
     }
-    // Stable: simultaneous arrivals keep event order.
-    out.sort_by_key(|m| m.0);
+    // As the fusion node merges them: by arrival (publish time), then topic (twist, IMU,
+    // vision), then sequence (stable: a topic's messages keep their order).
+    let rank = |m: &Msg| match m {
+        Msg::Twist(_) => 0u8,
+        Msg::Yaw(_) => 1,
+        Msg::Vision(..) => 2,
+    };
+    out.sort_by_key(|m| (m.0, rank(&m.2)));
     out
 }
 
@@ -549,7 +599,6 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines, model: &SensorModel) 
     let mut agvloc = Vec::new();
     let mut scale = (0.0, f64::NAN);
     for (_, t_ns, m) in arrivals(rec, None, pipelines, false) {
-        let is_imu = matches!(m, Msg::Yaw(_));
         let message = match m {
             Msg::Twist(o) => match twist_message(t_ns, &o) {
                 Some(m) => m,
@@ -558,12 +607,10 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines, model: &SensorModel) 
             Msg::Yaw(omega_radps) => Message::YawRate { t_ns, omega_radps },
             Msg::Vision(pose, cov) => Message::Vision { t_ns, pose, cov },
         };
-        // Output at the IMU's rate, scored at the time it describes.
+        // Output at 60 Hz of message time, scored at the time it describes.
         if let Ok(Some(e)) = node.push(message) {
             scale = e.odometry_scale;
-            if is_imu {
-                agvloc.push(output(rec, e.t_ns, e.pose, e.cov, e.validity));
-            }
+            agvloc.push(output(rec, e.t_ns, e.pose, e.cov, e.validity));
         }
     }
     MethodsRun {
@@ -646,10 +693,7 @@ pub fn run(
     duration_s: Option<f64>,
     progress: &mut dyn FnMut(f64),
 ) -> Report {
-    let pipelines = Pipelines {
-        tyre_scale_range: agv.model.tyre_scale_range,
-        ..Pipelines::for_agv(agv)
-    };
+    let pipelines = Pipelines::for_agv(agv);
     let seed = agv.seed;
     match scenario {
         Scenario::PaperKinematic | Scenario::TargetLoss | Scenario::PaperHard => {

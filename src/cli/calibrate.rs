@@ -443,6 +443,9 @@ fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
             "autocorrelation": f.autocorrelation,
             "correlation_share": c.share,
             "correlation_tau_s": c.tau_s,
+            "outliers": f.outliers,
+            "fit_rms": f.fit_rms,
+            "poor_fit": f.poor_fit,
             "fusion_flags": flags,
         }))
     } else {
@@ -463,6 +466,21 @@ fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
             .map(|v| format!("{v:.2}"))
             .collect();
         outln!("autocorrelation at lags 1..{}: {}", ac.len(), ac.join(" "));
+        if f.outliers > 0 {
+            outln!(
+                "{} frames left out as outliers (beyond {} robust σ of the median)",
+                f.outliers,
+                agvloc_fusion::calibration::OUTLIER_SIGMAS
+            );
+        }
+        if f.poor_fit {
+            outln!(
+                "warning: the fit is poor (misfit {:.3} RMS over the lags, {} outliers): record \
+                 again at standstill, longer, with the target clear",
+                f.fit_rms,
+                f.outliers
+            );
+        }
         outln!(
             "correlated share {:.2}, time constant {:.3} s; for the fusion node:",
             c.share,

@@ -15,10 +15,10 @@ use agvloc_bus::topic::{FusionPoseTopic, ImuSampleTopic, OdometryTwistTopic, Vis
 use agvloc_fusion::estimator::{Estimate, EstimatorConfig, Validity};
 use agvloc_fusion::kinematics::Twist;
 use agvloc_fusion::mounting::Mounting;
-use agvloc_fusion::node::{FusionCore, Message, NodeConfig, VisionCorrelation};
+use agvloc_fusion::node::{FusionCore, Message, VisionCorrelation};
 use agvloc_plc::TWIST_INVALID;
 use anyhow::bail;
-use nalgebra::{Matrix3, Vector2, Vector3};
+use nalgebra::{Matrix3, Vector3};
 use serde_json::json;
 use std::time::{Duration, Instant};
 
@@ -54,6 +54,15 @@ pub struct FusionArgs {
     /// for what they are worth together. Default: independent frames.
     #[arg(long, default_value = "0,0", value_name = "SHARE,TAU_S")]
     vision_correlation: String,
+    /// Process noise beyond what the twist's own covariance and the gyro's noise say:
+    /// position σ in mm per √s and yaw σ in degrees per √s (docs/fusion.md).
+    /// Default: 0.5 mm/√s and 0.1 mrad/√s.
+    #[arg(long, value_name = "POS_MM,YAW_DEG")]
+    process_noise: Option<String>,
+    /// The tyres' scale error range, percent (the odometry's scale is a state with this σ
+    /// before vision has seen the AGV move; 0: the speeds are taken at their word).
+    #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 3.0)]
+    tyre_scale_range_pct: f64,
     /// Stop after this many poses.
     #[arg(long)]
     count: Option<u64>,
@@ -70,13 +79,48 @@ pub fn parse_mounting(s: &str) -> anyhow::Result<Mounting> {
     };
     let num = |v: &str| -> anyhow::Result<f64> {
         match v.parse::<f64>() {
-            Ok(n) if n.is_finite() && n.abs() < 20_000.0 => Ok(n / 1e3),
+            Ok(n) if n.is_finite() && n.abs() < 20_000.0 => Ok(n),
             _ => bail!("--rotation-centre-mm: `{v}` is not a distance in mm within ±20 m"),
         }
     };
-    Ok(Mounting {
-        rotation_centre_body_m: Vector2::new(num(x)?, num(y)?),
-    })
+    Ok(agvloc_fusion::node::mounting_from_mm(num(x)?, num(y)?))
+}
+
+/// The estimator's settings from `--process-noise POS_MM,YAW_DEG` and
+/// `--tyre-scale-range-pct`.
+pub fn estimator_config(
+    process_noise: Option<&str>,
+    tyre_pct: f64,
+) -> anyhow::Result<EstimatorConfig> {
+    let mut e = EstimatorConfig::default();
+    if !(tyre_pct.is_finite() && (0.0..=20.0).contains(&tyre_pct)) {
+        bail!("--tyre-scale-range-pct must be between 0 and 20, not {tyre_pct}");
+    }
+    e.scale.estimate = tyre_pct > 0.0;
+    e.scale.initial_sd = tyre_pct / 100.0;
+    let Some(process_noise) = process_noise else {
+        return Ok(e);
+    };
+    let v: Vec<f64> = process_noise
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| {
+            anyhow::anyhow!("--process-noise wants POS_MM,YAW_DEG, not `{process_noise}`")
+        })?;
+    let [pos_mm, yaw_deg] = v[..] else {
+        bail!("--process-noise wants POS_MM,YAW_DEG, not `{process_noise}`");
+    };
+    if !((1e-6..=1000.0).contains(&pos_mm) && (1e-8..=10.0).contains(&yaw_deg)) {
+        bail!(
+            "--process-noise: position 1e-6..1000 mm/√s and yaw 1e-8..10 °/√s, not `{process_noise}`"
+        );
+    }
+    let p = pos_mm * 1e-3;
+    e.process_sd_per_sqrt_s = [p, p, yaw_deg.to_radians()];
+    e.scale.estimate = tyre_pct > 0.0;
+    e.scale.initial_sd = tyre_pct / 100.0;
+    Ok(e)
 }
 
 /// Parses "SHARE,TAU_S".
@@ -170,22 +214,6 @@ pub fn pose_payload(e: &Estimate, leds_used: u32) -> FusionPose {
     }
 }
 
-/// The node's settings for an output rate, mounting and vision vibration (σ: m, m, rad).
-pub fn node_config(
-    rate_hz: f64,
-    mounting: Mounting,
-    vibration_sd: [f64; 3],
-    vision_correlation: VisionCorrelation,
-) -> NodeConfig {
-    NodeConfig {
-        vision_correlation,
-        estimator: EstimatorConfig::default(),
-        mounting,
-        output_period_ns: (1e9 / rate_hz).round() as u64,
-        vision_extra_cov: Matrix3::from_diagonal(&Vector3::from(vibration_sd.map(|s| s * s))),
-    }
-}
-
 /// The uncertainty a pose set by the PLC's command is given: 10 mm, 0.1° (the PLC says where
 /// the AGV is, not how well it knows it).
 const SET_POSE_SD_M: f64 = 0.010;
@@ -224,19 +252,21 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
             bail!("{name} must be between 0 and 1000, not {v}");
         }
     }
-    let vib_m = a.vision_vibration_mm * 1e-3;
     let bus = live_bus(global, "fusion")?;
     let twist_sub = bus.subscriber::<OdometryTwistTopic>()?;
     let imu_sub = bus.subscriber::<ImuSampleTopic>()?;
     let vision_sub = bus.subscriber::<VisionPoseTopic>()?;
     let mut out = bus.publisher::<FusionPoseTopic>()?;
     let mut health = HealthReporter::new(&bus, "fusion")?;
-    let config = node_config(
-        a.rate_hz,
+    let config = agvloc_fusion::node::NodeSettings {
+        rate_hz: a.rate_hz,
         mounting,
-        [vib_m, vib_m, a.vision_vibration_deg.to_radians()],
-        parse_correlation(&a.vision_correlation)?,
-    );
+        vision_vibration_mm: a.vision_vibration_mm,
+        vision_vibration_deg: a.vision_vibration_deg,
+        vision_correlation: parse_correlation(&a.vision_correlation)?,
+        estimator: estimator_config(a.process_noise.as_deref(), a.tyre_scale_range_pct)?,
+    }
+    .config();
     let mut core = FusionCore::new(config);
     // The PLC's commands through the gateway's command block (docs/gateway.md).
     let commands = bus.subscriber::<agvloc_bus::topic::GatewayCommandTopic>()?;

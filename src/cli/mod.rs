@@ -30,6 +30,7 @@ pub mod record;
 pub mod sim;
 pub mod simlive;
 pub mod simplot;
+pub mod simrecord;
 pub mod vision;
 pub mod visionnode;
 
@@ -113,6 +114,19 @@ pub fn is_broken_pipe(e: &anyhow::Error) -> bool {
             .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
     })
 }
+
+/// An error whose `--json` form the command has already printed (inside its own result
+/// object): the caller reports it on stderr only, so that stdout stays one object.
+#[derive(Debug)]
+pub struct Reported(pub String);
+
+impl std::fmt::Display for Reported {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Reported {}
 
 /// The `--json` form of an error: one object `{"error": {"message", "causes"}}`.
 pub fn error_json(e: &anyhow::Error) -> serde_json::Value {

@@ -75,6 +75,11 @@ pub struct SimArgs {
     /// from a simulated standstill through `calibrate vibration`.
     #[arg(long, value_parser = super::args::positive_f64, value_name = "S")]
     vibration_tau: Option<f64>,
+    /// Also write the run's sensor streams as the live stack sees them on the bus, the ground
+    /// truth (`sim/truth`) and agvloc's poses (`sim/agvloc`) to this MCAP file; it prints the
+    /// `agvloc fusion` flags that reproduce agvloc's row from it (docs/recording.md).
+    #[arg(long, value_name = "F.mcap")]
+    record: Option<PathBuf>,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
@@ -131,6 +136,10 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
     let report = run(a.scenario, &agv, a.duration, &mut |f| {
         bar.set_position((f * 1000.0) as u64)
     });
+    let recorded = match &a.record {
+        Some(p) => Some(super::simrecord::record(p, a.scenario, &agv, a.duration)?),
+        None => None,
+    };
     bar.finish_and_clear();
     let runtime_s = started.elapsed().as_secs_f64();
     let mut written = Vec::new();
@@ -139,9 +148,21 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
             .with_context(|| format!("cannot create the plot directory {}", dir.display()))?;
         written = super::simplot::plots(&report, dir)?;
     }
+    let failure = report.methods[AGVLOC].failure.map(|why| {
+        format!(
+            "agvloc failed on {} seed {}: {why}",
+            report.scenario, report.seed
+        )
+    });
     if a.json {
         let mut v = to_json(&report);
         v["runtime_s"] = json!(runtime_s);
+        if let Some(f) = &failure {
+            v["error"] = json!({"message": f});
+        }
+        if let Some(r) = &recorded {
+            v["record"] = serde_json::to_value(r)?;
+        }
         v["plots"] = json!(written
             .iter()
             .map(|p| p.display().to_string())
@@ -152,6 +173,18 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
         outln!("runtime {runtime_s:.2} s");
         for p in written {
             outln!("wrote {}", p.display());
+        }
+        if let Some(r) = &recorded {
+            let n: u64 = r.messages.values().sum();
+            outln!(
+                "recorded {n} messages to {}; agvloc's row again from it:",
+                r.path
+            );
+            outln!(
+                "  agvloc replay {} --speed 0 --wait-for-subscribers & agvloc fusion {}",
+                r.path,
+                r.fusion_flags.join(" ")
+            );
         }
     }
     // A result that is not one fails the command, loudly (after printing it).

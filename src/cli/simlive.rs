@@ -130,12 +130,9 @@ pub fn realtime(
         };
         published += 1;
         if let Some(m) = message {
-            let is_imu = matches!(m, Message::YawRate { .. });
             if let Ok(Some(est)) = core.push(m) {
-                if is_imu {
-                    fused.publish(est.t_ns, &pose_payload(&est, 16))?;
-                    published += 1;
-                }
+                fused.publish(est.t_ns, &pose_payload(&est, 16))?;
+                published += 1;
             }
         }
         let s = core.stats();

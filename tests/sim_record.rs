@@ -1,0 +1,172 @@
+//! `agvloc sim --record`: the simulated run as the live stack sees it on the bus. Replayed
+//! into `agvloc fusion` with the flags it prints, it gives agvloc's poses of the simulator's
+//! row bit for bit; the ground truth beside them is read by an independent MCAP reader.
+
+// A test may panic: that is how it fails.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use agvloc_bus::clock::MonotonicClock;
+use agvloc_bus::topic::{FusionPoseTopic, Topic};
+use agvloc_bus::{ipc, Bus};
+use agvloc_mocks::calibration::{calibrated_agv, Method, Procedure};
+use agvloc_mocks::sensors::SensorModel;
+use agvloc_mocks::sim::{kinematic_recording, run_methods, Pipelines, Scenario, AGVLOC};
+use common::{domain, wait_until, Agvloc, WATCHDOG};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Poses as (event ns, [x, y, yaw]).
+type Poses = Vec<(u64, [f64; 3])>;
+
+/// The `sim/agvloc` poses in a recording, and the number of messages per topic.
+fn recorded_poses(path: &std::path::Path) -> (Poses, std::collections::BTreeMap<String, usize>) {
+    let mut poses = Vec::new();
+    let mut counts = std::collections::BTreeMap::new();
+    for m in agvloc_record::Reader::open(path).unwrap() {
+        let m = m.unwrap();
+        *counts.entry(m.channel.topic.clone()).or_default() += 1;
+        if m.channel.topic == "sim/agvloc" {
+            let (h, p) = agvloc_bus::dynamic::decode::<FusionPoseTopic>(&m.data).unwrap();
+            poses.push((h.t_event_ns, [p.x_m, p.y_m, p.yaw_rad]));
+        }
+    }
+    (poses, counts)
+}
+
+#[test]
+fn a_recorded_run_replayed_into_the_fusion_node_gives_agvlocs_row_bit_for_bit() {
+    let dir = common::scratch_dir("sim-record");
+    let file = dir.join("run.mcap");
+    let f = file.to_str().unwrap();
+    let out = common::run(&[
+        "sim",
+        "--scenario",
+        "paper-hard",
+        "--seed",
+        "2",
+        "--duration",
+        "4",
+        "--record",
+        f,
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let flags: Vec<String> = report["record"]["fusion_flags"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_owned())
+        .collect();
+    let (want, counts) = recorded_poses(&file);
+    for t in [
+        "odometry/twist",
+        "imu/sample",
+        "vision/pose",
+        "platform/state",
+        "sim/truth",
+    ] {
+        assert!(counts.get(t).copied().unwrap_or(0) > 10, "{t}: {counts:?}");
+    }
+    assert_eq!(
+        report["record"]["messages"]["sim/agvloc"],
+        want.len(),
+        "{report}"
+    );
+    assert!(!file.with_extension("mcap.partial").exists());
+
+    // The poses in the file are the simulator's agvloc row, output for output.
+    let model = Scenario::PaperHard.model(&SensorModel::default(), 2);
+    let agv = calibrated_agv(&model, Method::Agvloc, &Procedure::default(), 2).unwrap();
+    let (rec, _) = kinematic_recording(Scenario::PaperHard, &agv, Some(4.0));
+    let row = run_methods(&rec, &Pipelines::for_agv(&agv), &agv.model).outputs[AGVLOC].clone();
+    assert_eq!(row.len(), want.len());
+    for (o, (_, p)) in row.iter().zip(&want) {
+        assert_eq!([o.pose[0], o.pose[1], o.pose[2]], *p, "at {} s", o.t_s);
+    }
+
+    // The file replayed as fast as possible into the node run with the printed flags.
+    let d = domain("sim-record");
+    let mut replay = Agvloc::spawn(
+        &d,
+        &[
+            "replay",
+            f,
+            "--speed",
+            "0",
+            "--wait-for-subscribers",
+            "--topic",
+            "odometry/twist",
+            "--topic",
+            "imu/sample",
+            "--topic",
+            "vision/pose",
+            "--json",
+        ],
+    );
+    wait_until("the replay's topics exist", || {
+        Bus::<ipc::Service>::list(&d).unwrap().len() >= 3
+    });
+    let bus = Bus::<ipc::Service>::open(&d, "test", Arc::new(MonotonicClock)).unwrap();
+    let poses = bus.subscriber::<FusionPoseTopic>().unwrap();
+    let count = want.len().to_string();
+    let mut args: Vec<&str> = vec!["fusion"];
+    args.extend(flags.iter().map(String::as_str));
+    args.extend(["--count", count.as_str(), "--json"]);
+    let mut node = Agvloc::spawn(&d, &args);
+    let mut got = Vec::new();
+    let start = Instant::now();
+    while got.len() < want.len() {
+        assert!(start.elapsed() < WATCHDOG, "watchdog: {} poses", got.len());
+        match poses.receive().unwrap() {
+            Some(m) => got.push((
+                m.header.t_event_ns,
+                [m.payload.x_m, m.payload.y_m, m.payload.yaw_rad],
+            )),
+            None => std::thread::sleep(std::time::Duration::from_millis(1)),
+        }
+    }
+    assert_eq!(got, want, "the node's poses are the recorded row's");
+    let summary = node.next_json();
+    assert_eq!(summary["poses"], want.len());
+    assert!(node.wait_success());
+    let replayed = replay.next_json();
+    assert_eq!(replayed["overflowing_topics"].as_array().unwrap().len(), 0);
+    assert!(replay.wait_success());
+    assert_eq!(FusionPoseTopic::NAME, "fusion/pose");
+
+    // An independent reader (PyPI mcap) decodes the truth channel from its JSON schema.
+    let script = r#"
+import json, sys
+from mcap.reader import make_reader
+with open(sys.argv[1], "rb") as f:
+    r = make_reader(f)
+    truth = [json.loads(m.data) for s, c, m in r.iter_messages(topics=["sim/truth"])]
+    schema = next(s for s, c, m in r.iter_messages(topics=["sim/truth"]))
+print(json.dumps({"n": len(truth), "first": truth[0], "last": truth[-1],
+                  "encoding": schema.encoding}))
+"#;
+    let out = std::process::Command::new("python3")
+        .args(["-c", script, f])
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let py: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(py["encoding"], "jsonschema");
+    assert_eq!(py["n"], counts["sim/truth"]);
+    // The truth at the start is the AGV standing where the path begins.
+    let x = py["first"]["x_m"].as_f64().unwrap();
+    assert!((x - rec.truth[0].pose[0]).abs() < 1e-9, "{py}");
+    let dt = py["last"]["t_ns"].as_u64().unwrap() - py["first"]["t_ns"].as_u64().unwrap();
+    assert!(dt > 8_900_000_000, "{py}");
+}
