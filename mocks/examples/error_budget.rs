@@ -21,17 +21,18 @@ use agvloc_mocks::sim::{
     kinematic_recording, run_methods, score, Pipelines, Scenario, AGVLOC, PAPER, SETTLE_S,
 };
 
-type Variant = (&'static str, fn(&mut SensorModel), bool);
+/// A name, what it switches off in the model, what it changes in agvloc's pipeline.
+type Variant = (&'static str, fn(&mut SensorModel), fn(&mut Pipelines));
 
-/// The variants: a name, what it switches off, whether agvloc is told vision is white. (The
+/// The variants: a name, what it switches off, what agvloc is told differently. (The
 /// hardware as drawn, with no calibration to leave residuals, is `agvloc sim --calibration
 /// ideal`.)
-const VARIANTS: [Variant; 7] = [
-    ("as simulated", |_| {}, false),
+const VARIANTS: [Variant; 8] = [
+    ("as simulated", |_| {}, |_| {}),
     (
         "vision white (no vibration)",
         |m| m.vision_white_fraction = 1.0,
-        false,
+        |_| {},
     ),
     (
         "odometry ideal",
@@ -42,12 +43,12 @@ const VARIANTS: [Variant; 7] = [
             m.slip.2 = 0.0;
             m.tyre_scale_range = 0.0;
         },
-        false,
+        |_| {},
     ),
     (
         "tyres exact (no scale error)",
         |m| m.tyre_scale_range = 0.0,
-        false,
+        |_| {},
     ),
     (
         "gyro ideal",
@@ -56,14 +57,23 @@ const VARIANTS: [Variant; 7] = [
             m.gyro_bias_sd_radps = 0.0;
             m.gyro_bias_walk.0 = 0.0;
         },
-        false,
+        |_| {},
     ),
     (
         "platform unquantised",
         |m| m.platform_step_rad = 1e-12,
-        false,
+        |_| {},
     ),
-    ("agvloc told vision is white", |_| {}, true),
+    (
+        "agvloc told vision is white",
+        |_| {},
+        |p| p.agvloc_vision_correlation = VisionCorrelation::default(),
+    ),
+    (
+        "agvloc without the scale state",
+        |_| {},
+        |p| p.agvloc_estimator.scale.estimate = false,
+    ),
 ];
 
 fn main() {
@@ -86,7 +96,7 @@ fn main() {
         "seed", "variant", "paper", "agvloc", "ratio"
     );
     for seed in seeds {
-        for (name, switch_off, told_white) in VARIANTS {
+        for (name, switch_off, tell) in VARIANTS {
             let mut model = SensorModel::default();
             if render {
                 model.vision = VisionMode::Render;
@@ -101,9 +111,7 @@ fn main() {
             };
             let (rec, end_s) = kinematic_recording(Scenario::PaperKinematic, &agv, None);
             let mut pipelines = Pipelines::for_agv(&agv);
-            if told_white {
-                pipelines.agvloc_vision_correlation = VisionCorrelation::default();
-            }
+            tell(&mut pipelines);
             let m = score(
                 &run_methods(&rec, &pipelines, &agv.model).outputs,
                 SETTLE_S,

@@ -358,6 +358,8 @@ pub struct Pipelines {
     pub agvloc_vision_vibration: (f64, f64),
     /// The tyres' documented scale range, relative (what an integrator knows of them).
     pub tyre_scale_range: f64,
+    /// agvloc's estimator settings (the defaults `agvloc fusion` runs with).
+    pub agvloc_estimator: EstimatorConfig,
 }
 
 impl Pipelines {
@@ -398,7 +400,7 @@ impl Pipelines {
             vision_vibration_mm: self.agvloc_vision_vibration.0,
             vision_vibration_deg: self.agvloc_vision_vibration.1,
             vision_correlation: self.agvloc_vision_correlation,
-            estimator: EstimatorConfig::default(),
+            estimator: self.agvloc_estimator,
         }
     }
 
@@ -458,6 +460,7 @@ impl Default for Pipelines {
             agvloc_vision_correlation: VisionCorrelation::default(),
             agvloc_vision_vibration: (0.0, 0.0),
             tyre_scale_range: SensorModel::default().tyre_scale_range,
+            agvloc_estimator: EstimatorConfig::default(),
         }
     }
 }
