@@ -6,6 +6,8 @@
 
 mod common;
 
+use agvloc_mocks::sim::METHODS;
+
 use common::{domain, Agvloc};
 use std::process::Command;
 
@@ -39,16 +41,8 @@ fn the_json_contract_holds_and_the_same_seed_prints_the_same() {
     assert_eq!(a, b);
     assert_eq!(a["scenario"], "paper-kinematic");
     assert_eq!(a["seed"], 7);
-    let methods = [
-        "vision_only",
-        "srcdkf",
-        "paper",
-        "paper_literal",
-        "paper_tuned",
-        "limit",
-        "agvloc",
-    ];
-    for m in methods {
+    assert_eq!(a["methods"].as_object().unwrap().len(), METHODS.len());
+    for m in METHODS {
         for k in ["position_rmse_mm", "position_max_mm", "yaw_rmse_deg"] {
             let v = a["methods"][m][k].as_f64().unwrap();
             assert!(v > 0.0 && v < 100.0, "{m}.{k} = {v}");
