@@ -128,6 +128,10 @@ fn target_loss_reports_dead_reckoning_and_static_reports_stations() {
     // Vision alone has no output without the target: it fails the availability rule, loudly.
     assert!(t["methods"]["vision_only"]["failed"].is_string(), "{t}");
     assert!(t["methods"]["agvloc"]["failed"].is_null());
+    // One error source on its own, on the clean path: the outliers, refused by the gate.
+    let o = sim_json(&["--hard-errors", "outliers", "--seed", "3"]);
+    assert!(o["agvloc"]["vision_rejected"].as_u64().unwrap() > 0, "{o}");
+    assert!(o["outages"].as_array().unwrap().is_empty());
     let h = sim_json(&["--scenario", "paper-hard", "--seed", "3"]);
     assert_eq!(h["outages"].as_array().unwrap().len(), 2);
     assert!(
@@ -164,6 +168,13 @@ fn bad_arguments_are_refused_clearly() {
         (&["--calibration", "guess"][..], "--calibration"),
         (
             &["--scenario", "paper-static", "--realtime"][..],
+            "driving scenario",
+        ),
+        (&["--hard-errors", "gremlins"][..], "unknown `gremlins`"),
+        (&["--vibration-tau", "9"][..], "--vibration-tau"),
+        (&["--vibration-tau", "NaN"][..], "--vibration-tau"),
+        (
+            &["--scenario", "paper-static", "--record", "/tmp/x.mcap"][..],
             "driving scenario",
         ),
     ] {

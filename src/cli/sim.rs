@@ -75,6 +75,11 @@ pub struct SimArgs {
     /// from a simulated standstill through `calibrate vibration`.
     #[arg(long, value_parser = super::args::positive_f64, value_name = "S")]
     vibration_tau: Option<f64>,
+    /// The hall's further error sources to switch on (any scenario), comma-separated: outliers,
+    /// platform-timing, exposure-jitter, plc-clock, all or none (default: paper-hard all,
+    /// the others none). Their sizes: docs/accuracy.md.
+    #[arg(long, value_name = "LIST")]
+    hard_errors: Option<String>,
     /// Also write the run's sensor streams as the live stack sees them on the bus, the ground
     /// truth (`sim/truth`) and agvloc's poses (`sim/agvloc`) to this MCAP file; it prints the
     /// `agvloc fusion` flags that reproduce agvloc's row from it (docs/recording.md).
@@ -123,6 +128,9 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
             bail!("--vibration-tau must be between 0.01 and 5 s, not {tau}");
         }
         model.vibration_tau_s = tau;
+    }
+    if let Some(list) = &a.hard_errors {
+        model.hard = hard_errors(list)?;
     }
     if a.vision == VisionMode::Render {
         model.vision = agvloc_mocks::sensors::VisionMode::Render;
@@ -196,6 +204,28 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// The error sources named in `list` at their documented sizes.
+fn hard_errors(list: &str) -> anyhow::Result<agvloc_mocks::sensors::HardErrors> {
+    use agvloc_mocks::sensors::HardErrors;
+    let on = HardErrors::on();
+    let mut h = HardErrors::default();
+    for name in list.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+        match name {
+            "all" => h = on,
+            "none" => h = HardErrors::default(),
+            "outliers" => h.outliers = on.outliers,
+            "platform-timing" => h.platform_timing_s = on.platform_timing_s,
+            "exposure-jitter" => h.exposure_jitter_s = on.exposure_jitter_s,
+            "plc-clock" => h.plc_stamp = on.plc_stamp,
+            other => bail!(
+                "--hard-errors: unknown `{other}` (outliers, platform-timing, exposure-jitter, \
+                 plc-clock, all, none)"
+            ),
+        }
+    }
+    Ok(h)
 }
 
 /// `a / b`, or null where either is not a result.
