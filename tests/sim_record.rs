@@ -47,7 +47,7 @@ fn a_recorded_run_replayed_into_the_fusion_node_gives_agvlocs_row_bit_for_bit() 
         "--seed",
         "2",
         "--duration",
-        "4",
+        "12",
         "--record",
         f,
         "--json",
@@ -84,7 +84,7 @@ fn a_recorded_run_replayed_into_the_fusion_node_gives_agvlocs_row_bit_for_bit() 
     // The poses in the file are the simulator's agvloc row, output for output.
     let model = Scenario::PaperHard.model(&SensorModel::default(), 2);
     let agv = calibrated_agv(&model, Method::Agvloc, &Procedure::default(), 2).unwrap();
-    let (rec, _) = kinematic_recording(Scenario::PaperHard, &agv, Some(4.0));
+    let (rec, _) = kinematic_recording(Scenario::PaperHard, &agv, Some(12.0));
     let row = run_methods(&rec, &Pipelines::for_agv(&agv), &agv.model).outputs[AGVLOC].clone();
     assert_eq!(row.len(), want.len());
     for (o, (_, p)) in row.iter().zip(&want) {
@@ -168,5 +168,5 @@ print(json.dumps({"n": len(truth), "first": truth[0], "last": truth[-1],
     let x = py["first"]["x_m"].as_f64().unwrap();
     assert!((x - rec.truth[0].pose[0]).abs() < 1e-9, "{py}");
     let dt = py["last"]["t_ns"].as_u64().unwrap() - py["first"]["t_ns"].as_u64().unwrap();
-    assert!(dt > 8_900_000_000, "{py}");
+    assert!(dt > 16_900_000_000, "{py}");
 }

@@ -79,9 +79,9 @@ pub struct EstimatorConfig {
     /// first frame would otherwise be the filter's truth).
     pub init_frames: u32,
     /// Re-initialisation (no lock-out): when vision frames have been rejected by the gate for
-    /// this long, seconds, and at least [`reinit_frames`](Self::reinit_frames) of them in a row
-    /// agree with each other (each within the gate of the one before, carried by the
-    /// odometry), vision is right and the filter wrong: it starts again from the newest.
+    /// this long, seconds, every one of them agreeing with the one before (within the gate,
+    /// carried by the odometry), and they are at least [`reinit_frames`](Self::reinit_frames),
+    /// vision is right and the filter wrong: it starts again from the newest.
     pub reinit_after_s: f64,
     /// See [`reinit_after_s`](Self::reinit_after_s).
     pub reinit_frames: u32,
@@ -486,11 +486,10 @@ impl Estimator {
         };
         let ready = match s.filter {
             None => cand.frames >= c.init_frames.max(1),
+            // Refused, and agreeing with each other, for the whole time.
             Some(_) => {
-                let rejected_for = s
-                    .last_fix_ns
-                    .map_or(f64::INFINITY, |f| t_ns.saturating_sub(f) as f64 * 1e-9);
-                cand.frames >= c.reinit_frames.max(1) && rejected_for >= c.reinit_after_s
+                let agreeing_for = t_ns.saturating_sub(cand.since_ns) as f64 * 1e-9;
+                cand.frames >= c.reinit_frames.max(1) && agreeing_for >= c.reinit_after_s
             }
         };
         if !ready {
@@ -884,18 +883,20 @@ mod tests {
         // The filter believes it is 10 cm from where vision (right) keeps seeing it, and is
         // confident: every frame is gated. After 1 s of frames that agree with each other,
         // vision wins, counted; outliers alone never do that.
+        // (The pose is set 2 s in, long after any fix: the frames after it must still agree
+        // for a whole second before they override it.)
         let mut e = Estimator::new(cfg());
         e.add(0, odometry(twist())).unwrap();
         e.add(
-            0,
+            2_000 * MS,
             Input::SetPose {
-                pose: truth(0.0) + Vector3::new(0.1, 0.0, 0.0),
+                pose: truth(2.0) + Vector3::new(0.1, 0.0, 0.0),
                 cov: Matrix3::from_diagonal(&Vector3::new(1e-6, 1e-6, 1e-8)),
             },
         )
         .unwrap();
         let mut back_at = None;
-        for k in 1..=75u64 {
+        for k in 51..=125u64 {
             let t = k * 40 * MS;
             if k % 5 == 0 {
                 e.add(t, odometry(twist())).unwrap();
@@ -906,7 +907,7 @@ mod tests {
                 .fixed_rows::<2>(0)
                 .norm();
             if back_at.is_none() && err < 0.005 {
-                back_at = Some(k as f64 * 0.04);
+                back_at = Some(k as f64 * 0.04 - 2.0);
                 assert_eq!(est.validity, Validity::Tracking);
             }
         }

@@ -223,17 +223,26 @@ impl FusionCore {
                 // its own five-dof residual and scatters; the level averaged over the run is
                 // the better measure, unless this telegram's is beyond chance (a re-steer, a
                 // slip), which is then taken as it is.
-                let cov = if twist == Twist::default() || !cov.iter().all(|v| v.is_finite()) {
+                // A covariance that is no covariance (not finite, not symmetric positive
+                // semi-definite) makes the twist unusable: refused and counted.
+                let psd = cov.iter().all(|v| v.is_finite())
+                    && (cov - cov.transpose()).abs().max() <= 1e-12 * cov.abs().max()
+                    && (cov + Matrix3::identity() * 1e-18).cholesky().is_some();
+                if !psd {
+                    self.stats.errors += 1;
+                    return Ok(None);
+                }
+                let cov = if twist == Twist::default() {
                     cov
                 } else {
                     let level = self.twist_cov_level.get_or_insert(cov);
-                    let used = if cov.trace() > TWIST_BEYOND_LEVEL * level.trace() {
+                    if cov.trace() > TWIST_BEYOND_LEVEL * level.trace() {
+                        // Beyond chance: taken at its own, and kept out of the level.
                         cov
                     } else {
+                        *level += (cov - *level) / TWIST_LEVEL_TELEGRAMS;
                         *level
-                    };
-                    *level += (cov - *level) / TWIST_LEVEL_TELEGRAMS;
-                    used
+                    }
                 };
                 let odometry = Odometry {
                     twist,

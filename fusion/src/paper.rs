@@ -56,6 +56,12 @@ pub struct PaperConfig {
     /// Time constant of a gyro-bias estimate learnt while the wheels stand still, s (0: none,
     /// as in the paper).
     pub gyro_bias_tau_s: f64,
+    /// Squared Mahalanobis distance beyond which a frame is refused (∞: the paper has no gate).
+    /// After a second without an accepted frame the next one is taken ungated (no lock-out).
+    pub gate_chi2: f64,
+    /// Added to every reported vision covariance (the mount's measured vibration; used with
+    /// [`VisionNoise::Reported`]).
+    pub vision_extra_cov: Matrix3<f64>,
 }
 
 impl Default for PaperConfig {
@@ -69,6 +75,8 @@ impl Default for PaperConfig {
             vision: VisionNoise::Fixed([0.002, 0.002, 0.002]),
             speeds_over_previous_cycle: true,
             gyro_bias_tau_s: 0.0,
+            gate_chi2: f64::INFINITY,
+            vision_extra_cov: Matrix3::zeros(),
         }
     }
 }
@@ -86,6 +94,7 @@ pub struct PaperFusion {
     window: VecDeque<(u64, Vector3<f64>, Matrix3<f64>)>,
     last_vision_ns: Option<u64>,
     pending: Option<(u64, Vector3<f64>, Matrix3<f64>)>,
+    last_accepted_ns: Option<u64>,
     vlpo: Vlpo,
 }
 
@@ -107,6 +116,7 @@ impl PaperFusion {
             window: VecDeque::new(),
             last_vision_ns: None,
             pending: None,
+            last_accepted_ns: None,
             vlpo: Vlpo::new(VlpoConfig::default()),
         }
     }
@@ -154,7 +164,7 @@ impl PaperFusion {
                 let interval = self
                     .last_vision_ns
                     .map_or(f64::INFINITY, |t| t_exposure_ns.abs_diff(t) as f64 * 1e-9);
-                cov * c.factor(interval)
+                (cov + self.config.vision_extra_cov) * c.factor(interval)
             }
         };
         self.last_vision_ns = Some(t_exposure_ns);
@@ -200,18 +210,24 @@ impl PaperFusion {
         let previous = self.last_step_ns;
         self.last_step_ns = Some(t_ns);
         let from = previous.unwrap_or(t_ns).min(t_ns);
-        if self.config.speeds_over_previous_cycle {
-            // The telegram's speeds held over the cycle that ended now: restate it.
-            self.log.restate(from, t_ns, |mut t| {
+        // The speeds in force from `at` on are the telegram's (IMU samples logged since keep
+        // their rates).
+        let imu = self.imu_rate.is_some();
+        let restate = |log: &mut TwistLog, at: u64| {
+            log.restate_from(at, |mut t| {
                 t.vx_mps = twist.vx_mps;
                 t.vy_mps = twist.vy_mps;
-                if self.imu_rate.is_none() {
+                if !imu {
                     t.omega_radps = twist.omega_radps;
                 }
                 t
             });
+        };
+        if self.config.speeds_over_previous_cycle {
+            // The telegram's speeds held over the cycle that ended now, and are the best
+            // guess for what comes next.
+            restate(&mut self.log, from);
             self.odometry = twist;
-            self.log.push(t_ns, self.input());
         }
         // The step from the previous telegram: the motion the log says happened (the paper
         // read literally: the input held since the previous telegram).
@@ -224,8 +240,8 @@ impl PaperFusion {
             }
         }
         if !self.config.speeds_over_previous_cycle {
+            restate(&mut self.log, t_ns);
             self.odometry = twist;
-            self.log.push(t_ns, self.input());
         }
         if let Some((t_exp, pose, cov)) = self.pending.take() {
             let y = compose(&pose, &self.log.motion(t_exp, t_ns));
@@ -236,17 +252,27 @@ impl PaperFusion {
                     None => return Ok(self.filter.as_ref().map(|f| (f.x, f.covariance()))),
                 },
             };
+            // The paper has no gate: every frame is used (∞ by default).
+            let gate = match self.last_accepted_ns {
+                Some(t) if t_ns.saturating_sub(t) <= 1_000_000_000 => self.config.gate_chi2,
+                _ => f64::INFINITY,
+            };
             match self.filter.as_mut() {
-                None => self.filter = Some(SrCdkf::new(y, sqrt_r, [false, false, true])),
+                None => {
+                    self.filter = Some(SrCdkf::new(y, sqrt_r, [false, false, true]));
+                    self.last_accepted_ns = Some(t_ns);
+                }
                 Some(f) => {
-                    // The paper has no gate: every frame is used.
-                    f.update::<3, 3, 6, 12>(
+                    let inn = f.update::<3, 3, 6, 12>(
                         &y,
                         &[false, false, true],
                         &sqrt_r,
-                        f64::INFINITY,
+                        gate,
                         |x, n| x + n,
                     )?;
+                    if inn.applied {
+                        self.last_accepted_ns = Some(t_ns);
+                    }
                 }
             }
         }

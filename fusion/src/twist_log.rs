@@ -39,17 +39,14 @@ impl TwistLog {
         }
     }
 
-    /// Restates what was in force from `from_ns` to `to_ns`: every stretch of it is passed
-    /// through `f` (a telegram that says what the speeds were over the interval before it).
-    pub fn restate(&mut self, from_ns: u64, to_ns: u64, f: impl Fn(Twist) -> Twist) {
-        if to_ns <= from_ns {
-            return;
-        }
-        let (a, b) = (self.at(from_ns), self.at(to_ns));
+    /// Restates what is in force from `from_ns` on: every stretch of it is passed through `f`
+    /// (a telegram that says what the speeds were since `from_ns`, arriving after messages
+    /// that were logged with the speeds before it).
+    pub fn restate_from(&mut self, from_ns: u64, f: impl Fn(Twist) -> Twist) {
+        let a = self.at(from_ns);
         self.push(from_ns, a);
-        self.push(to_ns, b);
         for e in self.entries.iter_mut() {
-            if e.0 >= from_ns && e.0 < to_ns {
+            if e.0 >= from_ns {
                 e.1 = f(e.1);
             }
         }

@@ -137,6 +137,7 @@ pub fn run(rec: &Recording, model: &SensorModel, target: &Target) -> Vec<Output>
     evs.sort_by_key(|e| e.0);
 
     let mut f: Option<Filter> = None;
+    let mut first: Vec<(Vector3<f64>, Matrix3<f64>)> = Vec::new();
     let mut odo = (Twist::default(), Matrix3::zeros(), 0.0, false);
     let mut rate: Option<(f64, f64)> = None; // (yaw rate, its sample interval)
     let mut last_imu_ns: Option<u64> = None;
@@ -166,6 +167,9 @@ pub fn run(rec: &Recording, model: &SensorModel, target: &Target) -> Vec<Output>
             Ev::Vision(z, c) => {
                 let yaw_var = (c[(2, 2)] - step * step / 12.0).max(0.0);
                 match f.as_mut() {
+                    // It starts, as agvloc does, from three frames in a row that agree (the
+                    // runs begin standing still): an outlier first frame cannot lock it out.
+                    None if !starts(&mut first, &z, &c) => {}
                     None => {
                         let th = z[2];
                         let (s, co) = th.sin_cos();
@@ -188,6 +192,23 @@ pub fn run(rec: &Recording, model: &SensorModel, target: &Target) -> Vec<Output>
         }
     }
     out
+}
+
+/// Whether frame `z` (covariance `c`) makes three in a row that agree (χ² of each difference
+/// under both covariances within the gate).
+fn starts(run: &mut Vec<(Vector3<f64>, Matrix3<f64>)>, z: &Vector3<f64>, c: &Matrix3<f64>) -> bool {
+    let agrees = run.last().is_some_and(|(p, pc)| {
+        let mut d = z - p;
+        d[2] = wrap(d[2]);
+        (c + pc)
+            .try_inverse()
+            .is_some_and(|i| d.dot(&(i * d)) <= GATE)
+    });
+    if !agrees {
+        run.clear();
+    }
+    run.push((*z, *c));
+    run.len() >= 3
 }
 
 fn predict(

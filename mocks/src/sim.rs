@@ -151,8 +151,8 @@ impl Output {
     pub fn yaw_error_rad(&self) -> f64 {
         wrap(self.pose[2] - self.truth[2])
     }
-    /// The normalised estimation error squared, eᵀP⁻¹e over (x, y, θ) (3 dof: 3 on average
-    /// for a consistent covariance; NaN for a singular one).
+    /// The normalised estimation error squared, eᵀP⁻¹e over (x, y, θ) (3 dof: 3 on average,
+    /// a median of 2.37, for a consistent covariance; NaN for a singular one).
     pub fn nees(&self) -> f64 {
         let mut e = self.pose - self.truth;
         e[2] = wrap(e[2]);
@@ -202,9 +202,12 @@ pub struct Metrics {
     pub output_rate_hz: f64,
     /// Outputs scored.
     pub scored: usize,
+    /// RMS position error over every output in the scored time, valid or not, mm (the same
+    /// times for every method; agvloc's `lost` outputs count here).
+    pub position_rmse_all_mm: f64,
     /// Fraction of the scored time covered by valid outputs.
     pub availability: f64,
-    /// Median NEES (3 dof; 3 for a consistent covariance).
+    /// Median NEES (3 dof; 2.37 for a consistent covariance).
     pub nees_median: f64,
     /// Why its numbers are not a result: no valid output, or valid for less than
     /// [`MIN_AVAILABILITY`] of the time.
@@ -228,6 +231,15 @@ fn metrics(outputs: &[&Output], all: &[&Output], duration_s: f64) -> Metrics {
         }
     }
     let availability = (covered / duration_s.max(1e-9)).min(1.0);
+    let position_rmse_all_mm = if all.is_empty() {
+        f64::NAN
+    } else {
+        let s2 = all
+            .iter()
+            .map(|o| o.position_error_m().powi(2))
+            .sum::<f64>();
+        (s2 / all.len() as f64).sqrt() * 1e3
+    };
     let n = outputs.len();
     if n == 0 {
         return Metrics {
@@ -236,6 +248,7 @@ fn metrics(outputs: &[&Output], all: &[&Output], duration_s: f64) -> Metrics {
             yaw_rmse_deg: f64::NAN,
             nees_median: f64::NAN,
             failure: Some("no valid output"),
+            position_rmse_all_mm,
             ..Metrics::default()
         };
     }
@@ -259,6 +272,7 @@ fn metrics(outputs: &[&Output], all: &[&Output], duration_s: f64) -> Metrics {
         yaw_rmse_deg: (y2 / n as f64).sqrt().to_degrees(),
         output_rate_hz: n as f64 / duration_s.max(1e-9),
         scored: n,
+        position_rmse_all_mm,
         availability,
         nees_median: nees[n / 2],
         failure: (availability < MIN_AVAILABILITY)
@@ -434,17 +448,24 @@ impl Pipelines {
     }
 
     /// `paper_tuned`: the paper's structure with agvloc's knowledge. Process noise per 0.1 s
-    /// step from the error budget agvloc's estimator uses: the odometry's twist floor (1 cm/s
-    /// per wheel component over four wheels: 5 mm/s, 0.5 mm per step) with agvloc's 0.5 mm/√s
-    /// floor (0.16 mm per step); yaw from the gyro's 0.007 °/√s and agvloc's 0.1 mrad/√s
-    /// (0.05 mrad per step); and the tyres' documented scale range as a uniform spread
-    /// (±3 %: σ 1.7 % of the distance moved).
+    /// step from an odometry error budget of 1 cm/s per wheel component over four wheels
+    /// (5 mm/s: 0.5 mm per step; agvloc measures about half that online) with agvloc's
+    /// 0.5 mm/√s floor (0.16 mm per step); yaw from the gyro's 0.007 °/√s and agvloc's
+    /// 0.1 mrad/√s (0.05 mrad per step); the tyres' documented scale range as a uniform
+    /// spread (±3 %: σ 1.7 % of the distance moved); vision's reported covariance with the
+    /// measured vibration added (in the control centre's frame) and its correlation; agvloc's
+    /// χ² gate; the gyro bias learnt at standstill.
     pub fn paper_tuned(&self) -> PaperConfig {
+        let (mm, deg) = self.agvloc_vision_vibration;
+        let (m, r) = (mm * 1e-3, deg.to_radians());
+        let estimator = self.agvloc_estimator;
         PaperConfig {
             process_sd: [0.000_52, 0.000_52, 0.000_05],
             process_speed_fraction: self.tyre_scale_range / 3f64.sqrt(),
             vision: VisionNoise::Reported(self.agvloc_vision_correlation),
-            gyro_bias_tau_s: EstimatorConfig::default().imu_bias_tau_s,
+            gyro_bias_tau_s: estimator.imu_bias_tau_s,
+            gate_chi2: estimator.gate_chi2,
+            vision_extra_cov: Matrix3::from_diagonal(&Vector3::new(m * m, m * m, r * r)),
             ..PaperConfig::default()
         }
     }
@@ -779,6 +800,7 @@ pub fn run(
                     output_rate_hz: 0.0,
                     scored: stations.len(),
                     availability: 1.0,
+                    position_rmse_all_mm: f64::NAN,
                     nees_median: f64::NAN,
                     failure: p
                         .iter()

@@ -189,7 +189,8 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
                 r.path
             );
             outln!(
-                "  agvloc replay {} --speed 0 --wait-for-subscribers & agvloc fusion {}",
+                "  agvloc replay {} --speed 0 --wait-for-subscribers --topic odometry/twist \
+                 --topic imu/sample --topic vision/pose & agvloc fusion {}",
                 r.path,
                 r.fusion_flags.join(" ")
             );
@@ -257,6 +258,7 @@ pub fn to_json(r: &Report) -> Value {
                 "position_max_mm": num(m.position_max_mm),
                 "yaw_rmse_deg": num(m.yaw_rmse_deg),
                 "output_rate_hz": num(m.output_rate_hz),
+                "position_rmse_all_mm": num(m.position_rmse_all_mm),
                 "availability": num(m.availability),
                 "nees_median": num(m.nees_median),
                 "failed": m.failure,
@@ -443,13 +445,13 @@ pub fn table(r: &Report) -> String {
         };
         s += &format!(
             "\nagvloc ÷ paper {}, ÷ paper_tuned {}, ÷ limit {}; {} frames rejected, {} \
-             re-initialisations; odometry scale {:+.2} % (σ {:.2} %, tyres {:+.2} %)\n",
+             re-initialisations; tyres' scale error {:+.2} % estimated (σ {:.2} %), {:+.2} % true\n",
             f(AGVLOC, PAPER),
             f(AGVLOC, PAPER_TUNED),
             f(AGVLOC, LIMIT),
             r.agvloc_stats.rejected,
             r.agvloc_stats.reinitialisations,
-            r.agvloc_scale.0 * 100.0,
+            -r.agvloc_scale.0 * 100.0,
             r.agvloc_scale.1 * 100.0,
             r.agv.hardware.tyre_scale * 100.0
         );
