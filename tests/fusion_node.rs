@@ -319,6 +319,19 @@ fn bad_settings_are_refused_before_the_node_starts() {
             vec!["fusion", "--vision-correlation", "half"],
             "SHARE,TAU_S",
         ),
+        (
+            vec!["fusion", "--process-noise", "NaN,0.01"],
+            "--process-noise",
+        ),
+        (vec!["fusion", "--process-noise", "0.5"], "POS_MM,YAW_DEG"),
+        (
+            vec!["fusion", "--process-noise", "0,0.01"],
+            "--process-noise",
+        ),
+        (
+            vec!["fusion", "--tyre-scale-range-pct", "50"],
+            "--tyre-scale-range-pct",
+        ),
     ] {
         let out = common::run(&args);
         assert!(!out.status.success(), "{args:?}");

@@ -472,4 +472,46 @@ mod tests {
             .unwrap();
         assert!((e.pose[0] - 0.1).abs() < 1e-6, "{}", e.pose);
     }
+
+    #[test]
+    fn a_twist_covariance_that_is_no_covariance_is_refused_and_counted() {
+        let mut n = FusionCore::new(config(0));
+        n.push(Message::Vision {
+            t_ns: 0,
+            pose: Vector3::new(2.0, 0.0, 0.0),
+            cov: Matrix3::identity() * 1e-8,
+        })
+        .unwrap();
+        let twist = Twist {
+            vx_mps: 0.3,
+            ..Twist::default()
+        };
+        let bad = [
+            Matrix3::identity() * -1e-4,
+            Matrix3::new(1e-4, 5e-4, 0.0, 5e-4, 1e-4, 0.0, 0.0, 0.0, 1e-6),
+            Matrix3::new(1e-4, 1e-5, 0.0, 0.0, 1e-4, 0.0, 0.0, 0.0, 1e-6),
+            Matrix3::identity() * f64::NAN,
+        ];
+        for (k, cov) in bad.into_iter().enumerate() {
+            let out = n.push(Message::Twist {
+                t_ns: (k as u64 + 1) * 100_000_000,
+                twist,
+                cov,
+                slip: false,
+            });
+            assert!(matches!(out, Ok(None)), "{k}: {out:?}");
+        }
+        assert_eq!(n.stats().errors, 4);
+        // A good one afterwards works, and the estimate is finite.
+        let e = n
+            .push(Message::Twist {
+                t_ns: 600_000_000,
+                twist,
+                cov: Matrix3::identity() * 1e-5,
+                slip: false,
+            })
+            .unwrap()
+            .unwrap();
+        assert!(e.pose.iter().chain(e.cov.iter()).all(|v| v.is_finite()));
+    }
 }

@@ -1,5 +1,5 @@
-//! The `limit` row of `agvloc sim`: the best estimate the simulated sensors allow, so that
-//! agvloc's ratio to it says how close it comes.
+//! The `limit` row of `agvloc sim`: a reference for the best estimate the simulated sensors
+//! allow, so that agvloc's ratio to it says how close it comes.
 //!
 //! It is a Kalman filter (extended, on the pose's nonlinear motion) that is told everything
 //! the simulator knows and a field estimator cannot:
@@ -15,13 +15,15 @@
 //!   counted in while that interval happens, the PLC clock's offset and drift taken off.
 //!
 //! With the hardware's constant errors removed, what is left is the sensors' random noise,
-//! which this filter models exactly (up to the pose's linearisation, which at millimetres over
-//! metres is far below the noise, and the rare slip events, which it treats as agvloc does),
-//! so no causal estimator on the same data can do better; and since it is given more than
-//! the data (the constants, zero latency), it is a bound from below. It shares with every
-//! other row the calibration of the camera and the mounting (what the calibration leaves,
-//! 0.05–0.35 mm over the working area, is in every row) and the exposure-time jitter it cannot
-//! know.
+//! which this filter models as white or Gauss–Markov processes (a telegram's twist error,
+//! constant over its 0.1 s, is spread as white noise over it, as in agvloc). It is a
+//! reference, not a strict bound: near-optimal for those models and given more than the data,
+//! but the data leaves the models where the path re-steers the wheels within one telegram (an
+//! odometry error no noise model has) and where `paper-hard`'s outliers, exposure jitter and
+//! PLC jitter are (it knows their statistics only through its gate); its NEES (3.6–5.0 median,
+//! 2.37 consistent) shows it over-confident there. `docs/accuracy.md` reports where agvloc
+//! beats it. It shares with every other row the calibration of the camera and the mounting,
+//! starts like agvloc from three frames that agree, and gates vision like agvloc.
 
 use crate::sensors::{Reading, Recording, SensorModel, Target};
 use crate::sim::Output;
