@@ -440,9 +440,8 @@ mod tests {
         assert!((outs[0].pose[2] - half_pi).abs() < 1e-12);
     }
 
-    #[test]
-    fn a_telegrams_twist_covers_the_interval_before_it() {
-        // Telegrams at 0 and 0.1 s, the second saying 1 m/s: the AGV moved 0.1 m by 0.1 s.
+    /// A node whose first fix puts the control centre at the origin (rotation centre 2 m ahead).
+    fn started_at_origin() -> FusionCore {
         let mut n = FusionCore::new(config(0));
         n.push(Message::Vision {
             t_ns: 0,
@@ -450,6 +449,13 @@ mod tests {
             cov: Matrix3::identity() * 1e-8,
         })
         .unwrap();
+        n
+    }
+
+    #[test]
+    fn a_telegrams_twist_covers_the_interval_before_it() {
+        // Telegrams at 0 and 0.1 s, the second saying 1 m/s: the AGV moved 0.1 m by 0.1 s.
+        let mut n = started_at_origin();
         let v = |vx| Twist {
             vx_mps: vx,
             ..Twist::default()
@@ -475,13 +481,7 @@ mod tests {
 
     #[test]
     fn a_twist_covariance_that_is_no_covariance_is_refused_and_counted() {
-        let mut n = FusionCore::new(config(0));
-        n.push(Message::Vision {
-            t_ns: 0,
-            pose: Vector3::new(2.0, 0.0, 0.0),
-            cov: Matrix3::identity() * 1e-8,
-        })
-        .unwrap();
+        let mut n = started_at_origin();
         let twist = Twist {
             vx_mps: 0.3,
             ..Twist::default()
