@@ -1,5 +1,5 @@
 //! `agvloc sim`: the simulated hall. Simulates the AGV on a scenario's path with the paper's
-//! sensors, runs four estimators on the same data and scores them against the ground truth
+//! sensors, runs seven estimators on the same data and scores them against the ground truth
 //! (see `docs/accuracy.md`); or, with `--realtime`, plays the simulated devices onto the bus.
 
 use super::{print_json, Global};
