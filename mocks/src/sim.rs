@@ -493,6 +493,17 @@ enum Msg {
     Vision(Vector3<f64>, Matrix3<f64>),
 }
 
+/// Where a reading's topic stands in the fusion node's merge of messages published at the same
+/// time: `odometry/twist`, `imu/sample`, `vision/pose`, then the rest (`platform/state`).
+pub fn merge_rank(r: &Reading) -> u8 {
+    match r {
+        Reading::Wheels { .. } => 0,
+        Reading::YawRate(_) => 1,
+        Reading::Vision { .. } => 2,
+        Reading::Platform(_) => 3,
+    }
+}
+
 /// The events each pipeline sees, in arrival order: (arrival ns, event ns, message).
 fn arrivals(
     rec: &Recording,
@@ -502,40 +513,35 @@ fn arrivals(
 ) -> Vec<(u64, u64, Msg)> {
     let odo = OdometryConfig::default();
     let mut out = Vec::with_capacity(rec.events.len());
-    let late = |t: u64, s: f64| t + (s * NS).round() as u64;
     for e in &rec.events {
-        match e.reading {
+        let mut arrival = arrival_ns(e, p);
+        let msg = match e.reading {
             Reading::Wheels {
                 steer_rad,
                 speed_mps,
-            } => {
-                let o = solve(&rec.geometry, steer_rad, speed_mps, &odo);
-                out.push((late(e.t_ns, p.odometry_s), e.t_ns, Msg::Twist(o)));
-            }
-            Reading::YawRate(w) => out.push((late(e.t_ns, p.imu_s), e.t_ns, Msg::Yaw(w))),
+            } => Msg::Twist(solve(&rec.geometry, steer_rad, speed_mps, &odo)),
+            Reading::YawRate(w) => Msg::Yaw(w),
             Reading::Vision { frame, pose, cov } => {
                 let (every, latency) = vision.unwrap_or((1, p.agvloc_vision_s));
-                if frame % every.max(1) == 0 {
-                    let (x, c) = if control_centre {
-                        rec.mounting.to_control_centre(&pose, &cov)
-                    } else {
-                        (pose, cov)
-                    };
-                    out.push((late(e.t_ns, latency), e.t_ns, Msg::Vision(x, c)));
+                if frame % every.max(1) != 0 {
+                    continue;
                 }
+                arrival = e.t_ns + (latency * NS).round() as u64;
+                let (x, c) = if control_centre {
+                    rec.mounting.to_control_centre(&pose, &cov)
+                } else {
+                    (pose, cov)
+                };
+                Msg::Vision(x, c)
             }
-            Reading::Platform(_) => {}
-        }
+            Reading::Platform(_) => continue,
+        };
+        out.push((arrival, merge_rank(&e.reading), e.t_ns, msg));
     }
-    // As the fusion node merges them: by arrival (publish time), then topic (twist, IMU,
-    // vision), then sequence (stable: a topic's messages keep their order).
-    let rank = |m: &Msg| match m {
-        Msg::Twist(_) => 0u8,
-        Msg::Yaw(_) => 1,
-        Msg::Vision(..) => 2,
-    };
-    out.sort_by_key(|m| (m.0, rank(&m.2)));
-    out
+    // As the fusion node merges them: by arrival (publish time), then topic, then sequence
+    // (stable: a topic's messages keep their order).
+    out.sort_by_key(|m| (m.0, m.1));
+    out.into_iter().map(|(a, _, t, m)| (a, t, m)).collect()
 }
 
 fn output(

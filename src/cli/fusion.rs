@@ -101,16 +101,7 @@ pub fn estimator_config(
     let Some(process_noise) = process_noise else {
         return Ok(e);
     };
-    let v: Vec<f64> = process_noise
-        .split(',')
-        .map(|p| p.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| {
-            anyhow::anyhow!("--process-noise wants POS_MM,YAW_DEG, not `{process_noise}`")
-        })?;
-    let [pos_mm, yaw_deg] = v[..] else {
-        bail!("--process-noise wants POS_MM,YAW_DEG, not `{process_noise}`");
-    };
+    let [pos_mm, yaw_deg] = pair(process_noise, "--process-noise", "POS_MM,YAW_DEG")?;
     if !((1e-6..=1000.0).contains(&pos_mm) && (1e-8..=10.0).contains(&yaw_deg)) {
         bail!(
             "--process-noise: position 1e-6..1000 mm/√s and yaw 1e-8..10 °/√s, not `{process_noise}`"
@@ -118,19 +109,25 @@ pub fn estimator_config(
     }
     let p = pos_mm * 1e-3;
     e.process_sd_per_sqrt_s = [p, p, yaw_deg.to_radians()];
-    e.scale.estimate = tyre_pct > 0.0;
-    e.scale.initial_sd = tyre_pct / 100.0;
     Ok(e)
 }
 
-/// Parses "SHARE,TAU_S".
-pub fn parse_correlation(s: &str) -> anyhow::Result<VisionCorrelation> {
+/// The two numbers of a `flag`'s value written as `form` ("A,B").
+fn pair(s: &str, flag: &str, form: &str) -> anyhow::Result<[f64; 2]> {
     let v: Vec<f64> = s
         .split(',')
         .map(|p| p.trim().parse::<f64>())
         .collect::<Result<_, _>>()
-        .map_err(|_| anyhow::anyhow!("--vision-correlation wants SHARE,TAU_S, not `{s}`"))?;
+        .map_err(|_| anyhow::anyhow!("{flag} wants {form}, not `{s}`"))?;
     match v[..] {
+        [a, b] => Ok([a, b]),
+        _ => bail!("{flag} wants {form}, not `{s}`"),
+    }
+}
+
+/// Parses "SHARE,TAU_S".
+pub fn parse_correlation(s: &str) -> anyhow::Result<VisionCorrelation> {
+    match pair(s, "--vision-correlation", "SHARE,TAU_S")? {
         [share, tau_s]
             if (0.0..=1.0).contains(&share)
                 && tau_s.is_finite()

@@ -6,14 +6,15 @@
 //! flags it prints give agvloc's row bit for bit (docs/recording.md).
 
 use super::fusion::{pose_payload, vision_payload};
-use agvloc_bus::payload::{ImuSample, MsgHeader, OdometryTwist, PlatformState};
+use agvloc_bus::payload::{ImuSample, MsgHeader, PlatformState};
 use agvloc_bus::wire::Wire;
 use agvloc_fusion::kinematics::{solve, OdometryConfig};
 use agvloc_fusion::node::FusionCore;
 use agvloc_mocks::calibration::Agv;
 use agvloc_mocks::sensors::Reading;
-use agvloc_mocks::sim::{arrival_ns, kinematic_recording, twist_message, Pipelines, Scenario};
-use agvloc_plc::{TWIST_INVALID, TWIST_SLIP};
+use agvloc_mocks::sim::{
+    arrival_ns, kinematic_recording, merge_rank, twist_message, Pipelines, Scenario,
+};
 use agvloc_record::{bus_channel, Channel, Recorder, RecorderOptions, Schema};
 use anyhow::{bail, Context};
 use std::collections::BTreeMap;
@@ -78,16 +79,10 @@ pub fn record(
     let pipelines = Pipelines::for_agv(agv);
     let odometry = OdometryConfig::default();
     // In the order the fusion node merges them: publish time, then topic rank.
-    let rank = |r: &Reading| match r {
-        Reading::Wheels { .. } => 0u8,
-        Reading::YawRate(_) => 1,
-        Reading::Vision { .. } => 2,
-        Reading::Platform(_) => 3,
-    };
     let mut schedule: Vec<_> = rec
         .events
         .iter()
-        .map(|e| (arrival_ns(e, &pipelines), rank(&e.reading), e))
+        .map(|e| (arrival_ns(e, &pipelines), merge_rank(&e.reading), e))
         .collect();
     schedule.sort_by_key(|s| (s.0, s.1));
 
@@ -135,22 +130,7 @@ pub fn record(
                 speed_mps,
             } => {
                 let o = solve(&rec.geometry, steer_rad, speed_mps, &odometry);
-                let mut flags = 0;
-                if o.slip {
-                    flags |= TWIST_SLIP;
-                }
-                if o.bad_wheel.is_some() {
-                    flags |= TWIST_INVALID;
-                }
-                let p = OdometryTwist {
-                    vx_mps: o.twist.vx_mps,
-                    vy_mps: o.twist.vy_mps,
-                    omega_radps: o.twist.omega_radps,
-                    covariance: std::array::from_fn(|k| o.covariance[(k / 3, k % 3)]),
-                    residual_rms_mps: o.residual_rms_mps,
-                    flags,
-                    reserved: 0,
-                };
+                let p = agvloc_plc::twist_payload(&o, false);
                 (0, p.to_wire(), twist_message(t_event, &o))
             }
             Reading::YawRate(w) => {

@@ -345,11 +345,17 @@ pub fn twist(t: &Telegram, geometry: &Geometry, config: &OdometryConfig) -> Odom
         t.speed_mps.map(f64::from),
         config,
     );
+    twist_payload(&o, t.status & status::ODOMETRY_INVALID != 0)
+}
+
+/// The `odometry/twist` payload of a solved twist; `plc_invalid`: the PLC says its odometry is
+/// invalid. Flags slip and invalid (a bad wheel, or `plc_invalid`); never a NaN on the bus.
+pub fn twist_payload(o: &kinematics::Odometry, plc_invalid: bool) -> OdometryTwist {
     let mut flags = 0;
     if o.slip {
         flags |= TWIST_SLIP;
     }
-    if o.bad_wheel.is_some() || t.status & status::ODOMETRY_INVALID != 0 {
+    if o.bad_wheel.is_some() || plc_invalid {
         flags |= TWIST_INVALID;
     }
     let mut covariance = [0.0; 9];
