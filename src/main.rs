@@ -34,6 +34,9 @@ enum Command {
     Platform(cli::devices::PlatformArgs),
     /// The IMU: configure, read the device id, stream samples.
     Imu(cli::devices::ImuArgs),
+    /// The camera: list, information and GenICam features, grab frames, stream onto the bus.
+    #[command(subcommand)]
+    Camera(cli::camera::CameraCommand),
     /// The PLC odometry link: receive and check telegrams, publish wheels and twist.
     #[command(subcommand)]
     Plc(cli::plc::PlcCommand),
@@ -73,6 +76,8 @@ impl Command {
             self,
             Command::Inspect(_)
                 | Command::Render(_)
+                | Command::Camera(cli::camera::CameraCommand::List { .. })
+                | Command::Camera(cli::camera::CameraCommand::Info { .. })
                 | Command::Locate(_)
                 | Command::Calibrate(_)
                 | Command::Bench(_)
@@ -112,6 +117,7 @@ fn main() -> ExitCode {
         Command::Inspect(a) => cli::record::inspect(a),
         Command::Platform(a) => cli::devices::platform(&cli.global, a),
         Command::Imu(a) => cli::devices::imu(&cli.global, a),
+        Command::Camera(c) => cli::camera::run(&cli.global, c),
         Command::Plc(c) => cli::plc::run(&cli.global, c),
         Command::Mock(c) => cli::mock::run(c),
         Command::Sim(a) => cli::sim::sim(&cli.global, a),

@@ -157,11 +157,26 @@ impl VisionCore {
     /// A frame exposed at `t_ns`: its blobs are found now; it is finished (pose and all) as
     /// soon as the platform's angle at its exposure is known. Returns the frames finished.
     pub fn frame<P: Pixel>(&mut self, t_ns: u64, image: &Image<'_, P>) -> Vec<FrameOutput> {
-        let tracked = self.last.and_then(|last| self.track(image, &last));
+        self.frame_in_window(t_ns, image, [0, 0])
+    }
+
+    /// A frame read from a sensor window whose first pixel is the sensor's `offset` (column,
+    /// row): found and matched exactly as a full frame would be, its blobs in sensor pixels.
+    pub fn frame_in_window<P: Pixel>(
+        &mut self,
+        t_ns: u64,
+        image: &Image<'_, P>,
+        offset: [usize; 2],
+    ) -> Vec<FrameOutput> {
+        let shift = Vector2::new(offset[0] as f64, offset[1] as f64);
+        let tracked = self.last.and_then(|last| self.track(image, &last, shift));
         let (blobs, c) = match tracked {
             Some((blobs, c)) => (blobs, Ok(c)),
             None => {
-                let blobs = detect(image, self.detector::<P>());
+                let mut blobs = detect(image, self.detector::<P>());
+                for b in &mut blobs {
+                    b.centre += shift;
+                }
                 let c = correspond(&self.camera, &self.target, &blobs, None, &self.config);
                 (blobs, c)
             }
@@ -182,15 +197,19 @@ impl VisionCore {
         &self,
         image: &Image<'_, P>,
         last: &Pose,
+        shift: Vector2<f64>,
     ) -> Option<(Vec<Blob>, crate::vision::Correspondence)> {
         let windows: Vec<Window> = self
             .target
             .leds
             .iter()
             .filter_map(|l| self.camera.project(&last.to_camera(&l.position_m)))
-            .filter_map(|p| Window::around(p, Self::ROI_PX, image.width, image.height))
+            .filter_map(|p| Window::around(p - shift, Self::ROI_PX, image.width, image.height))
             .collect();
-        let blobs = detect_in(image, &windows, self.detector::<P>());
+        let mut blobs = detect_in(image, &windows, self.detector::<P>());
+        for b in &mut blobs {
+            b.centre += shift;
+        }
         let c = correspond(&self.camera, &self.target, &blobs, Some(last), &self.config).ok()?;
         (c.method == Method::Tracking).then_some((blobs, c))
     }
@@ -385,5 +404,59 @@ mod tests {
             ))
         ));
         assert!(c.last.is_none());
+    }
+
+    #[test]
+    fn a_sensor_window_gives_what_the_full_frame_gives() {
+        let camera = Camera::default();
+        let target = Target::default();
+        let (w, h) = (camera.width as usize, camera.height as usize);
+        let ms = 1_000_000u64;
+        let (mut full, mut windowed) = (core(), core());
+        for c in [&mut full, &mut windowed] {
+            c.platform(0, 0.0);
+        }
+        for k in 0..3u64 {
+            let pose = Pose::looking(
+                Vector3::new(6.0, 0.01 * k as f64, target.centre_m[2]),
+                std::f64::consts::PI,
+                0.0,
+                0.0,
+            );
+            let img = spots(&camera, &target, &pose);
+            // The window: the LEDs' bounding box with a margin.
+            let px: Vec<Vector2<f64>> = target
+                .leds
+                .iter()
+                .filter_map(|l| camera.project(&pose.to_camera(&l.position_m)))
+                .collect();
+            let x0 = px.iter().map(|p| p[0]).fold(f64::MAX, f64::min) as usize - 40;
+            let y0 = px.iter().map(|p| p[1]).fold(f64::MAX, f64::min) as usize - 40;
+            let x1 = px.iter().map(|p| p[0]).fold(f64::MIN, f64::max) as usize + 40;
+            let y1 = px.iter().map(|p| p[1]).fold(f64::MIN, f64::max) as usize + 40;
+            let (ww, wh) = (x1 - x0, y1 - y0);
+            let crop: Vec<u8> = (y0..y1)
+                .flat_map(|y| img[y * w + x0..y * w + x1].iter().copied())
+                .collect();
+            let t = 20 * ms + 40 * ms * k;
+            let mut a = full.frame(t, &Image::new(w, h, &img).unwrap());
+            let mut b = windowed.frame_in_window(t, &Image::new(ww, wh, &crop).unwrap(), [x0, y0]);
+            a.extend(full.platform(t + 10 * ms, 0.0));
+            b.extend(windowed.platform(t + 10 * ms, 0.0));
+            assert_eq!(a.len(), 1);
+            assert_eq!(b.len(), 1);
+            let (fa, fb) = (a[0].fix.as_ref().unwrap(), b[0].fix.as_ref().unwrap());
+            assert_eq!(fa.method, fb.method, "frame {k}");
+            assert!(
+                (fa.pose - fb.pose).norm() < 1e-9,
+                "frame {k}: {} vs {}",
+                fa.pose,
+                fb.pose
+            );
+            assert_eq!(fa.leds_used, fb.leds_used);
+            for (ba, bb) in a[0].blobs.iter().zip(&b[0].blobs) {
+                assert!((ba.centre - bb.centre).norm() < 1e-9);
+            }
+        }
     }
 }

@@ -2,10 +2,13 @@
 //! its real wire protocol (Pelco-D, XBus, the PLC telegram) over a pseudo-terminal or a
 //! loopback socket, so that the real drivers run against them unchanged, and each can inject
 //! the faults a real link suffers.
-#![forbid(unsafe_code)]
+// Only the mock GigE Vision camera (feature `aravis`) has unsafe code: libaravis's fill callback.
+#![deny(unsafe_code)]
 
 pub mod calibration;
 pub mod faults;
+#[cfg(feature = "aravis")]
+pub mod gv_camera;
 pub mod imu;
 pub mod limit;
 pub mod platform;

@@ -23,6 +23,52 @@ pub enum MockCommand {
     Platform(PlatformArgs),
     /// A simulated Xsens IMU on a pseudo-terminal, until Ctrl-C.
     Imu(ImuArgs),
+    /// A GigE Vision camera (Aravis's fake device) showing the rendered LED target, until
+    /// Ctrl-C. Run it in a private network namespace (docs/camera.md).
+    Camera(CameraArgs),
+}
+
+/// Options of `agvloc mock camera`.
+#[derive(Debug, clap::Args)]
+pub struct CameraArgs {
+    #[command(flatten)]
+    setup: super::vision::Setup,
+    /// The address to serve GigE Vision on.
+    #[arg(long, default_value = "127.0.0.1")]
+    address: String,
+    /// Serial number (the device's id becomes Aravis-Fake-SERIAL... as Aravis names it).
+    #[arg(long, default_value = "AGVLOC01")]
+    serial: String,
+    /// A view DISTANCE_M,BEARING_DEG[,ROLL_DEG] of the target; repeat for a sequence.
+    #[arg(long, default_value = "5,10")]
+    view: Vec<String>,
+    /// Frames each view of a sequence is shown for.
+    #[arg(long, default_value_t = 25, value_parser = clap::value_parser!(u64).range(1..))]
+    frames_per_view: u64,
+    /// Frame rate at start, Hz (the client may change AcquisitionFrameRate).
+    #[arg(long, default_value_t = 25.0, value_parser = super::args::positive_f64)]
+    frame_rate_hz: f64,
+    /// The exposure at which the LEDs peak at the renderer's 230 DN, µs (the device starts there).
+    #[arg(long, default_value_t = 2000.0, value_parser = super::args::positive_f64)]
+    reference_exposure_us: f64,
+    /// Fraction of GVSP packets the device drops.
+    #[arg(long, default_value_t = 0.0, value_parser = super::args::non_negative_f64)]
+    lost_packets: f64,
+    /// Noise realisations rendered per view (frames cycle through them).
+    #[arg(long, default_value_t = 4)]
+    noise_frames: usize,
+    /// Vibration jitter of the image, σ px (0: a camera on a tripod).
+    #[arg(long, default_value_t = 0.0, value_parser = super::args::non_negative_f64)]
+    jitter_px: f64,
+    /// Dust attenuation factor (1 clean).
+    #[arg(long, default_value_t = 1.0, value_parser = super::args::non_negative_f64)]
+    dust: f64,
+    /// Seed of the noise.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Print one JSON object (the device and each view's truth) when it is serving.
+    #[arg(long)]
+    json: bool,
 }
 
 /// What every simulated serial device takes.
@@ -159,7 +205,76 @@ pub fn run(cmd: MockCommand) -> anyhow::Result<()> {
         MockCommand::Plc(a) => plc(a),
         MockCommand::Platform(a) => platform(a),
         MockCommand::Imu(a) => imu(a),
+        MockCommand::Camera(a) => camera(a),
     }
+}
+
+#[cfg(not(feature = "aravis"))]
+fn camera(_a: CameraArgs) -> anyhow::Result<()> {
+    anyhow::bail!(
+        "this agvloc was built without Aravis: the mock GigE Vision camera needs --features aravis (docs/camera.md)"
+    )
+}
+
+#[cfg(feature = "aravis")]
+fn camera(a: CameraArgs) -> anyhow::Result<()> {
+    use agvloc_mocks::gv_camera::{MockCameraConfig, MockGvCamera};
+    let (cam, target) = a.setup.load()?;
+    let views = a
+        .view
+        .iter()
+        .map(|v| super::vision::parse_view(v, &target))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    if !(0.0..1.0).contains(&a.lost_packets) {
+        anyhow::bail!("--lost-packets {} must be in [0, 1)", a.lost_packets);
+    }
+    if !(1..=16).contains(&a.noise_frames) {
+        anyhow::bail!("--noise-frames {} must be 1 to 16", a.noise_frames);
+    }
+    let truth: Vec<serde_json::Value> = views
+        .iter()
+        .map(|p| {
+            let c = p.camera_centre();
+            json!({"x_m": c[0], "y_m": c[1], "z_m": c[2], "yaw_rad": p.optical_axis_yaw()})
+        })
+        .collect();
+    let mock = MockGvCamera::start(MockCameraConfig {
+        address: a.address.clone(),
+        serial: a.serial.clone(),
+        camera: cam,
+        target,
+        views,
+        frames_per_view: a.frames_per_view,
+        source: None,
+        render: agvloc_mocks::render::RenderConfig {
+            seed: a.seed,
+            jitter_px: a.jitter_px,
+            dust: a.dust,
+            ..agvloc_mocks::render::RenderConfig::default()
+        },
+        reference_exposure_us: a.reference_exposure_us,
+        noise_frames: a.noise_frames,
+        frame_rate_hz: a.frame_rate_hz,
+        lost_packet_ratio: a.lost_packets,
+    })?;
+    if a.json {
+        print_json(&json!({
+            "device": "camera", "address": a.address, "serial": a.serial, "views": truth,
+        }))?;
+    } else {
+        outln!(
+            "mock GigE Vision camera on {} (serial {}), Ctrl-C to stop",
+            a.address,
+            a.serial
+        );
+    }
+    while !super::stop_requested() {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    if !a.json {
+        outln!("{} frames served", mock.frames());
+    }
+    Ok(())
 }
 
 fn platform(a: PlatformArgs) -> anyhow::Result<()> {

@@ -21,6 +21,7 @@ pub mod args;
 pub mod bench;
 pub mod bus;
 pub mod calibrate;
+pub mod camera;
 pub mod devices;
 pub mod fusion;
 pub mod gateway;

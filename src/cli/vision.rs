@@ -76,17 +76,22 @@ impl ViewArgs {
             let get = |i: usize| v.get(i).copied().unwrap_or(0.0).to_radians();
             return Ok(Pose::looking(c, get(3), get(4), get(5)));
         }
-        let v = numbers(&self.view, "--view", 2, 3)?;
-        if !(0.5..=100.0).contains(&v[0]) {
-            bail!("--view: distance {} m is not between 0.5 and 100 m", v[0]);
-        }
-        Ok(view_pose(
-            target,
-            v[0],
-            v[1].to_radians(),
-            v.get(2).copied().unwrap_or(0.0).to_radians(),
-        ))
+        parse_view(&self.view, target)
     }
+}
+
+/// A `--view DISTANCE_M,BEARING_DEG[,ROLL_DEG]` of `target`.
+pub fn parse_view(s: &str, target: &Target) -> anyhow::Result<Pose> {
+    let v = numbers(s, "--view", 2, 3)?;
+    if !(0.5..=100.0).contains(&v[0]) {
+        bail!("--view: distance {} m is not between 0.5 and 100 m", v[0]);
+    }
+    Ok(view_pose(
+        target,
+        v[0],
+        v[1].to_radians(),
+        v.get(2).copied().unwrap_or(0.0).to_radians(),
+    ))
 }
 
 /// The camera `d` m from the target's centre at `bearing` off its normal, looking at it.

@@ -86,18 +86,23 @@ pub fn feed_frame(
     pixels: &[u8],
 ) -> Result<Vec<FrameOutput>, String> {
     let c = core.camera();
-    if (header.width, header.height) != (c.width, c.height) {
+    let fits =
+        |off: u32, len: u32, sensor: u32| u64::from(off) + u64::from(len) <= u64::from(sensor);
+    if !(fits(header.offset_x_px, header.width, c.width)
+        && fits(header.offset_y_px, header.height, c.height))
+    {
         return Err(format!(
-            "frame is {}×{}, the camera {}×{}",
-            header.width, header.height, c.width, c.height
+            "frame is {}×{} at ({}, {}), beyond the camera's {}×{} sensor",
+            header.width, header.height, header.offset_x_px, header.offset_y_px, c.width, c.height
         ));
     }
     let (w, h) = (header.width as usize, header.height as usize);
+    let offset = [header.offset_x_px as usize, header.offset_y_px as usize];
     let t = header.msg.t_event_ns;
     match header.pixel_format {
         PIXEL_FORMAT_MONO8 => {
             let img = Image::new(w, h, pixels).map_err(|e| e.to_string())?;
-            Ok(core.frame(t, &img))
+            Ok(core.frame_in_window(t, &img, offset))
         }
         PIXEL_FORMAT_MONO16 => {
             let px: Vec<u16> = pixels
@@ -105,7 +110,7 @@ pub fn feed_frame(
                 .map(|b| u16::from_le_bytes([b[0], b[1]]))
                 .collect();
             let img = Image::new(w, h, &px).map_err(|e| e.to_string())?;
-            Ok(core.frame(t, &img))
+            Ok(core.frame_in_window(t, &img, offset))
         }
         f => Err(format!(
             "pixel format 0x{f:08x} is neither Mono8 nor Mono16"

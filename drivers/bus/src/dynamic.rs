@@ -337,6 +337,7 @@ pub fn to_json(topic: &str, bytes: &[u8]) -> Result<Value, BusError> {
                 "width": h.width, "height": h.height,
                 "pixel_format": h.pixel_format, "exposure_us": h.exposure_us,
                 "gain_db": h.gain_db, "camera_frame_id": h.camera_frame_id,
+                "offset_x_px": h.offset_x_px, "offset_y_px": h.offset_y_px,
                 "pixel_bytes": pixels.len(), "max_byte": max, "mean_byte": mean,
             },
         }));
@@ -375,7 +376,7 @@ mod tests {
             FrameHeader::default().to_wire().len(),
             FrameHeader::WIRE_LEN
         );
-        assert_eq!(FrameHeader::WIRE_LEN, 48);
+        assert_eq!(FrameHeader::WIRE_LEN, 56);
         assert_eq!(RawHeader::default().to_wire().len(), RawHeader::WIRE_LEN);
         assert_eq!(
             VisionBlobs::default().to_wire().len(),

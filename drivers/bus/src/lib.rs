@@ -430,10 +430,29 @@ impl<S: ServiceKind> Bus<S> {
         max_bytes: usize,
         delivery: Delivery,
     ) -> Result<SlicePublisher<S, T>, BusError> {
+        self.slice_publisher_full::<T>(max_bytes, delivery, 2)
+    }
+
+    /// A live publisher of the slice topic `T` that may hold up to `loans` loans at once
+    /// ([`SlicePublisher::loan`]): a camera keeps its whole stream-buffer pool on loan.
+    pub fn slice_publisher_loans<T: SliceTopic>(
+        &self,
+        max_bytes: usize,
+        loans: usize,
+    ) -> Result<SlicePublisher<S, T>, BusError> {
+        self.slice_publisher_full::<T>(max_bytes, Delivery::Live, loans.max(1))
+    }
+
+    fn slice_publisher_full<T: SliceTopic>(
+        &self,
+        max_bytes: usize,
+        delivery: Delivery,
+        loans: usize,
+    ) -> Result<SlicePublisher<S, T>, BusError> {
         let service = self.slice_service::<T>(delivery)?;
         let port = with_delivery(service.publisher_builder(), delivery)
             .initial_max_slice_len(max_bytes)
-            .max_loaned_samples(2)
+            .max_loaned_samples(loans)
             .create()
             .map_err(Self::port_err(T::NAME, "publisher"))?;
         Ok(SlicePublisher {
@@ -668,6 +687,60 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
         Ok(header)
     }
 
+    /// Loans `len` bytes of shared memory for a message that a device will write in place
+    /// (zero copy: a camera's stream buffer *is* the message). Send it with
+    /// [`Self::send_loan`]; a loan dropped unsent returns to the pool. At most as many loans
+    /// as the publisher was created with ([`Bus::slice_publisher_loans`]) may be out at once.
+    pub fn loan(&mut self, len: usize) -> Result<SliceLoan<S, T>, BusError> {
+        if len > self.max_bytes {
+            return Err(BusError::BadSlice {
+                topic: T::NAME,
+                reason: format!(
+                    "a loan of {len} bytes exceeds the publisher's capacity of {} bytes",
+                    self.max_bytes
+                ),
+            });
+        }
+        let sample = self
+            .port
+            .loan_slice_uninit(len)
+            .map_err(|e| BusError::Publish {
+                topic: T::NAME,
+                reason: format!("{e:?}"),
+            })?;
+        Ok(SliceLoan { sample })
+    }
+
+    /// Publishes a loan whose bytes were written in place, with `header` (its sequence number
+    /// and publish time filled in), without copying them. The header must describe exactly
+    /// the loan's length. Returns the header sent.
+    pub fn send_loan(
+        &mut self,
+        loan: WrittenLoan<S, T>,
+        mut header: T::Header,
+    ) -> Result<T::Header, BusError> {
+        let mut sample = loan.sample;
+        T::check(&header, sample.payload().len()).map_err(|reason| BusError::BadSlice {
+            topic: T::NAME,
+            reason,
+        })?;
+        if !crate::wire::WireField::is_finite(&header) {
+            return Err(BusError::NotFinite {
+                topic: T::NAME,
+                field: crate::wire::WireField::first_non_finite(&header).unwrap_or("?"),
+            });
+        }
+        T::msg_mut(&mut header).seq = self.seq;
+        T::msg_mut(&mut header).t_publish_ns = self.clock.now_ns();
+        *sample.user_header_mut() = header;
+        sample.send().map_err(|e| BusError::Publish {
+            topic: T::NAME,
+            reason: format!("{e:?}"),
+        })?;
+        self.seq = T::msg(&header).seq.wrapping_add(1);
+        Ok(header)
+    }
+
     /// Subscribers currently connected.
     pub fn subscribers(&self) -> usize {
         self.service.dynamic_config().number_of_subscribers()
@@ -676,6 +749,67 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
     /// Whether the topic drops a full subscriber's oldest messages (see [`Publisher::overflows`]).
     pub fn overflows(&self) -> bool {
         self.service.static_config().has_safe_overflow()
+    }
+}
+
+/// Shared memory loaned for one slice message, not yet written ([`SlicePublisher::loan`]).
+pub struct SliceLoan<S: ServiceKind, T: SliceTopic> {
+    sample: iceoryx2::sample_mut_uninit::SampleMutUninit<S, [std::mem::MaybeUninit<u8>], T::Header>,
+}
+
+impl<S: ServiceKind, T: SliceTopic> SliceLoan<S, T> {
+    /// Where the bytes go: valid for writes of [`Self::len`] bytes while the loan lives, at an
+    /// address that does not move (it is in the shared-memory segment).
+    pub fn as_mut_ptr(&mut self) -> *mut u8 {
+        self.sample.payload_mut().as_mut_ptr().cast()
+    }
+
+    /// The loan's length, bytes.
+    pub fn len(&self) -> usize {
+        self.sample.payload().len()
+    }
+
+    /// Whether the loan is empty.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Fills the loan by copying `bytes` (of exactly its length) into it.
+    pub fn write_from(self, bytes: &[u8]) -> Result<WrittenLoan<S, T>, BusError> {
+        if bytes.len() != self.len() {
+            return Err(BusError::BadSlice {
+                topic: T::NAME,
+                reason: format!("{} bytes for a loan of {}", bytes.len(), self.len()),
+            });
+        }
+        Ok(WrittenLoan {
+            sample: self.sample.write_from_slice(bytes),
+        })
+    }
+
+    /// The loan as written by someone else through [`Self::as_mut_ptr`].
+    ///
+    /// # Safety
+    /// Every byte of the loan must have been written (a device's completed frame), and no
+    /// writer may still hold the pointer.
+    #[allow(unsafe_code)]
+    pub unsafe fn assume_written(self) -> WrittenLoan<S, T> {
+        WrittenLoan {
+            // SAFETY: the caller guarantees every byte was written; `u8` has no invalid values.
+            sample: unsafe { self.sample.assume_init() },
+        }
+    }
+}
+
+/// A loan whose bytes are written, ready for [`SlicePublisher::send_loan`].
+pub struct WrittenLoan<S: ServiceKind, T: SliceTopic> {
+    sample: iceoryx2::sample_mut::SampleMut<S, [u8], T::Header>,
+}
+
+impl<S: ServiceKind, T: SliceTopic> WrittenLoan<S, T> {
+    /// The bytes, in place in shared memory.
+    pub fn bytes(&self) -> &[u8] {
+        self.sample.payload()
     }
 }
 

@@ -45,6 +45,11 @@ wire_struct! {
         pub gain_db: f32,
         /// Camera's own frame counter (0 when the camera has none).
         pub camera_frame_id: u32,
+        /// Column of the sensor where the frame's first column was read (a sensor window,
+        /// ROI readout; 0 for a full frame), pixels.
+        pub offset_x_px: u32,
+        /// Row of the sensor where the frame's first row was read, pixels.
+        pub offset_y_px: u32,
     }
 }
 
@@ -353,7 +358,7 @@ mod tests {
         assert_eq!(b.len(), 24);
         assert_eq!(&b[8..16], &[8, 7, 6, 5, 4, 3, 2, 1]);
         assert_eq!(MsgHeader::struct_format(), "<QQQ");
-        assert_eq!(FrameHeader::struct_format(), "<QQQIIIffI");
+        assert_eq!(FrameHeader::struct_format(), "<QQQIIIffIII");
         assert_eq!(VisionPose::struct_format(), "<ddd9ddII");
         assert_eq!(
             VisionBlobs::struct_format().len(),

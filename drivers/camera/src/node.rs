@@ -1,0 +1,669 @@
+//! The camera node's logic (`agvloc camera stream --publish`): a [`Camera`] in, `camera/frame`
+//! out, with the clock passed in.
+//!
+//! - **Times.** The device's frame timestamp is carried onto the host clock by a
+//!   [`DeviceClockMapper`] fitted to the lower envelope of (arrival − device time): device
+//!   timestamps give the spacing without the transport's jitter, arrivals give the epoch. The
+//!   arrival is the first packet's (Aravis: the GVSP leader), which a global-shutter camera sends
+//!   when its exposure ends plus a readout delay (`latency_us`, from the camera's datasheet;
+//!   default 0). The frame is stamped at mid-exposure:
+//!   `t = mapped − latency − exposure / 2`. Recorded frames carry their mid-exposure already.
+//! - **Counted:** frames, incomplete frames (lost packets), dropped frames (gaps in the device's
+//!   frame counter and the device's own count), late frames (published more than `late_ms`
+//!   after their exposure), timeouts, reopenings, zero-copy and copied frames.
+//! - **A lost camera** (an error, or no frame for `stall_ms`) is closed and reopened with
+//!   backoff (0.5 s doubling to 8 s); meanwhile [`CameraNode::state`] says what it is doing.
+//! - **Exposure control and the sensor window** run on the vision's results for each frame
+//!   ([`CameraNode::on_blobs`], [`CameraNode::on_pose`]).
+
+use crate::exposure::{ExposureConfig, ExposureController};
+use crate::window::{WindowConfig, WindowController};
+use crate::{
+    Applied, Camera, CameraError, FrameMeta, Grab, Pixels, Roi, Settings, PIXEL_FORMAT_MONO10,
+    PIXEL_FORMAT_MONO12,
+};
+use crate::{Loans, WrittenFrame};
+use agvloc_bus::clock::{DeviceClockConfig, DeviceClockMapper};
+use agvloc_bus::payload::{FrameHeader, MsgHeader, PIXEL_FORMAT_MONO16};
+use agvloc_bus::{ipc, FramePublisher};
+use serde::Serialize;
+use std::collections::VecDeque;
+use std::time::Duration;
+
+/// Where the node's frames go: the bus (`camera/frame`), or nowhere but the counters
+/// ([`Discard`], `camera stream` without `--publish`).
+pub trait FrameSink: Loans {
+    /// Sends a frame written in place, without a copy.
+    fn send_loan(&mut self, w: WrittenFrame, h: FrameHeader) -> Result<FrameHeader, CameraError>;
+    /// Copies a frame's pixels once and sends them.
+    fn publish(&mut self, h: FrameHeader, pixels: &[u8]) -> Result<FrameHeader, CameraError>;
+}
+
+impl FrameSink for FramePublisher<ipc::Service> {
+    fn send_loan(&mut self, w: WrittenFrame, h: FrameHeader) -> Result<FrameHeader, CameraError> {
+        Ok(agvloc_bus::SlicePublisher::send_loan(self, w, h)?)
+    }
+    fn publish(&mut self, h: FrameHeader, pixels: &[u8]) -> Result<FrameHeader, CameraError> {
+        Ok(agvloc_bus::SlicePublisher::publish(self, h, pixels)?)
+    }
+}
+
+/// A sink that keeps nothing: frames are numbered and counted, and the backend uses its own
+/// buffers.
+#[derive(Debug, Default)]
+pub struct Discard {
+    seq: u64,
+}
+
+impl Loans for Discard {
+    fn loan(&mut self, _len: usize) -> Option<crate::Loan> {
+        None
+    }
+}
+
+impl FrameSink for Discard {
+    fn send_loan(&mut self, _w: WrittenFrame, h: FrameHeader) -> Result<FrameHeader, CameraError> {
+        self.publish(h, &[])
+    }
+    fn publish(&mut self, mut h: FrameHeader, _pixels: &[u8]) -> Result<FrameHeader, CameraError> {
+        h.msg.seq = self.seq;
+        self.seq += 1;
+        Ok(h)
+    }
+}
+
+/// Settings of the node.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct NodeConfig {
+    /// What to set on the camera at each (re)opening.
+    pub settings: Settings,
+    /// The exposure controller, if on.
+    pub exposure: Option<ExposureConfig>,
+    /// The sensor window, if on (its size; the sensor's size is read from the camera).
+    pub window: Option<(u32, u32)>,
+    /// From the end of the exposure to the first packet's arrival, µs (the camera's readout
+    /// delay; 0 when unknown).
+    pub latency_us: f64,
+    /// A frame published later than this after its exposure is counted late, ms.
+    pub late_ms: f64,
+    /// No frame for this long: the camera is taken as lost and reopened, ms.
+    pub stall_ms: f64,
+    /// How long one [`CameraNode::step`] waits for a frame, ms.
+    pub poll_ms: u64,
+}
+
+impl Default for NodeConfig {
+    fn default() -> Self {
+        Self {
+            settings: Settings::default(),
+            exposure: None,
+            window: None,
+            latency_us: 0.0,
+            late_ms: 100.0,
+            stall_ms: 2000.0,
+            poll_ms: 100,
+        }
+    }
+}
+
+/// What the node counted since it started.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct Counters {
+    /// Complete frames received.
+    pub frames: u64,
+    /// Frames published on the bus.
+    pub published: u64,
+    /// Of those, sent from the camera's own buffer without a copy.
+    pub zero_copy: u64,
+    /// Of those, copied once into the bus.
+    pub copied: u64,
+    /// Frames that arrived incomplete.
+    pub incomplete: u64,
+    /// Frames lost before they reached the host (counter gaps, the device's own count).
+    pub dropped: u64,
+    /// Frames published more than `late_ms` after their exposure.
+    pub late: u64,
+    /// Frames the bus refused (format, size).
+    pub bad_frames: u64,
+    /// Waits without a frame.
+    pub timeouts: u64,
+    /// Times the camera was reopened after it was lost.
+    pub reopens: u64,
+    /// Failed attempts to open it.
+    pub open_failures: u64,
+    /// Frames whose brightest LED was saturated (biased centroid).
+    pub saturated_frames: u64,
+    /// Exposure changes made by the controller.
+    pub exposure_changes: u64,
+    /// Sensor windows set.
+    pub window_changes: u64,
+}
+
+impl Counters {
+    /// Everything that went wrong (for `health`).
+    pub fn errors(&self) -> u64 {
+        self.incomplete
+            + self.dropped
+            + self.bad_frames
+            + self.open_failures
+            + self.saturated_frames
+    }
+}
+
+/// What the node is doing.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "state", rename_all = "snake_case")]
+pub enum State {
+    /// Opening the camera (attempt `attempt`, 1 the first), at host time `at_ns`.
+    Opening {
+        /// The attempt.
+        attempt: u32,
+        /// When.
+        at_ns: u64,
+        /// Why the last attempt failed.
+        last_error: Option<String>,
+    },
+    /// Streaming.
+    Streaming,
+    /// The source has no more frames.
+    Ended,
+}
+
+/// What one step did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Step {
+    /// A frame was published with this header.
+    Published(FrameHeader),
+    /// Nothing arrived (a timeout, an incomplete frame).
+    Idle,
+    /// Waiting to reopen the camera: come back after this long.
+    Wait(Duration),
+    /// The source ended.
+    Ended,
+}
+
+/// The camera node.
+pub struct CameraNode<O>
+where
+    O: FnMut() -> Result<Box<dyn Camera>, CameraError>,
+{
+    open: O,
+    config: NodeConfig,
+    camera: Option<Box<dyn Camera>>,
+    state: State,
+    applied: Option<Applied>,
+    mapper: DeviceClockMapper,
+    exposure: Option<ExposureController>,
+    window: Option<WindowController>,
+    counters: Counters,
+    last_frame_id: Option<u64>,
+    last_frame_ns: u64,
+    device_dropped: u64,
+    /// (mid-exposure, exposure µs) of the frames published lately.
+    recent: VecDeque<(u64, f64)>,
+    /// The blobs of the last frame the vision reported, waiting for its pose (or not).
+    pending_blobs: Option<(u64, Vec<(f64, f64)>)>,
+    seq_gap_frames: u64,
+    /// The brightest pixel of a frame, sampled once a second, DN; and when.
+    peak: Option<(u64, f64)>,
+}
+
+fn backoff(attempt: u32) -> Duration {
+    Duration::from_millis((500u64 << attempt.saturating_sub(1).min(4)).min(8000))
+}
+
+impl<O> CameraNode<O>
+where
+    O: FnMut() -> Result<Box<dyn Camera>, CameraError>,
+{
+    /// A node that opens its camera with `open` (at the first step).
+    pub fn new(config: NodeConfig, open: O) -> Result<Self, String> {
+        config.settings.validate()?;
+        if let Some(e) = &config.exposure {
+            e.validate()?;
+        }
+        for (what, v) in [
+            ("latency", config.latency_us),
+            ("late", config.late_ms),
+            ("stall", config.stall_ms),
+        ] {
+            if !(v.is_finite() && (0.0..=3.6e9).contains(&v)) {
+                return Err(format!("{what} {v} must be finite and ≥ 0"));
+            }
+        }
+        Ok(Self {
+            open,
+            exposure: config.exposure.map(ExposureController::new),
+            config,
+            camera: None,
+            state: State::Opening {
+                attempt: 1,
+                at_ns: 0,
+                last_error: None,
+            },
+            applied: None,
+            mapper: DeviceClockMapper::new(DeviceClockConfig {
+                ticks_per_s: 1e9,
+                wrap_ticks: 1 << 62,
+                window_s: 20.0,
+                max_drift_ppm: 500.0,
+                reset_threshold_s: 1.0,
+            }),
+            window: None,
+            counters: Counters::default(),
+            last_frame_id: None,
+            last_frame_ns: 0,
+            device_dropped: 0,
+            recent: VecDeque::new(),
+            pending_blobs: None,
+            seq_gap_frames: 0,
+            peak: None,
+        })
+    }
+
+    /// What the node is doing.
+    pub fn state(&self) -> &State {
+        &self.state
+    }
+
+    /// The counters.
+    pub fn counters(&self) -> Counters {
+        let mut c = self.counters;
+        c.dropped = self.seq_gap_frames + self.device_dropped;
+        if let Some(e) = &self.exposure {
+            c.exposure_changes = e.changes;
+            c.saturated_frames = e.saturated_frames;
+        }
+        if let Some(w) = &self.window {
+            c.window_changes = w.moves;
+        }
+        c
+    }
+
+    /// What the camera accepted at its last opening.
+    pub fn applied(&self) -> Option<&Applied> {
+        self.applied.as_ref()
+    }
+
+    /// The camera, while open.
+    pub fn camera(&mut self) -> Option<&mut (dyn Camera + 'static)> {
+        self.camera.as_deref_mut()
+    }
+
+    /// The sensor window in use.
+    pub fn window(&self) -> Option<Roi> {
+        self.window.as_ref().map(WindowController::current)
+    }
+
+    /// The brightest pixel of a recent frame (sampled once a second), DN of its format.
+    pub fn peak_dn(&self) -> Option<f64> {
+        self.peak.map(|(_, p)| p)
+    }
+
+    /// The exposure the controller set last, µs.
+    pub fn exposure_us(&self) -> Option<f64> {
+        self.config.settings.exposure_us
+    }
+
+    fn close(&mut self, now_ns: u64, error: String) {
+        if let Some(mut c) = self.camera.take() {
+            c.stop();
+        }
+        tracing::warn!("camera: lost ({error}); reopening");
+        self.counters.reopens += 1;
+        self.state = State::Opening {
+            attempt: 1,
+            at_ns: now_ns,
+            last_error: Some(error),
+        };
+    }
+
+    fn try_open(&mut self, publisher: &mut dyn FrameSink) -> Result<(), CameraError> {
+        let mut cam = (self.open)()?;
+        let applied = cam.configure(&self.config.settings)?;
+        for w in &applied.warnings {
+            tracing::warn!("camera: {w}");
+        }
+        if self.window.is_none() {
+            if let Some((w, h)) = self.config.window {
+                let wc = WindowConfig {
+                    sensor_width: applied.sensor_width,
+                    sensor_height: applied.sensor_height,
+                    width: w.min(applied.sensor_width),
+                    height: h.min(applied.sensor_height),
+                    margin_px: (w.min(h) / 10).max(8).min(w.min(h) / 2 - 1),
+                    lost_frames: 3,
+                    align: 8,
+                };
+                wc.validate().map_err(|e| CameraError::Feature {
+                    device: cam.info().id,
+                    feature: "sensor window".into(),
+                    reason: e,
+                })?;
+                let mut c = WindowController::new(wc);
+                c.device_set(applied.roi);
+                self.window = Some(c);
+            }
+        }
+        cam.start(publisher)?;
+        self.applied = Some(applied);
+        self.camera = Some(cam);
+        Ok(())
+    }
+
+    /// One step: opens the camera when due, or waits up to `poll_ms` for a frame and
+    /// publishes it. `now_ns` is the host time.
+    pub fn step(
+        &mut self,
+        now_ns: u64,
+        publisher: &mut dyn FrameSink,
+    ) -> Result<Step, CameraError> {
+        match self.state.clone() {
+            State::Ended => Ok(Step::Ended),
+            State::Opening {
+                attempt,
+                at_ns,
+                last_error,
+            } => {
+                if now_ns < at_ns {
+                    return Ok(Step::Wait(
+                        Duration::from_nanos(at_ns - now_ns).min(Duration::from_millis(100)),
+                    ));
+                }
+                match self.try_open(publisher) {
+                    Ok(()) => {
+                        if let Some(e) = last_error {
+                            tracing::info!("camera: open again after {e}");
+                        }
+                        self.state = State::Streaming;
+                        self.last_frame_ns = now_ns;
+                        self.last_frame_id = None;
+                    }
+                    Err(e) => {
+                        self.counters.open_failures += 1;
+                        let wait = backoff(attempt);
+                        tracing::warn!("camera: cannot open ({e}); next try in {wait:?}");
+                        self.state = State::Opening {
+                            attempt: attempt + 1,
+                            at_ns: now_ns + wait.as_nanos() as u64,
+                            last_error: Some(e.to_string()),
+                        };
+                        return Ok(Step::Wait(wait.min(Duration::from_millis(100))));
+                    }
+                }
+                Ok(Step::Idle)
+            }
+            State::Streaming => self.stream_step(now_ns, publisher),
+        }
+    }
+
+    fn stream_step(
+        &mut self,
+        now_ns: u64,
+        publisher: &mut dyn FrameSink,
+    ) -> Result<Step, CameraError> {
+        let Some(mut cam) = self.camera.take() else {
+            self.close(now_ns, "no camera".into());
+            return Ok(Step::Idle);
+        };
+        let (step, lost) = self.handle(&mut *cam, now_ns, publisher);
+        self.camera = Some(cam);
+        if let Some(reason) = lost {
+            self.close(now_ns, reason);
+        }
+        Ok(step)
+    }
+
+    /// One frame (or none) from `cam`; the second value, if any, says why the camera is lost.
+    fn handle(
+        &mut self,
+        cam: &mut dyn Camera,
+        now_ns: u64,
+        publisher: &mut dyn FrameSink,
+    ) -> (Step, Option<String>) {
+        let poll = Duration::from_millis(self.config.poll_ms);
+        let grab = cam.next(poll, publisher);
+        let (meta, pixels) = match grab {
+            Err(e) => return (Step::Idle, Some(e.to_string())),
+            Ok(Grab::End) => {
+                self.state = State::Ended;
+                return (Step::Ended, None);
+            }
+            Ok(Grab::Timeout) => {
+                self.counters.timeouts += 1;
+                return (Step::Idle, self.stalled(now_ns));
+            }
+            Ok(Grab::Incomplete { frame_id, reason }) => {
+                self.counters.incomplete += 1;
+                tracing::debug!("camera: frame {frame_id} incomplete: {reason}");
+                self.note_frame_id(frame_id);
+                return (Step::Idle, self.stalled(now_ns));
+            }
+            Ok(Grab::Frame(meta, pixels)) => (meta, pixels),
+        };
+        self.counters.frames += 1;
+        self.last_frame_ns = now_ns;
+        self.note_frame_id(meta.frame_id);
+        let header = self.header(&meta);
+        let latency_ns = meta.host_rx_ns.saturating_sub(header.msg.t_event_ns);
+        if latency_ns as f64 > self.config.late_ms * 1e6 {
+            self.counters.late += 1;
+        }
+        if self
+            .peak
+            .is_none_or(|(t, _)| now_ns.saturating_sub(t) >= 1_000_000_000)
+        {
+            self.peak = Some((now_ns, peak_dn(pixels.bytes(), meta.pixel_format)));
+        }
+        let sent = match pixels {
+            Pixels::Loaned(w) if header.pixel_format == meta.pixel_format => {
+                self.counters.zero_copy += 1;
+                publisher.send_loan(w, header)
+            }
+            p => {
+                self.counters.copied += 1;
+                let bytes = p.bytes();
+                match meta.pixel_format {
+                    PIXEL_FORMAT_MONO10 => publisher.publish(header, &widen(bytes, 6)),
+                    PIXEL_FORMAT_MONO12 => publisher.publish(header, &widen(bytes, 4)),
+                    _ => publisher.publish(header, bytes),
+                }
+            }
+        };
+        self.device_dropped = cam.dropped();
+        match sent {
+            Ok(h) => {
+                self.counters.published += 1;
+                self.recent.push_back((h.msg.t_event_ns, meta.exposure_us));
+                while self.recent.len() > 64 {
+                    self.recent.pop_front();
+                }
+                (Step::Published(h), None)
+            }
+            Err(e) => {
+                self.counters.bad_frames += 1;
+                tracing::warn!("camera: frame {} not published: {e}", meta.frame_id);
+                (Step::Idle, None)
+            }
+        }
+    }
+
+    fn stalled(&self, now_ns: u64) -> Option<String> {
+        let quiet_ns = now_ns.saturating_sub(self.last_frame_ns);
+        (quiet_ns as f64 > self.config.stall_ms * 1e6)
+            .then(|| format!("no frame for {:.1} s", quiet_ns as f64 * 1e-9))
+    }
+
+    fn note_frame_id(&mut self, id: u64) {
+        if id == 0 {
+            return;
+        }
+        if let Some(last) = self.last_frame_id {
+            // GigE Vision block ids are 16 bits (0 skipped): a gap is counted modulo that.
+            let gap = if id > last {
+                id - last - 1
+            } else if last >= 65_000 && id < 1000 {
+                (65_535 - last) + (id - 1)
+            } else {
+                0
+            };
+            if gap < 10_000 {
+                self.seq_gap_frames += gap;
+            }
+        }
+        self.last_frame_id = Some(id);
+    }
+
+    /// The bus header of a frame: mid-exposure on the host clock, its window and settings.
+    pub fn header(&mut self, m: &FrameMeta) -> FrameHeader {
+        let mapped = match m.device_ns {
+            Some(d) => self.mapper.map(d, m.host_rx_ns),
+            None => m.host_rx_ns,
+        };
+        let exposure_ns = if m.exposure_us.is_finite() {
+            m.exposure_us.max(0.0) * 1e3
+        } else {
+            0.0
+        };
+        let t_event_ns = if m.mid_exposure {
+            mapped
+        } else {
+            mapped.saturating_sub((self.config.latency_us * 1e3 + exposure_ns / 2.0) as u64)
+        };
+        let pixel_format = match m.pixel_format {
+            PIXEL_FORMAT_MONO10 | PIXEL_FORMAT_MONO12 => PIXEL_FORMAT_MONO16,
+            p => p,
+        };
+        let finite = |v: f64| if v.is_finite() { v as f32 } else { 0.0 };
+        FrameHeader {
+            msg: MsgHeader {
+                seq: 0,
+                t_event_ns,
+                t_publish_ns: 0,
+            },
+            width: m.roi.width,
+            height: m.roi.height,
+            pixel_format,
+            exposure_us: finite(m.exposure_us),
+            gain_db: finite(m.gain_db),
+            camera_frame_id: (m.frame_id & u64::from(u32::MAX)) as u32,
+            offset_x_px: m.roi.x,
+            offset_y_px: m.roi.y,
+        }
+    }
+
+    /// The vision's blobs of the frame exposed at `t_ns` (centres in sensor pixels, peaks in
+    /// DN): runs the exposure controller, and holds them for the window until the frame's pose
+    /// comes (or the next frame's blobs, which means it had none).
+    pub fn on_blobs(
+        &mut self,
+        t_ns: u64,
+        blobs: &[(f64, f64, f64)],
+        publisher: &mut dyn FrameSink,
+    ) -> Result<(), CameraError> {
+        if let Some((_, old)) = self.pending_blobs.take() {
+            self.decide_window(&old, false, publisher)?;
+        }
+        let exposure = self
+            .recent
+            .iter()
+            .find(|(t, _)| *t == t_ns)
+            .map(|(_, e)| *e);
+        if let (Some(ctl), Some(frame_exposure)) = (self.exposure.as_mut(), exposure) {
+            let peak = blobs
+                .iter()
+                .map(|b| b.2)
+                .fold(None, |m: Option<f64>, p| Some(m.map_or(p, |m| m.max(p))));
+            let d = ctl.frame(frame_exposure, peak);
+            if let (Some(us), Some(cam)) = (d.set_us, self.camera.as_mut()) {
+                match cam.set_exposure_us(us) {
+                    Ok(set) => {
+                        ctl.device_set(set);
+                        self.config.settings.exposure_us = Some(set);
+                        tracing::debug!("camera: exposure {set:.0} µs ({:?})", d.reason);
+                    }
+                    Err(e) => tracing::warn!("camera: cannot set the exposure: {e}"),
+                }
+            }
+        }
+        self.pending_blobs = Some((t_ns, blobs.iter().map(|b| (b.0, b.1)).collect()));
+        Ok(())
+    }
+
+    /// The vision got a pose from the frame exposed at `t_ns`.
+    pub fn on_pose(&mut self, t_ns: u64, publisher: &mut dyn FrameSink) -> Result<(), CameraError> {
+        if self.pending_blobs.as_ref().is_some_and(|(t, _)| *t == t_ns) {
+            if let Some((_, blobs)) = self.pending_blobs.take() {
+                self.decide_window(&blobs, true, publisher)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn decide_window(
+        &mut self,
+        blobs: &[(f64, f64)],
+        pose: bool,
+        publisher: &mut dyn FrameSink,
+    ) -> Result<(), CameraError> {
+        let (Some(w), Some(cam)) = (self.window.as_mut(), self.camera.as_mut()) else {
+            return Ok(());
+        };
+        if let Some(roi) = w.frame(blobs, pose) {
+            match cam.set_window(roi, publisher) {
+                Ok(set) => {
+                    w.device_set(set);
+                    self.config.settings.roi = Some(set);
+                }
+                Err(e) => tracing::warn!("camera: cannot set the sensor window {roi:?}: {e}"),
+            }
+        }
+        Ok(())
+    }
+
+    /// Stops the camera.
+    pub fn stop(&mut self) {
+        if let Some(mut c) = self.camera.take() {
+            c.stop();
+        }
+    }
+}
+
+/// The brightest pixel of a frame.
+fn peak_dn(bytes: &[u8], format: u32) -> f64 {
+    if crate::bytes_per_pixel(format) == Some(2) {
+        bytes
+            .chunks_exact(2)
+            .map(|b| u16::from_le_bytes([b[0], b[1]]))
+            .max()
+            .map_or(0.0, f64::from)
+    } else {
+        bytes.iter().copied().max().map_or(0.0, f64::from)
+    }
+}
+
+/// 10- or 12-bit values in 16-bit containers → full-scale 16-bit (shifted left by `shift`).
+fn widen(bytes: &[u8], shift: u32) -> Vec<u8> {
+    bytes
+        .chunks_exact(2)
+        .flat_map(|b| (u16::from_le_bytes([b[0], b[1]]) << shift).to_le_bytes())
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_to_eight_seconds() {
+        let b: Vec<u64> = (1..8).map(|a| backoff(a).as_millis() as u64).collect();
+        assert_eq!(b, vec![500, 1000, 2000, 4000, 8000, 8000, 8000]);
+    }
+
+    #[test]
+    fn mono10_and_12_are_widened_to_full_scale() {
+        assert_eq!(widen(&[0xff, 0x03], 6), vec![0xc0, 0xff]);
+        assert_eq!(widen(&[0xff, 0x0f], 4), vec![0xf0, 0xff]);
+    }
+}

@@ -1,0 +1,222 @@
+//! Recorded `camera/frame` messages (an MCAP file of `agvloc record`, `sim --record` or the black
+//! box) as a camera: the frames in order, at their recorded spacing (or as fast as asked for),
+//! each with its recorded mid-exposure time as the device time, its window, exposure and gain.
+//! Other channels are skipped. A recording whose frame layout is not this build's is refused.
+
+use crate::sequence::Pacer;
+use crate::{
+    Applied, Camera, CameraError, DeviceInfo, FileOptions, FrameMeta, Grab, Loans, Pixels, Roi,
+    Settings,
+};
+use agvloc_bus::clock::Clock;
+use agvloc_bus::payload::FrameHeader;
+use agvloc_bus::topic::{CameraFrameTopic, SliceTopic};
+use agvloc_bus::wire::{Wire, WireField};
+use agvloc_record::Reader;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Recorded frames as a camera.
+pub struct RecordedFrames {
+    path: PathBuf,
+    reader: Reader,
+    looped: bool,
+    pacer: Pacer,
+    pending: Option<(FrameHeader, Vec<u8>)>,
+    pixels: Vec<u8>,
+    first: Option<FrameHeader>,
+    /// Frames handed out.
+    frames: u64,
+    /// Offset added to the device times of a looped recording's later laps, ns.
+    lap_ns: u64,
+    last_t_ns: u64,
+}
+
+fn file_err(path: &Path, reason: impl Into<String>) -> CameraError {
+    CameraError::File {
+        path: path.to_owned(),
+        reason: reason.into(),
+    }
+}
+
+impl RecordedFrames {
+    /// Opens `path` and reads up to its first frame.
+    pub fn open(
+        path: &Path,
+        options: &FileOptions,
+        clock: Arc<dyn Clock>,
+    ) -> Result<Self, CameraError> {
+        let reader = Reader::open(path).map_err(|e| file_err(path, e.to_string()))?;
+        let mut s = Self {
+            path: path.to_owned(),
+            reader,
+            looped: options.looped,
+            pacer: Pacer::new(clock, options.as_fast_as_possible),
+            pending: None,
+            pixels: Vec::new(),
+            first: None,
+            frames: 0,
+            lap_ns: 0,
+            last_t_ns: 0,
+        };
+        s.pending = s.read_frame()?;
+        let Some((h, _)) = &s.pending else {
+            return Err(file_err(path, "holds no camera/frame messages"));
+        };
+        s.first = Some(*h);
+        Ok(s)
+    }
+
+    /// The next recorded frame, skipping other channels.
+    fn read_frame(&mut self) -> Result<Option<(FrameHeader, Vec<u8>)>, CameraError> {
+        let expected = agvloc_bus::dynamic::schema_json(CameraFrameTopic::NAME)
+            .map_err(|e| file_err(&self.path, e.to_string()))?
+            .to_string();
+        for m in self.reader.by_ref() {
+            let m = m.map_err(|e| file_err(&self.path, e.to_string()))?;
+            if m.channel.topic != CameraFrameTopic::NAME {
+                continue;
+            }
+            if let Some(s) = &m.channel.schema {
+                if s.data != expected.as_bytes() {
+                    return Err(file_err(
+                        &self.path,
+                        "its camera/frame messages have another layout than this agvloc's \
+                         (recorded by another version; docs/recording.md)",
+                    ));
+                }
+            }
+            let n = FrameHeader::WIRE_LEN;
+            if m.data.len() < n {
+                return Err(file_err(
+                    &self.path,
+                    format!(
+                        "camera/frame message {} is {} bytes, shorter than its header",
+                        m.sequence,
+                        m.data.len()
+                    ),
+                ));
+            }
+            let h = FrameHeader::from_wire(&m.data[..n]).map_err(|e| {
+                file_err(
+                    &self.path,
+                    format!("camera/frame message {}: {e}", m.sequence),
+                )
+            })?;
+            let pixels = m.data[n..].to_vec();
+            CameraFrameTopic::check(&h, pixels.len()).map_err(|e| {
+                file_err(
+                    &self.path,
+                    format!("camera/frame message {}: {e}", m.sequence),
+                )
+            })?;
+            return Ok(Some((h, pixels)));
+        }
+        Ok(None)
+    }
+}
+
+impl Camera for RecordedFrames {
+    fn info(&self) -> DeviceInfo {
+        DeviceInfo {
+            id: format!("replay:{}", self.path.display()),
+            backend: "replay".into(),
+            vendor: "agvloc".into(),
+            model: "recorded frames".into(),
+            serial: String::new(),
+            firmware: String::new(),
+            address: self.path.display().to_string(),
+            protocol: "file".into(),
+        }
+    }
+
+    fn configure(&mut self, s: &Settings) -> Result<Applied, CameraError> {
+        s.validate().map_err(|e| file_err(&self.path, e))?;
+        let h = self.first.unwrap_or_default();
+        let mut a = Applied {
+            pixel_format: h.pixel_format,
+            pixel_format_name: crate::pixel_format_name(h.pixel_format)
+                .unwrap_or("?")
+                .into(),
+            roi: Roi {
+                x: h.offset_x_px,
+                y: h.offset_y_px,
+                width: h.width,
+                height: h.height,
+            },
+            sensor_width: h.offset_x_px + h.width,
+            sensor_height: h.offset_y_px + h.height,
+            exposure_us: f64::from(h.exposure_us),
+            gain_db: f64::from(h.gain_db),
+            payload_bytes: h.frame_bytes().unwrap_or(0),
+            ..Applied::default()
+        };
+        if s != &Settings::default() {
+            a.warnings.push(
+                "recorded frames are replayed as they were recorded: settings ignored".into(),
+            );
+        }
+        Ok(a)
+    }
+
+    fn start(&mut self, _loans: &mut dyn Loans) -> Result<(), CameraError> {
+        Ok(())
+    }
+
+    fn next(&mut self, timeout: Duration, _loans: &mut dyn Loans) -> Result<Grab<'_>, CameraError> {
+        if self.pending.is_none() {
+            self.pending = self.read_frame()?;
+        }
+        if self.pending.is_none() && self.looped && self.frames > 0 {
+            self.reader =
+                Reader::open(&self.path).map_err(|e| file_err(&self.path, e.to_string()))?;
+            let first = self.first.map_or(0, |h| h.msg.t_event_ns);
+            self.lap_ns = (self.last_t_ns + 40_000_000).saturating_sub(first);
+            self.pending = self.read_frame()?;
+        }
+        let Some((h, _)) = &self.pending else {
+            return Ok(Grab::End);
+        };
+        let t_ns = h.msg.t_event_ns.saturating_add(self.lap_ns);
+        if !self.pacer.wait(t_ns, timeout) {
+            return Ok(Grab::Timeout);
+        }
+        let Some((h, pixels)) = self.pending.take() else {
+            return Ok(Grab::End);
+        };
+        self.frames += 1;
+        self.last_t_ns = t_ns;
+        self.pixels = pixels;
+        Ok(Grab::Frame(
+            FrameMeta {
+                device_ns: Some(t_ns),
+                host_rx_ns: self.pacer.now_ns(),
+                frame_id: u64::from(h.camera_frame_id),
+                roi: Roi {
+                    x: h.offset_x_px,
+                    y: h.offset_y_px,
+                    width: h.width,
+                    height: h.height,
+                },
+                pixel_format: h.pixel_format,
+                exposure_us: f64::from(h.exposure_us),
+                gain_db: f64::from(h.gain_db),
+                mid_exposure: true,
+            },
+            Pixels::Borrowed(&self.pixels),
+        ))
+    }
+
+    fn stop(&mut self) {}
+
+    fn set_exposure_us(&mut self, _us: f64) -> Result<f64, CameraError> {
+        Ok(self.first.map_or(0.0, |h| f64::from(h.exposure_us)))
+    }
+
+    fn set_window(&mut self, _roi: Roi, _loans: &mut dyn Loans) -> Result<Roi, CameraError> {
+        Err(CameraError::Unsupported(
+            "recorded frames are replayed as recorded: no sensor window".into(),
+        ))
+    }
+}

@@ -1,0 +1,344 @@
+//! A mock GigE Vision camera (feature `aravis`): libaravis's own fake GigE Vision device
+//! (`ArvGvFakeCamera`, real GVCP control and GVSP streaming on a local address) whose frames are
+//! the LED target as [`crate::render`] draws it, instead of Aravis's test ramp.
+//!
+//! - **Views**: one fixed view, or a sequence of views each shown for a number of frames, or any
+//!   function of time ([`ViewSource`]).
+//! - **GenICam features** of the fake device drive the image: `Width`/`Height`/`OffsetX`/
+//!   `OffsetY` (the sensor window: the frame is the window's part of the full rendered view),
+//!   `ExposureTimeAbs` and `GainRaw` (the rendered signal above the dark level is scaled by
+//!   exposure ÷ reference exposure × 10^(gain/20), then clipped at 255: the renderer's peaks of
+//!   230 DN are at the reference exposure), `AcquisitionFrameRate`, `PixelFormat` (Mono8, or
+//!   Mono16 = Mono8 × 256).
+//! - **Packet loss**: the fake device's `gvsp-lost-ratio`.
+//! - Sensor noise: each view is rendered with sensor noise on every pixel for a few noise seeds
+//!   at the reference exposure, and the frames cycle through them.
+#![allow(unsafe_code)]
+
+use crate::render::{render, RenderConfig};
+use agvloc_fusion::camera::Camera;
+use agvloc_fusion::pnp::Pose;
+use agvloc_fusion::target::Target;
+use aravis::glib::translate::ToGlibPtr;
+use std::ffi::c_void;
+use std::sync::Mutex;
+
+/// Register addresses of Aravis's fake camera (`arvfakecamera.h`).
+mod reg {
+    pub const SENSOR_WIDTH: u32 = 0x11c;
+    pub const SENSOR_HEIGHT: u32 = 0x118;
+    pub const WIDTH: u32 = 0x100;
+    pub const HEIGHT: u32 = 0x104;
+    pub const EXPOSURE_TIME_US: u32 = 0x120;
+    pub const FRAME_PERIOD_US: u32 = 0x138;
+}
+
+/// Where the camera is at a time (seconds since the mock started).
+pub type ViewSource = Box<dyn Fn(f64) -> Pose + Send + Sync>;
+
+/// What the mock camera shows and how.
+pub struct MockCameraConfig {
+    /// The address to serve on (127.0.0.1 inside a private network namespace).
+    pub address: String,
+    /// Serial number (the device id becomes `Aravis-Fake-<serial>`).
+    pub serial: String,
+    /// The camera (resolution, intrinsics, lens).
+    pub camera: Camera,
+    /// The target.
+    pub target: Target,
+    /// The views: fixed poses shown `frames_per_view` frames each, cycled.
+    pub views: Vec<Pose>,
+    /// Frames each view is shown for.
+    pub frames_per_view: u64,
+    /// Or a pose per time (overrides `views`).
+    pub source: Option<ViewSource>,
+    /// The renderer's settings (seed, dust, reflections…).
+    pub render: RenderConfig,
+    /// The exposure at which the rendered peaks are what the renderer draws, µs.
+    pub reference_exposure_us: f64,
+    /// Noise realisations per view.
+    pub noise_frames: usize,
+    /// Frame rate at start, Hz.
+    pub frame_rate_hz: f64,
+    /// Fraction of GVSP packets lost.
+    pub lost_packet_ratio: f64,
+}
+
+/// A rendered view (full sensor), and its truth.
+struct Rendered {
+    pose: Pose,
+    frames: Vec<Vec<u8>>,
+}
+
+/// What the fill callback reads, under a lock (it runs in the fake device's thread).
+struct Fill {
+    width: usize,
+    height: usize,
+    views: Vec<Rendered>,
+    frames_per_view: u64,
+    source: Option<(ViewSource, std::time::Instant)>,
+    camera: Camera,
+    target: Target,
+    render: RenderConfig,
+    reference_exposure_us: f64,
+    dark_dn: f64,
+    frame: u64,
+    /// The truth of every frame filled: (device timestamp ns, camera pose).
+    truth: Vec<(u64, Pose)>,
+}
+
+/// The running mock camera. Dropping it stops the device.
+pub struct MockGvCamera {
+    gv: aravis::GvFakeCamera,
+    fill: Box<Mutex<Fill>>,
+}
+
+/// Why the mock camera could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum MockCameraError {
+    /// The settings make no sense.
+    #[error("mock camera: {0}")]
+    Config(String),
+    /// The fake device did not start (the address, or GVCP's port 3956 taken).
+    #[error("mock camera: the GigE Vision device did not start on {0} (is the address on this machine, and UDP port 3956 free? another camera may be running)")]
+    NotRunning(String),
+}
+
+fn render_view(
+    camera: &Camera,
+    target: &Target,
+    pose: &Pose,
+    config: &RenderConfig,
+    seed: u64,
+) -> Vec<u8> {
+    let c = RenderConfig {
+        seed,
+        ..config.clone()
+    };
+    render(camera, target, pose, &c).pixels
+}
+
+/// The fake device's fill callback: the window's part of the current view, scaled by exposure
+/// and gain.
+unsafe extern "C" fn fill_pattern(
+    buffer: *mut aravis_sys::ArvBuffer,
+    data: *mut c_void,
+    exposure_time_us: u32,
+    gain: u32,
+    pixel_format: aravis_sys::ArvPixelFormat,
+) {
+    if buffer.is_null() || data.is_null() {
+        return;
+    }
+    // SAFETY: `data` is the `Mutex<Fill>` boxed in `MockGvCamera`, which outlives the device.
+    let fill = unsafe { &*(data as *const Mutex<Fill>) };
+    let Ok(mut f) = fill.lock() else {
+        return;
+    };
+    let (mut x, mut y, mut w, mut h) = (0, 0, 0, 0);
+    // SAFETY: a valid buffer handed by the fake device; the out-pointers are locals.
+    unsafe { aravis_sys::arv_buffer_get_image_region(buffer, &mut x, &mut y, &mut w, &mut h) };
+    let (x, y, w, h) = (
+        x.max(0) as usize,
+        y.max(0) as usize,
+        w.max(0) as usize,
+        h.max(0) as usize,
+    );
+    if x + w > f.width || y + h > f.height {
+        return;
+    }
+    let bpp = if pixel_format == aravis_sys::ARV_PIXEL_FORMAT_MONO_16 {
+        2
+    } else {
+        1
+    };
+    // SAFETY: the data pointer of the device's image buffer, allocated for the payload of the
+    // window at stream start (the fake device refuses to call us with a larger window).
+    let out_ptr = unsafe { aravis_sys::arv_buffer_get_data(buffer, std::ptr::null_mut()) };
+    if out_ptr.is_null() {
+        return;
+    }
+    // SAFETY: see above: `w × h × bpp` bytes fit the buffer.
+    let out = unsafe { std::slice::from_raw_parts_mut(out_ptr, w * h * bpp) };
+    // SAFETY: valid buffer (its timestamp was set just before this call).
+    let ts = unsafe { aravis_sys::arv_buffer_get_timestamp(buffer) };
+    let k = f.frame;
+    f.frame += 1;
+    let scale =
+        f64::from(exposure_time_us) / f.reference_exposure_us * 10f64.powf(f64::from(gain) / 20.0);
+    let dark = f.dark_dn;
+    let lut: Vec<u16> = (0..256)
+        .map(|v| {
+            let s = (dark + (f64::from(v) - dark).max(0.0) * scale).clamp(0.0, 255.0);
+            s.round() as u16
+        })
+        .collect();
+    let (pose, src): (Pose, Vec<u8>);
+    let frame: &[u8] = if let Some((source, t0)) = &f.source {
+        let p = source(t0.elapsed().as_secs_f64());
+        src = render_view(
+            &f.camera,
+            &f.target,
+            &p,
+            &f.render,
+            f.render.seed.wrapping_add(k),
+        );
+        pose = p;
+        &src
+    } else {
+        let view = ((k / f.frames_per_view.max(1)) as usize) % f.views.len().max(1);
+        let Some(v) = f.views.get(view) else {
+            return;
+        };
+        pose = v.pose;
+        let n = v.frames.len().max(1);
+        &v.frames[(k as usize) % n]
+    };
+    for row in 0..h {
+        let src_row = &frame[(y + row) * f.width + x..(y + row) * f.width + x + w];
+        let dst = &mut out[row * w * bpp..(row + 1) * w * bpp];
+        if bpp == 1 {
+            for (d, s) in dst.iter_mut().zip(src_row) {
+                *d = lut[usize::from(*s)] as u8;
+            }
+        } else {
+            for (d, s) in dst.chunks_exact_mut(2).zip(src_row) {
+                d.copy_from_slice(&(lut[usize::from(*s)] << 8).to_le_bytes());
+            }
+        }
+    }
+    f.truth.push((ts, pose));
+    if f.truth.len() > 10_000 {
+        f.truth.drain(..5_000);
+    }
+}
+
+impl MockGvCamera {
+    /// Renders the views and starts the device.
+    pub fn start(config: MockCameraConfig) -> Result<Self, MockCameraError> {
+        let c = &config;
+        if c.views.is_empty() && c.source.is_none() {
+            return Err(MockCameraError::Config("no view to show".into()));
+        }
+        if !(c.reference_exposure_us.is_finite() && c.reference_exposure_us > 0.0) {
+            return Err(MockCameraError::Config(format!(
+                "reference exposure {} µs must be above 0",
+                c.reference_exposure_us
+            )));
+        }
+        if !(c.frame_rate_hz.is_finite() && c.frame_rate_hz > 0.0 && c.frame_rate_hz <= 1000.0) {
+            return Err(MockCameraError::Config(format!(
+                "frame rate {} Hz must be above 0 and at most 1000",
+                c.frame_rate_hz
+            )));
+        }
+        if !(0.0..1.0).contains(&c.lost_packet_ratio) {
+            return Err(MockCameraError::Config(format!(
+                "lost packet ratio {} must be in [0, 1)",
+                c.lost_packet_ratio
+            )));
+        }
+        let noise = c.noise_frames.clamp(1, 16);
+        let views = c
+            .views
+            .iter()
+            .enumerate()
+            .map(|(i, pose)| Rendered {
+                pose: *pose,
+                frames: (0..noise)
+                    .map(|s| {
+                        render_view(
+                            &c.camera,
+                            &c.target,
+                            pose,
+                            &c.render,
+                            c.render
+                                .seed
+                                .wrapping_mul(1000)
+                                .wrapping_add((i * 16 + s) as u64),
+                        )
+                    })
+                    .collect(),
+            })
+            .collect();
+        let config_source = config.source;
+        let fill = Box::new(Mutex::new(Fill {
+            width: config.camera.width as usize,
+            height: config.camera.height as usize,
+            views,
+            frames_per_view: config.frames_per_view,
+            source: config_source.map(|s| (s, std::time::Instant::now())),
+            camera: config.camera,
+            target: config.target.clone(),
+            render: config.render.clone(),
+            reference_exposure_us: config.reference_exposure_us,
+            dark_dn: config.render.dark_dn,
+            frame: 0,
+            truth: Vec::new(),
+        }));
+        let gv = aravis::GvFakeCamera::new(Some(&config.address), Some(&config.serial));
+        if !gv.is_running() {
+            return Err(MockCameraError::NotRunning(config.address.clone()));
+        }
+        gv.set_gvsp_lost_ratio(config.lost_packet_ratio);
+        let Some(fake) = gv.fake_camera() else {
+            return Err(MockCameraError::NotRunning(config.address.clone()));
+        };
+        let (w, h) = (config.camera.width, config.camera.height);
+        for (r, v) in [
+            (reg::SENSOR_WIDTH, w),
+            (reg::SENSOR_HEIGHT, h),
+            (reg::WIDTH, w),
+            (reg::HEIGHT, h),
+            (
+                reg::EXPOSURE_TIME_US,
+                config.reference_exposure_us.round() as u32,
+            ),
+            (
+                reg::FRAME_PERIOD_US,
+                (1e6 / config.frame_rate_hz).round() as u32,
+            ),
+        ] {
+            fake.write_register(r, v);
+        }
+        let data = &*fill as *const Mutex<Fill> as *mut c_void;
+        // SAFETY: the callback reads `data` (the boxed mutex) only while the device runs; the
+        // box lives in `Self` and the device is stopped (dropped) before it.
+        unsafe {
+            aravis_sys::arv_fake_camera_set_fill_pattern(
+                fake.to_glib_none().0,
+                Some(fill_pattern),
+                data,
+            );
+        }
+        Ok(Self { gv, fill })
+    }
+
+    /// Frames filled so far.
+    pub fn frames(&self) -> u64 {
+        self.fill.lock().map_or(0, |f| f.frame)
+    }
+
+    /// The pose of the camera in the frame with device timestamp `ts` (ns), if it was filled.
+    pub fn truth(&self, ts: u64) -> Option<Pose> {
+        let f = self.fill.lock().ok()?;
+        f.truth.iter().find(|(t, _)| *t == ts).map(|(_, p)| *p)
+    }
+}
+
+impl Drop for MockGvCamera {
+    fn drop(&mut self) {
+        // Restore the default pattern before the fill state goes: the device thread stops with
+        // the last reference to `gv`, which is dropped right after this.
+        if let Some(fake) = self.gv.fake_camera() {
+            // SAFETY: a NULL callback restores Aravis's own pattern.
+            unsafe {
+                aravis_sys::arv_fake_camera_set_fill_pattern(
+                    fake.to_glib_none().0,
+                    None,
+                    std::ptr::null_mut(),
+                );
+            }
+        }
+    }
+}

@@ -1,0 +1,188 @@
+//! The camera path through real GigE Vision (GVCP/GVSP over loopback): Aravis's own fake camera
+//! (`arv-fake-gv-camera-0.8`) and agvloc's mock camera (Aravis's fake device showing the
+//! rendered LED target), read by `agvloc camera` through libaravis, published on the bus and
+//! located by `agvloc vision`.
+//!
+//! Everything runs inside a private network namespace (GVCP discovery broadcasts never leave
+//! it) that is also a private PID namespace: when the script's shell ends, however it ends, the
+//! kernel stops every process it started. If the namespace cannot be made, the test fails
+//! saying why.
+#![cfg(feature = "aravis")]
+// A test may panic: that is how it fails.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use common::{domain, scratch_dir, Watchdog};
+use std::path::Path;
+use std::process::Command;
+
+/// Runs `script` with bash in a private network + PID namespace, in `dir`, with `$A` the agvloc
+/// binary and `$D` a bus domain of its own. Returns the script's stdout; panics with its stderr
+/// when it fails.
+fn in_namespace(dir: &Path, tag: &str, script: &str) -> String {
+    let prelude = format!(
+        "set -euo pipefail\ncd '{}'\nA='{}'\nD='{}'\nip link set lo up\n\
+         # Waits (at most 60 s) until FILE is not empty.\n\
+         ready() {{ for _ in $(seq 600); do [ -s \"$1\" ] && return 0; sleep 0.1; done; echo \"$1 stayed empty\" >&2; return 1; }}\n",
+        dir.display(),
+        env!("CARGO_BIN_EXE_agvloc"),
+        domain(tag)
+    );
+    let child = Command::new("unshare")
+        .args([
+            "--net",
+            "--pid",
+            "--fork",
+            "--kill-child",
+            "--mount-proc",
+            "bash",
+            "-c",
+        ])
+        .arg(prelude + script)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| {
+            panic!("cannot run unshare (util-linux) for a private network namespace: {e}")
+        });
+    let watchdog = Watchdog::guard(child.id());
+    let out = child
+        .wait_with_output()
+        .expect("the namespace's script ends");
+    watchdog.disarm();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if stderr.contains("unshare failed") || stderr.contains("Operation not permitted") {
+        panic!("cannot make a private network namespace (needs root or user namespaces): {stderr}");
+    }
+    assert!(
+        out.status.success(),
+        "the script failed ({}):\n{stderr}",
+        out.status
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn json_file(dir: &Path, name: &str) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+    serde_json::from_str(text.trim()).unwrap_or_else(|e| panic!("{name} is not JSON ({e}): {text}"))
+}
+
+#[test]
+fn aravis_fake_camera_grabs_complete_frames_and_the_stream_survives_a_restart() {
+    let dir = scratch_dir("camera-fake");
+    in_namespace(
+        &dir,
+        "camfake",
+        r#"
+arv-fake-gv-camera-0.8 -i 127.0.0.1 > fake1.log 2>&1 &
+F=$!
+for _ in $(seq 600); do "$A" camera list --json > list.json; grep -q Aravis-Fake list.json && break; sleep 0.1; done
+"$A" camera grab --device 127.0.0.1 --count 20 --json > grab.json
+"$A" --domain "$D" camera stream --device 127.0.0.1 --publish --stall-s 1 --json > stream.json 2> stream.err &
+S=$!
+"$A" --domain "$D" bus echo camera/frame --count 5 --json > before.json
+kill "$F"; wait "$F" || true
+# The stream finds the camera gone (no frame for 1 s), reopens it with backoff meanwhile.
+arv-fake-gv-camera-0.8 -i 127.0.0.1 > fake2.log 2>&1 &
+"$A" --domain "$D" bus echo camera/frame --count 5 --json > after.json
+kill -INT "$S"; wait "$S"
+"#,
+    );
+    let grab = json_file(&dir, "grab.json");
+    assert_eq!(grab["frames"], 20, "{grab}");
+    assert_eq!(grab["pixel_format"], "Mono8");
+    assert!(grab["width"].as_u64().unwrap() > 0);
+    let list = json_file(&dir, "list.json");
+    assert!(list["cameras"][0]["id"]
+        .as_str()
+        .unwrap()
+        .starts_with("Aravis-Fake"));
+
+    let ids = |name: &str| -> Vec<u64> {
+        let v = json_file(&dir, name);
+        v["messages"]
+            .as_array()
+            .unwrap_or_else(|| panic!("{name}: {v}"))
+            .iter()
+            .map(|m| m["payload"]["camera_frame_id"].as_u64().unwrap())
+            .collect()
+    };
+    let (before, after) = (ids("before.json"), ids("after.json"));
+    assert_eq!((before.len(), after.len()), (5, 5));
+    // The restarted camera counts its frames from 1 again: these are its frames.
+    assert!(
+        after.iter().max() < before.iter().min(),
+        "before {before:?}, after {after:?}"
+    );
+    let stream = json_file(&dir, "stream.json");
+    let c = &stream["counters"];
+    assert!(c["reopens"].as_u64().unwrap() >= 1, "{stream}");
+    assert!(c["published"].as_u64().unwrap() >= 10, "{stream}");
+    // Published straight from the stream's buffers: no copy.
+    assert_eq!(c["zero_copy"], c["published"], "{stream}");
+}
+
+#[test]
+fn mock_camera_through_gige_vision_gives_the_rendered_pose() {
+    let dir = scratch_dir("camera-mock");
+    in_namespace(
+        &dir,
+        "cammock",
+        r#"
+"$A" mock camera --view 4,8 --json > mock.json 2> mock.err &
+ready mock.json
+"$A" mock platform --link "$PWD/head" --json > head.json 2> head.err &
+ready head.json
+"$A" --domain "$D" platform --port "$PWD/head" monitor --publish > /dev/null 2> platform.err &
+"$A" --domain "$D" camera stream --device 127.0.0.1 --publish --json > stream.json 2> stream.err &
+S=$!
+"$A" --domain "$D" vision --json > vision.json 2> vision.err &
+V=$!
+"$A" --domain "$D" bus echo vision/pose --count 20 --json > poses.json
+kill -INT "$V" "$S"; wait "$V" "$S"
+"#,
+    );
+    let mock = json_file(&dir, "mock.json");
+    let truth = &mock["views"][0];
+    let (tx, ty, tyaw) = (
+        truth["x_m"].as_f64().unwrap(),
+        truth["y_m"].as_f64().unwrap(),
+        truth["yaw_rad"].as_f64().unwrap(),
+    );
+    let poses = json_file(&dir, "poses.json");
+    let msgs = poses["messages"].as_array().unwrap();
+    assert_eq!(msgs.len(), 20);
+    let mut errs = Vec::new();
+    for m in msgs {
+        let p = &m["payload"];
+        let (x, y, yaw) = (
+            p["x_m"].as_f64().unwrap(),
+            p["y_m"].as_f64().unwrap(),
+            p["yaw_rad"].as_f64().unwrap(),
+        );
+        let e = ((x - tx).powi(2) + (y - ty).powi(2)).sqrt();
+        errs.push(e);
+        // The platform (the mock head) reads 0°: the AGV's yaw is the optical axis's.
+        let dyaw = (yaw - tyaw + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI)
+            - std::f64::consts::PI;
+        assert!(dyaw.abs() < 1e-3, "yaw off by {dyaw} rad: {p}");
+        assert_eq!(p["leds_used"], 16, "{p}");
+    }
+    let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+    let worst = errs.iter().copied().fold(0.0, f64::max);
+    eprintln!(
+        "vision/pose against the rendered truth: mean {:.3} mm, worst {:.3} mm",
+        mean * 1e3,
+        worst * 1e3
+    );
+    assert!(
+        worst < 1e-3,
+        "every pose within 1 mm of the truth: worst {worst} m ({errs:?})"
+    );
+    let stream = json_file(&dir, "stream.json");
+    assert_eq!(
+        stream["counters"]["zero_copy"], stream["counters"]["published"],
+        "{stream}"
+    );
+}
