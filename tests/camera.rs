@@ -186,3 +186,60 @@ kill -INT "$V" "$S"; wait "$V" "$S"
         "{stream}"
     );
 }
+
+#[test]
+fn exposure_control_and_the_sensor_window_follow_the_target() {
+    let dir = scratch_dir("camera-control");
+    // At 3.5 m the LEDs are 8× brighter than at 10 m, where the reference exposure puts them
+    // just below saturation: at the reference exposure they saturate.
+    in_namespace(
+        &dir,
+        "camctl",
+        r#"
+"$A" mock camera --view 3.5,5 --bright-at-m 10 --json > mock.json 2> mock.err &
+ready mock.json
+"$A" mock platform --link "$PWD/head" --json > head.json 2> head.err &
+ready head.json
+"$A" --domain "$D" platform --port "$PWD/head" monitor --publish > /dev/null 2> platform.err &
+"$A" --domain "$D" camera stream --device 127.0.0.1 --publish --exposure-control --follow-window 800x600 --json > stream.json 2> stream.err &
+S=$!
+"$A" --domain "$D" vision --json > vision.json 2> vision.err &
+V=$!
+"$A" --domain "$D" bus echo vision/pose --count 60 --json > poses.json
+"$A" --domain "$D" bus echo camera/frame --count 3 --json > frames.json
+kill -INT "$V" "$S"; wait "$V" "$S"
+"#,
+    );
+    let stream = json_file(&dir, "stream.json");
+    let c = &stream["counters"];
+    assert!(c["saturated_frames"].as_u64().unwrap() >= 1, "{stream}");
+    assert!(c["exposure_changes"].as_u64().unwrap() >= 1, "{stream}");
+    // The brightest LED (≈ 249 DN × 8 at 2000 µs) lands in 143–214 DN at 140–211 µs.
+    let e = stream["exposure_us"].as_f64().unwrap();
+    assert!((120.0..=230.0).contains(&e), "exposure {e} µs: {stream}");
+    // The window closed in on the target and the frames are read from it.
+    assert!(c["window_changes"].as_u64().unwrap() >= 1, "{stream}");
+    let frames = json_file(&dir, "frames.json");
+    for f in frames["messages"].as_array().unwrap() {
+        let p = &f["payload"];
+        assert!(p["width"].as_u64().unwrap() < 2560, "{p}");
+        assert!(p["offset_x_px"].as_u64().unwrap() > 0, "{p}");
+        assert!(p["max_byte"].as_u64().unwrap() < 255, "not saturated: {p}");
+    }
+    // Once settled, the poses from windowed, well-exposed frames are where the camera is.
+    let mock = json_file(&dir, "mock.json");
+    let truth = &mock["views"][0];
+    let (tx, ty) = (
+        truth["x_m"].as_f64().unwrap(),
+        truth["y_m"].as_f64().unwrap(),
+    );
+    let poses = json_file(&dir, "poses.json");
+    let msgs = poses["messages"].as_array().unwrap();
+    for m in &msgs[msgs.len() - 10..] {
+        let p = &m["payload"];
+        let err = ((p["x_m"].as_f64().unwrap() - tx).powi(2)
+            + (p["y_m"].as_f64().unwrap() - ty).powi(2))
+        .sqrt();
+        assert!(err < 1e-3, "{err} m: {p}");
+    }
+}

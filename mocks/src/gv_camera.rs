@@ -62,12 +62,18 @@ pub struct MockCameraConfig {
     pub frame_rate_hz: f64,
     /// Fraction of GVSP packets lost.
     pub lost_packet_ratio: f64,
+    /// The distance at which the LEDs peak at the renderer's level at the reference exposure,
+    /// m; nearer they are brighter by the square of the distance (`None`: as rendered at every
+    /// distance).
+    pub bright_at_m: Option<f64>,
 }
 
 /// A rendered view (full sensor), and its truth.
 struct Rendered {
     pose: Pose,
     frames: Vec<Vec<u8>>,
+    /// The LEDs' brightness against the rendered one (the distance's inverse square).
+    brightness: f64,
 }
 
 /// What the fill callback reads, under a lock (it runs in the fake device's thread).
@@ -81,6 +87,7 @@ struct Fill {
     target: Target,
     render: RenderConfig,
     reference_exposure_us: f64,
+    bright_at_m: Option<f64>,
     dark_dn: f64,
     frame: u64,
     /// The truth of every frame filled: (device timestamp ns, camera pose).
@@ -164,17 +171,8 @@ unsafe extern "C" fn fill_pattern(
     let ts = unsafe { aravis_sys::arv_buffer_get_timestamp(buffer) };
     let k = f.frame;
     f.frame += 1;
-    let scale =
-        f64::from(exposure_time_us) / f.reference_exposure_us * 10f64.powf(f64::from(gain) / 20.0);
-    let dark = f.dark_dn;
-    let lut: Vec<u16> = (0..256)
-        .map(|v| {
-            let s = (dark + (f64::from(v) - dark).max(0.0) * scale).clamp(0.0, 255.0);
-            s.round() as u16
-        })
-        .collect();
     let (pose, src): (Pose, Vec<u8>);
-    let frame: &[u8] = if let Some((source, t0)) = &f.source {
+    let (frame, brightness): (&[u8], f64) = if let Some((source, t0)) = &f.source {
         let p = source(t0.elapsed().as_secs_f64());
         src = render_view(
             &f.camera,
@@ -184,7 +182,7 @@ unsafe extern "C" fn fill_pattern(
             f.render.seed.wrapping_add(k),
         );
         pose = p;
-        &src
+        (&src, brightness(&f.target, &p, f.bright_at_m))
     } else {
         let view = ((k / f.frames_per_view.max(1)) as usize) % f.views.len().max(1);
         let Some(v) = f.views.get(view) else {
@@ -192,8 +190,18 @@ unsafe extern "C" fn fill_pattern(
         };
         pose = v.pose;
         let n = v.frames.len().max(1);
-        &v.frames[(k as usize) % n]
+        (&v.frames[(k as usize) % n], v.brightness)
     };
+    let scale = f64::from(exposure_time_us) / f.reference_exposure_us
+        * 10f64.powf(f64::from(gain) / 20.0)
+        * brightness;
+    let dark = f.dark_dn;
+    let lut: Vec<u16> = (0..256)
+        .map(|v| {
+            let s = (dark + (f64::from(v) - dark).max(0.0) * scale).clamp(0.0, 255.0);
+            s.round() as u16
+        })
+        .collect();
     for row in 0..h {
         let src_row = &frame[(y + row) * f.width + x..(y + row) * f.width + x + w];
         let dst = &mut out[row * w * bpp..(row + 1) * w * bpp];
@@ -210,6 +218,17 @@ unsafe extern "C" fn fill_pattern(
     f.truth.push((ts, pose));
     if f.truth.len() > 10_000 {
         f.truth.drain(..5_000);
+    }
+}
+
+/// The LEDs' brightness seen from `pose` against the rendered one: (bright_at ÷ distance)².
+fn brightness(target: &Target, pose: &Pose, bright_at_m: Option<f64>) -> f64 {
+    match bright_at_m {
+        Some(b) => {
+            let d = (pose.camera_centre() - target.centre_m).norm().max(0.1);
+            (b / d).powi(2)
+        }
+        None => 1.0,
     }
 }
 
@@ -232,6 +251,11 @@ impl MockGvCamera {
                 c.frame_rate_hz
             )));
         }
+        if c.bright_at_m.is_some_and(|b| !(b.is_finite() && b > 0.0)) {
+            return Err(MockCameraError::Config(
+                "brightness distance must be above 0 m".into(),
+            ));
+        }
         if !(0.0..1.0).contains(&c.lost_packet_ratio) {
             return Err(MockCameraError::Config(format!(
                 "lost packet ratio {} must be in [0, 1)",
@@ -245,6 +269,7 @@ impl MockGvCamera {
             .enumerate()
             .map(|(i, pose)| Rendered {
                 pose: *pose,
+                brightness: brightness(&c.target, pose, c.bright_at_m),
                 frames: (0..noise)
                     .map(|s| {
                         render_view(
@@ -272,6 +297,7 @@ impl MockGvCamera {
             target: config.target.clone(),
             render: config.render.clone(),
             reference_exposure_us: config.reference_exposure_us,
+            bright_at_m: config.bright_at_m,
             dark_dn: config.render.dark_dn,
             frame: 0,
             truth: Vec::new(),

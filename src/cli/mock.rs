@@ -66,6 +66,10 @@ pub struct CameraArgs {
     /// Seed of the noise.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// The LEDs peak at the renderer's 230 DN at this distance (m) and the reference exposure,
+    /// brighter nearer by the square of the distance (default: 230 DN at any distance).
+    #[arg(long, value_parser = super::args::positive_f64)]
+    bright_at_m: Option<f64>,
     /// Print one JSON object (the device and each view's truth) when it is serving.
     #[arg(long)]
     json: bool,
@@ -256,6 +260,7 @@ fn camera(a: CameraArgs) -> anyhow::Result<()> {
         noise_frames: a.noise_frames,
         frame_rate_hz: a.frame_rate_hz,
         lost_packet_ratio: a.lost_packets,
+        bright_at_m: a.bright_at_m,
     })?;
     if a.json {
         print_json(&json!({

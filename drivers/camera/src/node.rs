@@ -199,8 +199,8 @@ where
     last_frame_id: Option<u64>,
     last_frame_ns: u64,
     device_dropped: u64,
-    /// (mid-exposure, exposure µs) of the frames published lately.
-    recent: VecDeque<(u64, f64)>,
+    /// (mid-exposure, exposure µs, brightest pixel if measured) of the frames published lately.
+    recent: VecDeque<(u64, f64, Option<f64>)>,
     /// The blobs of the last frame the vision reported, waiting for its pose (or not).
     pending_blobs: Option<(u64, Vec<(f64, f64)>)>,
     seq_gap_frames: u64,
@@ -449,12 +449,19 @@ where
         if latency_ns as f64 > self.config.late_ms * 1e6 {
             self.counters.late += 1;
         }
-        if self
-            .peak
-            .is_none_or(|(t, _)| now_ns.saturating_sub(t) >= 1_000_000_000)
+        // The exposure controller needs each frame's brightest pixel (a frame so bright that
+        // the vision finds no LED in it says so only through it); otherwise once a second.
+        let frame_peak = if self.exposure.is_some()
+            || self
+                .peak
+                .is_none_or(|(t, _)| now_ns.saturating_sub(t) >= 1_000_000_000)
         {
-            self.peak = Some((now_ns, peak_dn(pixels.bytes(), meta.pixel_format)));
-        }
+            let p = peak_dn(pixels.bytes(), meta.pixel_format);
+            self.peak = Some((now_ns, p));
+            Some(p)
+        } else {
+            None
+        };
         let sent = match pixels {
             Pixels::Loaned(w) if header.pixel_format == meta.pixel_format => {
                 self.counters.zero_copy += 1;
@@ -474,7 +481,8 @@ where
         match sent {
             Ok(h) => {
                 self.counters.published += 1;
-                self.recent.push_back((h.msg.t_event_ns, meta.exposure_us));
+                self.recent
+                    .push_back((h.msg.t_event_ns, meta.exposure_us, frame_peak));
                 while self.recent.len() > 64 {
                     self.recent.pop_front();
                 }
@@ -564,16 +572,16 @@ where
         if let Some((_, old)) = self.pending_blobs.take() {
             self.decide_window(&old, false, publisher)?;
         }
-        let exposure = self
-            .recent
-            .iter()
-            .find(|(t, _)| *t == t_ns)
-            .map(|(_, e)| *e);
-        if let (Some(ctl), Some(frame_exposure)) = (self.exposure.as_mut(), exposure) {
-            let peak = blobs
+        let frame = self.recent.iter().find(|(t, _, _)| *t == t_ns).copied();
+        if let (Some(ctl), Some((_, frame_exposure, frame_peak))) = (self.exposure.as_mut(), frame)
+        {
+            let blob_peak = blobs
                 .iter()
                 .map(|b| b.2)
                 .fold(None, |m: Option<f64>, p| Some(m.map_or(p, |m| m.max(p))));
+            // No LED found in a saturated frame: the LEDs have bloomed beyond what the
+            // detector accepts, and the frame's own peak says so.
+            let peak = blob_peak.or(frame_peak.filter(|p| ctl.saturated(*p)));
             let d = ctl.frame(frame_exposure, peak);
             if let (Some(us), Some(cam)) = (d.set_us, self.camera.as_mut()) {
                 match cam.set_exposure_us(us) {
@@ -654,6 +662,253 @@ fn widen(bytes: &[u8], shift: u32) -> Vec<u8> {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+    use crate::{DeviceInfo, Loans};
+    use agvloc_bus::payload::PIXEL_FORMAT_MONO8;
+    use std::sync::{Arc, Mutex};
+
+    /// What a scripted camera does at each `next()`.
+    enum Item {
+        Frame(FrameMeta),
+        Incomplete(u64),
+        Timeout,
+        Fail,
+        End,
+    }
+
+    /// What the scripted cameras were told, shared with the test.
+    #[derive(Default)]
+    struct Log {
+        configured: Vec<Settings>,
+        exposures: Vec<f64>,
+        windows: Vec<Roi>,
+    }
+
+    struct Scripted {
+        items: std::collections::VecDeque<Item>,
+        pixels: Vec<u8>,
+        log: Arc<Mutex<Log>>,
+    }
+
+    impl Camera for Scripted {
+        fn info(&self) -> DeviceInfo {
+            DeviceInfo {
+                id: "scripted".into(),
+                backend: "test".into(),
+                vendor: String::new(),
+                model: String::new(),
+                serial: String::new(),
+                firmware: String::new(),
+                address: String::new(),
+                protocol: String::new(),
+            }
+        }
+        fn configure(&mut self, s: &Settings) -> Result<Applied, CameraError> {
+            self.log.lock().unwrap().configured.push(s.clone());
+            Ok(Applied {
+                roi: s.roi.unwrap_or(Roi::full(64, 48)),
+                sensor_width: 64,
+                sensor_height: 48,
+                pixel_format: PIXEL_FORMAT_MONO8,
+                ..Applied::default()
+            })
+        }
+        fn start(&mut self, _l: &mut dyn Loans) -> Result<(), CameraError> {
+            Ok(())
+        }
+        fn next(&mut self, _t: Duration, _l: &mut dyn Loans) -> Result<Grab<'_>, CameraError> {
+            match self.items.pop_front() {
+                Some(Item::Frame(m)) => {
+                    self.pixels = vec![7; (m.roi.width * m.roi.height) as usize];
+                    Ok(Grab::Frame(m, Pixels::Borrowed(&self.pixels)))
+                }
+                Some(Item::Incomplete(id)) => Ok(Grab::Incomplete {
+                    frame_id: id,
+                    reason: "MissingPackets".into(),
+                }),
+                Some(Item::Timeout) | None => Ok(Grab::Timeout),
+                Some(Item::Fail) => Err(CameraError::Device {
+                    device: "scripted".into(),
+                    reason: "unplugged".into(),
+                }),
+                Some(Item::End) => Ok(Grab::End),
+            }
+        }
+        fn stop(&mut self) {}
+        fn set_exposure_us(&mut self, us: f64) -> Result<f64, CameraError> {
+            self.log.lock().unwrap().exposures.push(us);
+            Ok(us)
+        }
+        fn set_window(&mut self, roi: Roi, _l: &mut dyn Loans) -> Result<Roi, CameraError> {
+            self.log.lock().unwrap().windows.push(roi);
+            Ok(roi)
+        }
+    }
+
+    const MS: u64 = 1_000_000;
+
+    fn frame(id: u64, device_ns: u64, host_rx_ns: u64) -> Item {
+        Item::Frame(FrameMeta {
+            device_ns: Some(device_ns),
+            host_rx_ns,
+            frame_id: id,
+            roi: Roi::full(64, 48),
+            pixel_format: PIXEL_FORMAT_MONO8,
+            exposure_us: 2000.0,
+            gain_db: 0.0,
+            mid_exposure: false,
+        })
+    }
+
+    /// A node whose opening `k` gives camera `k` of `cameras` (`None`: the opening fails).
+    fn node(
+        config: NodeConfig,
+        cameras: Vec<Option<Vec<Item>>>,
+    ) -> (
+        CameraNode<impl FnMut() -> Result<Box<dyn Camera>, CameraError>>,
+        Arc<Mutex<Log>>,
+    ) {
+        let log = Arc::new(Mutex::new(Log::default()));
+        let l = log.clone();
+        let mut cameras: std::collections::VecDeque<_> = cameras.into();
+        let open = move || -> Result<Box<dyn Camera>, CameraError> {
+            match cameras.pop_front().flatten() {
+                Some(items) => Ok(Box::new(Scripted {
+                    items: items.into(),
+                    pixels: Vec::new(),
+                    log: l.clone(),
+                })),
+                None => Err(CameraError::NotFound("scripted".into())),
+            }
+        };
+        (CameraNode::new(config, open).unwrap(), log)
+    }
+
+    #[test]
+    fn frames_are_stamped_at_mid_exposure_and_gaps_and_late_frames_counted() {
+        // Device times 40 ms apart from 1 s; received 5 ms later (the fastest), or more.
+        let items = vec![
+            frame(1, 1000 * MS, 5000 * MS + 5 * MS),
+            frame(2, 1040 * MS, 5040 * MS + 9 * MS),
+            frame(3, 1080 * MS, 5080 * MS + 5 * MS),
+            Item::Incomplete(4),
+            frame(6, 1200 * MS, 5200 * MS + 205 * MS),
+            Item::End,
+        ];
+        let config = NodeConfig {
+            latency_us: 500.0,
+            ..NodeConfig::default()
+        };
+        let (mut n, _) = node(config, vec![Some(items)]);
+        let mut sink = Discard::default();
+        let mut stamps = Vec::new();
+        for k in 0..20 {
+            match n.step(4000 * MS + k * 40 * MS, &mut sink).unwrap() {
+                Step::Published(h) => stamps.push(h.msg.t_event_ns),
+                Step::Ended => break,
+                _ => {}
+            }
+        }
+        // The arrival's lower envelope is device + 4 s + 5 ms; the exposure's middle is 1 ms
+        // (half of 2 ms) and the readout 0.5 ms before the data arrives.
+        let expect = |dev: u64| dev + 4000 * MS + 5 * MS - MS - MS / 2;
+        assert_eq!(stamps[0], expect(1000 * MS));
+        assert_eq!(stamps[2], expect(1080 * MS));
+        // The second frame was received late, but its stamp is on the device's clock.
+        assert_eq!(stamps[1], expect(1040 * MS));
+        let c = n.counters();
+        assert_eq!((c.frames, c.published, c.copied, c.zero_copy), (4, 4, 4, 0));
+        assert_eq!(c.incomplete, 1);
+        assert_eq!(c.dropped, 1, "frame 5 never came");
+        assert_eq!(
+            c.late, 1,
+            "frame 6 reached the host 205 ms after its exposure"
+        );
+        assert_eq!(n.state(), &State::Ended);
+    }
+
+    #[test]
+    fn a_lost_camera_is_reopened_with_backoff_and_its_settings_again() {
+        let config = NodeConfig {
+            settings: Settings {
+                exposure_us: Some(1500.0),
+                ..Settings::default()
+            },
+            stall_ms: 1000.0,
+            ..NodeConfig::default()
+        };
+        // A camera that streams one frame then fails; two failed openings; a camera that
+        // stalls; one that works.
+        let cameras = vec![
+            Some(vec![frame(1, 0, MS), Item::Fail]),
+            None,
+            None,
+            Some(vec![frame(1, 0, MS)]),
+            Some(vec![frame(1, 0, MS), frame(2, 40 * MS, 41 * MS), Item::End]),
+        ];
+        let (mut n, log) = node(config, cameras);
+        let mut sink = Discard::default();
+        let mut now = 0u64;
+        let mut states = Vec::new();
+        for _ in 0..400 {
+            let step = n.step(now, &mut sink).unwrap();
+            states.push(n.state().clone());
+            if step == Step::Ended {
+                break;
+            }
+            now += 50 * MS;
+        }
+        let c = n.counters();
+        assert_eq!(n.state(), &State::Ended);
+        assert_eq!(c.open_failures, 2);
+        assert_eq!(c.reopens, 2, "after the failure and after the stall");
+        assert_eq!(c.published, 4);
+        assert!(states.iter().any(|s| matches!(s,
+            State::Opening { attempt: 3, last_error: Some(e), .. } if e.contains("scripted"))));
+        // Every opening got the settings (and the backoff made the second and third wait).
+        let log = log.lock().unwrap();
+        assert_eq!(log.configured.len(), 3);
+        assert!(log.configured.iter().all(|s| s.exposure_us == Some(1500.0)));
+    }
+
+    #[test]
+    fn exposure_and_window_follow_what_the_vision_saw() {
+        let config = NodeConfig {
+            exposure: Some(ExposureConfig::default()),
+            window: Some((32, 24)),
+            ..NodeConfig::default()
+        };
+        let items = (1..=4)
+            .map(|k| frame(k, k * 40 * MS, k * 40 * MS + MS))
+            .collect();
+        let (mut n, log) = node(config, vec![Some(items)]);
+        let mut sink = Discard::default();
+        let mut stamps = Vec::new();
+        for k in 0..10 {
+            if let Step::Published(h) = n.step(k * 40 * MS, &mut sink).unwrap() {
+                stamps.push(h.msg.t_event_ns);
+            }
+        }
+        assert_eq!(stamps.len(), 4);
+        // Frame 1: a saturated LED, a pose: the exposure halves and the window closes in.
+        let blobs = [(30.0, 20.0, 255.0), (36.0, 24.0, 200.0)];
+        n.on_blobs(stamps[0], &blobs, &mut sink).unwrap();
+        n.on_pose(stamps[0], &mut sink).unwrap();
+        // Frames 2–4: no pose: after three the window opens again.
+        for t in &stamps[1..] {
+            n.on_blobs(*t, &[], &mut sink).unwrap();
+        }
+        n.on_blobs(stamps[3] + 1, &[], &mut sink).unwrap();
+        let log = log.lock().unwrap();
+        assert_eq!(log.exposures, vec![1000.0]);
+        assert_eq!(log.windows.len(), 2, "{:?}", log.windows);
+        let w = log.windows[0];
+        assert_eq!((w.width, w.height), (32, 24));
+        assert!(w.x <= 30 && w.x + w.width >= 36, "{w:?}");
+        assert_eq!(log.windows[1], Roi::full(64, 48));
+        let c = n.counters();
+        assert_eq!(c.exposure_changes, 1);
+        assert_eq!(c.saturated_frames, 1);
+    }
 
     #[test]
     fn backoff_doubles_to_eight_seconds() {

@@ -220,3 +220,125 @@ impl Camera for RecordedFrames {
         ))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use crate::NoLoans;
+    use agvloc_bus::clock::ManualClock;
+    use agvloc_bus::payload::{MsgHeader, PIXEL_FORMAT_MONO8};
+    use agvloc_record::{bus_channel, Recorder, RecorderOptions};
+
+    fn recording(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("agvloc-replay-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        d.join("frames.mcap")
+    }
+
+    #[test]
+    fn recorded_frames_come_back_with_their_windows_times_and_settings() {
+        let path = recording("ok");
+        let mut r = Recorder::create(&path, RecorderOptions::default()).unwrap();
+        let frames = r
+            .add_channel(&bus_channel("camera/frame").unwrap())
+            .unwrap();
+        let other = r
+            .add_channel(&bus_channel("platform/state").unwrap())
+            .unwrap();
+        for k in 0..3u32 {
+            let h = FrameHeader {
+                msg: MsgHeader {
+                    seq: u64::from(k),
+                    t_event_ns: 1_000_000_000 + u64::from(k) * 40_000_000,
+                    t_publish_ns: 1_000_000_000 + u64::from(k) * 40_000_000 + 3_000_000,
+                },
+                width: 4,
+                height: 2,
+                pixel_format: PIXEL_FORMAT_MONO8,
+                exposure_us: 800.0 + k as f32,
+                gain_db: 1.5,
+                camera_frame_id: 10 + k,
+                offset_x_px: 100 + k,
+                offset_y_px: 200,
+            };
+            let mut data = h.to_wire();
+            data.extend(std::iter::repeat_n(k as u8, 8));
+            let t = h.msg.t_publish_ns;
+            r.write(frames, t, t, data).unwrap();
+            r.write(other, t + 1, t + 1, vec![0; 4]).unwrap();
+        }
+        r.finish().unwrap();
+        let fast = FileOptions {
+            as_fast_as_possible: true,
+            ..FileOptions::default()
+        };
+        let mut cam = RecordedFrames::open(&path, &fast, Arc::new(ManualClock::new(0))).unwrap();
+        let a = cam.configure(&Settings::default()).unwrap();
+        assert_eq!((a.roi.x, a.roi.width, a.exposure_us), (100, 4, 800.0));
+        let mut got = Vec::new();
+        while let Grab::Frame(m, p) = cam.next(Duration::ZERO, &mut NoLoans).unwrap() {
+            got.push((
+                m.device_ns,
+                m.roi.x,
+                m.roi.y,
+                m.frame_id,
+                m.exposure_us,
+                p.bytes().to_vec(),
+            ));
+            assert!(m.mid_exposure);
+        }
+        assert_eq!(got.len(), 3);
+        assert_eq!(
+            got[2],
+            (Some(1_080_000_000), 102, 200, 12, 802.0, vec![2; 8])
+        );
+    }
+
+    #[test]
+    fn a_recording_without_frames_or_with_bad_ones_is_refused() {
+        let path = recording("none");
+        let mut r = Recorder::create(&path, RecorderOptions::default()).unwrap();
+        let other = r
+            .add_channel(&bus_channel("platform/state").unwrap())
+            .unwrap();
+        r.write(other, 1, 1, vec![0; 4]).unwrap();
+        r.finish().unwrap();
+        let e = RecordedFrames::open(
+            &path,
+            &FileOptions::default(),
+            Arc::new(ManualClock::new(0)),
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(e.contains("no camera/frame"), "{e}");
+
+        let bad = recording("bad");
+        let mut r = Recorder::create(&bad, RecorderOptions::default()).unwrap();
+        let frames = r
+            .add_channel(&bus_channel("camera/frame").unwrap())
+            .unwrap();
+        let h = FrameHeader {
+            width: 1000,
+            height: 1000,
+            pixel_format: PIXEL_FORMAT_MONO8,
+            ..FrameHeader::default()
+        };
+        let mut data = h.to_wire();
+        data.extend([0u8; 10]);
+        r.write(frames, 1, 1, data).unwrap();
+        r.write(frames, 2, 2, vec![1, 2, 3]).unwrap();
+        r.finish().unwrap();
+        let e = RecordedFrames::open(&bad, &FileOptions::default(), Arc::new(ManualClock::new(0)))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("1000x1000"), "{e}");
+        assert!(std::fs::remove_file(&bad).is_ok());
+        assert!(
+            RecordedFrames::open(&bad, &FileOptions::default(), Arc::new(ManualClock::new(0)))
+                .is_err()
+        );
+    }
+}
