@@ -759,14 +759,13 @@ mod tests {
         })
     }
 
+    type Opener = Box<dyn FnMut() -> Result<Box<dyn Camera>, CameraError>>;
+
     /// A node whose opening `k` gives camera `k` of `cameras` (`None`: the opening fails).
     fn node(
         config: NodeConfig,
         cameras: Vec<Option<Vec<Item>>>,
-    ) -> (
-        CameraNode<impl FnMut() -> Result<Box<dyn Camera>, CameraError>>,
-        Arc<Mutex<Log>>,
-    ) {
+    ) -> (CameraNode<Opener>, Arc<Mutex<Log>>) {
         let log = Arc::new(Mutex::new(Log::default()));
         let l = log.clone();
         let mut cameras: std::collections::VecDeque<_> = cameras.into();
@@ -780,7 +779,10 @@ mod tests {
                 None => Err(CameraError::NotFound("scripted".into())),
             }
         };
-        (CameraNode::new(config, open).unwrap(), log)
+        (
+            CameraNode::new(config, Box::new(open) as Opener).unwrap(),
+            log,
+        )
     }
 
     #[test]
@@ -842,7 +844,7 @@ mod tests {
             Some(vec![frame(1, 0, MS), Item::Fail]),
             None,
             None,
-            Some(vec![frame(1, 0, MS)]),
+            Some(vec![frame(1, 0, MS), Item::Timeout]),
             Some(vec![frame(1, 0, MS), frame(2, 40 * MS, 41 * MS), Item::End]),
         ];
         let (mut n, log) = node(config, cameras);
