@@ -77,7 +77,9 @@ fn aravis_fake_camera_grabs_complete_frames_and_the_stream_survives_a_restart() 
         r#"
 arv-fake-gv-camera-0.8 -i 127.0.0.1 > fake1.log 2>&1 &
 F=$!
-for _ in $(seq 600); do "$A" camera list --json > list.json; grep -q Aravis-Fake list.json && break; sleep 0.1; done
+found=no
+for _ in $(seq 100); do "$A" camera list --json > list.json; if grep -q Aravis-Fake list.json; then found=yes; break; fi; sleep 0.2; done
+[ "$found" = yes ] || { echo "the fake camera was never discovered" >&2; exit 1; }
 "$A" camera grab --device 127.0.0.1 --count 20 --json > grab.json
 "$A" --domain "$D" camera stream --device 127.0.0.1 --publish --stall-s 1 --json > stream.json 2> stream.err &
 S=$!
@@ -110,9 +112,10 @@ kill -INT "$S"; wait "$S"
     };
     let (before, after) = (ids("before.json"), ids("after.json"));
     assert_eq!((before.len(), after.len()), (5, 5));
-    // The restarted camera counts its frames from 1 again: these are its frames.
+    // The restarted camera counts its frames from 1 again: these are its frames (the first
+    // might still be one the old camera sent before it was killed).
     assert!(
-        after.iter().max() < before.iter().min(),
+        after[1..].iter().max() < before.iter().min(),
         "before {before:?}, after {after:?}"
     );
     let stream = json_file(&dir, "stream.json");

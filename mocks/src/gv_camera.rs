@@ -154,10 +154,13 @@ unsafe extern "C" fn fill_pattern(
     if x + w > f.width || y + h > f.height {
         return;
     }
-    let bpp = if pixel_format == aravis_sys::ARV_PIXEL_FORMAT_MONO_16 {
-        2
-    } else {
-        1
+    // Only Mono8 and Mono16 are drawn: the fake device sized the buffer for the window at
+    // the format's own bits per pixel, so any other format is left as it is (never written
+    // past its end).
+    let bpp = match pixel_format {
+        aravis_sys::ARV_PIXEL_FORMAT_MONO_8 => 1,
+        aravis_sys::ARV_PIXEL_FORMAT_MONO_16 => 2,
+        _ => return,
     };
     // SAFETY: the data pointer of the device's image buffer, allocated for the payload of the
     // window at stream start (the fake device refuses to call us with a larger window).

@@ -19,7 +19,8 @@ use std::time::Duration;
 #[derive(Debug, clap::Subcommand)]
 pub enum BenchCommand {
     /// Publish → receive latency of a 2560×2048 Mono8 frame and of a pose, between two
-    /// processes.
+    /// processes; a frame's publishing cost copied into the bus, and sent from a loan the
+    /// camera wrote in place (the zero-copy camera path).
     Bus(BusBenchArgs),
     /// One SR-CDKF predict + update on the AGV's model (pose state, body-twist input, vision
     /// pose measurement), and one 10-frame VLPO window solve, one core.
@@ -226,7 +227,7 @@ fn bench_bus(global: &Global, a: BusBenchArgs) -> anyhow::Result<()> {
         .args(["--domain", &domain, "__bench-bus-receiver"])
         .args([
             "--frames",
-            &a.frames.to_string(),
+            &(2 * a.frames).to_string(),
             "--poses",
             &a.poses.to_string(),
         ])
@@ -254,7 +255,7 @@ fn bench_bus(global: &Global, a: BusBenchArgs) -> anyhow::Result<()> {
         exposure_us: 300.0,
         ..Default::default()
     };
-    let bar = indicatif::ProgressBar::new(u64::from(a.frames + a.poses));
+    let bar = indicatif::ProgressBar::new(u64::from(2 * a.frames + a.poses));
     if a.json {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
@@ -267,6 +268,21 @@ fn bench_bus(global: &Global, a: BusBenchArgs) -> anyhow::Result<()> {
         let sent = frames.publish(h, &pixels)?;
         copy_us.push((sent.msg.t_publish_ns - t0) as f64 * 1e-3);
         // 10 ms apart: a 100 Hz camera, and time for the receiver to release the sample.
+        bus.wait(Duration::from_millis(10));
+        bar.inc(1);
+    }
+    // The camera's path: the frame is written in place into a loaned sample (by the camera's
+    // stream, not timed here: the NIC or USB controller writes it) and sent as it is.
+    let mut send_us = Vec::new();
+    for k in 0..a.frames {
+        pixels[0] = k as u8;
+        let loan = frames.loan(frame_bytes)?;
+        let written = loan.write_from(&pixels)?;
+        let t0 = clock.now_ns();
+        let mut h = header;
+        h.msg.t_event_ns = t0;
+        let sent = frames.send_loan(written, h)?;
+        send_us.push((sent.msg.t_publish_ns - t0) as f64 * 1e-3);
         bus.wait(Duration::from_millis(10));
         bar.inc(1);
     }
@@ -290,7 +306,8 @@ fn bench_bus(global: &Global, a: BusBenchArgs) -> anyhow::Result<()> {
         serde_json::from_str(&report).context("the receiver's report is not JSON")?;
     r["frame_bytes"] = json!(frame_bytes);
     r["frame_copy_us"] = percentiles(copy_us);
-    r["frames_sent"] = json!(a.frames);
+    r["frame_zero_copy_send_us"] = percentiles(send_us);
+    r["frames_sent"] = json!(2 * a.frames);
     r["poses_sent"] = json!(a.poses);
     if a.json {
         print_json(&r)

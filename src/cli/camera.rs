@@ -3,9 +3,9 @@
 
 use super::{live_bus, print_json, stop_requested, Global, HealthReporter};
 use agvloc_bus::clock::{Clock, MonotonicClock};
-use agvloc_bus::topic::{CameraFrameTopic, SliceTopic, VisionBlobsTopic, VisionPoseTopic};
+use agvloc_bus::topic::{CameraFrameTopic, VisionBlobsTopic, VisionPoseTopic};
 use agvloc_camera::exposure::ExposureConfig;
-use agvloc_camera::node::{CameraNode, Discard, FrameSink, NodeConfig, State, Step};
+use agvloc_camera::node::{CameraNode, Discard, FrameSink, Latch, NodeConfig, State, Step};
 use agvloc_camera::{Camera, DeviceSpec, FileOptions, Grab, NoLoans, Roi, Settings, Trigger};
 use anyhow::{bail, Context};
 use serde_json::json;
@@ -78,6 +78,14 @@ pub struct DeviceArgs {
     /// Folders and recordings: as fast as frames are taken, not at their times.
     #[arg(long)]
     fast: bool,
+}
+
+fn parse_latch(s: &str) -> Result<Latch, String> {
+    match s {
+        "start" => Ok(Latch::ExposureStart),
+        "end" => Ok(Latch::ExposureEnd),
+        _ => Err(format!("timestamp latch `{s}`: start or end")),
+    }
 }
 
 fn parse_trigger(s: &str) -> Result<Trigger, String> {
@@ -170,6 +178,13 @@ pub struct StreamArgs {
     /// From the end of the exposure to the first packet, µs (the camera's readout delay).
     #[arg(long, default_value_t = 0.0, value_parser = super::args::non_negative_f64)]
     latency_us: f64,
+    /// Where the camera latches its frame timestamp: start (of the exposure; GenICam frame
+    /// start, most cameras) or end (Aravis's fake cameras).
+    #[arg(long, default_value = "start", value_parser = parse_latch)]
+    timestamp_latch: Latch,
+    /// The largest frame the bus takes, MiB (2560×2048 Mono16 is 10 MiB).
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=512))]
+    max_frame_mib: u64,
     /// No frame for this long: the camera is reopened, seconds.
     #[arg(long, default_value_t = 2.0, value_parser = super::args::positive_f64)]
     stall_s: f64,
@@ -411,6 +426,7 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
         );
     }
     let config = NodeConfig {
+        latch: a.timestamp_latch,
         settings,
         exposure,
         window,
@@ -437,7 +453,7 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
     };
     let mut publisher = match &bus {
         Some(b) => Some(b.slice_publisher_loans::<CameraFrameTopic>(
-            CameraFrameTopic::DEFAULT_MAX_BYTES * 2,
+            (a.max_frame_mib << 20) as usize,
             agvloc_camera_loans(),
         )?),
         None => None,
@@ -458,6 +474,10 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
     let mut last_print = start;
     let mut printed = 0u64;
     let mut blob_view: Option<(usize, f64)> = None;
+    let mut seen: std::collections::VecDeque<(u64, Vec<(f64, f64, f64)>, u64)> =
+        std::collections::VecDeque::new();
+    let mut posed = std::collections::BTreeSet::new();
+    let mut turn = 0u64;
     let done = |n: u64, now: u64| {
         a.count.is_some_and(|c| n >= c)
             || a.duration_s
@@ -478,6 +498,10 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
             Step::Published(_) | Step::Idle => {}
         }
         if let (Some(b), Some(p), Some(pub_)) = (&blobs, &poses, publisher.as_mut()) {
+            // The vision publishes a frame's blobs, then its pose if it got one: a frame's
+            // blobs wait here until its pose came, or until the next turn of the loop (by then
+            // a pose would have come).
+            turn += 1;
             while let Some(m) = b.receive()? {
                 let n = (m.payload.count as usize).min(m.payload.blobs.len());
                 let list: Vec<(f64, f64, f64)> = m.payload.blobs[..n]
@@ -485,14 +509,20 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
                     .map(|b| (f64::from(b.u_px), f64::from(b.v_px), f64::from(b.peak)))
                     .collect();
                 blob_view = Some((n, list.iter().map(|b| b.2).fold(0.0, f64::max)));
-                node.on_blobs(m.header.t_event_ns, &list, pub_)?;
-                // The pose of that frame, if the vision got one, follows its blobs.
-                while let Some(pm) = p.receive()? {
-                    node.on_pose(pm.header.t_event_ns, pub_)?;
-                }
+                seen.push_back((m.header.t_event_ns, list, turn));
             }
             while let Some(pm) = p.receive()? {
-                node.on_pose(pm.header.t_event_ns, pub_)?;
+                posed.insert(pm.header.t_event_ns);
+            }
+            while let Some((t, _, first_turn)) = seen.front() {
+                let has_pose = posed.contains(t);
+                if !(has_pose || *first_turn < turn) {
+                    break;
+                }
+                if let Some((t, list, _)) = seen.pop_front() {
+                    node.on_vision(t, &list, has_pose, pub_)?;
+                    posed.retain(|p| *p > t);
+                }
             }
         }
         let c = node.counters();

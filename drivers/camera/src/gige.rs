@@ -69,10 +69,10 @@ pub struct AravisCamera {
     payload: usize,
     exposure_us: f64,
     gain_db: f64,
-    /// Frames from this id on are exposed with `exposure_us`; earlier ones with `previous_us`.
-    exposure_from_frame: u64,
+    /// Frames still exposed with `previous_us` after a change (a camera applies a new
+    /// exposure at the next frame start or the one after).
+    settle_frames: u32,
     previous_us: f64,
-    last_frame_id: u64,
     copy: Vec<u8>,
     settings: Settings,
 }
@@ -127,9 +127,8 @@ impl AravisCamera {
             held: None,
             payload: 0,
             exposure_us,
-            exposure_from_frame: 0,
+            settle_frames: 0,
             previous_us: exposure_us,
-            last_frame_id: 0,
             copy: Vec::new(),
             settings: Settings::default(),
         })
@@ -168,8 +167,8 @@ impl AravisCamera {
                 width: u32::try_from(w).unwrap_or(0),
                 height: u32::try_from(h).unwrap_or(0),
             },
-            sensor_width: sensor("SensorWidth", x + w),
-            sensor_height: sensor("SensorHeight", y + h),
+            sensor_width: sensor("SensorWidth", x.saturating_add(w)),
+            sensor_height: sensor("SensorHeight", y.saturating_add(h)),
             exposure_us: c.exposure_time().unwrap_or(0.0),
             gain_db: c.gain().unwrap_or(0.0),
             frame_rate_hz: c.frame_rate().unwrap_or(0.0),
@@ -223,8 +222,8 @@ impl AravisCamera {
     fn buffer(&mut self, loans: &mut dyn Loans) -> Buffer {
         match loans.loan(self.payload) {
             Some(mut loan) => {
-                let ptr = loan.as_mut_ptr();
                 let len = loan.len();
+                let ptr = loan.as_mut_ptr();
                 self.loans.insert(ptr as usize, loan);
                 // SAFETY: the loan's memory stays valid and unmoved while it is in `self.loans`,
                 // and the buffer is dropped (the stream stopped) before the loan is.
@@ -264,6 +263,7 @@ impl AravisCamera {
     }
 
     fn stop_stream(&mut self) {
+        self.settle_frames = 0;
         let _ = self.camera.stop_acquisition();
         self.held = None;
         if let Some(s) = self.stream.take() {
@@ -415,7 +415,19 @@ impl Camera for AravisCamera {
             });
         };
         if let Some(b) = self.held.take() {
-            stream.push_buffer(b);
+            // Aravis's own buffer back in the queue, unless a loan can take its place again
+            // (a loan refused once does not cost the zero copy for good).
+            match loans.loan(self.payload) {
+                Some(mut loan) => {
+                    drop(b);
+                    let len = loan.len();
+                    let ptr = loan.as_mut_ptr();
+                    self.loans.insert(ptr as usize, loan);
+                    // SAFETY: as in `buffer()`: the loan outlives the stream's use of it.
+                    stream.push_buffer(unsafe { Buffer::new_preallocated_borrowed(ptr, len) });
+                }
+                None => stream.push_buffer(b),
+            }
         }
         let Some(buffer) = stream.timeout_pop_buffer(timeout.as_micros() as u64) else {
             return Ok(Grab::Timeout);
@@ -429,7 +441,6 @@ impl Camera for AravisCamera {
                 reason: format!("{status:?}"),
             });
         }
-        self.last_frame_id = frame_id;
         let mono_now = self.clock.now_ns();
         let host_rx_ns = match buffer.system_timestamp() {
             0 => mono_now,
@@ -444,13 +455,14 @@ impl Camera for AravisCamera {
         let pixel_format = buffer.image_pixel_format().raw();
         // A new exposure takes effect from the third frame after it was set (GenICam cameras
         // apply it at the next frame start, or the one after).
-        let exposure_us = if frame_id >= self.exposure_from_frame {
-            self.exposure_us
-        } else {
+        let exposure_us = if self.settle_frames > 0 {
+            self.settle_frames -= 1;
             self.previous_us
+        } else {
+            self.exposure_us
         };
         let meta = FrameMeta {
-            device_ns: Some(buffer.timestamp()),
+            device_ns: Some(buffer.timestamp()).filter(|t| *t != 0),
             host_rx_ns,
             frame_id,
             roi,
@@ -469,15 +481,25 @@ impl Camera for AravisCamera {
             drop(buffer);
             let fresh = self.buffer(loans);
             stream.push_buffer(fresh);
-            // SAFETY: Aravis reported the frame complete, so it wrote every byte of it, and the
-            // buffer that held the pointer is gone.
-            let written = unsafe { loan.assume_written() };
-            if n == written.bytes().len() {
+            if n == loan.len() {
+                // SAFETY: Aravis reported the frame complete and the image fills the loan, so
+                // every byte of it was written; the buffer that held the pointer is gone.
+                let written = unsafe { loan.assume_written() };
                 return Ok(Grab::Frame(meta, Pixels::Loaned(written)));
             }
+            if n > loan.len() || n > len {
+                return Ok(Grab::Incomplete {
+                    frame_id,
+                    reason: format!("frame of {n} bytes in a buffer of {}", loan.len()),
+                });
+            }
+            // The image is shorter than the payload (chunk data, padding): only its bytes were
+            // written; copy them and give the loan back unsent.
             self.copy.clear();
+            // SAFETY: the first `n` bytes of the loan are the complete image Aravis wrote.
             self.copy
-                .extend_from_slice(&written.bytes()[..n.min(written.bytes().len())]);
+                .extend_from_slice(unsafe { std::slice::from_raw_parts(ptr as *const u8, n) });
+            drop(loan);
             return Ok(Grab::Frame(meta, Pixels::Borrowed(&self.copy)));
         }
         if ptr.is_null() || n > len {
@@ -506,7 +528,7 @@ impl Camera for AravisCamera {
         let set = self.camera.exposure_time().unwrap_or(us);
         self.previous_us = self.exposure_us;
         self.exposure_us = set;
-        self.exposure_from_frame = self.last_frame_id + 3;
+        self.settle_frames = 2;
         Ok(set)
     }
 

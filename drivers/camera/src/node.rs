@@ -6,15 +6,19 @@
 //!   timestamps give the spacing without the transport's jitter, arrivals give the epoch. The
 //!   arrival is the first packet's (Aravis: the GVSP leader), which a global-shutter camera sends
 //!   when its exposure ends plus a readout delay (`latency_us`, from the camera's datasheet;
-//!   default 0). The frame is stamped at mid-exposure:
-//!   `t = mapped − latency − exposure / 2`. Recorded frames carry their mid-exposure already.
+//!   default 0). The device latches its timestamp at the start of the exposure (GenICam's
+//!   frame start, [`Latch::ExposureStart`], the default) or at its end; the mapper is fitted
+//!   to the arrival moved back to that instant (`arrival − latency − exposure` or
+//!   `arrival − latency`), so that a changing exposure does not move the fit, and the frame is
+//!   stamped at mid-exposure: `mapped + exposure / 2` or `mapped − exposure / 2`. Recorded
+//!   frames carry their mid-exposure already.
 //! - **Counted:** frames, incomplete frames (lost packets), dropped frames (gaps in the device's
 //!   frame counter and the device's own count), late frames (published more than `late_ms`
 //!   after their exposure), timeouts, reopenings, zero-copy and copied frames.
 //! - **A lost camera** (an error, or no frame for `stall_ms`) is closed and reopened with
 //!   backoff (0.5 s doubling to 8 s); meanwhile [`CameraNode::state`] says what it is doing.
 //! - **Exposure control and the sensor window** run on the vision's results for each frame
-//!   ([`CameraNode::on_blobs`], [`CameraNode::on_pose`]).
+//!   ([`CameraNode::on_vision`]).
 
 use crate::exposure::{ExposureConfig, ExposureController};
 use crate::window::{WindowConfig, WindowController};
@@ -72,9 +76,22 @@ impl FrameSink for Discard {
     }
 }
 
+/// Where in the exposure a camera latches its frame timestamp.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Latch {
+    /// At the start of the exposure (GenICam frame start; most GigE Vision cameras).
+    #[default]
+    ExposureStart,
+    /// At the end of the exposure (Aravis's fake cameras: when the frame is filled).
+    ExposureEnd,
+}
+
 /// Settings of the node.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct NodeConfig {
+    /// Where the camera latches its timestamps.
+    pub latch: Latch,
     /// What to set on the camera at each (re)opening.
     pub settings: Settings,
     /// The exposure controller, if on.
@@ -95,6 +112,7 @@ pub struct NodeConfig {
 impl Default for NodeConfig {
     fn default() -> Self {
         Self {
+            latch: Latch::default(),
             settings: Settings::default(),
             exposure: None,
             window: None,
@@ -169,6 +187,10 @@ pub enum State {
     Ended,
 }
 
+/// A published frame as the controllers need it: mid-exposure, exposure µs, and (when it was
+/// measured) its brightest pixel and how many pixels are saturated.
+type Recent = (u64, f64, Option<(f64, u64)>);
+
 /// What one step did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Step {
@@ -199,11 +221,17 @@ where
     last_frame_id: Option<u64>,
     last_frame_ns: u64,
     device_dropped: u64,
-    /// (mid-exposure, exposure µs, brightest pixel if measured) of the frames published lately.
-    recent: VecDeque<(u64, f64, Option<f64>)>,
+    /// (mid-exposure, exposure µs, brightest pixel and saturated pixels if measured) of the
+    /// frames published lately.
+    recent: VecDeque<Recent>,
+    /// The exposure the camera started with, µs.
+    start_exposure_us: Option<f64>,
     /// The blobs of the last frame the vision reported, waiting for its pose (or not).
-    pending_blobs: Option<(u64, Vec<(f64, f64)>)>,
     seq_gap_frames: u64,
+    frames_since_open: u64,
+    failed_streams: u32,
+    /// Frames in a row in which the vision saw no LED.
+    frames_without_leds: u64,
     /// The brightest pixel of a frame, sampled once a second, DN; and when.
     peak: Option<(u64, f64)>,
 }
@@ -221,6 +249,11 @@ where
         config.settings.validate()?;
         if let Some(e) = &config.exposure {
             e.validate()?;
+        }
+        if let Some((w, h)) = config.window {
+            if w < 16 || h < 16 {
+                return Err(format!("sensor window {w}×{h}: at least 16×16 pixels"));
+            }
         }
         for (what, v) in [
             ("latency", config.latency_us),
@@ -255,8 +288,11 @@ where
             last_frame_ns: 0,
             device_dropped: 0,
             recent: VecDeque::new(),
-            pending_blobs: None,
             seq_gap_frames: 0,
+            frames_since_open: 0,
+            failed_streams: 0,
+            frames_without_leds: 0,
+            start_exposure_us: None,
             peak: None,
         })
     }
@@ -311,9 +347,19 @@ where
         }
         tracing::warn!("camera: lost ({error}); reopening");
         self.counters.reopens += 1;
+        // A camera that opened but gave no frame keeps backing off; one that streamed starts
+        // again at once.
+        let (attempt, at_ns) = if self.frames_since_open == 0 {
+            self.failed_streams += 1;
+            let wait = backoff(self.failed_streams);
+            (self.failed_streams + 1, now_ns + wait.as_nanos() as u64)
+        } else {
+            self.failed_streams = 0;
+            (1, now_ns)
+        };
         self.state = State::Opening {
-            attempt: 1,
-            at_ns: now_ns,
+            attempt,
+            at_ns,
             last_error: Some(error),
         };
     }
@@ -326,12 +372,13 @@ where
         }
         if self.window.is_none() {
             if let Some((w, h)) = self.config.window {
+                let (w, h) = (w.min(applied.sensor_width), h.min(applied.sensor_height));
                 let wc = WindowConfig {
                     sensor_width: applied.sensor_width,
                     sensor_height: applied.sensor_height,
-                    width: w.min(applied.sensor_width),
-                    height: h.min(applied.sensor_height),
-                    margin_px: (w.min(h) / 10).max(8).min(w.min(h) / 2 - 1),
+                    width: w,
+                    height: h,
+                    margin_px: (w.min(h) / 10).max(8).min((w.min(h) / 2).saturating_sub(1)),
                     lost_frames: 3,
                     align: 8,
                 };
@@ -340,10 +387,16 @@ where
                     feature: "sensor window".into(),
                     reason: e,
                 })?;
-                let mut c = WindowController::new(wc);
-                c.device_set(applied.roi);
-                self.window = Some(c);
+                self.window = Some(WindowController::new(wc));
             }
+        }
+        // The device's own values, whatever the controllers thought before the reopening.
+        if let Some(w) = self.window.as_mut() {
+            w.device_set(applied.roi);
+        }
+        if let Some(e) = self.exposure.as_mut() {
+            e.device_set(applied.exposure_us);
+            self.start_exposure_us.get_or_insert(applied.exposure_us);
         }
         cam.start(publisher)?;
         self.applied = Some(applied);
@@ -378,6 +431,7 @@ where
                         self.state = State::Streaming;
                         self.last_frame_ns = now_ns;
                         self.last_frame_id = None;
+                        self.frames_since_open = 0;
                     }
                     Err(e) => {
                         self.counters.open_failures += 1;
@@ -442,6 +496,7 @@ where
             Ok(Grab::Frame(meta, pixels)) => (meta, pixels),
         };
         self.counters.frames += 1;
+        self.frames_since_open += 1;
         self.last_frame_ns = now_ns;
         self.note_frame_id(meta.frame_id);
         let header = self.header(&meta);
@@ -457,7 +512,7 @@ where
                 .is_none_or(|(t, _)| now_ns.saturating_sub(t) >= 1_000_000_000)
         {
             let p = peak_dn(pixels.bytes(), meta.pixel_format);
-            self.peak = Some((now_ns, p));
+            self.peak = Some((now_ns, p.0));
             Some(p)
         } else {
             None
@@ -510,7 +565,7 @@ where
             // GigE Vision block ids are 16 bits (0 skipped): a gap is counted modulo that.
             let gap = if id > last {
                 id - last - 1
-            } else if last >= 65_000 && id < 1000 {
+            } else if (65_000..=65_535).contains(&last) && id < 1000 {
                 (65_535 - last) + (id - 1)
             } else {
                 0
@@ -524,19 +579,30 @@ where
 
     /// The bus header of a frame: mid-exposure on the host clock, its window and settings.
     pub fn header(&mut self, m: &FrameMeta) -> FrameHeader {
-        let mapped = match m.device_ns {
-            Some(d) => self.mapper.map(d, m.host_rx_ns),
-            None => m.host_rx_ns,
-        };
         let exposure_ns = if m.exposure_us.is_finite() {
-            m.exposure_us.max(0.0) * 1e3
+            (m.exposure_us.max(0.0) * 1e3).min(1e10) as u64
         } else {
-            0.0
+            0
         };
+        let latency_ns = (self.config.latency_us * 1e3) as u64;
+        let device = m.device_ns.filter(|d| *d != 0);
         let t_event_ns = if m.mid_exposure {
-            mapped
+            match device {
+                Some(d) => self.mapper.map(d, m.host_rx_ns),
+                None => m.host_rx_ns,
+            }
         } else {
-            mapped.saturating_sub((self.config.latency_us * 1e3 + exposure_ns / 2.0) as u64)
+            let end = m.host_rx_ns.saturating_sub(latency_ns);
+            match (device, self.config.latch) {
+                (None, _) => end.saturating_sub(exposure_ns / 2),
+                (Some(d), Latch::ExposureStart) => {
+                    let start = self.mapper.map(d, end.saturating_sub(exposure_ns));
+                    start + exposure_ns / 2
+                }
+                (Some(d), Latch::ExposureEnd) => {
+                    self.mapper.map(d, end).saturating_sub(exposure_ns / 2)
+                }
+            }
         };
         let pixel_format = match m.pixel_format {
             PIXEL_FORMAT_MONO10 | PIXEL_FORMAT_MONO12 => PIXEL_FORMAT_MONO16,
@@ -560,18 +626,16 @@ where
         }
     }
 
-    /// The vision's blobs of the frame exposed at `t_ns` (centres in sensor pixels, peaks in
-    /// DN): runs the exposure controller, and holds them for the window until the frame's pose
-    /// comes (or the next frame's blobs, which means it had none).
-    pub fn on_blobs(
+    /// What the vision made of the frame exposed at `t_ns`: the blobs it found (centres in
+    /// sensor pixels, peaks in DN) and whether it got a pose from them. Runs the exposure
+    /// controller and the sensor window.
+    pub fn on_vision(
         &mut self,
         t_ns: u64,
         blobs: &[(f64, f64, f64)],
+        pose: bool,
         publisher: &mut dyn FrameSink,
     ) -> Result<(), CameraError> {
-        if let Some((_, old)) = self.pending_blobs.take() {
-            self.decide_window(&old, false, publisher)?;
-        }
         let frame = self.recent.iter().find(|(t, _, _)| *t == t_ns).copied();
         if let (Some(ctl), Some((_, frame_exposure, frame_peak))) = (self.exposure.as_mut(), frame)
         {
@@ -579,10 +643,27 @@ where
                 .iter()
                 .map(|b| b.2)
                 .fold(None, |m: Option<f64>, p| Some(m.map_or(p, |m| m.max(p))));
-            // No LED found in a saturated frame: the LEDs have bloomed beyond what the
-            // detector accepts, and the frame's own peak says so.
-            let peak = blob_peak.or(frame_peak.filter(|p| ctl.saturated(*p)));
-            let d = ctl.frame(frame_exposure, peak);
+            // No LED found in a frame with many saturated pixels: the LEDs have bloomed past
+            // what the detector accepts (a hot pixel or two do not count).
+            let bloomed = frame_peak
+                .filter(|(_, saturated)| *saturated >= BLOOMED_PIXELS)
+                .map(|(p, _)| p);
+            let peak = blob_peak.or(bloomed);
+            self.frames_without_leds = if peak.is_some() {
+                0
+            } else {
+                self.frames_without_leds + 1
+            };
+            let mut d = ctl.frame(frame_exposure, peak);
+            // Long without any LED (the target hidden, or too dim to detect at a short
+            // exposure): back to the exposure the node started with.
+            if self.frames_without_leds == SEARCH_AFTER_FRAMES {
+                if let Some(start) = self.start_exposure_us {
+                    if (start - frame_exposure).abs() > 0.01 * start {
+                        d.set_us = Some(start);
+                    }
+                }
+            }
             if let (Some(us), Some(cam)) = (d.set_us, self.camera.as_mut()) {
                 match cam.set_exposure_us(us) {
                     Ok(set) => {
@@ -590,34 +671,19 @@ where
                         self.config.settings.exposure_us = Some(set);
                         tracing::debug!("camera: exposure {set:.0} µs ({:?})", d.reason);
                     }
-                    Err(e) => tracing::warn!("camera: cannot set the exposure: {e}"),
+                    Err(e) => {
+                        // Nothing changed on the device: the controller goes on from there.
+                        ctl.device_set(frame_exposure);
+                        tracing::warn!("camera: cannot set the exposure: {e}");
+                    }
                 }
             }
         }
-        self.pending_blobs = Some((t_ns, blobs.iter().map(|b| (b.0, b.1)).collect()));
-        Ok(())
-    }
-
-    /// The vision got a pose from the frame exposed at `t_ns`.
-    pub fn on_pose(&mut self, t_ns: u64, publisher: &mut dyn FrameSink) -> Result<(), CameraError> {
-        if self.pending_blobs.as_ref().is_some_and(|(t, _)| *t == t_ns) {
-            if let Some((_, blobs)) = self.pending_blobs.take() {
-                self.decide_window(&blobs, true, publisher)?;
-            }
-        }
-        Ok(())
-    }
-
-    fn decide_window(
-        &mut self,
-        blobs: &[(f64, f64)],
-        pose: bool,
-        publisher: &mut dyn FrameSink,
-    ) -> Result<(), CameraError> {
+        let centres: Vec<(f64, f64)> = blobs.iter().map(|b| (b.0, b.1)).collect();
         let (Some(w), Some(cam)) = (self.window.as_mut(), self.camera.as_mut()) else {
             return Ok(());
         };
-        if let Some(roi) = w.frame(blobs, pose) {
+        if let Some(roi) = w.frame(&centres, pose) {
             match cam.set_window(roi, publisher) {
                 Ok(set) => {
                     w.device_set(set);
@@ -638,17 +704,30 @@ where
 }
 
 /// The brightest pixel of a frame.
-fn peak_dn(bytes: &[u8], format: u32) -> f64 {
+/// The brightest pixel of a frame and how many pixels are saturated.
+fn peak_dn(bytes: &[u8], format: u32) -> (f64, u64) {
     if crate::bytes_per_pixel(format) == Some(2) {
-        bytes
-            .chunks_exact(2)
-            .map(|b| u16::from_le_bytes([b[0], b[1]]))
-            .max()
-            .map_or(0.0, f64::from)
+        let (mut max, mut sat) = (0u16, 0u64);
+        for b in bytes.chunks_exact(2) {
+            let v = u16::from_le_bytes([b[0], b[1]]);
+            max = max.max(v);
+            sat += u64::from(v == u16::MAX);
+        }
+        (f64::from(max), sat)
     } else {
-        bytes.iter().copied().max().map_or(0.0, f64::from)
+        let (mut max, mut sat) = (0u8, 0u64);
+        for &v in bytes {
+            max = max.max(v);
+            sat += u64::from(v == 255);
+        }
+        (f64::from(max), sat)
     }
 }
+
+/// Saturated pixels (without any LED found) that mean bloomed LEDs rather than a hot pixel.
+const BLOOMED_PIXELS: u64 = 20;
+/// Frames in a row without any LED after which the exposure goes back to its start.
+const SEARCH_AFTER_FRAMES: u64 = 50;
 
 /// 10- or 12-bit values in 16-bit containers → full-scale 16-bit (shifted left by `shift`).
 fn widen(bytes: &[u8], shift: u32) -> Vec<u8> {
@@ -893,13 +972,11 @@ mod tests {
         assert_eq!(stamps.len(), 4);
         // Frame 1: a saturated LED, a pose: the exposure halves and the window closes in.
         let blobs = [(30.0, 20.0, 255.0), (36.0, 24.0, 200.0)];
-        n.on_blobs(stamps[0], &blobs, &mut sink).unwrap();
-        n.on_pose(stamps[0], &mut sink).unwrap();
+        n.on_vision(stamps[0], &blobs, true, &mut sink).unwrap();
         // Frames 2–4: no pose: after three the window opens again.
         for t in &stamps[1..] {
-            n.on_blobs(*t, &[], &mut sink).unwrap();
+            n.on_vision(*t, &[], false, &mut sink).unwrap();
         }
-        n.on_blobs(stamps[3] + 1, &[], &mut sink).unwrap();
         let log = log.lock().unwrap();
         assert_eq!(log.exposures, vec![1000.0]);
         assert_eq!(log.windows.len(), 2, "{:?}", log.windows);

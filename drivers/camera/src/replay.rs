@@ -145,8 +145,8 @@ impl Camera for RecordedFrames {
                 width: h.width,
                 height: h.height,
             },
-            sensor_width: h.offset_x_px + h.width,
-            sensor_height: h.offset_y_px + h.height,
+            sensor_width: h.offset_x_px.saturating_add(h.width),
+            sensor_height: h.offset_y_px.saturating_add(h.height),
             exposure_us: f64::from(h.exposure_us),
             gain_db: f64::from(h.gain_db),
             payload_bytes: h.frame_bytes().unwrap_or(0),
@@ -172,7 +172,10 @@ impl Camera for RecordedFrames {
             self.reader =
                 Reader::open(&self.path).map_err(|e| file_err(&self.path, e.to_string()))?;
             let first = self.first.map_or(0, |h| h.msg.t_event_ns);
-            self.lap_ns = (self.last_t_ns + 40_000_000).saturating_sub(first);
+            self.lap_ns = self
+                .last_t_ns
+                .saturating_add(40_000_000)
+                .saturating_sub(first);
             self.pending = self.read_frame()?;
         }
         let Some((h, _)) = &self.pending else {

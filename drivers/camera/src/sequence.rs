@@ -335,10 +335,12 @@ impl Camera for ImageSequence {
             self.next = 0;
             self.laps += 1;
         }
-        let lap_ns = self.laps
-            * (self.entries[self.entries.len() - 1].t_ns - self.entries[0].t_ns + self.period_ns);
+        let span = self.entries[self.entries.len() - 1].t_ns - self.entries[0].t_ns;
+        let lap_ns = self
+            .laps
+            .saturating_mul(span.saturating_add(self.period_ns));
         let e = self.entries[self.next].clone();
-        let t_ns = e.t_ns + lap_ns;
+        let t_ns = e.t_ns.saturating_add(lap_ns);
         if !self.pacer.wait(t_ns, timeout) {
             return Ok(Grab::Timeout);
         }

@@ -67,6 +67,8 @@ pub struct V4l2Camera {
     format: Option<(u32, u32, u32, usize)>,
     pixels: Vec<u8>,
     exposure_us: f64,
+    previous_us: f64,
+    settle_frames: u32,
     gain_db: f64,
 }
 
@@ -89,6 +91,8 @@ impl V4l2Camera {
             format: None,
             pixels: Vec::new(),
             exposure_us: 0.0,
+            previous_us: 0.0,
+            settle_frames: 0,
             gain_db: 0.0,
         })
     }
@@ -226,6 +230,8 @@ impl Camera for V4l2Camera {
                 a.warnings.push(format!("gain: {e}"));
             } else {
                 self.gain_db = g;
+                a.warnings
+                    .push("gain: V4L2's gain control is in the driver's own units, not dB".into());
             }
         }
         if s.frame_rate_hz.is_some() || s.trigger.is_some() || s.packet_size.is_some() {
@@ -303,7 +309,12 @@ impl Camera for V4l2Camera {
                 frame_id: u64::from(meta.sequence) + 1,
                 roi: Roi::full(w, h),
                 pixel_format: format,
-                exposure_us: self.exposure_us,
+                exposure_us: if self.settle_frames > 0 {
+                    self.settle_frames -= 1;
+                    self.previous_us
+                } else {
+                    self.exposure_us
+                },
                 gain_db: self.gain_db,
                 mid_exposure: false,
             },
@@ -323,7 +334,10 @@ impl Camera for V4l2Camera {
                 value: v4l::control::Value::Integer(units),
             })
             .map_err(|e| dev_err(&self.path, "exposure_absolute", e))?;
+        self.previous_us = self.exposure_us;
         self.exposure_us = units as f64 * 100.0;
+        // Drivers apply it at the next frame or the one after.
+        self.settle_frames = 2;
         Ok(self.exposure_us)
     }
 

@@ -132,7 +132,8 @@ impl WindowController {
     }
 
     /// One frame's result: the blobs' centres in sensor pixels, and whether a pose came from
-    /// them. Returns a new window to set, if it should change.
+    /// them. Returns a new window to set, if it should change; the window in use changes when
+    /// the device has set it ([`Self::device_set`]).
     pub fn frame(&mut self, blobs_px: &[(f64, f64)], pose: bool) -> Option<Roi> {
         let blobs: Vec<(f64, f64)> = blobs_px
             .iter()
@@ -143,7 +144,6 @@ impl WindowController {
             self.misses = self.misses.saturating_add(1);
             let full = self.config.full();
             if self.misses >= self.config.lost_frames && self.current != full {
-                self.current = full;
                 self.openings += 1;
                 self.moves += 1;
                 return Some(full);
@@ -165,14 +165,13 @@ impl WindowController {
             && x1 <= f64::from(r.x + r.width) - m
             && y1 <= f64::from(r.y + r.height) - m;
         let full = self.current == self.config.full();
-        if inside && !full {
-            return None;
-        }
         let next = self.around(x0, y0, x1, y1);
-        if next == self.current {
+        let area = |r: &Roi| u64::from(r.width) * u64::from(r.height);
+        // A window grown for a target that has since become smaller shrinks again.
+        let oversized = area(&self.current) > 2 * area(&next);
+        if (inside && !full && !oversized) || next == self.current {
             return None;
         }
-        self.current = next;
         self.moves += 1;
         Some(next)
     }
@@ -211,6 +210,7 @@ mod tests {
         assert!(cfg().validate().is_ok());
         let mut w = WindowController::new(cfg());
         let r = w.frame(&leds(1000.0, 900.0), true).unwrap();
+        w.device_set(r);
         assert_eq!((r.width, r.height), (640, 480));
         assert!(r.x.is_multiple_of(8) && r.y.is_multiple_of(8));
         for (u, v) in leds(1000.0, 900.0) {
@@ -221,6 +221,7 @@ mod tests {
         assert_eq!(w.frame(&leds(1050.0, 920.0), true), None);
         // Larger: the window follows and holds every blob again.
         let r2 = w.frame(&leds(1300.0, 1000.0), true).unwrap();
+        w.device_set(r2);
         assert!(r2.x > r.x);
         assert!(r2.within(2560, 2048));
         // Lost for three frames: the full sensor.
@@ -235,8 +236,12 @@ mod tests {
         let mut w = WindowController::new(cfg());
         let big: Vec<(f64, f64)> = vec![(10.0, 5.0), (900.0, 700.0)];
         let r = w.frame(&big, true).unwrap();
+        w.device_set(r);
         assert!(r.width >= 890 + 96 && r.height >= 695 + 96);
         assert!(r.within(2560, 2048));
+        // The target shrinks (farther away): so does the window.
+        let small = w.frame(&leds(450.0, 350.0), true).unwrap();
+        assert_eq!((small.width, small.height), (640, 480));
         let corner: Vec<(f64, f64)> = vec![(2555.0, 2040.0), (2500.0, 2000.0)];
         let r = w.frame(&corner, true).unwrap();
         assert!(r.within(2560, 2048), "{r:?}");
