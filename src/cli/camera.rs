@@ -474,8 +474,9 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
     let mut last_print = start;
     let mut printed = 0u64;
     let mut blob_view: Option<(usize, f64)> = None;
-    let mut seen: std::collections::VecDeque<(u64, Vec<(f64, f64, f64)>, u64)> =
-        std::collections::VecDeque::new();
+    // A frame's blobs (u, v, peak) waiting for its pose, with the loop's turn they came in.
+    type Seen = (u64, Vec<(f64, f64, f64)>, u64);
+    let mut seen: std::collections::VecDeque<Seen> = std::collections::VecDeque::new();
     let mut posed = std::collections::BTreeSet::new();
     let mut turn = 0u64;
     let done = |n: u64, now: u64| {
