@@ -246,3 +246,37 @@ kill -INT "$V" "$S"; wait "$V" "$S"
         assert!(err < 1e-3, "{err} m: {p}");
     }
 }
+
+#[test]
+fn lost_packets_make_frames_incomplete_and_only_complete_ones_come_out() {
+    let dir = scratch_dir("camera-loss");
+    // 1 packet in 2000 lost, about 2 of a frame's 3750: most frames are incomplete (Aravis's
+    // fake device does not resend).
+    in_namespace(
+        &dir,
+        "camloss",
+        r#"
+"$A" mock camera --view 5,10 --lost-packets 0.0005 --json > mock.json 2> mock.err &
+ready mock.json
+"$A" camera grab --device 127.0.0.1 --count 3 --out "$PWD/grab" --json > grab.json
+"$A" locate --image grab/frame-000001.png --json > locate1.json
+"$A" locate --image grab/frame-000003.png --json > locate3.json
+"#,
+    );
+    let grab = json_file(&dir, "grab.json");
+    assert_eq!(grab["frames"], 3, "{grab}");
+    assert!(grab["incomplete"].as_u64().unwrap() >= 1, "{grab}");
+    let times = std::fs::read_to_string(dir.join("grab/times.csv")).unwrap();
+    assert_eq!(times.lines().count(), 4, "{times}");
+    // The frames handed out are whole: the target is found in them where the camera is.
+    let mock = json_file(&dir, "mock.json");
+    let truth = &mock["views"][0];
+    for name in ["locate1.json", "locate3.json"] {
+        let l = json_file(&dir, name);
+        assert_eq!(l["matched"], 16, "{name}: {l}");
+        let c = &l["camera_in_world"];
+        let dx = c["x_mm"].as_f64().unwrap() - truth["x_m"].as_f64().unwrap() * 1e3;
+        let dy = c["y_mm"].as_f64().unwrap() - truth["y_m"].as_f64().unwrap() * 1e3;
+        assert!(dx.hypot(dy) < 1.0, "{name}: {dx} {dy} mm");
+    }
+}

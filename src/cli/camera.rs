@@ -234,8 +234,9 @@ fn list(json: bool) -> anyhow::Result<()> {
 }
 
 fn info(d: &DeviceArgs, json: bool) -> anyhow::Result<()> {
+    let settings = d.settings()?;
     let mut cam = d.open()?;
-    let applied = cam.configure(&d.settings()?)?;
+    let applied = cam.configure(&settings)?;
     let features = cam.features();
     let info = cam.info();
     if json {
@@ -284,8 +285,9 @@ fn grab(a: GrabArgs) -> anyhow::Result<()> {
     if let Some(dir) = &a.out {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
+    let settings = a.device.settings()?;
     let mut cam = a.device.open()?;
-    let applied = cam.configure(&a.device.settings()?)?;
+    let applied = cam.configure(&settings)?;
     for w in &applied.warnings {
         tracing::warn!("camera: {w}");
     }
@@ -330,11 +332,14 @@ fn grab(a: GrabArgs) -> anyhow::Result<()> {
                         m.pixel_format,
                         p.bytes(),
                     )?;
-                    times.push_str(&format!(
-                        "{name},{:.3},{}\n",
-                        t.saturating_sub(first_last.map_or(t, |f| f.0)) as f64 / 1e3,
-                        m.exposure_us
-                    ));
+                    let t_us = t.saturating_sub(first_last.map_or(t, |f| f.0)) as f64 / 1e3;
+                    // The exposure when the camera says it (a file source may not know it).
+                    let exposure = if m.exposure_us.is_finite() && m.exposure_us > 0.0 {
+                        format!("{}", m.exposure_us)
+                    } else {
+                        String::new()
+                    };
+                    times.push_str(&format!("{name},{t_us:.3},{exposure}\n"));
                 }
                 if let Some(p) = &progress {
                     p.set_position(frames);
@@ -355,6 +360,15 @@ fn grab(a: GrabArgs) -> anyhow::Result<()> {
     }
     if let Some(dir) = &a.out {
         agvloc_camera::sequence::write_atomic(&dir.join("times.csv"), &times)?;
+        // What was written is a folder the image-sequence backend plays: checked, not hoped.
+        if frames > 0 {
+            agvloc_camera::sequence::ImageSequence::open(
+                dir,
+                &FileOptions::default(),
+                Arc::new(MonotonicClock),
+            )
+            .context("the grabbed folder does not read back")?;
+        }
     }
     let fps = match first_last {
         Some((f, l)) if frames > 1 && l > f => (frames - 1) as f64 / ((l - f) as f64 * 1e-9),

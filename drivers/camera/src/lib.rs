@@ -452,7 +452,8 @@ impl DeviceSpec {
             Ok(Self::V4l2(p.into()))
         } else if p.extension().is_some_and(|e| e == "mcap") {
             Ok(Self::Replay(p.into()))
-        } else if p.is_dir() {
+        } else if p.is_dir() || s.contains('/') {
+            // A path (no camera id or address has a slash): a folder of images.
             Ok(Self::Sequence(p.into()))
         } else {
             Ok(Self::Aravis(s.to_owned()))

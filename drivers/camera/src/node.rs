@@ -585,7 +585,7 @@ where
             0
         };
         let latency_ns = (self.config.latency_us * 1e3) as u64;
-        let device = m.device_ns.filter(|d| *d != 0);
+        let device = m.device_ns;
         let t_event_ns = if m.mid_exposure {
             match device {
                 Some(d) => self.mapper.map(d, m.host_rx_ns),

@@ -140,7 +140,7 @@ fn read_sidecar(dir: &Path, sidecar: &Path) -> Result<Vec<Entry>, CameraError> {
         if out.last().is_some_and(|e| e.t_ns >= t_ns) {
             return Err(at(format!("time {t_us} µs does not increase")));
         }
-        let exposure_us = match parts.get(2) {
+        let exposure_us = match parts.get(2).filter(|s| !s.is_empty()) {
             Some(s) => {
                 let v: f64 = s
                     .parse()
