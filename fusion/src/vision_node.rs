@@ -308,6 +308,16 @@ mod tests {
         img
     }
 
+    /// The camera 6 m in front of `target`, `y_m` to the side, facing it.
+    fn facing(target: &Target, y_m: f64) -> Pose {
+        Pose::looking(
+            Vector3::new(6.0, y_m, target.centre_m[2]),
+            std::f64::consts::PI,
+            0.0,
+            0.0,
+        )
+    }
+
     fn core() -> VisionCore {
         VisionCore::new(
             Camera::default(),
@@ -353,12 +363,7 @@ mod tests {
         let mut outs = Vec::new();
         // The camera 6 m in front of the target, moving 2 mm a frame; frames every 40 ms.
         for k in 0..4u64 {
-            let pose = Pose::looking(
-                Vector3::new(6.0, 0.002 * k as f64, target.centre_m[2]),
-                std::f64::consts::PI,
-                0.0,
-                0.0,
-            );
+            let pose = facing(&target, 0.002 * k as f64);
             let img = spots(&camera, &target, &pose);
             let image = Image::new(camera.width as usize, camera.height as usize, &img).unwrap();
             let t = 20 * ms + 40 * ms * k;
@@ -417,12 +422,7 @@ mod tests {
             c.platform(0, 0.0);
         }
         for k in 0..3u64 {
-            let pose = Pose::looking(
-                Vector3::new(6.0, 0.01 * k as f64, target.centre_m[2]),
-                std::f64::consts::PI,
-                0.0,
-                0.0,
-            );
+            let pose = facing(&target, 0.01 * k as f64);
             let img = spots(&camera, &target, &pose);
             // The window: the LEDs' bounding box with a margin.
             let px: Vec<Vector2<f64>> = target

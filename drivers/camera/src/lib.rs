@@ -85,6 +85,14 @@ pub enum CameraError {
     Bus(#[from] agvloc_bus::BusError),
 }
 
+/// An error about a file of the file backends.
+pub(crate) fn file_err(path: &std::path::Path, reason: impl Into<String>) -> CameraError {
+    CameraError::File {
+        path: path.to_owned(),
+        reason: reason.into(),
+    }
+}
+
 /// A camera found by [`list`].
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct DeviceInfo {

@@ -5,8 +5,8 @@
 
 use crate::sequence::Pacer;
 use crate::{
-    Applied, Camera, CameraError, DeviceInfo, FileOptions, FrameMeta, Grab, Loans, Pixels, Roi,
-    Settings,
+    file_err, Applied, Camera, CameraError, DeviceInfo, FileOptions, FrameMeta, Grab, Loans,
+    Pixels, Roi, Settings,
 };
 use agvloc_bus::clock::Clock;
 use agvloc_bus::payload::FrameHeader;
@@ -31,13 +31,6 @@ pub struct RecordedFrames {
     /// Offset added to the device times of a looped recording's later laps, ns.
     lap_ns: u64,
     last_t_ns: u64,
-}
-
-fn file_err(path: &Path, reason: impl Into<String>) -> CameraError {
-    CameraError::File {
-        path: path.to_owned(),
-        reason: reason.into(),
-    }
 }
 
 impl RecordedFrames {

@@ -8,8 +8,8 @@
 //! filter).
 
 use crate::{
-    Applied, Camera, CameraError, DeviceInfo, FileOptions, FrameMeta, Grab, Loans, Pixels, Roi,
-    Settings,
+    file_err, Applied, Camera, CameraError, DeviceInfo, FileOptions, FrameMeta, Grab, Loans,
+    Pixels, Roi, Settings,
 };
 use agvloc_bus::clock::Clock;
 use agvloc_bus::payload::{PIXEL_FORMAT_MONO16, PIXEL_FORMAT_MONO8};
@@ -105,13 +105,6 @@ fn is_image(p: &Path) -> bool {
     p.extension()
         .and_then(|e| e.to_str())
         .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "tif" | "tiff"))
-}
-
-fn file_err(path: &Path, reason: impl Into<String>) -> CameraError {
-    CameraError::File {
-        path: path.to_owned(),
-        reason: reason.into(),
-    }
 }
 
 /// Reads `times.csv`: `FILE,T_US[,EXPOSURE_US]` per line.
