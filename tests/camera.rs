@@ -55,11 +55,20 @@ fn in_namespace(dir: &Path, tag: &str, script: &str) -> String {
     if stderr.contains("unshare failed") || stderr.contains("Operation not permitted") {
         panic!("cannot make a private network namespace (needs root or user namespaces): {stderr}");
     }
-    assert!(
-        out.status.success(),
-        "the script failed ({}):\n{stderr}",
-        out.status
-    );
+    if !out.status.success() {
+        // What every process said, to tell why.
+        let mut logs = String::new();
+        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.extension().is_some_and(|x| x == "err" || x == "log") {
+                let text = std::fs::read_to_string(&p).unwrap_or_default();
+                let tail: Vec<&str> = text.lines().rev().take(10).collect();
+                let tail: Vec<&str> = tail.into_iter().rev().collect();
+                logs += &format!("--- {}\n{}\n", p.display(), tail.join("\n"));
+            }
+        }
+        panic!("the script failed ({}):\n{stderr}\n{logs}", out.status);
+    }
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
@@ -138,7 +147,7 @@ ready mock.json
 "$A" mock platform --link "$PWD/head" --json > head.json 2> head.err &
 ready head.json
 "$A" --domain "$D" platform --port "$PWD/head" monitor --publish > /dev/null 2> platform.err &
-"$A" --domain "$D" camera stream --device 127.0.0.1 --publish --json > stream.json 2> stream.err &
+"$A" --domain "$D" camera stream --device 127.0.0.1 --publish --timestamp-latch end --json > stream.json 2> stream.err &
 S=$!
 "$A" --domain "$D" vision --json > vision.json 2> vision.err &
 V=$!
@@ -204,7 +213,7 @@ ready mock.json
 "$A" mock platform --link "$PWD/head" --json > head.json 2> head.err &
 ready head.json
 "$A" --domain "$D" platform --port "$PWD/head" monitor --publish > /dev/null 2> platform.err &
-"$A" --domain "$D" camera stream --device 127.0.0.1 --publish --exposure-control --follow-window 800x600 --json > stream.json 2> stream.err &
+"$A" --domain "$D" camera stream --device 127.0.0.1 --publish --timestamp-latch end --exposure-control --follow-window 800x600 --json > stream.json 2> stream.err &
 S=$!
 "$A" --domain "$D" vision --json > vision.json 2> vision.err &
 V=$!
@@ -250,28 +259,29 @@ kill -INT "$V" "$S"; wait "$V" "$S"
 #[test]
 fn lost_packets_make_frames_incomplete_and_only_complete_ones_come_out() {
     let dir = scratch_dir("camera-loss");
-    // 1 packet in 2000 lost, about 2 of a frame's 3750: most frames are incomplete (Aravis's
-    // fake device does not resend).
+    // 1 packet in 2000 lost, about 2 of a full frame's 3750 packets of 1400 bytes: most frames
+    // are incomplete (Aravis's fake device does not resend), and five complete ones come
+    // before any incomplete one with a chance of 0.15⁵ ≈ 1e-4.
     in_namespace(
         &dir,
         "camloss",
         r#"
 "$A" mock camera --view 5,10 --lost-packets 0.0005 --json > mock.json 2> mock.err &
 ready mock.json
-"$A" camera grab --device 127.0.0.1 --count 3 --out "$PWD/grab" --json > grab.json
+"$A" camera grab --device 127.0.0.1 --packet-size 1400 --count 5 --out "$PWD/grab" --json > grab.json
 "$A" locate --image grab/frame-000001.png --json > locate1.json
-"$A" locate --image grab/frame-000003.png --json > locate3.json
+"$A" locate --image grab/frame-000005.png --json > locate5.json
 "#,
     );
     let grab = json_file(&dir, "grab.json");
-    assert_eq!(grab["frames"], 3, "{grab}");
+    assert_eq!(grab["frames"], 5, "{grab}");
     assert!(grab["incomplete"].as_u64().unwrap() >= 1, "{grab}");
     let times = std::fs::read_to_string(dir.join("grab/times.csv")).unwrap();
-    assert_eq!(times.lines().count(), 4, "{times}");
+    assert_eq!(times.lines().count(), 6, "{times}");
     // The frames handed out are whole: the target is found in them where the camera is.
     let mock = json_file(&dir, "mock.json");
     let truth = &mock["views"][0];
-    for name in ["locate1.json", "locate3.json"] {
+    for name in ["locate1.json", "locate5.json"] {
         let l = json_file(&dir, name);
         assert_eq!(l["matched"], 16, "{name}: {l}");
         let c = &l["camera_in_world"];

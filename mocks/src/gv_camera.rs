@@ -9,7 +9,7 @@
 //!   `ExposureTimeAbs` and `GainRaw` (the rendered signal above the dark level is scaled by
 //!   exposure ÷ reference exposure × 10^(gain/20), then clipped at 255: the renderer's peaks of
 //!   230 DN are at the reference exposure), `AcquisitionFrameRate`, `PixelFormat` (Mono8, or
-//!   Mono16 = Mono8 × 256).
+//!   Mono16 = Mono8 × 257, so that 255 is 65535).
 //! - **Packet loss**: the fake device's `gvsp-lost-ratio`.
 //! - Sensor noise: each view is rendered with sensor noise on every pixel for a few noise seeds
 //!   at the reference exposure, and the frames cycle through them.
@@ -214,7 +214,7 @@ unsafe extern "C" fn fill_pattern(
             }
         } else {
             for (d, s) in dst.chunks_exact_mut(2).zip(src_row) {
-                d.copy_from_slice(&(lut[usize::from(*s)] << 8).to_le_bytes());
+                d.copy_from_slice(&(lut[usize::from(*s)] * 257).to_le_bytes());
             }
         }
     }

@@ -80,6 +80,14 @@ pub struct DeviceArgs {
     fast: bool,
 }
 
+fn stall_seconds(s: &str) -> Result<f64, String> {
+    let v = super::args::positive_f64(s)?;
+    if v > 86_400.0 {
+        return Err(format!("{v} s is more than a day"));
+    }
+    Ok(v)
+}
+
 fn parse_latch(s: &str) -> Result<Latch, String> {
     match s {
         "start" => Ok(Latch::ExposureStart),
@@ -185,8 +193,8 @@ pub struct StreamArgs {
     /// The largest frame the bus takes, MiB (2560×2048 Mono16 is 10 MiB).
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=512))]
     max_frame_mib: u64,
-    /// No frame for this long: the camera is reopened, seconds.
-    #[arg(long, default_value_t = 2.0, value_parser = super::args::positive_f64)]
+    /// No frame for this long: the camera is reopened, seconds (at most a day).
+    #[arg(long, default_value_t = 2.0, value_parser = stall_seconds)]
     stall_s: f64,
     /// Stop after this many published frames.
     #[arg(long)]
@@ -315,8 +323,9 @@ fn grab(a: GrabArgs) -> anyhow::Result<()> {
             Grab::Frame(m, p) => {
                 frames += 1;
                 if let Some(l) = last_id {
-                    if m.frame_id > l + 1 && m.frame_id - l < 10_000 {
-                        gaps += m.frame_id - l - 1;
+                    let gap = m.frame_id.saturating_sub(l).saturating_sub(1);
+                    if gap < 10_000 {
+                        gaps += gap;
                     }
                 }
                 last_id = Some(m.frame_id);
@@ -325,12 +334,15 @@ fn grab(a: GrabArgs) -> anyhow::Result<()> {
                 shape = (m.roi.width, m.roi.height, m.pixel_format, m.exposure_us);
                 if let Some(dir) = &a.out {
                     let name = format!("frame-{frames:06}.png");
+                    // Mono10/12 are written at full 16-bit scale, as they are published.
+                    let (format, pixels) =
+                        agvloc_camera::published_pixels(m.pixel_format, p.bytes());
                     agvloc_camera::sequence::write_png(
                         &dir.join(&name),
                         m.roi.width,
                         m.roi.height,
-                        m.pixel_format,
-                        p.bytes(),
+                        format,
+                        &pixels,
                     )?;
                     let t_us = t.saturating_sub(first_last.map_or(t, |f| f.0)) as f64 / 1e3;
                     // The exposure when the camera says it (a file source may not know it).
@@ -488,11 +500,10 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
     let mut last_print = start;
     let mut printed = 0u64;
     let mut blob_view: Option<(usize, f64)> = None;
-    // A frame's blobs (u, v, peak) waiting for its pose, with the loop's turn they came in.
+    // A frame's blobs (u, v, peak) waiting for its pose, with the host time they came.
     type Seen = (u64, Vec<(f64, f64, f64)>, u64);
     let mut seen: std::collections::VecDeque<Seen> = std::collections::VecDeque::new();
     let mut posed = std::collections::BTreeSet::new();
-    let mut turn = 0u64;
     let done = |n: u64, now: u64| {
         a.count.is_some_and(|c| n >= c)
             || a.duration_s
@@ -513,10 +524,9 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
             Step::Published(_) | Step::Idle => {}
         }
         if let (Some(b), Some(p), Some(pub_)) = (&blobs, &poses, publisher.as_mut()) {
-            // The vision publishes a frame's blobs, then its pose if it got one: a frame's
-            // blobs wait here until its pose came, or until the next turn of the loop (by then
-            // a pose would have come).
-            turn += 1;
+            // The vision publishes a frame's blobs, then its pose if it got one, frame after
+            // frame: a frame's blobs wait here until its pose came, or a later frame's blobs
+            // did (so it had none), or half a second passed (the last frame before a pause).
             while let Some(m) = b.receive()? {
                 let n = (m.payload.count as usize).min(m.payload.blobs.len());
                 let list: Vec<(f64, f64, f64)> = m.payload.blobs[..n]
@@ -524,14 +534,16 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
                     .map(|b| (f64::from(b.u_px), f64::from(b.v_px), f64::from(b.peak)))
                     .collect();
                 blob_view = Some((n, list.iter().map(|b| b.2).fold(0.0, f64::max)));
-                seen.push_back((m.header.t_event_ns, list, turn));
+                seen.push_back((m.header.t_event_ns, list, now));
             }
             while let Some(pm) = p.receive()? {
                 posed.insert(pm.header.t_event_ns);
             }
-            while let Some((t, _, first_turn)) = seen.front() {
+            while let Some((t, _, seen_ns)) = seen.front() {
                 let has_pose = posed.contains(t);
-                if !(has_pose || *first_turn < turn) {
+                let decided =
+                    has_pose || seen.len() > 1 || now.saturating_sub(*seen_ns) > 500_000_000;
+                if !decided {
                     break;
                 }
                 if let Some((t, list, _)) = seen.pop_front() {

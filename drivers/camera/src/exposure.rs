@@ -121,6 +121,14 @@ impl ExposureController {
         }
     }
 
+    /// The pixels' full scale and dark level (the camera's format, known once it is open).
+    pub fn set_full_scale(&mut self, full_scale_dn: f64, dark_dn: f64) {
+        if full_scale_dn.is_finite() && full_scale_dn > 0.0 && dark_dn >= 0.0 {
+            self.config.full_scale_dn = full_scale_dn;
+            self.config.dark_dn = dark_dn;
+        }
+    }
+
     /// The settings.
     pub fn config(&self) -> &ExposureConfig {
         &self.config

@@ -542,10 +542,17 @@ impl Camera for AravisCamera {
             && self.camera.set_integer("OffsetX", i64::from(roi.x)).is_ok()
             && self.camera.set_integer("OffsetY", i64::from(roi.y)).is_ok();
         if !on_the_fly {
+            let (ox, oy, ow, oh) = self.camera.region().map_err(gerr(&id, "region"))?;
             self.stop_stream();
-            self.camera
+            if let Err(e) = self
+                .camera
                 .set_region(i(roi.x), i(roi.y), i(roi.width), i(roi.height))
-                .map_err(gerr(&id, "Width/Height/OffsetX/OffsetY"))?;
+            {
+                // Back to the window it had, streaming again; the refusal is the caller's.
+                let _ = self.camera.set_region(ox, oy, ow, oh);
+                self.start_stream(loans)?;
+                return Err(gerr(&id, "Width/Height/OffsetX/OffsetY")(e));
+            }
             self.start_stream(loans)?;
         }
         let (x, y, w, h) = self.camera.region().map_err(gerr(&id, "region"))?;

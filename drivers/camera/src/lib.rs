@@ -304,6 +304,16 @@ pub fn pixel_format_code(name: &str) -> Option<u32> {
     }
 }
 
+/// A frame's pixels as they are published: Mono10/12 widened to full-scale Mono16 (a copy),
+/// others as they are. Returns the published format and the pixels.
+pub fn published_pixels(format: u32, bytes: &[u8]) -> (u32, std::borrow::Cow<'_, [u8]>) {
+    match format {
+        PIXEL_FORMAT_MONO10 => (PIXEL_FORMAT_MONO16, node::widen(bytes, 6).into()),
+        PIXEL_FORMAT_MONO12 => (PIXEL_FORMAT_MONO16, node::widen(bytes, 4).into()),
+        f => (f, bytes.into()),
+    }
+}
+
 /// Bytes per pixel of a format agvloc reads.
 pub fn bytes_per_pixel(code: u32) -> Option<usize> {
     match code {

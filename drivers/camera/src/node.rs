@@ -229,7 +229,12 @@ where
     /// The blobs of the last frame the vision reported, waiting for its pose (or not).
     seq_gap_frames: u64,
     frames_since_open: u64,
-    failed_streams: u32,
+    /// Openings and streams that failed in a row (the backoff's count).
+    failures: u32,
+    /// When the camera was last opened, host ns.
+    opened_ns: u64,
+    /// Frames left during which the window is not moved after the device refused one.
+    window_pause: u32,
     /// Frames in a row in which the vision saw no LED.
     frames_without_leds: u64,
     /// The brightest pixel of a frame, sampled once a second, DN; and when.
@@ -290,7 +295,9 @@ where
             recent: VecDeque::new(),
             seq_gap_frames: 0,
             frames_since_open: 0,
-            failed_streams: 0,
+            failures: 0,
+            opened_ns: 0,
+            window_pause: 0,
             frames_without_leds: 0,
             start_exposure_us: None,
             peak: None,
@@ -347,15 +354,17 @@ where
         }
         tracing::warn!("camera: lost ({error}); reopening");
         self.counters.reopens += 1;
-        // A camera that opened but gave no frame keeps backing off; one that streamed starts
-        // again at once.
-        let (attempt, at_ns) = if self.frames_since_open == 0 {
-            self.failed_streams += 1;
-            let wait = backoff(self.failed_streams);
-            (self.failed_streams + 1, now_ns + wait.as_nanos() as u64)
-        } else {
-            self.failed_streams = 0;
+        // A camera that streamed for a while is reopened at once; one that failed soon after
+        // opening (or gave no frame) keeps backing off, counting with the failed openings.
+        let healthy = self.frames_since_open > 0
+            && now_ns.saturating_sub(self.opened_ns) as f64 >= self.config.stall_ms * 1e6;
+        let (attempt, at_ns) = if healthy {
+            self.failures = 0;
             (1, now_ns)
+        } else {
+            self.failures = self.failures.saturating_add(1);
+            let wait = backoff(self.failures);
+            (self.failures + 1, now_ns + wait.as_nanos() as u64)
         };
         self.state = State::Opening {
             attempt,
@@ -395,8 +404,16 @@ where
             w.device_set(applied.roi);
         }
         if let Some(e) = self.exposure.as_mut() {
+            // The band in the units the vision measures peaks in: Mono10/12 are widened to
+            // 16 bits before publishing.
+            e.set_full_scale(
+                full_scale(applied.pixel_format),
+                dark_dn(applied.pixel_format),
+            );
             e.device_set(applied.exposure_us);
-            self.start_exposure_us.get_or_insert(applied.exposure_us);
+            if applied.exposure_us > 0.0 {
+                self.start_exposure_us.get_or_insert(applied.exposure_us);
+            }
         }
         cam.start(publisher)?;
         self.applied = Some(applied);
@@ -432,10 +449,12 @@ where
                         self.last_frame_ns = now_ns;
                         self.last_frame_id = None;
                         self.frames_since_open = 0;
+                        self.opened_ns = now_ns;
                     }
                     Err(e) => {
                         self.counters.open_failures += 1;
-                        let wait = backoff(attempt);
+                        self.failures = self.failures.saturating_add(1);
+                        let wait = backoff(self.failures.max(attempt));
                         tracing::warn!("camera: cannot open ({e}); next try in {wait:?}");
                         self.state = State::Opening {
                             attempt: attempt + 1,
@@ -500,10 +519,6 @@ where
         self.last_frame_ns = now_ns;
         self.note_frame_id(meta.frame_id);
         let header = self.header(&meta);
-        let latency_ns = meta.host_rx_ns.saturating_sub(header.msg.t_event_ns);
-        if latency_ns as f64 > self.config.late_ms * 1e6 {
-            self.counters.late += 1;
-        }
         // The exposure controller needs each frame's brightest pixel (a frame so bright that
         // the vision finds no LED in it says so only through it); otherwise once a second.
         let frame_peak = if self.exposure.is_some()
@@ -517,25 +532,33 @@ where
         } else {
             None
         };
+        let mut zero_copy = false;
         let sent = match pixels {
             Pixels::Loaned(w) if header.pixel_format == meta.pixel_format => {
-                self.counters.zero_copy += 1;
+                zero_copy = true;
                 publisher.send_loan(w, header)
             }
             p => {
-                self.counters.copied += 1;
-                let bytes = p.bytes();
-                match meta.pixel_format {
-                    PIXEL_FORMAT_MONO10 => publisher.publish(header, &widen(bytes, 6)),
-                    PIXEL_FORMAT_MONO12 => publisher.publish(header, &widen(bytes, 4)),
-                    _ => publisher.publish(header, bytes),
-                }
+                let (_, bytes) = crate::published_pixels(meta.pixel_format, p.bytes());
+                publisher.publish(header, &bytes)
             }
         };
         self.device_dropped = cam.dropped();
         match sent {
             Ok(h) => {
                 self.counters.published += 1;
+                if zero_copy {
+                    self.counters.zero_copy += 1;
+                } else {
+                    self.counters.copied += 1;
+                }
+                // Published this long after the exposure (a sink that stamps no publish time:
+                // arrival).
+                let out_ns = h.msg.t_publish_ns.max(meta.host_rx_ns);
+                let latency_ns = out_ns.saturating_sub(h.msg.t_event_ns);
+                if latency_ns as f64 > self.config.late_ms * 1e6 {
+                    self.counters.late += 1;
+                }
                 self.recent
                     .push_back((h.msg.t_event_ns, meta.exposure_us, frame_peak));
                 while self.recent.len() > 64 {
@@ -680,6 +703,10 @@ where
             }
         }
         let centres: Vec<(f64, f64)> = blobs.iter().map(|b| (b.0, b.1)).collect();
+        if self.window_pause > 0 {
+            self.window_pause -= 1;
+            return Ok(());
+        }
         let (Some(w), Some(cam)) = (self.window.as_mut(), self.camera.as_mut()) else {
             return Ok(());
         };
@@ -688,8 +715,17 @@ where
                 Ok(set) => {
                     w.device_set(set);
                     self.config.settings.roi = Some(set);
+                    // A new window may restart the stream and the device's frame counter.
+                    self.last_frame_id = None;
                 }
-                Err(e) => tracing::warn!("camera: cannot set the sensor window {roi:?}: {e}"),
+                Err(CameraError::Unsupported(why)) => {
+                    tracing::warn!("camera: no sensor window ({why}): the full frame is read");
+                    self.window = None;
+                }
+                Err(e) => {
+                    tracing::warn!("camera: cannot set the sensor window {roi:?}: {e}; trying again in 25 frames");
+                    self.window_pause = 25;
+                }
             }
         }
         Ok(())
@@ -704,16 +740,39 @@ where
 }
 
 /// The brightest pixel of a frame.
-/// The brightest pixel of a frame and how many pixels are saturated.
+/// The bits of a format's values and how far they are shifted to 16 bits when published.
+fn bits(format: u32) -> (u32, u32) {
+    match format {
+        PIXEL_FORMAT_MONO10 => (10, 6),
+        PIXEL_FORMAT_MONO12 => (12, 4),
+        PIXEL_FORMAT_MONO16 => (16, 0),
+        _ => (8, 0),
+    }
+}
+
+/// Full scale of a format as published (Mono10/12 widened), DN.
+fn full_scale(format: u32) -> f64 {
+    let (b, shift) = bits(format);
+    f64::from(((1u32 << b) - 1) << shift)
+}
+
+/// The dark level (4 DN of 8 bits) in a format's published units.
+fn dark_dn(format: u32) -> f64 {
+    4.0 * (full_scale(format) + 1.0) / 256.0
+}
+
+/// The brightest pixel of a frame, in its published units, and how many pixels are saturated.
 fn peak_dn(bytes: &[u8], format: u32) -> (f64, u64) {
     if crate::bytes_per_pixel(format) == Some(2) {
+        let (b, shift) = bits(format);
+        let top = ((1u32 << b) - 1) as u16;
         let (mut max, mut sat) = (0u16, 0u64);
-        for b in bytes.chunks_exact(2) {
-            let v = u16::from_le_bytes([b[0], b[1]]);
+        for px in bytes.chunks_exact(2) {
+            let v = u16::from_le_bytes([px[0], px[1]]).min(top);
             max = max.max(v);
-            sat += u64::from(v == u16::MAX);
+            sat += u64::from(v == top);
         }
-        (f64::from(max), sat)
+        (f64::from(u32::from(max) << shift), sat)
     } else {
         let (mut max, mut sat) = (0u8, 0u64);
         for &v in bytes {
@@ -730,7 +789,7 @@ const BLOOMED_PIXELS: u64 = 20;
 const SEARCH_AFTER_FRAMES: u64 = 50;
 
 /// 10- or 12-bit values in 16-bit containers → full-scale 16-bit (shifted left by `shift`).
-fn widen(bytes: &[u8], shift: u32) -> Vec<u8> {
+pub(crate) fn widen(bytes: &[u8], shift: u32) -> Vec<u8> {
     bytes
         .chunks_exact(2)
         .flat_map(|b| (u16::from_le_bytes([b[0], b[1]]) << shift).to_le_bytes())
@@ -930,8 +989,10 @@ mod tests {
         let mut sink = Discard::default();
         let mut now = 0u64;
         let mut states = Vec::new();
+        let mut waits = 0;
         for _ in 0..400 {
             let step = n.step(now, &mut sink).unwrap();
+            waits += u32::from(matches!(step, Step::Wait(_)));
             states.push(n.state().clone());
             if step == Step::Ended {
                 break;
@@ -942,6 +1003,10 @@ mod tests {
         assert_eq!(n.state(), &State::Ended);
         assert_eq!(c.open_failures, 2);
         assert_eq!(c.reopens, 2, "after the failure and after the stall");
+        assert!(
+            waits >= 2,
+            "the failed openings were backed off: {waits} waits"
+        );
         assert_eq!(c.published, 4);
         assert!(states.iter().any(|s| matches!(s,
             State::Opening { attempt: 3, last_error: Some(e), .. } if e.contains("scripted"))));

@@ -159,7 +159,15 @@ impl Camera for RecordedFrames {
 
     fn next(&mut self, timeout: Duration, _loans: &mut dyn Loans) -> Result<Grab<'_>, CameraError> {
         if self.pending.is_none() {
-            self.pending = self.read_frame()?;
+            // A recording cut short (a power cut) or damaged ends there: what was read is
+            // what there is.
+            self.pending = match self.read_frame() {
+                Ok(p) => p,
+                Err(e) => {
+                    tracing::warn!("camera: {e}; the recording ends here");
+                    return Ok(Grab::End);
+                }
+            };
         }
         if self.pending.is_none() && self.looped && self.frames > 0 {
             self.reader =

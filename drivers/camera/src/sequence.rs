@@ -338,8 +338,17 @@ impl Camera for ImageSequence {
             return Ok(Grab::Timeout);
         }
         let host_rx_ns = self.pacer.now_ns();
-        let (w, h, format, pixels) = decode_grey(&e.path)?;
         self.next += 1;
+        // A file that does not decode is one bad frame, not a lost camera.
+        let (w, h, format, pixels) = match decode_grey(&e.path) {
+            Ok(f) => f,
+            Err(err) => {
+                return Ok(Grab::Incomplete {
+                    frame_id: self.next as u64,
+                    reason: err.to_string(),
+                })
+            }
+        };
         self.pixels = pixels;
         Ok(Grab::Frame(
             FrameMeta {

@@ -220,6 +220,11 @@ impl Camera for V4l2Camera {
         if let Some(e) = s.exposure_us {
             let set = self.set_exposure_us(e)?;
             a.check("exposure (µs)", Some(e), set, 0.05);
+        } else if let Ok(c) = self.device.control(CID_EXPOSURE_ABSOLUTE) {
+            if let v4l::control::Value::Integer(units) = c.value {
+                self.exposure_us = units as f64 * 100.0;
+                self.previous_us = self.exposure_us;
+            }
         }
         if let Some(g) = s.gain_db {
             let v = v4l::control::Control {

@@ -105,8 +105,14 @@ impl WindowController {
         self.current
     }
 
-    /// The device set `roi` (its own rounding).
+    /// The device set `roi` (its own rounding): the window in use from now on.
     pub fn device_set(&mut self, roi: Roi) {
+        if roi != self.current {
+            self.moves += 1;
+            if roi == self.config.full() {
+                self.openings += 1;
+            }
+        }
         self.current = roi;
     }
 
@@ -144,8 +150,6 @@ impl WindowController {
             self.misses = self.misses.saturating_add(1);
             let full = self.config.full();
             if self.misses >= self.config.lost_frames && self.current != full {
-                self.openings += 1;
-                self.moves += 1;
                 return Some(full);
             }
             return None;
@@ -162,8 +166,8 @@ impl WindowController {
         let r = self.current;
         let inside = x0 >= f64::from(r.x) + m
             && y0 >= f64::from(r.y) + m
-            && x1 <= f64::from(r.x + r.width) - m
-            && y1 <= f64::from(r.y + r.height) - m;
+            && x1 <= f64::from(r.x) + f64::from(r.width) - m
+            && y1 <= f64::from(r.y) + f64::from(r.height) - m;
         let full = self.current == self.config.full();
         let next = self.around(x0, y0, x1, y1);
         let area = |r: &Roi| u64::from(r.width) * u64::from(r.height);
@@ -172,7 +176,6 @@ impl WindowController {
         if (inside && !full && !oversized) || next == self.current {
             return None;
         }
-        self.moves += 1;
         Some(next)
     }
 }
@@ -227,7 +230,9 @@ mod tests {
         // Lost for three frames: the full sensor.
         assert_eq!(w.frame(&[], false), None);
         assert_eq!(w.frame(&leds(1300.0, 1000.0), false), None);
-        assert_eq!(w.frame(&[], false), Some(Roi::full(2560, 2048)));
+        let full = w.frame(&[], false).unwrap();
+        assert_eq!(full, Roi::full(2560, 2048));
+        w.device_set(full);
         assert_eq!(w.openings, 1);
     }
 
