@@ -1,5 +1,5 @@
 //! `agvloc render` and `agvloc locate` as a user runs them: a rendered frame located with the
-//! JSON contract of SPEC §5, an annotated PNG, and clear errors (non-zero exit, no panic) for
+//! JSON contract of docs/design.md §5, an annotated PNG, and clear errors (non-zero exit, no panic) for
 //! bad input.
 
 // A test may panic: that is how it fails.

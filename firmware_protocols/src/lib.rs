@@ -1,4 +1,4 @@
-//! Byte-level codecs of every wire protocol agvloc speaks (`PROTOCOLS.md`): the Pelco-D
+//! Byte-level codecs of every wire protocol agvloc speaks (`docs/protocols.md`): the Pelco-D
 //! rotating platform, the Xsens XBus IMU and agvloc's own PLC odometry telegram.
 //!
 //! Pure functions and small state machines: no I/O, no allocation on the decoding paths, no

@@ -1,4 +1,4 @@
-//! Pelco-D with the extended absolute-position commands (PROTOCOLS.md §1).
+//! Pelco-D with the extended absolute-position commands (docs/protocols.md §1).
 //!
 //! Frame: `FF addr cmd1 cmd2 data1 data2 cks`, `cks = (addr + cmd1 + cmd2 + data1 + data2) & 0xFF`.
 //! Replies: a 4-byte general acknowledge `FF addr alarm cks` (cks = the command's checksum +
@@ -411,7 +411,7 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
-    /// The byte vectors of PROTOCOLS.md §1.
+    /// The byte vectors of docs/protocols.md §1.
     #[test]
     fn golden_vectors_from_the_protocol_document() {
         assert_eq!(

@@ -1,4 +1,4 @@
-//! The agvloc odometry telegram, version 1 (PROTOCOLS.md §3): 64 bytes, big-endian S7 types,
+//! The agvloc odometry telegram, version 1 (docs/protocols.md §3): 64 bytes, big-endian S7 types,
 //! sent by the PLC every 100 ms as a UDP datagram or back-to-back over TCP.
 
 /// Telegram length in bytes.
@@ -63,7 +63,7 @@ pub struct Limits {
 }
 
 impl Default for Limits {
-    /// PROTOCOLS.md's defaults: 180°, 5 m/s.
+    /// docs/protocols.md §3's defaults: 180°, 5 m/s.
     fn default() -> Self {
         Self {
             max_steer_deg: 180.0,
@@ -319,7 +319,7 @@ mod tests {
         }
     }
 
-    /// Byte positions and the CRC convention of PROTOCOLS.md §3, checked against an
+    /// Byte positions and the CRC convention of docs/protocols.md §3, checked against an
     /// independent CRC-32 (zlib's, by the standard bitwise algorithm).
     #[test]
     fn layout_follows_the_protocol_document() {

@@ -1,4 +1,4 @@
-//! Xsens XBus framing and MTData2 (PROTOCOLS.md §2).
+//! Xsens XBus framing and MTData2 (docs/protocols.md §2).
 //!
 //! Frame: `FA FF MID LEN [EXTLEN(2)] DATA CS`; `LEN = 0xFF` announces a big-endian u16 length
 //! (255–2048). Checksum: the sum of every byte after the preamble, CS included, is 0 mod 256.
@@ -566,7 +566,7 @@ mod tests {
         (out, d.stats())
     }
 
-    /// The byte vectors of PROTOCOLS.md §2.
+    /// The byte vectors of docs/protocols.md §2.
     #[test]
     fn golden_vectors_from_the_protocol_document() {
         let mut out = [0u8; 64];

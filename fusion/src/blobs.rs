@@ -1,4 +1,4 @@
-//! LED blob detection (SPEC §3.1), with the paper's SimpleBlobDetector semantics as defaults:
+//! LED blob detection (docs/design.md §3.1), with the paper's SimpleBlobDetector semantics as defaults:
 //! thresholds 50..140 in steps of 15, detections closer than 4 px merged across thresholds, a
 //! blob must be seen at 2 thresholds at least, with 16..60 pixels at a threshold to count
 //! there. But the area is the pixel count above the threshold (OpenCV uses the contour's

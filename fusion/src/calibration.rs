@@ -1,4 +1,4 @@
-//! The three calibrations of SPEC §3.4–3.7, as least-squares solvers on measured data.
+//! The three calibrations of docs/design.md §3.4–3.7, as least-squares solvers on measured data.
 //!
 //! - [`place_target`]: the target's LEDs from the CMM frame into the world (laser tracker)
 //!   frame, by the rigid transform that maps the ball seats measured in both (Kabsch, with the
@@ -74,7 +74,7 @@ fn finite3(v: &Vector3<f64>, what: impl Fn() -> String) -> Result<(), Calibratio
     }
 }
 
-/// SPEC §3.4: the rigid transform CMM → world from ball seats measured in both frames
+/// docs/design.md §3.4: the rigid transform CMM → world from ball seats measured in both frames
 /// (`balls[i] = (cmm, world)`, m), by SVD (Kabsch), with the reflection guard. Refuses fewer
 /// than 3 balls, and balls that lie on a line (spread across the line under 1 mm).
 pub fn place_target(
@@ -153,7 +153,7 @@ pub struct RotationCentreFit {
     pub rms_m: f64,
 }
 
-/// SPEC §3.5 (Eq. 2–8): each station is the AGV standing still with the camera's poses
+/// docs/design.md §3.5 (Eq. 2–8): each station is the AGV standing still with the camera's poses
 /// (world → camera) of ≥ 2 views (two targets, or one target from two platform angles). All
 /// views of a station must put the rotation centre `Rᵀ(X − t)` at one world point: linear in
 /// `X`, solved by least squares over all stations.
@@ -346,7 +346,7 @@ impl ControlCentreFit {
     }
 }
 
-/// SPEC §3.6 (Eq. 9) and §3.7: from ≥ 3 stations (≥ 4 for [`ControlFit::Full`]), the
+/// docs/design.md §3.6 (Eq. 9) and §3.7: from ≥ 3 stations (≥ 4 for [`ControlFit::Full`]), the
 /// rotation centre's offset `(a, b)` on the AGV, the yaw offset (the circular mean of vision
 /// yaw − truth yaw where truth yaw was measured), and for `Full` the similarity about the
 /// target, by linear least squares on

@@ -1,4 +1,4 @@
-//! The pinhole camera with OpenCV's Brown–Conrady distortion `[k1, k2, p1, p2, k3]` (SPEC §3):
+//! The pinhole camera with OpenCV's Brown–Conrady distortion `[k1, k2, p1, p2, k3]` (docs/design.md §3):
 //! projection of camera-frame points to pixels, its Jacobians, and iterative undistortion.
 //! Camera frame as OpenCV's: x right, y down, z forward.
 
@@ -24,7 +24,7 @@ pub struct Camera {
 }
 
 impl Default for Camera {
-    /// SPEC §5's camera: 2560×2048, f = 3826 px (37° horizontal field), centred, no distortion.
+    /// docs/design.md §5's camera: 2560×2048, f = 3826 px (37° horizontal field), centred, no distortion.
     fn default() -> Self {
         Self {
             width: 2560,

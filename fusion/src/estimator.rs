@@ -1,4 +1,4 @@
-//! The estimator around the SR-CDKF (SPEC §3.11–3.12): odometry and IMU drive the prediction,
+//! The estimator around the SR-CDKF (docs/design.md §3.11–3.12): odometry and IMU drive the prediction,
 //! vision poses correct it at the time of their exposure, however late they arrive.
 //!
 //! Every input is an event with its own time. Events are kept in time order for a history of
@@ -65,7 +65,7 @@ pub struct EstimatorConfig {
     pub gate_chi2: f64,
     /// A vision fix younger than this keeps the state `tracking`, seconds.
     pub tracking_s: f64,
-    /// Without a vision fix for longer, the state is `lost`, seconds (SPEC: 5 s).
+    /// Without a vision fix for longer, the state is `lost`, seconds (docs/design.md §3.12: 5 s).
     pub lost_after_s: f64,
     /// A position standard deviation above this makes the state `lost`, m.
     pub lost_position_sd_m: f64,
@@ -108,7 +108,7 @@ impl Default for EstimatorConfig {
     }
 }
 
-/// Validity of the output (SPEC §3.12).
+/// Validity of the output (docs/design.md §3.12).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Validity {
     /// No vision fix yet.

@@ -1,4 +1,4 @@
-//! The vision input files of SPEC §5: `camera.toml` (intrinsics) and `target.toml` (LEDs in
+//! The vision input files of docs/design.md §5: `camera.toml` (intrinsics) and `target.toml` (LEDs in
 //! the world frame, millimetres). Every error names the file, the line where there is one, and
 //! what is wrong.
 
@@ -425,7 +425,7 @@ pub fn stations_csv(stations: &[ControlStation]) -> String {
     s
 }
 
-/// `calibration.toml`: what the calibrations of SPEC §3.5–3.7 found. Every key is optional;
+/// `calibration.toml`: what the calibrations of docs/design.md §3.5–3.7 found. Every key is optional;
 /// a missing one is neutral (the camera centre as rotation centre, no offsets, no correction).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct CalibrationFile {

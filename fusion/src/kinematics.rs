@@ -1,4 +1,4 @@
-//! Four-wheel-steering odometry (SPEC §3.14): the body twist (vx, vy, ω) at the control centre
+//! Four-wheel-steering odometry (docs/design.md §3.14): the body twist (vx, vy, ω) at the control centre
 //! from four steering angles and wheel speeds, by least squares over the eight rigid-body
 //! equations
 //!

@@ -1,4 +1,4 @@
-//! agvloc's mathematics (SPEC §3): plain functions and structs that take data and return data,
+//! agvloc's mathematics (docs/design.md §3): plain functions and structs that take data and return data,
 //! knowing nothing of devices, threads, time or the bus.
 #![forbid(unsafe_code)]
 

@@ -1,4 +1,4 @@
-//! The AGV's planar motion on its body twist (SPEC §3.10, §3.14): a four-wheel-steering
+//! The AGV's planar motion on its body twist (docs/design.md §3.10, §3.14): a four-wheel-steering
 //! vehicle moves forward (vx), sideways (vy) and turns (ω); the paper's `[v, w]` is `vy = 0`.
 
 use crate::kinematics::Twist;

@@ -1,4 +1,4 @@
-//! Where the camera's rotation centre sits on the AGV (SPEC §3.6–3.7): vision measures the
+//! Where the camera's rotation centre sits on the AGV (docs/design.md §3.6–3.7): vision measures the
 //! rotation centre's pose, the PLC wants the control centre's. Both share the AGV's yaw; the
 //! rotation centre is at `offset` in the AGV's body frame (x forward, y left) from the control
 //! centre, the (a, b) = (ρ cos θ_t, ρ sin θ_t) of the control-centre calibration.

@@ -1,4 +1,4 @@
-//! Camera pose from LED–pixel correspondences (SPEC §3.3): EPnP (Lepetit, Moreno-Noguer & Fua
+//! Camera pose from LED–pixel correspondences (docs/design.md §3.3): EPnP (Lepetit, Moreno-Noguer & Fua
 //! 2009) on undistorted points for a start, then Levenberg–Marquardt on the reprojection error
 //! in pixels (the maximum-likelihood pose under Gaussian centre noise), and the pose covariance
 //! `(JᵀJ)⁻¹σ²` with σ from the residuals.

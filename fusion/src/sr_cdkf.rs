@@ -2,7 +2,7 @@
 //! as the paper's §2.4.2 uses it (Eq. 17–25), generic over the sizes of state, noise and
 //! measurement, with angles wrapped in every sigma-point mean and residual.
 //!
-//! Reading of the paper, made precise (SPEC §3.10):
+//! Reading of the paper, made precise (docs/design.md §3.10):
 //! - Eq. 20d and 23d, `qr{S_c1 + S_c2}`, are the triangular factor of the two blocks side by
 //!   side, `qr{[S_c1 S_c2]}`, as in Nørgaard's derivation (a sum would not be a covariance
 //!   square root).

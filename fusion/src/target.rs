@@ -1,4 +1,4 @@
-//! The LED target: 16 non-coplanar infrared LEDs on a 560 × 320 mm board (SPEC §1), their
+//! The LED target: 16 non-coplanar infrared LEDs on a 560 × 320 mm board (docs/design.md §1), their
 //! positions in the world frame (from the target's CMM calibration placed by the laser
 //! tracker), and the in-plane layout the correspondence search works with.
 

@@ -1,4 +1,4 @@
-//! From an image to the camera's pose (SPEC §3.1–3.3, 3.7): blobs, correspondence with the
+//! From an image to the camera's pose (docs/design.md §3.1–3.3, 3.7): blobs, correspondence with the
 //! target's LEDs, PnP, and the rotation centre's pose in the world.
 //!
 //! Correspondence, in order:
@@ -504,7 +504,7 @@ pub fn correspond(
     })
 }
 
-/// Where the camera's rotation centre is and how the platform is mounted (SPEC §3.5–3.7):
+/// Where the camera's rotation centre is and how the platform is mounted (docs/design.md §3.5–3.7):
 /// until the calibration commands exist, an input with neutral defaults.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Calibration {

@@ -3,7 +3,7 @@
 //! out, each stamped with the frame's exposure time.
 //!
 //! - **Tracking.** After a fix, the next frame is searched only in windows around the LEDs
-//!   the last pose predicts (SPEC §3.1's ROI mode) and matched from that pose; when that does
+//!   the last pose predicts (docs/design.md §3.1's ROI mode) and matched from that pose; when that does
 //!   not verify, the whole frame is searched and matched from nothing.
 //! - **Platform angle at the exposure.** The platform reports at 10 Hz, the camera exposes at
 //!   25 Hz: the angle is interpolated between the readings around the exposure (wrapping at a

@@ -1,5 +1,5 @@
 //! VLPO, the paper's vision localization pre-optimisation (§2.4.1), in the well-posed form of
-//! SPEC §3.9: over a sliding window of the last k vision frames, find the poses `p_i` that
+//! docs/design.md §3.9: over a sliding window of the last k vision frames, find the poses `p_i` that
 //! minimise
 //!
 //! ```text

@@ -53,7 +53,7 @@ pub struct SensorModel {
     pub focal_rel_sd: f64,
     /// Principal point calibration residual σ, px; and the focal length in px to scale it.
     pub principal_point_sd_px: f64,
-    /// The camera's focal length, px (SPEC §5's camera.toml).
+    /// The camera's focal length, px (docs/design.md §5's camera.toml).
     pub focal_px: f64,
     /// The rotation centre's place on the AGV, as built against the drawings, σ per axis, m.
     pub mounting_sd_m: f64,

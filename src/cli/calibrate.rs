@@ -1,5 +1,5 @@
-//! `agvloc calibrate target|rotation-centre|control-centre`: the three calibrations of SPEC
-//! §3.4–3.7 from CSV measurements (header line with units) to TOML (docs/calibration.md).
+//! `agvloc calibrate target|rotation-centre|control-centre`: the three calibrations of
+//! docs/design.md §3.4–3.7 from CSV measurements (header line with units) to TOML (docs/calibration.md).
 
 use super::print_json;
 use agvloc_fusion::calibration::{

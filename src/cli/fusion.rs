@@ -1,5 +1,5 @@
 //! `agvloc fusion`: the fusion node. Subscribes `odometry/twist`, `imu/sample` and
-//! `vision/pose`, runs [`FusionCore`] (the estimator of SPEC §3.10–3.12) and publishes
+//! `vision/pose`, runs [`FusionCore`] (the estimator of docs/design.md §3.10–3.12) and publishes
 //! `fusion/pose` at a fixed rate of message time.
 //!
 //! Messages of the three topics are merged in the order they were published (their header's

@@ -247,7 +247,7 @@ fn num(v: f64) -> Value {
     }
 }
 
-/// The JSON contract of SPEC / the fusion issue (without `runtime_s`, which the caller adds).
+/// The JSON contract of docs/fusion.md (without `runtime_s`, which the caller adds).
 pub fn to_json(r: &Report) -> Value {
     let mut methods = serde_json::Map::new();
     for (name, m) in METHODS.iter().zip(&r.methods) {

@@ -21,7 +21,7 @@ use std::time::Instant;
 /// The camera and target files (built-in defaults when not given).
 #[derive(Debug, clap::Args)]
 pub struct Setup {
-    /// camera.toml (default: SPEC §5's 2560×2048, f = 3826 px camera).
+    /// camera.toml (default: docs/design.md §5's 2560×2048, f = 3826 px camera).
     #[arg(long)]
     camera: Option<PathBuf>,
     /// target.toml (default: the reference target T1 at the world origin facing +x).
@@ -198,7 +198,7 @@ fn camera_json(pose: &Pose) -> Value {
 /// How the vision covariance is computed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum CovarianceModel {
-    /// From the PnP Jacobian and the residuals, per frame (SPEC §3.3).
+    /// From the PnP Jacobian and the residuals, per frame (docs/design.md §3.3).
     Analytic,
     /// The paper's ellipse model, Eq. 10–11 (fitted to its hardware).
     Paper,
@@ -225,7 +225,7 @@ pub struct LocateArgs {
     /// Write a PNG with the blobs, their LED ids and the reprojected LEDs.
     #[arg(long)]
     annotate: Option<PathBuf>,
-    /// Print one JSON object (SPEC §5's contract).
+    /// Print one JSON object (docs/design.md §5's contract).
     #[arg(long)]
     json: bool,
 }

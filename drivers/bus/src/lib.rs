@@ -1,4 +1,4 @@
-//! agvloc's shared-memory bus: the topics and payloads of SPEC §2 over iceoryx2, typed
+//! agvloc's shared-memory bus: the topics and payloads of docs/design.md §2 over iceoryx2, typed
 //! publisher and subscriber handles, and the one host clock every message is stamped with.
 //!
 //! A [`Bus`] is one iceoryx2 node in one *domain* (an iceoryx2 prefix, so that test runs and a

@@ -1,4 +1,4 @@
-//! The payloads of every bus topic (SPEC §2): fixed-size `#[repr(C)]` structs that travel through
+//! The payloads of every bus topic (docs/design.md §2): fixed-size `#[repr(C)]` structs that travel through
 //! shared memory unchanged, with stable type names and units in every field name.
 //!
 //! Enumerations are carried as integers (`state: u32`), never as Rust enums: a payload is read
@@ -133,9 +133,9 @@ wire_struct! {
         pub plc_seq: u32,
         /// The PLC's millisecond timer.
         pub plc_time_ms: u32,
-        /// Drive mode (PROTOCOLS.md §3).
+        /// Drive mode (docs/protocols.md §3).
         pub mode: u16,
-        /// Status bits (PROTOCOLS.md §3).
+        /// Status bits (docs/protocols.md §3).
         pub status: u16,
     }
 }

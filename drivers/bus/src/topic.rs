@@ -1,4 +1,4 @@
-//! The topics of SPEC §2: each names its service, its payload type and its quality of service
+//! The topics of docs/design.md §2: each names its service, its payload type and its quality of service
 //! once, so that no node spells them twice.
 
 use crate::payload::*;
@@ -55,7 +55,7 @@ macro_rules! topics {
                 type Payload = $payload;
             }
         )*
-        /// Names of the fixed-size topics, in SPEC order (without `camera/frame`).
+        /// Names of the fixed-size topics, in the order of docs/design.md §2 (without `camera/frame`).
         pub const FIXED_TOPICS: &[&str] = &[$($name),*];
     };
 }

@@ -1,4 +1,4 @@
-//! The IMU (SPEC §1, PROTOCOLS.md §2): an Xsens device on XBus. [`XbusImu`] configures it
+//! The IMU (docs/design.md §1, docs/protocols.md §2): an Xsens device on XBus. [`XbusImu`] configures it
 //! (GoToConfig → ReqDID → SetOutputConfiguration → GoToMeasurement, each with retries), or
 //! listens passively to a device already measuring, and turns MTData2 into
 //! [`ImuSample`](agvloc_bus::payload::ImuSample)s stamped on the host clock.

@@ -1,4 +1,4 @@
-//! The rotating platform (SPEC §1, §3.13): a Pelco-D pan head that holds the camera on the LED
+//! The rotating platform (docs/design.md §1, §3.13): a Pelco-D pan head that holds the camera on the LED
 //! target. [`PanHead`] is the driver interface; [`PelcoHead`] drives a real head over any
 //! [`Link`]; [`servo::Servo`] decides where it should point.
 #![forbid(unsafe_code)]

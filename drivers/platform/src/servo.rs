@@ -1,4 +1,4 @@
-//! Servo tracking of the LED target (SPEC §3.13, the paper's Fig. 3–4): sweep to find the
+//! Servo tracking of the LED target (docs/design.md §3.13, the paper's Fig. 3–4): sweep to find the
 //! target; once found, keep its centre in the middle of the image, leading the AGV's own
 //! rotation; never command beyond the platform's soft limits.
 //!

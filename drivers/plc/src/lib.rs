@@ -1,4 +1,4 @@
-//! The PLC → PC odometry link (PROTOCOLS.md §3): receivers of the agvloc telegram over UDP or
+//! The PLC → PC odometry link (docs/protocols.md §3): receivers of the agvloc telegram over UDP or
 //! TCP, every check of the protocol, sequence tracking, and the body twist from the
 //! four-wheel-steering kinematics, published as `plc/wheels` and `odometry/twist`.
 #![forbid(unsafe_code)]
