@@ -170,6 +170,14 @@ fn platform_faults_are_counted_and_only_true_angles_are_published() {
     let reached = goto.next_json();
     assert!(goto.wait_success());
     assert_eq!(reached["reached_deg"], 123.45);
+    // The device's options after its subcommand work the same.
+    let mut back = Agvloc::spawn(
+        &d,
+        &["platform", "goto", "23.45", "--port", link_s, "--address", "1", "--json"],
+    );
+    let reached = back.next_json();
+    assert!(back.wait_success());
+    assert_eq!(reached["reached_deg"], 23.45);
     drop(mock);
 
     // A head whose replies go wrong: reply 2 corrupt, 4 after garbage, 6 cut short, 8 lost,

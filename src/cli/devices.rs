@@ -17,17 +17,21 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 /// Where a serial device is.
+///
+/// Its options are accepted after the device's subcommand as well as before it (`agvloc
+/// platform info --port P` and `agvloc platform --port P info`); one of `--port` and `--replay`
+/// is required, which is checked when the link is opened.
 #[derive(Debug, Clone, clap::Args)]
-#[group(required = true, multiple = false)]
+#[group(skip)]
 pub struct PortArgs {
     /// Serial port (a udev symlink such as /dev/agvloc-platform is best).
-    #[arg(long)]
+    #[arg(long, global = true)]
     port: Option<PathBuf>,
     /// Instead of a port, play back what the device sent in a recording (its raw/* channel).
-    #[arg(long)]
+    #[arg(long, global = true)]
     replay: Option<PathBuf>,
     /// Baud rate (8N1).
-    #[arg(long)]
+    #[arg(long, global = true)]
     baud: Option<u32>,
 }
 
@@ -40,12 +44,13 @@ impl PortArgs {
         tap: Option<&'a agvloc_bus::Bus<agvloc_bus::ipc::Service>>,
     ) -> anyhow::Result<Box<dyn Link + 'a>> {
         let link: Box<dyn Link> = match (&self.port, &self.replay) {
-            (_, Some(rec)) => Box::new(ReplayLink::open(rec, T::NAME)?),
+            (Some(_), Some(_)) => anyhow::bail!("give --port or --replay, not both"),
+            (None, Some(rec)) => Box::new(ReplayLink::open(rec, T::NAME)?),
             (Some(port), None) => Box::new(SerialLink::open(SerialConfig::new(
                 port,
                 self.baud.unwrap_or(default_baud),
             ))?),
-            (None, None) => anyhow::bail!("give --port or --replay"),
+            (None, None) => anyhow::bail!("give --port PORT (or --replay F.mcap)"),
         };
         let Some(bus) = tap else {
             return Ok(link);
@@ -77,19 +82,19 @@ pub struct PlatformArgs {
     #[command(flatten)]
     port: PortArgs,
     /// Pelco-D address of the head.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, global = true, default_value_t = 1)]
     address: u8,
     /// Lower soft limit, degrees: nothing below it is ever commanded.
-    #[arg(value_parser = super::args::angle_deg, long, default_value_t = 0.0)]
+    #[arg(value_parser = super::args::angle_deg, long, global = true, default_value_t = 0.0)]
     min_deg: f64,
     /// Upper soft limit, degrees.
-    #[arg(value_parser = super::args::angle_deg, long, default_value_t = 359.99)]
+    #[arg(value_parser = super::args::angle_deg, long, global = true, default_value_t = 359.99)]
     max_deg: f64,
     /// The head does not acknowledge commands (default: detect it).
-    #[arg(long)]
+    #[arg(long, global = true)]
     no_ack: bool,
     /// How long to wait for each reply, milliseconds.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, global = true, default_value_t = 100)]
     reply_timeout_ms: u64,
     /// Print one JSON object.
     #[arg(long, global = true)]
@@ -373,10 +378,10 @@ pub struct ImuArgs {
     #[command(flatten)]
     port: PortArgs,
     /// Do not configure: listen to a device that is already measuring.
-    #[arg(long)]
+    #[arg(long, global = true)]
     passive: bool,
     /// Output rate to configure, Hz.
-    #[arg(long, default_value_t = 60)]
+    #[arg(long, global = true, default_value_t = 60)]
     rate_hz: u16,
     /// Print one JSON object.
     #[arg(long, global = true)]
