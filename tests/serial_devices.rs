@@ -173,7 +173,16 @@ fn platform_faults_are_counted_and_only_true_angles_are_published() {
     // The device's options after its subcommand work the same.
     let mut back = Agvloc::spawn(
         &d,
-        &["platform", "goto", "23.45", "--port", link_s, "--address", "1", "--json"],
+        &[
+            "platform",
+            "goto",
+            "23.45",
+            "--port",
+            link_s,
+            "--address",
+            "1",
+            "--json",
+        ],
     );
     let reached = back.next_json();
     assert!(back.wait_success());
