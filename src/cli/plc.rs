@@ -7,7 +7,7 @@ use agvloc_bus::payload::{RawHeader, DIRECTION_RX};
 use agvloc_bus::topic::{OdometryTwistTopic, PlcWheelsTopic, RawPlcTopic};
 use agvloc_fusion::kinematics::{Geometry, OdometryConfig};
 use agvloc_mocks::replay::{RawReplay, PLC_LINK_TCP, PLC_LINK_UDP};
-use agvloc_plc::receiver::{Chunk, Framing, Listen, Receiver};
+use agvloc_plc::receiver::{AllowedSources, Chunk, Framing, Listen, Receiver};
 use agvloc_plc::{geometry, Accepted, PlcDecoder};
 use agvloc_protocols::plc_telegram::Limits;
 use serde_json::json;
@@ -27,6 +27,11 @@ pub struct MonitorArgs {
     /// Where to receive: udp://HOST:PORT (datagrams) or tcp://HOST:PORT (the PLC connects).
     #[arg(long, default_value = "udp://0.0.0.0:30100")]
     listen: Listen,
+    /// Take telegrams only from these addresses (the PLC's), comma-separated or repeated;
+    /// datagrams and connections from any other are refused and counted. Without it, any
+    /// sender is taken (with a warning when listening beyond loopback).
+    #[arg(long, value_delimiter = ',')]
+    allow_source: Vec<std::net::IpAddr>,
     /// Instead of listening, feed the raw/plc traffic of a recording through the checks.
     #[arg(long, conflicts_with = "listen")]
     replay: Option<PathBuf>,
@@ -81,10 +86,17 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
     };
     let mut receiver: Box<dyn Receiver> = match &a.replay {
         Some(path) => Box::new(ReplayReceiver::open(path)?),
-        None => a
-            .listen
-            .bind()
-            .map_err(|e| anyhow::anyhow!("cannot listen on {:?}: {e}", a.listen))?,
+        None => {
+            let (Listen::Udp(at) | Listen::Tcp(at)) = a.listen;
+            if a.allow_source.is_empty() && !at.ip().is_loopback() {
+                tracing::warn!(
+                    "listening on {at} for telegrams from any sender: give --allow-source with the PLC's address"
+                );
+            }
+            a.listen
+                .bind_allowing(AllowedSources(a.allow_source.clone()))
+                .map_err(|e| anyhow::anyhow!("cannot listen on {:?}: {e}", a.listen))?
+        }
     };
     {
         // Always on stderr (also with --json): a caller that bound port 0 learns the port.
@@ -201,6 +213,7 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
     if a.json {
         print_json(&json!({
             "telegrams": listed, "errors": errors, "connections": connections,
+            "refused_sources": receiver.refused_sources(),
             "clock_fault": decoder.clock_fault(),
         }))
     } else {

@@ -2,7 +2,7 @@
 //! else that yields received chunks (a replay of `raw/plc`).
 
 use std::io::Read;
-use std::net::{SocketAddr, TcpListener, TcpStream, UdpSocket};
+use std::net::{IpAddr, SocketAddr, TcpListener, TcpStream, UdpSocket};
 use std::time::{Duration, Instant};
 
 /// Bytes as they arrived.
@@ -45,6 +45,29 @@ pub trait Receiver: Send {
     fn connection_stats(&self) -> ConnectionStats {
         ConnectionStats::default()
     }
+    /// Datagrams or connections refused because they came from an address not allowed.
+    fn refused_sources(&self) -> u64 {
+        0
+    }
+}
+
+/// The addresses telegrams may come from: the PLC's. Empty: any address (a test, a bench).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct AllowedSources(pub Vec<IpAddr>);
+
+impl AllowedSources {
+    /// Whether a datagram or connection from `from` is taken.
+    pub fn allows(&self, from: &SocketAddr) -> bool {
+        self.0.is_empty() || self.0.contains(&from.ip())
+    }
+}
+
+/// Logs a refused source: the first, then every 100th.
+fn refused(count: &mut u64, from: &SocketAddr) {
+    *count += 1;
+    if *count == 1 || (*count).is_multiple_of(100) {
+        tracing::warn!(%from, refused = *count, "telegram source not allowed: refused");
+    }
 }
 
 /// `udp://HOST:PORT` or `tcp://HOST:PORT`.
@@ -74,11 +97,16 @@ impl std::str::FromStr for Listen {
 }
 
 impl Listen {
-    /// Binds the socket.
+    /// Binds the socket, taking telegrams from anyone.
     pub fn bind(self) -> std::io::Result<Box<dyn Receiver>> {
+        self.bind_allowing(AllowedSources::default())
+    }
+
+    /// Binds the socket, taking telegrams only from `allowed`.
+    pub fn bind_allowing(self, allowed: AllowedSources) -> std::io::Result<Box<dyn Receiver>> {
         Ok(match self {
-            Listen::Udp(a) => Box::new(UdpReceiver::bind(a)?),
-            Listen::Tcp(a) => Box::new(TcpReceiver::bind(a)?),
+            Listen::Udp(a) => Box::new(UdpReceiver::bind(a)?.allowing(allowed)),
+            Listen::Tcp(a) => Box::new(TcpReceiver::bind(a)?.allowing(allowed)),
         })
     }
 }
@@ -87,6 +115,8 @@ impl Listen {
 #[derive(Debug)]
 pub struct UdpReceiver {
     socket: UdpSocket,
+    allowed: AllowedSources,
+    refused: u64,
 }
 
 impl UdpReceiver {
@@ -94,7 +124,15 @@ impl UdpReceiver {
     pub fn bind(addr: SocketAddr) -> std::io::Result<Self> {
         Ok(Self {
             socket: UdpSocket::bind(addr)?,
+            allowed: AllowedSources::default(),
+            refused: 0,
         })
+    }
+
+    /// Takes datagrams only from `allowed`.
+    pub fn allowing(mut self, allowed: AllowedSources) -> Self {
+        self.allowed = allowed;
+        self
     }
 }
 
@@ -116,6 +154,10 @@ impl Receiver for UdpReceiver {
             .set_read_timeout(Some(timeout.max(Duration::from_millis(1))))?;
         let mut buf = [0u8; 2048];
         match self.socket.recv_from(&mut buf) {
+            Ok((_, from)) if !self.allowed.allows(&from) => {
+                refused(&mut self.refused, &from);
+                Ok(None)
+            }
             Ok((n, from)) => Ok(Some(Chunk {
                 bytes: buf[..n].to_vec(),
                 from: Some(from),
@@ -128,6 +170,9 @@ impl Receiver for UdpReceiver {
     fn local_addr(&self) -> Option<SocketAddr> {
         self.socket.local_addr().ok()
     }
+    fn refused_sources(&self) -> u64 {
+        self.refused
+    }
 }
 
 /// Counters of a stream receiver's connections.
@@ -139,6 +184,8 @@ pub struct ConnectionStats {
     pub superseded: u64,
     /// Connections closed after [`TcpReceiver::idle_timeout`] without a byte.
     pub idle_closed: u64,
+    /// Connections refused (closed at once) because they came from an address not allowed.
+    pub refused: u64,
 }
 
 /// Telegrams over TCP: the PLC connects (TSEND_C as active partner) and streams.
@@ -153,6 +200,7 @@ pub struct TcpReceiver {
     conn: Option<(TcpStream, SocketAddr, Instant)>,
     idle_timeout: Duration,
     stats: ConnectionStats,
+    allowed: AllowedSources,
 }
 
 /// The default idle timeout: a hundred PLC cycles. A silent connection never blocks the PLC
@@ -170,7 +218,15 @@ impl TcpReceiver {
             conn: None,
             idle_timeout: TCP_IDLE_TIMEOUT,
             stats: ConnectionStats::default(),
+            allowed: AllowedSources::default(),
         })
+    }
+
+    /// Accepts connections only from `allowed`: any other is closed at once, and never
+    /// replaces the PLC's connection.
+    pub fn allowing(mut self, allowed: AllowedSources) -> Self {
+        self.allowed = allowed;
+        self
     }
 
     /// Sets how long a connection may stay silent before it is closed.
@@ -188,6 +244,10 @@ impl TcpReceiver {
     fn accept_pending(&mut self) -> std::io::Result<()> {
         loop {
             match self.listener.accept() {
+                Ok((s, from)) if !self.allowed.allows(&from) => {
+                    drop(s);
+                    refused(&mut self.stats.refused, &from);
+                }
                 Ok((s, from)) => {
                     s.set_nonblocking(false)?;
                     keepalive(&s);
@@ -274,6 +334,9 @@ impl Receiver for TcpReceiver {
     fn connection_stats(&self) -> ConnectionStats {
         self.stats
     }
+    fn refused_sources(&self) -> u64 {
+        self.stats.refused
+    }
 }
 
 #[cfg(test)]
@@ -299,5 +362,54 @@ mod tests {
             .parse::<Listen>()
             .unwrap_err()
             .contains("IP address"));
+    }
+
+    /// Receives until a chunk comes or 200 polls pass.
+    fn first_chunk(r: &mut dyn Receiver) -> Option<Chunk> {
+        (0..200).find_map(|_| r.next(Duration::from_millis(10)).unwrap())
+    }
+
+    #[test]
+    fn telegrams_from_addresses_not_allowed_are_refused() {
+        let plc: IpAddr = "127.0.0.2".parse().unwrap();
+        let allowed = AllowedSources(vec![plc]);
+        // UDP: a datagram from 127.0.0.1 is refused, one from the PLC's address taken.
+        let mut r = Listen::Udp("127.0.0.1:0".parse().unwrap())
+            .bind_allowing(allowed.clone())
+            .unwrap();
+        let to = r.local_addr().unwrap();
+        let stranger = UdpSocket::bind("127.0.0.1:0").unwrap();
+        stranger.send_to(b"not the PLC", to).unwrap();
+        let the_plc = UdpSocket::bind("127.0.0.2:0").unwrap();
+        the_plc.send_to(b"the PLC", to).unwrap();
+        let c = first_chunk(r.as_mut()).unwrap();
+        assert_eq!(c.bytes, b"the PLC");
+        assert_eq!(c.from.unwrap().ip(), plc);
+        assert_eq!(r.refused_sources(), 1);
+
+        // TCP: the PLC's connection stays, a stranger's is closed and replaces nothing.
+        let mut r = Listen::Tcp("127.0.0.1:0".parse().unwrap())
+            .bind_allowing(allowed)
+            .unwrap();
+        let to = r.local_addr().unwrap();
+        let connect_from = |ip: &str| {
+            let s =
+                socket2::Socket::new(socket2::Domain::IPV4, socket2::Type::STREAM, None).unwrap();
+            let from: SocketAddr = format!("{ip}:0").parse().unwrap();
+            s.bind(&from.into()).unwrap();
+            s.connect(&to.into()).unwrap();
+            TcpStream::from(s)
+        };
+        let mut plc_conn = connect_from("127.0.0.2");
+        std::io::Write::write_all(&mut plc_conn, b"first").unwrap();
+        assert_eq!(first_chunk(r.as_mut()).unwrap().bytes, b"first");
+        let mut stranger = connect_from("127.0.0.1");
+        std::io::Write::write_all(&mut stranger, b"intruder").unwrap();
+        std::io::Write::write_all(&mut plc_conn, b"second").unwrap();
+        let c = first_chunk(r.as_mut()).unwrap();
+        assert_eq!(c.bytes, b"second");
+        assert_eq!(c.from.unwrap().ip(), plc);
+        let stats = r.connection_stats();
+        assert_eq!((stats.accepted, stats.refused, stats.superseded), (1, 1, 0));
     }
 }
