@@ -177,6 +177,12 @@ fn bad_arguments_are_refused_clearly() {
             &["--scenario", "paper-static", "--record", "/tmp/x.mcap"][..],
             "driving scenario",
         ),
+        // A simulated source does not publish into the production domain unless told.
+        (
+            &["--realtime", "--domain", "agvloc"][..],
+            "--into-production",
+        ),
+        (&["--into-production"][..], "--realtime"),
     ] {
         let out = sim(args);
         assert!(!out.status.success(), "{args:?}");

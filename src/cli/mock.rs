@@ -157,8 +157,9 @@ pub struct ImuArgs {
 /// Options of `agvloc mock plc`.
 #[derive(Debug, clap::Args)]
 pub struct PlcArgs {
-    /// Where agvloc listens: udp://HOST:PORT or tcp://HOST:PORT (loopback for tests).
-    #[arg(long, default_value = "udp://127.0.0.1:30100")]
+    /// Where agvloc listens: udp://HOST:PORT or tcp://HOST:PORT. The default is not the
+    /// production port (30100), so that a mock never feeds a running system by accident.
+    #[arg(long, default_value = "udp://127.0.0.1:30101")]
     to: Listen,
     /// Telegrams to send.
     #[arg(long, default_value_t = 100)]

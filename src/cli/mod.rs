@@ -47,12 +47,41 @@ pub struct Global {
         long,
         global = true,
         env = "AGVLOC_BUS_DOMAIN",
-        default_value = "agvloc"
+        default_value = PRODUCTION_DOMAIN
     )]
     pub domain: String,
     /// More log output on stderr (-v info, -vv debug); RUST_LOG overrides.
     #[arg(short, long, global = true, action = clap::ArgAction::Count)]
     pub verbose: u8,
+}
+
+/// The production bus domain: the default of every node.
+pub const PRODUCTION_DOMAIN: &str = "agvloc";
+/// The bus domain simulated sources publish into unless told otherwise.
+pub const SIMULATION_DOMAIN: &str = "agvloc-sim";
+
+/// Whether the bus domain was given (`--domain` or `AGVLOC_BUS_DOMAIN`) rather than defaulted.
+pub fn domain_given() -> bool {
+    std::env::var_os("AGVLOC_BUS_DOMAIN").is_some()
+        || std::env::args_os().any(|a| {
+            let a = a.to_string_lossy();
+            a == "--domain" || a.starts_with("--domain=")
+        })
+}
+
+/// The domain a simulated source publishes into: the simulation's by default; a given domain
+/// as given, except the production domain, which takes `into_production`.
+pub fn simulation_domain(global: &Global, into_production: bool) -> anyhow::Result<String> {
+    if !domain_given() {
+        return Ok(SIMULATION_DOMAIN.to_owned());
+    }
+    if global.domain == PRODUCTION_DOMAIN && !into_production {
+        anyhow::bail!(
+            "a simulated source would publish into the production bus domain `{PRODUCTION_DOMAIN}`, \
+             where a deployed system reads its devices; give --into-production if that is meant"
+        );
+    }
+    Ok(global.domain.clone())
 }
 
 static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);

@@ -89,9 +89,14 @@ pub struct SimArgs {
     #[arg(long)]
     json: bool,
     /// Publish the simulated devices and agvloc's fused pose on the bus at real-time pace,
-    /// as a live source for other nodes and the diagnostics.
+    /// as a live source for other nodes and the diagnostics. It publishes into the
+    /// simulation's bus domain `agvloc-sim` unless --domain names another.
     #[arg(long)]
     realtime: bool,
+    /// With --realtime: publish into the production bus domain (`agvloc`) although a
+    /// deployed system may be reading it. Without this, --domain agvloc is refused.
+    #[arg(long, requires = "realtime")]
+    into_production: bool,
 }
 
 impl SimArgs {
@@ -109,7 +114,12 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
         }
     }
     if a.realtime {
-        return super::simlive::realtime(global, a.scenario, a.seed, a.duration);
+        let domain = super::simulation_domain(global, a.into_production)?;
+        let global = super::Global {
+            domain,
+            verbose: global.verbose,
+        };
+        return super::simlive::realtime(&global, a.scenario, a.seed, a.duration);
     }
     let started = Instant::now();
     let bar = if a.json {
