@@ -24,6 +24,8 @@ enum Command {
     /// Look at the live bus: list topics, print messages, measure rates.
     #[command(subcommand)]
     Bus(cli::bus::BusCommand),
+    /// Every node's state, rates, counters and faults, from their `health` reports.
+    Status(cli::status::StatusArgs),
     /// Record bus topics (and the raw device traffic drivers publish) to an MCAP file.
     Record(cli::record::RecordArgs),
     /// Re-publish a recording on the bus, with its original headers and times.
@@ -75,6 +77,7 @@ impl Command {
         !matches!(
             self,
             Command::Inspect(_)
+                | Command::Status(_)
                 | Command::Render(_)
                 | Command::Camera(cli::camera::CameraCommand::List { .. })
                 | Command::Camera(cli::camera::CameraCommand::Info { .. })
@@ -112,6 +115,7 @@ fn main() -> ExitCode {
     }
     let result = match cli.command {
         Command::Bus(c) => cli::bus::run(&cli.global, c),
+        Command::Status(a) => cli::status::status(&cli.global, a),
         Command::Record(a) => cli::record::record(&cli.global, a),
         Command::Replay(a) => cli::record::replay(&cli.global, a),
         Command::Inspect(a) => cli::record::inspect(a),

@@ -32,6 +32,7 @@ pub mod sim;
 pub mod simlive;
 pub mod simplot;
 pub mod simrecord;
+pub mod status;
 pub mod vision;
 pub mod visionnode;
 

@@ -9,6 +9,7 @@
 
 pub mod clock;
 pub mod dynamic;
+pub mod health;
 pub mod payload;
 pub mod topic;
 pub mod wire;
