@@ -34,10 +34,13 @@ pub struct NodeStatus {
     pub last_error_code: u32,
 }
 
-/// The reports seen, per node: the last two.
+/// A report and when it was published, host ns.
+type Stamped = (u64, Health);
+
+/// The reports seen, per node: the one before the last, and the last.
 #[derive(Debug, Clone, Default)]
 pub struct HealthBoard {
-    nodes: BTreeMap<String, (Option<(u64, Health)>, (u64, Health))>,
+    nodes: BTreeMap<String, (Option<Stamped>, Stamped)>,
 }
 
 impl HealthBoard {
