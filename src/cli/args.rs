@@ -41,6 +41,29 @@ pub fn positive_f32(s: &str) -> Result<f32, String> {
     positive_f64(s).map(|v| v as f32)
 }
 
+/// Two numbers `A,B` (or separated by any of `seps`), for `flag` whose form is `form`.
+pub fn number_pair(s: &str, seps: &[char], flag: &str, form: &str) -> anyhow::Result<[f64; 2]> {
+    let bad = || anyhow::anyhow!("{flag} wants {form}, not `{s}`");
+    let v: Vec<f64> = s
+        .split(seps)
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| bad())?;
+    match v[..] {
+        [a, b] => Ok([a, b]),
+        _ => Err(bad()),
+    }
+}
+
+/// A finite number above zero and at most `max`: a duration with an upper bound.
+pub fn positive_at_most(s: &str, max: f64) -> Result<f64, String> {
+    let v = positive_f64(s)?;
+    if v > max {
+        return Err(format!("{v} is more than {max}"));
+    }
+    Ok(v)
+}
+
 /// An angle in degrees, −360 ..= 360.
 pub fn angle_deg(s: &str) -> Result<f64, String> {
     in_range(s, -360.0, 360.0)

@@ -81,11 +81,7 @@ pub struct DeviceArgs {
 }
 
 fn stall_seconds(s: &str) -> Result<f64, String> {
-    let v = super::args::positive_f64(s)?;
-    if v > 86_400.0 {
-        return Err(format!("{v} s is more than a day"));
-    }
-    Ok(v)
+    super::args::positive_at_most(s, 86_400.0)
 }
 
 fn parse_latch(s: &str) -> Result<Latch, String> {
@@ -410,13 +406,9 @@ fn grab(a: GrabArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn pair(s: &str, what: &str) -> anyhow::Result<(f64, f64)> {
-    let v: Vec<f64> = s
-        .split([',', 'x', 'X'])
-        .map(|p| p.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| anyhow::anyhow!("{what} `{s}`: two numbers"))?;
-    match v[..] {
+/// Two finite numbers above 0, `A,B` or `AxB`.
+fn pair(s: &str, what: &str, form: &str) -> anyhow::Result<(f64, f64)> {
+    match super::args::number_pair(s, &[',', 'x', 'X'], what, form)? {
         [a, b] if a.is_finite() && b.is_finite() && a > 0.0 && b > 0.0 => Ok((a, b)),
         _ => bail!("{what} `{s}`: two finite numbers above 0"),
     }
@@ -425,7 +417,7 @@ fn pair(s: &str, what: &str) -> anyhow::Result<(f64, f64)> {
 fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
     let settings = a.device.settings()?;
     let exposure = if a.exposure_control {
-        let (min_us, max_us) = pair(&a.exposure_limits_us, "--exposure-limits-us")?;
+        let (min_us, max_us) = pair(&a.exposure_limits_us, "--exposure-limits-us", "MIN,MAX")?;
         let cfg = ExposureConfig {
             min_us,
             max_us,
@@ -438,7 +430,7 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
     };
     let window = match &a.follow_window {
         Some(s) => {
-            let (w, h) = pair(s, "--follow-window")?;
+            let (w, h) = pair(s, "--follow-window", "WIDTHxHEIGHT")?;
             if w.fract() != 0.0 || h.fract() != 0.0 || w > 65_536.0 || h > 65_536.0 {
                 bail!("--follow-window `{s}`: WIDTHxHEIGHT in whole pixels");
             }

@@ -114,15 +114,7 @@ pub fn estimator_config(
 
 /// The two numbers of a `flag`'s value written as `form` ("A,B").
 fn pair(s: &str, flag: &str, form: &str) -> anyhow::Result<[f64; 2]> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|p| p.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| anyhow::anyhow!("{flag} wants {form}, not `{s}`"))?;
-    match v[..] {
-        [a, b] => Ok([a, b]),
-        _ => bail!("{flag} wants {form}, not `{s}`"),
-    }
+    super::args::number_pair(s, &[','], flag, form)
 }
 
 /// Parses "SHARE,TAU_S".

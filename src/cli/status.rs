@@ -19,11 +19,7 @@ pub struct StatusArgs {
 }
 
 fn listen_seconds(s: &str) -> Result<f64, String> {
-    let v = super::args::positive_f64(s)?;
-    if v > 60.0 {
-        return Err(format!("{v} s: at most 60"));
-    }
-    Ok(v)
+    super::args::positive_at_most(s, 60.0)
 }
 
 /// Runs `agvloc status`.

@@ -220,17 +220,19 @@ impl AravisCamera {
 
     /// A stream buffer: a wrapped loan if one is given, else Aravis's own memory.
     fn buffer(&mut self, loans: &mut dyn Loans) -> Buffer {
-        match loans.loan(self.payload) {
-            Some(mut loan) => {
-                let len = loan.len();
-                let ptr = loan.as_mut_ptr();
-                self.loans.insert(ptr as usize, loan);
-                // SAFETY: the loan's memory stays valid and unmoved while it is in `self.loans`,
-                // and the buffer is dropped (the stream stopped) before the loan is.
-                unsafe { Buffer::new_preallocated_borrowed(ptr, len) }
-            }
-            None => Buffer::new_allocate(self.payload),
-        }
+        self.loaned_buffer(loans)
+            .unwrap_or_else(|| Buffer::new_allocate(self.payload))
+    }
+
+    /// A stream buffer over a fresh loan, kept in `self.loans`; `None` when no loan is given.
+    fn loaned_buffer(&mut self, loans: &mut dyn Loans) -> Option<Buffer> {
+        let mut loan = loans.loan(self.payload)?;
+        let len = loan.len();
+        let ptr = loan.as_mut_ptr();
+        self.loans.insert(ptr as usize, loan);
+        // SAFETY: the loan's memory stays valid and unmoved while it is in `self.loans`, and
+        // the buffer is dropped (the stream stopped) before the loan is.
+        Some(unsafe { Buffer::new_preallocated_borrowed(ptr, len) })
     }
 
     fn start_stream(&mut self, loans: &mut dyn Loans) -> Result<(), CameraError> {
@@ -417,17 +419,7 @@ impl Camera for AravisCamera {
         if let Some(b) = self.held.take() {
             // Aravis's own buffer back in the queue, unless a loan can take its place again
             // (a loan refused once does not cost the zero copy for good).
-            match loans.loan(self.payload) {
-                Some(mut loan) => {
-                    drop(b);
-                    let len = loan.len();
-                    let ptr = loan.as_mut_ptr();
-                    self.loans.insert(ptr as usize, loan);
-                    // SAFETY: as in `buffer()`: the loan outlives the stream's use of it.
-                    stream.push_buffer(unsafe { Buffer::new_preallocated_borrowed(ptr, len) });
-                }
-                None => stream.push_buffer(b),
-            }
+            stream.push_buffer(self.loaned_buffer(loans).unwrap_or(b));
         }
         let Some(buffer) = stream.timeout_pop_buffer(timeout.as_micros() as u64) else {
             return Ok(Grab::Timeout);
