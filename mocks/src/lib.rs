@@ -15,7 +15,6 @@ pub mod platform;
 pub mod plc;
 pub mod pty;
 pub mod render;
-pub mod replay;
 pub mod sensors;
 pub mod serial_device;
 pub mod sim;

@@ -136,17 +136,29 @@ pub struct XbusImu<L: Link> {
     reconnects_seen: u64,
     device_id: Option<u32>,
     stats: ImuStats,
-}
-
-fn host_now_ns() -> u64 {
-    use agvloc_bus::clock::Clock;
-    agvloc_bus::clock::MonotonicClock.now_ns()
+    host: std::sync::Arc<dyn agvloc_bus::clock::Clock>,
 }
 
 impl<L: Link> XbusImu<L> {
-    /// A driver on `link`. Nothing is sent until [`Self::start`].
+    /// A driver on `link`, stamping what it receives on the host's monotonic clock. Nothing
+    /// is sent until [`Self::start`].
     pub fn new(link: L, settings: ImuSettings) -> Self {
+        Self::with_clock(
+            link,
+            settings,
+            std::sync::Arc::new(agvloc_bus::clock::MonotonicClock),
+        )
+    }
+
+    /// A driver on `link` that takes the reception time of what it reads from `host` (a replay
+    /// passes the recorded reception times). Nothing is sent until [`Self::start`].
+    pub fn with_clock(
+        link: L,
+        settings: ImuSettings,
+        host: std::sync::Arc<dyn agvloc_bus::clock::Clock>,
+    ) -> Self {
         Self {
+            host,
             link,
             settings,
             decoder: FrameDecoder::default(),
@@ -322,7 +334,7 @@ impl<L: Link> XbusImu<L> {
                 self.start()?;
             }
         }
-        let t_rx = host_now_ns();
+        let t_rx = self.host.now_ns();
         for &b in &buf[..n] {
             self.decoder.push(b);
         }

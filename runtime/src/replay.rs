@@ -2,11 +2,16 @@
 //! real drivers: a serial [`ReplayLink`], and the received chunks of `raw/plc` for the PLC
 //! receiver. Only what the device sent is replayed; what the driver writes goes nowhere.
 
+use agvloc_bus::clock::Clock;
 use agvloc_bus::payload::{RawHeader, DIRECTION_RX};
+use agvloc_bus::topic::{RawPlcTopic, SliceTopic};
 use agvloc_bus::wire::{Wire, WireField};
+use agvloc_plc::receiver::{Chunk, Framing, Receiver};
 use agvloc_record::{Reader, RecordError};
 use agvloc_serial::{Link, LinkError, LinkStats};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 /// `raw/plc` link tag: the chunk is one UDP datagram.
@@ -86,6 +91,19 @@ pub struct ReplayLink {
     pending: Vec<u8>,
     stats: LinkStats,
     ended: bool,
+    received_ns: Arc<AtomicU64>,
+}
+
+/// The reception time of the chunk a [`ReplayLink`] read last, as a clock: a driver given
+/// it stamps replayed bytes with the times they were received when recorded, so that a
+/// replay gives the recorded outputs bit for bit, at any speed.
+#[derive(Debug, Clone)]
+pub struct ReceptionClock(Arc<AtomicU64>);
+
+impl Clock for ReceptionClock {
+    fn now_ns(&self) -> u64 {
+        self.0.load(Ordering::Acquire)
+    }
 }
 
 impl ReplayLink {
@@ -96,7 +114,13 @@ impl ReplayLink {
             pending: Vec::new(),
             stats: LinkStats::default(),
             ended: false,
+            received_ns: Arc::new(AtomicU64::new(0)),
         })
+    }
+
+    /// The clock of the recorded reception times (see [`ReceptionClock`]).
+    pub fn reception_clock(&self) -> ReceptionClock {
+        ReceptionClock(self.received_ns.clone())
     }
 }
 
@@ -104,7 +128,10 @@ impl Link for ReplayLink {
     fn read(&mut self, buf: &mut [u8], _timeout: Duration) -> Result<usize, LinkError> {
         if self.pending.is_empty() {
             match self.replay.next_chunk() {
-                Some(Ok(c)) => self.pending = c.bytes,
+                Some(Ok(c)) => {
+                    self.received_ns.store(c.t_ns, Ordering::Release);
+                    self.pending = c.bytes;
+                }
                 Some(Err(e)) => {
                     return Err(LinkError::Disconnected {
                         path: self.replay.path.clone(),
@@ -139,5 +166,65 @@ impl Link for ReplayLink {
     }
     fn describe(&self) -> String {
         format!("{} ({})", self.replay.path.display(), self.replay.topic)
+    }
+}
+
+/// The received chunks of a recording's `raw/plc` as a PLC [`Receiver`], framed as they were
+/// recorded (datagrams, or a TCP stream), each with its recorded reception time.
+pub struct PlcReplay {
+    replay: RawReplay,
+    framing: Framing,
+    first: Option<RawChunk>,
+    ended: bool,
+}
+
+impl PlcReplay {
+    /// Opens the `raw/plc` channel of `path`.
+    pub fn open(path: &Path) -> Result<Self, RecordError> {
+        let mut replay = RawReplay::open(path, <RawPlcTopic as SliceTopic>::NAME)?;
+        let first = replay.next_chunk().transpose()?;
+        let framing = match first.as_ref().map(|c| c.link) {
+            Some(PLC_LINK_TCP) => Framing::Stream,
+            _ => Framing::Datagram,
+        };
+        Ok(Self {
+            ended: first.is_none(),
+            replay,
+            framing,
+            first,
+        })
+    }
+}
+
+impl Receiver for PlcReplay {
+    fn framing(&self) -> Framing {
+        self.framing
+    }
+    fn next(&mut self, _timeout: Duration) -> std::io::Result<Option<Chunk>> {
+        let next = match self.first.take() {
+            Some(c) => Some(c),
+            None => self
+                .replay
+                .next_chunk()
+                .transpose()
+                .map_err(|e| std::io::Error::other(e.to_string()))?,
+        };
+        match next {
+            Some(c) => Ok(Some(Chunk {
+                bytes: c.bytes,
+                from: None,
+                t_rx_ns: Some(c.t_ns),
+            })),
+            None => {
+                self.ended = true;
+                Ok(None)
+            }
+        }
+    }
+    fn local_addr(&self) -> Option<std::net::SocketAddr> {
+        None
+    }
+    fn ended(&self) -> bool {
+        self.ended
     }
 }
