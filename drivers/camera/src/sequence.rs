@@ -36,6 +36,17 @@ impl std::fmt::Debug for Pacer {
 }
 
 impl Pacer {
+    /// Whether a frame of sequence time `t_ns` is due already (never when `fast`, or before
+    /// the first frame).
+    pub fn is_due(&self, t_ns: u64) -> bool {
+        match self.start {
+            Some((t0, h0)) if !self.fast => {
+                h0.saturating_add(t_ns.saturating_sub(t0)) <= self.clock.now_ns()
+            }
+            _ => false,
+        }
+    }
+
     /// A pacer on `clock`; `fast`: never wait.
     pub fn new(clock: Arc<dyn Clock>, fast: bool) -> Self {
         Self {
@@ -159,6 +170,22 @@ fn read_sidecar(dir: &Path, sidecar: &Path) -> Result<Vec<Entry>, CameraError> {
 }
 
 impl ImageSequence {
+    /// The sequence time of entry `index` of the current lap (`index` may be one past the
+    /// end: the first of the next lap, or never for a sequence that does not loop).
+    fn time_of(&self, index: usize) -> u64 {
+        let (index, laps) = if index >= self.entries.len() {
+            if !self.looped {
+                return u64::MAX;
+            }
+            (0, self.laps + 1)
+        } else {
+            (index, self.laps)
+        };
+        let span = self.entries[self.entries.len() - 1].t_ns - self.entries[0].t_ns;
+        let lap_ns = laps.saturating_mul(span.saturating_add(self.period_ns));
+        self.entries[index].t_ns.saturating_add(lap_ns)
+    }
+
     /// The images of `dir`: with `times.csv`, at its times; otherwise in name order at
     /// `options.rate_hz`.
     pub fn open(
@@ -328,12 +355,22 @@ impl Camera for ImageSequence {
             self.next = 0;
             self.laps += 1;
         }
-        let span = self.entries[self.entries.len() - 1].t_ns - self.entries[0].t_ns;
-        let lap_ns = self
-            .laps
-            .saturating_mul(span.saturating_add(self.period_ns));
+        // A looped folder stands in for a live camera, which does not fall behind its own
+        // clock: when frames are taken slower than they are due, those whose successor is
+        // already due are dropped (a gap in the frame counter, as a camera's dropped frames),
+        // so that every frame's time stays true. A folder played once gives every frame.
+        while self.looped && self.pacer.is_due(self.time_of(self.next + 1)) {
+            self.next += 1;
+            if self.next >= self.entries.len() {
+                if !self.looped {
+                    return Ok(Grab::End);
+                }
+                self.next = 0;
+                self.laps += 1;
+            }
+        }
         let e = self.entries[self.next].clone();
-        let t_ns = e.t_ns.saturating_add(lap_ns);
+        let t_ns = self.time_of(self.next);
         if !self.pacer.wait(t_ns, timeout) {
             return Ok(Grab::Timeout);
         }
