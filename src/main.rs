@@ -51,6 +51,8 @@ enum Command {
     /// The field-bus gateway: the pose to the PLC over Modbus TCP (register map v1).
     #[command(subcommand)]
     Gateway(cli::gateway::GatewayCommand),
+    /// The whole system from agvloc.toml: every node, supervised (docs/deployment.md).
+    Run(cli::run::RunArgs),
     /// The fusion node: odometry, IMU and vision poses from the bus in, `fusion/pose` out.
     Fusion(cli::fusion::FusionArgs),
     /// The vision node: camera frames and platform angles from the bus in, `vision/blobs` and
@@ -126,6 +128,7 @@ fn main() -> ExitCode {
         Command::Mock(c) => cli::mock::run(c),
         Command::Sim(a) => cli::sim::sim(&cli.global, a),
         Command::Fusion(a) => cli::fusion::fusion(&cli.global, a),
+        Command::Run(a) => cli::run::run(&cli.global, a),
         Command::Gateway(c) => cli::gateway::run(&cli.global, c),
         Command::Vision(a) => cli::visionnode::vision_node(&cli.global, a),
         Command::Render(a) => cli::vision::render_cmd(a),

@@ -44,26 +44,34 @@ pub mod bridge {
         p
     }
 
-    /// Moves poses and health into `shared` and its commands onto the bus until `stop` says
-    /// so; `poll` is how long one round waits when nothing came.
-    pub fn run<S: ServiceKind>(
-        bus: &Bus<S>,
-        shared: &Arc<Shared>,
-        stop: &dyn Fn() -> bool,
-        poll: Duration,
-    ) -> Result<(), BusError> {
-        let poses = bus.subscriber::<FusionPoseTopic>()?;
-        let health = bus.subscriber::<HealthTopic>()?;
-        let mut commands = bus.publisher::<GatewayCommandTopic>()?;
-        while !stop() {
+    /// The bus ports of the gateway: poses and health in, commands out.
+    pub struct Bridge<S: ServiceKind> {
+        poses: agvloc_bus::Subscriber<S, FusionPoseTopic>,
+        health: agvloc_bus::Subscriber<S, HealthTopic>,
+        commands: agvloc_bus::Publisher<S, GatewayCommandTopic>,
+    }
+
+    impl<S: ServiceKind> Bridge<S> {
+        /// Opens the ports on `bus`.
+        pub fn new(bus: &Bus<S>) -> Result<Self, BusError> {
+            Ok(Self {
+                poses: bus.subscriber()?,
+                health: bus.subscriber()?,
+                commands: bus.publisher()?,
+            })
+        }
+
+        /// Moves what has arrived into `shared` and its commands onto the bus, once; `now_ns`
+        /// stamps the commands. Whether anything arrived.
+        pub fn pass(&mut self, shared: &Arc<Shared>, now_ns: u64) -> Result<bool, BusError> {
             let mut got = false;
-            while let Some(m) = poses.receive()? {
+            while let Some(m) = self.poses.receive()? {
                 got = true;
                 let mut s = shared.state.lock().unwrap_or_else(|p| p.into_inner());
                 s.pose = Some((m.payload, m.header.t_event_ns, Instant::now()));
                 s.poses_received += 1;
             }
-            while let Some(m) = health.receive()? {
+            while let Some(m) = self.health.receive()? {
                 got = true;
                 let mut s = shared.state.lock().unwrap_or_else(|p| p.into_inner());
                 s.health
@@ -74,8 +82,8 @@ pub mod bridge {
                 std::mem::take(&mut s.outbox)
             };
             for (c, seq) in outbox {
-                let published = commands.publish(bus.clock().now_ns(), &command_payload(&c, seq));
-                let delivered = published.is_ok() && commands.subscribers() > 0;
+                let published = self.commands.publish(now_ns, &command_payload(&c, seq));
+                let delivered = published.is_ok() && self.commands.subscribers() > 0;
                 let mut s = shared.state.lock().unwrap_or_else(|p| p.into_inner());
                 // Only the newest command's result: a newer one may have been written since.
                 if s.executed_sequence == Some(seq) {
@@ -91,7 +99,23 @@ pub mod bridge {
                 published?;
             }
             if !got {
-                commands.update_connections()?;
+                self.commands.update_connections()?;
+            }
+            Ok(got)
+        }
+    }
+
+    /// Moves poses and health into `shared` and its commands onto the bus until `stop` says
+    /// so; `poll` is how long one round waits when nothing came.
+    pub fn run<S: ServiceKind>(
+        bus: &Bus<S>,
+        shared: &Arc<Shared>,
+        stop: &dyn Fn() -> bool,
+        poll: Duration,
+    ) -> Result<(), BusError> {
+        let mut bridge = Bridge::new(bus)?;
+        while !stop() {
+            if !bridge.pass(shared, bus.clock().now_ns())? {
                 bus.wait(poll);
             }
         }

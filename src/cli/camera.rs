@@ -1,12 +1,13 @@
 //! `agvloc camera list | info | grab | stream`: the camera driver (`docs/camera.md`). The logic
 //! is in `agvloc_camera` (backends, the node); this parses options and prints.
 
-use super::{live_bus, print_json, stop_requested, Global, HealthReporter};
+use super::{live_bus, print_json, stop_requested, Global};
 use agvloc_bus::clock::{Clock, MonotonicClock};
-use agvloc_bus::topic::{CameraFrameTopic, VisionBlobsTopic, VisionPoseTopic};
 use agvloc_camera::exposure::ExposureConfig;
-use agvloc_camera::node::{CameraNode, Discard, FrameSink, Latch, NodeConfig, State, Step};
+use agvloc_camera::node::{Latch, NodeConfig};
 use agvloc_camera::{Camera, DeviceSpec, FileOptions, Grab, NoLoans, Roi, Settings, Trigger};
+use agvloc_runtime::nodes::camera::{CameraBusNode, Opener};
+use agvloc_runtime::{HealthReporter, Node, Step};
 use anyhow::{bail, Context};
 use serde_json::json;
 use std::path::PathBuf;
@@ -453,15 +454,14 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
         ..NodeConfig::default()
     };
     let device = a.device.clone();
-    let mut node = CameraNode::new(config, move || {
+    let open: Opener = Box::new(move || {
         device
             .open()
             .map_err(|e| agvloc_camera::CameraError::Device {
                 device: device.device.clone(),
                 reason: format!("{e:#}"),
             })
-    })
-    .map_err(anyhow::Error::msg)?;
+    });
     let clock = MonotonicClock;
     let start = clock.now_ns();
     let bus = if a.publish {
@@ -469,146 +469,71 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
     } else {
         None
     };
-    let mut publisher = match &bus {
-        Some(b) => Some(b.slice_publisher_loans::<CameraFrameTopic>(
-            (a.max_frame_mib << 20) as usize,
-            agvloc_camera_loans(),
-        )?),
-        None => None,
-    };
-    let blobs = bus
-        .as_ref()
-        .map(|b| b.subscriber::<VisionBlobsTopic>())
-        .transpose()?;
-    let poses = bus
-        .as_ref()
-        .map(|b| b.subscriber::<VisionPoseTopic>())
-        .transpose()?;
+    let mut node = CameraBusNode::new(
+        config,
+        open,
+        bus.as_ref(),
+        (a.max_frame_mib << 20) as usize,
+        a.count,
+    )?;
     let mut health = bus
         .as_ref()
         .map(|b| HealthReporter::new(b, "camera"))
         .transpose()?;
-    let mut discard = Discard::default();
     let mut last_print = start;
     let mut printed = 0u64;
-    let mut blob_view: Option<(usize, f64)> = None;
-    // A frame's blobs (u, v, peak) waiting for its pose, with the host time they came.
-    type Seen = (u64, Vec<(f64, f64, f64)>, u64);
-    let mut seen: std::collections::VecDeque<Seen> = std::collections::VecDeque::new();
-    let mut posed = std::collections::BTreeSet::new();
-    let done = |n: u64, now: u64| {
-        a.count.is_some_and(|c| n >= c)
-            || a.duration_s
-                .is_some_and(|d| now.saturating_sub(start) as f64 > d * 1e9)
-    };
     loop {
         let now = clock.now_ns();
-        if stop_requested() || done(node.counters().published, now) {
+        let timed_out = a
+            .duration_s
+            .is_some_and(|d| now.saturating_sub(start) as f64 > d * 1e9);
+        if stop_requested() || timed_out {
             break;
         }
-        let sink: &mut dyn FrameSink = match publisher.as_mut() {
-            Some(p) => p,
-            None => &mut discard,
-        };
-        match node.step(now, sink)? {
+        let step = node.step(now)?;
+        if let Some(h) = health.as_mut() {
+            h.tick(now, &node.counters())?;
+        }
+        match step {
             Step::Ended => break,
             Step::Wait(d) => std::thread::sleep(d),
-            Step::Published(_) | Step::Idle => {}
+            Step::Busy | Step::Idle => {}
         }
-        if let (Some(b), Some(p), Some(pub_)) = (&blobs, &poses, publisher.as_mut()) {
-            // The vision publishes a frame's blobs, then its pose if it got one, frame after
-            // frame: a frame's blobs wait here until its pose came, or a later frame's blobs
-            // did (so it had none), or half a second passed (the last frame before a pause).
-            while let Some(m) = b.receive()? {
-                let n = (m.payload.count as usize).min(m.payload.blobs.len());
-                let list: Vec<(f64, f64, f64)> = m.payload.blobs[..n]
-                    .iter()
-                    .map(|b| (f64::from(b.u_px), f64::from(b.v_px), f64::from(b.peak)))
-                    .collect();
-                blob_view = Some((n, list.iter().map(|b| b.2).fold(0.0, f64::max)));
-                seen.push_back((m.header.t_event_ns, list, now));
-            }
-            while let Some(pm) = p.receive()? {
-                posed.insert(pm.header.t_event_ns);
-            }
-            while let Some((t, _, seen_ns)) = seen.front() {
-                let has_pose = posed.contains(t);
-                let decided =
-                    has_pose || seen.len() > 1 || now.saturating_sub(*seen_ns) > 500_000_000;
-                if !decided {
-                    break;
-                }
-                if let Some((t, list, _)) = seen.pop_front() {
-                    node.on_vision(t, &list, has_pose, pub_)?;
-                    posed.retain(|p| *p > t);
-                }
-            }
-        }
-        let c = node.counters();
-        if let Some(h) = health.as_mut() {
-            h.tick(
-                now,
-                matches!(node.state(), State::Streaming),
-                c.frames,
-                c.published,
-                c.errors(),
-            )?;
-        }
+        let c = node.camera().counters();
         if !a.json && now.saturating_sub(last_print) >= 1_000_000_000 {
             let rate = (c.published - printed) as f64 / ((now - last_print) as f64 * 1e-9);
             printed = c.published;
             last_print = now;
-            let state = match node.state() {
-                State::Streaming => "streaming".to_owned(),
-                State::Opening {
-                    attempt,
-                    last_error,
-                    ..
-                } => format!(
-                    "reopening (attempt {attempt}{})",
-                    last_error
-                        .as_ref()
-                        .map_or(String::new(), |e| format!(": {e}"))
-                ),
-                State::Ended => "ended".to_owned(),
-            };
-            let blobs = blob_view.map_or("-".to_owned(), |(n, p)| format!("{n} (peak {p:.0})"));
+            let cam = node.camera();
+            let blobs = node
+                .blob_view()
+                .map_or("-".to_owned(), |(n, p)| format!("{n} (peak {p:.0})"));
             outln!(
-                "{state}: {rate:.1} fps, {} frames, {} incomplete, {} dropped, blobs {blobs}, frame peak {}, window {}, exposure {}",
+                "{}: {rate:.1} fps, {} frames, {} incomplete, {} dropped, blobs {blobs}, frame peak {}, window {}, exposure {}",
+                node.state_text(),
                 c.published,
                 c.incomplete,
                 c.dropped,
-                node.peak_dn().map_or("-".to_owned(), |p| format!("{p:.0}")),
-                node.window().map_or("full".to_owned(), |r| format!("{}×{}+{}+{}", r.width, r.height, r.x, r.y)),
-                node.exposure_us().map_or("as set".to_owned(), |e| format!("{e:.0} µs")),
+                cam.peak_dn().map_or("-".to_owned(), |p| format!("{p:.0}")),
+                cam.window().map_or("full".to_owned(), |r| format!("{}×{}+{}+{}", r.width, r.height, r.x, r.y)),
+                cam.exposure_us().map_or("as set".to_owned(), |e| format!("{e:.0} µs")),
             );
         }
     }
-    node.stop();
-    let c = node.counters();
+    node.finish(clock.now_ns())?;
+    let cam = node.camera();
+    let c = cam.counters();
     if a.json {
         let elapsed = clock.now_ns().saturating_sub(start) as f64 * 1e-9;
         print_json(&json!({
             "counters": c,
-            "state": node.state(),
-            "applied": node.applied(),
-            "window": node.window(),
-            "exposure_us": node.exposure_us(),
+            "state": cam.state(),
+            "applied": cam.applied(),
+            "window": cam.window(),
+            "exposure_us": cam.exposure_us(),
             "fps": if elapsed > 0.0 { c.published as f64 / elapsed } else { 0.0 },
-            "peak_dn": node.peak_dn(),
+            "peak_dn": cam.peak_dn(),
         }))?;
     }
     Ok(())
-}
-
-/// Loans the camera's publisher may hold: its stream buffers and one being sent.
-fn agvloc_camera_loans() -> usize {
-    #[cfg(feature = "aravis")]
-    {
-        agvloc_camera::gige::STREAM_BUFFERS + 2
-    }
-    #[cfg(not(feature = "aravis"))]
-    {
-        2
-    }
 }

@@ -2,18 +2,16 @@
 
 use super::{live_bus, print_json, stop_requested, Global};
 use agvloc_bus::clock::{Clock, MonotonicClock};
-use agvloc_bus::payload::{PlatformState, RawHeader, DIRECTION_RX, DIRECTION_TX};
-use agvloc_bus::topic::{
-    ImuSampleTopic, OdometryTwistTopic, PlatformStateTopic, RawImuTopic, RawPlatformTopic,
-    SliceTopic, VisionBlobsTopic,
-};
+use agvloc_bus::payload::RawHeader;
+use agvloc_bus::topic::{RawImuTopic, RawPlatformTopic, SliceTopic};
 use agvloc_imu::{ImuSettings, XbusImu};
-use agvloc_mocks::replay::ReplayLink;
-use agvloc_platform::servo::{Action, Servo, ServoConfig, Sighting};
 use agvloc_platform::{AckMode, HeadSettings, PanHead, PelcoHead};
-use agvloc_serial::{Direction, Link, SerialConfig, SerialLink, Tapped};
+use agvloc_runtime::nodes::serial::{ImuNode, OpenedLink, PlatformNode, SerialSource, Tracking};
+use agvloc_runtime::{HealthReporter, Node, Step};
+use agvloc_serial::Link;
 use serde_json::json;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Where a serial device is.
@@ -36,43 +34,28 @@ pub struct PortArgs {
 }
 
 impl PortArgs {
-    /// The link: the port, or the recording's `raw_topic`; with a bus, every chunk is also
-    /// published on `raw_topic` (for recording).
-    fn open<'a, T: SliceTopic<Header = RawHeader>>(
+    /// The source: the port, or the recording.
+    fn source(&self, default_baud: u32) -> anyhow::Result<SerialSource> {
+        match (&self.port, &self.replay) {
+            (Some(_), Some(_)) => anyhow::bail!("give --port or --replay, not both"),
+            (None, Some(rec)) => Ok(SerialSource::Replay(rec.clone())),
+            (Some(port), None) => Ok(SerialSource::Port(
+                port.clone(),
+                self.baud.unwrap_or(default_baud),
+            )),
+            (None, None) => anyhow::bail!("give --port PORT (or --replay F.mcap)"),
+        }
+    }
+
+    /// The link: the port, or the recording's `T`; with a bus, every chunk is also
+    /// published on `T` (for recording).
+    fn open<T: SliceTopic<Header = RawHeader>>(
         &self,
         default_baud: u32,
-        tap: Option<&'a agvloc_bus::Bus<agvloc_bus::ipc::Service>>,
-    ) -> anyhow::Result<Box<dyn Link + 'a>> {
-        let link: Box<dyn Link> = match (&self.port, &self.replay) {
-            (Some(_), Some(_)) => anyhow::bail!("give --port or --replay, not both"),
-            (None, Some(rec)) => Box::new(ReplayLink::open(rec, T::NAME)?),
-            (Some(port), None) => Box::new(SerialLink::open(SerialConfig::new(
-                port,
-                self.baud.unwrap_or(default_baud),
-            ))?),
-            (None, None) => anyhow::bail!("give --port PORT (or --replay F.mcap)"),
-        };
-        let Some(bus) = tap else {
-            return Ok(link);
-        };
-        let mut raw = bus.slice_publisher::<T>(T::DEFAULT_MAX_BYTES)?;
-        let clock = MonotonicClock;
-        Ok(Box::new(Tapped::new(link, move |dir, bytes: &[u8]| {
-            let header = RawHeader {
-                msg: agvloc_bus::payload::MsgHeader {
-                    t_event_ns: clock.now_ns(),
-                    ..Default::default()
-                },
-                direction: match dir {
-                    Direction::Received => DIRECTION_RX,
-                    Direction::Sent => DIRECTION_TX,
-                },
-                link: 0,
-            };
-            if let Err(e) = raw.publish(header, bytes) {
-                tracing::warn!(error = %e, "raw traffic not published");
-            }
-        })))
+        tap: Option<&agvloc_bus::Bus<agvloc_bus::ipc::Service>>,
+    ) -> anyhow::Result<OpenedLink> {
+        self.source(default_baud)?
+            .open::<T>(tap, Arc::new(MonotonicClock))
     }
 }
 
@@ -148,10 +131,13 @@ pub enum PlatformCommand {
     },
 }
 
-fn head<'a>(
+/// The head, the clock of its replies' reception, and whether it is a replay.
+type OpenedHead = (PelcoHead<Box<dyn Link>>, Arc<dyn Clock>, bool);
+
+fn head(
     a: &PlatformArgs,
-    tap: Option<&'a agvloc_bus::Bus<agvloc_bus::ipc::Service>>,
-) -> anyhow::Result<PelcoHead<Box<dyn Link + 'a>>> {
+    tap: Option<&agvloc_bus::Bus<agvloc_bus::ipc::Service>>,
+) -> anyhow::Result<OpenedHead> {
     anyhow::ensure!(
         a.min_deg.is_finite()
             && a.max_deg.is_finite()
@@ -170,10 +156,12 @@ fn head<'a>(
         limits_deg: (a.min_deg, a.max_deg),
         reply_timeout: Duration::from_millis(a.reply_timeout_ms.max(1)),
     };
-    Ok(PelcoHead::new(
-        a.port.open::<RawPlatformTopic>(9600, tap)?,
-        settings,
-    ))
+    let OpenedLink {
+        link,
+        clock,
+        replay,
+    } = a.port.open::<RawPlatformTopic>(9600, tap)?;
+    Ok((PelcoHead::new(link, settings), clock, replay))
 }
 
 /// Runs `agvloc platform …`.
@@ -184,7 +172,7 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
     } else {
         None
     };
-    let mut h = head(&a, bus.as_ref())?;
+    let (mut h, link_clock, replay) = head(&a, bus.as_ref())?;
     match a.command {
         PlatformCommand::Info => {
             let pan = h.pan_deg()?;
@@ -253,112 +241,55 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
             fx_px,
             cx_px,
         } => {
-            let mut publisher = bus
-                .as_ref()
-                .map(|b| b.publisher::<PlatformStateTopic>())
-                .transpose()?;
-            let tracking = match (&bus, track) {
-                (Some(b), true) => Some((
-                    b.subscriber::<VisionBlobsTopic>()?,
-                    b.subscriber::<OdometryTwistTopic>()?,
-                    b.subscriber::<agvloc_bus::topic::GatewayCommandTopic>()?,
-                )),
-                _ => None,
-            };
-            let mut servo = Servo::new(ServoConfig {
-                fx_px,
-                cx_px,
-                limits_deg: h.limits(),
-                ..Default::default()
-            });
-            let mut health = bus
-                .as_ref()
-                .map(|b| super::HealthReporter::new(b, "platform"))
-                .transpose()?;
-            let mut omega = 0.0;
-            let mut target = None::<f64>;
-            let clock = MonotonicClock;
             let mut readings = Vec::new();
-            let mut n = 0u64;
-            let mut last = None::<f64>;
-            while count.is_none_or(|c| n < c) && !stop_requested() {
-                let t = clock.now_ns();
-                let (pan, faults) = match h.pan_deg() {
-                    Ok(p) => (Some(p), 0),
-                    Err(e) => {
-                        tracing::warn!(error = %e, "no pan reading");
-                        (None, 1)
+            let mut show = |t_ns: u64, p: f64| -> anyhow::Result<()> {
+                if a.json {
+                    readings.push(json!({"t_ns": t_ns, "pan_deg": p}));
+                } else {
+                    outln!("{p:.2}°");
+                }
+                Ok(())
+            };
+            let h = if let Some(bus) = &bus {
+                // The platform node, showing what it publishes.
+                let tracking = track.then_some(Tracking { fx_px, cx_px });
+                let mut node = PlatformNode::new(bus, h, link_clock, replay, tracking, count)?;
+                let mut health = HealthReporter::new(bus, "platform")?;
+                while !stop_requested() {
+                    let step = node.step(bus.clock().now_ns())?;
+                    health.tick(bus.clock().now_ns(), &node.counters())?;
+                    if let Some(r) = node.latest() {
+                        show(r.t_ns, r.pan_deg)?;
                     }
-                };
-                if let Some((_, _, commands)) = tracking.as_ref() {
-                    // The PLC's "start target search" through the gateway (docs/gateway.md).
-                    while let Some(m) = commands.receive()? {
-                        if m.payload.command == agvloc_bus::payload::COMMAND_START_SEARCH {
-                            tracing::warn!(seq = m.payload.sequence, "gateway: target search");
-                            servo.search();
+                    match step {
+                        Step::Ended => break,
+                        Step::Wait(d) => std::thread::sleep(d),
+                        _ => {}
+                    }
+                }
+                node.finish(bus.clock().now_ns())?;
+                node.into_head()
+            } else {
+                let mut n = 0u64;
+                while count.is_none_or(|c| n < c) && !stop_requested() {
+                    match h.pan_deg() {
+                        Ok(p) => {
+                            show(link_clock.now_ns(), p)?;
+                            n += 1;
+                        }
+                        Err(e) => {
+                            if replay && !h.link().connected() {
+                                break;
+                            }
+                            tracing::warn!(error = %e, "no pan reading");
                         }
                     }
-                }
-                if let (Some(p), Some((blobs, twist, _))) = (pan, tracking.as_ref()) {
-                    // The newest frame's blobs, and the newest yaw rate.
-                    let mut sighting = None;
-                    while let Some(m) = blobs.receive()? {
-                        let k = (m.payload.count as usize).min(m.payload.blobs.len());
-                        let seen = &m.payload.blobs[..k];
-                        let sum: f64 = seen.iter().map(|b| f64::from(b.u_px)).sum();
-                        sighting = Some(Sighting {
-                            mean_u_px: sum / k.max(1) as f64,
-                            blobs: k,
-                        });
-                    }
-                    while let Some(m) = twist.receive()? {
-                        omega = m.payload.omega_radps;
-                    }
-                    match servo.update(t, p, sighting, omega) {
-                        Action::Goto(d) => {
-                            h.goto_deg(d)?;
-                            target = Some(d);
-                        }
-                        Action::Turn(speed) => {
-                            h.turn(speed)?;
-                            target = None;
-                        }
-                        Action::Hold => {}
+                    if !replay {
+                        std::thread::sleep(Duration::from_millis(100));
                     }
                 }
-                if let Some(hr) = health.as_mut() {
-                    let s = h.stats();
-                    hr.tick(
-                        t,
-                        h.link().connected(),
-                        s.positions,
-                        n,
-                        s.timeouts + s.invalid_replies + s.checksum_errors,
-                    )?;
-                }
-                if let (Some(p), Some(pub_)) = (pan, publisher.as_mut()) {
-                    let moving = last.is_some_and(|l| (l - p).abs() > 0.005);
-                    pub_.publish(
-                        t,
-                        &PlatformState {
-                            angle_deg: p,
-                            target_angle_deg: target.unwrap_or(p),
-                            moving: u32::from(moving),
-                            faults,
-                        },
-                    )?;
-                }
-                if let Some(p) = pan {
-                    last = Some(p);
-                    n += 1;
-                    if a.json {
-                        readings.push(json!({"t_ns": t, "pan_deg": p}));
-                    } else {
-                        outln!("{p:.2}°");
-                    }
-                }
-                std::thread::sleep(Duration::from_millis(100));
-            }
+                h
+            };
             let s = h.stats();
             if a.json {
                 return print_json(&json!({
@@ -419,7 +350,12 @@ pub fn imu(global: &Global, a: ImuArgs) -> anyhow::Result<()> {
     } else {
         None
     };
-    let mut imu = XbusImu::new(a.port.open::<RawImuTopic>(115_200, bus.as_ref())?, settings);
+    let OpenedLink {
+        link,
+        clock,
+        replay,
+    } = a.port.open::<RawImuTopic>(115_200, bus.as_ref())?;
+    let mut imu = XbusImu::with_clock(link, settings, clock);
     imu.start()?;
     match a.command {
         ImuCommand::Info => {
@@ -433,33 +369,10 @@ pub fn imu(global: &Global, a: ImuArgs) -> anyhow::Result<()> {
             );
         }
         ImuCommand::Stream { count, publish: _ } => {
-            let mut publisher = bus
-                .as_ref()
-                .map(|b| b.publisher::<ImuSampleTopic>())
-                .transpose()?;
-            let mut health = bus
-                .as_ref()
-                .map(|b| super::HealthReporter::new(b, "imu"))
-                .transpose()?;
-            let clock = MonotonicClock;
             let mut samples = Vec::new();
-            let mut batch = Vec::new();
             let mut n = 0u64;
-            'run: while count.is_none_or(|c| n < c) && !stop_requested() {
-                batch.clear();
-                imu.poll(Duration::from_millis(100), &mut batch)?;
-                if let Some(hr) = health.as_mut() {
-                    let s = imu.stats();
-                    let errors = s.checksum + s.gaps + s.duplicates + s.invalid;
-                    hr.tick(clock.now_ns(), imu.link().connected(), s.samples, n, errors)?;
-                }
-                if a.port.replay.is_some() && !imu.link().connected() && batch.is_empty() {
-                    break; // the end of the recording
-                }
-                for r in &batch {
-                    if let Some(p) = publisher.as_mut() {
-                        p.publish(r.t_event_ns, &r.to_payload())?;
-                    }
+            let mut show = |batch: &[agvloc_imu::ImuReading]| -> anyhow::Result<u64> {
+                for r in batch {
                     let j = json!({
                         "t_ns": r.t_event_ns, "counter": r.counter,
                         "roll_deg": r.euler_deg[0], "pitch_deg": r.euler_deg[1], "yaw_deg": r.euler_deg[2],
@@ -470,12 +383,37 @@ pub fn imu(global: &Global, a: ImuArgs) -> anyhow::Result<()> {
                     } else {
                         outln!("{j}");
                     }
-                    n += 1;
-                    if count.is_some_and(|c| n >= c) {
-                        break 'run;
+                }
+                Ok(batch.len() as u64)
+            };
+            let imu = if let Some(bus) = &bus {
+                // The IMU node, showing what it publishes.
+                let mut node = ImuNode::new(bus, imu, replay, count)?;
+                let mut health = HealthReporter::new(bus, "imu")?;
+                while !stop_requested() {
+                    let step = node.step(bus.clock().now_ns())?;
+                    health.tick(bus.clock().now_ns(), &node.counters())?;
+                    n += show(node.batch())?;
+                    if step == Step::Ended {
+                        break;
                     }
                 }
-            }
+                node.into_imu()
+            } else {
+                let mut batch = Vec::new();
+                while count.is_none_or(|c| n < c) && !stop_requested() {
+                    batch.clear();
+                    imu.poll(Duration::from_millis(100), &mut batch)?;
+                    if replay && !imu.link().connected() && batch.is_empty() {
+                        break; // the end of the recording
+                    }
+                    if let Some(c) = count {
+                        batch.truncate(usize::try_from(c - n).unwrap_or(usize::MAX));
+                    }
+                    n += show(&batch)?;
+                }
+                imu
+            };
             let s = imu.stats();
             let errors = json!({
                 "checksum": s.checksum, "resync": s.resync, "gaps": s.gaps,

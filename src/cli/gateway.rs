@@ -3,13 +3,14 @@
 
 use super::{live_bus, print_json, Global};
 use agvloc_gateway::map::{decode_pose_block, WordOrder, POSE_BLOCK_LEN};
-use agvloc_gateway::{GatewayConfig, Shared};
+use agvloc_gateway::GatewayConfig;
+use agvloc_runtime::nodes::gateway::GatewayNode;
+use agvloc_runtime::{HealthReporter, Node};
 use anyhow::Context;
 use serde_json::json;
 use std::io::Write;
 use std::net::{SocketAddr, TcpStream};
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::Duration;
 
 /// The field-bus gateway.
@@ -83,62 +84,33 @@ fn serve(global: &Global, a: ServeArgs) -> anyhow::Result<()> {
     if let Some(b) = a.bind {
         config.bind = b;
     }
-    let config = Arc::new(config);
-    let shared = Arc::new(Shared::default());
-    let runtime = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .context("cannot start the gateway's runtime")?;
-    let listener = runtime
-        .block_on(tokio::net::TcpListener::bind(config.bind))
-        .with_context(|| format!("cannot listen on {}", config.bind))?;
+    let bus = live_bus(global, "gateway")?;
+    let mut node = GatewayNode::new(&bus, config)?;
     // Always on stderr: a caller that bound port 0 learns the port.
-    eprintln!(
-        "serving Modbus TCP on {}",
-        listener.local_addr().map_or(config.bind, |a| a)
-    );
-    let bus_shared = shared.clone();
-    let domain = global.domain.clone();
-    let verbose = global.verbose;
-    let bridge = std::thread::spawn(move || -> anyhow::Result<()> {
-        let g = Global { domain, verbose };
-        let bus = live_bus(&g, "gateway")?;
-        agvloc_gateway::bridge::run(
-            &bus,
-            &bus_shared,
-            &super::stop_requested,
-            Duration::from_millis(1),
-        )?;
-        Ok(())
-    });
-    let stop = async {
-        while !super::stop_requested() {
-            tokio::time::sleep(Duration::from_millis(20)).await;
+    eprintln!("serving Modbus TCP on {}", node.local_addr());
+    let mut health = HealthReporter::new(&bus, "gateway")?;
+    let clock = bus.clock().clone();
+    let mut last_status = clock.now_ns();
+    let result = loop {
+        if super::stop_requested() {
+            break Ok(());
+        }
+        if let Err(e) = node.step(clock.now_ns()) {
+            break Err(e);
+        }
+        let now = clock.now_ns();
+        health.tick(now, &node.counters())?;
+        if a.json_status && now.saturating_sub(last_status) >= 1_000_000_000 {
+            last_status = now;
+            let j = json!({"stats": node.shared().stats.snapshot()});
+            if writeln!(std::io::stdout(), "{j}").is_err() {
+                break Ok(());
+            }
         }
     };
-    let status_shared = shared.clone();
-    let json_status = a.json_status;
-    let result = runtime.block_on(async move {
-        let status = tokio::spawn(async move {
-            loop {
-                tokio::time::sleep(Duration::from_secs(1)).await;
-                if json_status {
-                    let j = json!({"stats": status_shared.stats.snapshot()});
-                    if writeln!(std::io::stdout(), "{j}").is_err() {
-                        break;
-                    }
-                }
-            }
-        });
-        let r = agvloc_gateway::server::serve(listener, config, shared.clone(), stop).await;
-        status.abort();
-        r
-    });
-    let bridged = bridge
-        .join()
-        .map_err(|_| anyhow::anyhow!("the gateway's bus thread panicked"))?;
-    result.context("the Modbus server failed")?;
-    bridged
+    let finished = node.finish(clock.now_ns());
+    result?;
+    finished
 }
 
 fn read(a: ReadArgs) -> anyhow::Result<()> {

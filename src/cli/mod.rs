@@ -28,6 +28,7 @@ pub mod gateway;
 pub mod mock;
 pub mod plc;
 pub mod record;
+pub mod run;
 pub mod sim;
 pub mod simlive;
 pub mod simplot;
@@ -165,54 +166,4 @@ pub fn error_json(e: &anyhow::Error) -> serde_json::Value {
         "message": format!("{e:#}"),
         "causes": e.chain().map(|c| c.to_string()).collect::<Vec<_>>(),
     }})
-}
-
-/// Publishes a node's `health` once a second: `ok`, `degraded` once errors grow, `fault` when
-/// its device is away.
-pub struct HealthReporter {
-    publisher: agvloc_bus::Publisher<ipc::Service, agvloc_bus::topic::HealthTopic>,
-    record: agvloc_bus::payload::Health,
-    last_ns: Option<u64>,
-}
-
-impl HealthReporter {
-    /// A reporter for node `name` on `bus`.
-    pub fn new(bus: &Bus<ipc::Service>, name: &str) -> anyhow::Result<Self> {
-        Ok(Self {
-            publisher: bus.publisher()?,
-            record: agvloc_bus::payload::Health::named(name),
-            last_ns: None,
-        })
-    }
-
-    /// Reports the counters if a second has passed since the last report.
-    pub fn tick(
-        &mut self,
-        now_ns: u64,
-        connected: bool,
-        messages_in: u64,
-        messages_out: u64,
-        errors: u64,
-    ) -> anyhow::Result<()> {
-        if self
-            .last_ns
-            .is_some_and(|t| now_ns.saturating_sub(t) < 1_000_000_000)
-        {
-            return Ok(());
-        }
-        self.last_ns = Some(now_ns);
-        let r = &mut self.record;
-        r.status = if !connected {
-            agvloc_bus::payload::HEALTH_FAULT
-        } else if errors > r.errors {
-            agvloc_bus::payload::HEALTH_DEGRADED
-        } else {
-            agvloc_bus::payload::HEALTH_OK
-        };
-        r.messages_in = messages_in;
-        r.messages_out = messages_out;
-        r.errors = errors;
-        self.publisher.publish(now_ns, r)?;
-        Ok(())
-    }
 }

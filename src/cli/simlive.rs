@@ -4,8 +4,7 @@
 //! `imu/sample`, `plc/wheels`, `odometry/twist`, `vision/pose`, the fused `fusion/pose` at the
 //! IMU's rate, and `health`. (`camera/frame` and `vision/blobs` need the LED renderer.)
 
-use super::fusion::{pose_payload, twist_message, vision_message, vision_payload};
-use super::{live_bus, stop_requested, Global, HealthReporter};
+use super::{live_bus, stop_requested, Global};
 use agvloc_bus::payload::{ImuSample, PlatformState};
 use agvloc_bus::topic::{
     FusionPoseTopic, ImuSampleTopic, OdometryTwistTopic, PlatformStateTopic, PlcWheelsTopic,
@@ -17,6 +16,8 @@ use agvloc_mocks::calibration::{calibrated_agv, Method, Procedure};
 use agvloc_mocks::sensors::{Reading, SensorModel};
 use agvloc_mocks::sim::{arrival_ns, kinematic_recording, Pipelines, Scenario};
 use agvloc_protocols::plc_telegram::Telegram;
+use agvloc_runtime::convert::{pose_payload, twist_message, vision_message, vision_payload};
+use agvloc_runtime::{Counters, HealthReporter};
 use anyhow::bail;
 use std::time::Duration;
 
@@ -136,7 +137,16 @@ pub fn realtime(
             }
         }
         let s = core.stats();
-        health.tick(clock.now_ns(), true, s.messages, published, s.errors)?;
+        health.tick(
+            clock.now_ns(),
+            &Counters {
+                connected: true,
+                messages_in: s.messages,
+                messages_out: published,
+                errors: s.errors,
+                last_error_code: 0,
+            },
+        )?;
     }
     eprintln!("sim: done, {published} messages published");
     Ok(())

@@ -5,7 +5,6 @@
 //! estimator can be scored on the same data, and `agvloc replay` + `agvloc fusion` with the
 //! flags it prints give agvloc's row bit for bit (docs/recording.md).
 
-use super::fusion::{pose_payload, vision_payload};
 use agvloc_bus::payload::{ImuSample, MsgHeader, PlatformState};
 use agvloc_bus::wire::Wire;
 use agvloc_fusion::kinematics::{solve, OdometryConfig};
@@ -16,6 +15,7 @@ use agvloc_mocks::sim::{
     arrival_ns, kinematic_recording, merge_rank, twist_message, Pipelines, Scenario,
 };
 use agvloc_record::{bus_channel, Channel, Recorder, RecorderOptions, Schema};
+use agvloc_runtime::convert::{pose_payload, vision_payload};
 use anyhow::{bail, Context};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -146,7 +146,7 @@ pub fn record(
             }
             Reading::Vision { frame, pose, cov } => {
                 let p = vision_payload(&pose, &cov, 16, frame as u32);
-                let m = super::fusion::vision_message(t_event, &p);
+                let m = agvloc_runtime::convert::vision_message(t_event, &p);
                 (2, p.to_wire(), Some(m))
             }
             Reading::Platform(a) => {

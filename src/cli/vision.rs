@@ -23,10 +23,10 @@ use std::time::Instant;
 pub struct Setup {
     /// camera.toml (default: docs/design.md §5's 2560×2048, f = 3826 px camera).
     #[arg(long)]
-    camera: Option<PathBuf>,
+    pub camera: Option<PathBuf>,
     /// target.toml (default: the reference target T1 at the world origin facing +x).
     #[arg(long)]
-    target: Option<PathBuf>,
+    pub target: Option<PathBuf>,
 }
 
 impl Setup {

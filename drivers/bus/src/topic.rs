@@ -76,7 +76,11 @@ topics! {
     /// `fusion/pose`, ≥ 10 Hz (up to the IMU rate).
     FusionPoseTopic = "fusion/pose": FusionPose, qos(1, 128);
     /// `health`, 1 Hz per node: a late subscriber sees the last reports of several nodes.
-    HealthTopic = "health": Health, qos(16, 64);
+    HealthTopic = "health": Health, Qos {
+        // Every node reports, and the supervisor reports for each node that is down.
+        max_publishers: 32,
+        ..qos(16, 64)
+    };
     /// `gateway/command`: what the PLC asked for through the command block; rare.
     GatewayCommandTopic = "gateway/command": GatewayCommand, qos(0, 16);
 }

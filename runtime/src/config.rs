@@ -1,0 +1,990 @@
+//! `agvloc.toml`: the whole system on one AGV — its devices, camera, target, calibration,
+//! fusion, gateway, the bus domain and the restart policy (docs/deployment.md). A section
+//! present is a node started; every value, and every file a section names, is checked before
+//! anything starts, and an error names the file and the line.
+
+use crate::nodes::serial::SerialSource;
+use crate::supervisor::{Factory, RestartPolicy};
+use agvloc_camera::exposure::ExposureConfig;
+use agvloc_camera::node::{Latch, NodeConfig as CameraConfig};
+use agvloc_camera::{DeviceSpec, FileOptions, Roi, Settings, Trigger};
+use agvloc_fusion::camera::Camera;
+use agvloc_fusion::kinematics::Geometry;
+use agvloc_fusion::node::{NodeConfig as FusionConfig, NodeSettings, VisionCorrelation};
+use agvloc_fusion::target::Target;
+use agvloc_fusion::vision::{Calibration, VisionConfig};
+use agvloc_gateway::GatewayConfig;
+use agvloc_plc::receiver::{AllowedSources, Listen};
+use agvloc_protocols::plc_telegram::Limits;
+use serde::Deserialize;
+use std::net::IpAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// An error of the configuration: the file, the line when known, what is wrong.
+#[derive(Debug, thiserror::Error)]
+#[error("{path}:{line}: {message}")]
+pub struct ConfigError {
+    /// The file.
+    pub path: String,
+    /// 1-based line (1 when the whole file is meant).
+    pub line: usize,
+    /// What is wrong.
+    pub message: String,
+}
+
+/// The file as written.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunFile {
+    /// The bus domain (default `agvloc`, the production domain).
+    pub domain: Option<String>,
+    /// The restart policy of every node.
+    #[serde(default)]
+    pub supervision: RestartPolicy,
+    /// The rotating platform.
+    pub platform: Option<PlatformSection>,
+    /// The IMU.
+    pub imu: Option<ImuSection>,
+    /// The PLC's odometry telegrams.
+    pub plc: Option<PlcSection>,
+    /// The camera.
+    pub camera: Option<CameraSection>,
+    /// The vision.
+    pub vision: Option<VisionSection>,
+    /// The fusion.
+    pub fusion: Option<FusionSection>,
+    /// The gateway to the PLC (the keys of docs/gateway.md's gateway.toml).
+    pub gateway: Option<GatewayConfig>,
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// `[platform]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlatformSection {
+    /// Serial port (a udev symlink such as /dev/agvloc-platform).
+    pub port: PathBuf,
+    /// Baud rate.
+    #[serde(default = "PlatformSection::baud")]
+    pub baud: u32,
+    /// Pelco-D address.
+    #[serde(default = "PlatformSection::address")]
+    pub address: u8,
+    /// Soft limits, degrees.
+    #[serde(default = "PlatformSection::limits")]
+    pub limits_deg: [f64; 2],
+    /// Whether the head acknowledges commands: `auto`, `always`, `never`.
+    #[serde(default = "PlatformSection::ack")]
+    pub ack: String,
+    /// Reply timeout, ms.
+    #[serde(default = "PlatformSection::reply_timeout")]
+    pub reply_timeout_ms: u64,
+    /// Keep the target centred (servo tracking).
+    #[serde(default = "yes")]
+    pub track: bool,
+}
+
+impl PlatformSection {
+    fn baud() -> u32 {
+        9600
+    }
+    fn address() -> u8 {
+        1
+    }
+    fn limits() -> [f64; 2] {
+        [0.0, 359.99]
+    }
+    fn ack() -> String {
+        "auto".into()
+    }
+    fn reply_timeout() -> u64 {
+        100
+    }
+}
+
+/// `[imu]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImuSection {
+    /// Serial port.
+    pub port: PathBuf,
+    /// Baud rate.
+    #[serde(default = "ImuSection::baud")]
+    pub baud: u32,
+    /// Output rate to configure, Hz.
+    #[serde(default = "ImuSection::rate")]
+    pub rate_hz: u16,
+    /// Do not configure: listen to a device already measuring.
+    #[serde(default)]
+    pub passive: bool,
+}
+
+impl ImuSection {
+    fn baud() -> u32 {
+        115_200
+    }
+    fn rate() -> u16 {
+        60
+    }
+}
+
+/// `[plc]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlcSection {
+    /// udp://HOST:PORT or tcp://HOST:PORT.
+    pub listen: String,
+    /// The PLC's address(es): telegrams from any other are refused.
+    #[serde(default)]
+    pub allow_source: Vec<IpAddr>,
+    /// Wheel positions (agv.toml); needed for `odometry/twist`.
+    pub geometry: Option<PathBuf>,
+    /// Largest believable |steering angle|, degrees.
+    #[serde(default = "PlcSection::steer")]
+    pub max_steer_deg: f32,
+    /// Largest believable |wheel speed|, m/s.
+    #[serde(default = "PlcSection::speed")]
+    pub max_speed_mps: f32,
+}
+
+impl PlcSection {
+    fn steer() -> f32 {
+        180.0
+    }
+    fn speed() -> f32 {
+        5.0
+    }
+}
+
+/// `[camera]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSection {
+    /// A GenICam id or address, a V4L2 node, a folder of images, a recording.
+    pub device: String,
+    /// Mono8, Mono10, Mono12 or Mono16.
+    pub pixel_format: Option<String>,
+    /// Exposure time, µs.
+    pub exposure_us: Option<f64>,
+    /// Analogue gain, dB.
+    pub gain_db: Option<f64>,
+    /// Frame rate, Hz.
+    pub frame_rate_hz: Option<f64>,
+    /// free-run, line1 or software.
+    pub trigger: Option<String>,
+    /// Sensor window [X, Y, WIDTH, HEIGHT], pixels.
+    pub window: Option<[u32; 4]>,
+    /// GigE Vision packet size, bytes.
+    pub packet_size: Option<u32>,
+    /// GigE Vision socket buffer, bytes.
+    pub socket_buffer_bytes: Option<u32>,
+    /// Image folders without times.csv: their rate, Hz.
+    pub rate_hz: Option<f64>,
+    /// Folders and recordings: start again at the end.
+    #[serde(default, rename = "loop")]
+    pub looped: bool,
+    /// Keep the LEDs' peak below saturation.
+    #[serde(default)]
+    pub exposure_control: bool,
+    /// The exposure controller's limits, µs.
+    #[serde(default = "CameraSection::limits")]
+    pub exposure_limits_us: [f64; 2],
+    /// A sensor window [WIDTH, HEIGHT] that follows the target.
+    pub follow_window: Option<[u32; 2]>,
+    /// End of exposure to first packet, µs.
+    #[serde(default)]
+    pub latency_us: f64,
+    /// `start` or `end` of the exposure.
+    #[serde(default = "CameraSection::latch")]
+    pub timestamp_latch: String,
+    /// No frame for this long: reopen, s.
+    #[serde(default = "CameraSection::stall")]
+    pub stall_s: f64,
+    /// The largest frame, MiB.
+    #[serde(default = "CameraSection::mib")]
+    pub max_frame_mib: u64,
+}
+
+impl CameraSection {
+    fn limits() -> [f64; 2] {
+        [20.0, 20_000.0]
+    }
+    fn latch() -> String {
+        "start".into()
+    }
+    fn stall() -> f64 {
+        2.0
+    }
+    fn mib() -> u64 {
+        10
+    }
+}
+
+/// `[vision]`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VisionSection {
+    /// camera.toml (intrinsics; default the reference camera).
+    pub camera: Option<PathBuf>,
+    /// target.toml (default the reference target T1).
+    pub target: Option<PathBuf>,
+    /// calibration.toml (default neutral).
+    pub calibration: Option<PathBuf>,
+    /// The platform's angle step, degrees.
+    #[serde(default = "VisionSection::step")]
+    pub platform_step_deg: f64,
+}
+
+impl VisionSection {
+    fn step() -> f64 {
+        0.01
+    }
+}
+
+/// `[fusion]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FusionSection {
+    /// Output rate, Hz.
+    #[serde(default = "FusionSection::rate")]
+    pub rate_hz: f64,
+    /// The rotation centre forward and left of the control centre, mm.
+    pub rotation_centre_mm: Option<[f64; 2]>,
+    /// Or calibration.toml with `rotation_centre_body_mm`.
+    pub calibration: Option<PathBuf>,
+    /// Mount vibration, position σ mm.
+    #[serde(default)]
+    pub vision_vibration_mm: f64,
+    /// Mount vibration, yaw σ degrees.
+    #[serde(default)]
+    pub vision_vibration_deg: f64,
+    /// [SHARE, TAU_S] of vision's correlated error.
+    #[serde(default)]
+    pub vision_correlation: [f64; 2],
+    /// [POS_MM, YAW_DEG] per √s.
+    pub process_noise: Option<[f64; 2]>,
+    /// Tyre scale error range, %.
+    #[serde(default = "FusionSection::tyre")]
+    pub tyre_scale_range_pct: f64,
+}
+
+impl Default for FusionSection {
+    fn default() -> Self {
+        Self {
+            rate_hz: Self::rate(),
+            rotation_centre_mm: None,
+            calibration: None,
+            vision_vibration_mm: 0.0,
+            vision_vibration_deg: 0.0,
+            vision_correlation: [0.0, 0.0],
+            process_noise: None,
+            tyre_scale_range_pct: Self::tyre(),
+        }
+    }
+}
+
+impl FusionSection {
+    fn rate() -> f64 {
+        10.0
+    }
+    fn tyre() -> f64 {
+        3.0
+    }
+}
+
+/// A key's problem: which key of the section, and what.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct KeyError {
+    /// The key (its line is looked up in the file).
+    pub key: &'static str,
+    /// What is wrong.
+    pub message: String,
+}
+
+fn key_err(key: &'static str, message: impl Into<String>) -> KeyError {
+    KeyError {
+        key,
+        message: message.into(),
+    }
+}
+
+fn within(key: &'static str, v: f64, lo: f64, hi: f64) -> Result<f64, KeyError> {
+    if v.is_finite() && (lo..=hi).contains(&v) {
+        Ok(v)
+    } else {
+        Err(key_err(key, format!("{v} is outside {lo} ..= {hi}")))
+    }
+}
+
+/// Resolves a path of the file relative to its folder.
+fn resolve(base: &Path, p: &Path) -> PathBuf {
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        base.join(p)
+    }
+}
+
+impl FusionSection {
+    /// The fusion node's configuration; files are resolved against `base`.
+    pub fn node_config(&self, base: &Path) -> Result<FusionConfig, KeyError> {
+        within("rate_hz", self.rate_hz, 10.0, 1000.0)?;
+        let mounting = match (&self.calibration, self.rotation_centre_mm) {
+            (Some(_), Some(_)) => {
+                return Err(key_err(
+                    "rotation_centre_mm",
+                    "give rotation_centre_mm or calibration, not both",
+                ))
+            }
+            (Some(p), None) => {
+                let p = resolve(base, p);
+                let c = agvloc_fusion::files::load_calibration(&p)
+                    .map_err(|e| key_err("calibration", e.to_string()))?;
+                match c.rotation_centre_body_m {
+                    Some(b) => agvloc_fusion::mounting::Mounting {
+                        rotation_centre_body_m: b,
+                    },
+                    None => {
+                        return Err(key_err(
+                            "calibration",
+                            format!(
+                                "{}: no rotation_centre_body_mm (run `agvloc calibrate control-centre` first)",
+                                p.display()
+                            ),
+                        ))
+                    }
+                }
+            }
+            (None, c) => {
+                let [x, y] = c.unwrap_or([2830.0, 0.0]);
+                within("rotation_centre_mm", x, -20_000.0, 20_000.0)?;
+                within("rotation_centre_mm", y, -20_000.0, 20_000.0)?;
+                agvloc_fusion::node::mounting_from_mm(x, y)
+            }
+        };
+        within("vision_vibration_mm", self.vision_vibration_mm, 0.0, 1000.0)?;
+        within(
+            "vision_vibration_deg",
+            self.vision_vibration_deg,
+            0.0,
+            1000.0,
+        )?;
+        let [share, tau_s] = self.vision_correlation;
+        if !((0.0..=1.0).contains(&share) && tau_s.is_finite() && (0.0..=60.0).contains(&tau_s)) {
+            return Err(key_err(
+                "vision_correlation",
+                format!("wants SHARE (0..1), TAU_S (0..60 s), not {share}, {tau_s}"),
+            ));
+        }
+        let tyre = within("tyre_scale_range_pct", self.tyre_scale_range_pct, 0.0, 20.0)?;
+        let mut estimator = agvloc_fusion::estimator::EstimatorConfig::default();
+        estimator.scale.estimate = tyre > 0.0;
+        estimator.scale.initial_sd = tyre / 100.0;
+        if let Some([pos_mm, yaw_deg]) = self.process_noise {
+            within("process_noise", pos_mm, 1e-6, 1000.0)?;
+            within("process_noise", yaw_deg, 1e-8, 10.0)?;
+            let p = pos_mm * 1e-3;
+            estimator.process_sd_per_sqrt_s = [p, p, yaw_deg.to_radians()];
+        }
+        Ok(NodeSettings {
+            rate_hz: self.rate_hz,
+            mounting,
+            vision_vibration_mm: self.vision_vibration_mm,
+            vision_vibration_deg: self.vision_vibration_deg,
+            vision_correlation: VisionCorrelation { share, tau_s },
+            estimator,
+        }
+        .config())
+    }
+}
+
+/// What the vision node is built from, loaded and checked.
+#[derive(Debug, Clone)]
+pub struct VisionSetup {
+    /// The camera's intrinsics.
+    pub camera: Camera,
+    /// The target.
+    pub target: Target,
+    /// The calibration's vision part.
+    pub calibration: Calibration,
+    /// The platform's angle step, rad.
+    pub platform_step_rad: f64,
+}
+
+impl VisionSection {
+    /// Loads its files (relative to `base`) and checks its values.
+    pub fn setup(&self, base: &Path) -> Result<VisionSetup, KeyError> {
+        let camera = match &self.camera {
+            Some(p) => agvloc_fusion::files::load_camera(&resolve(base, p))
+                .map_err(|e| key_err("camera", e.to_string()))?,
+            None => Camera::default(),
+        };
+        let target = match &self.target {
+            Some(p) => agvloc_fusion::files::load_target(&resolve(base, p))
+                .map_err(|e| key_err("target", e.to_string()))?,
+            None => Target::default(),
+        };
+        let calibration = match &self.calibration {
+            Some(p) => {
+                agvloc_fusion::files::load_calibration(&resolve(base, p))
+                    .map_err(|e| key_err("calibration", e.to_string()))?
+                    .vision
+            }
+            None => Calibration::default(),
+        };
+        let step = within("platform_step_deg", self.platform_step_deg, 0.0, 10.0)?;
+        Ok(VisionSetup {
+            camera,
+            target,
+            calibration,
+            platform_step_rad: step.to_radians(),
+        })
+    }
+}
+
+impl VisionSetup {
+    /// The vision core.
+    pub fn core(&self) -> agvloc_fusion::vision_node::VisionCore {
+        agvloc_fusion::vision_node::VisionCore::new(
+            self.camera,
+            self.target.clone(),
+            self.calibration,
+            VisionConfig::default(),
+            self.platform_step_rad,
+        )
+    }
+}
+
+/// The PLC node's settings, checked.
+#[derive(Debug, Clone)]
+pub struct PlcSetup {
+    /// Where to listen.
+    pub listen: Listen,
+    /// Who may send.
+    pub allowed: AllowedSources,
+    /// The wheel geometry.
+    pub geometry: Option<Geometry>,
+    /// Plausibility limits.
+    pub limits: Limits,
+}
+
+impl PlcSection {
+    /// Checks the values and loads the geometry (relative to `base`).
+    pub fn setup(&self, base: &Path) -> Result<PlcSetup, KeyError> {
+        let listen: Listen = self.listen.parse().map_err(|e| key_err("listen", e))?;
+        let geometry = match &self.geometry {
+            Some(p) => Some(
+                agvloc_plc::geometry::load(&resolve(base, p))
+                    .map_err(|e| key_err("geometry", e.to_string()))?,
+            ),
+            None => None,
+        };
+        within("max_steer_deg", f64::from(self.max_steer_deg), 1e-3, 360.0)?;
+        within("max_speed_mps", f64::from(self.max_speed_mps), 1e-3, 100.0)?;
+        Ok(PlcSetup {
+            listen,
+            allowed: AllowedSources(self.allow_source.clone()),
+            geometry,
+            limits: Limits {
+                max_steer_deg: self.max_steer_deg,
+                max_speed_mps: self.max_speed_mps,
+            },
+        })
+    }
+}
+
+/// The platform node's settings, checked.
+#[derive(Debug, Clone)]
+pub struct PlatformSetup {
+    /// The port.
+    pub source: SerialSource,
+    /// The head.
+    pub head: agvloc_platform::HeadSettings,
+    /// Whether to track.
+    pub track: bool,
+}
+
+impl PlatformSection {
+    /// Checks the values.
+    pub fn setup(&self) -> Result<PlatformSetup, KeyError> {
+        let [lo, hi] = self.limits_deg;
+        if !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo < hi && hi < 360.0) {
+            return Err(key_err(
+                "limits_deg",
+                "soft limits must satisfy 0 ≤ min < max < 360",
+            ));
+        }
+        let ack = match self.ack.as_str() {
+            "auto" => agvloc_platform::AckMode::Auto,
+            "always" => agvloc_platform::AckMode::Always,
+            "never" => agvloc_platform::AckMode::Never,
+            other => return Err(key_err("ack", format!("`{other}`: auto, always or never"))),
+        };
+        if !(1..=10_000).contains(&self.reply_timeout_ms) {
+            return Err(key_err("reply_timeout_ms", "1 to 10000 ms"));
+        }
+        baud_ok(self.baud)?;
+        Ok(PlatformSetup {
+            source: SerialSource::Port(self.port.clone(), self.baud),
+            head: agvloc_platform::HeadSettings {
+                address: self.address,
+                ack,
+                limits_deg: (lo, hi),
+                reply_timeout: std::time::Duration::from_millis(self.reply_timeout_ms),
+            },
+            track: self.track,
+        })
+    }
+}
+
+fn baud_ok(baud: u32) -> Result<(), KeyError> {
+    if (300..=4_000_000).contains(&baud) {
+        Ok(())
+    } else {
+        Err(key_err("baud", format!("{baud}: 300 to 4000000")))
+    }
+}
+
+impl ImuSection {
+    /// Checks the values.
+    pub fn setup(&self) -> Result<(SerialSource, agvloc_imu::ImuSettings), KeyError> {
+        baud_ok(self.baud)?;
+        if !(1..=2000).contains(&self.rate_hz) {
+            return Err(key_err(
+                "rate_hz",
+                format!("{}: 1 to 2000 Hz", self.rate_hz),
+            ));
+        }
+        Ok((
+            SerialSource::Port(self.port.clone(), self.baud),
+            agvloc_imu::ImuSettings {
+                configure: !self.passive,
+                rate_hz: self.rate_hz,
+                ..Default::default()
+            },
+        ))
+    }
+}
+
+/// The camera node's settings, checked.
+#[derive(Debug, Clone)]
+pub struct CameraSetup {
+    /// The device.
+    pub spec: DeviceSpec,
+    /// Folder and recording options.
+    pub files: FileOptions,
+    /// The node's configuration.
+    pub node: CameraConfig,
+    /// The largest frame, bytes.
+    pub max_frame_bytes: usize,
+}
+
+impl CameraSection {
+    /// Checks the values.
+    pub fn setup(&self, base: &Path) -> Result<CameraSetup, KeyError> {
+        // A folder or recording named relative to the file is taken from the file's folder.
+        let beside = resolve(base, Path::new(&self.device));
+        let device = if !Path::new(&self.device).is_absolute() && beside.exists() {
+            beside.display().to_string()
+        } else {
+            self.device.clone()
+        };
+        let spec = DeviceSpec::parse(&device).map_err(|e| key_err("device", e))?;
+        let pixel_format = match &self.pixel_format {
+            Some(n) => Some(agvloc_camera::pixel_format_code(n).ok_or_else(|| {
+                key_err(
+                    "pixel_format",
+                    format!("`{n}`: Mono8, Mono10, Mono12 or Mono16"),
+                )
+            })?),
+            None => None,
+        };
+        let trigger = match self
+            .trigger
+            .as_deref()
+            .map(str::to_ascii_lowercase)
+            .as_deref()
+        {
+            None => None,
+            Some("free-run" | "freerun" | "off") => Some(Trigger::FreeRun),
+            Some("line1") => Some(Trigger::Line1),
+            Some("software") => Some(Trigger::Software),
+            Some(other) => {
+                return Err(key_err(
+                    "trigger",
+                    format!("`{other}`: free-run, line1 or software"),
+                ))
+            }
+        };
+        let settings = Settings {
+            pixel_format,
+            roi: self.window.map(|[x, y, width, height]| Roi {
+                x,
+                y,
+                width,
+                height,
+            }),
+            exposure_us: self.exposure_us,
+            gain_db: self.gain_db,
+            frame_rate_hz: self.frame_rate_hz,
+            trigger,
+            packet_size: self.packet_size,
+            socket_buffer_bytes: self.socket_buffer_bytes,
+        };
+        settings.validate().map_err(|e| key_err("device", e))?;
+        if let Some(r) = self.rate_hz {
+            within("rate_hz", r, 1e-3, 10_000.0)?;
+        }
+        let exposure = if self.exposure_control {
+            let [min_us, max_us] = self.exposure_limits_us;
+            let cfg = ExposureConfig {
+                min_us,
+                max_us,
+                ..ExposureConfig::default()
+            };
+            cfg.validate()
+                .map_err(|e| key_err("exposure_limits_us", e))?;
+            Some(cfg)
+        } else {
+            None
+        };
+        if let Some([w, h]) = self.follow_window {
+            if w == 0 || h == 0 || w > 65_536 || h > 65_536 {
+                return Err(key_err("follow_window", "[WIDTH, HEIGHT], 1 to 65536 px"));
+            }
+        }
+        within("latency_us", self.latency_us, 0.0, 1e6)?;
+        let stall = within("stall_s", self.stall_s, 1e-3, 86_400.0)?;
+        let latch = match self.timestamp_latch.as_str() {
+            "start" => Latch::ExposureStart,
+            "end" => Latch::ExposureEnd,
+            other => {
+                return Err(key_err(
+                    "timestamp_latch",
+                    format!("`{other}`: start or end"),
+                ))
+            }
+        };
+        if !(1..=512).contains(&self.max_frame_mib) {
+            return Err(key_err("max_frame_mib", "1 to 512 MiB"));
+        }
+        Ok(CameraSetup {
+            spec,
+            files: FileOptions {
+                rate_hz: self.rate_hz,
+                looped: self.looped,
+                as_fast_as_possible: false,
+            },
+            node: CameraConfig {
+                latch,
+                settings,
+                exposure,
+                window: self.follow_window.map(|[w, h]| (w, h)),
+                latency_us: self.latency_us,
+                stall_ms: stall * 1e3,
+                ..CameraConfig::default()
+            },
+            max_frame_bytes: (self.max_frame_mib << 20) as usize,
+        })
+    }
+}
+
+/// A node to start, with its settings checked.
+#[derive(Debug, Clone)]
+pub enum NodeSpec {
+    /// The platform node.
+    Platform(PlatformSetup, Option<crate::nodes::serial::Tracking>),
+    /// The IMU node.
+    Imu(SerialSource, agvloc_imu::ImuSettings),
+    /// The PLC node.
+    Plc(PlcSetup),
+    /// The camera node.
+    Camera(CameraSetup),
+    /// The vision node.
+    Vision(VisionSetup),
+    /// The fusion node.
+    Fusion(FusionConfig),
+    /// The gateway.
+    Gateway(GatewayConfig),
+}
+
+/// The system: the domain, the policy and the nodes, checked.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    /// The bus domain.
+    pub domain: String,
+    /// The restart policy.
+    pub policy: RestartPolicy,
+    /// The nodes by name, in the order they start.
+    pub nodes: Vec<(&'static str, NodeSpec)>,
+}
+
+/// The 1-based line of `key` in `[section]` of `text` (the section's header line when the key
+/// is not written; 1 when neither is).
+pub fn line_of(text: &str, section: &str, key: &str) -> usize {
+    let mut in_section = section.is_empty();
+    let mut header = None;
+    for (i, line) in text.lines().enumerate() {
+        let l = line.trim();
+        if l.starts_with('[') {
+            in_section = l.trim_start_matches('[').trim_end_matches(']').trim() == section;
+            if in_section {
+                header = Some(i + 1);
+            }
+            continue;
+        }
+        if in_section {
+            let name = l.split('=').next().unwrap_or("").trim();
+            if name == key {
+                return i + 1;
+            }
+        }
+    }
+    header.unwrap_or(1)
+}
+
+/// Parses and checks `agvloc.toml`'s `text`; `path` names it and its folder resolves the
+/// files it names.
+pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
+    let name = path.display().to_string();
+    let base = path.parent().unwrap_or(Path::new("."));
+    let file: RunFile = agvloc_fusion::files::parse_toml(text, &name).map_err(|e| match e {
+        agvloc_fusion::files::FileError::Syntax {
+            path,
+            line,
+            message,
+            ..
+        } => ConfigError {
+            path,
+            line,
+            message,
+        },
+        other => ConfigError {
+            path: name.clone(),
+            line: 1,
+            message: other.to_string(),
+        },
+    })?;
+    let at = |section: &str, e: KeyError| ConfigError {
+        path: name.clone(),
+        line: line_of(text, section, e.key),
+        message: format!("[{section}] {}: {}", e.key, e.message),
+    };
+    file.supervision.validate().map_err(|m| ConfigError {
+        path: name.clone(),
+        line: line_of(text, "supervision", ""),
+        message: format!("[supervision] {m}"),
+    })?;
+    let domain = file.domain.clone().unwrap_or_else(|| "agvloc".to_owned());
+    if domain.is_empty()
+        || domain.len() > 64
+        || !domain
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+    {
+        return Err(ConfigError {
+            path: name.clone(),
+            line: line_of(text, "", "domain"),
+            message: format!("domain `{domain}`: 1–64 letters, digits, - or _"),
+        });
+    }
+    let mut nodes = Vec::new();
+    let vision = match &file.vision {
+        Some(v) => Some(v.setup(base).map_err(|e| at("vision", e))?),
+        None => None,
+    };
+    if let Some(p) = &file.platform {
+        let setup = p.setup().map_err(|e| at("platform", e))?;
+        // The servo's camera is the vision's.
+        let camera = vision.as_ref().map_or_else(Camera::default, |v| v.camera);
+        let track = setup.track.then_some(crate::nodes::serial::Tracking {
+            fx_px: camera.fx,
+            cx_px: camera.cx,
+        });
+        nodes.push(("platform", NodeSpec::Platform(setup, track)));
+    }
+    if let Some(s) = &file.imu {
+        let (src, settings) = s.setup().map_err(|e| at("imu", e))?;
+        nodes.push(("imu", NodeSpec::Imu(src, settings)));
+    }
+    if let Some(s) = &file.plc {
+        let setup = s.setup(base).map_err(|e| at("plc", e))?;
+        nodes.push(("plc", NodeSpec::Plc(setup)));
+    }
+    if let Some(s) = &file.camera {
+        let setup = s.setup(base).map_err(|e| at("camera", e))?;
+        nodes.push(("camera", NodeSpec::Camera(setup)));
+    }
+    if let Some(v) = vision {
+        nodes.push(("vision", NodeSpec::Vision(v)));
+    }
+    if let Some(f) = &file.fusion {
+        let c = f.node_config(base).map_err(|e| at("fusion", e))?;
+        nodes.push(("fusion", NodeSpec::Fusion(c)));
+    }
+    if let Some(g) = &file.gateway {
+        g.validate(&name).map_err(|e| ConfigError {
+            path: name.clone(),
+            line: line_of(text, "gateway", ""),
+            message: format!("[gateway] {e}"),
+        })?;
+        nodes.push(("gateway", NodeSpec::Gateway(g.clone())));
+    }
+    if nodes.is_empty() {
+        return Err(ConfigError {
+            path: name,
+            line: 1,
+            message: "no node to run: add a section ([camera], [vision], [fusion], …)".into(),
+        });
+    }
+    Ok(Plan {
+        domain,
+        policy: file.supervision,
+        nodes,
+    })
+}
+
+/// Reads and checks the file at `path`.
+pub fn load(path: &Path) -> Result<Plan, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+        path: path.display().to_string(),
+        line: 1,
+        message: format!("cannot read it: {e}"),
+    })?;
+    plan(&text, path)
+}
+
+impl NodeSpec {
+    /// Builds the node on a bus: what a supervisor's thread calls (again after a failure).
+    pub fn factory(&self) -> Factory {
+        use crate::nodes;
+        use agvloc_bus::clock::{Clock, MonotonicClock};
+        let host: Arc<dyn Clock> = Arc::new(MonotonicClock);
+        match self.clone() {
+            NodeSpec::Platform(s, track) => Arc::new(move |bus| {
+                use agvloc_bus::topic::RawPlatformTopic;
+                let l = s.source.open::<RawPlatformTopic>(Some(bus), host.clone())?;
+                let head = agvloc_platform::PelcoHead::new(l.link, s.head);
+                Ok(Box::new(nodes::serial::PlatformNode::new(
+                    bus, head, l.clock, l.replay, track, None,
+                )?))
+            }),
+            NodeSpec::Imu(src, settings) => Arc::new(move |bus| {
+                use agvloc_bus::topic::RawImuTopic;
+                let l = src.open::<RawImuTopic>(Some(bus), host.clone())?;
+                let mut imu = agvloc_imu::XbusImu::with_clock(l.link, settings, l.clock);
+                imu.start()?;
+                Ok(Box::new(nodes::serial::ImuNode::new(
+                    bus, imu, l.replay, None,
+                )?))
+            }),
+            NodeSpec::Plc(s) => Arc::new(move |bus| {
+                let receiver = s
+                    .listen
+                    .bind_allowing(s.allowed.clone())
+                    .map_err(|e| anyhow::anyhow!("cannot listen on {:?}: {e}", s.listen))?;
+                let link = nodes::plc::PlcLink::new(receiver, s.limits, host.clone());
+                Ok(Box::new(nodes::plc::PlcNode::new(
+                    bus, link, s.geometry, None,
+                )?))
+            }),
+            NodeSpec::Camera(s) => Arc::new(move |bus| {
+                let (spec, files) = (s.spec.clone(), s.files.clone());
+                let open: nodes::camera::Opener = Box::new(move || {
+                    let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
+                    agvloc_camera::open(&spec, &files, clock)
+                });
+                Ok(Box::new(nodes::camera::CameraBusNode::new(
+                    s.node.clone(),
+                    open,
+                    Some(bus),
+                    s.max_frame_bytes,
+                    None,
+                )?))
+            }),
+            NodeSpec::Vision(v) => Arc::new(move |bus| {
+                Ok(Box::new(nodes::vision::VisionNode::new(
+                    bus,
+                    v.core(),
+                    None,
+                )?))
+            }),
+            NodeSpec::Fusion(c) => {
+                Arc::new(move |bus| Ok(Box::new(nodes::fusion::FusionNode::new(bus, c, None)?)))
+            }
+            NodeSpec::Gateway(g) => {
+                Arc::new(move |bus| Ok(Box::new(nodes::gateway::GatewayNode::new(bus, g.clone())?)))
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(text: &str) -> ConfigError {
+        match plan(text, Path::new("/etc/agvloc/agvloc.toml")) {
+            Ok(p) => panic!("accepted: {p:?}"),
+            Err(e) => e,
+        }
+    }
+
+    #[test]
+    fn a_whole_system_is_planned_in_start_order() {
+        let p = plan(
+            "domain = \"hall-7\"\n[supervision]\nmax_restarts = 3\n[platform]\nport = \"/dev/agvloc-platform\"\n\
+             [imu]\nport = \"/dev/agvloc-imu\"\n[plc]\nlisten = \"udp://0.0.0.0:30100\"\nallow_source = [\"192.168.0.2\"]\n\
+             [camera]\ndevice = \"192.168.10.20\"\nexposure_control = true\nfollow_window = [640, 480]\n\
+             [vision]\n[fusion]\nrate_hz = 20\n[gateway]\nbind = \"0.0.0.0:502\"\n",
+            Path::new("agvloc.toml"),
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(p.domain, "hall-7");
+        assert_eq!(p.policy.max_restarts, 3);
+        let names: Vec<_> = p.nodes.iter().map(|n| n.0).collect();
+        assert_eq!(
+            names,
+            ["platform", "imu", "plc", "camera", "vision", "fusion", "gateway"]
+        );
+    }
+
+    #[test]
+    fn errors_name_the_file_and_the_line() {
+        let e = err("[fusion]\nrate_hz = 10\nprocess_noise = [0.5, 99]\n");
+        assert_eq!(
+            (e.line, e.path.as_str()),
+            (3, "/etc/agvloc/agvloc.toml"),
+            "{e}"
+        );
+        assert!(e.message.contains("[fusion] process_noise"), "{e}");
+        let e = err(
+            "[fusion]\nrate_hz = 10\n\n[camera]\ndevice = \"x\"\ntimestamp_latch = \"middle\"\n",
+        );
+        assert_eq!(e.line, 6, "{e}");
+        let e = err("[fusion]\nrate_hz = nan\n");
+        assert_eq!(e.line, 2, "{e}");
+        let e = err("[fusion]\nrate = 10\n");
+        assert_eq!(e.line, 2, "unknown key: {e}");
+        assert!(
+            e.to_string().starts_with("/etc/agvloc/agvloc.toml:2:"),
+            "{e}"
+        );
+        let e = err("[plc]\nlisten = \"udp://plc:30100\"\n");
+        assert!(e.message.contains("[plc] listen"), "{e}");
+        let e = err("[supervision]\nmax_restarts = 0\n[fusion]\n");
+        assert_eq!(e.line, 1, "{e}");
+        assert!(e.message.contains("max_restarts"), "{e}");
+        let e = err("");
+        assert!(e.message.contains("no node"), "{e}");
+        let e = err("[vision]\ntarget = \"no-such-target.toml\"\n");
+        assert!(e.message.contains("no-such-target.toml"), "{e}");
+        assert_eq!(e.line, 2, "{e}");
+        let e = err("domain = \"../x\"\n[fusion]\n");
+        assert_eq!(e.line, 1, "{e}");
+    }
+}

@@ -1,0 +1,402 @@
+//! The platform and IMU nodes: the serial devices (docs/protocols.md §1–§2) on the bus, with
+//! their raw traffic on `raw/platform` / `raw/imu` for the black box and replays.
+
+use crate::replay::ReplayLink;
+use crate::{Counters, Node, Step};
+use agvloc_bus::clock::Clock;
+use agvloc_bus::payload::{MsgHeader, PlatformState, RawHeader, DIRECTION_RX, DIRECTION_TX};
+use agvloc_bus::topic::{
+    GatewayCommandTopic, ImuSampleTopic, OdometryTwistTopic, PlatformStateTopic, SliceTopic,
+    VisionBlobsTopic,
+};
+use agvloc_bus::{ipc, Bus, Publisher, Subscriber};
+use agvloc_imu::{ImuReading, XbusImu};
+use agvloc_platform::servo::{Action, Servo, ServoConfig, Sighting};
+use agvloc_platform::{PanHead, PelcoHead};
+use agvloc_serial::{Direction, Link, SerialConfig, SerialLink, Tapped};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Where a serial device is: a port, or the device's side of a recording.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum SerialSource {
+    /// A serial port at this baud rate (8N1).
+    Port(PathBuf, u32),
+    /// What the device sent in a recording (its `raw/*` channel), as fast as it is read.
+    Replay(PathBuf),
+}
+
+/// An opened serial link, and the clock its received bytes are stamped with: the host's for
+/// a port, the recorded reception times for a replay.
+pub struct OpenedLink {
+    /// The link.
+    pub link: Box<dyn Link>,
+    /// The clock of its reception times.
+    pub clock: Arc<dyn Clock>,
+    /// Whether it is a replay (it ends).
+    pub replay: bool,
+}
+
+impl SerialSource {
+    /// Opens the source; `T` is the device's raw topic. With `tap`, every chunk (both ways)
+    /// is also published on `T`, stamped on `host`.
+    pub fn open<T: SliceTopic<Header = RawHeader>>(
+        &self,
+        tap: Option<&Bus<ipc::Service>>,
+        host: Arc<dyn Clock>,
+    ) -> anyhow::Result<OpenedLink> {
+        let (link, clock, replay): (Box<dyn Link>, Arc<dyn Clock>, bool) = match self {
+            SerialSource::Replay(rec) => {
+                let l = ReplayLink::open(rec, T::NAME)?;
+                let clock = Arc::new(l.reception_clock());
+                (Box::new(l), clock, true)
+            }
+            SerialSource::Port(port, baud) => (
+                Box::new(SerialLink::open(SerialConfig::new(port, *baud))?),
+                host,
+                false,
+            ),
+        };
+        let Some(bus) = tap else {
+            return Ok(OpenedLink {
+                link,
+                clock,
+                replay,
+            });
+        };
+        let mut raw = bus.slice_publisher::<T>(T::DEFAULT_MAX_BYTES)?;
+        let stamp = clock.clone();
+        let link = Box::new(Tapped::new(link, move |dir, bytes: &[u8]| {
+            let header = RawHeader {
+                msg: MsgHeader {
+                    t_event_ns: stamp.now_ns(),
+                    ..Default::default()
+                },
+                direction: match dir {
+                    Direction::Received => DIRECTION_RX,
+                    Direction::Sent => DIRECTION_TX,
+                },
+                link: 0,
+            };
+            if let Err(e) = raw.publish(header, bytes) {
+                tracing::warn!(error = %e, "raw traffic not published");
+            }
+        }));
+        Ok(OpenedLink {
+            link,
+            clock,
+            replay,
+        })
+    }
+
+    /// The path, for messages.
+    pub fn path(&self) -> &Path {
+        match self {
+            SerialSource::Port(p, _) | SerialSource::Replay(p) => p,
+        }
+    }
+}
+
+/// How the platform node follows the target.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tracking {
+    /// Camera focal length, pixels.
+    pub fx_px: f64,
+    /// Camera principal point column, pixels.
+    pub cx_px: f64,
+}
+
+/// One reading of the platform node.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PanReading {
+    /// When, host ns.
+    pub t_ns: u64,
+    /// The pan angle, degrees.
+    pub pan_deg: f64,
+}
+
+/// The servo and what it follows: the blobs, the AGV's rotation, the PLC's commands.
+type Servoing = (
+    Servo,
+    Subscriber<ipc::Service, VisionBlobsTopic>,
+    Subscriber<ipc::Service, OdometryTwistTopic>,
+    Subscriber<ipc::Service, GatewayCommandTopic>,
+);
+
+/// The platform node: polls the pan angle at 10 Hz and publishes `platform/state`; with
+/// tracking, keeps the target centred from `vision/blobs`, leading the AGV's rotation from
+/// `odometry/twist`, and searches on the gateway's "start target search".
+pub struct PlatformNode {
+    head: PelcoHead<Box<dyn Link>>,
+    clock: Arc<dyn Clock>,
+    state: Publisher<ipc::Service, PlatformStateTopic>,
+    tracking: Option<Servoing>,
+    omega: f64,
+    target: Option<f64>,
+    last: Option<f64>,
+    next_ns: u64,
+    period_ns: u64,
+    readings: u64,
+    count: Option<u64>,
+    replay: bool,
+    latest: Option<PanReading>,
+}
+
+impl PlatformNode {
+    /// The node on `bus` driving `head` (its link opened by [`SerialSource::open`], readings
+    /// stamped on `clock`); `track` turns the servo on; it ends after `count` readings.
+    pub fn new(
+        bus: &Bus<ipc::Service>,
+        head: PelcoHead<Box<dyn Link>>,
+        clock: Arc<dyn Clock>,
+        replay: bool,
+        track: Option<Tracking>,
+        count: Option<u64>,
+    ) -> anyhow::Result<Self> {
+        let tracking = match track {
+            Some(t) => Some((
+                Servo::new(ServoConfig {
+                    fx_px: t.fx_px,
+                    cx_px: t.cx_px,
+                    limits_deg: head.limits(),
+                    ..Default::default()
+                }),
+                bus.subscriber()?,
+                bus.subscriber()?,
+                bus.subscriber()?,
+            )),
+            None => None,
+        };
+        Ok(Self {
+            state: bus.publisher()?,
+            head,
+            clock,
+            tracking,
+            omega: 0.0,
+            target: None,
+            last: None,
+            next_ns: 0,
+            period_ns: 100_000_000,
+            readings: 0,
+            count,
+            replay,
+            latest: None,
+        })
+    }
+
+    /// The head (its counters, its link).
+    pub fn head(&self) -> &PelcoHead<Box<dyn Link>> {
+        &self.head
+    }
+
+    /// The head, the node done with.
+    pub fn into_head(self) -> PelcoHead<Box<dyn Link>> {
+        self.head
+    }
+
+    /// The reading of the last step, if it had one.
+    pub fn latest(&self) -> Option<PanReading> {
+        self.latest
+    }
+
+    fn track(&mut self, t: u64, pan: Option<f64>) -> anyhow::Result<()> {
+        let Some((servo, blobs, twist, commands)) = self.tracking.as_mut() else {
+            return Ok(());
+        };
+        // The PLC's "start target search" through the gateway (docs/gateway.md).
+        while let Some(m) = commands.receive()? {
+            if m.payload.command == agvloc_bus::payload::COMMAND_START_SEARCH {
+                tracing::warn!(seq = m.payload.sequence, "gateway: target search");
+                servo.search();
+            }
+        }
+        let Some(p) = pan else {
+            return Ok(());
+        };
+        // The newest frame's blobs, and the newest yaw rate.
+        let mut sighting = None;
+        while let Some(m) = blobs.receive()? {
+            let k = (m.payload.count as usize).min(m.payload.blobs.len());
+            let seen = &m.payload.blobs[..k];
+            let sum: f64 = seen.iter().map(|b| f64::from(b.u_px)).sum();
+            sighting = Some(Sighting {
+                mean_u_px: sum / k.max(1) as f64,
+                blobs: k,
+            });
+        }
+        while let Some(m) = twist.receive()? {
+            self.omega = m.payload.omega_radps;
+        }
+        match servo.update(t, p, sighting, self.omega) {
+            Action::Goto(d) => {
+                self.head.goto_deg(d)?;
+                self.target = Some(d);
+            }
+            Action::Turn(speed) => {
+                self.head.turn(speed)?;
+                self.target = None;
+            }
+            Action::Hold => {}
+        }
+        Ok(())
+    }
+}
+
+impl Node for PlatformNode {
+    fn name(&self) -> &'static str {
+        "platform"
+    }
+
+    fn step(&mut self, now_ns: u64) -> anyhow::Result<Step> {
+        self.latest = None;
+        if self.count.is_some_and(|c| self.readings >= c)
+            || (self.replay && !self.head.link().connected())
+        {
+            return Ok(Step::Ended);
+        }
+        if !self.replay && now_ns < self.next_ns {
+            return Ok(Step::Wait(Duration::from_nanos(self.next_ns - now_ns)));
+        }
+        self.next_ns = now_ns.max(self.next_ns) + self.period_ns;
+        if self.next_ns < now_ns {
+            self.next_ns = now_ns + self.period_ns; // fell behind: no burst of polls
+        }
+        let (pan, faults) = match self.head.pan_deg() {
+            Ok(p) => (Some(p), 0),
+            Err(e) => {
+                tracing::warn!(error = %e, "no pan reading");
+                (None, 1)
+            }
+        };
+        // The reading's time: when its reply was received (a replay: when it was recorded).
+        let t = self.clock.now_ns();
+        self.track(t, pan)?;
+        if let Some(p) = pan {
+            let moving = self.last.is_some_and(|l| (l - p).abs() > 0.005);
+            self.state.publish(
+                t,
+                &PlatformState {
+                    angle_deg: p,
+                    target_angle_deg: self.target.unwrap_or(p),
+                    moving: u32::from(moving),
+                    faults,
+                },
+            )?;
+            self.last = Some(p);
+            self.readings += 1;
+            self.latest = Some(PanReading {
+                t_ns: t,
+                pan_deg: p,
+            });
+        }
+        Ok(Step::Busy)
+    }
+
+    fn counters(&self) -> Counters {
+        let s = self.head.stats();
+        Counters {
+            connected: self.head.link().connected(),
+            messages_in: s.positions,
+            messages_out: self.readings,
+            errors: s.timeouts + s.invalid_replies + s.checksum_errors,
+            last_error_code: 0,
+        }
+    }
+
+    fn finish(&mut self, _now_ns: u64) -> anyhow::Result<()> {
+        if self.tracking.is_some() && !self.replay {
+            // Leave the head still, not turning after the node is gone.
+            if let Err(e) = self.head.stop() {
+                tracing::warn!(error = %e, "platform: stop not acknowledged");
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The IMU node: samples in, `imu/sample` out, stamped by the driver from the clock of its
+/// link's reception times.
+pub struct ImuNode {
+    imu: XbusImu<Box<dyn Link>>,
+    samples: Publisher<ipc::Service, ImuSampleTopic>,
+    batch: Vec<ImuReading>,
+    published: u64,
+    count: Option<u64>,
+    replay: bool,
+}
+
+impl ImuNode {
+    /// The node on `bus` around a started driver; it ends after `count` samples.
+    pub fn new(
+        bus: &Bus<ipc::Service>,
+        imu: XbusImu<Box<dyn Link>>,
+        replay: bool,
+        count: Option<u64>,
+    ) -> anyhow::Result<Self> {
+        Ok(Self {
+            samples: bus.publisher()?,
+            imu,
+            batch: Vec::new(),
+            published: 0,
+            count,
+            replay,
+        })
+    }
+
+    /// The driver (its counters, its link).
+    pub fn imu(&self) -> &XbusImu<Box<dyn Link>> {
+        &self.imu
+    }
+
+    /// The driver, the node done with.
+    pub fn into_imu(self) -> XbusImu<Box<dyn Link>> {
+        self.imu
+    }
+
+    /// The samples of the last step.
+    pub fn batch(&self) -> &[ImuReading] {
+        &self.batch
+    }
+}
+
+impl Node for ImuNode {
+    fn name(&self) -> &'static str {
+        "imu"
+    }
+
+    fn step(&mut self, _now_ns: u64) -> anyhow::Result<Step> {
+        self.batch.clear();
+        if self.count.is_some_and(|c| self.published >= c) {
+            return Ok(Step::Ended);
+        }
+        self.imu.poll(Duration::from_millis(100), &mut self.batch)?;
+        if let Some(c) = self.count {
+            let room = usize::try_from(c.saturating_sub(self.published)).unwrap_or(usize::MAX);
+            self.batch.truncate(room);
+        }
+        if self.replay && !self.imu.link().connected() && self.batch.is_empty() {
+            return Ok(Step::Ended); // the end of the recording
+        }
+        for r in &self.batch {
+            self.samples.publish(r.t_event_ns, &r.to_payload())?;
+            self.published += 1;
+        }
+        Ok(if self.batch.is_empty() {
+            Step::Idle
+        } else {
+            Step::Busy
+        })
+    }
+
+    fn counters(&self) -> Counters {
+        let s = self.imu.stats();
+        Counters {
+            connected: self.imu.link().connected(),
+            messages_in: s.samples,
+            messages_out: self.published,
+            errors: s.checksum + s.gaps + s.duplicates + s.invalid,
+            last_error_code: 0,
+        }
+    }
+}

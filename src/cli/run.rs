@@ -1,0 +1,239 @@
+//! `agvloc run --config agvloc.toml`: the whole system as one supervised daemon
+//! (docs/deployment.md). Every node of the file runs as a thread of this process, or with
+//! `--split` as a process of its own on the same bus; the supervisor restarts a node that
+//! fails and reports what happened on `health`. Under systemd (`Type=notify`) it says ready
+//! once every node is up, and pings the watchdog only while poses are being produced.
+
+use super::{domain_given, print_json, stop_requested, Global};
+use agvloc_runtime::config::{self, NodeSpec, Plan};
+use agvloc_runtime::supervisor::{NodeState, Supervisor, Tick, Worker};
+use agvloc_runtime::Ended;
+use anyhow::Context;
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+/// Options of `agvloc run`.
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// The system's configuration (docs/deployment.md).
+    #[arg(long)]
+    config: PathBuf,
+    /// Run every node as a process of its own (on the same bus), not as a thread.
+    #[arg(long)]
+    split: bool,
+    /// Check the configuration and every file it names, print what would run, and exit.
+    #[arg(long)]
+    check: bool,
+    /// Internal (`--split`): run only this node, unsupervised.
+    #[arg(long, hide = true)]
+    node: Option<String>,
+    /// Print one JSON object: the plan with --check, the nodes' reports at the end.
+    #[arg(long)]
+    json: bool,
+}
+
+fn describe(spec: &NodeSpec) -> serde_json::Value {
+    match spec {
+        NodeSpec::Platform(s, track) => json!({
+            "source": s.source.path(), "address": s.head.address, "tracking": track.is_some(),
+        }),
+        NodeSpec::Imu(src, s) => {
+            json!({"source": src.path(), "rate_hz": s.rate_hz, "configure": s.configure})
+        }
+        NodeSpec::Plc(s) => json!({
+            "listen": format!("{:?}", s.listen), "allow_source": s.allowed.0,
+            "twist": s.geometry.is_some(),
+        }),
+        NodeSpec::Camera(s) => json!({
+            "device": format!("{:?}", s.spec), "exposure_control": s.node.exposure.is_some(),
+            "follow_window": s.node.window,
+        }),
+        NodeSpec::Vision(v) => json!({
+            "camera_px": [v.camera.width, v.camera.height], "leds": v.target.leds.len(),
+        }),
+        NodeSpec::Fusion(c) => json!({"output_period_ms": c.output_period_ns as f64 * 1e-6}),
+        NodeSpec::Gateway(g) => json!({"bind": g.bind, "writes_enabled": g.writes_enabled}),
+    }
+}
+
+/// Runs `agvloc run`.
+pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
+    let mut plan: Plan = config::load(&a.config)?;
+    if domain_given() {
+        plan.domain = global.domain.clone();
+    }
+    if a.check {
+        let nodes: Vec<_> = plan
+            .nodes
+            .iter()
+            .map(|(n, s)| json!({"node": n, "settings": describe(s)}))
+            .collect();
+        if a.json {
+            return print_json(&json!({
+                "config": a.config, "domain": plan.domain, "supervision": plan.policy, "nodes": nodes,
+            }));
+        }
+        outln!(
+            "{}: valid; bus domain `{}`; restart {:?}, at most {} in {} s",
+            a.config.display(),
+            plan.domain,
+            plan.policy.restart,
+            plan.policy.max_restarts,
+            plan.policy.window_s
+        );
+        for n in nodes {
+            outln!(
+                "  {:<9} {}",
+                n["node"].as_str().unwrap_or(""),
+                n["settings"]
+            );
+        }
+        return Ok(());
+    }
+    if let Some(name) = &a.node {
+        return run_one(&plan, name);
+    }
+    let mut supervisor = Supervisor::new(&plan.domain, plan.policy);
+    let exe = std::env::current_exe().context("cannot find this program to start its nodes")?;
+    for (name, spec) in &plan.nodes {
+        let worker = if a.split {
+            let mut args = vec![
+                "run".to_owned(),
+                "--config".to_owned(),
+                a.config.display().to_string(),
+                "--node".to_owned(),
+                (*name).to_owned(),
+                "--domain".to_owned(),
+                plan.domain.clone(),
+            ];
+            for _ in 0..global.verbose {
+                args.push("-v".to_owned());
+            }
+            Worker::Process(exe.clone(), args)
+        } else {
+            Worker::Thread(spec.factory())
+        };
+        supervisor.add(name, worker);
+    }
+    tracing::warn!(
+        "agvloc run: {} nodes ({}) on bus domain `{}`",
+        plan.nodes.len(),
+        if a.split { "processes" } else { "threads" },
+        plan.domain
+    );
+    let has_fusion = plan.nodes.iter().any(|(n, _)| *n == "fusion");
+    let mut notify = Notifier::new();
+    let reports = supervisor.run(&stop_requested, &mut |t: &Tick| {
+        notify.tick(t, has_fusion);
+    })?;
+    let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+    if a.json {
+        print_json(&json!({"nodes": reports}))?;
+    }
+    Ok(())
+}
+
+/// `--node NAME`: one node in this process, unsupervised (its supervisor is the parent).
+fn run_one(plan: &Plan, name: &str) -> anyhow::Result<()> {
+    let Some((_, spec)) = plan.nodes.iter().find(|(n, _)| *n == name) else {
+        anyhow::bail!("the configuration has no node `{name}`");
+    };
+    let clock: std::sync::Arc<dyn agvloc_bus::clock::Clock> =
+        std::sync::Arc::new(agvloc_bus::clock::MonotonicClock);
+    let bus = agvloc_bus::Bus::open(&plan.domain, name, clock)?;
+    let mut node = (spec.factory())(&bus)?;
+    match agvloc_runtime::drive(node.as_mut(), &bus, &stop_requested)? {
+        Ended::Done | Ended::Stopped => Ok(()),
+    }
+}
+
+/// Talks to systemd (nothing without `NOTIFY_SOCKET`).
+struct Notifier {
+    ready: bool,
+    posed: bool,
+    watchdog: Option<Duration>,
+    last_ping: Instant,
+    last_status: Instant,
+    last_text: String,
+}
+
+impl Notifier {
+    fn new() -> Self {
+        // Pinged at half the interval systemd asks for.
+        let watchdog =
+            sd_notify::watchdog_enabled().map(|d| (d / 2).max(Duration::from_millis(100)));
+        Self {
+            ready: false,
+            posed: false,
+            watchdog,
+            last_ping: Instant::now(),
+            last_status: Instant::now(),
+            last_text: String::new(),
+        }
+    }
+
+    fn tick(&mut self, t: &Tick, has_fusion: bool) {
+        let running = t
+            .nodes
+            .iter()
+            .filter(|n| matches!(n.state, NodeState::Running { .. }))
+            .count();
+        let troubled: Vec<String> = t
+            .nodes
+            .iter()
+            .filter_map(|n| match &n.state {
+                NodeState::Restarting { reason, fault, .. } => Some(format!(
+                    "{} {} ({reason})",
+                    n.node,
+                    if *fault { "in fault" } else { "restarting" }
+                )),
+                NodeState::GaveUp { reason } => Some(format!("{} gave up ({reason})", n.node)),
+                _ => None,
+            })
+            .collect();
+        let text = format!(
+            "{running}/{} nodes running{}{}",
+            t.nodes.len(),
+            if t.fault { "; FAULT" } else { "" },
+            if troubled.is_empty() {
+                String::new()
+            } else {
+                format!("; {}", troubled.join("; "))
+            }
+        );
+        if !self.ready && t.all_up {
+            self.ready = true;
+            tracing::warn!("agvloc run: every node is up");
+            let _ = sd_notify::notify(&[
+                sd_notify::NotifyState::Ready,
+                sd_notify::NotifyState::Status(&text),
+            ]);
+        }
+        if text != self.last_text || self.last_status.elapsed() > Duration::from_secs(10) {
+            if text != self.last_text {
+                tracing::info!("agvloc run: {text}");
+            }
+            let _ = sd_notify::notify(&[sd_notify::NotifyState::Status(&text)]);
+            self.last_text = text;
+            self.last_status = Instant::now();
+        }
+        // The watchdog is fed only while the system does its job: poses flowing (or, without
+        // a fusion node, every node up). A daemon that stops producing them is restarted by
+        // systemd; a node in fault is the supervisor's to report (the poses say `fault`).
+        // Before its first pose (the target not yet in view after a boot) a fusion node that
+        // is up counts as doing its job; once poses have come, their stopping stops the pings.
+        self.posed |= t.poses_flowing;
+        let healthy = if has_fusion && self.posed {
+            t.poses_flowing
+        } else {
+            t.all_up
+        };
+        if let Some(every) = self.watchdog {
+            if healthy && self.last_ping.elapsed() >= every {
+                let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+                self.last_ping = Instant::now();
+            }
+        }
+    }
+}

@@ -1,0 +1,369 @@
+//! `agvloc run --config`: the whole system against the mock devices. Every node comes up,
+//! poses reach the gateway's registers; a node process killed is restarted and the supervisor
+//! says so; a node that keeps failing puts the system into `fault`, which the PLC reads in the
+//! registers. The configuration is refused with file:line before anything starts.
+
+// A test may panic: that is how it fails.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use common::{domain, run, scratch_dir, wait_until, Agvloc};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+
+/// A running daemon, stopped with SIGTERM (as systemd stops it) when the test ends.
+struct Daemon(Child, common::Watchdog);
+
+impl Daemon {
+    fn start(config: &Path, extra: &[&str]) -> Self {
+        let child = Command::new(env!("CARGO_BIN_EXE_agvloc"))
+            .args(["run", "--config", config.to_str().unwrap(), "--json"])
+            .args(extra)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("agvloc run starts");
+        let w = common::Watchdog::guard(child.id());
+        Self(child, w)
+    }
+
+    /// SIGTERM, then its final report.
+    fn stop(mut self) -> serde_json::Value {
+        let ok = Command::new("kill")
+            .args(["-TERM", &self.0.id().to_string()])
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok);
+        let out = std::mem::replace(&mut self.0, Command::new("true").spawn().unwrap())
+            .wait_with_output()
+            .unwrap();
+        self.1.disarm();
+        assert!(out.status.success(), "agvloc run: {:?}", out.status);
+        serde_json::from_slice(&out.stdout)
+            .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.0.id().to_string()])
+            .status();
+        let _ = self.0.wait();
+        self.1.disarm();
+    }
+}
+
+fn status(d: &str) -> Vec<serde_json::Value> {
+    let out = run(&["--domain", d, "status", "--listen-s", "2.5", "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    v["nodes"].as_array().unwrap().clone()
+}
+
+fn node<'a>(nodes: &'a [serde_json::Value], name: &str) -> Option<&'a serde_json::Value> {
+    nodes.iter().find(|n| n["node"] == name)
+}
+
+fn registers(port: u16) -> Option<serde_json::Value> {
+    let out = run(&[
+        "gateway",
+        "read",
+        "--connect",
+        &format!("127.0.0.1:{port}"),
+        "--json",
+    ]);
+    out.status.success().then(|| {
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()["decoded"].clone()
+    })
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Rendered frames of the target, the mock platform and IMU on pseudo-terminals, and a
+/// config; returns the config's path and the mocks (stopped when dropped).
+fn hall(
+    tag: &str,
+    d: &str,
+    plc_port: u16,
+    gateway_port: u16,
+    extra: &str,
+) -> (std::path::PathBuf, Vec<Agvloc>) {
+    let dir = scratch_dir(tag);
+    let frames = dir.join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    for k in 0..2 {
+        let out = frames.join(format!("f{k}.png"));
+        let r = run(&[
+            "render",
+            "--view",
+            "6,0",
+            "--seed",
+            &k.to_string(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    }
+    let (platform, imu) = (dir.join("platform"), dir.join("imu"));
+    let mut mocks = vec![
+        Agvloc::spawn(
+            d,
+            &[
+                "mock",
+                "platform",
+                "--link",
+                platform.to_str().unwrap(),
+                "--json",
+            ],
+        ),
+        Agvloc::spawn(
+            d,
+            &["mock", "imu", "--link", imu.to_str().unwrap(), "--json"],
+        ),
+    ];
+    for m in &mut mocks {
+        m.next_json(); // ready
+    }
+    mocks.push(Agvloc::spawn(
+        d,
+        &[
+            "mock",
+            "plc",
+            "--to",
+            &format!("udp://127.0.0.1:{plc_port}"),
+            "--count",
+            "100000",
+            "--rate-hz",
+            "10",
+            "--twist",
+            "0,0,0",
+        ],
+    ));
+    // The mock PLC's default wheels (a 4.0 m × 1.6 m rectangle).
+    let mut agv = String::new();
+    for (name, x, y) in [
+        ("FL", 2000, 800),
+        ("FR", 2000, -800),
+        ("RL", -2000, 800),
+        ("RR", -2000, -800),
+    ] {
+        agv += &format!("[[wheel]]\nname = \"{name}\"\nx_mm = {x}.0\ny_mm = {y}.0\n");
+    }
+    std::fs::write(dir.join("agv.toml"), agv).unwrap();
+    let config = dir.join("agvloc.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "domain = \"{d}\"\n{extra}\n\
+             [platform]\nport = \"{}\"\ntrack = false\n\
+             [imu]\nport = \"{}\"\n\
+             [plc]\nlisten = \"udp://127.0.0.1:{plc_port}\"\nallow_source = [\"127.0.0.1\"]\ngeometry = \"agv.toml\"\n\
+             [camera]\ndevice = \"frames\"\nrate_hz = 10\nloop = true\n\
+             [vision]\n\
+             [fusion]\nrate_hz = 10\n\
+             [gateway]\nbind = \"127.0.0.1:{gateway_port}\"\n",
+            platform.display(),
+            imu.display()
+        ),
+    )
+    .unwrap();
+    (config, mocks)
+}
+
+const NODES: [&str; 7] = [
+    "camera", "fusion", "gateway", "imu", "platform", "plc", "vision",
+];
+
+/// The pids of the daemon's children running node `name`.
+fn node_pids(parent: u32, name: &str) -> Vec<u32> {
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
+        // pid (comm) state ppid …
+        let ppid = stat
+            .rsplit_once(')')
+            .and_then(|(_, rest)| rest.split_whitespace().nth(1))
+            .and_then(|p| p.parse::<u32>().ok());
+        let cmdline = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
+        let args: Vec<&[u8]> = cmdline.split(|&b| b == 0).collect();
+        let runs = args
+            .windows(2)
+            .any(|w| w[0] == b"--node" && w[1] == name.as_bytes());
+        if ppid == Some(parent) && runs {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+#[test]
+fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
+    let d = domain("run");
+    let (plc_port, gw_port) = (free_port(), free_port());
+    let (config, _mocks) = hall("run", &d, plc_port, gw_port, "");
+    let daemon = Daemon::start(&config, &["--split"]);
+    let daemon_pid = daemon.0.id();
+
+    // Every node up and reporting, poses flowing into the registers.
+    wait_until("every node reports ok with its rates", || {
+        let s = status(&d);
+        NODES.iter().all(|n| {
+            node(&s, n).is_some_and(|r| {
+                (r["state"] == "ok" || r["state"] == "degraded") && r["in_rate_hz"].is_number()
+            })
+        }) && node(&s, "fusion").is_some_and(|f| f["out_rate_hz"].as_f64() > Some(5.0))
+    });
+    wait_until("the PLC reads a valid tracking pose", || {
+        registers(gw_port).is_some_and(|r| r["state_name"] == "tracking" && r["pose_valid"] == true)
+    });
+    let r = registers(gw_port).unwrap();
+    // The camera 6 m in front of the target's centre, on its normal: the rotation centre's
+    // pose as the vision computes it, carried through the fusion onto the wire.
+    assert!(
+        r["x_mm"].as_f64().unwrap().is_finite() && r["leds_used"].as_u64() > Some(5),
+        "{r}"
+    );
+
+    // Kill the vision's process: the supervisor restarts it, and says so.
+    let pids = node_pids(daemon_pid, "vision");
+    assert_eq!(pids.len(), 1, "one vision process: {pids:?}");
+    assert!(Command::new("kill")
+        .args(["-KILL", &pids[0].to_string()])
+        .status()
+        .unwrap()
+        .success());
+    wait_until("a new vision process", || {
+        let now = node_pids(daemon_pid, "vision");
+        now.len() == 1 && now[0] != pids[0]
+    });
+    wait_until(
+        "the supervisor counts the restart and the vision reports again",
+        || {
+            let s = status(&d);
+            node(&s, "supervisor").is_some_and(|r| r["messages_out"] == 1 && r["errors"] == 1)
+                && node(&s, "vision").is_some_and(|r| r["state"] == "ok")
+        },
+    );
+    wait_until("poses flow again after the restart", || {
+        registers(gw_port).is_some_and(|r| r["state_name"] == "tracking")
+    });
+
+    let report = daemon.stop();
+    let nodes = report["nodes"].as_array().unwrap();
+    let vision = node(nodes, "vision").unwrap();
+    assert_eq!(vision["restarts"], 1, "{vision}");
+    let why = vision["failures"][0][1].as_str().unwrap();
+    assert!(why.contains("killed by signal 9"), "{why}");
+    for n in NODES {
+        assert_eq!(node(nodes, n).unwrap()["state"], "finished", "{n} stopped");
+    }
+    assert!(
+        node_pids(daemon_pid, "vision").is_empty(),
+        "no node outlives the daemon"
+    );
+}
+
+#[test]
+fn a_node_that_keeps_failing_puts_the_system_into_fault_and_the_plc_reads_it() {
+    let d = domain("runfault");
+    let (plc_port, gw_port) = (free_port(), free_port());
+    // Somebody else holds the PLC's port: the PLC node fails at every start.
+    let _squatter = std::net::UdpSocket::bind(("127.0.0.1", plc_port)).unwrap();
+    let policy =
+        "[supervision]\nmax_restarts = 2\ninitial_delay_s = 0.05\nretry_in_fault_s = 600\n";
+    let (config, _mocks) = hall("runfault", &d, plc_port, gw_port, policy);
+    let daemon = Daemon::start(&config, &[]);
+    wait_until("the supervisor reports the fault", || {
+        let s = status(&d);
+        node(&s, "supervisor").is_some_and(|r| r["state"] == "fault")
+            && node(&s, "plc").is_some_and(|r| r["state"] == "fault" && r["last_error_code"] == 101)
+    });
+    // The PLC sees it: state 4 (fault), fault code 2 (the fusion node reports fault), the
+    // pose not valid.
+    wait_until("the registers say fault", || {
+        registers(gw_port).is_some_and(|r| r["state_name"] == "fault" && r["fault_code"] == 2)
+    });
+    let r = registers(gw_port).unwrap();
+    assert_eq!(r["pose_valid"], false, "{r}");
+    let report = daemon.stop();
+    let plc = node(report["nodes"].as_array().unwrap(), "plc").unwrap();
+    assert_eq!(plc["restarts"], 3, "{plc}");
+    let why = plc["failures"][0][1].as_str().unwrap();
+    assert!(why.contains("cannot listen"), "{why}");
+}
+
+#[test]
+fn a_bad_configuration_is_refused_with_its_line_before_anything_starts() {
+    let dir = scratch_dir("runbad");
+    let config = dir.join("agvloc.toml");
+    std::fs::write(
+        &config,
+        "[fusion]\nrate_hz = 10\n\n[camera]\ndevice = \"frames\"\nstall_s = -1\n",
+    )
+    .unwrap();
+    let out = run(&["run", "--config", config.to_str().unwrap(), "--json"]);
+    assert!(!out.status.success());
+    let e: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let message = e["error"]["message"].as_str().unwrap();
+    assert!(
+        message.contains(&format!("{}:6:", config.display())),
+        "{message}"
+    );
+    assert!(message.contains("stall_s"), "{message}");
+
+    // --check: the plan, nothing started.
+    std::fs::write(
+        &config,
+        "[fusion]\nrate_hz = 20\n[gateway]\nbind = \"127.0.0.1:1502\"\n",
+    )
+    .unwrap();
+    let out = run(&[
+        "run",
+        "--config",
+        config.to_str().unwrap(),
+        "--check",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let plan: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let names: Vec<_> = plan["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n["node"].clone())
+        .collect();
+    assert_eq!(names, ["fusion", "gateway"], "{plan}");
+    assert_eq!(plan["domain"], "agvloc", "{plan}");
+
+    // The example the docs start from is valid.
+    let example = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/hall.toml");
+    let out = run(&["run", "--config", example, "--check", "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    let plan: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(plan["nodes"].as_array().unwrap().len(), 7, "{plan}");
+    assert_eq!(plan["domain"], "agvloc-sim", "{plan}");
+}
