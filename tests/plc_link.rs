@@ -260,10 +260,19 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
         let probe = bus.slice_publisher::<RawPlcTopic>(64).unwrap();
         common::wait_until("the recorder subscribes", || probe.subscribers() == 1);
     }
-    let (mut monitor, addr, _monitor_watchdog) = spawn_monitor(
+    let valid = N - UNUSABLE.len() as u64;
+    let geometry = geometry_file();
+    let (monitor, addr, _monitor_watchdog) = spawn_monitor(
         Some(&domain),
-        &["--listen", "udp://127.0.0.1:0", "--publish"],
-        Stdio::null(),
+        &[
+            "--listen",
+            "udp://127.0.0.1:0",
+            "--publish",
+            "--json",
+            "--geometry",
+            geometry.to_str().unwrap(),
+        ],
+        Stdio::piped(),
     );
     // What the driver node publishes: only valid telegrams, exactly as the PLC sent them.
     let bus = Bus::<ipc::Service>::open(&domain, "test", Arc::new(MonotonicClock)).unwrap();
@@ -276,7 +285,6 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
     // The node published one plc/wheels message per valid telegram (44: bus sequence numbers
     // 0..=43). A burst of 44 exceeds the topic's buffer of 32, so the subscriber keeps the
     // newest ones (safe overflow): every one of those must be valid and exact.
-    let valid = N - UNUSABLE.len() as u64;
     let mut on_bus = Vec::new();
     common::wait_until("the last valid telegram on plc/wheels", || {
         while let Some(m) = wheels.receive().unwrap() {
@@ -302,8 +310,13 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
             assert_eq!(m.payload.speed_mps[i], *speed as f32);
         }
     }
-    let _ = monitor.kill();
-    let _ = monitor.wait();
+    // Stopped as a node is (SIGTERM), it prints what it took.
+    let term = Command::new("kill")
+        .args(["-TERM", &monitor.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    let live = exit_json(monitor);
     assert_eq!(rec["topics"]["raw/plc"], chunks);
 
     let out = agvloc()
@@ -326,6 +339,13 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
     let out: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     check_telegrams(&out);
     check_udp_errors(&out["errors"]);
+    // Live and replayed: the same telegrams with the same reception and event times and the
+    // same twists, to the last bit.
+    assert_eq!(live["telegrams"], out["telegrams"]);
+    assert_eq!(
+        live["telegrams"].as_array().map(Vec::len),
+        Some(valid as usize)
+    );
 }
 
 /// The PLC drops its TCP connection and connects again (a PLC restart, a cable): the receiver

@@ -385,3 +385,116 @@ fn recorded_imu_traffic_replays_through_the_driver() {
     assert_eq!(out["errors"]["gaps"], 1);
     assert_eq!(out["errors"]["checksum"], 1);
 }
+
+/// Records a device's raw traffic (`agvloc record TOPIC`) while `live` runs its node against the
+/// mock, then runs `replay` on the recording; returns both outputs.
+fn live_and_replayed(
+    tag: &str,
+    mock: &[&str],
+    topic: &str,
+    live: &[&str],
+    replay: &[&str],
+) -> (serde_json::Value, serde_json::Value) {
+    let d = domain(tag);
+    let port = port_path(&format!("{tag}-port"));
+    let rec = port_path(&format!("{tag}.mcap"));
+    let port_s = port.to_str().unwrap();
+    let mut m = mock.to_vec();
+    m.extend(["--link", port_s, "--json"]);
+    let mut device = Agvloc::spawn(&d, &m);
+    device.next_json(); // ready
+    let mut recorder = Agvloc::spawn(
+        &d,
+        &["record", "--out", rec.to_str().unwrap(), topic, "--json"],
+    );
+    wait_until("the recorder subscribes", || {
+        let out = common::run(&["--domain", &d, "bus", "list", "--json"]);
+        let l: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+        l["topics"].as_array().is_some_and(|t| {
+            t.iter()
+                .any(|t| t["name"].as_str().is_some_and(|n| n.contains(topic)))
+        })
+    });
+    let mut args = vec!["--domain", d.as_str()];
+    args.extend(live.iter().map(|a| if *a == "PORT" { port_s } else { a }));
+    let out = common::run(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let live: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let term = std::process::Command::new("kill")
+        .args(["-TERM", &recorder.child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    let recorded = recorder.next_json();
+    assert!(recorder.wait_success(), "{recorded}");
+    let rec_s = rec.to_str().unwrap();
+    let args: Vec<&str> = replay
+        .iter()
+        .map(|a| if *a == "REC" { rec_s } else { a })
+        .collect();
+    let out = common::run(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (live, serde_json::from_slice(&out.stdout).unwrap())
+}
+
+/// The first `n` entries of `key` in `v`.
+fn first(v: &serde_json::Value, key: &str, n: usize) -> Vec<serde_json::Value> {
+    let a = v[key].as_array().unwrap_or_else(|| panic!("no {key}: {v}"));
+    assert!(a.len() >= n, "{} {key}, not {n}: {v}", a.len());
+    a[..n].to_vec()
+}
+
+#[test]
+fn the_imu_node_live_and_its_raw_traffic_replayed_give_the_same_samples_bit_for_bit() {
+    let (live, replayed) = live_and_replayed(
+        "imubit",
+        &["mock", "imu"],
+        "raw/imu",
+        &[
+            "imu",
+            "--port",
+            "PORT",
+            "stream",
+            "--publish",
+            "--count",
+            "40",
+            "--json",
+        ],
+        &["imu", "--replay", "REC", "--passive", "stream", "--json"],
+    );
+    // Times, counters, angles and rates: the same numbers, to the last bit (JSON prints every
+    // f64 so that it reads back exactly).
+    assert_eq!(first(&live, "samples", 40), first(&replayed, "samples", 40));
+}
+
+#[test]
+fn the_platform_node_live_and_its_raw_traffic_replayed_give_the_same_readings_bit_for_bit() {
+    let (live, replayed) = live_and_replayed(
+        "platbit",
+        &["mock", "platform"],
+        "raw/platform",
+        &[
+            "platform",
+            "--port",
+            "PORT",
+            "monitor",
+            "--publish",
+            "--count",
+            "15",
+            "--json",
+        ],
+        &["platform", "--replay", "REC", "monitor", "--json"],
+    );
+    assert_eq!(
+        first(&live, "readings", 15),
+        first(&replayed, "readings", 15)
+    );
+}

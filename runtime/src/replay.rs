@@ -100,6 +100,13 @@ pub struct ReplayLink {
 #[derive(Debug, Clone)]
 pub struct ReceptionClock(Arc<AtomicU64>);
 
+impl ReceptionClock {
+    /// A clock reading `cell`, which whoever receives the bytes sets (a live link's tap).
+    pub fn shared(cell: Arc<AtomicU64>) -> Self {
+        Self(cell)
+    }
+}
+
 impl Clock for ReceptionClock {
     fn now_ns(&self) -> u64 {
         self.0.load(Ordering::Acquire)

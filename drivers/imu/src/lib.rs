@@ -137,6 +137,8 @@ pub struct XbusImu<L: Link> {
     device_id: Option<u32>,
     stats: ImuStats,
     host: std::sync::Arc<dyn agvloc_bus::clock::Clock>,
+    /// When the bytes left in the decoder by a configuration request were received.
+    carried_rx_ns: Option<u64>,
 }
 
 impl<L: Link> XbusImu<L> {
@@ -159,6 +161,7 @@ impl<L: Link> XbusImu<L> {
     ) -> Self {
         Self {
             host,
+            carried_rx_ns: None,
             link,
             settings,
             decoder: FrameDecoder::default(),
@@ -247,6 +250,9 @@ impl<L: Link> XbusImu<L> {
                 for &b in &buf[..got] {
                     self.decoder.push(b);
                 }
+                if got > 0 {
+                    self.carried_rx_ns = Some(self.host.now_ns());
+                }
                 while let Some(f) = self.decoder.next_frame() {
                     if f.mid == want {
                         return Ok(f.data.to_vec());
@@ -334,10 +340,27 @@ impl<L: Link> XbusImu<L> {
                 self.start()?;
             }
         }
+        // Frames that came whole with a configuration reply are the burst of that reply's
+        // chunk, at its reception time (as a replay of the traffic sees them).
+        if let Some(t) = self.carried_rx_ns.take() {
+            self.burst(t, out);
+        }
         let t_rx = self.host.now_ns();
         for &b in &buf[..n] {
             self.decoder.push(b);
         }
+        self.burst(t_rx, out);
+        let s = self.decoder.stats();
+        self.stats.checksum = s.checksum_errors;
+        if s.skipped_bytes > self.last_skipped {
+            self.stats.resync += 1;
+            self.last_skipped = s.skipped_bytes;
+        }
+        Ok(())
+    }
+
+    /// Decodes the frames complete in the decoder, received at `t_rx`, into `out`.
+    fn burst(&mut self, t_rx: u64, out: &mut Vec<ImuReading>) {
         let mut burst: Vec<(ImuReading, Option<DeviceStamp>)> = Vec::new();
         while let Some(f) = self.decoder.next_frame() {
             if f.mid != mid::MT_DATA2 {
@@ -358,13 +381,6 @@ impl<L: Link> XbusImu<L> {
             }
             out.push(r);
         }
-        let s = self.decoder.stats();
-        self.stats.checksum = s.checksum_errors;
-        if s.skipped_bytes > self.last_skipped {
-            self.stats.resync += 1;
-            self.last_skipped = s.skipped_bytes;
-        }
-        Ok(())
     }
 }
 

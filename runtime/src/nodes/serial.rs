@@ -1,7 +1,7 @@
 //! The platform and IMU nodes: the serial devices (docs/protocols.md §1–§2) on the bus, with
 //! their raw traffic on `raw/platform` / `raw/imu` for the black box and replays.
 
-use crate::replay::ReplayLink;
+use crate::replay::{ReceptionClock, ReplayLink};
 use crate::{Counters, Node, Step};
 use agvloc_bus::clock::Clock;
 use agvloc_bus::payload::{MsgHeader, PlatformState, RawHeader, DIRECTION_RX, DIRECTION_TX};
@@ -15,6 +15,7 @@ use agvloc_platform::servo::{Action, Servo, ServoConfig, Sighting};
 use agvloc_platform::{PanHead, PelcoHead};
 use agvloc_serial::{Direction, Link, SerialConfig, SerialLink, Tapped};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -66,11 +67,19 @@ impl SerialSource {
             });
         };
         let mut raw = bus.slice_publisher::<T>(T::DEFAULT_MAX_BYTES)?;
-        let stamp = clock.clone();
+        // What was received is stamped once: the time the tap records is the time the driver
+        // reads (a shared cell), so that replaying the recording gives the same outputs.
+        let received = Arc::new(AtomicU64::new(clock.now_ns()));
+        let cell = received.clone();
+        let stamp = clock;
         let link = Box::new(Tapped::new(link, move |dir, bytes: &[u8]| {
+            let t = stamp.now_ns();
+            if dir == Direction::Received {
+                cell.store(t, Ordering::Release);
+            }
             let header = RawHeader {
                 msg: MsgHeader {
-                    t_event_ns: stamp.now_ns(),
+                    t_event_ns: t,
                     ..Default::default()
                 },
                 direction: match dir {
@@ -85,7 +94,7 @@ impl SerialSource {
         }));
         Ok(OpenedLink {
             link,
-            clock,
+            clock: Arc::new(ReceptionClock::shared(received)),
             replay,
         })
     }
