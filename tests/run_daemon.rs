@@ -17,9 +17,14 @@ struct Daemon(Child, common::Watchdog);
 
 impl Daemon {
     fn start(config: &Path, extra: &[&str]) -> Self {
+        Self::start_with(config, extra, &[])
+    }
+
+    fn start_with(config: &Path, extra: &[&str], env: &[(&str, &str)]) -> Self {
         let child = Command::new(env!("CARGO_BIN_EXE_agvloc"))
             .args(["run", "--config", config.to_str().unwrap(), "--json"])
             .args(extra)
+            .envs(env.iter().copied())
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .spawn()
@@ -187,6 +192,15 @@ const NODES: [&str; 7] = [
     "camera", "fusion", "gateway", "imu", "platform", "plc", "vision",
 ];
 
+fn segments(dir: &Path) -> Vec<std::path::PathBuf> {
+    let mut v: Vec<_> = std::fs::read_dir(dir)
+        .map(|r| r.flatten().map(|e| e.path()).collect())
+        .unwrap_or_default();
+    v.retain(|p| p.extension().is_some_and(|e| e == "mcap"));
+    v.sort();
+    v
+}
+
 /// The pids of the daemon's children running node `name`.
 fn node_pids(parent: u32, name: &str) -> Vec<u32> {
     let mut pids = Vec::new();
@@ -216,9 +230,34 @@ fn node_pids(parent: u32, name: &str) -> Vec<u32> {
 fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
     let d = domain("run");
     let (plc_port, gw_port) = (free_port(), free_port());
-    let (config, _mocks) = hall("run", &d, plc_port, gw_port, "");
-    let daemon = Daemon::start(&config, &["--split"]);
+    let blackbox = "[blackbox]\ndir = \"bb\"\nsegment_s = 2\nframe_every = 1\n";
+    let (config, _mocks) = hall("run", &d, plc_port, gw_port, blackbox);
+    // systemd's side of sd_notify: a datagram socket the daemon reports to.
+    let notify_path = config.parent().unwrap().join("notify.sock");
+    let notify = std::os::unix::net::UnixDatagram::bind(&notify_path).unwrap();
+    notify
+        .set_read_timeout(Some(std::time::Duration::from_millis(100)))
+        .unwrap();
+    let daemon = Daemon::start_with(
+        &config,
+        &["--split"],
+        &[
+            ("NOTIFY_SOCKET", notify_path.to_str().unwrap()),
+            ("WATCHDOG_USEC", "1000000"),
+        ],
+    );
     let daemon_pid = daemon.0.id();
+    let mut said = Vec::<String>::new();
+    let listen = |said: &mut Vec<String>| {
+        let mut buf = [0u8; 4096];
+        while let Ok(n) = notify.recv(&mut buf) {
+            said.extend(
+                String::from_utf8_lossy(&buf[..n])
+                    .lines()
+                    .map(str::to_owned),
+            );
+        }
+    };
 
     // Every node up and reporting, poses flowing into the registers.
     wait_until("every node reports ok with its rates", || {
@@ -232,6 +271,18 @@ fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
     wait_until("the PLC reads a valid tracking pose", || {
         registers(gw_port).is_some_and(|r| r["state_name"] == "tracking" && r["pose_valid"] == true)
     });
+    // systemd hears READY=1 once every node is up, and the watchdog while poses flow.
+    wait_until("READY=1 and WATCHDOG=1", || {
+        listen(&mut said);
+        said.iter().any(|l| l == "READY=1") && said.iter().any(|l| l == "WATCHDOG=1")
+    });
+    let ready = said.iter().position(|l| l == "READY=1").unwrap();
+    assert!(
+        said[ready..]
+            .iter()
+            .any(|l| l.starts_with("STATUS=8/8 nodes running")),
+        "{said:?}"
+    );
     let r = registers(gw_port).unwrap();
     // The camera 6 m in front of the target's centre, on its normal: the rotation centre's
     // pose as the vision computes it, carried through the fusion onto the wire.
@@ -264,6 +315,10 @@ fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
         registers(gw_port).is_some_and(|r| r["state_name"] == "tracking")
     });
 
+    // The black box holds the episode: segments of every topic, the restart inside.
+    let bb = config.parent().unwrap().join("bb");
+    wait_until("three black-box segments", || segments(&bb).len() >= 3);
+
     let report = daemon.stop();
     let nodes = report["nodes"].as_array().unwrap();
     let vision = node(nodes, "vision").unwrap();
@@ -276,6 +331,93 @@ fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
     assert!(
         node_pids(daemon_pid, "vision").is_empty(),
         "no node outlives the daemon"
+    );
+
+    let segs = segments(&bb);
+    let inspect = |p: &Path| -> serde_json::Value {
+        let out = run(&["inspect", p.to_str().unwrap(), "--json"]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let middle = &segs[segs.len() / 2];
+    let i = inspect(middle);
+    assert_eq!(i["end"], "complete", "{i}");
+    for topic in [
+        "raw/imu",
+        "raw/platform",
+        "raw/plc",
+        "camera/frame",
+        "platform/state",
+        "imu/sample",
+        "odometry/twist",
+        "vision/pose",
+        "fusion/pose",
+        "health",
+    ] {
+        assert!(
+            i["channels"][topic]["messages"].as_u64() > Some(0),
+            "{topic} in {}: {i}",
+            middle.display()
+        );
+    }
+
+    // The incident replayed through the same vision and fusion: poses again, in a domain of
+    // its own; the daemon ends with the recording.
+    let rd = domain("runreplay");
+    let mut echo = Agvloc::spawn(
+        &rd,
+        &["bus", "echo", "fusion/pose", "--count", "3", "--json"],
+    );
+    wait_until("the echo subscribes", || {
+        let out = run(&["--domain", &rd, "bus", "list", "--json"]);
+        let l: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+        l["topics"].as_array().is_some_and(|t| {
+            t.iter().any(|t| {
+                t["name"]
+                    .as_str()
+                    .is_some_and(|n| n.contains("fusion/pose"))
+            })
+        })
+    });
+    let out = run(&[
+        "--domain",
+        &rd,
+        "run",
+        "--config",
+        config.to_str().unwrap(),
+        "--replay",
+        middle.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let names: Vec<_> = r["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n["node"].as_str().unwrap().to_owned())
+        .collect();
+    assert_eq!(names, ["fusion", "gateway", "replay", "vision"], "{r}");
+    for n in r["nodes"].as_array().unwrap() {
+        assert_eq!(
+            (n["state"].as_str(), n["restarts"].as_u64()),
+            (Some("finished"), Some(0)),
+            "{r}"
+        );
+    }
+    let poses = echo.next_json();
+    assert_eq!(
+        poses["messages"].as_array().map(Vec::len),
+        Some(3),
+        "{poses}"
     );
 }
 
@@ -354,6 +496,25 @@ fn a_bad_configuration_is_refused_with_its_line_before_anything_starts() {
         .collect();
     assert_eq!(names, ["fusion", "gateway"], "{plan}");
     assert_eq!(plan["domain"], "agvloc", "{plan}");
+
+    // One daemon per bus domain: a second one is refused, naming the first.
+    let d = domain("runtwice");
+    std::fs::write(&config, format!("domain = \"{d}\"\n[fusion]\n")).unwrap();
+    let first = Daemon::start(&config, &[]);
+    let claim = std::env::temp_dir()
+        .join("agvloc-run")
+        .join(format!("{d}.json"));
+    wait_until("the first daemon claims its domain", || {
+        std::fs::read_to_string(&claim).is_ok_and(|t| t.contains(&first.0.id().to_string()))
+    });
+    let out = run(&["run", "--config", config.to_str().unwrap(), "--json"]);
+    assert!(!out.status.success());
+    let e: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let message = e["error"]["message"].as_str().unwrap();
+    assert!(message.contains("held by another agvloc run"), "{message}");
+    assert!(message.contains(&first.0.id().to_string()), "{message}");
+    first.stop();
+    assert!(!claim.exists(), "the claim goes with its daemon");
 
     // The example the docs start from is valid.
     let example = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/hall.toml");

@@ -3,6 +3,7 @@
 //! present is a node started; every value, and every file a section names, is checked before
 //! anything starts, and an error names the file and the line.
 
+use crate::nodes::blackbox::BlackBoxSettings;
 use crate::nodes::serial::SerialSource;
 use crate::supervisor::{Factory, RestartPolicy};
 use agvloc_camera::exposure::ExposureConfig;
@@ -56,6 +57,8 @@ pub struct RunFile {
     pub fusion: Option<FusionSection>,
     /// The gateway to the PLC (the keys of docs/gateway.md's gateway.toml).
     pub gateway: Option<GatewayConfig>,
+    /// The black box: every topic into a ring of recordings.
+    pub blackbox: Option<BlackBoxSettings>,
 }
 
 fn yes() -> bool {
@@ -710,6 +713,23 @@ pub enum NodeSpec {
     Fusion(FusionConfig),
     /// The gateway.
     Gateway(GatewayConfig),
+    /// The black box.
+    BlackBox(BlackBoxSettings),
+    /// A recording's device topics, re-published (in place of the device nodes).
+    Replay(PathBuf, f64),
+}
+
+impl Plan {
+    /// The same system on a recording: the device nodes (and the black box) give way to a
+    /// replay of what they published in `file`, at `speed`; vision, fusion and gateway run as
+    /// configured.
+    pub fn replaying(mut self, file: &Path, speed: f64) -> Self {
+        self.nodes
+            .retain(|(n, _)| matches!(*n, "vision" | "fusion" | "gateway"));
+        self.nodes
+            .insert(0, ("replay", NodeSpec::Replay(file.to_path_buf(), speed)));
+        self
+    }
 }
 
 /// The system: the domain, the policy and the nodes, checked.
@@ -793,6 +813,17 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
         });
     }
     let mut nodes = Vec::new();
+    if let Some(b) = &file.blackbox {
+        let mut b = b.clone();
+        b.dir = resolve(base, &b.dir);
+        b.validate().map_err(|m| ConfigError {
+            path: name.clone(),
+            line: line_of(text, "blackbox", m.split(' ').next().unwrap_or("")),
+            message: format!("[blackbox] {m}"),
+        })?;
+        // First: it records the others' start.
+        nodes.push(("blackbox", NodeSpec::BlackBox(b)));
+    }
     let vision = match &file.vision {
         Some(v) => Some(v.setup(base).map_err(|e| at("vision", e))?),
         None => None,
@@ -919,6 +950,15 @@ impl NodeSpec {
             NodeSpec::Gateway(g) => {
                 Arc::new(move |bus| Ok(Box::new(nodes::gateway::GatewayNode::new(bus, g.clone())?)))
             }
+            NodeSpec::Replay(file, speed) => Arc::new(move |bus| {
+                Ok(Box::new(nodes::replay::ReplayNode::new(bus, &file, speed)?))
+            }),
+            NodeSpec::BlackBox(b) => Arc::new(move |bus| {
+                Ok(Box::new(nodes::blackbox::BlackBoxNode::new(
+                    bus,
+                    b.clone(),
+                )?))
+            }),
         }
     }
 }
@@ -940,7 +980,8 @@ mod tests {
             "domain = \"hall-7\"\n[supervision]\nmax_restarts = 3\n[platform]\nport = \"/dev/agvloc-platform\"\n\
              [imu]\nport = \"/dev/agvloc-imu\"\n[plc]\nlisten = \"udp://0.0.0.0:30100\"\nallow_source = [\"192.168.0.2\"]\n\
              [camera]\ndevice = \"192.168.10.20\"\nexposure_control = true\nfollow_window = [640, 480]\n\
-             [vision]\n[fusion]\nrate_hz = 20\n[gateway]\nbind = \"0.0.0.0:502\"\n",
+             [vision]\n[fusion]\nrate_hz = 20\n[gateway]\nbind = \"0.0.0.0:502\"\n\
+             [blackbox]\ndir = \"bb\"\n",
             Path::new("agvloc.toml"),
         )
         .unwrap_or_else(|e| panic!("{e}"));
@@ -949,7 +990,7 @@ mod tests {
         let names: Vec<_> = p.nodes.iter().map(|n| n.0).collect();
         assert_eq!(
             names,
-            ["platform", "imu", "plc", "camera", "vision", "fusion", "gateway"]
+            ["blackbox", "platform", "imu", "plc", "camera", "vision", "fusion", "gateway"]
         );
     }
 

@@ -182,6 +182,10 @@ pub struct PlcArgs {
     /// or magic (e.g. corrupt:7,drop@12).
     #[arg(long, default_value = "")]
     faults: String,
+    /// Send even to the PLC port of a production daemon (`agvloc run` in the production bus
+    /// domain) that listens there: without it, the mock refuses.
+    #[arg(long)]
+    into_production: bool,
     /// Print one JSON object at the end.
     #[arg(long)]
     json: bool,
@@ -311,6 +315,31 @@ fn imu(a: ImuArgs) -> anyhow::Result<()> {
     a.common.serve(SimImu::new(config), "imu")
 }
 
+/// Refuses to feed the PLC port of a running production daemon (unless `into_production`).
+fn refuse_production_plc(to: &Listen, into_production: bool) -> anyhow::Result<()> {
+    let Some(daemon) = agvloc_runtime::claim::holder(super::PRODUCTION_DOMAIN) else {
+        return Ok(());
+    };
+    let (Listen::Udp(at) | Listen::Tcp(at)) = to;
+    let theirs = daemon
+        .plc_listen
+        .as_deref()
+        .and_then(|l| l.parse::<Listen>().ok());
+    let same_port = theirs.is_some_and(|l| {
+        let (Listen::Udp(t) | Listen::Tcp(t)) = l;
+        t.port() == at.port()
+    });
+    if same_port && !into_production {
+        anyhow::bail!(
+            "the production agvloc run (pid {}) listens for the PLC on port {}: a mock would feed \
+             the deployed system; give --into-production if that is meant",
+            daemon.pid,
+            at.port()
+        );
+    }
+    Ok(())
+}
+
 /// The default simulated geometry: the wheels of a 5.66 m × 1.835 m AGV, assumed at a
 /// 4.0 m wheelbase and a 1.6 m track (the paper gives only the outline).
 pub fn default_geometry() -> anyhow::Result<Geometry> {
@@ -322,6 +351,7 @@ fn plc(a: PlcArgs) -> anyhow::Result<()> {
         a.rate_hz.is_finite() && a.rate_hz >= 0.0,
         "--rate-hz must be 0 or positive"
     );
+    refuse_production_plc(&a.to, a.into_production)?;
     let geometry = match &a.geometry {
         Some(p) => geometry::load(p)?,
         None => default_geometry()?,

@@ -5,6 +5,7 @@
 //! once every node is up, and pings the watchdog only while poses are being produced.
 
 use super::{domain_given, print_json, stop_requested, Global};
+use agvloc_runtime::claim::ClaimInfo;
 use agvloc_runtime::config::{self, NodeSpec, Plan};
 use agvloc_runtime::supervisor::{NodeState, Supervisor, Tick, Worker};
 use agvloc_runtime::Ended;
@@ -12,6 +13,10 @@ use anyhow::Context;
 use serde_json::json;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
+
+/// The bus domain of a replayed incident, unless --domain names another: never the
+/// production one.
+pub const REPLAY_DOMAIN: &str = "agvloc-replay";
 
 /// Options of `agvloc run`.
 #[derive(Debug, clap::Args)]
@@ -25,6 +30,15 @@ pub struct RunArgs {
     /// Check the configuration and every file it names, print what would run, and exit.
     #[arg(long)]
     check: bool,
+    /// Replay an incident: the device topics of this recording (a black-box segment, an
+    /// `agvloc record` file) in place of the devices, through the configured vision, fusion
+    /// and gateway; the daemon ends with the recording. Bus domain `agvloc-replay` unless
+    /// --domain names another.
+    #[arg(long, value_name = "FILE.mcap")]
+    replay: Option<PathBuf>,
+    /// The replay's speed (1 real time, 2 twice as fast).
+    #[arg(long, default_value_t = 1.0, value_parser = super::args::positive_f64, requires = "replay")]
+    speed: f64,
     /// Internal (`--split`): run only this node, unsupervised.
     #[arg(long, hide = true)]
     node: Option<String>,
@@ -54,12 +68,22 @@ fn describe(spec: &NodeSpec) -> serde_json::Value {
         }),
         NodeSpec::Fusion(c) => json!({"output_period_ms": c.output_period_ns as f64 * 1e-6}),
         NodeSpec::Gateway(g) => json!({"bind": g.bind, "writes_enabled": g.writes_enabled}),
+        NodeSpec::Replay(f, speed) => json!({"file": f, "speed": speed}),
+        NodeSpec::BlackBox(b) => json!({
+            "dir": b.dir, "max_total_mib": b.max_total_mib, "frame_every": b.frame_every,
+        }),
     }
 }
 
 /// Runs `agvloc run`.
 pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
     let mut plan: Plan = config::load(&a.config)?;
+    if let Some(file) = &a.replay {
+        // Readable before anything starts.
+        agvloc_record::Reader::open(file)?;
+        plan = plan.replaying(file, a.speed);
+        plan.domain = REPLAY_DOMAIN.to_owned();
+    }
     if domain_given() {
         plan.domain = global.domain.clone();
     }
@@ -94,6 +118,19 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
     if let Some(name) = &a.node {
         return run_one(&plan, name);
     }
+    // One daemon per domain; simulated sources see the production one (docs/deployment.md).
+    let _claim = agvloc_runtime::claim::claim(&ClaimInfo {
+        pid: std::process::id(),
+        domain: plan.domain.clone(),
+        plc_listen: plan.nodes.iter().find_map(|(_, s)| match s {
+            NodeSpec::Plc(p) => Some(p.listen.to_string()),
+            _ => None,
+        }),
+        gateway_bind: plan.nodes.iter().find_map(|(_, s)| match s {
+            NodeSpec::Gateway(g) => Some(g.bind.to_string()),
+            _ => None,
+        }),
+    })?;
     let mut supervisor = Supervisor::new(&plan.domain, plan.policy);
     let exe = std::env::current_exe().context("cannot find this program to start its nodes")?;
     for (name, spec) in &plan.nodes {
@@ -107,6 +144,14 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
                 "--domain".to_owned(),
                 plan.domain.clone(),
             ];
+            if let Some(f) = &a.replay {
+                args.extend([
+                    "--replay".to_owned(),
+                    f.display().to_string(),
+                    "--speed".to_owned(),
+                    a.speed.to_string(),
+                ]);
+            }
             for _ in 0..global.verbose {
                 args.push("-v".to_owned());
             }
@@ -124,8 +169,24 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
     );
     let has_fusion = plan.nodes.iter().any(|(n, _)| *n == "fusion");
     let mut notify = Notifier::new();
-    let reports = supervisor.run(&stop_requested, &mut |t: &Tick| {
+    // A replay ends the daemon a second after the recording's end (the nodes' last outputs).
+    let replay_done = std::cell::Cell::new(None::<Instant>);
+    let stop = || {
+        stop_requested()
+            || replay_done
+                .get()
+                .is_some_and(|t| t.elapsed().as_secs() >= 1)
+    };
+    let reports = supervisor.run(&stop, &mut |t: &Tick| {
         notify.tick(t, has_fusion);
+        let finished = t
+            .nodes
+            .iter()
+            .any(|n| n.node == "replay" && n.state == NodeState::Finished);
+        if finished && replay_done.get().is_none() {
+            tracing::warn!("agvloc run: the replay has ended");
+            replay_done.set(Some(Instant::now()));
+        }
     })?;
     let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
     if a.json {

@@ -79,6 +79,16 @@ pub enum Listen {
     Tcp(SocketAddr),
 }
 
+impl std::fmt::Display for Listen {
+    /// The form [`str::parse`] reads back: `udp://HOST:PORT` or `tcp://HOST:PORT`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Udp(a) => write!(f, "udp://{a}"),
+            Self::Tcp(a) => write!(f, "tcp://{a}"),
+        }
+    }
+}
+
 impl std::str::FromStr for Listen {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
