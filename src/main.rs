@@ -43,10 +43,12 @@ enum Command {
     #[command(subcommand)]
     Plc(cli::plc::PlcCommand),
     /// Simulated devices speaking the real protocols, for testing without hardware.
+    #[cfg(feature = "sim")]
     #[command(subcommand)]
     Mock(cli::mock::MockCommand),
     /// The main job: simulate the AGV, its sensors and the hall, run the paper's estimators
     /// and agvloc's on the same data, and print how each did against the truth.
+    #[cfg(feature = "sim")]
     Sim(cli::sim::SimArgs),
     /// The field-bus gateway: the pose to the PLC over Modbus TCP (register map v1).
     #[command(subcommand)]
@@ -59,6 +61,7 @@ enum Command {
     /// `vision/pose` out.
     Vision(cli::visionnode::VisionNodeArgs),
     /// Render a frame of the LED target seen from a pose (PNG), with its truth.
+    #[cfg(feature = "sim")]
     Render(cli::vision::RenderArgs),
     /// One image → blobs, correspondence with the target's LEDs, camera pose.
     Locate(cli::vision::LocateArgs),
@@ -76,17 +79,20 @@ enum Command {
 impl Command {
     /// Whether the command loops until it is stopped (and checks for the stop request).
     fn runs_until_stopped(&self) -> bool {
+        #[cfg(feature = "sim")]
+        if matches!(self, Command::Render(_)) || matches!(self, Command::Sim(a) if !a.realtime()) {
+            return false;
+        }
         !matches!(
             self,
             Command::Inspect(_)
                 | Command::Status(_)
-                | Command::Render(_)
                 | Command::Camera(cli::camera::CameraCommand::List { .. })
                 | Command::Camera(cli::camera::CameraCommand::Info { .. })
                 | Command::Locate(_)
                 | Command::Calibrate(_)
                 | Command::Bench(_)
-        ) && !matches!(self, Command::Sim(a) if !a.realtime())
+        )
     }
 }
 
@@ -125,12 +131,15 @@ fn main() -> ExitCode {
         Command::Imu(a) => cli::devices::imu(&cli.global, a),
         Command::Camera(c) => cli::camera::run(&cli.global, c),
         Command::Plc(c) => cli::plc::run(&cli.global, c),
+        #[cfg(feature = "sim")]
         Command::Mock(c) => cli::mock::run(c),
+        #[cfg(feature = "sim")]
         Command::Sim(a) => cli::sim::sim(&cli.global, a),
         Command::Fusion(a) => cli::fusion::fusion(&cli.global, a),
         Command::Run(a) => cli::run::run(&cli.global, a),
         Command::Gateway(c) => cli::gateway::run(&cli.global, c),
         Command::Vision(a) => cli::visionnode::vision_node(&cli.global, a),
+        #[cfg(feature = "sim")]
         Command::Render(a) => cli::vision::render_cmd(a),
         Command::Locate(a) => cli::vision::locate_cmd(a),
         Command::Calibrate(c) => cli::calibrate::run(c),

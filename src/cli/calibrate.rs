@@ -327,7 +327,7 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
         let t = stations
             .first()
             .map_or((0.0, 0.0), |s| (s.target_m[0], s.target_m[1]));
-        super::simplot::residual_map(p, "control-centre calibration", &points, t)?;
+        super::plot::residual_map(p, "control-centre calibration", &points, t)?;
     }
     let b = f.mounting.rotation_centre_body_m * 1e3;
     let (rho, theta) = f.polar();

@@ -25,13 +25,19 @@ pub mod camera;
 pub mod devices;
 pub mod fusion;
 pub mod gateway;
+#[cfg(feature = "sim")]
 pub mod mock;
 pub mod plc;
+pub mod plot;
 pub mod record;
 pub mod run;
+#[cfg(feature = "sim")]
 pub mod sim;
+#[cfg(feature = "sim")]
 pub mod simlive;
+#[cfg(feature = "sim")]
 pub mod simplot;
+#[cfg(feature = "sim")]
 pub mod simrecord;
 pub mod status;
 pub mod vision;
@@ -60,6 +66,7 @@ pub struct Global {
 /// The production bus domain: the default of every node.
 pub const PRODUCTION_DOMAIN: &str = "agvloc";
 /// The bus domain simulated sources publish into unless told otherwise.
+#[cfg(feature = "sim")]
 pub const SIMULATION_DOMAIN: &str = "agvloc-sim";
 
 /// Whether the bus domain was given (`--domain` or `AGVLOC_BUS_DOMAIN`) rather than defaulted.
@@ -73,6 +80,7 @@ pub fn domain_given() -> bool {
 
 /// The domain a simulated source publishes into: the simulation's by default; a given domain
 /// as given, except the production domain, which takes `into_production`.
+#[cfg(feature = "sim")]
 pub fn simulation_domain(global: &Global, into_production: bool) -> anyhow::Result<String> {
     if !domain_given() {
         return Ok(SIMULATION_DOMAIN.to_owned());

@@ -11,6 +11,7 @@ use agvloc_fusion::vision::{
     correspond, locate, paper_covariance, rotation_centre_pose, Calibration, Correspondence,
     Rejected, VisionConfig,
 };
+#[cfg(feature = "sim")]
 use agvloc_mocks::render::{render, RenderConfig};
 use anyhow::{bail, Context};
 use nalgebra::{Vector2, Vector3};
@@ -56,6 +57,7 @@ pub struct ViewArgs {
     view: String,
 }
 
+#[cfg(feature = "sim")]
 fn numbers(s: &str, what: &str, min: usize, max: usize) -> anyhow::Result<Vec<f64>> {
     let v: Vec<f64> = s
         .split(',')
@@ -68,6 +70,7 @@ fn numbers(s: &str, what: &str, min: usize, max: usize) -> anyhow::Result<Vec<f6
     Ok(v)
 }
 
+#[cfg(feature = "sim")]
 impl ViewArgs {
     fn pose(&self, target: &Target) -> anyhow::Result<Pose> {
         if let Some(p) = &self.pose {
@@ -81,6 +84,7 @@ impl ViewArgs {
 }
 
 /// A `--view DISTANCE_M,BEARING_DEG[,ROLL_DEG]` of `target`.
+#[cfg(feature = "sim")]
 pub fn parse_view(s: &str, target: &Target) -> anyhow::Result<Pose> {
     let v = numbers(s, "--view", 2, 3)?;
     if !(0.5..=100.0).contains(&v[0]) {
@@ -95,6 +99,7 @@ pub fn parse_view(s: &str, target: &Target) -> anyhow::Result<Pose> {
 }
 
 /// The camera `d` m from the target's centre at `bearing` off its normal, looking at it.
+#[cfg(feature = "sim")]
 pub fn view_pose(target: &Target, d: f64, bearing: f64, roll: f64) -> Pose {
     let n = target.normal;
     let dir = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), bearing) * n;
@@ -104,6 +109,7 @@ pub fn view_pose(target: &Target, d: f64, bearing: f64, roll: f64) -> Pose {
 }
 
 /// Options of `agvloc render`.
+#[cfg(feature = "sim")]
 #[derive(Debug, clap::Args)]
 pub struct RenderArgs {
     #[command(flatten)]
@@ -137,6 +143,7 @@ pub struct RenderArgs {
 }
 
 /// Runs `agvloc render`.
+#[cfg(feature = "sim")]
 pub fn render_cmd(a: RenderArgs) -> anyhow::Result<()> {
     let (camera, target) = a.setup.load()?;
     let pose = a.view.pose(&target)?;
@@ -395,7 +402,7 @@ fn annotate(
     out: &Path,
 ) -> anyhow::Result<()> {
     use plotters::prelude::*;
-    super::simplot::register_font()?;
+    super::plot::register_font()?;
     let (w, h, grey): (usize, usize, Vec<u8>) = match frame {
         Frame::Mono8(w, h, d) => (*w, *h, d.clone()),
         Frame::Mono16(w, h, d) => (*w, *h, d.iter().map(|v| (v >> 8) as u8).collect()),
@@ -483,11 +490,14 @@ pub fn bench_vision(a: VisionBenchArgs) -> anyhow::Result<()> {
             Frame::Mono8(w, h, d) => (w, h, d),
             Frame::Mono16(..) => bail!("bench vision times Mono8 frames"),
         },
+        #[cfg(feature = "sim")]
         None => {
             let pose = a.view.pose(&target)?;
             let f = render(&camera, &target, &pose, &RenderConfig::default());
             (f.width, f.height, f.pixels)
         }
+        #[cfg(not(feature = "sim"))]
+        None => bail!("this build has no renderer (feature `sim`): give --image FRAME.png"),
     };
     let n = a.iterations.max(1);
     let config = VisionConfig::default();
