@@ -153,3 +153,296 @@ fn the_fusion_node_fuses_on_message_time_and_marks_poses_while_the_system_is_in_
     assert!(!after.is_empty() && after.iter().all(|p| p.state == STATE_TRACKING));
     assert_eq!(node.counters().errors, 0);
 }
+
+/// Steps `node` at increasing host times until `done` holds (at most 5000 steps).
+fn step_until(node: &mut dyn Node, mut done: impl FnMut() -> bool) {
+    let clock = MonotonicClock;
+    for _ in 0..5000 {
+        if done() {
+            return;
+        }
+        if let Step::Wait(d) = node.step(clock.now_ns()).unwrap() {
+            std::thread::sleep(d.min(std::time::Duration::from_millis(10)));
+        }
+    }
+    assert!(done(), "the node never got there");
+}
+
+#[test]
+fn the_plc_node_turns_telegrams_into_wheels_and_the_twist_they_say() {
+    use agvloc_bus::topic::{OdometryTwistTopic, PlcWheelsTopic, RawPlcTopic};
+    use agvloc_fusion::kinematics::Twist;
+    use agvloc_mocks::faults::FaultPlan;
+    use agvloc_mocks::plc::SimPlc;
+    use agvloc_plc::receiver::Listen;
+    use agvloc_protocols::plc_telegram::{encode, Limits};
+    use agvloc_runtime::nodes::plc::{PlcLink, PlcNode};
+
+    let domain = format!("rtplc{}", std::process::id());
+    let b = bus(&domain, "plc");
+    let mut geometry_text = String::new();
+    for (name, x, y) in [
+        ("FL", 2000, 800),
+        ("FR", 2000, -800),
+        ("RL", -2000, 800),
+        ("RR", -2000, -800),
+    ] {
+        geometry_text += &format!("[[wheel]]\nname = \"{name}\"\nx_mm = {x}.0\ny_mm = {y}.0\n");
+    }
+    let geometry = agvloc_plc::geometry::parse(&geometry_text, "agv.toml").unwrap();
+    let receiver = "udp://127.0.0.1:0"
+        .parse::<Listen>()
+        .unwrap()
+        .bind()
+        .unwrap();
+    let to = receiver.local_addr().unwrap();
+    let link = PlcLink::new(receiver, Limits::default(), Arc::new(MonotonicClock));
+    let mut node = PlcNode::new(&b, link, Some(geometry), None).unwrap();
+    let wheels = b.subscriber::<PlcWheelsTopic>().unwrap();
+    let twists = b.subscriber::<OdometryTwistTopic>().unwrap();
+    let raw = b.slice_subscriber::<RawPlcTopic>().unwrap();
+
+    let sim = SimPlc::new(geometry, FaultPlan::none());
+    let twist = Twist {
+        vx_mps: 0.4,
+        vy_mps: 0.1,
+        omega_radps: 3f64.to_radians(),
+    };
+    let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let (mut got_wheels, mut got_twists, mut got_raw) = (0, Vec::new(), 0);
+    for k in 0..10u64 {
+        socket
+            .send_to(&encode(&sim.telegram(k, twist)), to)
+            .unwrap();
+        step_until(&mut node, || {
+            while wheels.receive().unwrap().is_some() {
+                got_wheels += 1;
+            }
+            while let Some(m) = twists.receive().unwrap() {
+                got_twists.push(m.payload);
+            }
+            while raw.receive().unwrap().is_some() {
+                got_raw += 1;
+            }
+            got_wheels == k + 1
+        });
+    }
+    assert_eq!((got_wheels, got_raw), (10, 10));
+    assert_eq!(got_twists.len(), 10);
+    for t in &got_twists {
+        assert!(
+            (t.vx_mps - 0.4).abs() < 1e-3 && (t.vy_mps - 0.1).abs() < 1e-3,
+            "{t:?}"
+        );
+        assert!((t.omega_radps - 3f64.to_radians()).abs() < 1e-4, "{t:?}");
+    }
+    let c = node.counters();
+    assert_eq!((c.messages_in, c.errors, c.connected), (10, 0, true));
+}
+
+#[test]
+fn the_vision_node_publishes_what_its_core_computes_from_the_same_frame() {
+    use agvloc_bus::payload::{FrameHeader, MsgHeader, PlatformState, PIXEL_FORMAT_MONO8};
+    use agvloc_bus::topic::{CameraFrameTopic, PlatformStateTopic};
+    use agvloc_fusion::blobs::Image;
+    use agvloc_fusion::camera::Camera;
+    use agvloc_fusion::pnp::Pose;
+    use agvloc_fusion::target::Target;
+    use agvloc_mocks::render::{render, RenderConfig};
+    use agvloc_runtime::config::VisionSection;
+    use agvloc_runtime::nodes::vision::VisionNode;
+    use nalgebra::Vector3;
+
+    let domain = format!("rtvision{}", std::process::id());
+    let b = bus(&domain, "vision");
+    let setup = VisionSection::default()
+        .setup(std::path::Path::new("."))
+        .unwrap();
+    let mut node = VisionNode::new(&b, setup.core(), None).unwrap();
+    let mut reference = setup.core();
+    let mut frames = b.slice_publisher::<CameraFrameTopic>(8 << 20).unwrap();
+    let mut platform = b.publisher::<PlatformStateTopic>().unwrap();
+    let poses = b.subscriber::<VisionPoseTopic>().unwrap();
+
+    // The camera 6 m in front of the target, looking at it.
+    let (camera, target) = (Camera::default(), Target::default());
+    let c = target.centre_m + Vector3::new(6.0, 0.0, 0.0);
+    let pose = Pose::looking(c, std::f64::consts::PI, 0.0, 0.0);
+    let f = render(&camera, &target, &pose, &RenderConfig::default());
+    let t_frame = 5_000_000_000u64;
+    let angle = PlatformState {
+        angle_deg: 10.0,
+        target_angle_deg: 10.0,
+        ..Default::default()
+    };
+    // Readings before and after the exposure, then the frame.
+    for t in [t_frame - 100_000_000, t_frame + 100_000_000] {
+        platform.publish(t, &angle).unwrap();
+        reference.platform(t, 10f64.to_radians());
+    }
+    let header = FrameHeader {
+        msg: MsgHeader {
+            t_event_ns: t_frame,
+            ..Default::default()
+        },
+        width: f.width as u32,
+        height: f.height as u32,
+        pixel_format: PIXEL_FORMAT_MONO8,
+        ..Default::default()
+    };
+    frames.publish(header, &f.pixels).unwrap();
+    let img = Image::new(f.width, f.height, &f.pixels[..]).unwrap();
+    let mut expected = reference.frame(t_frame, &img);
+    expected.extend(reference.finish());
+    let fix = expected
+        .iter()
+        .find_map(|o| o.fix.as_ref().ok())
+        .expect("the core finds a pose");
+
+    let mut got = None;
+    step_until(&mut node, || {
+        if let Some(m) = poses.receive().unwrap() {
+            got = Some(m);
+        }
+        got.is_some()
+    });
+    let got = got.unwrap();
+    assert_eq!(got.header.t_event_ns, t_frame);
+    assert_eq!(
+        (got.payload.x_m, got.payload.y_m, got.payload.yaw_rad),
+        (fix.pose[0], fix.pose[1], fix.pose[2]),
+        "the node publishes its core's pose, bit for bit"
+    );
+    assert_eq!(got.payload.leds_used as usize, fix.leds_used);
+    assert_eq!(node.vision_counters().poses, 1);
+}
+
+#[test]
+fn the_gateway_node_serves_the_pose_and_releases_its_port_when_finished() {
+    use agvloc_bus::payload::FusionPose;
+    use agvloc_gateway::map::{decode_pose_block, WordOrder, POSE_BLOCK_LEN};
+    use agvloc_gateway::GatewayConfig;
+    use agvloc_runtime::nodes::gateway::GatewayNode;
+
+    let domain = format!("rtgw{}", std::process::id());
+    let b = bus(&domain, "gateway");
+    let mut node = GatewayNode::new(
+        &b,
+        GatewayConfig {
+            bind: "127.0.0.1:0".parse().unwrap(),
+            ..GatewayConfig::default()
+        },
+    )
+    .unwrap();
+    let at = node.local_addr();
+    let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
+    let pose = FusionPose {
+        x_m: 12.345,
+        y_m: -6.5,
+        yaw_rad: 0.25,
+        covariance: [1e-6, 0.0, 0.0, 0.0, 1e-6, 0.0, 0.0, 0.0, 1e-8],
+        state: STATE_TRACKING,
+        leds_used: 14,
+        ..Default::default()
+    };
+    let read = || -> Option<agvloc_gateway::map::Decoded> {
+        let mut s = std::net::TcpStream::connect(at).ok()?;
+        s.set_read_timeout(Some(std::time::Duration::from_secs(2)))
+            .ok()?;
+        let regs = agvloc_gateway::client::read_holding(&mut s, 1, 1, 0, POSE_BLOCK_LEN)
+            .ok()?
+            .ok()?;
+        let mut r = [0u16; POSE_BLOCK_LEN as usize];
+        r.copy_from_slice(&regs);
+        Some(decode_pose_block(&r, WordOrder::HighFirst))
+    };
+    let mut served = None;
+    step_until(&mut node, || {
+        poses.publish(MonotonicClock.now_ns(), &pose).unwrap();
+        served = read().filter(|d| d.pose_valid);
+        served.is_some()
+    });
+    let d = served.unwrap();
+    assert_eq!((d.state_name, d.leds_used), ("tracking", 14));
+    assert!(
+        (d.x_mm - 12_345.0).abs() < 0.01 && (d.y_mm + 6_500.0).abs() < 0.01,
+        "{d:?}"
+    );
+    node.finish(MonotonicClock.now_ns()).unwrap();
+    drop(node);
+    assert!(
+        std::net::TcpStream::connect(at).is_err(),
+        "the port is released"
+    );
+}
+
+#[test]
+fn the_camera_node_publishes_a_folder_s_frames_as_they_are() {
+    use agvloc_bus::payload::PIXEL_FORMAT_MONO8;
+    use agvloc_bus::topic::CameraFrameTopic;
+    use agvloc_camera::node::NodeConfig;
+    use agvloc_camera::{DeviceSpec, FileOptions};
+    use agvloc_runtime::nodes::camera::{CameraBusNode, Opener};
+
+    let dir = std::env::temp_dir().join(format!("agvloc-rtcamera-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let frames: Vec<Vec<u8>> = (0..3u8)
+        .map(|k| {
+            (0..64 * 48)
+                .map(|i| (i as u8).wrapping_mul(k + 1))
+                .collect()
+        })
+        .collect();
+    for (k, px) in frames.iter().enumerate() {
+        agvloc_camera::sequence::write_png(
+            &dir.join(format!("f{k}.png")),
+            64,
+            48,
+            PIXEL_FORMAT_MONO8,
+            px,
+        )
+        .unwrap();
+    }
+    let domain = format!("rtcamera{}", std::process::id());
+    let b = bus(&domain, "camera");
+    let sub = b.slice_subscriber::<CameraFrameTopic>().unwrap();
+    let spec = DeviceSpec::Sequence(dir.clone());
+    let open: Opener = Box::new(move || {
+        let files = FileOptions {
+            rate_hz: Some(50.0),
+            looped: false,
+            as_fast_as_possible: true,
+        };
+        agvloc_camera::open(&spec, &files, Arc::new(MonotonicClock))
+    });
+    let mut node =
+        CameraBusNode::new(NodeConfig::default(), open, Some(&b), 1 << 20, None).unwrap();
+    let mut got = Vec::new();
+    let clock = MonotonicClock;
+    for _ in 0..1000 {
+        let step = node.step(clock.now_ns()).unwrap();
+        while let Some(s) = sub.receive().unwrap() {
+            got.push((*s.header(), s.pixels().to_vec()));
+        }
+        if step == Step::Ended {
+            break;
+        }
+    }
+    node.finish(clock.now_ns()).unwrap();
+    while let Some(s) = sub.receive().unwrap() {
+        got.push((*s.header(), s.pixels().to_vec()));
+    }
+    assert_eq!(got.len(), 3);
+    for ((h, px), want) in got.iter().zip(&frames) {
+        assert_eq!(
+            (h.width, h.height, h.pixel_format),
+            (64, 48, PIXEL_FORMAT_MONO8)
+        );
+        assert_eq!(px, want, "the pixels as they are in the file");
+    }
+    assert!(got
+        .windows(2)
+        .all(|w| w[1].0.msg.t_event_ns > w[0].0.msg.t_event_ns));
+    assert_eq!(node.camera().counters().published, 3);
+}
