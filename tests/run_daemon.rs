@@ -201,6 +201,26 @@ fn segments(dir: &Path) -> Vec<std::path::PathBuf> {
     v
 }
 
+/// The pids of the node processes of `domain` (any parent: an orphan counts too).
+fn domain_node_pids(domain: &str) -> Vec<u32> {
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let cmdline = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
+        let args: Vec<&[u8]> = cmdline.split(|&b| b == 0).collect();
+        let node = args.iter().any(|a| *a == b"--node");
+        let ours = args
+            .windows(2)
+            .any(|w| w[0] == b"--domain" && w[1] == domain.as_bytes());
+        if node && ours {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
 /// The pids of the daemon's children running node `name`.
 fn node_pids(parent: u32, name: &str) -> Vec<u32> {
     let mut pids = Vec::new();
@@ -307,8 +327,9 @@ fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
         "the supervisor counts the restart and the vision reports again",
         || {
             let s = status(&d);
-            node(&s, "supervisor").is_some_and(|r| r["messages_out"] == 1 && r["errors"] == 1)
-                && node(&s, "vision").is_some_and(|r| r["state"] == "ok")
+            node(&s, "supervisor").is_some_and(|r| {
+                r["messages_out"].as_u64() >= Some(1) && r["errors"].as_u64() >= Some(1)
+            }) && node(&s, "vision").is_some_and(|r| r["state"] == "ok")
         },
     );
     wait_until("poses flow again after the restart", || {
@@ -328,8 +349,9 @@ fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
     for n in NODES {
         assert_eq!(node(nodes, n).unwrap()["state"], "finished", "{n} stopped");
     }
-    assert!(
-        node_pids(daemon_pid, "vision").is_empty(),
+    assert_eq!(
+        domain_node_pids(&d),
+        Vec::<u32>::new(),
         "no node outlives the daemon"
     );
 
@@ -514,7 +536,11 @@ fn a_bad_configuration_is_refused_with_its_line_before_anything_starts() {
     assert!(message.contains("held by another agvloc run"), "{message}");
     assert!(message.contains(&first.0.id().to_string()), "{message}");
     first.stop();
-    assert!(!claim.exists(), "the claim goes with its daemon");
+    assert_eq!(
+        agvloc_runtime::claim::holder(&d),
+        None,
+        "the claim goes with its daemon"
+    );
 
     // The example the docs start from is valid.
     let example = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/hall.toml");

@@ -22,18 +22,15 @@ pub struct ClaimInfo {
     pub gateway_bind: Option<String>,
 }
 
-/// A held claim; released when dropped (or when the process ends).
+/// A held claim; released when dropped (or when the process ends, however it ends).
 #[derive(Debug)]
 pub struct Claim {
     _file: File,
-    path: PathBuf,
 }
 
-impl Drop for Claim {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.path);
-    }
-}
+// The file is never removed: removing it while it is locked would let a second daemon lock
+// the old file while a third creates a new one. The lock goes with the process; a file left
+// behind is unlocked, and [`holder`] reads it as nobody's.
 
 /// The folder of the claims.
 pub fn claims_dir() -> PathBuf {
@@ -56,7 +53,14 @@ fn lock(file: &File, exclusive: bool) -> bool {
 
 /// Claims `info.domain` for this process; the error names the daemon that holds it.
 pub fn claim(info: &ClaimInfo) -> anyhow::Result<Claim> {
-    std::fs::create_dir_all(claims_dir())?;
+    let dir = claims_dir();
+    if !dir.exists() {
+        std::fs::create_dir_all(&dir)?;
+        // Anyone's claims in one folder, as in /tmp: an engineer's rehearsal first must not
+        // lock the service user out (sticky: nobody removes another's file).
+        use std::os::unix::fs::PermissionsExt;
+        let _ = std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o1777));
+    }
     let path = path_of(&info.domain);
     let mut file = OpenOptions::new()
         .read(true)
@@ -64,6 +68,11 @@ pub fn claim(info: &ClaimInfo) -> anyhow::Result<Claim> {
         .create(true)
         .truncate(false)
         .open(&path)?;
+    {
+        // Whoever runs next (the service user after an engineer) can open it too.
+        use std::os::unix::fs::PermissionsExt;
+        let _ = file.set_permissions(std::fs::Permissions::from_mode(0o666));
+    }
     if !lock(&file, true) {
         let held = holder(&info.domain);
         anyhow::bail!(
@@ -76,7 +85,7 @@ pub fn claim(info: &ClaimInfo) -> anyhow::Result<Claim> {
     file.rewind()?;
     file.write_all(serde_json::to_string(info)?.as_bytes())?;
     file.flush()?;
-    Ok(Claim { _file: file, path })
+    Ok(Claim { _file: file })
 }
 
 /// The daemon holding `domain`, if one runs.

@@ -18,7 +18,7 @@ use agvloc_gateway::GatewayConfig;
 use agvloc_plc::receiver::{AllowedSources, Listen};
 use agvloc_protocols::plc_telegram::Limits;
 use serde::Deserialize;
-use std::net::IpAddr;
+use std::net::{IpAddr, SocketAddr};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -479,6 +479,12 @@ impl PlcSection {
     /// Checks the values and loads the geometry (relative to `base`).
     pub fn setup(&self, base: &Path) -> Result<PlcSetup, KeyError> {
         let listen: Listen = self.listen.parse().map_err(|e| key_err("listen", e))?;
+        let (Listen::Udp(at) | Listen::Tcp(at)) = listen;
+        if self.allow_source.is_empty() && !at.ip().is_loopback() {
+            tracing::warn!(
+                "[plc] listens on {at} for telegrams from any sender: set allow_source to the PLC's address"
+            );
+        }
         let geometry = match &self.geometry {
             Some(p) => Some(
                 agvloc_plc::geometry::load(&resolve(base, p))
@@ -589,14 +595,18 @@ pub struct CameraSetup {
 impl CameraSection {
     /// Checks the values.
     pub fn setup(&self, base: &Path) -> Result<CameraSetup, KeyError> {
-        // A folder or recording named relative to the file is taken from the file's folder.
+        // A folder or recording named relative to the file is taken from the file's folder
+        // (never from the daemon's working directory, `/` under systemd).
         let beside = resolve(base, Path::new(&self.device));
         let device = if !Path::new(&self.device).is_absolute() && beside.exists() {
             beside.display().to_string()
         } else {
             self.device.clone()
         };
-        let spec = DeviceSpec::parse(&device).map_err(|e| key_err("device", e))?;
+        let mut spec = DeviceSpec::parse(&device).map_err(|e| key_err("device", e))?;
+        if let DeviceSpec::Sequence(p) | DeviceSpec::Replay(p) = &mut spec {
+            *p = resolve(base, p);
+        }
         let pixel_format = match &self.pixel_format {
             Some(n) => Some(agvloc_camera::pixel_format_code(n).ok_or_else(|| {
                 key_err(
@@ -715,19 +725,40 @@ pub enum NodeSpec {
     Gateway(GatewayConfig),
     /// The black box.
     BlackBox(BlackBoxSettings),
-    /// A recording's device topics, re-published (in place of the device nodes).
-    Replay(PathBuf, f64),
+    /// A recording's device topics, re-published (in place of the device nodes): the file,
+    /// the speed, the largest frame in bytes.
+    Replay(PathBuf, f64, usize),
 }
 
 impl Plan {
     /// The same system on a recording: the device nodes (and the black box) give way to a
-    /// replay of what they published in `file`, at `speed`; vision, fusion and gateway run as
-    /// configured.
-    pub fn replaying(mut self, file: &Path, speed: f64) -> Self {
+    /// replay of what they published in `file`, at `speed`; vision and fusion run as
+    /// configured, the gateway on `gateway_bind` (never the PLC's address: a replay must not
+    /// reach the PLC) with its command block closed.
+    pub fn replaying(mut self, file: &Path, speed: f64, gateway_bind: SocketAddr) -> Self {
+        let max_frame = self
+            .nodes
+            .iter()
+            .find_map(|(_, s)| match s {
+                NodeSpec::Camera(c) => Some(c.max_frame_bytes),
+                _ => None,
+            })
+            .unwrap_or(10 << 20);
         self.nodes
             .retain(|(n, _)| matches!(*n, "vision" | "fusion" | "gateway"));
-        self.nodes
-            .insert(0, ("replay", NodeSpec::Replay(file.to_path_buf(), speed)));
+        for (_, spec) in &mut self.nodes {
+            if let NodeSpec::Gateway(g) = spec {
+                g.bind = gateway_bind;
+                g.writes_enabled = false;
+            }
+        }
+        self.nodes.insert(
+            0,
+            (
+                "replay",
+                NodeSpec::Replay(file.to_path_buf(), speed, max_frame),
+            ),
+        );
         self
     }
 }
@@ -746,6 +777,7 @@ pub struct Plan {
 /// The 1-based line of `key` in `[section]` of `text` (the section's header line when the key
 /// is not written; 1 when neither is).
 pub fn line_of(text: &str, section: &str, key: &str) -> usize {
+    let key = key.trim();
     let mut in_section = section.is_empty();
     let mut header = None;
     for (i, line) in text.lines().enumerate() {
@@ -757,7 +789,7 @@ pub fn line_of(text: &str, section: &str, key: &str) -> usize {
             }
             continue;
         }
-        if in_section {
+        if in_section && !key.is_empty() {
             let name = l.split('=').next().unwrap_or("").trim();
             if name == key {
                 return i + 1;
@@ -796,7 +828,7 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
     };
     file.supervision.validate().map_err(|m| ConfigError {
         path: name.clone(),
-        line: line_of(text, "supervision", ""),
+        line: line_of(text, "supervision", m.split(' ').next().unwrap_or("")),
         message: format!("[supervision] {m}"),
     })?;
     let domain = file.domain.clone().unwrap_or_else(|| "agvloc".to_owned());
@@ -821,6 +853,17 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
             line: line_of(text, "blackbox", m.split(' ').next().unwrap_or("")),
             message: format!("[blackbox] {m}"),
         })?;
+        if !crate::nodes::blackbox::writable(&b.dir) {
+            return Err(ConfigError {
+                path: name.clone(),
+                line: line_of(text, "blackbox", "dir"),
+                message: format!(
+                    "[blackbox] dir: {} cannot be written by this user (under systemd: \
+                     ReadWritePaths= and the service user's permissions)",
+                    b.dir.display()
+                ),
+            });
+        }
         // First: it records the others' start.
         nodes.push(("blackbox", NodeSpec::BlackBox(b)));
     }
@@ -950,8 +993,10 @@ impl NodeSpec {
             NodeSpec::Gateway(g) => {
                 Arc::new(move |bus| Ok(Box::new(nodes::gateway::GatewayNode::new(bus, g.clone())?)))
             }
-            NodeSpec::Replay(file, speed) => Arc::new(move |bus| {
-                Ok(Box::new(nodes::replay::ReplayNode::new(bus, &file, speed)?))
+            NodeSpec::Replay(file, speed, max_frame) => Arc::new(move |bus| {
+                Ok(Box::new(nodes::replay::ReplayNode::new(
+                    bus, &file, speed, max_frame,
+                )?))
             }),
             NodeSpec::BlackBox(b) => Arc::new(move |bus| {
                 Ok(Box::new(nodes::blackbox::BlackBoxNode::new(
@@ -995,6 +1040,36 @@ mod tests {
     }
 
     #[test]
+    fn a_replay_never_serves_on_the_plc_s_address() {
+        let p = plan(
+            "[camera]\ndevice = \"/dev/video0\"\nmax_frame_mib = 20\n[vision]\n[fusion]\n\
+             [gateway]\nbind = \"0.0.0.0:502\"\nwrites_enabled = true\nwrite_allow = [\"192.168.0.2\"]\n\
+             [blackbox]\ndir = \"/tmp\"\n",
+            Path::new("agvloc.toml"),
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let r = p.replaying(
+            Path::new("incident.mcap"),
+            2.0,
+            "127.0.0.1:1502".parse().unwrap(),
+        );
+        let names: Vec<_> = r.nodes.iter().map(|n| n.0).collect();
+        assert_eq!(names, ["replay", "vision", "fusion", "gateway"]);
+        for (_, spec) in &r.nodes {
+            match spec {
+                NodeSpec::Gateway(g) => {
+                    assert_eq!(g.bind.to_string(), "127.0.0.1:1502");
+                    assert!(!g.writes_enabled);
+                }
+                NodeSpec::Replay(_, speed, max_frame) => {
+                    assert_eq!((*speed, *max_frame), (2.0, 20 << 20));
+                }
+                _ => {}
+            }
+        }
+    }
+
+    #[test]
     fn errors_name_the_file_and_the_line() {
         let e = err("[fusion]\nrate_hz = 10\nprocess_noise = [0.5, 99]\n");
         assert_eq!(
@@ -1017,8 +1092,8 @@ mod tests {
         );
         let e = err("[plc]\nlisten = \"udp://plc:30100\"\n");
         assert!(e.message.contains("[plc] listen"), "{e}");
-        let e = err("[supervision]\nmax_restarts = 0\n[fusion]\n");
-        assert_eq!(e.line, 1, "{e}");
+        let e = err("[supervision]\n\nmax_restarts = 0\n[fusion]\n");
+        assert_eq!(e.line, 3, "{e}");
         assert!(e.message.contains("max_restarts"), "{e}");
         let e = err("");
         assert!(e.message.contains("no node"), "{e}");

@@ -139,7 +139,11 @@ pub fn drive(
         }
         let now = clock.now_ns();
         let step = node.step(now);
-        health.tick(clock.now_ns(), &node.counters())?;
+        // A report that cannot be published is the bus's trouble, not a reason to stop the
+        // node's work (the supervisor sees the silence).
+        if let Err(e) = health.tick(clock.now_ns(), &node.counters()) {
+            tracing::warn!(node = node.name(), error = %e, "health not published");
+        }
         match step {
             Ok(Step::Busy | Step::Idle) => {}
             Ok(Step::Wait(d)) => std::thread::sleep(d.min(Duration::from_millis(100))),
@@ -149,12 +153,15 @@ pub fn drive(
     };
     let finished = node.finish(clock.now_ns());
     let mut c = node.counters();
-    match &result {
+    let last = match &result {
         Err(_) => {
             c.connected = false;
-            health.report(clock.now_ns(), HEALTH_FAULT, &c)?;
+            health.report(clock.now_ns(), HEALTH_FAULT, &c)
         }
-        Ok(_) => health.report(clock.now_ns(), HEALTH_OK, &c)?,
+        Ok(_) => health.report(clock.now_ns(), HEALTH_OK, &c),
+    };
+    if let Err(e) = last {
+        tracing::warn!(node = node.name(), error = %e, "last health not published");
     }
     let ended = result?;
     finished?;

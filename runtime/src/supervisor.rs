@@ -297,6 +297,10 @@ struct Slot {
     supervision: Supervision,
     /// Whether it has put out its own `health` since it last started.
     reported: bool,
+    /// Whether its first start has been decided (it ran and reported, or it failed).
+    tried: bool,
+    /// Whether its fault is the system's.
+    critical: bool,
 }
 
 const FAILURES_KEPT: usize = 8;
@@ -305,7 +309,7 @@ const FAILURES_KEPT: usize = 8;
 pub struct Supervisor {
     domain: String,
     policy: RestartPolicy,
-    nodes: Vec<(String, Worker)>,
+    nodes: Vec<(String, Worker, bool)>,
     stop: Arc<AtomicBool>,
 }
 
@@ -314,12 +318,26 @@ pub struct Supervisor {
 pub struct Tick {
     /// Every node has run and reported its health since it last started.
     pub all_up: bool,
+    /// Every node's first start is decided: it runs, or it failed and is being retried.
+    pub all_tried: bool,
     /// A `fusion/pose` arrived within the last second.
     pub poses_flowing: bool,
-    /// The system is in fault.
+    /// The fusion node reported its own health within the last 3 s (it is alive, with or
+    /// without a fix).
+    pub fusion_alive: bool,
+    /// The system is in fault: a critical node failed too often.
     pub fault: bool,
     /// The nodes.
     pub nodes: Vec<NodeReport>,
+}
+
+/// What the loop keeps between ticks.
+struct Watch {
+    last_pose_ns: Option<u64>,
+    last_fusion_ns: Option<u64>,
+    last_proxy_ns: u64,
+    last_cleanup_ns: u64,
+    last_status: Option<u32>,
 }
 
 impl Supervisor {
@@ -333,9 +351,10 @@ impl Supervisor {
         }
     }
 
-    /// Adds node `name`, run by `worker`.
-    pub fn add(&mut self, name: &str, worker: Worker) {
-        self.nodes.push((name.to_owned(), worker));
+    /// Adds node `name`, run by `worker`; when it is `critical`, its fault is the system's
+    /// (published on every pose), otherwise only its own (on `health`).
+    pub fn add(&mut self, name: &str, worker: Worker, critical: bool) {
+        self.nodes.push((name.to_owned(), worker, critical));
     }
 
     /// The flag that stops every node (set it from a signal handler's watcher).
@@ -344,7 +363,7 @@ impl Supervisor {
     }
 
     /// Runs every node until `stop()` says so, calling `on_tick` ten times a second; then
-    /// stops them all and returns their reports.
+    /// stops them all (also when the supervisor's own bus fails) and returns their reports.
     pub fn run(
         self,
         stop: &dyn Fn() -> bool,
@@ -357,9 +376,12 @@ impl Supervisor {
         let mut own = HealthReporter::new(&bus, SUPERVISOR_NODE)?;
         let mut proxies: BTreeMap<String, agvloc_bus::Publisher<ipc::Service, HealthTopic>> =
             BTreeMap::new();
+        for (name, _, _) in &self.nodes {
+            proxies.insert(name.clone(), bus.publisher::<HealthTopic>()?);
+        }
         let mut slots = BTreeMap::new();
         let mut threads = Vec::new();
-        for (name, worker) in &self.nodes {
+        for (name, worker, critical) in &self.nodes {
             let slot = Arc::new(Mutex::new(Slot {
                 report: NodeReport {
                     node: name.clone(),
@@ -369,9 +391,10 @@ impl Supervisor {
                 },
                 supervision: Supervision::new(self.policy),
                 reported: false,
+                tried: false,
+                critical: *critical,
             }));
             slots.insert(name.clone(), slot.clone());
-            proxies.insert(name.clone(), bus.publisher::<HealthTopic>()?);
             let (name, worker, domain, stop) = (
                 name.clone(),
                 worker.clone(),
@@ -379,113 +402,173 @@ impl Supervisor {
                 self.stop.clone(),
             );
             let clock = clock.clone();
-            threads.push(
-                std::thread::Builder::new()
-                    .name(format!("node-{name}"))
-                    .spawn(move || supervise(&name, &worker, &domain, &slot, &stop, clock))?,
-            );
+            let spawned = std::thread::Builder::new()
+                .name(format!("node-{name}"))
+                .spawn(move || supervise(&name, &worker, &domain, &slot, &stop, clock));
+            match spawned {
+                Ok(t) => threads.push(t),
+                Err(e) => {
+                    self.stop.store(true, Ordering::SeqCst);
+                    join(threads);
+                    return Err(e.into());
+                }
+            }
         }
-        let mut last_pose_ns = None::<u64>;
-        let mut last_proxy_ns = 0u64;
-        let mut last_cleanup_ns = 0u64;
-        loop {
+        let mut watch = Watch {
+            last_pose_ns: None,
+            last_fusion_ns: None,
+            last_proxy_ns: 0,
+            last_cleanup_ns: 0,
+            last_status: None,
+        };
+        let result = loop {
             if stop() {
                 self.stop.store(true, Ordering::SeqCst);
             }
-            let now = clock.now_ns();
-            while poses.receive()?.is_some() {
-                last_pose_ns = Some(now);
+            let tick = self.tick(
+                &clock,
+                &bus,
+                &health_sub,
+                &poses,
+                &mut own,
+                &mut proxies,
+                &slots,
+                &mut watch,
+            );
+            match tick {
+                Ok(t) => on_tick(&t),
+                // The nodes run on without the supervisor's bus; stop them, say why.
+                Err(e) => break Err(e),
             }
-            while let Some(m) = health_sub.receive()? {
-                let name = m.payload.node_name();
-                if let Some(slot) = slots.get(&name) {
-                    let mut s = lock(slot);
-                    // Its own report, not one of ours on its behalf.
-                    if matches!(s.report.state, NodeState::Running { .. })
-                        && m.payload.last_error_code < ERROR_RESTARTING
-                    {
-                        s.reported = true;
-                    }
-                }
-            }
-            let mut fault = false;
-            let mut restarting = false;
-            let mut all_up = true;
-            let mut reports = Vec::new();
-            let (mut restarts, mut failures) = (0u64, 0u64);
-            for slot in slots.values() {
-                let mut s = lock(slot);
-                fault |=
-                    s.supervision.fault(now) || matches!(s.report.state, NodeState::GaveUp { .. });
-                restarting |= matches!(s.report.state, NodeState::Restarting { .. });
-                all_up &= matches!(s.report.state, NodeState::Running { .. }) && s.reported;
-                restarts += s.report.restarts;
-                failures += s.report.failures.len() as u64;
-                reports.push(s.report.clone());
-            }
-            if now.saturating_sub(last_proxy_ns) >= 1_000_000_000 {
-                last_proxy_ns = now;
-                // On behalf of every node that is not running: its state, so that `agvloc
-                // status` and the gateway see the failure at once, not a silence.
-                for r in &reports {
-                    let code = match &r.state {
-                        NodeState::Restarting { fault: false, .. } => ERROR_RESTARTING,
-                        NodeState::Restarting { fault: true, .. } | NodeState::GaveUp { .. } => {
-                            ERROR_IN_FAULT
-                        }
-                        NodeState::Finished => ERROR_FINISHED,
-                        _ => continue,
-                    };
-                    if let Some(p) = proxies.get_mut(&r.node) {
-                        let h = Health {
-                            status: HEALTH_FAULT,
-                            last_error_code: code,
-                            errors: r.failures.len() as u64,
-                            ..Health::named(&r.node)
-                        };
-                        p.publish(now, &h)?;
-                    }
-                }
-                let status = if fault {
-                    HEALTH_FAULT
-                } else if restarting {
-                    HEALTH_DEGRADED
-                } else {
-                    HEALTH_OK
-                };
-                let c = Counters {
-                    connected: !fault,
-                    messages_in: reports.len() as u64,
-                    messages_out: restarts,
-                    errors: failures,
-                    last_error_code: if fault { ERROR_IN_FAULT } else { 0 },
-                };
-                own.report(now, status, &c)?;
-            }
-            if now.saturating_sub(last_cleanup_ns) >= 1_000_000_000 {
-                last_cleanup_ns = now;
-                // The ports of a node process that died (killed) are released here.
-                bus.cleanup_dead_nodes();
-            }
-            let tick = Tick {
-                all_up,
-                poses_flowing: last_pose_ns.is_some_and(|t| now.saturating_sub(t) < 1_000_000_000),
-                fault,
-                nodes: reports,
-            };
-            on_tick(&tick);
             if self.stop.load(Ordering::SeqCst) {
-                break;
+                break Ok(());
             }
             std::thread::sleep(Duration::from_millis(100));
-        }
-        for t in threads {
-            if t.join().is_err() {
-                tracing::error!("a supervising thread panicked");
-            }
-        }
+        };
+        self.stop.store(true, Ordering::SeqCst);
+        join(threads);
+        result?;
         let reports = slots.values().map(|s| lock(s).report.clone()).collect();
         Ok(reports)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn tick(
+        &self,
+        clock: &Arc<dyn Clock>,
+        bus: &Bus<ipc::Service>,
+        health_sub: &agvloc_bus::Subscriber<ipc::Service, HealthTopic>,
+        poses: &agvloc_bus::Subscriber<ipc::Service, FusionPoseTopic>,
+        own: &mut HealthReporter,
+        proxies: &mut BTreeMap<String, agvloc_bus::Publisher<ipc::Service, HealthTopic>>,
+        slots: &BTreeMap<String, Arc<Mutex<Slot>>>,
+        w: &mut Watch,
+    ) -> anyhow::Result<Tick> {
+        let now = clock.now_ns();
+        while poses.receive()?.is_some() {
+            w.last_pose_ns = Some(now);
+        }
+        while let Some(m) = health_sub.receive()? {
+            let name = m.payload.node_name();
+            // Its own report, not one of ours on its behalf.
+            let own_report = m.payload.last_error_code < ERROR_RESTARTING;
+            if name == "fusion" && own_report {
+                w.last_fusion_ns = Some(now);
+            }
+            if let Some(slot) = slots.get(&name) {
+                let mut s = lock(slot);
+                if matches!(s.report.state, NodeState::Running { .. }) && own_report {
+                    s.reported = true;
+                    s.tried = true;
+                }
+            }
+        }
+        let mut fault = false;
+        let mut restarting = false;
+        let (mut all_up, mut all_tried) = (true, true);
+        let mut reports = Vec::new();
+        let (mut restarts, mut failures) = (0u64, 0u64);
+        for slot in slots.values() {
+            let mut s = lock(slot);
+            let in_fault =
+                s.supervision.fault(now) || matches!(s.report.state, NodeState::GaveUp { .. });
+            fault |= in_fault && s.critical;
+            let down = matches!(
+                s.report.state,
+                NodeState::Restarting { .. } | NodeState::GaveUp { .. }
+            );
+            restarting |= down;
+            s.tried |= down || matches!(s.report.state, NodeState::Finished);
+            all_up &= matches!(s.report.state, NodeState::Running { .. }) && s.reported;
+            all_tried &= s.tried;
+            restarts += s.report.restarts;
+            failures += s.report.failures.len() as u64;
+            reports.push(s.report.clone());
+        }
+        let status = if fault {
+            HEALTH_FAULT
+        } else if restarting {
+            HEALTH_DEGRADED
+        } else {
+            HEALTH_OK
+        };
+        // Once a second, and at once when the system's state changes.
+        if now.saturating_sub(w.last_proxy_ns) >= 1_000_000_000 || w.last_status != Some(status) {
+            w.last_proxy_ns = now;
+            w.last_status = Some(status);
+            // On behalf of every node that is not running: its state, so that `agvloc
+            // status` and the gateway see the failure at once, not a silence.
+            for r in &reports {
+                let code = match &r.state {
+                    NodeState::Restarting { fault: false, .. } => ERROR_RESTARTING,
+                    NodeState::Restarting { fault: true, .. } | NodeState::GaveUp { .. } => {
+                        ERROR_IN_FAULT
+                    }
+                    NodeState::Finished => ERROR_FINISHED,
+                    _ => continue,
+                };
+                if let Some(p) = proxies.get_mut(&r.node) {
+                    let h = Health {
+                        status: HEALTH_FAULT,
+                        last_error_code: code,
+                        errors: r.failures.len() as u64,
+                        ..Health::named(&r.node)
+                    };
+                    p.publish(now, &h)?;
+                }
+            }
+            let c = Counters {
+                connected: !fault,
+                messages_in: reports.len() as u64,
+                messages_out: restarts,
+                errors: failures,
+                last_error_code: if fault { ERROR_IN_FAULT } else { 0 },
+            };
+            own.report(now, status, &c)?;
+        }
+        if now.saturating_sub(w.last_cleanup_ns) >= 1_000_000_000 {
+            w.last_cleanup_ns = now;
+            // The ports of a node process that died (killed) are released here.
+            bus.cleanup_dead_nodes();
+        }
+        let recent =
+            |t: Option<u64>, within: u64| t.is_some_and(|t| now.saturating_sub(t) < within);
+        Ok(Tick {
+            all_up,
+            all_tried,
+            poses_flowing: recent(w.last_pose_ns, 1_000_000_000),
+            fusion_alive: recent(w.last_fusion_ns, 3_000_000_000),
+            fault,
+            nodes: reports,
+        })
+    }
+}
+
+fn join(threads: Vec<std::thread::JoinHandle<()>>) {
+    for t in threads {
+        if t.join().is_err() {
+            tracing::error!("a supervising thread panicked");
+        }
     }
 }
 

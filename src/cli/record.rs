@@ -73,6 +73,7 @@ pub fn record(global: &Global, args: RecordArgs) -> anyhow::Result<()> {
     } else {
         indicatif::ProgressDrawTarget::stderr()
     });
+    let mut stopping = false;
     'outer: loop {
         for (sub, channel) in &mut taps {
             while let Some(m) = sub.receive()? {
@@ -99,10 +100,11 @@ pub fn record(global: &Global, args: RecordArgs) -> anyhow::Result<()> {
         rec.tick(clock.now_ns())?;
         spinner.set_message(format!("{total} messages → {}", args.out.display()));
         spinner.tick();
-        bus.wait(Duration::from_millis(1));
-        if end_ns.is_some_and(|e| clock.now_ns() >= e) || super::stop_requested() {
-            break;
+        if stopping {
+            break; // the pass after the stop took what had come meanwhile
         }
+        bus.wait(Duration::from_millis(1));
+        stopping = end_ns.is_some_and(|e| clock.now_ns() >= e) || super::stop_requested();
     }
     spinner.finish_and_clear();
     let stats = rec.finish()?;

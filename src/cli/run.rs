@@ -39,6 +39,10 @@ pub struct RunArgs {
     /// The replay's speed (1 real time, 2 twice as fast).
     #[arg(long, default_value_t = 1.0, value_parser = super::args::positive_f64, requires = "replay")]
     speed: f64,
+    /// Where the replay's gateway serves (never the configured address: a replay must not
+    /// reach the PLC); port 0 picks a free one, logged at start.
+    #[arg(long, default_value = "127.0.0.1:0", requires = "replay")]
+    gateway_bind: std::net::SocketAddr,
     /// Internal (`--split`): run only this node, unsupervised.
     #[arg(long, hide = true)]
     node: Option<String>,
@@ -68,7 +72,7 @@ fn describe(spec: &NodeSpec) -> serde_json::Value {
         }),
         NodeSpec::Fusion(c) => json!({"output_period_ms": c.output_period_ns as f64 * 1e-6}),
         NodeSpec::Gateway(g) => json!({"bind": g.bind, "writes_enabled": g.writes_enabled}),
-        NodeSpec::Replay(f, speed) => json!({"file": f, "speed": speed}),
+        NodeSpec::Replay(f, speed, _) => json!({"file": f, "speed": speed}),
         NodeSpec::BlackBox(b) => json!({
             "dir": b.dir, "max_total_mib": b.max_total_mib, "frame_every": b.frame_every,
         }),
@@ -81,7 +85,20 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
     if let Some(file) = &a.replay {
         // Readable before anything starts.
         agvloc_record::Reader::open(file)?;
-        plan = plan.replaying(file, a.speed);
+        // A free port chosen here, so that it can be said (and handed to --split's nodes).
+        let bind = if a.gateway_bind.port() == 0 {
+            std::net::TcpListener::bind(a.gateway_bind)
+                .and_then(|l| l.local_addr())
+                .with_context(|| format!("no free port on {}", a.gateway_bind.ip()))?
+        } else {
+            a.gateway_bind
+        };
+        if plan.nodes.iter().any(|(n, _)| *n == "gateway") {
+            tracing::warn!(
+                "replay: the gateway serves on {bind} (the PLC's address is left alone)"
+            );
+        }
+        plan = plan.replaying(file, a.speed, bind);
         plan.domain = REPLAY_DOMAIN.to_owned();
     }
     if domain_given() {
@@ -150,6 +167,14 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
                     f.display().to_string(),
                     "--speed".to_owned(),
                     a.speed.to_string(),
+                    "--gateway-bind".to_owned(),
+                    plan.nodes
+                        .iter()
+                        .find_map(|(_, s)| match s {
+                            NodeSpec::Gateway(g) => Some(g.bind.to_string()),
+                            _ => None,
+                        })
+                        .unwrap_or_else(|| a.gateway_bind.to_string()),
                 ]);
             }
             for _ in 0..global.verbose {
@@ -159,7 +184,9 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
         } else {
             Worker::Thread(spec.factory())
         };
-        supervisor.add(name, worker);
+        // Every node's fault is the system's, but the black box's: a full disk must not
+        // stop the AGV (its own `health` says so).
+        supervisor.add(name, worker, *name != "blackbox");
     }
     tracing::warn!(
         "agvloc run: {} nodes ({}) on bus domain `{}`",
@@ -179,11 +206,13 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
     };
     let reports = supervisor.run(&stop, &mut |t: &Tick| {
         notify.tick(t, has_fusion);
-        let finished = t
-            .nodes
-            .iter()
-            .any(|n| n.node == "replay" && n.state == NodeState::Finished);
-        if finished && replay_done.get().is_none() {
+        // A replay that fails is over too (restarting it would feed the nodes the recording
+        // twice): the daemon ends, and its report says why.
+        let over = t.nodes.iter().any(|n| {
+            n.node == "replay"
+                && !matches!(n.state, NodeState::Running { .. } | NodeState::Starting)
+        });
+        if over && replay_done.get().is_none() {
             tracing::warn!("agvloc run: the replay has ended");
             replay_done.set(Some(Instant::now()));
         }
@@ -212,7 +241,6 @@ fn run_one(plan: &Plan, name: &str) -> anyhow::Result<()> {
 /// Talks to systemd (nothing without `NOTIFY_SOCKET`).
 struct Notifier {
     ready: bool,
-    posed: bool,
     watchdog: Option<Duration>,
     last_ping: Instant,
     last_status: Instant,
@@ -226,7 +254,6 @@ impl Notifier {
             sd_notify::watchdog_enabled().map(|d| (d / 2).max(Duration::from_millis(100)));
         Self {
             ready: false,
-            posed: false,
             watchdog,
             last_ping: Instant::now(),
             last_status: Instant::now(),
@@ -263,9 +290,16 @@ impl Notifier {
                 format!("; {}", troubled.join("; "))
             }
         );
-        if !self.ready && t.all_up {
+        // Ready once every node's first start is decided: it runs, or it failed and is being
+        // retried (an IMU unplugged at boot must not keep the service "starting" until systemd
+        // kills it; the status line and `health` say what is missing).
+        if !self.ready && t.all_tried {
             self.ready = true;
-            tracing::warn!("agvloc run: every node is up");
+            if t.all_up {
+                tracing::warn!("agvloc run: every node is up");
+            } else {
+                tracing::warn!("agvloc run: started; not every node is up: {text}");
+            }
             let _ = sd_notify::notify(&[
                 sd_notify::NotifyState::Ready,
                 sd_notify::NotifyState::Status(&text),
@@ -279,17 +313,11 @@ impl Notifier {
             self.last_text = text;
             self.last_status = Instant::now();
         }
-        // The watchdog is fed only while the system does its job: poses flowing (or, without
-        // a fusion node, every node up). A daemon that stops producing them is restarted by
-        // systemd; a node in fault is the supervisor's to report (the poses say `fault`).
-        // Before its first pose (the target not yet in view after a boot) a fusion node that
-        // is up counts as doing its job; once poses have come, their stopping stops the pings.
-        self.posed |= t.poses_flowing;
-        let healthy = if has_fusion && self.posed {
-            t.poses_flowing
-        } else {
-            t.all_up
-        };
+        // The watchdog is fed only while the pipeline works: poses flowing, or the fusion node
+        // alive (its own health within 3 s) while it has no fix (after a boot, a filter reset).
+        // A daemon whose loop or fusion is stuck stops the pings and is restarted by systemd;
+        // a node in fault is the supervisor's to report (the poses say `fault`).
+        let healthy = !has_fusion || t.poses_flowing || t.fusion_alive;
         if let Some(every) = self.watchdog {
             if healthy && self.last_ping.elapsed() >= every {
                 let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);

@@ -68,6 +68,23 @@ impl BlackBoxSettings {
     }
 }
 
+/// Whether `dir` (or, when it does not exist yet, the folder it would be made in) can be
+/// written by this process.
+pub fn writable(dir: &Path) -> bool {
+    let mut at = dir;
+    while !at.exists() {
+        match at.parent() {
+            Some(p) if !p.as_os_str().is_empty() => at = p,
+            _ => at = Path::new("."),
+        }
+    }
+    let Ok(c) = std::ffi::CString::new(at.as_os_str().as_encoded_bytes()) else {
+        return false;
+    };
+    // SAFETY: access(2) with a NUL-terminated path.
+    unsafe { libc::access(c.as_ptr(), libc::W_OK) == 0 }
+}
+
 /// The segments of a ring folder, oldest first, with their sizes in bytes.
 pub fn segments(dir: &Path) -> std::io::Result<Vec<(PathBuf, u64)>> {
     let mut v = Vec::new();
@@ -134,10 +151,15 @@ impl BlackBoxNode {
     }
 
     fn open_segment(&mut self, now_ns: u64) -> anyhow::Result<()> {
+        // Named by the wall clock (UTC, ns since 1970), so that the names sort in time order
+        // across reboots and say when; a clock set back never overwrites (the host ns too).
+        let wall = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
         let path = self
             .settings
             .dir
-            .join(format!("blackbox-{now_ns:020}.mcap"));
+            .join(format!("blackbox-{wall:020}-{now_ns:020}.mcap"));
         let mut rec = Recorder::create(
             &path,
             RecorderOptions {

@@ -25,6 +25,8 @@ pub struct GatewayNode {
 impl GatewayNode {
     /// Binds `config.bind` and starts serving; the node on `bus` feeds the server.
     pub fn new(bus: &Bus<ipc::Service>, config: GatewayConfig) -> anyhow::Result<Self> {
+        // The bus side first: a failure there must not leave a server holding the port.
+        let bridge = Bridge::new(bus)?;
         let listener = std::net::TcpListener::bind(config.bind)
             .with_context(|| format!("the gateway cannot listen on {}", config.bind))?;
         let local = listener.local_addr()?;
@@ -49,7 +51,7 @@ impl GatewayNode {
                 })
             })?;
         Ok(Self {
-            bridge: Bridge::new(bus)?,
+            bridge,
             shared,
             stop,
             server: Some(server),

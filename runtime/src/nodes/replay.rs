@@ -32,11 +32,18 @@ pub struct ReplayNode {
 }
 
 impl ReplayNode {
-    /// Replays the device topics of `file` at `speed` (1 real time, 0 as fast as taken).
-    pub fn new(bus: &Bus<ipc::Service>, file: &Path, speed: f64) -> anyhow::Result<Self> {
+    /// Replays the device topics of `file` at `speed` (1 real time, 0 as fast as taken);
+    /// frames of up to `max_frame_bytes`.
+    pub fn new(
+        bus: &Bus<ipc::Service>,
+        file: &Path,
+        speed: f64,
+        max_frame_bytes: usize,
+    ) -> anyhow::Result<Self> {
         let mut publishers = HashMap::new();
         for &t in DEVICE_TOPICS {
-            publishers.insert(t, dynamic::publisher(bus, t, None, Delivery::Lossless)?);
+            let max = (t == "camera/frame").then_some(max_frame_bytes);
+            publishers.insert(t, dynamic::publisher(bus, t, max, Delivery::Lossless)?);
         }
         Ok(Self {
             replayer: Replayer::new(

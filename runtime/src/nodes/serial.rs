@@ -150,6 +150,7 @@ pub struct PlatformNode {
     count: Option<u64>,
     replay: bool,
     latest: Option<PanReading>,
+    command_errors: u64,
 }
 
 impl PlatformNode {
@@ -191,6 +192,7 @@ impl PlatformNode {
             count,
             replay,
             latest: None,
+            command_errors: 0,
         })
     }
 
@@ -237,16 +239,16 @@ impl PlatformNode {
         while let Some(m) = twist.receive()? {
             self.omega = m.payload.omega_radps;
         }
-        match servo.update(t, p, sighting, self.omega) {
-            Action::Goto(d) => {
-                self.head.goto_deg(d)?;
-                self.target = Some(d);
-            }
-            Action::Turn(speed) => {
-                self.head.turn(speed)?;
-                self.target = None;
-            }
-            Action::Hold => {}
+        // A command the head does not acknowledge (a lost reply, the head away) is counted
+        // and sent again by the servo's next step: not a failure of the node.
+        let sent = match servo.update(t, p, sighting, self.omega) {
+            Action::Goto(d) => self.head.goto_deg(d).map(|()| self.target = Some(d)),
+            Action::Turn(speed) => self.head.turn(speed).map(|()| self.target = None),
+            Action::Hold => Ok(()),
+        };
+        if let Err(e) = sent {
+            self.command_errors += 1;
+            tracing::warn!(error = %e, "platform: command not acknowledged");
         }
         Ok(())
     }
@@ -308,7 +310,7 @@ impl Node for PlatformNode {
             connected: self.head.link().connected(),
             messages_in: s.positions,
             messages_out: self.readings,
-            errors: s.timeouts + s.invalid_replies + s.checksum_errors,
+            errors: s.timeouts + s.invalid_replies + s.checksum_errors + self.command_errors,
             last_error_code: 0,
         }
     }
