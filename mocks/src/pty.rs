@@ -62,6 +62,11 @@ impl Pty {
         rustix::termios::tcsetattr(&slave, rustix::termios::OptionalActions::Now, &t)
             .map_err(os("tcsetattr"))?;
         drop(slave);
+        // Non-blocking: with no driver reading, the line discipline's buffer fills, and a
+        // blocking write would hang the device for good (a real device's bytes are simply
+        // lost when nobody listens).
+        let flags = rustix::fs::fcntl_getfl(&fd).map_err(os("fcntl"))?;
+        rustix::fs::fcntl_setfl(&fd, flags | rustix::fs::OFlags::NONBLOCK).map_err(os("fcntl"))?;
         Ok(Self {
             master: File::from(fd),
             path,
@@ -94,6 +99,7 @@ impl Pty {
         }
         match self.master.read(buf) {
             Ok(n) => Ok(n),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => Ok(0),
             // EIO while the slave is closed: the driver is between open and reopen.
             Err(e) if e.raw_os_error() == Some(5) => Ok(0),
             Err(e) => Err(e),
@@ -102,7 +108,25 @@ impl Pty {
 
     /// Writes bytes to the driver.
     pub fn write_all(&mut self, bytes: &[u8]) -> std::io::Result<()> {
-        self.master.write_all(bytes)
+        let mut rest = bytes;
+        let mut waited = 0;
+        while !rest.is_empty() {
+            match self.master.write(rest) {
+                Ok(0) => return Ok(()),
+                Ok(n) => rest = &rest[n..],
+                // Full: the driver is slow for a moment (wait a little), or nobody reads (what
+                // is left is lost, as on a wire nobody listens to).
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                    if waited >= 20 {
+                        return Ok(());
+                    }
+                    waited += 1;
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(())
     }
 }
 

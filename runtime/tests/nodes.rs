@@ -238,6 +238,15 @@ fn the_plc_node_turns_telegrams_into_wheels_and_the_twist_they_say() {
     }
     let c = node.counters();
     assert_eq!((c.messages_in, c.errors, c.connected), (10, 0, true));
+    // The PLC goes quiet: a second of (given) host time later the link is reported away.
+    let now = MonotonicClock.now_ns();
+    node.step(now).unwrap();
+    assert!(node.counters().connected);
+    node.step(now + 1_500_000_000).unwrap();
+    assert!(
+        !node.counters().connected,
+        "a silent PLC is a fault of the link"
+    );
 }
 
 #[test]

@@ -91,6 +91,7 @@ impl PlcLink {
 
 /// The PLC node.
 pub struct PlcNode {
+    quiet: crate::nodes::serial::Quiet,
     link: PlcLink,
     geometry: Option<Geometry>,
     wheels: Publisher<ipc::Service, PlcWheelsTopic>,
@@ -109,6 +110,7 @@ impl PlcNode {
         count: Option<u64>,
     ) -> anyhow::Result<Self> {
         Ok(Self {
+            quiet: crate::nodes::serial::Quiet::new(crate::nodes::serial::SILENT_NS),
             wheels: bus.publisher()?,
             twist: bus.publisher()?,
             raw: bus.slice_publisher(8192)?,
@@ -139,7 +141,7 @@ impl Node for PlcNode {
         "plc"
     }
 
-    fn step(&mut self, _now_ns: u64) -> anyhow::Result<Step> {
+    fn step(&mut self, now_ns: u64) -> anyhow::Result<Step> {
         if self
             .count
             .is_some_and(|c| self.link.decoder.accepted() >= c)
@@ -147,7 +149,9 @@ impl Node for PlcNode {
         {
             return Ok(Step::Ended);
         }
-        let Some((bytes, t_rx)) = self.link.poll(Duration::from_millis(100))? else {
+        let polled = self.link.poll(Duration::from_millis(100))?;
+        self.quiet.observe(now_ns, !self.link.accepted.is_empty());
+        let Some((bytes, t_rx)) = polled else {
             return Ok(Step::Idle);
         };
         let header = RawHeader {
@@ -176,8 +180,9 @@ impl Node for PlcNode {
     fn counters(&self) -> Counters {
         let d = &self.link.decoder;
         Counters {
-            // A PLC clock that is stopped or drifting is a fault of the link.
-            connected: d.clock_fault().is_none(),
+            // A PLC clock that is stopped or drifting, or a PLC silent for a second, is a
+            // fault of the link.
+            connected: d.clock_fault().is_none() && !self.quiet.silent(),
             messages_in: d.accepted(),
             messages_out: d.accepted(),
             errors: self.link.errors(),

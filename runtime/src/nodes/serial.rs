@@ -326,9 +326,48 @@ impl Node for PlatformNode {
     }
 }
 
+/// A device silent for this long is reported as away (`fault`), ns: the IMU sends at 60 Hz,
+/// the PLC at 10 Hz.
+pub const SILENT_NS: u64 = 1_000_000_000;
+
+/// Whether a device has gone quiet: nothing received for `limit_ns` of the host time the
+/// node is stepped with (from its first step).
+#[derive(Debug, Clone, Copy)]
+pub struct Quiet {
+    limit_ns: u64,
+    last_ns: Option<u64>,
+    silent: bool,
+}
+
+impl Quiet {
+    /// Quiet after `limit_ns` without anything.
+    pub fn new(limit_ns: u64) -> Self {
+        Self {
+            limit_ns,
+            last_ns: None,
+            silent: false,
+        }
+    }
+
+    /// A step at `now_ns`; `got`: something came.
+    pub fn observe(&mut self, now_ns: u64, got: bool) {
+        let last = *self.last_ns.get_or_insert(now_ns);
+        if got {
+            self.last_ns = Some(now_ns);
+        }
+        self.silent = !got && now_ns.saturating_sub(last) > self.limit_ns;
+    }
+
+    /// Whether it is quiet now.
+    pub fn silent(&self) -> bool {
+        self.silent
+    }
+}
+
 /// The IMU node: samples in, `imu/sample` out, stamped by the driver from the clock of its
 /// link's reception times.
 pub struct ImuNode {
+    quiet: Quiet,
     imu: XbusImu<Box<dyn Link>>,
     samples: Publisher<ipc::Service, ImuSampleTopic>,
     batch: Vec<ImuReading>,
@@ -346,6 +385,7 @@ impl ImuNode {
         count: Option<u64>,
     ) -> anyhow::Result<Self> {
         Ok(Self {
+            quiet: Quiet::new(SILENT_NS),
             samples: bus.publisher()?,
             imu,
             batch: Vec::new(),
@@ -376,7 +416,7 @@ impl Node for ImuNode {
         "imu"
     }
 
-    fn step(&mut self, _now_ns: u64) -> anyhow::Result<Step> {
+    fn step(&mut self, now_ns: u64) -> anyhow::Result<Step> {
         self.batch.clear();
         if self.count.is_some_and(|c| self.published >= c) {
             return Ok(Step::Ended);
@@ -393,6 +433,7 @@ impl Node for ImuNode {
             self.samples.publish(r.t_event_ns, &r.to_payload())?;
             self.published += 1;
         }
+        self.quiet.observe(now_ns, !self.batch.is_empty());
         Ok(if self.batch.is_empty() {
             Step::Idle
         } else {
@@ -403,7 +444,8 @@ impl Node for ImuNode {
     fn counters(&self) -> Counters {
         let s = self.imu.stats();
         Counters {
-            connected: self.imu.link().connected(),
+            // A device that is there but sends nothing is as good as away.
+            connected: self.imu.link().connected() && !self.quiet.silent(),
             messages_in: s.samples,
             messages_out: self.published,
             errors: s.checksum + s.gaps + s.duplicates + s.invalid,
