@@ -616,23 +616,12 @@ impl CameraSection {
             })?),
             None => None,
         };
-        let trigger = match self
+        let trigger = self
             .trigger
             .as_deref()
-            .map(str::to_ascii_lowercase)
-            .as_deref()
-        {
-            None => None,
-            Some("free-run" | "freerun" | "off") => Some(Trigger::FreeRun),
-            Some("line1") => Some(Trigger::Line1),
-            Some("software") => Some(Trigger::Software),
-            Some(other) => {
-                return Err(key_err(
-                    "trigger",
-                    format!("`{other}`: free-run, line1 or software"),
-                ))
-            }
-        };
+            .map(str::parse::<Trigger>)
+            .transpose()
+            .map_err(|e| key_err("trigger", e))?;
         let settings = Settings {
             pixel_format,
             roi: self.window.map(|[x, y, width, height]| Roi {
@@ -672,16 +661,10 @@ impl CameraSection {
         }
         within("latency_us", self.latency_us, 0.0, 1e6)?;
         let stall = within("stall_s", self.stall_s, 1e-3, 86_400.0)?;
-        let latch = match self.timestamp_latch.as_str() {
-            "start" => Latch::ExposureStart,
-            "end" => Latch::ExposureEnd,
-            other => {
-                return Err(key_err(
-                    "timestamp_latch",
-                    format!("`{other}`: start or end"),
-                ))
-            }
-        };
+        let latch: Latch = self
+            .timestamp_latch
+            .parse()
+            .map_err(|e| key_err("timestamp_latch", e))?;
         if !(1..=512).contains(&self.max_frame_mib) {
             return Err(key_err("max_frame_mib", "1 to 512 MiB"));
         }

@@ -86,20 +86,11 @@ fn stall_seconds(s: &str) -> Result<f64, String> {
 }
 
 fn parse_latch(s: &str) -> Result<Latch, String> {
-    match s {
-        "start" => Ok(Latch::ExposureStart),
-        "end" => Ok(Latch::ExposureEnd),
-        _ => Err(format!("timestamp latch `{s}`: start or end")),
-    }
+    s.parse()
 }
 
 fn parse_trigger(s: &str) -> Result<Trigger, String> {
-    match s.to_ascii_lowercase().as_str() {
-        "free-run" | "freerun" | "off" => Ok(Trigger::FreeRun),
-        "line1" => Ok(Trigger::Line1),
-        "software" => Ok(Trigger::Software),
-        _ => Err(format!("trigger `{s}`: free-run, line1 or software")),
-    }
+    s.parse()
 }
 
 impl DeviceArgs {

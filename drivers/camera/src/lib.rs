@@ -178,6 +178,19 @@ pub enum Trigger {
     Software,
 }
 
+impl std::str::FromStr for Trigger {
+    type Err = String;
+    /// `free-run` (or `freerun`, `off`), `line1` or `software`, in any case.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "free-run" | "freerun" | "off" => Ok(Self::FreeRun),
+            "line1" => Ok(Self::Line1),
+            "software" => Ok(Self::Software),
+            _ => Err(format!("trigger `{s}`: free-run, line1 or software")),
+        }
+    }
+}
+
 /// What to set on a camera ([`Camera::configure`]); `None` leaves the device's value.
 #[derive(Debug, Clone, PartialEq, Default, Serialize)]
 pub struct Settings {

@@ -87,6 +87,18 @@ pub enum Latch {
     ExposureEnd,
 }
 
+impl std::str::FromStr for Latch {
+    type Err = String;
+    /// `start` or `end`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "start" => Ok(Self::ExposureStart),
+            "end" => Ok(Self::ExposureEnd),
+            _ => Err(format!("timestamp latch `{s}`: start or end")),
+        }
+    }
+}
+
 /// Settings of the node.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct NodeConfig {
