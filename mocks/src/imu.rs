@@ -47,6 +47,8 @@ pub struct SimImu {
     decoder: FrameDecoder,
     measuring: bool,
     started: Option<Instant>,
+    /// The packet counter when measurement started: packets are due from then on.
+    started_at_packet: u64,
     next_packet: u64,
     yaw_rad: f64,
     last_t_s: f64,
@@ -64,6 +66,7 @@ impl SimImu {
             config,
             decoder: FrameDecoder::default(),
             started: None,
+            started_at_packet: 0,
             next_packet: 0,
             yaw_rad: 0.0,
             last_t_s: 0.0,
@@ -165,6 +168,9 @@ impl SerialDevice for SimImu {
                     mid::GO_TO_MEASUREMENT => {
                         self.measuring = true;
                         self.started = None;
+                        // The counter carries on; the next packet is due at once, not after
+                        // as many periods as the device has sent packets before.
+                        self.started_at_packet = self.next_packet;
                         Self::frame(mid::GO_TO_MEASUREMENT_ACK, &[], out);
                     }
                     mid::RESET => Self::frame(mid::RESET_ACK, &[], out),
@@ -180,7 +186,7 @@ impl SerialDevice for SimImu {
         }
         let start = *self.started.get_or_insert(now);
         let period = Duration::from_secs_f64(1.0 / self.config.rate_hz.max(1.0));
-        while start + period.mul_f64(self.next_packet as f64) <= now {
+        while start + period.mul_f64((self.next_packet - self.started_at_packet) as f64) <= now {
             if self
                 .config
                 .freeze_after
@@ -193,5 +199,43 @@ impl SerialDevice for SimImu {
             let t_s = k as f64 / self.config.rate_hz.max(1.0);
             self.packet(k, t_s, out);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn command(m: u8) -> Vec<u8> {
+        let mut f = [0u8; 16];
+        let n = xbus::encode(m, &[], &mut f).unwrap_or(0);
+        f[..n].to_vec()
+    }
+
+    #[test]
+    fn a_reconfigured_imu_streams_again_at_once() {
+        let mut imu = SimImu::new(ImuConfig {
+            start_measuring: true,
+            ..Default::default()
+        });
+        let t0 = Instant::now();
+        let mut out = Vec::new();
+        // A minute of measuring: thousands of packets.
+        imu.tick(t0, &mut out);
+        imu.tick(t0 + Duration::from_secs(60), &mut out);
+        let sent = imu.packets;
+        assert!(sent > 3000, "{sent}");
+        // Configured again a while later (a driver restarted), then measuring.
+        let t1 = t0 + Duration::from_secs(70);
+        out.clear();
+        imu.on_bytes(&command(mid::GO_TO_CONFIG), t1, &mut out);
+        imu.on_bytes(&command(mid::GO_TO_MEASUREMENT), t1, &mut out);
+        imu.tick(t1, &mut out);
+        imu.tick(t1 + Duration::from_millis(100), &mut out);
+        let more = imu.packets - sent;
+        assert!(
+            (5..=8).contains(&more),
+            "{more} packets in the first 100 ms at 60 Hz"
+        );
     }
 }
