@@ -432,3 +432,37 @@ fn the_simulated_plc_follows_the_world_simulator() {
         assert!((omega - truth.omega_radps).abs() < 1e-5, "{seq}: {tw}");
     }
 }
+
+/// A simulated PLC stops on SIGTERM (as a test or a person ends it), saying what it sent.
+#[test]
+fn the_simulated_plc_stops_when_asked() {
+    let sink = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let to = format!("udp://{}", sink.local_addr().unwrap());
+    let mock = Command::new(env!("CARGO_BIN_EXE_agvloc"))
+        .args([
+            "mock",
+            "plc",
+            "--to",
+            &to,
+            "--count",
+            "1000000",
+            "--rate-hz",
+            "100",
+            "--json",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let _watchdog = common::Watchdog::guard(mock.id());
+    let mut buf = [0u8; 256];
+    sink.recv(&mut buf).unwrap(); // it is sending
+    let term = Command::new("kill")
+        .args(["-TERM", &mock.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    let out = exit_json(mock);
+    let sent = out["chunks_sent"].as_u64().unwrap();
+    assert!((1..1_000_000).contains(&sent), "{out}");
+}

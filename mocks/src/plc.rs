@@ -143,6 +143,7 @@ pub fn send_udp(
     count: u64,
     twist: &dyn Fn(u64) -> Twist,
     period: Duration,
+    stop: &dyn Fn() -> bool,
 ) -> std::io::Result<u64> {
     let local = if to.is_ipv6() {
         SocketAddr::from((std::net::Ipv6Addr::LOCALHOST, 0))
@@ -150,25 +151,57 @@ pub fn send_udp(
         SocketAddr::from((std::net::Ipv4Addr::LOCALHOST, 0))
     };
     let socket = UdpSocket::bind(local)?;
-    plc.send_all(count, twist, period, false, |c| {
-        socket.send_to(c, to).map(|_| ())
-    })
+    stoppable(
+        stop,
+        |send| plc.send_all(count, twist, period, false, send),
+        |c| socket.send_to(c, to).map(|_| ()),
+    )
 }
 
 /// Connects to `to` and streams `count` telegrams, telegram i carrying `twist(i)`, `period`
-/// apart.
+/// apart; ends early (with what was sent) once `stop()` says so.
 pub fn send_tcp(
     plc: &mut SimPlc,
     to: SocketAddr,
     count: u64,
     twist: &dyn Fn(u64) -> Twist,
     period: Duration,
+    stop: &dyn Fn() -> bool,
 ) -> std::io::Result<u64> {
     let mut s = TcpStream::connect(to)?;
     s.set_nodelay(true)?;
-    let sent = plc.send_all(count, twist, period, true, |c| s.write_all(c))?;
+    let sent = stoppable(
+        stop,
+        |send| plc.send_all(count, twist, period, true, send),
+        |c| s.write_all(c),
+    )?;
     s.flush()?;
     Ok(sent)
+}
+
+/// Runs `run` with a sender that refuses once `stop()` says so; a refusal ends the run with
+/// the chunks sent until then.
+fn stoppable(
+    stop: &dyn Fn() -> bool,
+    run: impl FnOnce(&mut dyn FnMut(&[u8]) -> std::io::Result<()>) -> std::io::Result<u64>,
+    mut send: impl FnMut(&[u8]) -> std::io::Result<()>,
+) -> std::io::Result<u64> {
+    let mut sent = 0u64;
+    let mut guarded = |c: &[u8]| {
+        if stop() {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::Interrupted,
+                "stopped",
+            ));
+        }
+        send(c)?;
+        sent += 1;
+        Ok(())
+    };
+    match run(&mut guarded) {
+        Err(e) if e.kind() == std::io::ErrorKind::Interrupted => Ok(sent),
+        other => other,
+    }
 }
 
 #[cfg(test)]

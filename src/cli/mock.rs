@@ -377,8 +377,22 @@ fn plc(a: PlcArgs) -> anyhow::Result<()> {
         None => a.twist,
     };
     let chunks = match a.to {
-        Listen::Udp(to) => send_udp(&mut sim, to, a.count, &twist, period)?,
-        Listen::Tcp(to) => send_tcp(&mut sim, to, a.count, &twist, period)?,
+        Listen::Udp(to) => send_udp(
+            &mut sim,
+            to,
+            a.count,
+            &twist,
+            period,
+            &super::stop_requested,
+        )?,
+        Listen::Tcp(to) => send_tcp(
+            &mut sim,
+            to,
+            a.count,
+            &twist,
+            period,
+            &super::stop_requested,
+        )?,
     };
     if a.json {
         print_json(
