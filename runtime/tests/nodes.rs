@@ -455,3 +455,48 @@ fn the_camera_node_publishes_a_folder_s_frames_as_they_are() {
         .all(|w| w[1].0.msg.t_event_ns > w[0].0.msg.t_event_ns));
     assert_eq!(node.camera().counters().published, 3);
 }
+
+#[test]
+fn a_tracking_platform_node_dropped_without_finishing_still_stops_the_head() {
+    use agvloc_bus::topic::RawPlatformTopic;
+    use agvloc_mocks::platform::{HeadConfig, SimHead};
+    use agvloc_mocks::serial_device::DeviceThread;
+    use agvloc_protocols::pelco_d::Command;
+    use agvloc_runtime::nodes::serial::{PlatformNode, SerialSource, Tracking};
+
+    let dir = std::env::temp_dir().join(format!("agvloc-rtplatform-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let dev = DeviceThread::spawn(SimHead::new(HeadConfig::default()), dir.join("head")).unwrap();
+    let domain = format!("rtplatform{}", std::process::id());
+    let b = bus(&domain, "platform");
+    let opened = SerialSource::Port(dev.path().to_path_buf(), 9600)
+        .open::<RawPlatformTopic>(Some(&b), Arc::new(MonotonicClock))
+        .unwrap();
+    let head =
+        agvloc_platform::PelcoHead::new(opened.link, agvloc_platform::HeadSettings::default());
+    let tracking = Some(Tracking {
+        fx_px: 3826.0,
+        cx_px: 1280.0,
+    });
+    let mut node = PlatformNode::new(&b, head, opened.clock, false, tracking, None).unwrap();
+    let mut readings = 0;
+    step_until(&mut node, || {
+        readings += 1;
+        readings > 5
+    });
+    // No blobs: the servo searches, turning the head.
+    let turning = |cmds: &[Command]| {
+        cmds.iter()
+            .any(|c| matches!(c, Command::PanLeft { .. } | Command::PanRight { .. }))
+    };
+    let mut n = 0;
+    while !dev.with(|h| turning(&h.commands)).unwrap() {
+        node.step(MonotonicClock.now_ns() + n * 200_000_000)
+            .unwrap();
+        n += 1;
+        assert!(n < 200, "the servo never turned the head");
+    }
+    drop(node); // as a panic in a step would
+    let last = dev.with(|h| h.commands.last().cloned()).unwrap();
+    assert_eq!(last, Some(Command::Stop), "the head is left still");
+}

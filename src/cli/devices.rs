@@ -250,7 +250,10 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                 }
                 Ok(())
             };
-            let h = if let Some(bus) = &bus {
+            // The head's counters and its link's, when the monitoring ends.
+            type Tally = (agvloc_platform::PlatformStats, agvloc_serial::LinkStats);
+            let tally = |h: &PelcoHead<Box<dyn Link>>| -> Tally { (h.stats(), h.link().stats()) };
+            let (s, link) = if let Some(bus) = &bus {
                 // The platform node, showing what it publishes.
                 let tracking = track.then_some(Tracking { fx_px, cx_px });
                 let mut node = PlatformNode::new(bus, h, link_clock, replay, tracking, count)?;
@@ -268,7 +271,7 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                     }
                 }
                 node.finish(bus.clock().now_ns())?;
-                node.into_head()
+                tally(node.head())
             } else {
                 let mut n = 0u64;
                 while count.is_none_or(|c| n < c) && !stop_requested() {
@@ -288,14 +291,13 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                         std::thread::sleep(Duration::from_millis(100));
                     }
                 }
-                h
+                tally(&h)
             };
-            let s = h.stats();
             if a.json {
                 return print_json(&json!({
                     "readings": readings,
                     "errors": {"timeouts": s.timeouts, "invalid_replies": s.invalid_replies, "checksum": s.checksum_errors, "skipped_bytes": s.skipped_bytes},
-                    "link": {"disconnects": h.link().stats().disconnects, "reconnects": h.link().stats().reconnects},
+                    "link": {"disconnects": link.disconnects, "reconnects": link.reconnects},
                 }));
             }
         }

@@ -151,6 +151,7 @@ pub struct PlatformNode {
     replay: bool,
     latest: Option<PanReading>,
     command_errors: u64,
+    stopped: bool,
 }
 
 impl PlatformNode {
@@ -193,17 +194,13 @@ impl PlatformNode {
             replay,
             latest: None,
             command_errors: 0,
+            stopped: false,
         })
     }
 
     /// The head (its counters, its link).
     pub fn head(&self) -> &PelcoHead<Box<dyn Link>> {
         &self.head
-    }
-
-    /// The head, the node done with.
-    pub fn into_head(self) -> PelcoHead<Box<dyn Link>> {
-        self.head
     }
 
     /// The reading of the last step, if it had one.
@@ -316,13 +313,27 @@ impl Node for PlatformNode {
     }
 
     fn finish(&mut self, _now_ns: u64) -> anyhow::Result<()> {
-        if self.tracking.is_some() && !self.replay {
-            // Leave the head still, not turning after the node is gone.
+        self.leave_still();
+        Ok(())
+    }
+}
+
+impl PlatformNode {
+    /// Leaves the head still, not turning after the node is gone (once).
+    fn leave_still(&mut self) {
+        if self.tracking.is_some() && !self.replay && !self.stopped {
+            self.stopped = true;
             if let Err(e) = self.head.stop() {
                 tracing::warn!(error = %e, "platform: stop not acknowledged");
             }
         }
-        Ok(())
+    }
+}
+
+impl Drop for PlatformNode {
+    /// A node dropped without finishing (a panic in a step) still stops the head.
+    fn drop(&mut self) {
+        self.leave_still();
     }
 }
 
