@@ -131,6 +131,17 @@ pub fn drive(
     bus: &Bus<ipc::Service>,
     stop: &dyn Fn() -> bool,
 ) -> anyhow::Result<Ended> {
+    drive_with(node, bus, stop, |_| Ok(true))
+}
+
+/// [`drive`], with `after` called after every step (a command showing what the node did):
+/// `Ok(false)` from it stops the node as `stop()` would.
+pub fn drive_with<N: Node + ?Sized>(
+    node: &mut N,
+    bus: &Bus<ipc::Service>,
+    stop: &dyn Fn() -> bool,
+    mut after: impl FnMut(&mut N) -> anyhow::Result<bool>,
+) -> anyhow::Result<Ended> {
     let mut health = HealthReporter::new(bus, node.name())?;
     let clock = bus.clock().clone();
     let result = loop {
@@ -144,11 +155,19 @@ pub fn drive(
         if let Err(e) = health.tick(clock.now_ns(), &node.counters()) {
             tracing::warn!(node = node.name(), error = %e, "health not published");
         }
-        match step {
-            Ok(Step::Busy | Step::Idle) => {}
-            Ok(Step::Wait(d)) => std::thread::sleep(d.min(Duration::from_millis(100))),
-            Ok(Step::Ended) => break Ok(Ended::Done),
+        let step = match step {
+            Ok(s) => s,
             Err(e) => break Err(e),
+        };
+        match after(node) {
+            Ok(true) => {}
+            Ok(false) => break Ok(Ended::Stopped),
+            Err(e) => break Err(e),
+        }
+        match step {
+            Step::Busy | Step::Idle => {}
+            Step::Wait(d) => std::thread::sleep(d.min(Duration::from_millis(100))),
+            Step::Ended => break Ok(Ended::Done),
         }
     };
     let finished = node.finish(clock.now_ns());

@@ -6,8 +6,8 @@ use agvloc_bus::payload::RawHeader;
 use agvloc_bus::topic::{RawImuTopic, RawPlatformTopic, SliceTopic};
 use agvloc_imu::{ImuSettings, XbusImu};
 use agvloc_platform::{AckMode, HeadSettings, PanHead, PelcoHead};
+use agvloc_runtime::drive_with;
 use agvloc_runtime::nodes::serial::{ImuNode, OpenedLink, PlatformNode, SerialSource, Tracking};
-use agvloc_runtime::{HealthReporter, Node, Step};
 use agvloc_serial::Link;
 use serde_json::json;
 use std::path::PathBuf;
@@ -257,20 +257,12 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                 // The platform node, showing what it publishes.
                 let tracking = track.then_some(Tracking { fx_px, cx_px });
                 let mut node = PlatformNode::new(bus, h, link_clock, replay, tracking, count)?;
-                let mut health = HealthReporter::new(bus, "platform")?;
-                while !stop_requested() {
-                    let step = node.step(bus.clock().now_ns())?;
-                    health.tick(bus.clock().now_ns(), &node.counters())?;
-                    if let Some(r) = node.latest() {
+                drive_with(&mut node, bus, &stop_requested, |n| {
+                    if let Some(r) = n.latest() {
                         show(r.t_ns, r.pan_deg)?;
                     }
-                    match step {
-                        Step::Ended => break,
-                        Step::Wait(d) => std::thread::sleep(d),
-                        _ => {}
-                    }
-                }
-                node.finish(bus.clock().now_ns())?;
+                    Ok(true)
+                })?;
                 tally(node.head())
             } else {
                 let mut n = 0u64;
@@ -391,15 +383,10 @@ pub fn imu(global: &Global, a: ImuArgs) -> anyhow::Result<()> {
             let imu = if let Some(bus) = &bus {
                 // The IMU node, showing what it publishes.
                 let mut node = ImuNode::new(bus, imu, replay, count)?;
-                let mut health = HealthReporter::new(bus, "imu")?;
-                while !stop_requested() {
-                    let step = node.step(bus.clock().now_ns())?;
-                    health.tick(bus.clock().now_ns(), &node.counters())?;
+                drive_with(&mut node, bus, &stop_requested, |node| {
                     n += show(node.batch())?;
-                    if step == Step::Ended {
-                        break;
-                    }
-                }
+                    Ok(true)
+                })?;
                 node.into_imu()
             } else {
                 let mut batch = Vec::new();

@@ -4,8 +4,8 @@
 use super::{live_bus, print_json, Global};
 use agvloc_gateway::map::{decode_pose_block, WordOrder, POSE_BLOCK_LEN};
 use agvloc_gateway::GatewayConfig;
+use agvloc_runtime::drive_with;
 use agvloc_runtime::nodes::gateway::GatewayNode;
-use agvloc_runtime::{HealthReporter, Node};
 use anyhow::Context;
 use serde_json::json;
 use std::io::Write;
@@ -88,29 +88,19 @@ fn serve(global: &Global, a: ServeArgs) -> anyhow::Result<()> {
     let mut node = GatewayNode::new(&bus, config)?;
     // Always on stderr: a caller that bound port 0 learns the port.
     eprintln!("serving Modbus TCP on {}", node.local_addr());
-    let mut health = HealthReporter::new(&bus, "gateway")?;
     let clock = bus.clock().clone();
     let mut last_status = clock.now_ns();
-    let result = loop {
-        if super::stop_requested() {
-            break Ok(());
-        }
-        if let Err(e) = node.step(clock.now_ns()) {
-            break Err(e);
-        }
+    drive_with(&mut node, &bus, &super::stop_requested, |node| {
         let now = clock.now_ns();
-        health.tick(now, &node.counters())?;
         if a.json_status && now.saturating_sub(last_status) >= 1_000_000_000 {
             last_status = now;
             let j = json!({"stats": node.shared().stats.snapshot()});
-            if writeln!(std::io::stdout(), "{j}").is_err() {
-                break Ok(());
-            }
+            // A reader that went away ends the status, and the gateway with it.
+            return Ok(writeln!(std::io::stdout(), "{j}").is_ok());
         }
-    };
-    let finished = node.finish(clock.now_ns());
-    result?;
-    finished
+        Ok(true)
+    })?;
+    Ok(())
 }
 
 fn read(a: ReadArgs) -> anyhow::Result<()> {

@@ -7,9 +7,9 @@ use agvloc_fusion::kinematics::{Geometry, OdometryConfig};
 use agvloc_plc::receiver::{AllowedSources, Framing, Listen, Receiver};
 use agvloc_plc::{geometry, Accepted};
 use agvloc_protocols::plc_telegram::Limits;
+use agvloc_runtime::drive_with;
 use agvloc_runtime::nodes::plc::{PlcLink, PlcNode};
 use agvloc_runtime::replay::PlcReplay;
-use agvloc_runtime::{HealthReporter, Node, Step};
 use serde_json::json;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -128,18 +128,9 @@ fn monitor(global: &Global, a: MonitorArgs) -> anyhow::Result<()> {
         // The PLC driver node, showing what it publishes.
         let bus = live_bus(global, "plc")?;
         let mut node = PlcNode::new(&bus, link, geometry, a.count)?;
-        let mut health = HealthReporter::new(&bus, "plc")?;
-        loop {
-            if super::stop_requested() {
-                break;
-            }
-            let step = node.step(bus.clock().now_ns())?;
-            health.tick(bus.clock().now_ns(), &node.counters())?;
-            if step == Step::Ended {
-                break;
-            }
-            show(node.link().accepted(), node.geometry())?;
-        }
+        drive_with(&mut node, &bus, &super::stop_requested, |n| {
+            show(n.link().accepted(), n.geometry()).map(|()| true)
+        })?;
         node.into_link()
     } else {
         let mut link = link;
