@@ -63,6 +63,10 @@ pub struct Sighting {
     pub mean_u_px: f64,
     /// Number of blobs.
     pub blobs: usize,
+    /// The head's angle when the frame was exposed, degrees (`None`: unknown, the angle now
+    /// is taken). The frame is seen a vision latency after its exposure; a head that moved
+    /// since must be corrected from where it was, or it overshoots and hunts.
+    pub pan_deg_at_exposure: Option<f64>,
 }
 
 /// The servo's state.
@@ -129,7 +133,11 @@ impl Servo {
             self.last_error_sign = bearing_deg.signum();
             // The platform turns with the AGV: lead the AGV's rotation by turning against it.
             let lead_deg = -agv_omega_radps.to_degrees() * self.cfg.lookahead_s;
-            let desired = self.clamp(pan_deg + bearing_deg + lead_deg);
+            let base = s
+                .pan_deg_at_exposure
+                .filter(|p| p.is_finite())
+                .unwrap_or(pan_deg);
+            let desired = self.clamp(base + bearing_deg + lead_deg);
             if (desired - pan_deg).abs() < self.cfg.deadband_deg {
                 return Action::Hold;
             }
@@ -167,6 +175,7 @@ mod tests {
         Some(Sighting {
             mean_u_px: u,
             blobs: 16,
+            pan_deg_at_exposure: None,
         })
     }
 
@@ -234,12 +243,43 @@ mod tests {
         let few = Some(Sighting {
             mean_u_px: 1280.0,
             blobs: 3,
+            pan_deg_at_exposure: None,
         });
         assert_eq!(
             s.update(1_900_000_000, 60.0, few, 0.0),
             Action::Turn(20),
             "3 blobs are not the target"
         );
+    }
+
+    /// A frame seen a latency after its exposure, the head moved since: the servo corrects from
+    /// where the head was at the exposure, so it goes to the target, not past it (the whole
+    /// hall found the head hunting around the target when the angle now was taken).
+    #[test]
+    fn a_late_frame_is_corrected_from_the_heads_angle_at_its_exposure() {
+        let cfg = ServoConfig::default();
+        let mut s = Servo::new(cfg);
+        // The target is 1° left of where the head pointed at the exposure (100°); the head has
+        // since moved to 100.8° towards it.
+        let du = -(1f64.to_radians().tan()) * cfg.fx_px;
+        let seen = Sighting {
+            mean_u_px: cfg.cx_px + du,
+            blobs: 16,
+            pan_deg_at_exposure: Some(100.0),
+        };
+        match s.update(0, 100.8, Some(seen), 0.0) {
+            Action::Goto(d) => assert!((d - 101.0).abs() < 1e-9, "{d}"),
+            a => panic!("{a:?}"),
+        }
+        // Without the exposure's angle, the same frame sends it 1° past where it is now.
+        let now_only = Sighting {
+            pan_deg_at_exposure: None,
+            ..seen
+        };
+        match s.update(1, 100.8, Some(now_only), 0.0) {
+            Action::Goto(d) => assert!((d - 101.8).abs() < 1e-9, "{d}"),
+            a => panic!("{a:?}"),
+        }
     }
 
     /// Closed loop against a simple plant: a world-fixed target, an AGV rotating in place, a

@@ -142,6 +142,8 @@ pub struct PlatformNode {
     state: Publisher<ipc::Service, PlatformStateTopic>,
     tracking: Option<Servoing>,
     omega: f64,
+    /// The head's recent readings (time ns, degrees), for the angle at a frame's exposure.
+    pans: std::collections::VecDeque<(u64, f64)>,
     target: Option<f64>,
     last: Option<f64>,
     next_ns: u64,
@@ -185,6 +187,7 @@ impl PlatformNode {
             clock,
             tracking,
             omega: 0.0,
+            pans: std::collections::VecDeque::new(),
             target: None,
             last: None,
             next_ns: 0,
@@ -222,7 +225,12 @@ impl PlatformNode {
         let Some(p) = pan else {
             return Ok(());
         };
-        // The newest frame's blobs, and the newest yaw rate.
+        self.pans.push_back((t, p));
+        while self.pans.len() > 64 {
+            self.pans.pop_front();
+        }
+        // The newest frame's blobs, with the head's angle at its exposure, and the newest yaw
+        // rate.
         let mut sighting = None;
         while let Some(m) = blobs.receive()? {
             let k = (m.payload.count as usize).min(m.payload.blobs.len());
@@ -231,6 +239,7 @@ impl PlatformNode {
             sighting = Some(Sighting {
                 mean_u_px: sum / k.max(1) as f64,
                 blobs: k,
+                pan_deg_at_exposure: pan_at(&self.pans, m.header.t_event_ns),
             });
         }
         while let Some(m) = twist.receive()? {
@@ -249,6 +258,19 @@ impl PlatformNode {
         }
         Ok(())
     }
+}
+
+/// The head's angle at `t_ns` from its readings (time ns, degrees, in time order): interpolated
+/// between the two around it (the short way round 0°/360°), `None` outside them.
+pub fn pan_at(pans: &std::collections::VecDeque<(u64, f64)>, t_ns: u64) -> Option<f64> {
+    let k = pans.partition_point(|(t, _)| *t <= t_ns);
+    let (&(ta, a), &(tb, b)) = (pans.get(k.checked_sub(1)?)?, pans.get(k)?);
+    if tb <= ta {
+        return Some(a);
+    }
+    let f = (t_ns - ta) as f64 / (tb - ta) as f64;
+    let d = (b - a + 540.0).rem_euclid(360.0) - 180.0;
+    Some((a + f * d).rem_euclid(360.0))
 }
 
 impl Node for PlatformNode {
@@ -462,5 +484,20 @@ impl Node for ImuNode {
             errors: s.checksum + s.gaps + s.duplicates + s.invalid,
             last_error_code: 0,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_heads_angle_at_an_exposure_is_interpolated_the_short_way_round() {
+        let pans: std::collections::VecDeque<(u64, f64)> =
+            [(0, 359.0), (100, 1.0), (200, 5.0)].into_iter().collect();
+        assert_eq!(super::pan_at(&pans, 50), Some(0.0));
+        assert_eq!(super::pan_at(&pans, 150), Some(3.0));
+        assert_eq!(super::pan_at(&pans, 100), Some(1.0));
+        // Outside the readings: not known.
+        assert_eq!(super::pan_at(&pans, 250), None);
+        assert_eq!(super::pan_at(&std::collections::VecDeque::new(), 0), None);
     }
 }
