@@ -33,8 +33,21 @@ mod reg {
     pub const FRAME_PERIOD_US: u32 = 0x138;
 }
 
-/// Where the camera is at a time (seconds since the mock started).
-pub type ViewSource = Box<dyn Fn(f64) -> Pose + Send + Sync>;
+/// When a frame is exposed, as the fill callback knows it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameTime {
+    /// Seconds since the mock started.
+    pub elapsed_s: f64,
+    /// The frame's device timestamp, ns: the fake device stamps the start of the exposure on
+    /// the wall clock (`CLOCK_REALTIME`).
+    pub device_ns: u64,
+    /// The exposure time, µs.
+    pub exposure_us: u32,
+}
+
+/// Where the camera is for a frame, or `None` when nothing is in view (the target blocked: a
+/// dark frame).
+pub type ViewSource = Box<dyn Fn(&FrameTime) -> Option<Pose> + Send + Sync>;
 
 /// What the mock camera shows and how.
 pub struct MockCameraConfig {
@@ -174,24 +187,48 @@ unsafe extern "C" fn fill_pattern(
     let ts = unsafe { aravis_sys::arv_buffer_get_timestamp(buffer) };
     let k = f.frame;
     f.frame += 1;
-    let (pose, src): (Pose, Vec<u8>);
+    let (pose, src): (Option<Pose>, Vec<u8>);
+    // The source frame's width and where the window starts in it.
+    let mut stride = (f.width, x, y);
     let (frame, brightness): (&[u8], f64) = if let Some((source, t0)) = &f.source {
-        let p = source(t0.elapsed().as_secs_f64());
-        src = render_view(
-            &f.camera,
-            &f.target,
-            &p,
-            &f.render,
-            f.render.seed.wrapping_add(k),
-        );
-        pose = p;
-        (&src, brightness(&f.target, &p, f.bright_at_m))
+        let when = FrameTime {
+            elapsed_s: t0.elapsed().as_secs_f64(),
+            device_ns: ts,
+            exposure_us: exposure_time_us,
+        };
+        pose = source(&when);
+        // Only the window is rendered: the same camera with its principal point moved by the
+        // window's offset draws exactly the window's pixels.
+        let window = Camera {
+            width: w as u32,
+            height: h as u32,
+            cx: f.camera.cx - x as f64,
+            cy: f.camera.cy - y as f64,
+            ..f.camera
+        };
+        stride = (w, 0, 0);
+        match &pose {
+            Some(p) => {
+                src = render_view(
+                    &window,
+                    &f.target,
+                    p,
+                    &f.render,
+                    f.render.seed.wrapping_add(k),
+                );
+                (&src, brightness(&f.target, p, f.bright_at_m))
+            }
+            None => {
+                src = vec![f.dark_dn.round().clamp(0.0, 255.0) as u8; w * h];
+                (&src, 1.0)
+            }
+        }
     } else {
         let view = ((k / f.frames_per_view.max(1)) as usize) % f.views.len().max(1);
         let Some(v) = f.views.get(view) else {
             return;
         };
-        pose = v.pose;
+        pose = Some(v.pose);
         let n = v.frames.len().max(1);
         (&v.frames[(k as usize) % n], v.brightness)
     };
@@ -206,7 +243,10 @@ unsafe extern "C" fn fill_pattern(
         })
         .collect();
     for row in 0..h {
-        let src_row = &frame[(y + row) * f.width + x..(y + row) * f.width + x + w];
+        let (sw, sx, sy) = stride;
+        let Some(src_row) = frame.get((sy + row) * sw + sx..(sy + row) * sw + sx + w) else {
+            return;
+        };
         let dst = &mut out[row * w * bpp..(row + 1) * w * bpp];
         if bpp == 1 {
             for (d, s) in dst.iter_mut().zip(src_row) {
@@ -218,7 +258,9 @@ unsafe extern "C" fn fill_pattern(
             }
         }
     }
-    f.truth.push((ts, pose));
+    if let Some(pose) = pose {
+        f.truth.push((ts, pose));
+    }
     if f.truth.len() > 10_000 {
         f.truth.drain(..5_000);
     }

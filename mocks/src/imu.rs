@@ -40,10 +40,22 @@ impl Default for ImuConfig {
     }
 }
 
+/// A yaw rate that changes with time: what the gyro measures at a sampling instant, rad/s
+/// (the world simulator's truth with the gyro's errors).
+#[derive(Clone)]
+pub struct RateSource(pub std::sync::Arc<dyn Fn(Instant) -> f64 + Send + Sync>);
+
+impl std::fmt::Debug for RateSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("RateSource")
+    }
+}
+
 /// The simulated IMU's state.
 #[derive(Debug, Clone)]
 pub struct SimImu {
     config: ImuConfig,
+    rate_source: Option<RateSource>,
     decoder: FrameDecoder,
     measuring: bool,
     started: Option<Instant>,
@@ -64,6 +76,7 @@ impl SimImu {
         Self {
             measuring: config.start_measuring,
             config,
+            rate_source: None,
             decoder: FrameDecoder::default(),
             started: None,
             started_at_packet: 0,
@@ -80,6 +93,11 @@ impl SimImu {
         self.config.yaw_rate_radps = radps;
     }
 
+    /// Measures the yaw rate `source` gives at each packet's sampling instant from now on.
+    pub fn set_rate_source(&mut self, source: RateSource) {
+        self.rate_source = Some(source);
+    }
+
     fn frame(mid_: u8, data: &[u8], out: &mut Vec<u8>) {
         let mut buf = [0u8; xbus::MAX_FRAME];
         if let Ok(n) = xbus::encode(mid_, data, &mut buf) {
@@ -88,7 +106,13 @@ impl SimImu {
     }
 
     /// The MTData2 packet `k` at device time `t_s`.
-    fn packet(&mut self, k: u64, t_s: f64, out: &mut Vec<u8>) {
+    fn packet(&mut self, k: u64, t_s: f64, at: Instant, out: &mut Vec<u8>) {
+        if let Some(s) = &self.rate_source {
+            let w = (s.0)(at);
+            if w.is_finite() {
+                self.config.yaw_rate_radps = w;
+            }
+        }
         self.yaw_rad += self.config.yaw_rate_radps * (t_s - self.last_t_s);
         self.last_t_s = t_s;
         let yaw = (self.yaw_rad + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
@@ -197,7 +221,8 @@ impl SerialDevice for SimImu {
             let k = self.next_packet;
             self.next_packet += 1;
             let t_s = k as f64 / self.config.rate_hz.max(1.0);
-            self.packet(k, t_s, out);
+            let at = start + period.mul_f64((k - self.started_at_packet) as f64);
+            self.packet(k, t_s, at, out);
         }
     }
 }

@@ -9,6 +9,7 @@ pub mod calibration;
 pub mod faults;
 #[cfg(feature = "aravis")]
 pub mod gv_camera;
+pub mod hall;
 pub mod imu;
 pub mod limit;
 pub mod platform;

@@ -79,6 +79,13 @@ impl SimHead {
         self.pan_deg
     }
 
+    /// The true pan angle at `now` (the head moved on since its last command), degrees in
+    /// [0, 360).
+    pub fn pan_deg_at(&mut self, now: Instant) -> f64 {
+        self.advance(now);
+        self.pan_deg
+    }
+
     /// Puts the head at `deg` at once (a test's starting point).
     pub fn set_pan_deg(&mut self, deg: f64) {
         self.pan_deg = deg.rem_euclid(360.0);

@@ -19,6 +19,7 @@ pub trait SerialDevice: Send + 'static {
 enum Control {
     Unplug,
     Replug,
+    Inject(Vec<u8>),
     Stop,
 }
 
@@ -51,6 +52,11 @@ impl<D: SerialDevice> DeviceThread<D> {
                     }
                     Ok(Control::Replug) => {
                         plugged = port.replug().is_ok();
+                    }
+                    Ok(Control::Inject(bytes)) => {
+                        if let Some(pty) = port.pty().filter(|_| plugged) {
+                            let _ = pty.write_all(&bytes);
+                        }
                     }
                     Err(std::sync::mpsc::TryRecvError::Empty) => {}
                 }
@@ -95,6 +101,17 @@ impl<D: SerialDevice> DeviceThread<D> {
     /// Runs `f` on the device's state (to inspect or change it).
     pub fn with<R>(&self, f: impl FnOnce(&mut D) -> R) -> Option<R> {
         self.device.lock().ok().map(|mut d| f(&mut d))
+    }
+
+    /// The device's state, shared (for a simulation that reads it from another thread).
+    pub fn shared(&self) -> Arc<Mutex<D>> {
+        self.device.clone()
+    }
+
+    /// Writes `bytes` onto the line as if the device had sent them (noise on the wire); lost
+    /// while unplugged.
+    pub fn inject(&self, bytes: Vec<u8>) {
+        let _ = self.control.send(Control::Inject(bytes));
     }
 
     /// Pulls the plug.

@@ -131,7 +131,7 @@ pub fn run(c: CalibrateCommand) -> anyhow::Result<()> {
 /// Writes `text` to `path` only if `check` (the file's own reader) accepts it, through a
 /// temporary file in the same folder that is synced and then renamed over `path`: a refused
 /// result, a crash or a full disk never destroys the good file that was there.
-fn write_checked<T>(
+pub(crate) fn write_checked<T>(
     path: &Path,
     text: &str,
     check: impl Fn(&str, &str) -> Result<T, files::FileError>,

@@ -26,6 +26,67 @@ pub enum MockCommand {
     /// A GigE Vision camera (Aravis's fake device) showing the rendered LED target, until
     /// Ctrl-C. Run it in a private network namespace (docs/camera.md).
     Camera(CameraArgs),
+    /// The whole simulated hall as device traffic in real time: the platform and the IMU on
+    /// pseudo-terminals, the PLC over UDP, the camera as a GigE Vision device, all from one
+    /// world; writes the agvloc.toml for `agvloc run` and the ground truth
+    /// (docs/commissioning.md). Run it in a private network namespace (the camera).
+    Hall(HallArgs),
+}
+
+/// Options of `agvloc mock hall`.
+#[derive(Debug, clap::Args)]
+pub struct HallArgs {
+    /// The seed: the AGV as built and calibrated, every noise (the same AGV as `agvloc sim
+    /// --seed N --vision render`).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// What happens: nominal, target-blocked, imu-unplug, plc-stop, camera-restart,
+    /// serial-garbage.
+    #[arg(long, default_value = "nominal")]
+    scenario: agvloc_mocks::hall::HallScenario,
+    /// How long to play, s (default: the whole path, 5 s standing then the paper's 55 s).
+    #[arg(long, value_parser = super::args::positive_f64)]
+    duration_s: Option<f64>,
+    /// Where the serial devices appear: DIR/platform and DIR/imu (symlinks to their
+    /// pseudo-terminals).
+    #[arg(long, default_value = "/tmp/agvloc-hall")]
+    dir: PathBuf,
+    /// Where the PLC sends its telegrams (UDP). Not the production port (30100) by default.
+    #[arg(long, default_value = "127.0.0.1:30101")]
+    plc_to: std::net::SocketAddr,
+    /// The camera's GigE Vision address.
+    #[arg(long, default_value = "127.0.0.1")]
+    camera_address: String,
+    /// No camera (the serial devices and the PLC only; no network namespace needed).
+    #[arg(long)]
+    no_camera: bool,
+    /// The camera's frame rate, Hz.
+    #[arg(long, default_value_t = 25.0, value_parser = super::args::positive_f64)]
+    camera_rate_hz: f64,
+    /// Write the agvloc.toml that points `agvloc run` at these devices here (and the files it
+    /// names beside it: hall-camera.toml, hall-target.toml, hall-calibration.toml,
+    /// hall-agv.toml).
+    #[arg(long)]
+    write_config: Option<PathBuf>,
+    /// The gateway address the written config gives `agvloc run`.
+    #[arg(long, default_value = "127.0.0.1:1502")]
+    gateway_bind: std::net::SocketAddr,
+    /// The bus domain the written config gives `agvloc run` (never the production one).
+    #[arg(long, default_value = "agvloc-sim")]
+    domain: String,
+    /// A black-box folder for the written config (none: no black box).
+    #[arg(long)]
+    blackbox: Option<PathBuf>,
+    /// Write the ground truth here: t_ms,x_mm,y_mm,yaw_deg every 10 ms, the control centre,
+    /// t_ms on agvloc's clock (as registers 10–11 carry the pose time).
+    #[arg(long)]
+    truth: Option<PathBuf>,
+    /// Send even to the PLC port of a production daemon (see `mock plc`).
+    #[arg(long)]
+    into_production: bool,
+    /// Print JSON: one line when the devices are ready, one at the end.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Options of `agvloc mock camera`.
@@ -215,7 +276,149 @@ pub fn run(cmd: MockCommand) -> anyhow::Result<()> {
         MockCommand::Platform(a) => platform(a),
         MockCommand::Imu(a) => imu(a),
         MockCommand::Camera(a) => camera(a),
+        MockCommand::Hall(a) => hall(a),
     }
+}
+
+fn hall(a: HallArgs) -> anyhow::Result<()> {
+    use agvloc_mocks::hall::{DaemonSetup, HallRun, HallSetup, HallWorld};
+    use anyhow::Context as _;
+    if a.domain == super::PRODUCTION_DOMAIN {
+        anyhow::bail!(
+            "--domain {}: the production domain; a simulated hall runs beside it, never in it",
+            a.domain
+        );
+    }
+    refuse_production_plc(&Listen::Udp(a.plc_to), a.into_production)?;
+    if !a.json {
+        eprintln!(
+            "simulating the hall (seed {}, {}): drawing and calibrating the AGV…",
+            a.seed, a.scenario
+        );
+    }
+    let world = HallWorld::new(a.seed, a.scenario, a.duration_s)
+        .context("the simulated calibration failed")?;
+    std::fs::create_dir_all(&a.dir).with_context(|| format!("cannot make {}", a.dir.display()))?;
+    let setup = HallSetup {
+        platform_link: a.dir.join("platform"),
+        imu_link: a.dir.join("imu"),
+        plc_to: a.plc_to,
+        camera_address: (!a.no_camera).then(|| a.camera_address.clone()),
+        camera_serial: "HALL01".into(),
+        camera_rate_hz: a.camera_rate_hz,
+    };
+    let mut run = HallRun::start(world, setup.clone())?;
+    let t0_ns = run.t0_ns();
+    if let Some(p) = &a.truth {
+        super::calibrate::write_checked(p, &run.world().truth_csv(t0_ns), |_, _| Ok(()))?;
+    }
+    if let Some(p) = &a.write_config {
+        let daemon = DaemonSetup {
+            gateway_bind: a.gateway_bind,
+            blackbox: a.blackbox.clone(),
+            domain: a.domain.clone(),
+        };
+        write_hall_config(p, &run.world().config_files(&setup, &daemon))?;
+    }
+    let ready = json!({
+        "ready": true,
+        "seed": a.seed,
+        "scenario": a.scenario.name(),
+        "t0_ms": t0_ns as f64 * 1e-6,
+        "duration_s": run.world().duration_s,
+        "platform": run.platform_path(),
+        "imu": run.imu_path(),
+        "plc_to": a.plc_to.to_string(),
+        "camera": setup.camera_address,
+        "config": a.write_config,
+        "truth": a.truth,
+        "events": run.world().events.iter().map(|(t, h)| json!({
+            "event": h.name(), "t_s": t, "t_ms": (t0_ns as f64 * 1e-6 + t * 1e3),
+        })).collect::<Vec<_>>(),
+    });
+    if a.json {
+        println!("{ready}");
+    } else {
+        outln!(
+            "hall playing for {:.0} s: platform {}, IMU {}, PLC → udp://{}, camera {}; Ctrl-C stops it",
+            run.world().duration_s,
+            run.platform_path().display(),
+            run.imu_path().display(),
+            a.plc_to,
+            setup.camera_address.as_deref().unwrap_or("none"),
+        );
+    }
+    use std::io::Write as _;
+    std::io::stdout().flush()?;
+    let summary = run.run(&super::stop_requested)?;
+    let events: Vec<_> = summary
+        .events
+        .iter()
+        .map(|(t, ns, h)| json!({"event": h.name(), "t_s": t, "t_ms": *ns as f64 * 1e-6}))
+        .collect();
+    let rate = if summary.played_s > 0.0 {
+        summary.frames as f64 / summary.played_s
+    } else {
+        0.0
+    };
+    if a.json {
+        print_json(&json!({
+            "played_s": summary.played_s,
+            "telegrams": summary.telegrams,
+            "frames": summary.frames,
+            "camera_rate_hz": rate,
+            "events": events,
+        }))
+    } else {
+        outln!(
+            "played {:.1} s: {} telegrams, {} frames ({rate:.1} Hz), {} events",
+            summary.played_s,
+            summary.telegrams,
+            summary.frames,
+            events.len()
+        );
+        Ok(())
+    }
+}
+
+/// Writes the hall's run file and the files it names, each checked by its reader first and
+/// written atomically; the run file last, checked as `agvloc run` reads it.
+fn write_hall_config(path: &std::path::Path, files: &[(String, String)]) -> anyhow::Result<()> {
+    use agvloc_fusion::files;
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&dir)?;
+    for (name, text) in files.iter().filter(|(n, _)| n != "agvloc.toml") {
+        let p = dir.join(name);
+        match name.as_str() {
+            "hall-camera.toml" => super::calibrate::write_checked(&p, text, files::parse_camera)?,
+            "hall-target.toml" => super::calibrate::write_checked(&p, text, files::parse_target)?,
+            "hall-calibration.toml" => {
+                super::calibrate::write_checked(&p, text, files::parse_calibration)?
+            }
+            _ => super::calibrate::write_checked(&p, text, |t, n| {
+                agvloc_plc::geometry::parse(t, n).map_err(|e| files::FileError::Content {
+                    path: n.to_owned(),
+                    message: e.to_string(),
+                })
+            })?,
+        }
+    }
+    let run = files
+        .iter()
+        .find(|(n, _)| n == "agvloc.toml")
+        .map(|(_, t)| t.as_str())
+        .unwrap_or_default();
+    super::calibrate::write_checked(path, run, |t, _| {
+        agvloc_runtime::config::plan(t, path)
+            .map(|_| ())
+            .map_err(|e| files::FileError::Content {
+                path: e.path.clone(),
+                message: format!("line {}: {}", e.line, e.message),
+            })
+    })
 }
 
 #[cfg(not(feature = "aravis"))]

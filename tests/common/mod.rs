@@ -137,3 +137,63 @@ pub fn wait_until(what: &str, mut cond: impl FnMut() -> bool) {
         std::thread::sleep(Duration::from_millis(2));
     }
 }
+
+/// Runs `script` with bash in a private network + PID namespace, in `dir`, with `$A` the agvloc
+/// binary and `$D` a bus domain of its own. Returns the script's stdout; panics with its stderr
+/// when it fails.
+pub fn in_namespace(dir: &std::path::Path, tag: &str, script: &str) -> String {
+    let prelude = format!(
+        "set -euo pipefail\ncd '{}'\nA='{}'\nD='{}'\nip link set lo up\n\
+         # Waits (at most 60 s) until FILE is not empty.\n\
+         ready() {{ for _ in $(seq 600); do [ -s \"$1\" ] && return 0; sleep 0.1; done; echo \"$1 stayed empty\" >&2; return 1; }}\n",
+        dir.display(),
+        env!("CARGO_BIN_EXE_agvloc"),
+        domain(tag)
+    );
+    let child = Command::new("unshare")
+        .args([
+            "--net",
+            "--pid",
+            "--fork",
+            "--kill-child",
+            "--mount-proc",
+            "bash",
+            "-c",
+        ])
+        .arg(prelude + script)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| {
+            panic!("cannot run unshare (util-linux) for a private network namespace: {e}")
+        });
+    let watchdog = Watchdog::guard(child.id());
+    let out = child
+        .wait_with_output()
+        .expect("the namespace's script ends");
+    watchdog.disarm();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if stderr.contains("unshare failed") || stderr.contains("Operation not permitted") {
+        panic!("cannot make a private network namespace (needs root or user namespaces): {stderr}");
+    }
+    if !out.status.success() {
+        // What every process said, to tell why.
+        let mut logs = String::new();
+        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.extension().is_some_and(|x| x == "err" || x == "log") {
+                let text = std::fs::read_to_string(&p).unwrap_or_default();
+                let tail: Vec<&str> = text.lines().rev().take(10).collect();
+                let tail: Vec<&str> = tail.into_iter().rev().collect();
+                logs += &format!("--- {}\n{}\n", p.display(), tail.join("\n"));
+            }
+        }
+        panic!("the script failed ({}):\n{stderr}\n{logs}", out.status);
+    }
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+pub fn json_file(dir: &std::path::Path, name: &str) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+    serde_json::from_str(text.trim()).unwrap_or_else(|e| panic!("{name} is not JSON ({e}): {text}"))
+}
