@@ -546,6 +546,7 @@ pub fn world_target() -> LedTarget {
 
 /// A first-order Gauss–Markov process of unit variance, stepped at the frames' own spacing.
 #[derive(Debug, Clone)]
+#[cfg_attr(not(feature = "aravis"), allow(dead_code))]
 struct Vibration {
     value: [f64; 3],
     last_t_s: Option<f64>,
@@ -553,6 +554,7 @@ struct Vibration {
     rng: rand_chacha::ChaCha8Rng,
 }
 
+#[cfg_attr(not(feature = "aravis"), allow(dead_code))]
 impl Vibration {
     fn new(seed: u64, tau_s: f64) -> Self {
         use rand_chacha::rand_core::SeedableRng;
@@ -637,6 +639,7 @@ pub struct HallRun {
     #[cfg(feature = "aravis")]
     camera: Option<crate::gv_camera::MockGvCamera>,
     frames_before: u64,
+    #[cfg_attr(not(feature = "aravis"), allow(dead_code))]
     vibration: std::sync::Arc<std::sync::Mutex<Vibration>>,
     socket: std::net::UdpSocket,
     wheels: Vec<WheelReading>,

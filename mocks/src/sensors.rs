@@ -615,18 +615,12 @@ pub fn simulate_with(
             let shake = u * (major * c * v[0]) + u_perp * (minor * c * v[1]);
             let centre = nalgebra::Vector3::new(rc[0] + shake[0], rc[1] + shake[1], 0.0);
             let yaw = bearing + std::f64::consts::PI + yaw_sd * c * v[2];
-            // The vision node adds the mount's vibration to the frame's own covariance (it
-            // is common to all LEDs, so the residuals cannot see it; an integrator measures it
-            // at standstill): here the vibration part of the model above.
-            let vibration = 1.0 - model.vision_white_fraction;
+            // What the vision node reports, as deployed: the frame's own covariance. The
+            // mount's vibration is common to all LEDs, so the residuals cannot see it; the
+            // integrator measures it at standstill (`calibrate vibration`) and the fusion node
+            // adds it (`vision_vibration_mm`, `vision_correlation`).
             let noise_seed = render_seed.wrapping_mul(1_000_003).wrapping_add(k);
             r.frame(t_ns, noise_seed, centre, yaw, reading)
-                .map(|(pose, mut cov)| {
-                    let mut p = cov.fixed_view_mut::<2, 2>(0, 0);
-                    p += ellipse * vibration;
-                    cov[(2, 2)] += yaw_sd * yaw_sd * vibration;
-                    (pose, cov)
-                })
         } else {
             let (bias, yaw_bias) = hw.vision_bias(&los);
             let mut err = u * (major * e(0)) + u_perp * (minor * e(1)) + bias;

@@ -89,6 +89,10 @@ pub struct PlatformSection {
     /// Keep the target centred (servo tracking).
     #[serde(default = "yes")]
     pub track: bool,
+    /// The head's pan speed at Pelco-D speed 0x3F, deg/s (its datasheet): the servo turns the
+    /// head at a speed to follow the target.
+    #[serde(default = "PlatformSection::pan_speed")]
+    pub pan_speed_dps: f64,
 }
 
 impl PlatformSection {
@@ -106,6 +110,9 @@ impl PlatformSection {
     }
     fn reply_timeout() -> u64 {
         100
+    }
+    fn pan_speed() -> f64 {
+        30.0
     }
 }
 
@@ -515,6 +522,8 @@ pub struct PlatformSetup {
     pub head: agvloc_platform::HeadSettings,
     /// Whether to track.
     pub track: bool,
+    /// The head's pan speed at speed 0x3F, deg/s.
+    pub pan_speed_dps: f64,
 }
 
 impl PlatformSection {
@@ -537,6 +546,9 @@ impl PlatformSection {
             return Err(key_err("reply_timeout_ms", "1 to 10000 ms"));
         }
         baud_ok(self.baud)?;
+        if !(self.pan_speed_dps.is_finite() && (0.1..=1000.0).contains(&self.pan_speed_dps)) {
+            return Err(key_err("pan_speed_dps", "0.1 to 1000 deg/s"));
+        }
         Ok(PlatformSetup {
             source: SerialSource::Port(self.port.clone(), self.baud),
             head: agvloc_platform::HeadSettings {
@@ -546,6 +558,7 @@ impl PlatformSection {
                 reply_timeout: std::time::Duration::from_millis(self.reply_timeout_ms),
             },
             track: self.track,
+            pan_speed_dps: self.pan_speed_dps,
         })
     }
 }
@@ -861,6 +874,7 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
         let track = setup.track.then_some(crate::nodes::serial::Tracking {
             fx_px: camera.fx,
             cx_px: camera.cx,
+            pan_speed_dps: setup.pan_speed_dps,
         });
         nodes.push(("platform", NodeSpec::Platform(setup, track)));
     }

@@ -477,6 +477,7 @@ fn a_tracking_platform_node_dropped_without_finishing_still_stops_the_head() {
     let tracking = Some(Tracking {
         fx_px: 3826.0,
         cx_px: 1280.0,
+        pan_speed_dps: 30.0,
     });
     let mut node = PlatformNode::new(&b, head, opened.clock, false, tracking, None).unwrap();
     let mut readings = 0;

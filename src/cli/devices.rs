@@ -128,6 +128,10 @@ pub enum PlatformCommand {
         /// Camera principal point column for tracking, pixels.
         #[arg(value_parser = super::args::finite_f64, long, default_value_t = 1280.0)]
         cx_px: f64,
+        /// The head's pan speed at Pelco-D speed 0x3F, deg/s (its datasheet): tracking turns
+        /// the head at a speed.
+        #[arg(long, default_value_t = 30.0, value_parser = super::args::positive_f64)]
+        pan_speed_dps: f64,
     },
 }
 
@@ -240,6 +244,7 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
             track,
             fx_px,
             cx_px,
+            pan_speed_dps,
         } => {
             let mut readings = Vec::new();
             let mut show = |t_ns: u64, p: f64| -> anyhow::Result<()> {
@@ -255,7 +260,11 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
             let tally = |h: &PelcoHead<Box<dyn Link>>| -> Tally { (h.stats(), h.link().stats()) };
             let (s, link) = if let Some(bus) = &bus {
                 // The platform node, showing what it publishes.
-                let tracking = track.then_some(Tracking { fx_px, cx_px });
+                let tracking = track.then_some(Tracking {
+                    fx_px,
+                    cx_px,
+                    pan_speed_dps,
+                });
                 let mut node = PlatformNode::new(bus, h, link_clock, replay, tracking, count)?;
                 drive_with(&mut node, bus, &stop_requested, |n| {
                     if let Some(r) = n.latest() {

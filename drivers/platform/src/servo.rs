@@ -26,6 +26,14 @@ pub struct ServoConfig {
     pub lookahead_s: f64,
     /// Errors below this are left alone, degrees (no chasing of centroid noise).
     pub deadband_deg: f64,
+    /// Errors within this are followed by turning at a speed (the head moves smoothly, so that
+    /// the angle between two readings is their interpolation and vision's yaw stays right);
+    /// larger ones by an absolute move, degrees. 0: absolute moves only.
+    pub turn_band_deg: f64,
+    /// The head's pan speed per Pelco-D speed unit, deg/s (its speed at 0x3F over 63).
+    pub dps_per_speed: f64,
+    /// Time in which a turn takes out the error, s.
+    pub settle_s: f64,
 }
 
 impl Default for ServoConfig {
@@ -41,6 +49,9 @@ impl Default for ServoConfig {
             limit_margin_deg: 2.0,
             lookahead_s: 0.3,
             deadband_deg: 0.05,
+            turn_band_deg: 2.0,
+            dps_per_speed: 30.0 / 63.0,
+            settle_s: 0.5,
         }
     }
 }
@@ -138,6 +149,27 @@ impl Servo {
                 .filter(|p| p.is_finite())
                 .unwrap_or(pan_deg);
             let desired = self.clamp(base + bearing_deg + lead_deg);
+            // Where the target is now, without the lead: a turn follows the AGV's rotation by
+            // turning against it.
+            let error = self.clamp(base + bearing_deg) - pan_deg;
+            if self.cfg.turn_band_deg > 0.0
+                && error.abs() <= self.cfg.turn_band_deg
+                && self.cfg.dps_per_speed > 0.0
+            {
+                let follow = -agv_omega_radps.to_degrees();
+                let correct = if error.abs() < self.cfg.deadband_deg {
+                    0.0
+                } else {
+                    error / self.cfg.settle_s.max(0.05)
+                };
+                let mut speed = ((follow + correct) / self.cfg.dps_per_speed).round();
+                // Never into a limit.
+                let (min, max) = self.cfg.limits_deg;
+                if (speed > 0.0 && pan_deg >= max) || (speed < 0.0 && pan_deg <= min) {
+                    speed = 0.0;
+                }
+                return Action::Turn(speed.clamp(-63.0, 63.0) as i32);
+            }
             if (desired - pan_deg).abs() < self.cfg.deadband_deg {
                 return Action::Hold;
             }
@@ -181,7 +213,10 @@ mod tests {
 
     #[test]
     fn a_target_right_of_centre_turns_the_platform_right_by_its_bearing() {
-        let cfg = ServoConfig::default();
+        let cfg = ServoConfig {
+            turn_band_deg: 0.0,
+            ..ServoConfig::default()
+        };
         let mut s = Servo::new(cfg);
         let du = 200.0;
         let a = s.update(0, 90.0, sighting(cfg.cx_px + du), 0.0);
@@ -197,7 +232,10 @@ mod tests {
 
     #[test]
     fn the_agv_rotation_is_led() {
-        let cfg = ServoConfig::default();
+        let cfg = ServoConfig {
+            turn_band_deg: 0.0,
+            ..ServoConfig::default()
+        };
         let mut s = Servo::new(cfg);
         // The AGV turns left at 5°/s: the platform must turn right to hold the target.
         let a = s.update(0, 90.0, sighting(cfg.cx_px), 5f64.to_radians());
@@ -257,7 +295,10 @@ mod tests {
     /// hall found the head hunting around the target when the angle now was taken).
     #[test]
     fn a_late_frame_is_corrected_from_the_heads_angle_at_its_exposure() {
-        let cfg = ServoConfig::default();
+        let cfg = ServoConfig {
+            turn_band_deg: 0.0,
+            ..ServoConfig::default()
+        };
         let mut s = Servo::new(cfg);
         // The target is 1° left of where the head pointed at the exposure (100°); the head has
         // since moved to 100.8° towards it.
@@ -282,6 +323,40 @@ mod tests {
         }
     }
 
+    /// Small errors are followed by turning: at the AGV's rotation, against it, plus the error
+    /// over the settling time, in the head's speed units; large ones by an absolute move; never
+    /// into a limit.
+    #[test]
+    fn small_errors_are_followed_by_turning_and_large_ones_by_a_move() {
+        let cfg = ServoConfig::default();
+        let mut s = Servo::new(cfg);
+        let at = |deg: f64| Sighting {
+            mean_u_px: cfg.cx_px - cfg.fx_px * deg.to_radians().tan(),
+            blobs: 16,
+            pan_deg_at_exposure: Some(180.0),
+        };
+        // Centred, the AGV turning left at 3°/s: the head turns right at 3°/s (6.3 units).
+        assert_eq!(
+            s.update(0, 180.0, Some(at(0.0)), 3f64.to_radians()),
+            Action::Turn(-6)
+        );
+        // 0.5° left of the axis, the AGV still: 1°/s left (2.1 units).
+        assert_eq!(s.update(1, 180.0, Some(at(0.5)), 0.0), Action::Turn(2));
+        // Inside the deadband, still: stop.
+        assert_eq!(s.update(2, 180.0, Some(at(0.01)), 0.0), Action::Turn(0));
+        // 5° off: an absolute move.
+        match s.update(3, 180.0, Some(at(5.0)), 0.0) {
+            Action::Goto(d) => assert!((d - 185.0).abs() < 1e-9, "{d}"),
+            a => panic!("{a:?}"),
+        }
+        // At the upper limit, a turn further up is not made.
+        let top = Sighting {
+            pan_deg_at_exposure: Some(359.99),
+            ..at(0.5)
+        };
+        assert_eq!(s.update(4, 359.99, Some(top), 0.0), Action::Turn(0));
+    }
+
     /// Closed loop against a simple plant: a world-fixed target, an AGV rotating in place, a
     /// head that reaches its commanded angle within the 0.1 s cycle, observations without
     /// latency. With the lead set to the plant's delay (one cycle) the target stays centred;
@@ -301,6 +376,7 @@ mod tests {
         let cfg = ServoConfig {
             lookahead_s,
             deadband_deg: 0.0,
+            turn_band_deg: 0.0,
             ..Default::default()
         };
         let mut s = Servo::new(cfg);

@@ -114,6 +114,8 @@ pub struct Tracking {
     pub fx_px: f64,
     /// Camera principal point column, pixels.
     pub cx_px: f64,
+    /// The head's pan speed at Pelco-D speed 0x3F, deg/s (its datasheet).
+    pub pan_speed_dps: f64,
 }
 
 /// One reading of the platform node.
@@ -172,6 +174,7 @@ impl PlatformNode {
                 Servo::new(ServoConfig {
                     fx_px: t.fx_px,
                     cx_px: t.cx_px,
+                    dps_per_speed: t.pan_speed_dps / 63.0,
                     limits_deg: head.limits(),
                     ..Default::default()
                 }),
