@@ -3,80 +3,202 @@
 //! Vision device), `agvloc run` localises from it with the config the hall wrote, and an
 //! independent Modbus client (pymodbus, `scripts/hall-score`) polls the register map at 10 Hz
 //! like a PLC and scores every pose it read against the hall's ground truth, at the pose time
-//! the registers carry.
+//! the registers carry. `scripts/hall-run` runs the three in a private network and PID
+//! namespace (the camera's discovery broadcasts never leave it; every process ends with it).
 //!
-//! Inside a private network and PID namespace (the camera's discovery broadcasts never leave
-//! it; every process ends with the namespace).
+//! One test per scenario; they run one at a time (each is a whole hall in real time on the
+//! machine's cores). What each asserts is what the PLC sees and the truth, never a time limit.
 #![cfg(feature = "aravis")]
 // A test may panic: that is how it fails.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
 
-use common::{in_namespace, json_file, scratch_dir};
+use common::{scratch_dir, Watchdog};
+use serde_json::Value;
+use std::sync::Mutex;
 
-#[test]
-fn the_plc_reads_the_pose_of_the_simulated_hall_through_every_wire() {
-    let dir = scratch_dir("hall");
-    let score = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/hall-score");
-    in_namespace(
-        &dir,
-        "hall",
-        &format!(
-            r#"
-S='{score}'
-"$A" mock hall --json --seed 2 --duration-s 40 --dir dev --write-config agvloc.toml \
-    --truth truth.csv --blackbox bb --plc-to 127.0.0.1:30111 --gateway-bind 127.0.0.1:1512 \
-    --domain "$D" > hall.jsonl 2> hall.err &
-H=$!
-ready hall.jsonl
-head -1 hall.jsonl > ready.json
-T0=$(python3 -c "import json; print(json.load(open('ready.json'))['t0_ms'])")
-"$A" run --config agvloc.toml --json > run.json 2> run.err &
-R=$!
-python3 "$S" --port 1512 --truth truth.csv --t0-ms "$T0" --duration-s 40 --from-s 10 \
-    --reads reads.csv > score.json 2> score.err
-wait $H
-tail -1 hall.jsonl > played.json
-kill -TERM $R
-wait $R || true
-"#
-        ),
+/// One hall at a time.
+static ONE_HALL: Mutex<()> = Mutex::new(());
+
+/// Plays `scenario` for `duration_s` and returns the score (with the hall's and the daemon's
+/// reports).
+fn hall(scenario: &str, seed: u64, duration_s: u32) -> Value {
+    let _one = ONE_HALL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch_dir(&format!("hall-{scenario}"));
+    let child =
+        std::process::Command::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/hall-run"))
+            .args(["--scenario", scenario, "--seed", &seed.to_string()])
+            .args(["--duration-s", &duration_s.to_string()])
+            .arg("--out")
+            .arg(&dir)
+            .args(["--bin", env!("CARGO_BIN_EXE_agvloc")])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("scripts/hall-run starts");
+    // A watchdog against a hang, far beyond the run's own length: not a timing assertion.
+    let watchdog = Watchdog::guard(child.id());
+    let out = child.wait_with_output().expect("hall-run ends");
+    watchdog.disarm();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "hall-run {scenario} failed: {}\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        logs(&dir)
     );
-    let played = json_file(&dir, "played.json");
-    // Every telegram of the 40 s went out (10 Hz), and the camera streamed.
-    assert_eq!(played["telegrams"], 400, "{played}");
-    assert!(played["frames"].as_u64().unwrap() > 200, "{played}");
-    let s = json_file(&dir, "score.json");
-    // A PLC polling at 10 Hz for the 30 s after settling: valid poses, every one of them
-    // scored against the truth at its pose time.
-    let scored = s["scored"].as_u64().unwrap();
-    assert!(scored >= 250, "{s}");
-    let availability = s["availability"].as_f64().unwrap();
-    assert!(availability >= 0.95, "availability {availability}: {s}");
-    // No valid pose beyond the 5 cm a valid pose is bounded by (docs/fusion.md), and the
-    // track close to the truth: centimetre-level or better over the whole path.
-    let max = s["position_max_mm"].as_f64().unwrap();
-    assert!(max < 50.0, "a valid pose {max} mm off: {s}");
-    let rmse = s["position_rmse_mm"].as_f64().unwrap();
-    assert!(rmse < 20.0, "RMSE {rmse} mm: {s}");
-    // The PLC saw the system tracking after its start.
-    let states: Vec<&str> = s["states"]
+    let score: Value = serde_json::from_str(text.trim())
+        .unwrap_or_else(|e| panic!("not JSON ({e}): {text}\n{}", logs(&dir)));
+    println!(
+        "{scenario} seed {seed}: RMSE {} mm, max {} mm, availability {}, σ-bound excesses {}, latency {}",
+        score["position_rmse_mm"],
+        score["position_max_mm"],
+        score["availability"],
+        score["bound"]["violations"],
+        score["latency_ms"]
+    );
+    // Whatever the scenario: the hall played every telegram it was not told to hold back, the
+    // camera streamed, no node of the daemon failed, the black box recorded the episode, and
+    // no pose the PLC was told is valid was beyond the 5 cm a valid pose is bounded by.
+    assert!(score["hall"]["frames"].as_u64().unwrap() > 100, "{score}");
+    for n in score["daemon"]["nodes"].as_array().unwrap() {
+        assert_eq!(n["restarts"], 0, "{n}");
+    }
+    assert!(std::fs::read_dir(dir.join("bb")).unwrap().count() >= 1);
+    let max = score["position_max_mm"].as_f64().unwrap();
+    assert!(max < 50.0, "a valid pose {max} mm off the truth: {score}");
+    score
+}
+
+/// The last lines of every process's log, for a failure's message.
+fn logs(dir: &std::path::Path) -> String {
+    let mut s = String::new();
+    for name in ["hall.err", "run.err", "score.err"] {
+        let text = std::fs::read_to_string(dir.join(name)).unwrap_or_default();
+        let tail: Vec<&str> = text.lines().rev().take(8).collect();
+        s += &format!(
+            "--- {name}\n{}\n",
+            tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+        );
+    }
+    s
+}
+
+/// The states the PLC read, in order, with their world times.
+fn states(score: &Value) -> Vec<(String, f64)> {
+    score["states"]
         .as_array()
         .unwrap()
         .iter()
-        .map(|v| v["state"].as_str().unwrap())
+        .map(|v| {
+            (
+                v["state"].as_str().unwrap().to_owned(),
+                v["t_s"].as_f64().unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// The first time after `from_s` that a state was read, if it was.
+fn first(states: &[(String, f64)], state: &str, from_s: f64) -> Option<f64> {
+    states
+        .iter()
+        .find(|(s, t)| s == state && *t >= from_s)
+        .map(|(_, t)| *t)
+}
+
+/// Whether node health bit `name` was clear at some read between `a_s` and `b_s`, and set again
+/// by `c_s`.
+fn bit_dropped_and_back(score: &Value, name: &str, a_s: f64, b_s: f64, c_s: f64) -> bool {
+    let changes: Vec<(f64, bool)> = score["status_changes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| {
+            let healthy = c["healthy"]
+                .as_array()
+                .is_some_and(|h| h.iter().any(|n| n == name));
+            (c["t_s"].as_f64().unwrap(), healthy)
+        })
         .collect();
-    assert!(states.contains(&"tracking"), "{states:?}");
-    // The daemon ran every node without a failure, and its black box recorded.
-    let run = json_file(&dir, "run.json");
-    for n in run["nodes"].as_array().unwrap() {
-        assert_eq!(n["restarts"], 0, "{n}");
-    }
-    let segments = std::fs::read_dir(dir.join("bb")).unwrap().count();
-    assert!(segments >= 1, "no black-box segment");
-    println!(
-        "hall seed 2: RMSE {rmse:.2} mm, max {max:.2} mm, availability {availability:.3}, latency {}",
-        s["latency_ms"]
+    let dropped = changes.iter().any(|&(t, h)| !h && (a_s..b_s).contains(&t));
+    let back = changes
+        .iter()
+        .rev()
+        .find(|(t, _)| *t <= c_s)
+        .is_some_and(|&(_, h)| h);
+    dropped && back
+}
+
+#[test]
+fn the_plc_reads_the_pose_of_the_simulated_hall_through_every_wire() {
+    let s = hall("nominal", 2, 40);
+    // Every telegram of the 40 s went out (10 Hz).
+    assert_eq!(s["hall"]["telegrams"], 400, "{s}");
+    // A PLC polling at 10 Hz for the 30 s after settling: valid poses all the time, every one
+    // scored against the truth at its pose time, within a few millimetres.
+    assert!(s["scored"].as_u64().unwrap() >= 250, "{s}");
+    assert!(s["availability"].as_f64().unwrap() >= 0.99, "{s}");
+    let rmse = s["position_rmse_mm"].as_f64().unwrap();
+    assert!(rmse < 10.0, "RMSE {rmse} mm: {s}");
+    assert!(first(&states(&s), "tracking", 0.0).is_some(), "{s}");
+}
+
+#[test]
+fn a_blocked_target_goes_tracking_dead_reckoning_lost_and_back_to_tracking() {
+    // Blocked 13-19 s of world time.
+    let s = hall("target-blocked", 2, 35);
+    let st = states(&s);
+    let dr = first(&st, "dead_reckoning", 13.0).expect("dead reckoning after the block");
+    let lost = first(&st, "lost", dr).expect("lost after 5 s of dead reckoning");
+    let back = first(&st, "tracking", lost).expect("tracking again once the target is back");
+    // About a second after the last fix, then 5 s of dead reckoning, then back once visible.
+    assert!((13.5..15.5).contains(&dr), "{st:?}");
+    assert!((17.5..20.0).contains(&lost), "{st:?}");
+    assert!(back >= 19.0, "{st:?}");
+    assert!(
+        first(&st, "tracking", 13.5).is_some_and(|t| t >= 19.0),
+        "{st:?}"
     );
+}
+
+#[test]
+fn an_unplugged_imu_is_reported_and_the_pose_stays_valid() {
+    // Unplugged 15-20 s.
+    let s = hall("imu-unplug", 2, 35);
+    assert!(bit_dropped_and_back(&s, "imu", 15.0, 20.5, 35.0), "{s}");
+    assert!(s["availability"].as_f64().unwrap() >= 0.99, "{s}");
+}
+
+#[test]
+fn a_plc_that_stops_and_resumes_with_a_jump_is_reported_and_followed_again() {
+    // Silent 15-17 s, then the sequence 500 ahead.
+    let s = hall("plc-stop", 2, 35);
+    assert!(
+        bit_dropped_and_back(&s, "odometry", 15.0, 17.5, 35.0),
+        "{s}"
+    );
+    assert!(s["availability"].as_f64().unwrap() >= 0.99, "{s}");
+}
+
+#[test]
+fn a_camera_that_goes_away_and_comes_back_is_followed_again() {
+    // Gone 15-18 s.
+    let s = hall("camera-restart", 2, 35);
+    let st = states(&s);
+    let dr = first(&st, "dead_reckoning", 15.0).expect("dead reckoning without the camera");
+    assert!((15.0..17.0).contains(&dr), "{st:?}");
+    let back = first(&st, "tracking", dr).expect("tracking again with the camera back");
+    assert!(back >= 18.0, "{st:?}");
+    assert!(s["availability"].as_f64().unwrap() >= 0.95, "{s}");
+}
+
+#[test]
+fn garbage_on_the_serial_lines_changes_nothing_the_plc_sees() {
+    // Half a second of random bytes on the IMU's and the platform's lines at 15 s.
+    let s = hall("serial-garbage", 2, 35);
+    assert!(s["availability"].as_f64().unwrap() >= 0.99, "{s}");
+    let st = states(&s);
+    assert!(first(&st, "lost", 10.0).is_none(), "{st:?}");
 }

@@ -34,6 +34,10 @@ pub struct ServoConfig {
     pub dps_per_speed: f64,
     /// Time in which a turn takes out the error, s.
     pub settle_s: f64,
+    /// After losing the target, hold the direction it was last seen in (turning against the
+    /// AGV's rotation) this long before sweeping, s: a target blocked for a while (a worker
+    /// walking through the line of sight) reappears where it was, not where a sweep has gone.
+    pub hold_lost_s: f64,
 }
 
 impl Default for ServoConfig {
@@ -52,6 +56,7 @@ impl Default for ServoConfig {
             turn_band_deg: 2.0,
             dps_per_speed: 30.0 / 63.0,
             settle_s: 0.5,
+            hold_lost_s: 10.0,
         }
     }
 }
@@ -95,16 +100,21 @@ pub struct Servo {
     cfg: ServoConfig,
     mode: Mode,
     last_seen_ns: Option<u64>,
+    /// The first update's time: a servo that has not seen the target yet holds its direction
+    /// (the head may be parked on the target while the camera starts) for `hold_lost_s`.
+    started_ns: Option<u64>,
     last_error_sign: f64,
 }
 
 impl Servo {
-    /// A servo that starts by searching counter-clockwise.
+    /// A servo that first holds the head's direction for `hold_lost_s` (the camera may still be
+    /// starting, the head parked on the target), then searches counter-clockwise.
     pub fn new(cfg: ServoConfig) -> Self {
         Self {
             cfg,
-            mode: Mode::Searching(1),
+            mode: Mode::Tracking,
             last_seen_ns: None,
+            started_ns: None,
             last_error_sign: 1.0,
         }
     }
@@ -118,6 +128,7 @@ impl Servo {
     pub fn search(&mut self) {
         self.mode = Mode::Searching(if self.last_error_sign < 0.0 { 1 } else { -1 });
         self.last_seen_ns = None;
+        self.started_ns = Some(0);
     }
 
     fn clamp(&self, deg: f64) -> f64 {
@@ -133,6 +144,7 @@ impl Servo {
         sighting: Option<Sighting>,
         agv_omega_radps: f64,
     ) -> Action {
+        self.started_ns.get_or_insert(now_ns);
         let seen = sighting.filter(|s| s.blobs >= self.cfg.min_blobs && s.mean_u_px.is_finite());
         if let Some(s) = seen {
             self.last_seen_ns = Some(now_ns);
@@ -181,6 +193,21 @@ impl Servo {
                 .is_none_or(|t| now_ns.saturating_sub(t) as f64 * 1e-9 > self.cfg.lost_after_s);
             if !lost {
                 return Action::Hold;
+            }
+            let held = self
+                .last_seen_ns
+                .or(self.started_ns)
+                .is_some_and(|t| now_ns.saturating_sub(t) as f64 * 1e-9 <= self.cfg.hold_lost_s);
+            if held && self.cfg.dps_per_speed > 0.0 {
+                // The direction it was seen in, held against the AGV's rotation.
+                let speed = (-agv_omega_radps.to_degrees() / self.cfg.dps_per_speed).round();
+                let (min, max) = self.cfg.limits_deg;
+                let speed = if (speed > 0.0 && pan_deg >= max) || (speed < 0.0 && pan_deg <= min) {
+                    0.0
+                } else {
+                    speed
+                };
+                return Action::Turn(speed.clamp(-63.0, 63.0) as i32);
             }
             // Search towards where the target was last seen going.
             self.mode = Mode::Searching(if self.last_error_sign >= 0.0 { 1 } else { -1 });
@@ -246,6 +273,7 @@ mod tests {
     fn never_beyond_the_limits() {
         let cfg = ServoConfig {
             limits_deg: (30.0, 150.0),
+            turn_band_deg: 0.0,
             ..Default::default()
         };
         let mut s = Servo::new(cfg);
@@ -257,6 +285,8 @@ mod tests {
     fn losing_the_target_starts_a_sweep_that_turns_back_at_the_limits() {
         let cfg = ServoConfig {
             limits_deg: (30.0, 150.0),
+            turn_band_deg: 0.0,
+            hold_lost_s: 0.0,
             ..Default::default()
         };
         let mut s = Servo::new(cfg);
@@ -355,6 +385,35 @@ mod tests {
             ..at(0.5)
         };
         assert_eq!(s.update(4, 359.99, Some(top), 0.0), Action::Turn(0));
+    }
+
+    /// A target lost from view is first held where it was seen (against the AGV's rotation),
+    /// then searched for by sweeping once the hold is over.
+    #[test]
+    fn a_lost_target_is_held_then_searched_for() {
+        let cfg = ServoConfig::default();
+        let mut s = Servo::new(cfg);
+        let seen = Sighting {
+            mean_u_px: cfg.cx_px,
+            blobs: 16,
+            pan_deg_at_exposure: Some(180.0),
+        };
+        s.update(0, 180.0, Some(seen), 0.0);
+        let sec = 1_000_000_000u64;
+        // Within a second: nothing changes.
+        assert_eq!(s.update(sec / 2, 180.0, None, 0.0), Action::Hold);
+        // Lost, the AGV turning left at 3°/s: the head turns right at 3°/s to hold the direction.
+        assert_eq!(
+            s.update(2 * sec, 180.0, None, 3f64.to_radians()),
+            Action::Turn(-6)
+        );
+        assert_eq!(s.mode(), Mode::Tracking);
+        // After the hold, the sweep.
+        assert!(matches!(
+            s.update(11 * sec, 170.0, None, 0.0),
+            Action::Turn(20 | -20)
+        ));
+        assert!(matches!(s.mode(), Mode::Searching(_)));
     }
 
     /// Closed loop against a simple plant: a world-fixed target, an AGV rotating in place, a
