@@ -176,6 +176,9 @@ impl Happening {
 /// has to cross a limit while it follows the target (an installation rule, docs/commissioning.md).
 pub const HEAD_MOUNT_DEG: f64 = 180.0;
 
+/// Rehearsals up to this long draw the sensors exactly as `sim --vision render` does, s.
+pub const LONGEST_RENDERED_S: f64 = 120.0;
+
 /// The PLC's timer against the PC: its value at world time 0, ms, and its drift (relative). An
 /// assumption: a free-running PLC timer from a crystal of ±50 ppm.
 pub const PLC_CLOCK: (u32, f64) = (1_234_567, 30e-6);
@@ -228,14 +231,21 @@ impl HallWorld {
             vision: VisionMode::Render,
             ..base
         };
-        let agv = calibrated_agv(&render, Method::Agvloc, &Procedure::default(), seed)?;
+        let mut agv = calibrated_agv(&render, Method::Agvloc, &Procedure::default(), seed)?;
         // The wheels and the gyro exactly as `sim --vision render` draws them for this seed
-        // (its vision is rendered live instead, at the head's real pan).
+        // (its vision is rendered live instead, at the head's real pan). A rehearsal longer
+        // than `sim`'s (a soak: the path, then standing) draws them with the modelled vision,
+        // which skips rendering what is not used: the same models, another noise realisation.
+        let long = duration_s.is_some_and(|d| d > LONGEST_RENDERED_S);
+        if long {
+            agv.model.vision = VisionMode::Model;
+        }
         let (recording, end) = kinematic_recording(
             Scenario::PaperKinematic,
             &agv,
             duration_s.map(|d| d - SETTLE_S),
         );
+        agv.model.vision = VisionMode::Render;
         let nominal_camera = Camera {
             fx: render.focal_px,
             fy: render.focal_px,

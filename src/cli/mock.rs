@@ -335,6 +335,9 @@ fn hall(a: HallArgs) -> anyhow::Result<()> {
         "events": run.world().events.iter().map(|(t, h)| json!({
             "event": h.name(), "t_s": t, "t_ms": (t0_ns as f64 * 1e-6 + t * 1e3),
         })).collect::<Vec<_>>(),
+        // When each telegram is due to leave the PLC, agvloc's clock (for latencies).
+        "telegram_t_ms": run.world().wheels().iter()
+            .map(|w| t0_ns as f64 * 1e-6 + w.t_s * 1e3).collect::<Vec<_>>(),
     });
     if a.json {
         println!("{ready}");
