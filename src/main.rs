@@ -132,7 +132,7 @@ fn main() -> ExitCode {
         Command::Camera(c) => cli::camera::run(&cli.global, c),
         Command::Plc(c) => cli::plc::run(&cli.global, c),
         #[cfg(feature = "sim")]
-        Command::Mock(c) => cli::mock::run(c),
+        Command::Mock(c) => cli::mock::run(&cli.global, c),
         #[cfg(feature = "sim")]
         Command::Sim(a) => cli::sim::sim(&cli.global, a),
         Command::Fusion(a) => cli::fusion::fusion(&cli.global, a),

@@ -14,7 +14,7 @@
 
 mod common;
 
-use common::{scratch_dir, Watchdog};
+use common::{json_file, scratch_dir, Watchdog};
 use serde_json::Value;
 use std::sync::Mutex;
 
@@ -22,8 +22,10 @@ use std::sync::Mutex;
 static ONE_HALL: Mutex<()> = Mutex::new(());
 
 /// Plays `scenario` for `duration_s` and returns the score (with the hall's and the daemon's
-/// reports).
-fn hall(scenario: &str, seed: u64, duration_s: u32) -> Value {
+/// reports). For a scenario with events, the black box must hold the episode: from a second
+/// before the first event to three after the last, the poses, the health reports and each of
+/// `recorded` (raw device traffic, the topics the episode is about).
+fn hall(scenario: &str, seed: u64, duration_s: u32, recorded: &[&str]) -> Value {
     let _one = ONE_HALL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch_dir(&format!("hall-{scenario}"));
     let child =
@@ -66,9 +68,47 @@ fn hall(scenario: &str, seed: u64, duration_s: u32) -> Value {
         assert_eq!(n["restarts"], 0, "{n}");
     }
     assert!(std::fs::read_dir(dir.join("bb")).unwrap().count() >= 1);
+    let events = json_file(&dir, "ready.json")["events"].clone();
+    let times: Vec<f64> = events
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["t_ms"].as_f64().unwrap())
+        .collect();
+    if let (Some(a), Some(b)) = (times.first(), times.last()) {
+        let held = blackbox(&dir, a - 1000.0, b + 3000.0);
+        for topic in ["fusion/pose", "health"].iter().chain(recorded) {
+            assert!(
+                held["topics"][topic].as_u64().unwrap_or(0) > 0,
+                "the black box misses {topic} around {events}: {held}"
+            );
+        }
+    }
     let max = score["position_max_mm"].as_f64().unwrap();
     assert!(max < 50.0, "a valid pose {max} mm off the truth: {score}");
+    let mut score = score;
+    score["dir"] = Value::String(dir.display().to_string());
     score
+}
+
+/// What the black box of the hall in `dir` holds between two times of agvloc's clock, ms
+/// (read by the PyPI `mcap` reader, `scripts/blackbox-span`).
+fn blackbox(dir: &std::path::Path, from_ms: f64, to_ms: f64) -> Value {
+    let out = std::process::Command::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/scripts/blackbox-span"
+    ))
+    .arg(dir.join("bb"))
+    .arg(format!("{from_ms}"))
+    .arg(format!("{to_ms}"))
+    .output()
+    .expect("scripts/blackbox-span runs");
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "blackbox-span: {e}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        )
+    })
 }
 
 /// The last lines of every process's log, for a failure's message.
@@ -115,11 +155,10 @@ fn bit_dropped_and_back(score: &Value, name: &str, a_s: f64, b_s: f64, c_s: f64)
         .as_array()
         .unwrap()
         .iter()
-        .map(|c| {
-            let healthy = c["healthy"]
-                .as_array()
-                .is_some_and(|h| h.iter().any(|n| n == name));
-            (c["t_s"].as_f64().unwrap(), healthy)
+        // A read that failed says nothing about the bit.
+        .filter_map(|c| {
+            let healthy = c["healthy"].as_array()?.iter().any(|n| n == name);
+            Some((c["t_s"].as_f64().unwrap(), healthy))
         })
         .collect();
     let dropped = changes.iter().any(|&(t, h)| !h && (a_s..b_s).contains(&t));
@@ -133,7 +172,7 @@ fn bit_dropped_and_back(score: &Value, name: &str, a_s: f64, b_s: f64, c_s: f64)
 
 #[test]
 fn the_plc_reads_the_pose_of_the_simulated_hall_through_every_wire() {
-    let s = hall("nominal", 2, 40);
+    let s = hall("nominal", 2, 40, &[]);
     // Every telegram of the 40 s went out (10 Hz).
     assert_eq!(s["hall"]["telegrams"], 400, "{s}");
     // A PLC polling at 10 Hz for the 30 s after settling: valid poses all the time, every one
@@ -148,12 +187,12 @@ fn the_plc_reads_the_pose_of_the_simulated_hall_through_every_wire() {
 #[test]
 fn a_blocked_target_goes_tracking_dead_reckoning_lost_and_back_to_tracking() {
     // Blocked 13-19 s of world time.
-    let s = hall("target-blocked", 2, 35);
+    let s = hall("target-blocked", 2, 35, &["camera/frame", "vision/blobs"]);
     let st = states(&s);
     let dr = first(&st, "dead_reckoning", 13.0).expect("dead reckoning after the block");
-    let lost = first(&st, "lost", dr).expect("lost after 5 s of dead reckoning");
+    let lost = first(&st, "lost", dr).expect("lost 5 s after the last fix");
     let back = first(&st, "tracking", lost).expect("tracking again once the target is back");
-    // About a second after the last fix, then 5 s of dead reckoning, then back once visible.
+    // Dead reckoning a second after the last fix, lost 5 s after it, back once visible.
     assert!((13.5..15.5).contains(&dr), "{st:?}");
     assert!((17.5..20.0).contains(&lost), "{st:?}");
     assert!(back >= 19.0, "{st:?}");
@@ -166,7 +205,7 @@ fn a_blocked_target_goes_tracking_dead_reckoning_lost_and_back_to_tracking() {
 #[test]
 fn an_unplugged_imu_is_reported_and_the_pose_stays_valid() {
     // Unplugged 15-20 s.
-    let s = hall("imu-unplug", 2, 35);
+    let s = hall("imu-unplug", 2, 35, &["raw/imu", "imu/sample"]);
     assert!(bit_dropped_and_back(&s, "imu", 15.0, 20.5, 35.0), "{s}");
     assert!(s["availability"].as_f64().unwrap() >= 0.99, "{s}");
 }
@@ -174,7 +213,7 @@ fn an_unplugged_imu_is_reported_and_the_pose_stays_valid() {
 #[test]
 fn a_plc_that_stops_and_resumes_with_a_jump_is_reported_and_followed_again() {
     // Silent 15-17 s, then the sequence 500 ahead.
-    let s = hall("plc-stop", 2, 35);
+    let s = hall("plc-stop", 2, 35, &["raw/plc", "odometry/twist"]);
     assert!(
         bit_dropped_and_back(&s, "odometry", 15.0, 17.5, 35.0),
         "{s}"
@@ -185,7 +224,7 @@ fn a_plc_that_stops_and_resumes_with_a_jump_is_reported_and_followed_again() {
 #[test]
 fn a_camera_that_goes_away_and_comes_back_is_followed_again() {
     // Gone 15-18 s.
-    let s = hall("camera-restart", 2, 35);
+    let s = hall("camera-restart", 2, 35, &["camera/frame"]);
     let st = states(&s);
     let dr = first(&st, "dead_reckoning", 15.0).expect("dead reckoning without the camera");
     assert!((15.0..17.0).contains(&dr), "{st:?}");
@@ -197,8 +236,22 @@ fn a_camera_that_goes_away_and_comes_back_is_followed_again() {
 #[test]
 fn garbage_on_the_serial_lines_changes_nothing_the_plc_sees() {
     // Half a second of random bytes on the IMU's and the platform's lines at 15 s.
-    let s = hall("serial-garbage", 2, 35);
+    let s = hall("serial-garbage", 2, 35, &["raw/imu", "raw/platform"]);
     assert!(s["availability"].as_f64().unwrap() >= 0.99, "{s}");
+    // The garbage reached the IMU's driver: the raw traffic the black box recorded in the
+    // burst's 0.6 s carries the 10 × 512 random bytes beyond what the same time before held.
+    // (The platform's driver discards what waits unread before each command, so its line's
+    // garbage is dropped unseen: the head's replies are all the PLC's pose depends on.)
+    let dir = std::path::PathBuf::from(s["dir"].as_str().unwrap());
+    let t0 = json_file(&dir, "ready.json")["t0_ms"].as_f64().unwrap();
+    let burst = blackbox(&dir, t0 + 15_000.0, t0 + 15_600.0);
+    let before = blackbox(&dir, t0 + 13_000.0, t0 + 13_600.0);
+    let extra = burst["bytes"]["raw/imu"].as_u64().unwrap_or(0) as i64
+        - before["bytes"]["raw/imu"].as_u64().unwrap_or(0) as i64;
+    assert!(
+        extra >= 4_500,
+        "raw/imu: {extra} bytes more in the burst: {burst} {before}"
+    );
     let st = states(&s);
     assert!(first(&st, "lost", 10.0).is_none(), "{st:?}");
 }

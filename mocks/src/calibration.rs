@@ -37,22 +37,11 @@ pub enum Method {
     Ideal,
 }
 
-impl Method {
-    /// All, by name.
-    pub const ALL: [(&'static str, Method); 3] = [
-        ("agvloc", Method::Agvloc),
-        ("paper", Method::Paper),
-        ("ideal", Method::Ideal),
-    ];
-
-    /// Its name.
-    pub fn name(self) -> &'static str {
-        Self::ALL
-            .iter()
-            .find(|(_, m)| *m == self)
-            .map_or("?", |(n, _)| n)
-    }
-}
+named_variants!(
+    Method,
+    "calibration method",
+    [("agvloc", Agvloc), ("paper", Paper), ("ideal", Ideal)]
+);
 
 /// The procedure's parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -105,6 +105,9 @@ struct Fill {
     frame: u64,
     /// The truth of every frame filled: (device timestamp ns, camera pose).
     truth: Vec<(u64, Pose)>,
+    /// How long each recent fill took, µs: the device stamps a frame before it is drawn and
+    /// sends it after, so this is the mock's readout latency.
+    fill_us: std::collections::VecDeque<u32>,
 }
 
 /// The running mock camera. Dropping it stops the device.
@@ -155,6 +158,7 @@ unsafe extern "C" fn fill_pattern(
     let Ok(mut f) = fill.lock() else {
         return;
     };
+    let began = std::time::Instant::now();
     let (mut x, mut y, mut w, mut h) = (0, 0, 0, 0);
     // SAFETY: a valid buffer handed by the fake device; the out-pointers are locals.
     unsafe { aravis_sys::arv_buffer_get_image_region(buffer, &mut x, &mut y, &mut w, &mut h) };
@@ -261,6 +265,11 @@ unsafe extern "C" fn fill_pattern(
     if let Some(pose) = pose {
         f.truth.push((ts, pose));
     }
+    let took = began.elapsed().as_micros().min(u128::from(u32::MAX)) as u32;
+    f.fill_us.push_back(took);
+    if f.fill_us.len() > 1000 {
+        f.fill_us.pop_front();
+    }
     if f.truth.len() > 10_000 {
         f.truth.drain(..5_000);
     }
@@ -346,6 +355,7 @@ impl MockGvCamera {
             dark_dn: config.render.dark_dn,
             frame: 0,
             truth: Vec::new(),
+            fill_us: std::collections::VecDeque::new(),
         }));
         let gv = aravis::GvFakeCamera::new(Some(&config.address), Some(&config.serial));
         if !gv.is_running() {
@@ -388,6 +398,14 @@ impl MockGvCamera {
     /// Frames filled so far.
     pub fn frames(&self) -> u64 {
         self.fill.lock().map_or(0, |f| f.frame)
+    }
+
+    /// How long the recent fills took, µs: the fastest and the median (`None` before the first).
+    pub fn fill_us(&self) -> Option<(u32, u32)> {
+        let f = self.fill.lock().ok()?;
+        let mut v: Vec<u32> = f.fill_us.iter().copied().collect();
+        v.sort_unstable();
+        Some((*v.first()?, v[v.len() / 2]))
     }
 
     /// The pose of the camera in the frame with device timestamp `ts` (ns), if it was filled.

@@ -34,9 +34,8 @@ use agvloc_fusion::camera::Camera;
 use agvloc_fusion::files::CalibrationFile;
 use agvloc_fusion::pnp::Pose;
 use agvloc_fusion::sr_cdkf::wrap;
-use agvloc_fusion::target::{Led, Target as LedTarget};
+use agvloc_fusion::target::Target as LedTarget;
 use nalgebra::{Vector2, Vector3};
-use std::fmt;
 use std::ops::Sub;
 
 /// What happens in the hall while it plays.
@@ -56,25 +55,20 @@ pub enum HallScenario {
     SerialGarbage,
 }
 
+named_variants!(
+    HallScenario,
+    "hall scenario",
+    [
+        ("nominal", Nominal),
+        ("target-blocked", TargetBlocked),
+        ("imu-unplug", ImuUnplug),
+        ("plc-stop", PlcStop),
+        ("camera-restart", CameraRestart),
+        ("serial-garbage", SerialGarbage),
+    ]
+);
+
 impl HallScenario {
-    /// All scenarios, by name.
-    pub const ALL: [(&'static str, HallScenario); 6] = [
-        ("nominal", HallScenario::Nominal),
-        ("target-blocked", HallScenario::TargetBlocked),
-        ("imu-unplug", HallScenario::ImuUnplug),
-        ("plc-stop", HallScenario::PlcStop),
-        ("camera-restart", HallScenario::CameraRestart),
-        ("serial-garbage", HallScenario::SerialGarbage),
-    ];
-
-    /// Its name.
-    pub fn name(self) -> &'static str {
-        Self::ALL
-            .iter()
-            .find(|(_, s)| *s == self)
-            .map_or("?", |(n, _)| n)
-    }
-
     /// Its events, world time (s), in order.
     pub fn events(self) -> Vec<(f64, Happening)> {
         // Faults come 10 s into the path (15 s of world time), when the AGV has been driving for
@@ -102,26 +96,6 @@ impl HallScenario {
                 .map(|k| (at + 0.05 * f64::from(k), Happening::Garbage { bytes: 512 }))
                 .collect(),
         }
-    }
-}
-
-impl std::str::FromStr for HallScenario {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Self::ALL
-            .iter()
-            .find(|(n, _)| *n == s)
-            .map(|(_, v)| *v)
-            .ok_or_else(|| {
-                let names: Vec<_> = Self::ALL.iter().map(|(n, _)| *n).collect();
-                format!("unknown hall scenario `{s}` (one of: {})", names.join(", "))
-            })
-    }
-}
-
-impl fmt::Display for HallScenario {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
     }
 }
 
@@ -175,6 +149,9 @@ impl Happening {
 /// looking forward, at mid-range of the head's soft limits (0–359.99°), so that the servo never
 /// has to cross a limit while it follows the target (an installation rule, docs/commissioning.md).
 pub const HEAD_MOUNT_DEG: f64 = 180.0;
+
+/// The longest hall, s (4 h): its truth and schedules are computed ahead.
+pub const LONGEST_HALL_S: f64 = 14_400.0;
 
 /// Rehearsals up to this long draw the sensors exactly as `sim --vision render` does, s.
 pub const LONGEST_RENDERED_S: f64 = 120.0;
@@ -539,28 +516,16 @@ impl HallWorld {
 /// The hall's LED target in the world: the reference target turned to face along the hall
 /// target's normal, at its centre (as `sim --vision render` places it).
 pub fn world_target() -> LedTarget {
-    let target = hall_target();
-    let base = LedTarget::default();
-    let turn = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), target.normal_rad);
-    let leds = base
-        .leds
-        .iter()
-        .map(|l| Led {
-            id: l.id,
-            position_m: turn * l.position_m
-                + Vector3::new(target.centre_m[0], target.centre_m[1], 0.0),
-        })
-        .collect();
-    LedTarget::new(base.name.clone(), leds).unwrap_or(base)
+    crate::sensors::led_target(&hall_target())
 }
 
-/// A first-order Gauss–Markov process of unit variance, stepped at the frames' own spacing.
+/// The mount's vibration: three unit Gauss–Markov processes (along, across the line of sight,
+/// yaw; [`crate::sensors::GaussMarkov`]), stepped at the frames' own spacing.
 #[derive(Debug, Clone)]
 #[cfg_attr(not(feature = "aravis"), allow(dead_code))]
 struct Vibration {
-    value: [f64; 3],
+    value: [crate::sensors::GaussMarkov; 3],
     last_t_s: Option<f64>,
-    tau_s: f64,
     rng: rand_chacha::ChaCha8Rng,
 }
 
@@ -569,11 +534,10 @@ impl Vibration {
     fn new(seed: u64, tau_s: f64) -> Self {
         use rand_chacha::rand_core::SeedableRng;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x4841_4c4c);
-        let value = std::array::from_fn(|_| normal(&mut rng));
+        let value = [0; 3].map(|_| crate::sensors::GaussMarkov::new(&mut rng, tau_s));
         Self {
             value,
             last_t_s: None,
-            tau_s,
             rng,
         }
     }
@@ -581,17 +545,9 @@ impl Vibration {
     fn at(&mut self, t_s: f64) -> [f64; 3] {
         let dt = self.last_t_s.map_or(0.0, |l| (t_s - l).max(0.0));
         self.last_t_s = Some(t_s);
-        let phi = (-dt / self.tau_s.max(1e-9)).exp();
-        for v in &mut self.value {
-            *v = phi * *v + (1.0 - phi * phi).sqrt() * normal(&mut self.rng);
-        }
-        self.value
+        let rng = &mut self.rng;
+        self.value.each_mut().map(|v| v.step(rng, dt))
     }
-}
-
-fn normal(rng: &mut rand_chacha::ChaCha8Rng) -> f64 {
-    use rand_distr::Distribution;
-    rand_distr::StandardNormal.sample(rng)
 }
 
 /// Where the played hall puts its devices.
@@ -622,6 +578,9 @@ pub struct HallSummary {
     pub events: Vec<(f64, u64, Happening)>,
     /// World time played, s.
     pub played_s: f64,
+    /// How long the camera took to draw a frame after stamping it, µs: fastest and median
+    /// (the mock's readout latency; `None` without a camera).
+    pub fill_us: Option<(u32, u32)>,
 }
 
 /// Why the hall could not play.
@@ -828,9 +787,10 @@ impl HallRun {
         let moving = w.speed_mps.iter().any(|v| *v != 0.0);
         let t = Telegram {
             seq: self.seq,
-            plc_time_ms: PLC_CLOCK
-                .0
-                .wrapping_add((w.t_s * 1e3 * (1.0 + PLC_CLOCK.1)).round() as u32),
+            // The timer wraps at 2^32 ms, as the PLC's does.
+            plc_time_ms: PLC_CLOCK.0.wrapping_add(
+                ((w.t_s * 1e3 * (1.0 + PLC_CLOCK.1)).round() as u64 & 0xFFFF_FFFF) as u32,
+            ),
             mode: if moving {
                 mode::STEER
             } else {
@@ -929,7 +889,12 @@ impl HallRun {
 
     /// What happened so far.
     pub fn summary(&self) -> HallSummary {
+        #[cfg(feature = "aravis")]
+        let fill_us = self.camera.as_ref().and_then(|c| c.fill_us());
+        #[cfg(not(feature = "aravis"))]
+        let fill_us = None;
         HallSummary {
+            fill_us,
             frames: self.frames(),
             played_s: self.now_s().min(self.world.duration_s),
             ..self.summary.clone()

@@ -274,21 +274,7 @@ impl RenderedVision {
         calibration: agvloc_fusion::vision::Calibration,
         platform_step_rad: f64,
     ) -> Self {
-        use agvloc_fusion::target::{Led, Target as LedTarget};
-        // The reference LED target, turned to face along the target's normal.
-        let base = LedTarget::default();
-        let turn =
-            nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), target.normal_rad);
-        let leds = base
-            .leds
-            .iter()
-            .map(|l| Led {
-                id: l.id,
-                position_m: turn * l.position_m
-                    + nalgebra::Vector3::new(target.centre_m[0], target.centre_m[1], 0.0),
-            })
-            .collect();
-        let led_target = LedTarget::new(base.name.clone(), leds).unwrap_or(base);
+        let led_target = led_target(target);
         let mut core = VisionCore::new(
             nominal,
             led_target.clone(),
@@ -333,6 +319,25 @@ impl RenderedVision {
             .and_then(|o| o.fix.ok())
             .map(|fix| (fix.pose, fix.cov))
     }
+}
+
+/// The reference LED target turned to face along `target`'s normal, at its centre: the LEDs
+/// the simulated hall's camera sees.
+pub fn led_target(target: &Target) -> agvloc_fusion::target::Target {
+    use agvloc_fusion::target::{Led, Target as LedTarget};
+    let base = LedTarget::default();
+    let turn =
+        nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), target.normal_rad);
+    let leds = base
+        .leds
+        .iter()
+        .map(|l| Led {
+            id: l.id,
+            position_m: turn * l.position_m
+                + nalgebra::Vector3::new(target.centre_m[0], target.centre_m[1], 0.0),
+        })
+        .collect();
+    LedTarget::new(base.name.clone(), leds).unwrap_or(base)
 }
 
 /// What a sensor reported.
@@ -408,19 +413,19 @@ impl Recording {
 
 /// A first-order Gauss–Markov process of unit variance.
 #[derive(Debug, Clone, Copy)]
-struct GaussMarkov {
+pub(crate) struct GaussMarkov {
     value: f64,
     tau_s: f64,
 }
 
 impl GaussMarkov {
-    fn new(rng: &mut ChaCha8Rng, tau_s: f64) -> Self {
+    pub(crate) fn new(rng: &mut ChaCha8Rng, tau_s: f64) -> Self {
         Self {
             value: normal(rng),
             tau_s,
         }
     }
-    fn step(&mut self, rng: &mut ChaCha8Rng, dt_s: f64) -> f64 {
+    pub(crate) fn step(&mut self, rng: &mut ChaCha8Rng, dt_s: f64) -> f64 {
         let phi = (-dt_s / self.tau_s.max(1e-9)).exp();
         self.value = phi * self.value + (1.0 - phi * phi).sqrt() * normal(rng);
         self.value

@@ -32,7 +32,6 @@ use nalgebra::{Matrix3, Vector2, Vector3};
 use rand_chacha::rand_core::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardUniform};
-use std::fmt;
 
 const NS: f64 = 1e9;
 
@@ -50,23 +49,18 @@ pub enum Scenario {
     PaperHard,
 }
 
+named_variants!(
+    Scenario,
+    "scenario",
+    [
+        ("paper-kinematic", PaperKinematic),
+        ("paper-static", PaperStatic),
+        ("target-loss", TargetLoss),
+        ("paper-hard", PaperHard),
+    ]
+);
+
 impl Scenario {
-    /// All scenarios, by name.
-    pub const ALL: [(&'static str, Scenario); 4] = [
-        ("paper-kinematic", Scenario::PaperKinematic),
-        ("paper-static", Scenario::PaperStatic),
-        ("target-loss", Scenario::TargetLoss),
-        ("paper-hard", Scenario::PaperHard),
-    ];
-
-    /// Its name.
-    pub fn name(self) -> &'static str {
-        Self::ALL
-            .iter()
-            .find(|(_, s)| *s == self)
-            .map_or("?", |(n, _)| n)
-    }
-
     /// The sensors of this scenario for `seed`, from the documented `base` model: `paper-hard`
     /// turns on the hall's error sources and draws the vibration's time constant
     /// log-uniformly within [`HARD_TAU_S`].
@@ -88,26 +82,6 @@ impl Scenario {
             Scenario::PaperHard => HARD_OUTAGES_PATH_S.to_vec(),
             _ => Vec::new(),
         }
-    }
-}
-
-impl std::str::FromStr for Scenario {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Self::ALL
-            .iter()
-            .find(|(n, _)| *n == s)
-            .map(|(_, v)| *v)
-            .ok_or_else(|| {
-                let names: Vec<_> = Self::ALL.iter().map(|(n, _)| *n).collect();
-                format!("unknown scenario `{s}` (one of: {})", names.join(", "))
-            })
-    }
-}
-
-impl fmt::Display for Scenario {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
     }
 }
 

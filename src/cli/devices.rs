@@ -260,6 +260,10 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
             let tally = |h: &PelcoHead<Box<dyn Link>>| -> Tally { (h.stats(), h.link().stats()) };
             let (s, link) = if let Some(bus) = &bus {
                 // The platform node, showing what it publishes.
+                anyhow::ensure!(
+                    (0.1..=1000.0).contains(&pan_speed_dps),
+                    "--pan-speed-dps {pan_speed_dps}: 0.1 to 1000 deg/s"
+                );
                 let tracking = track.then_some(Tracking {
                     fx_px,
                     cx_px,

@@ -44,7 +44,8 @@ pub struct HallArgs {
     /// serial-garbage.
     #[arg(long, default_value = "nominal")]
     scenario: agvloc_mocks::hall::HallScenario,
-    /// How long to play, s (default: the whole path, 5 s standing then the paper's 55 s).
+    /// How long to play, s (default: the whole path, 5 s standing then the paper's 55 s; at most
+    /// 4 h: the truth is written ahead).
     #[arg(long, value_parser = super::args::positive_f64)]
     duration_s: Option<f64>,
     /// Where the serial devices appear: DIR/platform and DIR/imu (symlinks to their
@@ -71,9 +72,6 @@ pub struct HallArgs {
     /// The gateway address the written config gives `agvloc run`.
     #[arg(long, default_value = "127.0.0.1:1502")]
     gateway_bind: std::net::SocketAddr,
-    /// The bus domain the written config gives `agvloc run` (never the production one).
-    #[arg(long, default_value = "agvloc-sim")]
-    domain: String,
     /// A black-box folder for the written config (none: no black box).
     #[arg(long)]
     blackbox: Option<PathBuf>,
@@ -270,23 +268,26 @@ fn parse_twist(s: &str) -> Result<Twist, String> {
 }
 
 /// Runs a `mock` subcommand.
-pub fn run(cmd: MockCommand) -> anyhow::Result<()> {
+pub fn run(global: &super::Global, cmd: MockCommand) -> anyhow::Result<()> {
     match cmd {
         MockCommand::Plc(a) => plc(a),
         MockCommand::Platform(a) => platform(a),
         MockCommand::Imu(a) => imu(a),
         MockCommand::Camera(a) => camera(a),
-        MockCommand::Hall(a) => hall(a),
+        MockCommand::Hall(a) => hall(global, a),
     }
 }
 
-fn hall(a: HallArgs) -> anyhow::Result<()> {
-    use agvloc_mocks::hall::{DaemonSetup, HallRun, HallSetup, HallWorld};
+fn hall(global: &super::Global, a: HallArgs) -> anyhow::Result<()> {
+    use agvloc_mocks::hall::{DaemonSetup, HallRun, HallSetup, HallWorld, LONGEST_HALL_S};
     use anyhow::Context as _;
-    if a.domain == super::PRODUCTION_DOMAIN {
+    // The domain the written config gives `agvloc run`: the simulation's, or the one given;
+    // never the production one (a simulated hall runs beside it, never in it).
+    let domain = super::simulation_domain(global, false)?;
+    if a.duration_s.is_some_and(|d| d > LONGEST_HALL_S) {
         anyhow::bail!(
-            "--domain {}: the production domain; a simulated hall runs beside it, never in it",
-            a.domain
+            "--duration-s {}: at most {LONGEST_HALL_S} s (the truth is computed ahead)",
+            a.duration_s.unwrap_or_default()
         );
     }
     refuse_production_plc(&Listen::Udp(a.plc_to), a.into_production)?;
@@ -316,7 +317,7 @@ fn hall(a: HallArgs) -> anyhow::Result<()> {
         let daemon = DaemonSetup {
             gateway_bind: a.gateway_bind,
             blackbox: a.blackbox.clone(),
-            domain: a.domain.clone(),
+            domain,
         };
         write_hall_config(p, &run.world().config_files(&setup, &daemon))?;
     }
@@ -370,6 +371,7 @@ fn hall(a: HallArgs) -> anyhow::Result<()> {
             "telegrams": summary.telegrams,
             "frames": summary.frames,
             "camera_rate_hz": rate,
+            "camera_fill_us": summary.fill_us.map(|(min, p50)| json!({"min": min, "p50": p50})),
             "events": events,
         }))
     } else {

@@ -31,10 +31,10 @@ pub struct RunArgs {
     #[arg(long)]
     check: bool,
     /// Replay an incident: the device topics of this recording (a black-box segment, an
-    /// `agvloc record` file) in place of the devices, through the configured vision, fusion
-    /// and gateway; the daemon ends with the recording. Bus domain `agvloc-replay` unless
-    /// --domain names another.
-    #[arg(long, value_name = "FILE.mcap")]
+    /// `agvloc record` file; or a folder: its recordings one after the other, the black box's
+    /// ring) in place of the devices, through the configured vision, fusion and gateway; the
+    /// daemon ends with the recording. Bus domain `agvloc-replay` unless --domain names another.
+    #[arg(long, value_name = "FILE.mcap|DIR")]
     replay: Option<PathBuf>,
     /// The replay's speed (1 real time, 2 twice as fast).
     #[arg(long, default_value_t = 1.0, value_parser = super::args::positive_f64, requires = "replay")]
@@ -83,8 +83,12 @@ fn describe(spec: &NodeSpec) -> serde_json::Value {
 pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
     let mut plan: Plan = config::load(&a.config)?;
     if let Some(file) = &a.replay {
-        // Readable before anything starts.
-        agvloc_record::Reader::open(file)?;
+        // Readable before anything starts (a folder: its first recording).
+        let files = agvloc_runtime::nodes::replay::recordings(file)?;
+        let first = files
+            .front()
+            .with_context(|| format!("{}: no recording (*.mcap) in it", file.display()))?;
+        agvloc_record::Reader::open(first)?;
         // A free port chosen here, so that it can be said (and handed to --split's nodes).
         let bind = if a.gateway_bind.port() == 0 {
             std::net::TcpListener::bind(a.gateway_bind)

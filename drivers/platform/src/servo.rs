@@ -83,6 +83,8 @@ pub struct Sighting {
     /// is taken). The frame is seen a vision latency after its exposure; a head that moved
     /// since must be corrected from where it was, or it overshoots and hunts.
     pub pan_deg_at_exposure: Option<f64>,
+    /// How long ago the frame was exposed, s (0: just now): the AGV has turned on since.
+    pub age_s: f64,
 }
 
 /// The servo's state.
@@ -104,6 +106,8 @@ pub struct Servo {
     /// (the head may be parked on the target while the camera starts) for `hold_lost_s`.
     started_ns: Option<u64>,
     last_error_sign: f64,
+    /// The speed of the last turn commanded (0: none, or stopped).
+    turning: i32,
 }
 
 impl Servo {
@@ -116,6 +120,7 @@ impl Servo {
             last_seen_ns: None,
             started_ns: None,
             last_error_sign: 1.0,
+            turning: 0,
         }
     }
 
@@ -144,6 +149,38 @@ impl Servo {
         sighting: Option<Sighting>,
         agv_omega_radps: f64,
     ) -> Action {
+        let mut a = self.decide(now_ns, pan_deg, sighting, agv_omega_radps);
+        // A head left turning (a hold keeps the last command) is stopped before a limit.
+        if a == Action::Hold && self.turning != 0 {
+            a = Action::Turn(self.limited(self.turning, pan_deg));
+        }
+        match a {
+            Action::Turn(v) => self.turning = v,
+            Action::Goto(_) => self.turning = 0,
+            Action::Hold => {}
+        }
+        a
+    }
+
+    /// A turn at `speed` from `pan_deg`, stopped within the limit margin of a limit it heads
+    /// for (no overshoot past a limit in the cycles before the next reading).
+    fn limited(&self, speed: i32, pan_deg: f64) -> i32 {
+        let (min, max) = self.cfg.limits_deg;
+        let m = self.cfg.limit_margin_deg;
+        if (speed > 0 && pan_deg >= max - m) || (speed < 0 && pan_deg <= min + m) {
+            0
+        } else {
+            speed.clamp(-63, 63)
+        }
+    }
+
+    fn decide(
+        &mut self,
+        now_ns: u64,
+        pan_deg: f64,
+        sighting: Option<Sighting>,
+        agv_omega_radps: f64,
+    ) -> Action {
         self.started_ns.get_or_insert(now_ns);
         let seen = sighting.filter(|s| s.blobs >= self.cfg.min_blobs && s.mean_u_px.is_finite());
         if let Some(s) = seen {
@@ -161,9 +198,10 @@ impl Servo {
                 .filter(|p| p.is_finite())
                 .unwrap_or(pan_deg);
             let desired = self.clamp(base + bearing_deg + lead_deg);
-            // Where the target is now, without the lead: a turn follows the AGV's rotation by
-            // turning against it.
-            let error = self.clamp(base + bearing_deg) - pan_deg;
+            // Where the target is now, without the lead: the AGV has turned on since the
+            // exposure; a turn follows its rotation by turning against it.
+            let since = -agv_omega_radps.to_degrees() * s.age_s.clamp(0.0, 1.0);
+            let error = self.clamp(base + bearing_deg + since) - pan_deg;
             if self.cfg.turn_band_deg > 0.0
                 && error.abs() <= self.cfg.turn_band_deg
                 && self.cfg.dps_per_speed > 0.0
@@ -174,13 +212,10 @@ impl Servo {
                 } else {
                     error / self.cfg.settle_s.max(0.05)
                 };
-                let mut speed = ((follow + correct) / self.cfg.dps_per_speed).round();
-                // Never into a limit.
-                let (min, max) = self.cfg.limits_deg;
-                if (speed > 0.0 && pan_deg >= max) || (speed < 0.0 && pan_deg <= min) {
-                    speed = 0.0;
-                }
-                return Action::Turn(speed.clamp(-63.0, 63.0) as i32);
+                let speed = ((follow + correct) / self.cfg.dps_per_speed)
+                    .round()
+                    .clamp(-63.0, 63.0) as i32;
+                return Action::Turn(self.limited(speed, pan_deg));
             }
             if (desired - pan_deg).abs() < self.cfg.deadband_deg {
                 return Action::Hold;
@@ -200,14 +235,10 @@ impl Servo {
                 .is_some_and(|t| now_ns.saturating_sub(t) as f64 * 1e-9 <= self.cfg.hold_lost_s);
             if held && self.cfg.dps_per_speed > 0.0 {
                 // The direction it was seen in, held against the AGV's rotation.
-                let speed = (-agv_omega_radps.to_degrees() / self.cfg.dps_per_speed).round();
-                let (min, max) = self.cfg.limits_deg;
-                let speed = if (speed > 0.0 && pan_deg >= max) || (speed < 0.0 && pan_deg <= min) {
-                    0.0
-                } else {
-                    speed
-                };
-                return Action::Turn(speed.clamp(-63.0, 63.0) as i32);
+                let speed = (-agv_omega_radps.to_degrees() / self.cfg.dps_per_speed)
+                    .round()
+                    .clamp(-63.0, 63.0) as i32;
+                return Action::Turn(self.limited(speed, pan_deg));
             }
             // Search towards where the target was last seen going.
             self.mode = Mode::Searching(if self.last_error_sign >= 0.0 { 1 } else { -1 });
@@ -235,15 +266,21 @@ mod tests {
             mean_u_px: u,
             blobs: 16,
             pan_deg_at_exposure: None,
+            age_s: 0.0,
         })
+    }
+
+    /// The servo following by absolute moves only (no turning at a speed).
+    fn absolute_moves() -> ServoConfig {
+        ServoConfig {
+            turn_band_deg: 0.0,
+            ..ServoConfig::default()
+        }
     }
 
     #[test]
     fn a_target_right_of_centre_turns_the_platform_right_by_its_bearing() {
-        let cfg = ServoConfig {
-            turn_band_deg: 0.0,
-            ..ServoConfig::default()
-        };
+        let cfg = absolute_moves();
         let mut s = Servo::new(cfg);
         let du = 200.0;
         let a = s.update(0, 90.0, sighting(cfg.cx_px + du), 0.0);
@@ -259,10 +296,7 @@ mod tests {
 
     #[test]
     fn the_agv_rotation_is_led() {
-        let cfg = ServoConfig {
-            turn_band_deg: 0.0,
-            ..ServoConfig::default()
-        };
+        let cfg = absolute_moves();
         let mut s = Servo::new(cfg);
         // The AGV turns left at 5°/s: the platform must turn right to hold the target.
         let a = s.update(0, 90.0, sighting(cfg.cx_px), 5f64.to_radians());
@@ -312,6 +346,7 @@ mod tests {
             mean_u_px: 1280.0,
             blobs: 3,
             pan_deg_at_exposure: None,
+            age_s: 0.0,
         });
         assert_eq!(
             s.update(1_900_000_000, 60.0, few, 0.0),
@@ -325,10 +360,7 @@ mod tests {
     /// hall found the head hunting around the target when the angle now was taken).
     #[test]
     fn a_late_frame_is_corrected_from_the_heads_angle_at_its_exposure() {
-        let cfg = ServoConfig {
-            turn_band_deg: 0.0,
-            ..ServoConfig::default()
-        };
+        let cfg = absolute_moves();
         let mut s = Servo::new(cfg);
         // The target is 1° left of where the head pointed at the exposure (100°); the head has
         // since moved to 100.8° towards it.
@@ -337,6 +369,7 @@ mod tests {
             mean_u_px: cfg.cx_px + du,
             blobs: 16,
             pan_deg_at_exposure: Some(100.0),
+            age_s: 0.1,
         };
         match s.update(0, 100.8, Some(seen), 0.0) {
             Action::Goto(d) => assert!((d - 101.0).abs() < 1e-9, "{d}"),
@@ -364,6 +397,7 @@ mod tests {
             mean_u_px: cfg.cx_px - cfg.fx_px * deg.to_radians().tan(),
             blobs: 16,
             pan_deg_at_exposure: Some(180.0),
+            age_s: 0.0,
         };
         // Centred, the AGV turning left at 3°/s: the head turns right at 3°/s (6.3 units).
         assert_eq!(
@@ -379,12 +413,27 @@ mod tests {
             Action::Goto(d) => assert!((d - 185.0).abs() < 1e-9, "{d}"),
             a => panic!("{a:?}"),
         }
-        // At the upper limit, a turn further up is not made.
+        // Within the margin of the upper limit, a turn further up is not made (the target is
+        // 1° up, inside the limits).
         let top = Sighting {
-            pan_deg_at_exposure: Some(359.99),
-            ..at(0.5)
+            pan_deg_at_exposure: Some(358.5),
+            ..at(1.0)
         };
-        assert_eq!(s.update(4, 359.99, Some(top), 0.0), Action::Turn(0));
+        assert_eq!(s.update(4, 358.5, Some(top), 0.0), Action::Turn(0));
+        // A turn left running by a hold is stopped there too.
+        assert_eq!(s.update(5, 180.0, Some(at(0.5)), 0.0), Action::Turn(2));
+        assert_eq!(s.update(6, 358.5, None, 0.0), Action::Turn(0));
+        // The AGV's rotation since a late frame's exposure is taken into account: centred 0.2 s
+        // ago while the AGV turns left at 5°/s, the target is now 1° right.
+        let late = Sighting {
+            age_s: 0.2,
+            ..at(0.0)
+        };
+        // 5°/s to follow plus 1° over 0.5 s, right: −7°/s, −14.7 units.
+        assert_eq!(
+            s.update(7, 180.0, Some(late), 5f64.to_radians()),
+            Action::Turn(-15)
+        );
     }
 
     /// A target lost from view is first held where it was seen (against the AGV's rotation),
@@ -393,10 +442,12 @@ mod tests {
     fn a_lost_target_is_held_then_searched_for() {
         let cfg = ServoConfig::default();
         let mut s = Servo::new(cfg);
+        // Last seen a little left of the axis: the search goes left.
         let seen = Sighting {
-            mean_u_px: cfg.cx_px,
+            mean_u_px: cfg.cx_px - 5.0,
             blobs: 16,
             pan_deg_at_exposure: Some(180.0),
+            age_s: 0.0,
         };
         s.update(0, 180.0, Some(seen), 0.0);
         let sec = 1_000_000_000u64;

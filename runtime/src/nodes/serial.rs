@@ -243,6 +243,7 @@ impl PlatformNode {
                 mean_u_px: sum / k.max(1) as f64,
                 blobs: k,
                 pan_deg_at_exposure: pan_at(&self.pans, m.header.t_event_ns),
+                age_s: t.saturating_sub(m.header.t_event_ns) as f64 * 1e-9,
             });
         }
         while let Some(m) = twist.receive()? {
