@@ -485,7 +485,20 @@ fn a_tracking_platform_node_dropped_without_finishing_still_stops_the_head() {
         readings += 1;
         readings > 5
     });
-    // No blobs: the servo searches, turning the head.
+    // No blobs, the AGV turning right: the servo holds the direction, turning the head left
+    // (away from its lower limit at 0°, where it starts).
+    let mut twist = b
+        .publisher::<agvloc_bus::topic::OdometryTwistTopic>()
+        .unwrap();
+    twist
+        .publish(
+            MonotonicClock.now_ns(),
+            &agvloc_bus::payload::OdometryTwist {
+                omega_radps: -0.2,
+                ..Default::default()
+            },
+        )
+        .unwrap();
     let turning = |cmds: &[Command]| {
         cmds.iter()
             .any(|c| matches!(c, Command::PanLeft { .. } | Command::PanRight { .. }))
