@@ -554,6 +554,16 @@ pub fn default_geometry() -> anyhow::Result<Geometry> {
     Ok(Geometry::rectangle(4.0, 1.6)?)
 }
 
+/// How telegrams are sent over one transport ([`send_udp`], [`send_tcp`]).
+type SendFn = fn(
+    &mut SimPlc,
+    std::net::SocketAddr,
+    u64,
+    &dyn Fn(u64) -> Twist,
+    Duration,
+    &dyn Fn() -> bool,
+) -> std::io::Result<u64>;
+
 fn plc(a: PlcArgs) -> anyhow::Result<()> {
     anyhow::ensure!(
         a.rate_hz.is_finite() && a.rate_hz >= 0.0,
@@ -584,24 +594,18 @@ fn plc(a: PlcArgs) -> anyhow::Result<()> {
         Some(p) => p.twist_at(i as f64 * cycle_s),
         None => a.twist,
     };
-    let chunks = match a.to {
-        Listen::Udp(to) => send_udp(
-            &mut sim,
-            to,
-            a.count,
-            &twist,
-            period,
-            &super::stop_requested,
-        )?,
-        Listen::Tcp(to) => send_tcp(
-            &mut sim,
-            to,
-            a.count,
-            &twist,
-            period,
-            &super::stop_requested,
-        )?,
+    let (send, to): (SendFn, _) = match a.to {
+        Listen::Udp(to) => (send_udp, to),
+        Listen::Tcp(to) => (send_tcp, to),
     };
+    let chunks = send(
+        &mut sim,
+        to,
+        a.count,
+        &twist,
+        period,
+        &super::stop_requested,
+    )?;
     if a.json {
         print_json(
             &json!({"to": format!("{:?}", a.to), "telegrams": a.count, "chunks_sent": chunks}),

@@ -174,6 +174,12 @@ impl Servo {
         }
     }
 
+    /// A turn at `dps` (counter-clockwise positive) in the head's speed units, from `pan_deg`.
+    fn turn(&self, dps: f64, pan_deg: f64) -> Action {
+        let speed = (dps / self.cfg.dps_per_speed).round().clamp(-63.0, 63.0) as i32;
+        Action::Turn(self.limited(speed, pan_deg))
+    }
+
     fn decide(
         &mut self,
         now_ns: u64,
@@ -212,10 +218,7 @@ impl Servo {
                 } else {
                     error / self.cfg.settle_s.max(0.05)
                 };
-                let speed = ((follow + correct) / self.cfg.dps_per_speed)
-                    .round()
-                    .clamp(-63.0, 63.0) as i32;
-                return Action::Turn(self.limited(speed, pan_deg));
+                return self.turn(follow + correct, pan_deg);
             }
             if (desired - pan_deg).abs() < self.cfg.deadband_deg {
                 return Action::Hold;
@@ -235,10 +238,7 @@ impl Servo {
                 .is_some_and(|t| now_ns.saturating_sub(t) as f64 * 1e-9 <= self.cfg.hold_lost_s);
             if held && self.cfg.dps_per_speed > 0.0 {
                 // The direction it was seen in, held against the AGV's rotation.
-                let speed = (-agv_omega_radps.to_degrees() / self.cfg.dps_per_speed)
-                    .round()
-                    .clamp(-63.0, 63.0) as i32;
-                return Action::Turn(self.limited(speed, pan_deg));
+                return self.turn(-agv_omega_radps.to_degrees(), pan_deg);
             }
             // Search towards where the target was last seen going.
             self.mode = Mode::Searching(if self.last_error_sign >= 0.0 { 1 } else { -1 });
