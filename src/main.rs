@@ -32,6 +32,11 @@ enum Command {
     Replay(cli::record::ReplayArgs),
     /// Summarise a recording: channels, message counts, time span, whether it is complete.
     Inspect(cli::record::InspectArgs),
+    /// The live bus in Foxglove: a Foxglove WebSocket server with the pose, the target, the
+    /// camera and health (docs/live-view.md).
+    View(cli::view::ViewArgs),
+    /// Convert a recording to Foxglove's well-known schemas, so that Foxglove opens it.
+    Export(cli::view::ExportArgs),
     /// The rotating platform: read the angle, move, sweep, monitor.
     Platform(cli::devices::PlatformArgs),
     /// The IMU: configure, read the device id, stream samples.
@@ -86,6 +91,7 @@ impl Command {
         !matches!(
             self,
             Command::Inspect(_)
+                | Command::Export(_)
                 | Command::Status(_)
                 | Command::Camera(cli::camera::CameraCommand::List { .. })
                 | Command::Camera(cli::camera::CameraCommand::Info { .. })
@@ -127,6 +133,8 @@ fn main() -> ExitCode {
         Command::Record(a) => cli::record::record(&cli.global, a),
         Command::Replay(a) => cli::record::replay(&cli.global, a),
         Command::Inspect(a) => cli::record::inspect(a),
+        Command::View(a) => cli::view::view(&cli.global, a),
+        Command::Export(a) => cli::view::export(a),
         Command::Platform(a) => cli::devices::platform(&cli.global, a),
         Command::Imu(a) => cli::devices::imu(&cli.global, a),
         Command::Camera(c) => cli::camera::run(&cli.global, c),

@@ -1,0 +1,220 @@
+//! `agvloc view` (the bus live in Foxglove) and `agvloc export --foxglove` (a recording for
+//! Foxglove): thin adapters to `agvloc-view` (docs/live-view.md).
+
+use super::args::{non_negative_f64, positive_f64};
+use super::{domain_given, print_json, Global};
+use agvloc_bus::clock::{Clock, MonotonicClock};
+use agvloc_bus::Bus;
+use agvloc_runtime::config::{self, NodeSpec};
+use agvloc_view::image::ImageOptions;
+use agvloc_view::live::{unix_offset_ns, LiveView, ServerOptions};
+use agvloc_view::SceneConfig;
+use anyhow::{bail, Context as _};
+use serde_json::json;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// What the scene is drawn with, and how much of it is sent.
+#[derive(Debug, clap::Args)]
+pub struct SceneArgs {
+    /// agvloc.toml: the camera, target and calibrations to draw with (its `[vision]` and
+    /// `[fusion]` files) and, for `view`, its bus domain. Default: the embedded camera and
+    /// target of `agvloc sim`, the rotation centre 2830 mm ahead of the control centre.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The most fused poses sent per second (default: `view` 20, `export` every pose).
+    #[arg(long, value_parser = positive_f64)]
+    pose_hz: Option<f64>,
+    /// Camera images sent per second (0: none).
+    #[arg(long, default_value_t = 2.0, value_parser = non_negative_f64)]
+    image_hz: f64,
+    /// Widest image sent, pixels (a frame is shrunk by a whole factor to fit).
+    #[arg(long, default_value_t = 640)]
+    image_width_px: u32,
+    /// JPEG quality of the image, 1–100.
+    #[arg(long, default_value_t = 80)]
+    jpeg_quality: u8,
+    /// Covariance ellipses are drawn this many times 1 σ.
+    #[arg(long, default_value_t = 100.0, value_parser = positive_f64)]
+    ellipse_scale: f64,
+}
+
+impl SceneArgs {
+    /// The scene's configuration, and the config file's domain if one was read.
+    fn scene(&self, default_pose_hz: f64) -> anyhow::Result<(SceneConfig, Option<String>)> {
+        let mut c = SceneConfig {
+            pose_hz: self.pose_hz.unwrap_or(default_pose_hz),
+            image_hz: self.image_hz,
+            image: ImageOptions {
+                max_width_px: self.image_width_px,
+                jpeg_quality: self.jpeg_quality,
+            },
+            ellipse_scale: self.ellipse_scale,
+            ..SceneConfig::default()
+        };
+        let mut domain = None;
+        if let Some(path) = &self.config {
+            let plan = config::load(path)?;
+            for (_, spec) in &plan.nodes {
+                match spec {
+                    NodeSpec::Vision(v) => {
+                        c.camera = v.camera;
+                        c.target = v.target.clone();
+                        c.calibration = v.calibration;
+                    }
+                    NodeSpec::Fusion(f) => {
+                        let b = f.mounting.rotation_centre_body_m;
+                        c.rotation_centre_body_m = [b[0], b[1]];
+                    }
+                    _ => {}
+                }
+            }
+            domain = Some(plan.domain);
+        }
+        c.check().map_err(|e| anyhow::anyhow!(e))?;
+        Ok((c, domain))
+    }
+}
+
+/// Options of `agvloc view`.
+#[derive(Debug, clap::Args)]
+pub struct ViewArgs {
+    /// Address and port of the Foxglove WebSocket server (port 0: any free one).
+    #[arg(long, default_value = "127.0.0.1:8765")]
+    bind: String,
+    #[command(flatten)]
+    scene: SceneArgs,
+    /// Stop after this long (default: until Ctrl-C).
+    #[arg(long, value_parser = positive_f64)]
+    duration_s: Option<f64>,
+    /// Print a JSON line when listening and one object with what was sent at the end.
+    #[arg(long)]
+    json: bool,
+}
+
+fn bind(s: &str) -> anyhow::Result<(String, u16)> {
+    let (host, port) = s
+        .rsplit_once(':')
+        .with_context(|| format!("--bind wants HOST:PORT, not `{s}`"))?;
+    let port: u16 = port
+        .parse()
+        .with_context(|| format!("--bind: `{port}` is not a port (0–65535)"))?;
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    if host.parse::<std::net::IpAddr>().is_err() {
+        bail!("--bind: `{host}` is not an IP address");
+    }
+    Ok((host.to_owned(), port))
+}
+
+/// Runs `agvloc view`.
+pub fn view(global: &Global, a: ViewArgs) -> anyhow::Result<()> {
+    let (host, port) = bind(&a.bind)?;
+    let (scene, config_domain) = a.scene.scene(20.0)?;
+    let domain = match config_domain {
+        Some(d) if !domain_given() => d,
+        _ => global.domain.clone(),
+    };
+    let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
+    let bus = Bus::open(&domain, "view", clock.clone())?;
+    let options = ServerOptions {
+        host: host.clone(),
+        port,
+        ..ServerOptions::default()
+    };
+    let mut live = LiveView::start(&bus, scene, &options, unix_offset_ns(clock.now_ns()))?;
+    let url = format!("ws://{host}:{}", live.port());
+    if a.json {
+        print_json(&json!({"listening": url, "port": live.port(), "domain": domain}))?;
+    } else {
+        eprintln!("Foxglove: open a connection to {url} (domain `{domain}`); Ctrl-C stops");
+    }
+    let start = clock.now_ns();
+    let end = a.duration_s.map(|s| start.saturating_add((s * 1e9) as u64));
+    let mut clients_max = 0;
+    let mut result = Ok(());
+    while !super::stop_requested() && end.is_none_or(|e| clock.now_ns() < e) {
+        if let Err(e) = live.poll(clock.now_ns()) {
+            result = Err(e);
+            break;
+        }
+        clients_max = clients_max.max(live.clients());
+        bus.wait(Duration::from_millis(5));
+    }
+    let stats = live.stats();
+    live.stop();
+    result?;
+    if a.json {
+        print_json(&json!({
+            "domain": domain,
+            "duration_s": (clock.now_ns() - start) as f64 / 1e9,
+            "clients_max": clients_max,
+            "sent": stats,
+        }))?;
+    }
+    Ok(())
+}
+
+/// Options of `agvloc export`.
+#[derive(Debug, clap::Args)]
+pub struct ExportArgs {
+    /// Convert to Foxglove's well-known schemas (the one export there is; the native
+    /// recording is left as it is).
+    #[arg(long, required = true)]
+    foxglove: bool,
+    /// The recording (agvloc record, the black box, agvloc sim --record).
+    input: PathBuf,
+    /// The Foxglove MCAP file to write (written whole, then renamed into place).
+    output: PathBuf,
+    #[command(flatten)]
+    scene: SceneArgs,
+    /// Print one JSON object with what was read and written.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `agvloc export`.
+pub fn export(a: ExportArgs) -> anyhow::Result<()> {
+    // A file is not bandwidth-bound: every pose (the fusion's rate is at most 1 kHz).
+    let (scene, _) = a.scene.scene(1000.0)?;
+    let size = std::fs::metadata(&a.input)
+        .with_context(|| format!("cannot read {}", a.input.display()))?
+        .len();
+    let bar = indicatif::ProgressBar::new(size);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {bytes}/{total_bytes} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    if a.json {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let summary = agvloc_view::export::export(&a.input, &a.output, scene, |b| bar.set_position(b))
+        .with_context(|| format!("cannot export {}", a.input.display()))?;
+    bar.finish_and_clear();
+    if a.json {
+        return print_json(&serde_json::to_value(&summary)?);
+    }
+    outln!(
+        "{} → {}: {} messages over {:.1} s ({}), {} images, {} bytes",
+        summary.input,
+        summary.output,
+        summary.messages_read,
+        summary.span_s,
+        summary.input_end,
+        summary.scene.images,
+        summary.output_bytes
+    );
+    if summary.input_damage.any() {
+        outln!(
+            "the recording is damaged; skipped: {:?}",
+            summary.input_damage
+        );
+    }
+    if !summary.scene.not_shown.is_empty() {
+        outln!(
+            "not shown (raw device traffic): {:?}",
+            summary.scene.not_shown
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,1198 @@
+//! The bus, as Foxglove sees it: every agvloc message turned into Foxglove's well-known
+//! schemas on the channels of docs/live-view.md, logged into a Foxglove [`Context`] (whose
+//! sinks are a WebSocket server live, an MCAP file in an export).
+//!
+//! Times: every message carries its physical time (`t_event_ns`: exposure, sample) in its
+//! `timestamp`, and is logged at its bus publish time, both on the host's monotonic clock plus
+//! [`Scene::new`]'s `offset_ns` (live: the Unix time of the monotonic clock's zero, so that
+//! Foxglove shows wall-clock times; an export keeps the recording's clock, offset 0).
+//!
+//! Every number sent is finite: a pose that is not (or not valid) is not drawn, and the
+//! numeric channels carry `null` with `valid: false`.
+
+use crate::geometry::{self, Frame};
+use crate::image::{annotate, ImageOptions};
+use agvloc_bus::payload::*;
+use agvloc_bus::topic::*;
+use agvloc_fusion::camera::Camera;
+use agvloc_fusion::target::Target;
+use agvloc_fusion::vision::Calibration;
+use foxglove::messages::{
+    line_primitive, log, CameraCalibration, Color, CompressedImage, CubePrimitive,
+    CylinderPrimitive, Duration, FrameTransform, FrameTransforms, ImageAnnotations, LinePrimitive,
+    Log, Point3, Pose, PoseInFrame, PosesInFrame, Quaternion, SceneEntity, SceneUpdate,
+    SpherePrimitive, TextPrimitive, Timestamp, Vector3,
+};
+use foxglove::{Channel, Context, RawChannel, Schema};
+use nalgebra::UnitQuaternion;
+use serde_json::{json, Map, Value};
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::Arc;
+
+/// The Foxglove channels, by topic (docs/live-view.md lists them with their schemas).
+pub mod topics {
+    /// `fusion/pose` (or a simulation's `sim/agvloc`): the AGV's control centre, `PoseInFrame`.
+    pub const FUSION_POSE: &str = "/fusion/pose";
+    /// `vision/pose`: the rotation centre from one frame, `PoseInFrame`.
+    pub const VISION_POSE: &str = "/vision/pose";
+    /// A simulation's ground truth, `PoseInFrame`.
+    pub const TRUTH_POSE: &str = "/truth/pose";
+    /// The fused trajectory, `PosesInFrame`.
+    pub const TRAJECTORY: &str = "/fusion/trajectory";
+    /// The true trajectory, `PosesInFrame`.
+    pub const TRUTH_TRAJECTORY: &str = "/truth/trajectory";
+    /// world → agv → platform → camera, `FrameTransforms`.
+    pub const TF: &str = "/tf";
+    /// The AGV's outline, the target and its LEDs, the camera's field of view, `SceneUpdate`.
+    pub const SCENE: &str = "/scene";
+    /// The covariance ellipses of `fusion/pose` and `vision/pose`, `SceneUpdate`.
+    pub const COVARIANCE: &str = "/covariance";
+    /// The camera frame, small, `CompressedImage` (JPEG).
+    pub const IMAGE: &str = "/camera/image";
+    /// Blobs, LED ids and reprojected LEDs on it, `ImageAnnotations`.
+    pub const ANNOTATIONS: &str = "/camera/annotations";
+    /// The small image's intrinsics, `CameraCalibration`.
+    pub const CALIBRATION: &str = "/camera/calibration";
+    /// Node health and state changes, `Log`.
+    pub const LOG: &str = "/log";
+    /// Numbers of each fused pose (σ, age, latency, error against truth), JSON.
+    pub const FUSION_STATS: &str = "/fusion/stats";
+    /// Numbers of each vision pose (σ, LEDs, reprojection, range, latency), JSON.
+    pub const VISION_STATS: &str = "/vision/stats";
+    /// The platform's angle and faults, JSON.
+    pub const PLATFORM_STATS: &str = "/platform/stats";
+    /// Message rates per bus topic and what the view lost or could not show, JSON, 1 Hz.
+    pub const RATES: &str = "/rates";
+}
+
+/// What the view draws the system from.
+#[derive(Debug, Clone)]
+pub struct SceneConfig {
+    /// The camera's intrinsics (the field of view; the image's calibration).
+    pub camera: Camera,
+    /// The target (LEDs in the world).
+    pub target: Target,
+    /// The vision calibration (rotation centre in the camera, yaw offset).
+    pub calibration: Calibration,
+    /// The rotation centre on the AGV, m (forward, left of the control centre).
+    pub rotation_centre_body_m: [f64; 2],
+    /// The AGV's outline, m (length, width), centred on the control centre.
+    pub agv_size_m: [f64; 2],
+    /// The most fused poses sent per second (each is still used for the trajectory and stats).
+    pub pose_hz: f64,
+    /// Camera images sent per second (0: none).
+    pub image_hz: f64,
+    /// How images are made small.
+    pub image: ImageOptions,
+    /// Covariance ellipses are drawn this many times larger than 1 σ (millimetres do not show
+    /// on a 5.7 m AGV).
+    pub ellipse_scale: f64,
+    /// Seconds of trajectory kept.
+    pub trail_s: f64,
+}
+
+impl Default for SceneConfig {
+    fn default() -> Self {
+        Self {
+            camera: Camera::default(),
+            target: Target::default(),
+            calibration: Calibration::default(),
+            rotation_centre_body_m: [2.83, 0.0],
+            agv_size_m: [5.660, 1.835],
+            pose_hz: 20.0,
+            image_hz: 2.0,
+            image: ImageOptions::default(),
+            ellipse_scale: 100.0,
+            trail_s: 120.0,
+        }
+    }
+}
+
+impl SceneConfig {
+    /// Checks the numbers a user may give; the error names the one that is wrong.
+    pub fn check(&self) -> Result<(), String> {
+        let within = |name: &str, v: f64, lo: f64, hi: f64| {
+            if v.is_finite() && (lo..=hi).contains(&v) {
+                Ok(())
+            } else {
+                Err(format!("{name} = {v}: wants {lo}..{hi}"))
+            }
+        };
+        within("pose rate (Hz)", self.pose_hz, 0.1, 1000.0)?;
+        within("image rate (Hz)", self.image_hz, 0.0, 30.0)?;
+        within(
+            "image width (px)",
+            self.image.max_width_px as f64,
+            16.0,
+            4096.0,
+        )?;
+        within("JPEG quality", self.image.jpeg_quality as f64, 1.0, 100.0)?;
+        within("ellipse scale", self.ellipse_scale, 1.0, 10_000.0)?;
+        within("trajectory (s)", self.trail_s, 0.0, 3600.0)?;
+        for (name, v) in [
+            ("AGV length (m)", self.agv_size_m[0]),
+            ("AGV width (m)", self.agv_size_m[1]),
+        ] {
+            within(name, v, 0.1, 50.0)?;
+        }
+        Ok(())
+    }
+}
+
+/// The foxglove time of a monotonic time plus the offset.
+fn stamp(ns: u64) -> Timestamp {
+    let sec = u32::try_from(ns / 1_000_000_000).unwrap_or(u32::MAX);
+    Timestamp::new(sec, (ns % 1_000_000_000) as u32)
+}
+
+fn vec3(v: &nalgebra::Vector3<f64>) -> Option<Vector3> {
+    Some(Vector3 {
+        x: v[0],
+        y: v[1],
+        z: v[2],
+    })
+}
+
+fn quat(q: &UnitQuaternion<f64>) -> Option<Quaternion> {
+    Some(Quaternion {
+        x: q.i,
+        y: q.j,
+        z: q.k,
+        w: q.w,
+    })
+}
+
+fn pose_of(f: &Frame) -> Option<Pose> {
+    Some(Pose {
+        position: vec3(&f.translation),
+        orientation: quat(&f.rotation),
+    })
+}
+
+fn rgba(r: f64, g: f64, b: f64, a: f64) -> Option<Color> {
+    Some(Color { r, g, b, a })
+}
+
+fn point(v: &nalgebra::Vector3<f64>) -> Point3 {
+    Point3 {
+        x: v[0],
+        y: v[1],
+        z: v[2],
+    }
+}
+
+/// A number for JSON: `null` unless finite.
+fn num(v: f64) -> Value {
+    if v.is_finite() {
+        json!(v)
+    } else {
+        Value::Null
+    }
+}
+
+fn json_channel(
+    ctx: &Arc<Context>,
+    topic: &str,
+    title: &str,
+    properties: Value,
+) -> Result<Arc<RawChannel>, crate::ViewError> {
+    let schema = json!({
+        "title": title,
+        "type": "object",
+        "properties": properties,
+    });
+    ctx.channel_builder(topic)
+        .message_encoding("json")
+        .schema(Schema::new(
+            title,
+            "jsonschema",
+            schema.to_string().into_bytes(),
+        ))
+        .build_raw()
+        .map_err(|e| crate::ViewError::foxglove(format!("channel {topic}"), e))
+}
+
+fn numbers(names: &[&str]) -> Value {
+    let mut m = Map::new();
+    for n in names {
+        m.insert((*n).into(), json!({"type": ["number", "null"]}));
+    }
+    Value::Object(m)
+}
+
+/// Per-topic message counting: rate and gaps in sequence numbers.
+#[derive(Debug, Clone, Copy, Default)]
+struct Count {
+    in_window: u64,
+    total: u64,
+    lost: u64,
+    last_seq: Option<u64>,
+}
+
+/// What the view has sent and what it could not.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct SceneStats {
+    /// Bus messages taken in, per topic.
+    pub messages_in: BTreeMap<String, u64>,
+    /// Messages the view's subscribers lost (gaps in sequence numbers), per topic.
+    pub lost: BTreeMap<String, u64>,
+    /// Images sent.
+    pub images: u64,
+    /// Their JPEG bytes.
+    pub image_bytes: u64,
+    /// Frames that could not be shown (wrong size, unknown format).
+    pub bad_frames: u64,
+    /// Messages of topics the view does not draw (raw device traffic), per topic.
+    pub not_shown: BTreeMap<String, u64>,
+    /// Messages that did not decode, per topic.
+    pub undecodable: BTreeMap<String, u64>,
+}
+
+struct Channels {
+    fusion_pose: Channel<PoseInFrame>,
+    vision_pose: Channel<PoseInFrame>,
+    trajectory: Channel<PosesInFrame>,
+    tf: Channel<FrameTransforms>,
+    scene: Channel<SceneUpdate>,
+    covariance: Channel<SceneUpdate>,
+    image: Channel<CompressedImage>,
+    annotations: Channel<ImageAnnotations>,
+    calibration: Channel<CameraCalibration>,
+    log: Channel<Log>,
+    fusion_stats: Arc<RawChannel>,
+    vision_stats: Arc<RawChannel>,
+    platform_stats: Arc<RawChannel>,
+    rates: Arc<RawChannel>,
+    truth_pose: Option<Channel<PoseInFrame>>,
+    truth_trajectory: Option<Channel<PosesInFrame>>,
+}
+
+/// The converter: feed it bus messages in publish-time order; it logs Foxglove messages.
+pub struct Scene {
+    ctx: Arc<Context>,
+    config: SceneConfig,
+    offset_ns: u64,
+    ch: Channels,
+    counts: BTreeMap<&'static str, Count>,
+    stats: SceneStats,
+    last_pose_sent_ns: Option<u64>,
+    last_state: Option<u32>,
+    health: BTreeMap<String, (u32, u32)>,
+    trail: VecDeque<(u64, [f64; 3])>,
+    truth_trail: VecDeque<(u64, [f64; 3])>,
+    truth: VecDeque<(u64, [f64; 3])>,
+    pending_stats: VecDeque<(u64, Option<[f64; 3]>, Value)>,
+    last_image_ns: Option<u64>,
+    last_tick_ns: Option<u64>,
+    last_log_ns: u64,
+    platform_z_m: f64,
+}
+
+const SEC: u64 = 1_000_000_000;
+
+impl Scene {
+    /// A scene logging into `ctx`; `offset_ns` is added to every time (module docs).
+    pub fn new(
+        ctx: &Arc<Context>,
+        config: SceneConfig,
+        offset_ns: u64,
+    ) -> Result<Self, crate::ViewError> {
+        let sigma = ["sigma_x_mm", "sigma_y_mm", "sigma_yaw_deg"];
+        let mut fusion_props = numbers(&[
+            sigma[0],
+            sigma[1],
+            sigma[2],
+            "x_m",
+            "y_m",
+            "yaw_deg",
+            "vx_mps",
+            "vy_mps",
+            "omega_dps",
+            "age_of_last_fix_ms",
+            "latency_ms",
+            "error_x_mm",
+            "error_y_mm",
+            "error_mm",
+            "error_yaw_deg",
+        ]);
+        if let Value::Object(m) = &mut fusion_props {
+            m.insert("state".into(), json!({"type": "integer"}));
+            m.insert("state_name".into(), json!({"type": "string"}));
+            m.insert("valid".into(), json!({"type": "boolean"}));
+            m.insert("leds_used".into(), json!({"type": "integer"}));
+            m.insert("seq".into(), json!({"type": "integer"}));
+            m.insert("t_event_ns".into(), json!({"type": "integer"}));
+        }
+        let mut vision_props = numbers(&[
+            sigma[0],
+            sigma[1],
+            sigma[2],
+            "x_m",
+            "y_m",
+            "yaw_deg",
+            "reprojection_rms_px",
+            "range_m",
+            "latency_ms",
+        ]);
+        if let Value::Object(m) = &mut vision_props {
+            m.insert("valid".into(), json!({"type": "boolean"}));
+            m.insert("leds_used".into(), json!({"type": "integer"}));
+            m.insert("frame_seq".into(), json!({"type": "integer"}));
+        }
+        let mut platform_props = numbers(&["angle_deg", "target_angle_deg"]);
+        if let Value::Object(m) = &mut platform_props {
+            m.insert("moving".into(), json!({"type": "integer"}));
+            m.insert("faults".into(), json!({"type": "integer"}));
+        }
+        let ch = Channels {
+            fusion_pose: ctx.channel_builder(topics::FUSION_POSE).build(),
+            vision_pose: ctx.channel_builder(topics::VISION_POSE).build(),
+            trajectory: ctx.channel_builder(topics::TRAJECTORY).build(),
+            tf: ctx.channel_builder(topics::TF).build(),
+            scene: ctx.channel_builder(topics::SCENE).build(),
+            covariance: ctx.channel_builder(topics::COVARIANCE).build(),
+            image: ctx.channel_builder(topics::IMAGE).build(),
+            annotations: ctx.channel_builder(topics::ANNOTATIONS).build(),
+            calibration: ctx.channel_builder(topics::CALIBRATION).build(),
+            log: ctx.channel_builder(topics::LOG).build(),
+            fusion_stats: json_channel(
+                ctx,
+                topics::FUSION_STATS,
+                "agvloc.view.FusionStats",
+                fusion_props,
+            )?,
+            vision_stats: json_channel(
+                ctx,
+                topics::VISION_STATS,
+                "agvloc.view.VisionStats",
+                vision_props,
+            )?,
+            platform_stats: json_channel(
+                ctx,
+                topics::PLATFORM_STATS,
+                "agvloc.view.PlatformStats",
+                platform_props,
+            )?,
+            rates: json_channel(
+                ctx,
+                topics::RATES,
+                "agvloc.view.Rates",
+                json!({
+                    "rate_hz": {"type": "object", "additionalProperties": {"type": "number"},
+                                "description": "messages per second of each bus topic over the last second"},
+                    "lost": {"type": "object", "additionalProperties": {"type": "integer"},
+                             "description": "messages the view missed (sequence gaps) since it started"},
+                    "images": {"type": "integer"},
+                    "image_bytes": {"type": "integer"},
+                    "bad_frames": {"type": "integer"}
+                }),
+            )?,
+            truth_pose: None,
+            truth_trajectory: None,
+        };
+        let platform_z_m = config.target.centre_m[2];
+        Ok(Self {
+            ctx: ctx.clone(),
+            config,
+            offset_ns,
+            ch,
+            counts: BTreeMap::new(),
+            stats: SceneStats::default(),
+            last_pose_sent_ns: None,
+            last_state: None,
+            health: BTreeMap::new(),
+            trail: VecDeque::new(),
+            truth_trail: VecDeque::new(),
+            truth: VecDeque::new(),
+            pending_stats: VecDeque::new(),
+            last_image_ns: None,
+            last_tick_ns: None,
+            last_log_ns: 0,
+            platform_z_m,
+        })
+    }
+
+    /// What was sent and lost so far.
+    pub fn stats(&self) -> SceneStats {
+        let mut s = self.stats.clone();
+        for (t, c) in &self.counts {
+            s.messages_in.insert((*t).into(), c.total);
+            s.lost.insert((*t).into(), c.lost);
+        }
+        s
+    }
+
+    fn t(&self, ns: u64) -> Timestamp {
+        stamp(ns.saturating_add(self.offset_ns))
+    }
+
+    fn at(&self, ns: u64) -> u64 {
+        ns.saturating_add(self.offset_ns)
+    }
+
+    fn count(&mut self, topic: &'static str, seq: u64) {
+        let c = self.counts.entry(topic).or_default();
+        c.in_window += 1;
+        c.total += 1;
+        // `health` has a publisher per node, each with its own sequence: gaps mean nothing
+        // there. Elsewhere a step back is a publisher that started again, not a loss.
+        if topic != HealthTopic::NAME {
+            if let Some(last) = c.last_seq {
+                if seq > last + 1 {
+                    c.lost += seq - last - 1;
+                }
+            }
+        }
+        c.last_seq = Some(seq);
+    }
+
+    fn log(&mut self, log_ns: u64, level: log::Level, name: &str, message: String) {
+        let msg = Log {
+            timestamp: Some(self.t(log_ns)),
+            level: level as i32,
+            message,
+            name: name.into(),
+            ..Default::default()
+        };
+        self.ch.log.log_with_time(&msg, self.at(log_ns));
+    }
+
+    /// One message in its recorded form (an MCAP message's data; docs/recording.md), logged
+    /// at `log_ns`. A simulation's `sim/agvloc` is shown as `fusion/pose`; `sim/truth` is the
+    /// ground truth (JSON). Raw device traffic is counted, not shown.
+    pub fn wire(&mut self, topic: &str, bytes: &[u8], log_ns: u64) {
+        let bad = |s: &mut Self, e: String| {
+            *s.stats.undecodable.entry(topic.to_owned()).or_default() += 1;
+            tracing::debug!("{topic}: {e}");
+        };
+        let fixed = |s: &mut Self, r: Result<(), agvloc_bus::wire::WireError>| {
+            if let Err(e) = r {
+                bad(s, e.to_string());
+            }
+        };
+        use agvloc_bus::dynamic::decode;
+        match topic {
+            FusionPoseTopic::NAME | "sim/agvloc" => {
+                let r = decode::<FusionPoseTopic>(bytes).map(|(h, p)| self.fusion(&h, &p, log_ns));
+                fixed(self, r)
+            }
+            VisionPoseTopic::NAME => {
+                let r = decode::<VisionPoseTopic>(bytes).map(|(h, p)| self.vision(&h, &p, log_ns));
+                fixed(self, r)
+            }
+            PlatformStateTopic::NAME => {
+                let r =
+                    decode::<PlatformStateTopic>(bytes).map(|(h, p)| self.platform(&h, &p, log_ns));
+                fixed(self, r)
+            }
+            HealthTopic::NAME => {
+                let r = decode::<HealthTopic>(bytes).map(|(h, p)| self.health(&h, &p, log_ns));
+                fixed(self, r)
+            }
+            CameraFrameTopic::NAME => {
+                use agvloc_bus::wire::{Wire, WireField};
+                let n = <FrameHeader as WireField>::WIRE_LEN.min(bytes.len());
+                match FrameHeader::from_wire(&bytes[..n]) {
+                    Ok(h) => self.frame(&h, &bytes[n..], log_ns),
+                    Err(e) => bad(self, e.to_string()),
+                }
+            }
+            "sim/truth" => match serde_json::from_slice::<Value>(bytes) {
+                Ok(v) => {
+                    let f = |k: &str| v.get(k).and_then(Value::as_f64);
+                    match (
+                        v.get("t_ns").and_then(Value::as_u64),
+                        f("x_m"),
+                        f("y_m"),
+                        f("yaw_rad"),
+                    ) {
+                        (Some(t), Some(x), Some(y), Some(yaw)) => {
+                            self.truth(t, [x, y, yaw], log_ns)
+                        }
+                        _ => bad(self, "not an agvloc.SimTruth".into()),
+                    }
+                }
+                Err(e) => bad(self, e.to_string()),
+            },
+            other => {
+                // Topics that are only counted: their rate is what the view shows of them.
+                if let Ok(name) = agvloc_bus::dynamic::topic_name(other) {
+                    if !name.starts_with("raw/") {
+                        let seq = bytes
+                            .get(..8)
+                            .and_then(|b| b.try_into().ok())
+                            .map(u64::from_le_bytes)
+                            .unwrap_or(0);
+                        self.count(name, seq);
+                        self.tick(log_ns);
+                        return;
+                    }
+                }
+                *self.stats.not_shown.entry(other.to_owned()).or_default() += 1;
+            }
+        }
+        self.tick(log_ns);
+    }
+
+    /// A `fusion/pose`.
+    pub fn fusion(&mut self, h: &MsgHeader, p: &FusionPose, log_ns: u64) {
+        self.count(FusionPoseTopic::NAME, h.seq);
+        if self.last_state != Some(p.state) {
+            let level = match p.state {
+                STATE_TRACKING => log::Level::Info,
+                STATE_INITIALISING | STATE_DEAD_RECKONING => log::Level::Warning,
+                _ => log::Level::Error,
+            };
+            let was = self.last_state.map_or("none", state_name);
+            self.log(
+                log_ns,
+                level,
+                "fusion",
+                format!("state {} (was {was})", state_name(p.state)),
+            );
+            self.last_state = Some(p.state);
+        }
+        let finite = [p.x_m, p.y_m, p.yaw_rad].iter().all(|v| v.is_finite());
+        let valid = p.is_valid() && finite;
+        let xyz = [p.x_m, p.y_m, p.yaw_rad];
+        if valid {
+            let keep = self
+                .trail
+                .back()
+                .is_none_or(|(t, _)| h.t_event_ns >= t + SEC / 10);
+            if keep {
+                self.trail.push_back((h.t_event_ns, xyz));
+            }
+            let horizon = (self.config.trail_s * 1e9) as u64;
+            while self
+                .trail
+                .front()
+                .is_some_and(|(t, _)| t + horizon < h.t_event_ns)
+            {
+                self.trail.pop_front();
+            }
+        }
+        let period = (1e9 / self.config.pose_hz) as u64;
+        if self
+            .last_pose_sent_ns
+            .is_some_and(|t| h.t_event_ns < t.saturating_add(period) && h.t_event_ns >= t)
+        {
+            return;
+        }
+        self.last_pose_sent_ns = Some(h.t_event_ns);
+        let ts = self.t(h.t_event_ns);
+        let log_at = self.at(log_ns);
+        if valid {
+            let world_agv = Frame::planar(p.x_m, p.y_m, 0.0, p.yaw_rad);
+            self.ch.fusion_pose.log_with_time(
+                &PoseInFrame {
+                    timestamp: Some(ts),
+                    frame_id: "world".into(),
+                    pose: pose_of(&world_agv),
+                },
+                log_at,
+            );
+            self.ch.tf.log_with_time(
+                &FrameTransforms {
+                    transforms: vec![transform(ts, "world", "agv", &world_agv)],
+                },
+                log_at,
+            );
+            self.ellipse(
+                ts,
+                log_at,
+                "fusion",
+                [p.x_m, p.y_m],
+                &p.covariance,
+                rgba(0.2, 0.6, 1.0, 0.5),
+            );
+        }
+        let v = json!({
+            "seq": h.seq,
+            "t_event_ns": h.t_event_ns,
+            "state": p.state,
+            "state_name": state_name(p.state),
+            "valid": valid,
+            "x_m": num(p.x_m), "y_m": num(p.y_m), "yaw_deg": num(p.yaw_rad.to_degrees()),
+            "sigma_x_mm": num(geometry::sd(&p.covariance, 0) * 1e3),
+            "sigma_y_mm": num(geometry::sd(&p.covariance, 1) * 1e3),
+            "sigma_yaw_deg": num(geometry::sd(&p.covariance, 2).to_degrees()),
+            "vx_mps": num(p.vx_mps), "vy_mps": num(p.vy_mps), "omega_dps": num(p.omega_radps.to_degrees()),
+            "age_of_last_fix_ms": if p.age_of_last_fix_ns == u64::MAX { Value::Null } else { num(p.age_of_last_fix_ns as f64 / 1e6) },
+            "latency_ms": num(h.t_publish_ns as f64 / 1e6 - h.t_event_ns as f64 / 1e6),
+            "leds_used": p.leds_used,
+        });
+        // With a ground truth, the stats wait until it covers the pose's time (the truth of
+        // a simulation is written at its own time, a little after the pose it scores).
+        self.pending_stats
+            .push_back((h.t_event_ns, if finite { Some(xyz) } else { None }, v));
+        if self.truth.is_empty() {
+            self.flush_stats(u64::MAX, log_ns);
+        } else {
+            let upto = self.truth.back().map_or(0, |t| t.0);
+            self.flush_stats(upto, log_ns);
+        }
+    }
+
+    /// Sends the fusion stats whose time the truth covers (`upto`), with their errors.
+    fn flush_stats(&mut self, upto: u64, log_ns: u64) {
+        let log_at = self.at(log_ns);
+        while self.pending_stats.front().is_some_and(|p| p.0 <= upto) {
+            let Some((t, xyz, mut v)) = self.pending_stats.pop_front() else {
+                break;
+            };
+            let (ex, ey, eyaw) = match (self.truth_at(t), xyz) {
+                (Some(tr), Some(p)) => (
+                    (p[0] - tr[0]) * 1e3,
+                    (p[1] - tr[1]) * 1e3,
+                    agvloc_fusion::sr_cdkf::wrap(p[2] - tr[2]).to_degrees(),
+                ),
+                _ => (f64::NAN, f64::NAN, f64::NAN),
+            };
+            if let Value::Object(m) = &mut v {
+                m.insert("error_x_mm".into(), num(ex));
+                m.insert("error_y_mm".into(), num(ey));
+                m.insert("error_mm".into(), num(ex.hypot(ey)));
+                m.insert("error_yaw_deg".into(), num(eyaw));
+            }
+            self.ch.fusion_stats.log_with_meta(
+                v.to_string().as_bytes(),
+                foxglove::PartialMetadata::with_log_time(log_at),
+            );
+        }
+    }
+
+    /// Sends what still waits for a truth that will not come (the end of a recording).
+    pub fn finish(&mut self, log_ns: u64) {
+        self.flush_stats(u64::MAX, log_ns);
+    }
+
+    fn ellipse(
+        &mut self,
+        ts: Timestamp,
+        log_at: u64,
+        id: &str,
+        xy: [f64; 2],
+        covariance: &[f64; 9],
+        color: Option<Color>,
+    ) {
+        let Some(e) = geometry::ellipse(covariance) else {
+            return;
+        };
+        let k = self.config.ellipse_scale;
+        let f = Frame::planar(xy[0], xy[1], 0.02, e.angle_rad);
+        let entity = SceneEntity {
+            timestamp: Some(ts),
+            frame_id: "world".into(),
+            id: id.into(),
+            lifetime: Some(Duration::new(2, 0)),
+            metadata: vec![foxglove::messages::KeyValuePair {
+                key: "drawn".into(),
+                value: format!("1 sigma x {k}"),
+            }],
+            cylinders: vec![CylinderPrimitive {
+                pose: pose_of(&f),
+                size: Some(Vector3 {
+                    x: (2.0 * k * e.major_m).max(1e-3),
+                    y: (2.0 * k * e.minor_m).max(1e-3),
+                    z: 0.01,
+                }),
+                bottom_scale: 1.0,
+                top_scale: 1.0,
+                color,
+            }],
+            ..Default::default()
+        };
+        self.ch.covariance.log_with_time(
+            &SceneUpdate {
+                entities: vec![entity],
+                ..Default::default()
+            },
+            log_at,
+        );
+    }
+
+    /// A `vision/pose`.
+    pub fn vision(&mut self, h: &MsgHeader, p: &VisionPose, log_ns: u64) {
+        self.count(VisionPoseTopic::NAME, h.seq);
+        let finite = [p.x_m, p.y_m, p.yaw_rad].iter().all(|v| v.is_finite());
+        let ts = self.t(h.t_event_ns);
+        let log_at = self.at(log_ns);
+        if finite {
+            let f = Frame::planar(p.x_m, p.y_m, 0.0, p.yaw_rad);
+            self.ch.vision_pose.log_with_time(
+                &PoseInFrame {
+                    timestamp: Some(ts),
+                    frame_id: "world".into(),
+                    pose: pose_of(&f),
+                },
+                log_at,
+            );
+            self.ellipse(
+                ts,
+                log_at,
+                "vision",
+                [p.x_m, p.y_m],
+                &p.covariance,
+                rgba(1.0, 0.5, 0.1, 0.5),
+            );
+        }
+        let c = self.config.target.centre_m;
+        let v = json!({
+            "valid": finite,
+            "frame_seq": p.frame_seq,
+            "x_m": num(p.x_m), "y_m": num(p.y_m), "yaw_deg": num(p.yaw_rad.to_degrees()),
+            "sigma_x_mm": num(geometry::sd(&p.covariance, 0) * 1e3),
+            "sigma_y_mm": num(geometry::sd(&p.covariance, 1) * 1e3),
+            "sigma_yaw_deg": num(geometry::sd(&p.covariance, 2).to_degrees()),
+            "reprojection_rms_px": num(p.reprojection_rms_px),
+            "leds_used": p.leds_used,
+            "range_m": num((p.x_m - c[0]).hypot(p.y_m - c[1])),
+            "latency_ms": num(h.t_publish_ns as f64 / 1e6 - h.t_event_ns as f64 / 1e6),
+        });
+        self.ch.vision_stats.log_with_meta(
+            v.to_string().as_bytes(),
+            foxglove::PartialMetadata::with_log_time(log_at),
+        );
+    }
+
+    /// A `platform/state`: the AGV → platform → camera transforms at its time.
+    pub fn platform(&mut self, h: &MsgHeader, p: &PlatformState, log_ns: u64) {
+        self.count(PlatformStateTopic::NAME, h.seq);
+        let ts = self.t(h.t_event_ns);
+        let log_at = self.at(log_ns);
+        if p.angle_deg.is_finite() {
+            let platform = geometry::platform_in_agv(
+                self.config.rotation_centre_body_m,
+                self.platform_z_m,
+                p.angle_deg.to_radians(),
+                self.config.calibration.yaw_offset_rad,
+            );
+            let camera =
+                geometry::camera_in_platform(&self.config.calibration.rotation_centre_cam_m);
+            if platform.is_finite() && camera.is_finite() {
+                self.ch.tf.log_with_time(
+                    &FrameTransforms {
+                        transforms: vec![
+                            transform(ts, "agv", "platform", &platform),
+                            transform(ts, "platform", "camera", &camera),
+                        ],
+                    },
+                    log_at,
+                );
+            }
+        }
+        let v = json!({
+            "angle_deg": num(p.angle_deg),
+            "target_angle_deg": num(p.target_angle_deg),
+            "moving": p.moving,
+            "faults": p.faults,
+        });
+        self.ch.platform_stats.log_with_meta(
+            v.to_string().as_bytes(),
+            foxglove::PartialMetadata::with_log_time(log_at),
+        );
+    }
+
+    /// A `health` report: a `Log` line when a node appears or its status or error changes.
+    pub fn health(&mut self, h: &MsgHeader, p: &Health, log_ns: u64) {
+        self.count(HealthTopic::NAME, h.seq);
+        let node = p.node_name();
+        let key = (p.status, p.last_error_code);
+        if self.health.get(&node) == Some(&key) {
+            return;
+        }
+        let first = !self.health.contains_key(&node);
+        self.health.insert(node.clone(), key);
+        let (level, status) = match p.status {
+            HEALTH_OK => (log::Level::Info, "ok"),
+            HEALTH_DEGRADED => (log::Level::Warning, "degraded"),
+            HEALTH_FAULT => (log::Level::Error, "fault"),
+            _ => (log::Level::Error, "unknown status"),
+        };
+        let msg = format!(
+            "{}{status}; last error code {}; {} errors, {} in, {} out",
+            if first { "reporting: " } else { "" },
+            p.last_error_code,
+            p.errors,
+            p.messages_in,
+            p.messages_out
+        );
+        self.log(log_ns, level, &node, msg);
+    }
+
+    /// A `camera/frame`: at most `image_hz` of them become a small annotated JPEG.
+    pub fn frame(&mut self, h: &FrameHeader, pixels: &[u8], log_ns: u64) {
+        self.count(CameraFrameTopic::NAME, h.msg.seq);
+        if self.config.image_hz <= 0.0 {
+            return;
+        }
+        let t = h.msg.t_event_ns;
+        let period = (1e9 / self.config.image_hz) as u64;
+        if self
+            .last_image_ns
+            .is_some_and(|last| t >= last && t < last.saturating_add(period))
+        {
+            return;
+        }
+        self.last_image_ns = Some(t);
+        let ts = self.t(t);
+        let log_at = self.at(log_ns);
+        match annotate(
+            h,
+            pixels,
+            &self.config.camera,
+            &self.config.target,
+            &self.config.image,
+        ) {
+            Ok(a) => {
+                self.stats.images += 1;
+                self.stats.image_bytes += a.jpeg.len() as u64;
+                let c = &self.config.camera;
+                let f = a.factor as f64;
+                // The small image's pinhole: the sensor's, shifted by the window and scaled.
+                let fx = c.fx / f;
+                let fy = c.fy / f;
+                let cx = (c.cx - a.offset_px[0] as f64 + 0.5) / f - 0.5;
+                let cy = (c.cy - a.offset_px[1] as f64 + 0.5) / f - 0.5;
+                self.ch.calibration.log_with_time(
+                    &CameraCalibration {
+                        timestamp: Some(ts),
+                        frame_id: "camera".into(),
+                        width: a.width,
+                        height: a.height,
+                        distortion_model: "plumb_bob".into(),
+                        d: c.distortion.to_vec(),
+                        k: vec![fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+                        r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                        p: vec![fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+                    },
+                    log_at,
+                );
+                self.ch.image.log_with_time(
+                    &CompressedImage {
+                        timestamp: Some(ts),
+                        frame_id: "camera".into(),
+                        data: a.jpeg.into(),
+                        format: "jpeg".into(),
+                    },
+                    log_at,
+                );
+                let mut ann = a.annotations;
+                for c in &mut ann.circles {
+                    c.timestamp = Some(ts);
+                }
+                for p in &mut ann.points {
+                    p.timestamp = Some(ts);
+                }
+                for x in &mut ann.texts {
+                    x.timestamp = Some(ts);
+                }
+                ann.timestamp = Some(ts);
+                self.ch.annotations.log_with_time(&ann, log_at);
+            }
+            Err(e) => {
+                self.stats.bad_frames += 1;
+                // Once per bad stretch, not once per frame.
+                if self.stats.bad_frames == 1 || log_ns >= self.last_log_ns + 10 * SEC {
+                    self.last_log_ns = log_ns;
+                    self.log(
+                        log_ns,
+                        log::Level::Warning,
+                        "view",
+                        format!("frame {} not shown: {e}", h.msg.seq),
+                    );
+                }
+            }
+        }
+    }
+
+    /// The ground truth of a simulation at `t_ns` (its event time): `x, y, yaw` (m, rad).
+    pub fn truth(&mut self, t_ns: u64, pose: [f64; 3], log_ns: u64) {
+        if !pose.iter().all(|v| v.is_finite()) {
+            *self
+                .stats
+                .undecodable
+                .entry("sim/truth".into())
+                .or_default() += 1;
+            return;
+        }
+        let ctx = self.ctx.clone();
+        let ch = self
+            .ch
+            .truth_pose
+            .get_or_insert_with(|| ctx.channel_builder(topics::TRUTH_POSE).build());
+        let f = Frame::planar(pose[0], pose[1], 0.0, pose[2]);
+        let ts = stamp(t_ns.saturating_add(self.offset_ns));
+        ch.log_with_time(
+            &PoseInFrame {
+                timestamp: Some(ts),
+                frame_id: "world".into(),
+                pose: pose_of(&f),
+            },
+            log_ns.saturating_add(self.offset_ns),
+        );
+        self.truth.push_back((t_ns, pose));
+        while self.truth.front().is_some_and(|(t, _)| t + 10 * SEC < t_ns) {
+            self.truth.pop_front();
+        }
+        if self
+            .truth_trail
+            .back()
+            .is_none_or(|(t, _)| t_ns >= t + SEC / 10)
+        {
+            self.truth_trail.push_back((t_ns, pose));
+        }
+        self.flush_stats(t_ns, log_ns);
+        let horizon = (self.config.trail_s * 1e9) as u64;
+        while self
+            .truth_trail
+            .front()
+            .is_some_and(|(t, _)| t + horizon < t_ns)
+        {
+            self.truth_trail.pop_front();
+        }
+    }
+
+    /// The truth at `t_ns`, interpolated between its samples (`None` outside them).
+    fn truth_at(&self, t_ns: u64) -> Option<[f64; 3]> {
+        let i = self.truth.partition_point(|(t, _)| *t < t_ns);
+        let (t1, p1) = self.truth.get(i)?;
+        if *t1 == t_ns {
+            return Some(*p1);
+        }
+        let (t0, p0) = self.truth.get(i.checked_sub(1)?)?;
+        let a = (t_ns - t0) as f64 / (t1 - t0) as f64;
+        let dyaw = agvloc_fusion::sr_cdkf::wrap(p1[2] - p0[2]);
+        Some([
+            p0[0] + a * (p1[0] - p0[0]),
+            p0[1] + a * (p1[1] - p0[1]),
+            agvloc_fusion::sr_cdkf::wrap(p0[2] + a * dyaw),
+        ])
+    }
+
+    /// Once a second of `now_ns` (log time): the static scene (for clients that join late),
+    /// the trajectories and the rates.
+    pub fn tick(&mut self, now_ns: u64) {
+        if self
+            .last_tick_ns
+            .is_some_and(|t| now_ns < t + SEC && now_ns >= t)
+        {
+            return;
+        }
+        let dt_s = self
+            .last_tick_ns
+            .map_or(1.0, |t| (now_ns.saturating_sub(t) as f64 / 1e9).max(1e-3));
+        self.last_tick_ns = Some(now_ns);
+        let ts = self.t(now_ns);
+        let log_at = self.at(now_ns);
+        self.ch.scene.log_with_time(
+            &SceneUpdate {
+                entities: self.static_entities(ts),
+                ..Default::default()
+            },
+            log_at,
+        );
+        let poses = |trail: &VecDeque<(u64, [f64; 3])>| PosesInFrame {
+            timestamp: Some(ts),
+            frame_id: "world".into(),
+            poses: trail
+                .iter()
+                .filter_map(|(_, p)| pose_of(&Frame::planar(p[0], p[1], 0.0, p[2])))
+                .collect(),
+        };
+        self.ch
+            .trajectory
+            .log_with_time(&poses(&self.trail), log_at);
+        if !self.truth_trail.is_empty() {
+            let ctx = self.ctx.clone();
+            let msg = poses(&self.truth_trail);
+            self.ch
+                .truth_trajectory
+                .get_or_insert_with(|| ctx.channel_builder(topics::TRUTH_TRAJECTORY).build())
+                .log_with_time(&msg, log_at);
+        }
+        let mut rate = Map::new();
+        let mut lost = Map::new();
+        for (t, c) in &mut self.counts {
+            rate.insert((*t).into(), num(c.in_window as f64 / dt_s));
+            lost.insert((*t).into(), json!(c.lost));
+            c.in_window = 0;
+        }
+        let v = json!({
+            "rate_hz": rate,
+            "lost": lost,
+            "images": self.stats.images,
+            "image_bytes": self.stats.image_bytes,
+            "bad_frames": self.stats.bad_frames,
+        });
+        self.ch.rates.log_with_meta(
+            v.to_string().as_bytes(),
+            foxglove::PartialMetadata::with_log_time(log_at),
+        );
+    }
+
+    /// The AGV's outline, the rotation centre, the camera's field of view and the target.
+    fn static_entities(&self, ts: Timestamp) -> Vec<SceneEntity> {
+        let [l, w] = self.config.agv_size_m;
+        let outline: Vec<Point3> = [
+            [l / 2.0, w / 2.0],
+            [l / 2.0, -w / 2.0],
+            [-l / 2.0, -w / 2.0],
+            [-l / 2.0, w / 2.0],
+        ]
+        .iter()
+        .map(|p| Point3 {
+            x: p[0],
+            y: p[1],
+            z: 0.0,
+        })
+        .collect();
+        let agv = SceneEntity {
+            timestamp: Some(ts),
+            frame_id: "agv".into(),
+            id: "agv".into(),
+            frame_locked: true,
+            cubes: vec![CubePrimitive {
+                pose: pose_of(&Frame::planar(0.0, 0.0, 0.2, 0.0)),
+                size: Some(Vector3 { x: l, y: w, z: 0.4 }),
+                color: rgba(0.3, 0.5, 0.9, 0.25),
+            }],
+            lines: vec![
+                LinePrimitive {
+                    r#type: line_primitive::Type::LineLoop as i32,
+                    pose: pose_of(&Frame::planar(0.0, 0.0, 0.0, 0.0)),
+                    thickness: 0.03,
+                    points: outline,
+                    color: rgba(0.3, 0.5, 1.0, 1.0),
+                    ..Default::default()
+                },
+                // Forward.
+                LinePrimitive {
+                    r#type: line_primitive::Type::LineStrip as i32,
+                    pose: pose_of(&Frame::planar(0.0, 0.0, 0.0, 0.0)),
+                    thickness: 0.03,
+                    points: vec![
+                        Point3 {
+                            x: l / 2.0 - 0.6,
+                            y: 0.4,
+                            z: 0.0,
+                        },
+                        Point3 {
+                            x: l / 2.0 - 0.1,
+                            y: 0.0,
+                            z: 0.0,
+                        },
+                        Point3 {
+                            x: l / 2.0 - 0.6,
+                            y: -0.4,
+                            z: 0.0,
+                        },
+                    ],
+                    color: rgba(0.3, 0.5, 1.0, 1.0),
+                    ..Default::default()
+                },
+            ],
+            ..Default::default()
+        };
+        let rotation_centre = SceneEntity {
+            timestamp: Some(ts),
+            frame_id: "platform".into(),
+            id: "platform".into(),
+            frame_locked: true,
+            spheres: vec![SpherePrimitive {
+                pose: pose_of(&Frame::planar(0.0, 0.0, 0.0, 0.0)),
+                size: Some(Vector3 {
+                    x: 0.15,
+                    y: 0.15,
+                    z: 0.15,
+                }),
+                color: rgba(0.9, 0.9, 0.9, 0.8),
+            }],
+            ..Default::default()
+        };
+        let fov = SceneEntity {
+            timestamp: Some(ts),
+            frame_id: "camera".into(),
+            id: "field_of_view".into(),
+            frame_locked: true,
+            metadata: vec![foxglove::messages::KeyValuePair {
+                key: "drawn".into(),
+                value: "image corners, 3.5 m and 10 m (the working band)".into(),
+            }],
+            lines: vec![LinePrimitive {
+                r#type: line_primitive::Type::LineList as i32,
+                pose: pose_of(&Frame::planar(0.0, 0.0, 0.0, 0.0)),
+                thickness: 0.015,
+                points: geometry::frustum(&self.config.camera, 3.5, 10.0)
+                    .iter()
+                    .map(point)
+                    .collect(),
+                color: rgba(1.0, 0.9, 0.2, 0.8),
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        let t = &self.config.target;
+        let (centre, yaw, size) = geometry::board(t);
+        let mut board = Frame::planar(centre[0], centre[1], centre[2], yaw);
+        board.translation = centre;
+        let target = SceneEntity {
+            timestamp: Some(ts),
+            frame_id: "world".into(),
+            id: "target".into(),
+            metadata: vec![foxglove::messages::KeyValuePair {
+                key: "name".into(),
+                value: t.name.clone(),
+            }],
+            cubes: vec![CubePrimitive {
+                pose: pose_of(&board),
+                size: vec3(&size),
+                color: rgba(0.15, 0.15, 0.15, 0.8),
+            }],
+            spheres: t
+                .leds
+                .iter()
+                .map(|l| SpherePrimitive {
+                    pose: pose_of(&Frame {
+                        translation: l.position_m,
+                        rotation: UnitQuaternion::identity(),
+                    }),
+                    size: Some(Vector3 {
+                        x: 0.03,
+                        y: 0.03,
+                        z: 0.03,
+                    }),
+                    color: rgba(1.0, 0.2, 0.2, 1.0),
+                })
+                .collect(),
+            texts: t
+                .leds
+                .iter()
+                .map(|l| TextPrimitive {
+                    pose: pose_of(&Frame {
+                        translation: l.position_m + nalgebra::Vector3::new(0.0, 0.0, 0.03),
+                        rotation: UnitQuaternion::identity(),
+                    }),
+                    billboard: true,
+                    font_size: 12.0,
+                    scale_invariant: true,
+                    color: rgba(1.0, 1.0, 1.0, 1.0),
+                    text: l.id.to_string(),
+                })
+                .collect(),
+            ..Default::default()
+        };
+        vec![agv, rotation_centre, fov, target]
+    }
+}
+
+fn transform(ts: Timestamp, parent: &str, child: &str, f: &Frame) -> FrameTransform {
+    FrameTransform {
+        timestamp: Some(ts),
+        parent_frame_id: parent.into(),
+        child_frame_id: child.into(),
+        translation: vec3(&f.translation),
+        rotation: quat(&f.rotation),
+    }
+}
