@@ -321,6 +321,44 @@ impl RenderedVision {
     }
 }
 
+/// A frame of the run `rec` at `t_ns` (its event time), as the camera saw it: the LED target
+/// (`target` placed by [`led_target`]) rendered from the rotation centre of the AGV as built,
+/// looking level at the target's centre (the platform tracking it), through the real lens
+/// (the nominal one of `focal_px` off by the hardware's residuals). No vibration and no jitter:
+/// a picture for a person (`sim --realtime --frames-hz`), not a measurement.
+pub fn camera_frame(
+    rec: &Recording,
+    target: &Target,
+    focal_px: f64,
+    t_ns: u64,
+    seed: u64,
+) -> crate::render::Frame {
+    let pose = rec.truth_at(t_ns);
+    let rc = rec.hardware.mounting.to_rotation_centre(&pose);
+    let los = Vector2::new(rc[0], rc[1]) - target.centre_m;
+    let yaw = los[1].atan2(los[0]) + std::f64::consts::PI;
+    let camera =
+        agvloc_fusion::pnp::Pose::looking(nalgebra::Vector3::new(rc[0], rc[1], 0.0), yaw, 0.0, 0.0);
+    let nominal = agvloc_fusion::camera::Camera {
+        fx: focal_px,
+        fy: focal_px,
+        ..agvloc_fusion::camera::Camera::default()
+    };
+    let actual = agvloc_fusion::camera::Camera {
+        fx: nominal.fx * (1.0 + rec.hardware.focal_err),
+        fy: nominal.fy * (1.0 + rec.hardware.focal_err),
+        cx: nominal.cx + rec.hardware.pp_err * nominal.fx,
+        ..nominal
+    };
+    let config = crate::render::RenderConfig {
+        seed,
+        jitter_px: 0.0,
+        noise_everywhere: false,
+        ..crate::render::RenderConfig::default()
+    };
+    crate::render::render(&actual, &led_target(target), &camera, &config)
+}
+
 /// The reference LED target turned to face along `target`'s normal, at its centre: the LEDs
 /// the simulated hall's camera sees.
 pub fn led_target(target: &Target) -> agvloc_fusion::target::Target {

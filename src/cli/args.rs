@@ -64,6 +64,11 @@ pub fn positive_at_most(s: &str, max: f64) -> Result<f64, String> {
     Ok(v)
 }
 
+/// A rate in frames per second, 0 (none) ..= 25 (the camera's).
+pub fn frame_rate_hz(s: &str) -> Result<f64, String> {
+    in_range(s, 0.0, 25.0)
+}
+
 /// An angle in degrees, −360 ..= 360.
 pub fn angle_deg(s: &str) -> Result<f64, String> {
     in_range(s, -360.0, 360.0)

@@ -97,6 +97,11 @@ pub struct SimArgs {
     /// deployed system may be reading it. Without this, --domain agvloc is refused.
     #[arg(long, requires = "realtime")]
     into_production: bool,
+    /// With --realtime: also publish `camera/frame`, the LED target rendered from the camera's
+    /// true pose, this many frames a second (full 2560×2048 frames; 0: none). A picture for
+    /// `agvloc view`, not the sensor model's measurements.
+    #[arg(long, default_value_t = 0.0, requires = "realtime", value_parser = super::args::frame_rate_hz)]
+    frames_hz: f64,
 }
 
 impl SimArgs {
@@ -119,7 +124,7 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
             domain,
             verbose: global.verbose,
         };
-        return super::simlive::realtime(&global, a.scenario, a.seed, a.duration);
+        return super::simlive::realtime(&global, a.scenario, a.seed, a.duration, a.frames_hz);
     }
     let started = Instant::now();
     let bar = if a.json {

@@ -2,7 +2,10 @@
 //! published on its bus topic when it would reach the bus (its event time plus the link's
 //! latency), stamped with its event time on the host's monotonic clock: `platform/state`,
 //! `imu/sample`, `plc/wheels`, `odometry/twist`, `vision/pose`, the fused `fusion/pose` at the
-//! IMU's rate, and `health`. (`camera/frame` and `vision/blobs` need the LED renderer.)
+//! IMU's rate, and `health`. With `--frames-hz F`, also `camera/frame`: the LED target rendered
+//! from the camera's true pose at F frames a second, on a thread of its own (a frame the
+//! renderer is still busy with is skipped, never waited for) — a picture for `agvloc view`,
+//! not the frames `vision/pose` came from (that is the sensor model's, as in `sim`).
 
 use super::{live_bus, stop_requested, Global};
 use agvloc_bus::payload::{ImuSample, PlatformState};
@@ -27,6 +30,7 @@ pub fn realtime(
     scenario: Scenario,
     seed: u64,
     duration_s: Option<f64>,
+    frames_hz: f64,
 ) -> anyhow::Result<()> {
     if scenario == Scenario::PaperStatic {
         bail!("--realtime plays a driving scenario: paper-kinematic or target-loss");
@@ -39,6 +43,7 @@ pub fn realtime(
         seed,
     )?;
     let (rec, end_s) = kinematic_recording(scenario, &agv, duration_s);
+    let rec = std::sync::Arc::new(rec);
     let pipelines = Pipelines::for_agv(&agv);
     let mut schedule: Vec<_> = rec
         .events
@@ -59,6 +64,15 @@ pub fn realtime(
     let odometry = OdometryConfig::default();
     let clock = bus.clock().clone();
     let t0 = clock.now_ns();
+    let frames = (frames_hz > 0.0)
+        .then(|| camera_thread(&global.domain, rec.clone(), agv.model.focal_px, seed))
+        .transpose()?;
+    let frame_period_ns = if frames_hz > 0.0 {
+        (1e9 / frames_hz) as u64
+    } else {
+        u64::MAX
+    };
+    let mut next_frame_ns = 0u64;
     eprintln!(
         "sim: playing {scenario} (seed {seed}, {end_s:.0} s) on bus domain `{}`; Ctrl-C stops",
         global.domain
@@ -124,6 +138,13 @@ pub fn realtime(
                 twist_message(t, &p)
             }
             Reading::Vision { frame, pose, cov } => {
+                if let Some((tx, _)) = &frames {
+                    if e.t_ns >= next_frame_ns {
+                        next_frame_ns = e.t_ns.saturating_add(frame_period_ns);
+                        // Busy rendering the last one: this one is skipped.
+                        let _ = tx.try_send((t, e.t_ns));
+                    }
+                }
                 let p = vision_payload(&pose, &cov, 16, frame as u32);
                 vision.publish(t, &p)?;
                 Some(vision_message(t, &p))
@@ -149,5 +170,62 @@ pub fn realtime(
         )?;
     }
     eprintln!("sim: done, {published} messages published");
+    if let Some((tx, handle)) = frames {
+        drop(tx);
+        handle
+            .join()
+            .map_err(|_| anyhow::anyhow!("the camera thread panicked"))??;
+    }
     Ok(())
+}
+
+type FrameRequests = std::sync::mpsc::SyncSender<(u64, u64)>;
+type CameraThread = std::thread::JoinHandle<anyhow::Result<()>>;
+
+/// The thread that renders and publishes `camera/frame`: given (host event time, run time).
+fn camera_thread(
+    domain: &str,
+    rec: std::sync::Arc<agvloc_mocks::sensors::Recording>,
+    focal_px: f64,
+    seed: u64,
+) -> anyhow::Result<(FrameRequests, CameraThread)> {
+    use agvloc_bus::payload::{FrameHeader, MsgHeader, PIXEL_FORMAT_MONO8};
+    let (tx, rx) = std::sync::mpsc::sync_channel::<(u64, u64)>(1);
+    let domain = domain.to_owned();
+    let handle = std::thread::Builder::new()
+        .name("sim-camera".into())
+        .spawn(move || -> anyhow::Result<()> {
+            let clock: std::sync::Arc<dyn agvloc_bus::clock::Clock> =
+                std::sync::Arc::new(agvloc_bus::clock::MonotonicClock);
+            let bus: agvloc_bus::Bus = agvloc_bus::Bus::open(&domain, "sim-camera", clock)?;
+            let target = agvloc_mocks::calibration::hall_target();
+            let mut publisher = None;
+            for (k, (t, t_run)) in rx.iter().enumerate() {
+                let f = agvloc_mocks::sensors::camera_frame(
+                    &rec,
+                    &target,
+                    focal_px,
+                    t_run,
+                    seed.wrapping_mul(1_000_003).wrapping_add(k as u64),
+                );
+                let p = match &mut publisher {
+                    Some(p) => p,
+                    None => publisher.insert(bus.frame_publisher(f.pixels.len())?),
+                };
+                let header = FrameHeader {
+                    msg: MsgHeader {
+                        t_event_ns: t,
+                        ..MsgHeader::default()
+                    },
+                    width: f.width as u32,
+                    height: f.height as u32,
+                    pixel_format: PIXEL_FORMAT_MONO8,
+                    exposure_us: 2000.0,
+                    ..FrameHeader::default()
+                };
+                p.publish(header, &f.pixels)?;
+            }
+            Ok(())
+        })?;
+    Ok((tx, handle))
 }

@@ -1,7 +1,7 @@
 //! `agvloc view` (the bus live in Foxglove) and `agvloc export --foxglove` (a recording for
 //! Foxglove): thin adapters to `agvloc-view` (docs/live-view.md).
 
-use super::args::{non_negative_f64, positive_f64};
+use super::args::{frame_rate_hz, positive_f64};
 use super::{domain_given, print_json, Global};
 use agvloc_bus::clock::{Clock, MonotonicClock};
 use agvloc_bus::Bus;
@@ -27,7 +27,7 @@ pub struct SceneArgs {
     #[arg(long, value_parser = positive_f64)]
     pose_hz: Option<f64>,
     /// Camera images sent per second (0: none).
-    #[arg(long, default_value_t = 2.0, value_parser = non_negative_f64)]
+    #[arg(long, default_value_t = 2.0, value_parser = frame_rate_hz)]
     image_hz: f64,
     /// Widest image sent, pixels (a frame is shrunk by a whole factor to fit).
     #[arg(long, default_value_t = 640)]

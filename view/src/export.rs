@@ -129,6 +129,7 @@ fn convert(
         first = first.min(m.log_time_ns);
         last = last.max(m.log_time_ns);
         scene.wire(&m.channel.topic, &m.data, m.log_time_ns);
+        scene.tick(m.log_time_ns);
         if read % 1000 == 0 {
             progress(reader.bytes_read());
         }

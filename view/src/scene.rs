@@ -63,6 +63,9 @@ pub mod topics {
     pub const PLATFORM_STATS: &str = "/platform/stats";
     /// Message rates per bus topic and what the view lost or could not show, JSON, 1 Hz.
     pub const RATES: &str = "/rates";
+    /// Every node's last `health` report, JSON, 1 Hz (for a client that joins late; the
+    /// changes are in `/log` as they happen).
+    pub const HEALTH: &str = "/health";
 }
 
 /// What the view draws the system from.
@@ -263,6 +266,7 @@ struct Channels {
     vision_stats: Arc<RawChannel>,
     platform_stats: Arc<RawChannel>,
     rates: Arc<RawChannel>,
+    health: Arc<RawChannel>,
     truth_pose: Option<Channel<PoseInFrame>>,
     truth_trajectory: Option<Channel<PosesInFrame>>,
 }
@@ -278,6 +282,7 @@ pub struct Scene {
     last_pose_sent_ns: Option<u64>,
     last_state: Option<u32>,
     health: BTreeMap<String, (u32, u32)>,
+    last_health: BTreeMap<String, (u64, Health)>,
     trail: VecDeque<(u64, [f64; 3])>,
     truth_trail: VecDeque<(u64, [f64; 3])>,
     truth: VecDeque<(u64, [f64; 3])>,
@@ -387,6 +392,15 @@ impl Scene {
                     "bad_frames": {"type": "integer"}
                 }),
             )?,
+            health: json_channel(
+                ctx,
+                topics::HEALTH,
+                "agvloc.view.Health",
+                json!({
+                    "nodes": {"type": "object", "description": "per node: status (ok, degraded, fault), status_code, last_error_code, errors, messages_in, messages_out, age_s (of its last report)",
+                              "additionalProperties": {"type": "object"}}
+                }),
+            )?,
             truth_pose: None,
             truth_trajectory: None,
         };
@@ -401,6 +415,7 @@ impl Scene {
             last_pose_sent_ns: None,
             last_state: None,
             health: BTreeMap::new(),
+            last_health: BTreeMap::new(),
             trail: VecDeque::new(),
             truth_trail: VecDeque::new(),
             truth: VecDeque::new(),
@@ -524,14 +539,12 @@ impl Scene {
                             .map(u64::from_le_bytes)
                             .unwrap_or(0);
                         self.count(name, seq);
-                        self.tick(log_ns);
                         return;
                     }
                 }
                 *self.stats.not_shown.entry(other.to_owned()).or_default() += 1;
             }
         }
-        self.tick(log_ns);
     }
 
     /// A `fusion/pose`.
@@ -798,18 +811,19 @@ impl Scene {
     pub fn health(&mut self, h: &MsgHeader, p: &Health, log_ns: u64) {
         self.count(HealthTopic::NAME, h.seq);
         let node = p.node_name();
+        self.last_health.insert(node.clone(), (log_ns, *p));
         let key = (p.status, p.last_error_code);
         if self.health.get(&node) == Some(&key) {
             return;
         }
         let first = !self.health.contains_key(&node);
         self.health.insert(node.clone(), key);
-        let (level, status) = match p.status {
-            HEALTH_OK => (log::Level::Info, "ok"),
-            HEALTH_DEGRADED => (log::Level::Warning, "degraded"),
-            HEALTH_FAULT => (log::Level::Error, "fault"),
-            _ => (log::Level::Error, "unknown status"),
+        let level = match p.status {
+            HEALTH_OK => log::Level::Info,
+            HEALTH_DEGRADED => log::Level::Warning,
+            _ => log::Level::Error,
         };
+        let status = status_name(p.status);
         let msg = format!(
             "{}{status}; last error code {}; {} errors, {} in, {} out",
             if first { "reporting: " } else { "" },
@@ -971,8 +985,9 @@ impl Scene {
         ])
     }
 
-    /// Once a second of `now_ns` (log time): the static scene (for clients that join late),
-    /// the trajectories and the rates.
+    /// Once a second of `now_ns`: the static scene (for clients that join late), the
+    /// trajectories and the rates. The caller paces it: live by the host clock, an export by
+    /// the recording's log time (call it after each message).
     pub fn tick(&mut self, now_ns: u64) {
         if self
             .last_tick_ns
@@ -1030,6 +1045,28 @@ impl Scene {
             v.to_string().as_bytes(),
             foxglove::PartialMetadata::with_log_time(log_at),
         );
+        if !self.last_health.is_empty() {
+            let mut nodes = Map::new();
+            for (name, (at, h)) in &self.last_health {
+                nodes.insert(
+                    name.clone(),
+                    json!({
+                        "status": status_name(h.status),
+                        "status_code": h.status,
+                        "last_error_code": h.last_error_code,
+                        "errors": h.errors,
+                        "messages_in": h.messages_in,
+                        "messages_out": h.messages_out,
+                        "age_s": num(now_ns.saturating_sub(*at) as f64 / 1e9),
+                    }),
+                );
+            }
+            let v = json!({ "nodes": nodes });
+            self.ch.health.log_with_meta(
+                v.to_string().as_bytes(),
+                foxglove::PartialMetadata::with_log_time(log_at),
+            );
+        }
     }
 
     /// The AGV's outline, the rotation centre, the camera's field of view and the target.
@@ -1184,6 +1221,15 @@ impl Scene {
             ..Default::default()
         };
         vec![agv, rotation_centre, fov, target]
+    }
+}
+
+fn status_name(status: u32) -> &'static str {
+    match status {
+        HEALTH_OK => "ok",
+        HEALTH_DEGRADED => "degraded",
+        HEALTH_FAULT => "fault",
+        _ => "unknown status",
     }
 }
 
