@@ -336,10 +336,13 @@ fn an_exported_frame_shows_its_blobs_with_the_led_ids_the_renderer_drew() {
     let circles = ann["circles"].as_array().unwrap();
     let texts = ann["texts"].as_array().unwrap();
     let leds = truth["leds"].as_array().unwrap();
+    assert_eq!(leds.len(), 16, "the renderer drew every LED");
     assert_eq!(circles.len(), leds.len());
     assert_eq!(texts.len(), leds.len(), "every blob matched to an LED");
     for led in leds {
-        let small = |k: &str| (led[k].as_f64().unwrap() + 0.5) / f - 0.5;
+        // Foxglove's annotation coordinates: the origin at the top-left corner of the
+        // top-left pixel (the renderer's pixel centres are at integers).
+        let small = |k: &str| (led[k].as_f64().unwrap() + 0.5) / f;
         let (u, v) = (small("u"), small("v"));
         let c = circles
             .iter()
@@ -429,6 +432,23 @@ fn an_export_refuses_what_it_cannot_read_and_never_leaves_a_file_behind() {
         before,
         "the recording is untouched"
     );
+    // A recording named like the export's temporary file (a `sim --record` killed half-way
+    // leaves `run.mcap.partial`): refused, not deleted.
+    let partial = dir.join("run.mcap.partial");
+    std::fs::copy(&rec, &partial).unwrap();
+    let out = run(&[
+        "export",
+        "--foxglove",
+        partial.to_str().unwrap(),
+        rec.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(!out.status.success());
+    assert_eq!(
+        std::fs::read(&partial).unwrap(),
+        before,
+        "the recording is kept"
+    );
     // Out-of-range settings are refused with what was wrong.
     for (flag, value) in [
         ("--image-hz", "nan"),
@@ -453,14 +473,26 @@ fn an_export_refuses_what_it_cannot_read_and_never_leaves_a_file_behind() {
     }
 }
 
-fn spawn_reader(args: &[&str], path: &Path) -> std::process::Child {
-    Command::new("python3")
-        .arg(READER)
-        .args(args)
-        .stdout(std::fs::File::create(path).unwrap())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("python3 runs")
+/// A reader process, killed when the test ends however it ends.
+struct Spawned(std::process::Child);
+
+impl Drop for Spawned {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn spawn_reader(args: &[&str], path: &Path) -> Spawned {
+    Spawned(
+        Command::new("python3")
+            .arg(READER)
+            .args(args)
+            .stdout(std::fs::File::create(path).unwrap())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("python3 runs"),
+    )
 }
 
 #[test]
@@ -492,7 +524,7 @@ fn the_live_view_serves_poses_that_match_the_bus_and_a_stalled_client_holds_noth
 
     // A client that subscribes to everything and then reads nothing, beside one that reads.
     let mut stalled = spawn_reader(
-        &["ws", &url, "--seconds", "12", "--stall"],
+        &["ws", &url, "--seconds", "40", "--stall"],
         &dir.join("stalled.json"),
     );
     let j = reader(&[
@@ -518,7 +550,6 @@ fn the_live_view_serves_poses_that_match_the_bus_and_a_stalled_client_holds_noth
         "/health",
     ]);
     assert_clean(&j);
-    let _ = stalled.wait();
 
     // The bus, as agvloc's own echo printed it over the same time (held until its end, so
     // that a pipe the test does not read yet never makes it fall behind).
@@ -539,7 +570,10 @@ fn the_live_view_serves_poses_that_match_the_bus_and_a_stalled_client_holds_noth
     let mut matched = 0;
     for p in items(&j, "/fusion/pose") {
         let v = &p["value"];
-        let s = stats[&p["log_time_ns"].as_u64().unwrap()];
+        // A pose logged while the client was still subscribing has no stats: skipped.
+        let Some(s) = stats.get(&p["log_time_ns"].as_u64().unwrap()) else {
+            continue;
+        };
         let t = s["t_event_ns"].as_u64().unwrap();
         offsets.insert(v["timestamp"].as_u64().unwrap() - t);
         if t < first || t > last {
@@ -598,4 +632,10 @@ fn the_live_view_serves_poses_that_match_the_bus_and_a_stalled_client_holds_noth
     assert!(view.wait_success(), "the view ended cleanly");
     let summary = view.next_json();
     assert!(summary["clients_max"].as_u64().unwrap() >= 2, "{summary}");
+    // The stalled client was still connected when the view ended: it did not hold it.
+    assert!(
+        stalled.0.try_wait().unwrap().is_none(),
+        "the stalled client outlived the view"
+    );
+    drop(stalled);
 }

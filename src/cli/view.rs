@@ -123,36 +123,60 @@ pub fn view(global: &Global, a: ViewArgs) -> anyhow::Result<()> {
         ..ServerOptions::default()
     };
     let mut live = LiveView::start(&bus, scene, &options, unix_offset_ns(clock.now_ns()))?;
-    let url = format!("ws://{host}:{}", live.port());
-    if a.json {
-        print_json(&json!({"listening": url, "port": live.port(), "domain": domain}))?;
+    let shown = if host.contains(':') {
+        format!("[{host}]")
+    } else {
+        host.clone()
+    };
+    let url = format!("ws://{shown}:{}", live.port());
+    let ready = if a.json {
+        print_json(&json!({
+            "listening": url, "port": live.port(), "domain": domain, "images": live.has_images(),
+        }))
     } else {
         eprintln!("Foxglove: open a connection to {url} (domain `{domain}`); Ctrl-C stops");
-    }
+        Ok(())
+    };
     let start = clock.now_ns();
     let end = a.duration_s.map(|s| start.saturating_add((s * 1e9) as u64));
     let mut clients_max = 0;
-    let mut result = Ok(());
-    while !super::stop_requested() && end.is_none_or(|e| clock.now_ns() < e) {
+    let mut result = ready;
+    while result.is_ok() && !super::stop_requested() && end.is_none_or(|e| clock.now_ns() < e) {
         if let Err(e) = live.poll(clock.now_ns()) {
-            result = Err(e);
+            result = Err(e.into());
             break;
         }
         clients_max = clients_max.max(live.clients());
         bus.wait(Duration::from_millis(5));
     }
     let stats = live.stats();
-    live.stop();
+    let stopped = live.stop(Duration::from_secs(2));
+    if !stopped {
+        tracing::warn!("a client held the server's shutdown for 2 s; left to end with the process");
+    }
     result?;
     if a.json {
         print_json(&json!({
             "domain": domain,
             "duration_s": (clock.now_ns() - start) as f64 / 1e9,
             "clients_max": clients_max,
+            "stopped_cleanly": stopped,
+            "cpu_s": cpu_s(),
             "sent": stats,
         }))?;
     }
     Ok(())
+}
+
+/// CPU time this process has used, s (every thread's, from /proc/self/task/*/schedstat;
+/// `null` where there is no /proc).
+fn cpu_s() -> Option<f64> {
+    let mut ns = 0u64;
+    for t in std::fs::read_dir("/proc/self/task").ok()?.flatten() {
+        let s = std::fs::read_to_string(t.path().join("schedstat")).ok()?;
+        ns += s.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(ns as f64 / 1e9)
 }
 
 /// Options of `agvloc export`.

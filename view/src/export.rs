@@ -48,10 +48,20 @@ pub fn export(
             )));
         }
     }
-    let reader = Reader::open(input)?;
     let mut name = output.as_os_str().to_owned();
     name.push(".partial");
     let tmp = std::path::PathBuf::from(name);
+    // The temporary file is removed before it is written: it must not be the recording (a
+    // `sim --record` killed half-way leaves exactly `run.mcap.partial`).
+    if let (Ok(a), Ok(b)) = (input.canonicalize(), tmp.canonicalize()) {
+        if a == b {
+            return Err(ViewError::Config(format!(
+                "{}: the export's temporary file would be the recording; choose another output",
+                tmp.display()
+            )));
+        }
+    }
+    let reader = Reader::open(input)?;
     let io = |p: &Path, source: std::io::Error| ViewError::Io {
         path: p.display().to_string(),
         source,
@@ -79,20 +89,24 @@ pub fn export(
             return Err(e);
         }
     };
-    let mut file = match closed {
-        Ok(w) => w,
-        Err(e) => {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(ViewError::foxglove(
-                format!("cannot finish {}", tmp.display()),
-                e,
-            ));
+    let finished = closed
+        .map_err(|e| ViewError::foxglove(format!("cannot finish {}", tmp.display()), e))
+        .and_then(|mut file| {
+            file.flush().map_err(|e| io(&tmp, e))?;
+            file.get_ref().sync_all().map_err(|e| io(&tmp, e))
+        })
+        .and_then(|()| verify(&tmp))
+        .and_then(|()| std::fs::rename(&tmp, output).map_err(|e| io(output, e)));
+    if let Err(e) = finished {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    // The rename itself on disk.
+    if let Some(dir) = output.parent().filter(|d| !d.as_os_str().is_empty()) {
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
         }
-    };
-    file.flush().map_err(|e| io(&tmp, e))?;
-    file.get_ref().sync_all().map_err(|e| io(&tmp, e))?;
-    drop(file);
-    std::fs::rename(&tmp, output).map_err(|e| io(output, e))?;
+    }
     let output_bytes = std::fs::metadata(output).map(|m| m.len()).unwrap_or(0);
     let input_end = match reader.end() {
         ReadEnd::Complete => "complete",
@@ -109,6 +123,26 @@ pub fn export(
         scene,
         output_bytes,
     })
+}
+
+/// The written file read back whole: the Foxglove SDK only logs a write error (a full disk),
+/// so a file is renamed into place only when it reads as complete and undamaged.
+fn verify(path: &Path) -> Result<(), ViewError> {
+    let mut reader = Reader::open(path)?;
+    for m in reader.by_ref() {
+        m?;
+    }
+    if *reader.end() != ReadEnd::Complete || reader.damage().any() {
+        return Err(ViewError::Io {
+            path: path.display().to_string(),
+            source: std::io::Error::other(format!(
+                "the written file does not read back whole ({:?}, {:?}): is the disk full?",
+                reader.end(),
+                reader.damage()
+            )),
+        });
+    }
+    Ok(())
 }
 
 type Converted = (Reader, SceneStats, u64, u64, u64);

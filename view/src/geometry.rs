@@ -99,8 +99,12 @@ pub fn ellipse(covariance: &[f64; 9]) -> Option<Ellipse> {
     if !m.iter().all(|v| v.is_finite()) {
         return None;
     }
-    let sym = (m + m.transpose()) * 0.5;
+    // Halved before adding: finite entries near f64::MAX stay finite.
+    let sym = m * 0.5 + m.transpose() * 0.5;
     let eig = sym.symmetric_eigen();
+    if !(eig.eigenvalues.iter().chain(eig.eigenvectors.iter())).all(|v| v.is_finite()) {
+        return None;
+    }
     let (i_max, i_min) = if eig.eigenvalues[0] >= eig.eigenvalues[1] {
         (0, 1)
     } else {
@@ -113,11 +117,12 @@ pub fn ellipse(covariance: &[f64; 9]) -> Option<Ellipse> {
         return None;
     }
     let v = eig.eigenvectors.column(i_max);
-    Some(Ellipse {
+    let e = Ellipse {
         major_m: l_max.max(0.0).sqrt(),
         minor_m: l_min.max(0.0).sqrt(),
         angle_rad: v[1].atan2(v[0]),
-    })
+    };
+    (e.major_m.is_finite() && e.minor_m.is_finite() && e.angle_rad.is_finite()).then_some(e)
 }
 
 /// The standard deviation of diagonal element `i` of a row-major 3×3 covariance, or NaN when
@@ -249,6 +254,20 @@ mod tests {
         let mut nan = cov;
         nan[0] = f64::NAN;
         assert_eq!(ellipse(&nan), None);
+        let huge = [
+            f64::MAX,
+            f64::MAX,
+            0.0,
+            f64::MAX,
+            f64::MAX,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        ];
+        if let Some(e) = ellipse(&huge) {
+            assert!(e.major_m.is_finite() && e.angle_rad.is_finite(), "{e:?}");
+        }
         let negative = [-1e-6, 0.0, 0.0, 0.0, 1e-6, 0.0, 0.0, 0.0, 0.0];
         assert_eq!(ellipse(&negative), None);
         assert!(sd(&negative, 0).is_nan());

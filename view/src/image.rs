@@ -126,9 +126,16 @@ pub fn annotate(
         .collect();
     let matched = correspond(camera, target, &blobs, None, &config).ok();
 
+    // A whole factor that fits the width and keeps both sides within JPEG's 65535.
     let max_w = options.max_width_px.max(1) as usize;
-    let factor = w.div_ceil(max_w).max(1);
-    let (sw, sh) = ((w / factor).max(1), (h / factor).max(1));
+    let factor = w.div_ceil(max_w).max(h.div_ceil(65_535)).max(1);
+    let (sw, sh) = (w / factor, h / factor);
+    if sw == 0 || sh == 0 {
+        return Err(ImageError::Frame(format!(
+            "{w}x{h} is too thin to show at {} px wide",
+            options.max_width_px
+        )));
+    }
     let small = shrink(&grey, w, sw, sh, factor);
     let mut jpeg = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(
@@ -138,11 +145,13 @@ pub fn annotate(
     .encode(&small, sw as u32, sh as u32, image::ColorType::L8)
     .map_err(|e| ImageError::Jpeg(e.to_string()))?;
 
-    // Sensor pixel → small image pixel (pixel centres at integers in both).
+    // Sensor pixel (pixel centres at integers, as the detector reports them) → Foxglove's
+    // annotation coordinates (the origin at the top-left corner of the top-left pixel, so a
+    // pixel's centre at +0.5) in the small image.
     let f = factor as f64;
     let to_small = |p: &Vector2<f64>| Point2 {
-        x: (p[0] - offset[0] + 0.5) / f - 0.5,
-        y: (p[1] - offset[1] + 0.5) / f - 0.5,
+        x: (p[0] - offset[0] + 0.5) / f,
+        y: (p[1] - offset[1] + 0.5) / f,
     };
     let mut ann = ImageAnnotations::default();
     let mut ids = vec![None; blobs.len()];
@@ -281,6 +290,26 @@ mod tests {
     }
 
     #[test]
+    fn a_thin_or_tall_frame_is_refused_or_shrunk_never_a_panic() {
+        let opts = ImageOptions::default();
+        for (w, h) in [(1000u32, 1u32), (2560, 3), (1, 1), (4, 70_000)] {
+            let hd = FrameHeader {
+                width: w,
+                height: h,
+                pixel_format: PIXEL_FORMAT_MONO8,
+                ..Default::default()
+            };
+            let px = vec![0u8; (w * h) as usize];
+            match annotate(&hd, &px, &Camera::default(), &Target::default(), &opts) {
+                Ok(a) => {
+                    assert!(a.width <= 640 && a.height <= 65_535 && a.width > 0 && a.height > 0)
+                }
+                Err(e) => assert!(e.to_string().contains("too thin"), "{w}x{h}: {e}"),
+            }
+        }
+    }
+
+    #[test]
     fn a_large_frame_is_shrunk_by_a_whole_factor_and_stays_a_jpeg() {
         let h = FrameHeader {
             width: 1280,
@@ -310,9 +339,10 @@ mod tests {
         assert_eq!(a.blobs, 1);
         let c = &a.annotations.circles[0];
         let p = c.position.as_ref().unwrap();
-        // Sensor 740 → window 100 → small (100 + 0.5) / 2 − 0.5 = 49.75 (pixel centres at integers).
+        // Sensor 740 → window 100 → small (100 + 0.5) / 2 = 50.25 (Foxglove's origin at the
+        // top-left pixel's corner).
         assert!(
-            (p.x - 49.75).abs() < 0.01 && (p.y - 99.75).abs() < 0.01,
+            (p.x - 50.25).abs() < 0.01 && (p.y - 100.25).abs() < 0.01,
             "{p:?}"
         );
         let back = image::load_from_memory(&a.jpeg).unwrap();

@@ -2,9 +2,11 @@
 //!
 //! One [`LiveView`] holds the server and one subscriber per drawn topic. [`LiveView::poll`]
 //! takes whatever the subscribers hold and converts it; the caller loops (the clock passed in).
-//! The subscribers keep the topics' quality of service: a view that falls behind loses its
-//! oldest messages (counted in `/rates`), it never holds a publisher up; the server keeps a
-//! bounded queue per client and drops a slow client's oldest messages.
+//! The subscribers keep the topics' quality of service: on the live system's topics (which
+//! overflow) a view that falls behind loses its oldest messages (counted in `/rates`) and never
+//! holds a publisher up; a lossless publisher (`agvloc replay`) waits for it as for any
+//! subscriber. The server keeps a bounded queue per client and drops a slow client's oldest
+//! messages.
 
 use crate::scene::{Scene, SceneConfig, SceneStats};
 use crate::ViewError;
@@ -48,6 +50,9 @@ pub const TOPICS: &[&str] = &[
     "vision/blobs",
 ];
 
+/// Messages of one topic converted per [`LiveView::poll`].
+pub const MAX_PER_POLL: usize = 2000;
+
 /// The live view.
 pub struct LiveView {
     server: WebSocketServerHandle,
@@ -73,8 +78,16 @@ impl LiveView {
         for t in TOPICS {
             subscribers.push(dynamic::subscriber(bus, t)?);
         }
+        // The frames topic admits a few subscribers (vision, black box, recorder…): without a
+        // place the view goes on without images, and says so.
         let frames = if config.image_hz > 0.0 {
-            Some(bus.frame_subscriber()?)
+            match bus.frame_subscriber() {
+                Ok(f) => Some(f),
+                Err(e) => {
+                    tracing::warn!("no camera images: {e}");
+                    None
+                }
+            }
         } else {
             None
         };
@@ -108,22 +121,35 @@ impl LiveView {
         self.server.client_count()
     }
 
-    /// Converts everything the subscribers hold; `now_ns` (host monotonic) paces the 1 Hz
-    /// scene. Returns the messages taken.
+    /// Whether the view gets camera frames.
+    pub fn has_images(&self) -> bool {
+        self.frames.is_some()
+    }
+
+    /// Converts what the subscribers hold (at most [`MAX_PER_POLL`] messages of each topic,
+    /// so that no topic starves the others); `now_ns` (host monotonic) paces the 1 Hz scene.
+    /// Returns the messages taken.
     pub fn poll(&mut self, now_ns: u64) -> Result<usize, ViewError> {
         let mut n = 0;
         for s in &mut self.subscribers {
-            while let Some(m) = s.receive()? {
+            for _ in 0..MAX_PER_POLL {
+                let Some(m) = s.receive()? else { break };
                 self.scene.wire(m.topic, &m.bytes, m.header.t_publish_ns);
                 n += 1;
             }
         }
         if let Some(frames) = &self.frames {
-            // Only the newest frame can be shown; the others are counted.
+            // The newest frame is the one shown; the older ones are counted and let go.
+            let mut newest = None;
             while let Some(f) = frames.receive()? {
+                if let Some(old) = newest.replace(f) {
+                    self.scene.count_frame(old.header());
+                }
+                n += 1;
+            }
+            if let Some(f) = newest {
                 let h = *f.header();
                 self.scene.frame(&h, f.bytes(), h.msg.t_publish_ns);
-                n += 1;
             }
         }
         self.scene.tick(now_ns);
@@ -135,9 +161,19 @@ impl LiveView {
         self.scene.stats()
     }
 
-    /// Stops the server and waits for it.
-    pub fn stop(self) {
-        self.server.stop().wait_blocking();
+    /// Stops the server and waits for it, at most `timeout` (a client that never reads can
+    /// hold its connection's close; what is left ends with the process). Whether it stopped
+    /// in time.
+    pub fn stop(self, timeout: std::time::Duration) -> bool {
+        let shutdown = self.server.stop();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let waiter = std::thread::Builder::new()
+            .name("view-stop".into())
+            .spawn(move || {
+                shutdown.wait_blocking();
+                let _ = tx.send(());
+            });
+        waiter.is_ok() && rx.recv_timeout(timeout).is_ok()
     }
 }
 

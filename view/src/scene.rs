@@ -81,7 +81,8 @@ pub struct SceneConfig {
     pub rotation_centre_body_m: [f64; 2],
     /// The AGV's outline, m (length, width), centred on the control centre.
     pub agv_size_m: [f64; 2],
-    /// The most fused poses sent per second (each is still used for the trajectory and stats).
+    /// The most fused poses sent per second, with their transforms, ellipses and stats (each is
+    /// still used for the trajectory).
     pub pose_hz: f64,
     /// Camera images sent per second (0: none).
     pub image_hz: f64,
@@ -378,20 +379,7 @@ impl Scene {
                 "agvloc.view.PlatformStats",
                 platform_props,
             )?,
-            rates: json_channel(
-                ctx,
-                topics::RATES,
-                "agvloc.view.Rates",
-                json!({
-                    "rate_hz": {"type": "object", "additionalProperties": {"type": "number"},
-                                "description": "messages per second of each bus topic over the last second"},
-                    "lost": {"type": "object", "additionalProperties": {"type": "integer"},
-                             "description": "messages the view missed (sequence gaps) since it started"},
-                    "images": {"type": "integer"},
-                    "image_bytes": {"type": "integer"},
-                    "bad_frames": {"type": "integer"}
-                }),
-            )?,
+            rates: json_channel(ctx, topics::RATES, "agvloc.view.Rates", rates_schema())?,
             health: json_channel(
                 ctx,
                 topics::HEALTH,
@@ -427,6 +415,27 @@ impl Scene {
         })
     }
 
+    /// The JSON channels' topics and JSON Schemas (what a plot's message path may name).
+    pub fn json_schemas(&self) -> Vec<(String, Value)> {
+        let c = &self.ch;
+        [
+            &c.fusion_stats,
+            &c.vision_stats,
+            &c.platform_stats,
+            &c.rates,
+            &c.health,
+        ]
+        .iter()
+        .map(|ch| {
+            let schema = ch
+                .schema()
+                .and_then(|s| serde_json::from_slice(&s.data).ok())
+                .unwrap_or(Value::Null);
+            (ch.topic().to_owned(), schema)
+        })
+        .collect()
+    }
+
     /// What was sent and lost so far.
     pub fn stats(&self) -> SceneStats {
         let mut s = self.stats.clone();
@@ -453,7 +462,7 @@ impl Scene {
         // there. Elsewhere a step back is a publisher that started again, not a loss.
         if topic != HealthTopic::NAME {
             if let Some(last) = c.last_seq {
-                if seq > last + 1 {
+                if seq > last.saturating_add(1) {
                     c.lost += seq - last - 1;
                 }
             }
@@ -572,7 +581,7 @@ impl Scene {
             let keep = self
                 .trail
                 .back()
-                .is_none_or(|(t, _)| h.t_event_ns >= t + SEC / 10);
+                .is_none_or(|(t, _)| h.t_event_ns >= t.saturating_add(SEC / 10));
             if keep {
                 self.trail.push_back((h.t_event_ns, xyz));
             }
@@ -580,7 +589,7 @@ impl Scene {
             while self
                 .trail
                 .front()
-                .is_some_and(|(t, _)| t + horizon < h.t_event_ns)
+                .is_some_and(|(t, _)| t.saturating_add(horizon) < h.t_event_ns)
             {
                 self.trail.pop_front();
             }
@@ -642,8 +651,10 @@ impl Scene {
         if self.truth.is_empty() {
             self.flush_stats(u64::MAX, log_ns);
         } else {
+            // The truth covers the pose's time, or has stopped: 2 s is longer than any gap
+            // between a pose and its truth in a simulation's recording.
             let upto = self.truth.back().map_or(0, |t| t.0);
-            self.flush_stats(upto, log_ns);
+            self.flush_stats(upto.max(h.t_event_ns.saturating_sub(2 * SEC)), log_ns);
         }
     }
 
@@ -835,6 +846,11 @@ impl Scene {
         self.log(log_ns, level, &node, msg);
     }
 
+    /// A `camera/frame` that is counted, not shown (an older one of several waiting).
+    pub fn count_frame(&mut self, h: &FrameHeader) {
+        self.count(CameraFrameTopic::NAME, h.msg.seq);
+    }
+
     /// A `camera/frame`: at most `image_hz` of them become a small annotated JPEG.
     pub fn frame(&mut self, h: &FrameHeader, pixels: &[u8], log_ns: u64) {
         self.count(CameraFrameTopic::NAME, h.msg.seq);
@@ -908,7 +924,8 @@ impl Scene {
             Err(e) => {
                 self.stats.bad_frames += 1;
                 // Once per bad stretch, not once per frame.
-                if self.stats.bad_frames == 1 || log_ns >= self.last_log_ns + 10 * SEC {
+                if self.stats.bad_frames == 1 || log_ns >= self.last_log_ns.saturating_add(10 * SEC)
+                {
                     self.last_log_ns = log_ns;
                     self.log(
                         log_ns,
@@ -923,7 +940,9 @@ impl Scene {
 
     /// The ground truth of a simulation at `t_ns` (its event time): `x, y, yaw` (m, rad).
     pub fn truth(&mut self, t_ns: u64, pose: [f64; 3], log_ns: u64) {
-        if !pose.iter().all(|v| v.is_finite()) {
+        // Not finite, or not after the last sample (the truth is a time series): not used.
+        if !pose.iter().all(|v| v.is_finite()) || self.truth.back().is_some_and(|(t, _)| *t >= t_ns)
+        {
             *self
                 .stats
                 .undecodable
@@ -947,13 +966,17 @@ impl Scene {
             log_ns.saturating_add(self.offset_ns),
         );
         self.truth.push_back((t_ns, pose));
-        while self.truth.front().is_some_and(|(t, _)| t + 10 * SEC < t_ns) {
+        while self
+            .truth
+            .front()
+            .is_some_and(|(t, _)| t.saturating_add(10 * SEC) < t_ns)
+        {
             self.truth.pop_front();
         }
         if self
             .truth_trail
             .back()
-            .is_none_or(|(t, _)| t_ns >= t + SEC / 10)
+            .is_none_or(|(t, _)| t_ns >= t.saturating_add(SEC / 10))
         {
             self.truth_trail.push_back((t_ns, pose));
         }
@@ -962,7 +985,7 @@ impl Scene {
         while self
             .truth_trail
             .front()
-            .is_some_and(|(t, _)| t + horizon < t_ns)
+            .is_some_and(|(t, _)| t.saturating_add(horizon) < t_ns)
         {
             self.truth_trail.pop_front();
         }
@@ -976,7 +999,12 @@ impl Scene {
             return Some(*p1);
         }
         let (t0, p0) = self.truth.get(i.checked_sub(1)?)?;
-        let a = (t_ns - t0) as f64 / (t1 - t0) as f64;
+        let span = t1.saturating_sub(*t0);
+        let a = if span == 0 {
+            0.0
+        } else {
+            t_ns.saturating_sub(*t0) as f64 / span as f64
+        };
         let dyaw = agvloc_fusion::sr_cdkf::wrap(p1[2] - p0[2]);
         Some([
             p0[0] + a * (p1[0] - p0[0]),
@@ -991,7 +1019,7 @@ impl Scene {
     pub fn tick(&mut self, now_ns: u64) {
         if self
             .last_tick_ns
-            .is_some_and(|t| now_ns < t + SEC && now_ns >= t)
+            .is_some_and(|t| now_ns < t.saturating_add(SEC) && now_ns >= t)
         {
             return;
         }
@@ -1027,20 +1055,17 @@ impl Scene {
                 .get_or_insert_with(|| ctx.channel_builder(topics::TRUTH_TRAJECTORY).build())
                 .log_with_time(&msg, log_at);
         }
-        let mut rate = Map::new();
-        let mut lost = Map::new();
+        let mut v = Map::new();
         for (t, c) in &mut self.counts {
-            rate.insert((*t).into(), num(c.in_window as f64 / dt_s));
-            lost.insert((*t).into(), json!(c.lost));
+            let key = rate_key(t);
+            v.insert(format!("{key}_hz"), num(c.in_window as f64 / dt_s));
+            v.insert(format!("{key}_lost"), json!(c.lost));
             c.in_window = 0;
         }
-        let v = json!({
-            "rate_hz": rate,
-            "lost": lost,
-            "images": self.stats.images,
-            "image_bytes": self.stats.image_bytes,
-            "bad_frames": self.stats.bad_frames,
-        });
+        v.insert("images".into(), json!(self.stats.images));
+        v.insert("image_bytes".into(), json!(self.stats.image_bytes));
+        v.insert("bad_frames".into(), json!(self.stats.bad_frames));
+        let v = Value::Object(v);
         self.ch.rates.log_with_meta(
             v.to_string().as_bytes(),
             foxglove::PartialMetadata::with_log_time(log_at),
@@ -1224,6 +1249,37 @@ impl Scene {
     }
 }
 
+/// A bus topic as a field name: `fusion/pose` → `fusion_pose` (Foxglove's message paths do
+/// not take a `/` in a field).
+fn rate_key(topic: &str) -> String {
+    topic.replace('/', "_")
+}
+
+/// `/rates`: per bus topic `<topic>_hz` (messages per second over the last second) and
+/// `<topic>_lost` (sequence gaps since the view started), and the images sent.
+fn rates_schema() -> Value {
+    let mut m = Map::new();
+    let topics = agvloc_bus::topic::FIXED_TOPICS
+        .iter()
+        .copied()
+        .chain([CameraFrameTopic::NAME]);
+    for t in topics {
+        let key = rate_key(t);
+        m.insert(
+            format!("{key}_hz"),
+            json!({"type": ["number", "null"], "description": format!("{t}: messages per second over the last second")}),
+        );
+        m.insert(
+            format!("{key}_lost"),
+            json!({"type": "integer", "description": format!("{t}: messages the view missed (sequence gaps) since it started")}),
+        );
+    }
+    for k in ["images", "image_bytes", "bad_frames"] {
+        m.insert(k.into(), json!({"type": "integer"}));
+    }
+    Value::Object(m)
+}
+
 fn status_name(status: u32) -> &'static str {
     match status {
         HEALTH_OK => "ok",
@@ -1240,5 +1296,96 @@ fn transform(ts: Timestamp, parent: &str, child: &str, f: &Frame) -> FrameTransf
         child_frame_id: child.into(),
         translation: vec3(&f.translation),
         rotation: quat(&f.rotation),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// docs/foxglove/agvloc-layout.json names only channels the view sends, and only fields
+    /// their schemas declare.
+    #[test]
+    fn the_layout_names_only_channels_and_fields_the_view_sends() {
+        let layout: Value =
+            serde_json::from_str(include_str!("../../docs/foxglove/agvloc-layout.json")).unwrap();
+        let ctx = Context::new();
+        let scene = Scene::new(&ctx, SceneConfig::default(), 0).unwrap();
+        let json: BTreeMap<String, Value> = scene.json_schemas().into_iter().collect();
+        let all = [
+            topics::FUSION_POSE,
+            topics::VISION_POSE,
+            topics::TRUTH_POSE,
+            topics::TRAJECTORY,
+            topics::TRUTH_TRAJECTORY,
+            topics::TF,
+            topics::SCENE,
+            topics::COVARIANCE,
+            topics::IMAGE,
+            topics::ANNOTATIONS,
+            topics::CALIBRATION,
+            topics::LOG,
+            topics::FUSION_STATS,
+            topics::VISION_STATS,
+            topics::PLATFORM_STATS,
+            topics::RATES,
+            topics::HEALTH,
+        ];
+        // Every string that starts with a '/' is a topic, perhaps with a field path.
+        fn strings(v: &Value, out: &mut Vec<String>) {
+            match v {
+                Value::String(s) if s.starts_with('/') => out.push(s.clone()),
+                Value::Array(a) => a.iter().for_each(|x| strings(x, out)),
+                Value::Object(m) => m.iter().for_each(|(k, x)| {
+                    if k.starts_with('/') {
+                        out.push(k.clone());
+                    }
+                    strings(x, out)
+                }),
+                _ => {}
+            }
+        }
+        let mut refs = Vec::new();
+        strings(&layout["configById"], &mut refs);
+        assert!(refs.len() > 20, "{refs:?}");
+        for r in &refs {
+            let (topic, field) = match r.split_once('.') {
+                Some((t, f)) => (t, Some(f)),
+                None => (r.as_str(), None),
+            };
+            assert!(all.contains(&topic), "{r}: no such channel");
+            if let Some(f) = field {
+                let schema = json
+                    .get(topic)
+                    .unwrap_or_else(|| panic!("{r}: not a JSON channel"));
+                let first = f.split(['.', '[']).next().unwrap();
+                assert!(
+                    schema["properties"].get(first).is_some(),
+                    "{r}: no field {first}"
+                );
+            }
+        }
+        // Every panel the tree places is configured, and every configured panel is placed.
+        fn leaves(v: &Value, out: &mut Vec<String>) {
+            match v {
+                Value::String(s) => out.push(s.clone()),
+                Value::Object(m) => {
+                    leaves(&m["first"], out);
+                    leaves(&m["second"], out);
+                }
+                _ => {}
+            }
+        }
+        let mut placed = Vec::new();
+        leaves(&layout["layout"], &mut placed);
+        let mut configured: Vec<String> = layout["configById"]
+            .as_object()
+            .unwrap()
+            .keys()
+            .cloned()
+            .collect();
+        placed.sort();
+        configured.sort();
+        assert_eq!(placed, configured);
     }
 }
