@@ -137,8 +137,9 @@ class Tally:
 
     def message(self, key, log_time, data):
         topic, decode = self.decoders[key]
-        entry = self.out["messages"].setdefault(topic, {"count": 0, "items": []})
+        entry = self.out["messages"].setdefault(topic, {"count": 0, "bytes": 0, "items": []})
         entry["count"] += 1
+        entry["bytes"] += len(data)
         try:
             value = decode(bytes(data))
         except Exception as e:  # noqa: BLE001 - any failure to decode is what is counted
@@ -170,6 +171,10 @@ async def listen(url, seconds, topics, tally, stall):
             try:
                 msg = await asyncio.wait_for(ws.recv(), timeout=max(0.05, end - time.monotonic()))
             except asyncio.TimeoutError:
+                break
+            except websockets.ConnectionClosed:
+                # The server went away (it was stopped): what came until then is the result.
+                tally.out["closed_by_server"] = True
                 break
             if isinstance(msg, str):
                 j = json.loads(msg)
