@@ -36,6 +36,19 @@ fn reader(args: &[&str]) -> Value {
     serde_json::from_slice(&out.stdout).expect("the reader prints JSON")
 }
 
+/// `agvloc export --foxglove INPUT OUTPUT --json EXTRA…`.
+fn export(input: &Path, output: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "export",
+        "--foxglove",
+        input.to_str().unwrap(),
+        output.to_str().unwrap(),
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
 fn items<'a>(j: &'a Value, topic: &str) -> &'a Vec<Value> {
     j["messages"][topic]["items"]
         .as_array()
@@ -87,13 +100,7 @@ fn an_exported_simulation_decodes_completely_and_carries_the_recordings_poses_an
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let out = run(&[
-        "export",
-        "--foxglove",
-        rec.to_str().unwrap(),
-        fox.to_str().unwrap(),
-        "--json",
-    ]);
+    let out = export(&rec, &fox, &[]);
     assert!(
         out.status.success(),
         "{}",
@@ -294,13 +301,7 @@ fn an_exported_frame_shows_its_blobs_with_the_led_ids_the_renderer_drew() {
     r.finish().unwrap();
 
     let fox = dir.join("fox.mcap");
-    let out = run(&[
-        "export",
-        "--foxglove",
-        rec.to_str().unwrap(),
-        fox.to_str().unwrap(),
-        "--json",
-    ]);
+    let out = export(&rec, &fox, &[]);
     assert!(
         out.status.success(),
         "{}",
@@ -392,13 +393,7 @@ fn an_export_refuses_what_it_cannot_read_and_never_leaves_a_file_behind() {
     let bad = dir.join("not.mcap");
     std::fs::write(&bad, b"this is not an MCAP file").unwrap();
     let out_path = dir.join("out.mcap");
-    let out = run(&[
-        "export",
-        "--foxglove",
-        bad.to_str().unwrap(),
-        out_path.to_str().unwrap(),
-        "--json",
-    ]);
+    let out = export(&bad, &out_path, &[]);
     assert!(!out.status.success());
     let e: Value = serde_json::from_slice(&out.stdout).expect("a JSON error");
     assert!(
@@ -419,13 +414,7 @@ fn an_export_refuses_what_it_cannot_read_and_never_leaves_a_file_behind() {
     ]);
     assert!(o.status.success());
     let before = std::fs::read(&rec).unwrap();
-    let out = run(&[
-        "export",
-        "--foxglove",
-        rec.to_str().unwrap(),
-        rec.to_str().unwrap(),
-        "--json",
-    ]);
+    let out = export(&rec, &rec, &[]);
     assert!(!out.status.success());
     assert_eq!(
         std::fs::read(&rec).unwrap(),
@@ -436,13 +425,7 @@ fn an_export_refuses_what_it_cannot_read_and_never_leaves_a_file_behind() {
     // leaves `run.mcap.partial`): refused, not deleted.
     let partial = dir.join("run.mcap.partial");
     std::fs::copy(&rec, &partial).unwrap();
-    let out = run(&[
-        "export",
-        "--foxglove",
-        partial.to_str().unwrap(),
-        rec.to_str().unwrap(),
-        "--json",
-    ]);
+    let out = export(&partial, &rec, &[]);
     assert!(!out.status.success());
     assert_eq!(
         std::fs::read(&partial).unwrap(),
@@ -456,15 +439,7 @@ fn an_export_refuses_what_it_cannot_read_and_never_leaves_a_file_behind() {
         ("--jpeg-quality", "0"),
         ("--image-width-px", "1"),
     ] {
-        let out = run(&[
-            "export",
-            "--foxglove",
-            rec.to_str().unwrap(),
-            out_path.to_str().unwrap(),
-            flag,
-            value,
-            "--json",
-        ]);
+        let out = export(&rec, &out_path, &[flag, value]);
         assert!(!out.status.success(), "{flag} {value} accepted");
         assert!(
             String::from_utf8_lossy(&out.stdout).contains("error"),

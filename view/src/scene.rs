@@ -173,6 +173,23 @@ fn pose_of(f: &Frame) -> Option<Pose> {
     })
 }
 
+/// A pose in the `world` frame at `ts`.
+fn in_world(ts: Timestamp, f: &Frame) -> PoseInFrame {
+    PoseInFrame {
+        timestamp: Some(ts),
+        frame_id: "world".into(),
+        pose: pose_of(f),
+    }
+}
+
+/// One message of a JSON channel, logged at `log_at`.
+fn log_json(ch: &RawChannel, v: &Value, log_at: u64) {
+    ch.log_with_meta(
+        v.to_string().as_bytes(),
+        foxglove::PartialMetadata::with_log_time(log_at),
+    );
+}
+
 fn rgba(r: f64, g: f64, b: f64, a: f64) -> Option<Color> {
     Some(Color { r, g, b, a })
 }
@@ -295,6 +312,9 @@ pub struct Scene {
 }
 
 const SEC: u64 = 1_000_000_000;
+/// One pose of a trajectory per this much time: 0.5 s (the AGV drives at walking pace; the
+/// whole trajectory is sent once a second, so its spacing bounds its bandwidth).
+const TRAIL_STEP_NS: u64 = SEC / 2;
 
 impl Scene {
     /// A scene logging into `ctx`; `offset_ns` is added to every time (module docs).
@@ -581,7 +601,7 @@ impl Scene {
             let keep = self
                 .trail
                 .back()
-                .is_none_or(|(t, _)| h.t_event_ns >= t.saturating_add(SEC / 10));
+                .is_none_or(|(t, _)| h.t_event_ns >= t.saturating_add(TRAIL_STEP_NS));
             if keep {
                 self.trail.push_back((h.t_event_ns, xyz));
             }
@@ -606,14 +626,9 @@ impl Scene {
         let log_at = self.at(log_ns);
         if valid {
             let world_agv = Frame::planar(p.x_m, p.y_m, 0.0, p.yaw_rad);
-            self.ch.fusion_pose.log_with_time(
-                &PoseInFrame {
-                    timestamp: Some(ts),
-                    frame_id: "world".into(),
-                    pose: pose_of(&world_agv),
-                },
-                log_at,
-            );
+            self.ch
+                .fusion_pose
+                .log_with_time(&in_world(ts, &world_agv), log_at);
             self.ch.tf.log_with_time(
                 &FrameTransforms {
                     transforms: vec![transform(ts, "world", "agv", &world_agv)],
@@ -679,10 +694,7 @@ impl Scene {
                 m.insert("error_mm".into(), num(ex.hypot(ey)));
                 m.insert("error_yaw_deg".into(), num(eyaw));
             }
-            self.ch.fusion_stats.log_with_meta(
-                v.to_string().as_bytes(),
-                foxglove::PartialMetadata::with_log_time(log_at),
-            );
+            log_json(&self.ch.fusion_stats, &v, log_at);
         }
     }
 
@@ -744,14 +756,7 @@ impl Scene {
         let log_at = self.at(log_ns);
         if finite {
             let f = Frame::planar(p.x_m, p.y_m, 0.0, p.yaw_rad);
-            self.ch.vision_pose.log_with_time(
-                &PoseInFrame {
-                    timestamp: Some(ts),
-                    frame_id: "world".into(),
-                    pose: pose_of(&f),
-                },
-                log_at,
-            );
+            self.ch.vision_pose.log_with_time(&in_world(ts, &f), log_at);
             self.ellipse(
                 ts,
                 log_at,
@@ -774,10 +779,7 @@ impl Scene {
             "range_m": num((p.x_m - c[0]).hypot(p.y_m - c[1])),
             "latency_ms": num(h.t_publish_ns as f64 / 1e6 - h.t_event_ns as f64 / 1e6),
         });
-        self.ch.vision_stats.log_with_meta(
-            v.to_string().as_bytes(),
-            foxglove::PartialMetadata::with_log_time(log_at),
-        );
+        log_json(&self.ch.vision_stats, &v, log_at);
     }
 
     /// A `platform/state`: the AGV → platform → camera transforms at its time.
@@ -812,10 +814,7 @@ impl Scene {
             "moving": p.moving,
             "faults": p.faults,
         });
-        self.ch.platform_stats.log_with_meta(
-            v.to_string().as_bytes(),
-            foxglove::PartialMetadata::with_log_time(log_at),
-        );
+        log_json(&self.ch.platform_stats, &v, log_at);
     }
 
     /// A `health` report: a `Log` line when a node appears or its status or error changes.
@@ -957,14 +956,7 @@ impl Scene {
             .get_or_insert_with(|| ctx.channel_builder(topics::TRUTH_POSE).build());
         let f = Frame::planar(pose[0], pose[1], 0.0, pose[2]);
         let ts = stamp(t_ns.saturating_add(self.offset_ns));
-        ch.log_with_time(
-            &PoseInFrame {
-                timestamp: Some(ts),
-                frame_id: "world".into(),
-                pose: pose_of(&f),
-            },
-            log_ns.saturating_add(self.offset_ns),
-        );
+        ch.log_with_time(&in_world(ts, &f), log_ns.saturating_add(self.offset_ns));
         self.truth.push_back((t_ns, pose));
         while self
             .truth
@@ -976,7 +968,7 @@ impl Scene {
         if self
             .truth_trail
             .back()
-            .is_none_or(|(t, _)| t_ns >= t.saturating_add(SEC / 10))
+            .is_none_or(|(t, _)| t_ns >= t.saturating_add(TRAIL_STEP_NS))
         {
             self.truth_trail.push_back((t_ns, pose));
         }
@@ -1066,10 +1058,7 @@ impl Scene {
         v.insert("image_bytes".into(), json!(self.stats.image_bytes));
         v.insert("bad_frames".into(), json!(self.stats.bad_frames));
         let v = Value::Object(v);
-        self.ch.rates.log_with_meta(
-            v.to_string().as_bytes(),
-            foxglove::PartialMetadata::with_log_time(log_at),
-        );
+        log_json(&self.ch.rates, &v, log_at);
         if !self.last_health.is_empty() {
             let mut nodes = Map::new();
             for (name, (at, h)) in &self.last_health {
@@ -1087,10 +1076,7 @@ impl Scene {
                 );
             }
             let v = json!({ "nodes": nodes });
-            self.ch.health.log_with_meta(
-                v.to_string().as_bytes(),
-                foxglove::PartialMetadata::with_log_time(log_at),
-            );
+            log_json(&self.ch.health, &v, log_at);
         }
     }
 
@@ -1302,6 +1288,58 @@ fn transform(ts: Timestamp, parent: &str, child: &str, f: &Frame) -> FrameTransf
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(400))]
+
+        /// Whatever bytes a recording holds under any topic, the view converts them or counts
+        /// them as undecodable: no panic, and what it sends stays finite.
+        #[test]
+        fn any_bytes_under_any_topic_are_shown_or_counted_never_a_panic(
+            topic in prop::sample::select(vec![
+                "fusion/pose", "sim/agvloc", "vision/pose", "platform/state", "health",
+                "camera/frame", "sim/truth", "imu/sample", "raw/imu", "nonsense",
+            ]),
+            bytes in prop::collection::vec(any::<u8>(), 0..400),
+            log_ns in any::<u64>(),
+        ) {
+            let ctx = Context::new();
+            let mut scene = Scene::new(&ctx, SceneConfig::default(), 0).unwrap();
+            scene.wire(topic, &bytes, log_ns);
+            scene.tick(log_ns);
+            scene.wire(topic, &bytes, log_ns.wrapping_add(1));
+            scene.finish(log_ns);
+        }
+
+        /// Poses with any numbers (NaN, ∞, huge covariances) and any times: no panic. (What is
+        /// sent stays finite by construction: JSON numbers pass `num`, poses and transforms are
+        /// sent only when finite, ellipses only when `geometry::ellipse` finds a finite one.)
+        #[test]
+        fn any_pose_numbers_and_times_never_panic_the_view(
+            xs in prop::collection::vec(prop_oneof![any::<f64>(), Just(f64::NAN), Just(f64::INFINITY), -1e3..1e3f64], 15),
+            t in any::<u64>(),
+            seq in any::<u64>(),
+            state in 0u32..6,
+        ) {
+            let ctx = Context::new();
+            let mut scene = Scene::new(&ctx, SceneConfig::default(), 0).unwrap();
+            let h = MsgHeader { seq, t_event_ns: t, t_publish_ns: t.wrapping_sub(1) };
+            let mut cov = [0.0; 9];
+            cov.copy_from_slice(&xs[3..12]);
+            let f = FusionPose { x_m: xs[0], y_m: xs[1], yaw_rad: xs[2], covariance: cov,
+                vx_mps: xs[12], vy_mps: xs[13], omega_radps: xs[14], state, ..Default::default() };
+            scene.fusion(&h, &f, t);
+            let v = VisionPose { x_m: xs[0], y_m: xs[1], yaw_rad: xs[2], covariance: cov, ..Default::default() };
+            scene.vision(&h, &v, t);
+            scene.platform(&h, &PlatformState { angle_deg: xs[4], ..Default::default() }, t);
+            scene.truth(t, [xs[0], xs[1], xs[2]], t);
+            scene.fusion(&h, &f, t.saturating_add(1));
+            scene.tick(t);
+            scene.finish(t);
+            prop_assert!(scene.stats().bad_frames == 0);
+        }
+    }
 
     /// docs/foxglove/agvloc-layout.json names only channels the view sends, and only fields
     /// their schemas declare.
