@@ -614,3 +614,18 @@ fn the_live_view_serves_poses_that_match_the_bus_and_a_stalled_client_holds_noth
     );
     drop(stalled);
 }
+
+#[test]
+fn bench_view_times_a_frame_it_fully_matches() {
+    let out = run(&["bench", "view", "--iterations", "2", "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["frame"]["matched"], 16, "{v}");
+    assert_eq!(v["window"]["matched"], 16, "{v}");
+    assert_eq!(v["window"]["image_px"], serde_json::json!([640, 512]));
+    assert!(v["fusion_pose_us"]["median"].as_f64().unwrap() > 0.0);
+}

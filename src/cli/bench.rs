@@ -31,6 +31,9 @@ pub enum BenchCommand {
     /// Blob detection (full frame and ROI), correspondence, PnP and the whole locate, one
     /// frame, one core (pin it: `taskset -c 1`).
     Vision(super::vision::VisionBenchArgs),
+    /// The live view: one camera frame made a small annotated JPEG (whole frame and sensor
+    /// window) and one fused pose converted and encoded, one core.
+    View(super::view::ViewBenchArgs),
 }
 
 /// Options of `agvloc bench gateway`.
@@ -99,6 +102,7 @@ pub fn run(global: &Global, cmd: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Gateway(a) => bench_gateway(a),
         BenchCommand::Fusion(a) => bench_fusion(a),
         BenchCommand::Vision(a) => super::vision::bench_vision(a),
+        BenchCommand::View(a) => super::view::bench_view(a),
     }
 }
 

@@ -242,3 +242,152 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+/// Options of `agvloc bench view`.
+#[derive(Debug, clap::Args)]
+pub struct ViewBenchArgs {
+    /// A frame to time (default: one rendered from --view).
+    #[arg(long)]
+    image: Option<PathBuf>,
+    #[command(flatten)]
+    setup: super::vision::Setup,
+    #[command(flatten)]
+    view: super::vision::ViewArgs,
+    /// Repetitions of each stage.
+    #[arg(long, default_value_t = 50)]
+    iterations: u32,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `agvloc bench view`: what the view spends on one camera frame (the whole frame and the
+/// 1280 × 1024 window around the target: blob detection, LED match, shrink, JPEG, annotations)
+/// and on one fused pose (its pose, transform, ellipse and stats, encoded into an MCAP sink).
+pub fn bench_view(a: ViewBenchArgs) -> anyhow::Result<()> {
+    use super::vision::{stats, time};
+    use agvloc_bus::payload::{
+        FrameHeader, FusionPose, MsgHeader, PIXEL_FORMAT_MONO8, STATE_TRACKING,
+    };
+    let (camera, target) = a.setup.load()?;
+    let (w, h, pixels) = match &a.image {
+        Some(p) => match super::vision::read_frame(p, &camera)? {
+            super::vision::Frame::Mono8(w, h, d) => (w, h, d),
+            super::vision::Frame::Mono16(..) => bail!("bench view times Mono8 frames"),
+        },
+        #[cfg(feature = "sim")]
+        None => {
+            let pose = a.view.pose(&target)?;
+            let f = agvloc_mocks::render::render(
+                &camera,
+                &target,
+                &pose,
+                &agvloc_mocks::render::RenderConfig::default(),
+            );
+            (f.width, f.height, f.pixels)
+        }
+        #[cfg(not(feature = "sim"))]
+        None => {
+            let _ = &a.view;
+            bail!("this build has no renderer (feature `sim`): give --image FRAME.png")
+        }
+    };
+    let n = a.iterations.max(1);
+    let options = ImageOptions::default();
+    let header = |w: usize, h: usize, ox: usize, oy: usize| FrameHeader {
+        width: w as u32,
+        height: h as u32,
+        pixel_format: PIXEL_FORMAT_MONO8,
+        offset_x_px: ox as u32,
+        offset_y_px: oy as u32,
+        ..FrameHeader::default()
+    };
+    let full = header(w, h, 0, 0);
+    let first = agvloc_view::image::annotate(&full, &pixels, &camera, &target, &options)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let full_us = time(n, || {
+        agvloc_view::image::annotate(&full, &pixels, &camera, &target, &options)
+            .map(|a| a.jpeg.len())
+    });
+    // The camera node's window: 1280 × 1024 centred on the frame (where the servo keeps the
+    // target), or the whole frame if it is smaller.
+    let (ww, wh) = (1280.min(w), 1024.min(h));
+    let (ox, oy) = ((w - ww) / 2, (h - wh) / 2);
+    let window: Vec<u8> = (0..wh)
+        .flat_map(|y| {
+            pixels[(oy + y) * w + ox..(oy + y) * w + ox + ww]
+                .iter()
+                .copied()
+        })
+        .collect();
+    let win = header(ww, wh, ox, oy);
+    let windowed = agvloc_view::image::annotate(&win, &window, &camera, &target, &options)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let window_us = time(n, || {
+        agvloc_view::image::annotate(&win, &window, &camera, &target, &options)
+            .map(|a| a.jpeg.len())
+    });
+    // One pose into a Foxglove context with an MCAP sink in memory (what a client's encoding
+    // costs), every pose sent.
+    let ctx = agvloc_view::foxglove::Context::new();
+    let sink = ctx
+        .mcap_writer()
+        .create(std::io::Cursor::new(Vec::new()))
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut scene = agvloc_view::Scene::new(
+        &ctx,
+        SceneConfig {
+            pose_hz: 1000.0,
+            ..SceneConfig::default()
+        },
+        0,
+    )?;
+    let mut k = 0u64;
+    let pose_us = time(n.saturating_mul(20), || {
+        k += 1;
+        let t = k * 16_666_667;
+        let h = MsgHeader {
+            seq: k,
+            t_event_ns: t,
+            t_publish_ns: t + 2_000_000,
+        };
+        let p = FusionPose {
+            x_m: 7.0 + k as f64 * 1e-3,
+            y_m: 0.5,
+            yaw_rad: 0.1,
+            covariance: [4e-6, 1e-7, 0.0, 1e-7, 2e-6, 0.0, 0.0, 0.0, 1e-8],
+            state: STATE_TRACKING,
+            leds_used: 16,
+            ..FusionPose::default()
+        };
+        scene.fusion(&h, &p, t + 2_000_000);
+    });
+    drop(sink);
+    let v = json!({
+        "frame": {"width": w, "height": h, "blobs": first.blobs, "matched": first.matched},
+        "iterations": n,
+        "full_frame": {"annotate_us": stats(full_us), "image_px": [first.width, first.height], "jpeg_bytes": first.jpeg.len()},
+        "window": {"annotate_us": stats(window_us), "size_px": [ww, wh], "image_px": [windowed.width, windowed.height], "jpeg_bytes": windowed.jpeg.len(), "matched": windowed.matched},
+        "fusion_pose_us": stats(pose_us),
+    });
+    if a.json {
+        return print_json(&v);
+    }
+    let med = |v: &serde_json::Value| v["median"].as_f64().unwrap_or(f64::NAN);
+    outln!(
+        "full {}x{}: {:.1} ms per frame ({} B JPEG, {} of {} blobs matched)",
+        w,
+        h,
+        med(&v["full_frame"]["annotate_us"]) / 1e3,
+        first.jpeg.len(),
+        first.matched,
+        first.blobs
+    );
+    outln!(
+        "window {ww}x{wh}: {:.1} ms per frame ({} B JPEG)",
+        med(&v["window"]["annotate_us"]) / 1e3,
+        windowed.jpeg.len()
+    );
+    outln!("one fused pose: {:.1} µs", med(&v["fusion_pose_us"]));
+    Ok(())
+}

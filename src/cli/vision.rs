@@ -72,7 +72,7 @@ fn numbers(s: &str, what: &str, min: usize, max: usize) -> anyhow::Result<Vec<f6
 
 #[cfg(feature = "sim")]
 impl ViewArgs {
-    fn pose(&self, target: &Target) -> anyhow::Result<Pose> {
+    pub(crate) fn pose(&self, target: &Target) -> anyhow::Result<Pose> {
         if let Some(p) = &self.pose {
             let v = numbers(p, "--pose", 4, 6)?;
             let c = Vector3::new(v[0], v[1], v[2]) * 1e-3;
@@ -466,13 +466,15 @@ pub struct VisionBenchArgs {
     json: bool,
 }
 
-fn stats(mut v: Vec<f64>) -> Value {
+/// Median, min and max of timings.
+pub(crate) fn stats(mut v: Vec<f64>) -> Value {
     v.sort_by(f64::total_cmp);
     let median = if v.is_empty() { 0.0 } else { v[v.len() / 2] };
     json!({"median": median, "min": v.first().copied().unwrap_or(0.0), "max": v.last().copied().unwrap_or(0.0)})
 }
 
-fn time<T>(n: u32, mut f: impl FnMut() -> T) -> Vec<f64> {
+/// `n` timings of `f`, µs.
+pub(crate) fn time<T>(n: u32, mut f: impl FnMut() -> T) -> Vec<f64> {
     (0..n)
         .map(|_| {
             let t = Instant::now();

@@ -18,6 +18,8 @@ pub mod image;
 pub mod live;
 pub mod scene;
 
+/// The Foxglove SDK the view is built on (its `Context` and sinks, for callers that add one).
+pub use foxglove;
 pub use scene::{Scene, SceneConfig, SceneStats};
 
 /// Why the view or an export could not go on.
