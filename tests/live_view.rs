@@ -36,6 +36,17 @@ fn reader(args: &[&str]) -> Value {
     serde_json::from_slice(&out.stdout).expect("the reader prints JSON")
 }
 
+/// The annotation (a decoded circle or text) whose position is nearest (x, y).
+fn nearest(annotations: &[Value], x: f64, y: f64) -> &Value {
+    let d = |a: &Value| {
+        (a["position"]["x"].as_f64().unwrap() - x).hypot(a["position"]["y"].as_f64().unwrap() - y)
+    };
+    annotations
+        .iter()
+        .min_by(|a, b| d(a).total_cmp(&d(b)))
+        .expect("an annotation")
+}
+
 /// `agvloc export --foxglove INPUT OUTPUT --json EXTRA…`.
 fn export(input: &Path, output: &Path, extra: &[&str]) -> std::process::Output {
     let mut args = vec![
@@ -345,16 +356,7 @@ fn an_exported_frame_shows_its_blobs_with_the_led_ids_the_renderer_drew() {
         // top-left pixel (the renderer's pixel centres are at integers).
         let small = |k: &str| (led[k].as_f64().unwrap() + 0.5) / f;
         let (u, v) = (small("u"), small("v"));
-        let c = circles
-            .iter()
-            .min_by(|a, b| {
-                let d = |c: &Value| {
-                    (c["position"]["x"].as_f64().unwrap() - u)
-                        .hypot(c["position"]["y"].as_f64().unwrap() - v)
-                };
-                d(a).total_cmp(&d(b))
-            })
-            .unwrap();
+        let c = nearest(circles, u, v);
         let (cx, cy) = (
             c["position"]["x"].as_f64().unwrap(),
             c["position"]["y"].as_f64().unwrap(),
@@ -368,16 +370,7 @@ fn an_exported_frame_shows_its_blobs_with_the_led_ids_the_renderer_drew() {
             c["outline_color"]["g"].as_f64().unwrap() > 0.5,
             "matched: green"
         );
-        let label = texts
-            .iter()
-            .min_by(|a, b| {
-                let d = |t: &Value| {
-                    (t["position"]["x"].as_f64().unwrap() - cx)
-                        .hypot(t["position"]["y"].as_f64().unwrap() - cy)
-                };
-                d(a).total_cmp(&d(b))
-            })
-            .unwrap();
+        let label = nearest(texts, cx, cy);
         assert_eq!(
             label["text"],
             led["id"].to_string(),

@@ -233,10 +233,15 @@ fn json_channel(
         .map_err(|e| crate::ViewError::foxglove(format!("channel {topic}"), e))
 }
 
-fn numbers(names: &[&str]) -> Value {
+/// A JSON Schema's properties: `numbers` (a number, or `null` when not finite) and `typed`
+/// (name, JSON type).
+fn properties(numbers: &[&str], typed: &[(&str, &str)]) -> Value {
     let mut m = Map::new();
-    for n in names {
+    for n in numbers {
         m.insert((*n).into(), json!({"type": ["number", "null"]}));
+    }
+    for (n, t) in typed {
+        m.insert((*n).into(), json!({ "type": t }));
     }
     Value::Object(m)
 }
@@ -324,52 +329,55 @@ impl Scene {
         offset_ns: u64,
     ) -> Result<Self, crate::ViewError> {
         let sigma = ["sigma_x_mm", "sigma_y_mm", "sigma_yaw_deg"];
-        let mut fusion_props = numbers(&[
-            sigma[0],
-            sigma[1],
-            sigma[2],
-            "x_m",
-            "y_m",
-            "yaw_deg",
-            "vx_mps",
-            "vy_mps",
-            "omega_dps",
-            "age_of_last_fix_ms",
-            "latency_ms",
-            "error_x_mm",
-            "error_y_mm",
-            "error_mm",
-            "error_yaw_deg",
-        ]);
-        if let Value::Object(m) = &mut fusion_props {
-            m.insert("state".into(), json!({"type": "integer"}));
-            m.insert("state_name".into(), json!({"type": "string"}));
-            m.insert("valid".into(), json!({"type": "boolean"}));
-            m.insert("leds_used".into(), json!({"type": "integer"}));
-            m.insert("seq".into(), json!({"type": "integer"}));
-            m.insert("t_event_ns".into(), json!({"type": "integer"}));
-        }
-        let mut vision_props = numbers(&[
-            sigma[0],
-            sigma[1],
-            sigma[2],
-            "x_m",
-            "y_m",
-            "yaw_deg",
-            "reprojection_rms_px",
-            "range_m",
-            "latency_ms",
-        ]);
-        if let Value::Object(m) = &mut vision_props {
-            m.insert("valid".into(), json!({"type": "boolean"}));
-            m.insert("leds_used".into(), json!({"type": "integer"}));
-            m.insert("frame_seq".into(), json!({"type": "integer"}));
-        }
-        let mut platform_props = numbers(&["angle_deg", "target_angle_deg"]);
-        if let Value::Object(m) = &mut platform_props {
-            m.insert("moving".into(), json!({"type": "integer"}));
-            m.insert("faults".into(), json!({"type": "integer"}));
-        }
+        let fusion_props = properties(
+            &[
+                sigma[0],
+                sigma[1],
+                sigma[2],
+                "x_m",
+                "y_m",
+                "yaw_deg",
+                "vx_mps",
+                "vy_mps",
+                "omega_dps",
+                "age_of_last_fix_ms",
+                "latency_ms",
+                "error_x_mm",
+                "error_y_mm",
+                "error_mm",
+                "error_yaw_deg",
+            ],
+            &[
+                ("state", "integer"),
+                ("state_name", "string"),
+                ("valid", "boolean"),
+                ("leds_used", "integer"),
+                ("seq", "integer"),
+                ("t_event_ns", "integer"),
+            ],
+        );
+        let vision_props = properties(
+            &[
+                sigma[0],
+                sigma[1],
+                sigma[2],
+                "x_m",
+                "y_m",
+                "yaw_deg",
+                "reprojection_rms_px",
+                "range_m",
+                "latency_ms",
+            ],
+            &[
+                ("valid", "boolean"),
+                ("leds_used", "integer"),
+                ("frame_seq", "integer"),
+            ],
+        );
+        let platform_props = properties(
+            &["angle_deg", "target_angle_deg"],
+            &[("moving", "integer"), ("faults", "integer")],
+        );
         let ch = Channels {
             fusion_pose: ctx.channel_builder(topics::FUSION_POSE).build(),
             vision_pose: ctx.channel_builder(topics::VISION_POSE).build(),
