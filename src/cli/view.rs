@@ -168,14 +168,15 @@ pub fn view(global: &Global, a: ViewArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// CPU time this process has used, s (every thread's, from /proc/self/task/*/schedstat;
-/// `null` where there is no /proc).
+/// CPU time this process's running threads have used, s (/proc/self/task/*/schedstat; a
+/// thread that ended meanwhile is left out; `null` where there is no /proc).
 fn cpu_s() -> Option<f64> {
-    let mut ns = 0u64;
-    for t in std::fs::read_dir("/proc/self/task").ok()?.flatten() {
-        let s = std::fs::read_to_string(t.path().join("schedstat")).ok()?;
-        ns += s.split_whitespace().next()?.parse::<u64>().ok()?;
-    }
+    let ns: u64 = std::fs::read_dir("/proc/self/task")
+        .ok()?
+        .flatten()
+        .filter_map(|t| std::fs::read_to_string(t.path().join("schedstat")).ok())
+        .filter_map(|s| s.split_whitespace().next()?.parse::<u64>().ok())
+        .sum();
     Some(ns as f64 / 1e9)
 }
 

@@ -94,6 +94,16 @@ pub fn annotate(
             )))
         }
     }
+    // A whole factor that fits the width and keeps both sides within JPEG's 65535.
+    let max_w = options.max_width_px.max(1) as usize;
+    let factor = w.div_ceil(max_w).max(h.div_ceil(65_535)).max(1);
+    let (sw, sh) = (w / factor, h / factor);
+    if sw == 0 || sh == 0 {
+        return Err(ImageError::Frame(format!(
+            "{w}x{h} is too thin to show at {} px wide",
+            options.max_width_px
+        )));
+    }
     let mut config = VisionConfig::default();
     let (grey, blobs) = match header.pixel_format {
         PIXEL_FORMAT_MONO8 => {
@@ -126,16 +136,6 @@ pub fn annotate(
         .collect();
     let matched = correspond(camera, target, &blobs, None, &config).ok();
 
-    // A whole factor that fits the width and keeps both sides within JPEG's 65535.
-    let max_w = options.max_width_px.max(1) as usize;
-    let factor = w.div_ceil(max_w).max(h.div_ceil(65_535)).max(1);
-    let (sw, sh) = (w / factor, h / factor);
-    if sw == 0 || sh == 0 {
-        return Err(ImageError::Frame(format!(
-            "{w}x{h} is too thin to show at {} px wide",
-            options.max_width_px
-        )));
-    }
     let small = shrink(&grey, w, sw, sh, factor);
     let mut jpeg = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(

@@ -48,6 +48,7 @@ pub const TOPICS: &[&str] = &[
     "odometry/twist",
     "plc/wheels",
     "vision/blobs",
+    "gateway/command",
 ];
 
 /// Messages of one topic converted per [`LiveView::poll`].
@@ -140,8 +141,11 @@ impl LiveView {
         }
         if let Some(frames) = &self.frames {
             // The newest frame is the one shown; the older ones are counted and let go.
+            // At most two samples are held at once (the newest and the one received), which is
+            // the bus's `subscriber_max_borrowed_samples`.
             let mut newest = None;
-            while let Some(f) = frames.receive()? {
+            for _ in 0..MAX_PER_POLL {
+                let Some(f) = frames.receive()? else { break };
                 if let Some(old) = newest.replace(f) {
                     self.scene.count_frame(old.header());
                 }

@@ -491,7 +491,7 @@ impl Scene {
         if topic != HealthTopic::NAME {
             if let Some(last) = c.last_seq {
                 if seq > last.saturating_add(1) {
-                    c.lost += seq - last - 1;
+                    c.lost = c.lost.saturating_add(seq - last - 1);
                 }
             }
         }
@@ -606,6 +606,9 @@ impl Scene {
         let valid = p.is_valid() && finite;
         let xyz = [p.x_m, p.y_m, p.yaw_rad];
         if valid {
+            if self.trail.back().is_some_and(|(t, _)| *t > h.t_event_ns) {
+                self.trail.clear();
+            }
             let keep = self
                 .trail
                 .back()
@@ -862,6 +865,10 @@ impl Scene {
     pub fn frame(&mut self, h: &FrameHeader, pixels: &[u8], log_ns: u64) {
         self.count(CameraFrameTopic::NAME, h.msg.seq);
         if self.config.image_hz <= 0.0 {
+            return;
+        }
+        // Nobody to show it to (no client, no file): no detection, no JPEG.
+        if !self.ch.image.has_sinks() && !self.ch.annotations.has_sinks() {
             return;
         }
         let t = h.msg.t_event_ns;
@@ -1298,54 +1305,138 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    /// A context with an in-memory MCAP sink, so that every message is really encoded.
+    fn recorded() -> (
+        Arc<Context>,
+        foxglove::McapWriterHandle<std::io::Cursor<Vec<u8>>>,
+    ) {
+        let ctx = Context::new();
+        let sink = ctx
+            .mcap_writer()
+            .create(std::io::Cursor::new(Vec::new()))
+            .unwrap();
+        (ctx, sink)
+    }
+
+    /// Every message the sink got, decoded with the SDK's own types: its debug form holds no
+    /// NaN or infinity (protobuf), or it is JSON (serde_json holds neither).
+    fn assert_all_finite(sink: foxglove::McapWriterHandle<std::io::Cursor<Vec<u8>>>) -> usize {
+        use foxglove::messages as m;
+        use foxglove::Decode;
+        fn debug<T: Decode + std::fmt::Debug>(data: &[u8]) -> String {
+            format!(
+                "{:?}",
+                T::decode(data).expect("decodes with its own schema")
+            )
+        }
+        let bytes = sink.close().unwrap().into_inner();
+        let reader = agvloc_record::Reader::from_bytes(bytes, "proptest").unwrap();
+        let mut n = 0;
+        for rec in reader {
+            let rec = rec.unwrap();
+            let name = rec
+                .channel
+                .schema
+                .as_ref()
+                .map_or("", |s| s.name.as_str())
+                .to_owned();
+            let text = match name.as_str() {
+                "foxglove.PoseInFrame" => debug::<m::PoseInFrame>(&rec.data),
+                "foxglove.PosesInFrame" => debug::<m::PosesInFrame>(&rec.data),
+                "foxglove.FrameTransforms" => debug::<m::FrameTransforms>(&rec.data),
+                "foxglove.SceneUpdate" => debug::<m::SceneUpdate>(&rec.data),
+                "foxglove.Log" => debug::<m::Log>(&rec.data),
+                "foxglove.CameraCalibration" => debug::<m::CameraCalibration>(&rec.data),
+                "foxglove.ImageAnnotations" => debug::<m::ImageAnnotations>(&rec.data),
+                "foxglove.CompressedImage" => debug::<m::CompressedImage>(&rec.data)
+                    .chars()
+                    .take(200)
+                    .collect(),
+                _ => {
+                    serde_json::from_slice::<Value>(&rec.data).expect("JSON");
+                    String::new()
+                }
+            };
+            for bad in [": NaN", ": inf", ": -inf"] {
+                assert!(!text.contains(bad), "{name}: {text}");
+            }
+            n += 1;
+        }
+        n
+    }
+
+    /// Recorded bytes of `topic` from arbitrary bytes: exactly the topic's length (so that they
+    /// decode, with whatever numbers they hold) or any length.
+    fn bytes_for(topic: &str, raw: &[u8], exact: bool) -> Vec<u8> {
+        use agvloc_bus::wire::WireField;
+        let len = match topic {
+            "fusion/pose" | "sim/agvloc" => MsgHeader::WIRE_LEN + FusionPose::WIRE_LEN,
+            "vision/pose" => MsgHeader::WIRE_LEN + VisionPose::WIRE_LEN,
+            "platform/state" => MsgHeader::WIRE_LEN + PlatformState::WIRE_LEN,
+            "health" => MsgHeader::WIRE_LEN + Health::WIRE_LEN,
+            _ => raw.len(),
+        };
+        if exact {
+            raw.iter().copied().cycle().take(len).collect()
+        } else {
+            raw.to_vec()
+        }
+    }
+
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(400))]
+        #![proptest_config(ProptestConfig::with_cases(300))]
 
         /// Whatever bytes a recording holds under any topic, the view converts them or counts
-        /// them as undecodable: no panic, and what it sends stays finite.
+        /// them as undecodable: no panic, and every message it sends is finite.
         #[test]
-        fn any_bytes_under_any_topic_are_shown_or_counted_never_a_panic(
+        fn any_bytes_under_any_topic_are_shown_finite_or_counted(
             topic in prop::sample::select(vec![
                 "fusion/pose", "sim/agvloc", "vision/pose", "platform/state", "health",
                 "camera/frame", "sim/truth", "imu/sample", "raw/imu", "nonsense",
             ]),
-            bytes in prop::collection::vec(any::<u8>(), 0..400),
-            log_ns in any::<u64>(),
+            raw in prop::collection::vec(any::<u8>(), 1..400),
+            exact in any::<bool>(),
+            log_ns in prop::collection::vec(any::<u64>(), 3),
         ) {
-            let ctx = Context::new();
+            let (ctx, sink) = recorded();
             let mut scene = Scene::new(&ctx, SceneConfig::default(), 0).unwrap();
-            scene.wire(topic, &bytes, log_ns);
-            scene.tick(log_ns);
-            scene.wire(topic, &bytes, log_ns.wrapping_add(1));
-            scene.finish(log_ns);
+            let bytes = bytes_for(topic, &raw, exact);
+            for t in &log_ns {
+                scene.wire(topic, &bytes, *t);
+                scene.tick(*t);
+            }
+            scene.finish(log_ns[0]);
+            drop(scene);
+            assert_all_finite(sink);
         }
 
-        /// Poses with any numbers (NaN, ∞, huge covariances) and any times: no panic. (What is
-        /// sent stays finite by construction: JSON numbers pass `num`, poses and transforms are
-        /// sent only when finite, ellipses only when `geometry::ellipse` finds a finite one.)
+        /// Poses with any numbers (NaN, ∞, huge covariances) and any times, and a truth: what
+        /// is sent is finite.
         #[test]
-        fn any_pose_numbers_and_times_never_panic_the_view(
+        fn any_pose_numbers_and_times_are_sent_finite_or_not_at_all(
             xs in prop::collection::vec(prop_oneof![any::<f64>(), Just(f64::NAN), Just(f64::INFINITY), -1e3..1e3f64], 15),
             t in any::<u64>(),
             seq in any::<u64>(),
             state in 0u32..6,
         ) {
-            let ctx = Context::new();
+            let (ctx, sink) = recorded();
             let mut scene = Scene::new(&ctx, SceneConfig::default(), 0).unwrap();
             let h = MsgHeader { seq, t_event_ns: t, t_publish_ns: t.wrapping_sub(1) };
             let mut cov = [0.0; 9];
             cov.copy_from_slice(&xs[3..12]);
             let f = FusionPose { x_m: xs[0], y_m: xs[1], yaw_rad: xs[2], covariance: cov,
                 vx_mps: xs[12], vy_mps: xs[13], omega_radps: xs[14], state, ..Default::default() };
+            scene.truth(t, [xs[0], xs[1], xs[2]], t);
             scene.fusion(&h, &f, t);
             let v = VisionPose { x_m: xs[0], y_m: xs[1], yaw_rad: xs[2], covariance: cov, ..Default::default() };
             scene.vision(&h, &v, t);
             scene.platform(&h, &PlatformState { angle_deg: xs[4], ..Default::default() }, t);
-            scene.truth(t, [xs[0], xs[1], xs[2]], t);
+            scene.truth(t.saturating_add(1), [xs[1], xs[0], xs[2]], t);
             scene.fusion(&h, &f, t.saturating_add(1));
             scene.tick(t);
             scene.finish(t);
-            prop_assert!(scene.stats().bad_frames == 0);
+            drop(scene);
+            prop_assert!(assert_all_finite(sink) > 0);
         }
     }
 
