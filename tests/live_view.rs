@@ -600,6 +600,8 @@ fn the_live_view_serves_poses_that_match_the_bus_and_a_stalled_client_holds_noth
     assert!(view.wait_success(), "the view ended cleanly");
     let summary = view.next_json();
     assert!(summary["clients_max"].as_u64().unwrap() >= 2, "{summary}");
+    assert!(summary["stopped_cleanly"].is_boolean(), "{summary}");
+    eprintln!("view summary: {summary}");
     // The stalled client was still connected when the view ended: it did not hold it.
     assert!(
         stalled.0.try_wait().unwrap().is_none(),

@@ -165,19 +165,27 @@ impl LiveView {
         self.scene.stats()
     }
 
-    /// Stops the server and waits for it, at most `timeout` (a client that never reads can
-    /// hold its connection's close; what is left ends with the process). Whether it stopped
-    /// in time.
+    /// Stops the server and waits for it, at most `timeout`: a client that never reads can hold
+    /// its connection's close, and what is still running then is aborted (the shutdown handle
+    /// dropped). Whether it stopped in time.
     pub fn stop(self, timeout: std::time::Duration) -> bool {
         let shutdown = self.server.stop();
-        let (tx, rx) = std::sync::mpsc::channel();
         let waiter = std::thread::Builder::new()
             .name("view-stop".into())
             .spawn(move || {
-                shutdown.wait_blocking();
-                let _ = tx.send(());
+                let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+                    .enable_time()
+                    .build()
+                else {
+                    // No runtime to wait on: the handle is dropped, which aborts the tasks.
+                    return false;
+                };
+                rt.block_on(async { tokio::time::timeout(timeout, shutdown.wait()).await.is_ok() })
             });
-        waiter.is_ok() && rx.recv_timeout(timeout).is_ok()
+        match waiter {
+            Ok(w) => w.join().unwrap_or(false),
+            Err(_) => false,
+        }
     }
 }
 
