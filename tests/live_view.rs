@@ -36,6 +36,17 @@ fn reader(args: &[&str]) -> Value {
     serde_json::from_slice(&out.stdout).expect("the reader prints JSON")
 }
 
+/// `agvloc ARGS…`, which must succeed (its stderr says why not).
+fn run_ok(args: &[&str]) -> std::process::Output {
+    let out = run(args);
+    assert!(
+        out.status.success(),
+        "agvloc {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 /// The annotation (a decoded circle or text) whose position is nearest (x, y).
 fn nearest(annotations: &[Value], x: f64, y: f64) -> &Value {
     let d = |a: &Value| {
@@ -94,7 +105,7 @@ fn an_exported_simulation_decodes_completely_and_carries_the_recordings_poses_an
     let dir = scratch_dir("export-sim");
     let rec = dir.join("run.mcap");
     let fox = dir.join("fox.mcap");
-    let out = run(&[
+    run_ok(&[
         "sim",
         "--scenario",
         "paper-kinematic",
@@ -106,11 +117,6 @@ fn an_exported_simulation_decodes_completely_and_carries_the_recordings_poses_an
         rec.to_str().unwrap(),
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let out = export(&rec, &fox, &[]);
     assert!(
         out.status.success(),
@@ -271,7 +277,7 @@ fn an_exported_simulation_decodes_completely_and_carries_the_recordings_poses_an
 fn an_exported_frame_shows_its_blobs_with_the_led_ids_the_renderer_drew() {
     let dir = scratch_dir("export-frame");
     let png = dir.join("frame.png");
-    let out = run(&[
+    let out = run_ok(&[
         "render",
         "--view",
         "6,20,5",
@@ -279,11 +285,6 @@ fn an_exported_frame_shows_its_blobs_with_the_led_ids_the_renderer_drew() {
         png.to_str().unwrap(),
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
     let truth: Value = serde_json::from_slice(&out.stdout).unwrap();
     let img = image::open(&png).unwrap().to_luma8();
     let (w, h) = img.dimensions();
@@ -612,12 +613,7 @@ fn the_live_view_serves_poses_that_match_the_bus_and_a_stalled_client_holds_noth
 
 #[test]
 fn bench_view_times_a_frame_it_fully_matches() {
-    let out = run(&["bench", "view", "--iterations", "2", "--json"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = run_ok(&["bench", "view", "--iterations", "2", "--json"]);
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["frame"]["matched"], 16, "{v}");
     assert_eq!(v["window"]["matched"], 16, "{v}");
