@@ -192,6 +192,21 @@ fn bad_arguments_are_refused_clearly() {
 }
 
 #[test]
+fn a_simulated_hall_never_runs_in_the_production_domain() {
+    for extra in [&[][..], &["--into-production"][..]] {
+        let mut args = vec!["--domain", "agvloc", "mock", "hall", "--json"];
+        args.extend_from_slice(extra);
+        let out = common::run(&args);
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains("never runs in the production bus domain"),
+            "{args:?}: {err}"
+        );
+    }
+}
+
+#[test]
 fn realtime_is_a_live_source_of_the_fused_pose() {
     let d = domain("simlive");
     let mut echo = Agvloc::spawn(

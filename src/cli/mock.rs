@@ -283,6 +283,14 @@ fn hall(global: &super::Global, a: HallArgs) -> anyhow::Result<()> {
     use anyhow::Context as _;
     // The domain the written config gives `agvloc run`: the simulation's, or the one given;
     // never the production one (a simulated hall runs beside it, never in it).
+    if super::domain_given() && global.domain == super::PRODUCTION_DOMAIN {
+        anyhow::bail!(
+            "a simulated hall never runs in the production bus domain `{}` (its config would \
+             point a daemon at the simulated devices there); give another --domain \
+             (--into-production unlocks only the PLC port)",
+            super::PRODUCTION_DOMAIN
+        );
+    }
     let domain = super::simulation_domain(global, false)?;
     if a.duration_s.is_some_and(|d| d > LONGEST_HALL_S) {
         anyhow::bail!(
