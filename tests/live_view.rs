@@ -47,6 +47,18 @@ fn run_ok(args: &[&str]) -> std::process::Output {
     out
 }
 
+/// [`export`] with no extra flags, which must succeed.
+fn export_ok(input: &Path, output: &Path) -> std::process::Output {
+    let out = export(input, output, &[]);
+    assert!(
+        out.status.success(),
+        "export {}: {}",
+        input.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 /// The annotation (a decoded circle or text) whose position is nearest (x, y).
 fn nearest(annotations: &[Value], x: f64, y: f64) -> &Value {
     let d = |a: &Value| {
@@ -117,12 +129,7 @@ fn an_exported_simulation_decodes_completely_and_carries_the_recordings_poses_an
         rec.to_str().unwrap(),
         "--json",
     ]);
-    let out = export(&rec, &fox, &[]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = export_ok(&rec, &fox);
     let summary: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(summary["input_end"], "complete");
     assert!(
@@ -313,12 +320,7 @@ fn an_exported_frame_shows_its_blobs_with_the_led_ids_the_renderer_drew() {
     r.finish().unwrap();
 
     let fox = dir.join("fox.mcap");
-    let out = export(&rec, &fox, &[]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = export_ok(&rec, &fox);
     let summary: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(summary["scene"]["images"], 1);
 

@@ -141,6 +141,20 @@ pub fn live_bus(global: &Global, name: &str) -> anyhow::Result<Bus<ipc::Service>
     Ok(Bus::open(&global.domain, name, clock)?)
 }
 
+/// A progress bar over `size` bytes (of a file being read), hidden when `hidden` (`--json`:
+/// stdout and stderr stay the program's).
+pub fn bytes_bar(size: u64, hidden: bool) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(size);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {bytes}/{total_bytes} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    if hidden {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    bar
+}
+
 /// Prints one JSON object on stdout.
 pub fn print_json(value: &serde_json::Value) -> anyhow::Result<()> {
     outln!("{}", serde_json::to_string(value)?);

@@ -208,14 +208,7 @@ pub fn replay(global: &Global, args: ReplayArgs) -> anyhow::Result<()> {
         );
     }
     let lossy: Vec<String> = lossy.into_iter().map(str::to_owned).collect();
-    let bar = indicatif::ProgressBar::new(size);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {bytes}/{total_bytes} {msg}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    if args.json {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
+    let bar = super::bytes_bar(size, args.json);
     let mut counts: BTreeMap<String, u64> = BTreeMap::new();
     // Topics whose first message has gone (only before it does the replay wait for a
     // subscriber: a consumer that ends early must not hold the rest of the replay).

@@ -205,14 +205,7 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
     let size = std::fs::metadata(&a.input)
         .with_context(|| format!("cannot read {}", a.input.display()))?
         .len();
-    let bar = indicatif::ProgressBar::new(size);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {bytes}/{total_bytes} {msg}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    if a.json {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
+    let bar = super::bytes_bar(size, a.json);
     let summary = agvloc_view::export::export(&a.input, &a.output, scene, |b| bar.set_position(b))
         .with_context(|| format!("cannot export {}", a.input.display()))?;
     bar.finish_and_clear();
