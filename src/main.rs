@@ -121,7 +121,7 @@ fn main() -> ExitCode {
         }
         Err(e) => e.exit(),
     };
-    cli::init_logging(cli.global.verbose);
+    cli::init_logging(cli.global.verbose, matches!(cli.command, Command::Run(_)));
     // Commands that run until stopped finish cleanly on Ctrl-C / SIGTERM (close the recording,
     // print their summary); the others keep the default, so that a signal ends them at once.
     if cli.command.runs_until_stopped() {

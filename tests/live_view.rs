@@ -11,30 +11,11 @@ mod common;
 use agvloc_bus::payload::{FrameHeader, MsgHeader, PIXEL_FORMAT_MONO8};
 use agvloc_bus::wire::Wire;
 use agvloc_record::{bus_channel, Reader, Recorder, RecorderOptions};
-use common::{run, scratch_dir, Agvloc};
+use common::{foxglove_reader as reader, run, scratch_dir, Agvloc};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::{Command, Stdio};
-
-const READER: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/tests/python/foxglove_reader.py"
-);
-
-fn reader(args: &[&str]) -> Value {
-    let out = Command::new("python3")
-        .arg(READER)
-        .args(args)
-        .output()
-        .expect("python3 runs");
-    assert!(
-        out.status.success(),
-        "foxglove_reader.py {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("the reader prints JSON")
-}
 
 /// `agvloc ARGS…`, which must succeed (its stderr says why not).
 fn run_ok(args: &[&str]) -> std::process::Output {
@@ -457,7 +438,7 @@ impl Drop for Spawned {
 fn spawn_reader(args: &[&str], path: &Path) -> Spawned {
     Spawned(
         Command::new("python3")
-            .arg(READER)
+            .arg(common::FOXGLOVE_READER)
             .args(args)
             .stdout(std::fs::File::create(path).unwrap())
             .stderr(Stdio::inherit())

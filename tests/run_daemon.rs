@@ -387,6 +387,51 @@ fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
         );
     }
 
+    // The supervisor's line about the killed vision is in the black box as the vision's,
+    // and an export shows it in Foxglove as a `Log` of the vision (the independent reader).
+    let killed = segs
+        .iter()
+        .find(|p| {
+            let r = agvloc_record::Reader::open(p).unwrap();
+            r.into_iter().any(|m| {
+                let m = m.unwrap();
+                m.channel.topic == "log"
+                    && String::from_utf8_lossy(&m.data).contains("killed by signal 9")
+            })
+        })
+        .expect("a black-box segment holds the vision's failure");
+    let fox = killed.with_extension("foxglove.mcap");
+    let out = run(&[
+        "export",
+        "--foxglove",
+        killed.to_str().unwrap(),
+        fox.to_str().unwrap(),
+        "--config",
+        config.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let f = common::foxglove_reader(&["mcap", fox.to_str().unwrap()]);
+    assert_eq!(
+        f["undecodable"],
+        serde_json::json!({}),
+        "{}",
+        f["undecodable"]
+    );
+    let logs = f["messages"]["/log"]["items"].as_array().unwrap();
+    assert!(
+        logs.iter().any(|l| l["value"]["name"] == "vision"
+            && l["value"]["level"] == 4
+            && l["value"]["message"]
+                .as_str()
+                .is_some_and(|m| m.contains("node failed") && m.contains("killed by signal 9"))),
+        "{logs:?}"
+    );
+    std::fs::remove_file(&fox).unwrap();
+
     // The incident replayed through the same vision and fusion: poses again, in a domain of
     // its own; the daemon ends with the recording.
     let rd = domain("runreplay");
@@ -452,6 +497,16 @@ fn a_node_that_keeps_failing_puts_the_system_into_fault_and_the_plc_reads_it() {
     let policy =
         "[supervision]\nmax_restarts = 2\ninitial_delay_s = 0.05\nretry_in_fault_s = 600\n";
     let (config, _mocks) = hall("runfault", &d, plc_port, gw_port, policy);
+    // The nodes' lines on the bus, as an integrator reads them (`log` keeps no history:
+    // subscribed before the daemon starts).
+    let mut echo = Agvloc::spawn(&d, &["bus", "echo", "log", "--jsonl"]);
+    wait_until("the echo subscribes to log", || {
+        let out = run(&["--domain", &d, "bus", "list", "--json"]);
+        let l: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+        l["topics"]
+            .as_array()
+            .is_some_and(|t| t.iter().any(|t| t["name"].as_str() == Some("log")))
+    });
     let daemon = Daemon::start(&config, &[]);
     wait_until("the supervisor reports the fault", || {
         let s = status(&d);
@@ -465,6 +520,40 @@ fn a_node_that_keeps_failing_puts_the_system_into_fault_and_the_plc_reads_it() {
     });
     let r = registers(gw_port).unwrap();
     assert_eq!(r["pose_valid"], false, "{r}");
+    // The supervisor's lines about the PLC node are the PLC node's, with their level and
+    // reason; the daemon's own start line is the supervisor's.
+    let mut lines = Vec::new();
+    while !lines.iter().any(|l: &serde_json::Value| {
+        l["payload"]["text"]
+            .as_str()
+            .is_some_and(|t| t.contains("failed too often"))
+    }) {
+        assert!(lines.len() < 500, "no fault line among {lines:?}");
+        lines.push(echo.next_json());
+    }
+    let plc_lines: Vec<_> = lines
+        .iter()
+        .filter(|l| l["payload"]["node"] == "plc")
+        .collect();
+    assert!(plc_lines.len() >= 3, "{lines:?}");
+    for l in &plc_lines {
+        assert_eq!(l["payload"]["level"], "error", "{l}");
+        let text = l["payload"]["text"].as_str().unwrap();
+        assert!(
+            text.starts_with("agvloc_runtime::supervisor: node failed")
+                && text.contains("cannot listen"),
+            "{text}"
+        );
+        assert!(l["header"]["t_event_ns"].as_u64() <= l["header"]["t_publish_ns"].as_u64());
+    }
+    assert!(
+        lines.iter().any(|l| l["payload"]["node"] == "supervisor"
+            && l["payload"]["level"] == "warn"
+            && l["payload"]["text"]
+                .as_str()
+                .is_some_and(|t| t.contains("agvloc run: 7 nodes"))),
+        "{lines:?}"
+    );
     let report = daemon.stop();
     let plc = node(report["nodes"].as_array().unwrap(), "plc").unwrap();
     assert_eq!(plc["restarts"], 3, "{plc}");

@@ -10,6 +10,7 @@
 //! [`supervisor`] restarts a node that fails under a stated [`supervisor::RestartPolicy`];
 //! [`config`] is `agvloc.toml`, validated completely before anything starts.
 
+pub mod buslog;
 pub mod claim;
 pub mod config;
 pub mod convert;

@@ -110,7 +110,7 @@ pub fn stop_requested() -> bool {
 }
 
 /// Logs go to stderr, so that `--json` output on stdout stays clean.
-pub fn init_logging(verbose: u8) {
+pub fn init_logging(verbose: u8, on_bus: bool) {
     let default = match verbose {
         0 => "warn",
         1 => "info",
@@ -120,13 +120,28 @@ pub fn init_logging(verbose: u8) {
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     // Colours only for a person at a terminal, never escape codes in a log file or the journal.
     use std::io::IsTerminal;
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    use tracing_subscriber::Layer;
+    let journal = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal())
         // A closed stderr must not end the program: tracing's own complaint about it would
         // go to that same stderr, through a panicking `eprintln!`.
         .log_internal_errors(false)
+        .with_filter(filter);
+    // `agvloc run`: the nodes' lines of level info and above also go on the bus (`log`),
+    // whatever the journal's level (docs/deployment.md "Logs").
+    let bus = on_bus.then(|| {
+        agvloc_runtime::buslog::BusLogLayer::new(
+            &agvloc_runtime::buslog::LOG_SINK,
+            Arc::new(MonotonicClock),
+        )
+        .with_filter(tracing_subscriber::filter::LevelFilter::INFO)
+    });
+    tracing_subscriber::registry()
+        .with(journal)
+        .with(bus)
         .init();
     // iceoryx2 logs through its own logger: keep it quiet unless asked.
     agvloc_bus::set_iceoryx2_log_level(match verbose {

@@ -137,6 +137,7 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     if let Some(name) = &a.node {
+        let _log = forward_log(&plan.domain, name)?;
         return run_one(&plan, name);
     }
     // One daemon per domain; simulated sources see the production one (docs/deployment.md).
@@ -152,6 +153,7 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
             _ => None,
         }),
     })?;
+    let _log = forward_log(&plan.domain, agvloc_runtime::supervisor::SUPERVISOR_NODE)?;
     let mut supervisor = Supervisor::new(&plan.domain, plan.policy);
     let exe = std::env::current_exe().context("cannot find this program to start its nodes")?;
     for (name, spec) in &plan.nodes {
@@ -226,6 +228,17 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
         print_json(&json!({"nodes": reports}))?;
     }
     Ok(())
+}
+
+/// The process's log lines onto the bus's `log` until dropped; the lines of no node are
+/// `node`'s.
+fn forward_log(domain: &str, node: &str) -> anyhow::Result<agvloc_runtime::buslog::LogForwarder> {
+    agvloc_runtime::buslog::LogForwarder::start(
+        &agvloc_runtime::buslog::LOG_SINK,
+        domain,
+        node,
+        std::sync::Arc::new(agvloc_bus::clock::MonotonicClock),
+    )
 }
 
 /// `--node NAME`: one node in this process, unsupervised (its supervisor is the parent).

@@ -12,6 +12,29 @@ use std::time::{Duration, Instant};
 /// watchdog, not a timing assertion.
 pub const WATCHDOG: Duration = Duration::from_secs(60);
 
+/// The independent Foxglove reader's script.
+pub const FOXGLOVE_READER: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/tests/python/foxglove_reader.py"
+);
+
+/// `tests/python/foxglove_reader.py ARGS…` (an independent reader of what agvloc gives
+/// Foxglove: the PyPI `mcap` reader, Foxglove's published protobuf schemas, a plain
+/// `websockets` client), which must succeed; its JSON.
+pub fn foxglove_reader(args: &[&str]) -> serde_json::Value {
+    let out = Command::new("python3")
+        .arg(FOXGLOVE_READER)
+        .args(args)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "foxglove_reader.py {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("the reader prints JSON")
+}
+
 /// Runs `agvloc ARGS…` to its end.
 pub fn run(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_agvloc"))

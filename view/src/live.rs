@@ -49,6 +49,7 @@ pub const TOPICS: &[&str] = &[
     "plc/wheels",
     "vision/blobs",
     "gateway/command",
+    "log",
 ];
 
 /// Messages of one topic converted per [`LiveView::poll`].

@@ -486,9 +486,9 @@ impl Scene {
         let c = self.counts.entry(topic).or_default();
         c.in_window += 1;
         c.total += 1;
-        // `health` has a publisher per node, each with its own sequence: gaps mean nothing
-        // there. Elsewhere a step back is a publisher that started again, not a loss.
-        if topic != HealthTopic::NAME {
+        // `health` has a publisher per node and `log` one per process, each with its own
+        // sequence: gaps mean nothing there. Elsewhere a step back is a publisher that started again, not a loss.
+        if topic != HealthTopic::NAME && topic != LogTopic::NAME {
             if let Some(last) = c.last_seq {
                 if seq > last.saturating_add(1) {
                     c.lost = c.lost.saturating_add(seq - last - 1);
@@ -549,6 +549,14 @@ impl Scene {
                     Err(e) => bad(self, e.to_string()),
                 }
             }
+            LogTopic::NAME => {
+                use agvloc_bus::wire::{Wire, WireField};
+                let n = <LogHeader as WireField>::WIRE_LEN.min(bytes.len());
+                match LogHeader::from_wire(&bytes[..n]) {
+                    Ok(h) => self.log_line(&h, &bytes[n..], log_ns),
+                    Err(e) => bad(self, e.to_string()),
+                }
+            }
             "sim/truth" => match serde_json::from_slice::<Value>(bytes) {
                 Ok(v) => {
                     let f = |k: &str| v.get(k).and_then(Value::as_f64);
@@ -582,6 +590,35 @@ impl Scene {
                 *self.stats.not_shown.entry(other.to_owned()).or_default() += 1;
             }
         }
+    }
+
+    /// A line of `log`: a `Log` of its node at its own time, with the lines its process lost
+    /// before it said first.
+    pub fn log_line(&mut self, h: &LogHeader, text: &[u8], log_ns: u64) {
+        self.count(LogTopic::NAME, h.msg.seq);
+        let level = match h.level {
+            LOG_DEBUG => log::Level::Debug,
+            LOG_INFO => log::Level::Info,
+            LOG_WARN => log::Level::Warning,
+            LOG_ERROR => log::Level::Error,
+            _ => log::Level::Unknown,
+        };
+        let node = h.node_name();
+        if h.dropped_before > 0 {
+            let lost = format!(
+                "{} log lines of this process were lost before the next",
+                h.dropped_before
+            );
+            self.log(log_ns, log::Level::Warning, &node, lost);
+        }
+        let msg = Log {
+            timestamp: Some(self.t(h.msg.t_event_ns)),
+            level: level as i32,
+            message: String::from_utf8_lossy(text).into_owned(),
+            name: node,
+            ..Default::default()
+        };
+        self.ch.log.log_with_time(&msg, self.at(log_ns));
     }
 
     /// A `fusion/pose`.
@@ -1263,7 +1300,7 @@ fn rates_schema() -> Value {
     let topics = agvloc_bus::topic::FIXED_TOPICS
         .iter()
         .copied()
-        .chain([CameraFrameTopic::NAME]);
+        .chain([CameraFrameTopic::NAME, LogTopic::NAME]);
     for t in topics {
         let key = rate_key(t);
         m.insert(
@@ -1392,7 +1429,7 @@ mod tests {
         fn any_bytes_under_any_topic_are_shown_finite_or_counted(
             topic in prop::sample::select(vec![
                 "fusion/pose", "sim/agvloc", "vision/pose", "platform/state", "health",
-                "camera/frame", "sim/truth", "imu/sample", "raw/imu", "nonsense",
+                "camera/frame", "sim/truth", "imu/sample", "raw/imu", "log", "nonsense",
             ]),
             raw in prop::collection::vec(any::<u8>(), 1..400),
             exact in any::<bool>(),
@@ -1438,6 +1475,71 @@ mod tests {
             drop(scene);
             prop_assert!(assert_all_finite(sink) > 0);
         }
+    }
+
+    /// A node's line on `log` is a `Log` of that node, at the time it was logged, with its
+    /// level and text; lines its process lost are said before it; bad lines are counted.
+    #[test]
+    fn log_lines_become_logs_of_their_node() {
+        use agvloc_bus::wire::Wire;
+        use foxglove::Decode;
+        let (ctx, sink) = recorded();
+        let mut scene = Scene::new(&ctx, SceneConfig::default(), 1_000).unwrap();
+        let line = |level: u32, dropped: u32, text: &str| {
+            let h = LogHeader {
+                msg: MsgHeader {
+                    seq: 3,
+                    t_event_ns: 5_000,
+                    t_publish_ns: 6_000,
+                },
+                level,
+                dropped_before: dropped,
+                node: name_field("plc"),
+            };
+            let mut b = h.to_wire();
+            b.extend(text.as_bytes());
+            b
+        };
+        scene.wire("log", &line(LOG_ERROR, 0, "agvloc_plc: PLC silent"), 7_000);
+        scene.wire(
+            "log",
+            &line(LOG_INFO, 2, "agvloc_plc: PLC connected"),
+            8_000,
+        );
+        scene.wire("log", &[1, 2, 3], 9_000);
+        assert_eq!(scene.stats.undecodable.get("log"), Some(&1));
+        drop(scene);
+        let bytes = sink.close().unwrap().into_inner();
+        let logs: Vec<(u64, m::Log)> = agvloc_record::Reader::from_bytes(bytes, "log")
+            .unwrap()
+            .map(|r| r.unwrap())
+            .filter(|r| r.channel.topic == topics::LOG)
+            .map(|r| (r.log_time_ns, m::Log::decode(&r.data[..]).unwrap()))
+            .collect();
+        use foxglove::messages as m;
+        let said: Vec<_> = logs
+            .iter()
+            .map(|(t, l)| (*t, l.level, l.name.as_str(), l.message.as_str()))
+            .collect();
+        assert_eq!(
+            said,
+            [
+                (8_000, 4, "plc", "agvloc_plc: PLC silent"),
+                (
+                    9_000,
+                    3,
+                    "plc",
+                    "2 log lines of this process were lost before the next"
+                ),
+                (9_000, 2, "plc", "agvloc_plc: PLC connected"),
+            ]
+        );
+        let ts = logs[0].1.timestamp.unwrap();
+        assert_eq!(
+            (ts.sec(), ts.nsec()),
+            (0, 6_000),
+            "its own time, on the view's offset"
+        );
     }
 
     /// docs/foxglove/agvloc-layout.json names only channels the view sends, and only fields

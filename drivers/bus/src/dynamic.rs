@@ -148,6 +148,7 @@ macro_rules! with_slice_topic {
     ($name:expr, $T:ident => $body:expr, _ => $else:expr) => {
         match $name {
             CameraFrameTopic::NAME => { type $T = CameraFrameTopic; $body }
+            LogTopic::NAME => { type $T = LogTopic; $body }
             _ => with_raw_topic!($name, $T => $body, _ => $else),
         }
     };
@@ -289,6 +290,8 @@ pub fn schema_json(topic: &str) -> Result<Value, BusError> {
     with_slice_topic!(topic, T => {
         let rest = if topic == CameraFrameTopic::NAME {
             "pixels: u8, rows packed, width*height*bytes_per_pixel(pixel_format) bytes"
+        } else if topic == LogTopic::NAME {
+            "text: UTF-8, at most 1024 bytes"
         } else {
             "the bytes as they crossed the link"
         };
@@ -342,6 +345,18 @@ pub fn to_json(topic: &str, bytes: &[u8]) -> Result<Value, BusError> {
             },
         }));
     }
+    if topic == LogTopic::NAME {
+        let (h, text) = split_slice::<LogTopic>(bytes)?;
+        return Ok(json!({
+            "header": h.msg,
+            "payload": {
+                "level": crate::payload::log_level_name(h.level).unwrap_or("unknown"),
+                "node": h.node_name(),
+                "dropped_before": h.dropped_before,
+                "text": String::from_utf8_lossy(text),
+            },
+        }));
+    }
     with_raw_topic!(topic, T => {
         let (h, raw) = split_slice::<T>(bytes)?;
         return Ok(json!({
@@ -378,6 +393,8 @@ mod tests {
         );
         assert_eq!(FrameHeader::WIRE_LEN, 56);
         assert_eq!(RawHeader::default().to_wire().len(), RawHeader::WIRE_LEN);
+        assert_eq!(LogHeader::default().to_wire().len(), LogHeader::WIRE_LEN);
+        assert_eq!(LogHeader::WIRE_LEN, 64, "docs/recording.md");
         assert_eq!(
             VisionBlobs::default().to_wire().len(),
             VisionBlobs::WIRE_LEN
@@ -404,7 +421,7 @@ mod tests {
             .unwrap();
         for topic in all_topics() {
             let mut sub = subscriber(&bus, topic).unwrap();
-            let mut publ = publisher(&bus, topic, Some(16), crate::Delivery::Live).unwrap();
+            let mut publ = publisher(&bus, topic, Some(64), crate::Delivery::Live).unwrap();
             let header = MsgHeader {
                 seq: 41,
                 t_event_ns: 5,
@@ -418,6 +435,16 @@ mod tests {
                 };
                 let mut b = rh.to_wire();
                 b.extend([0xFFu8, 0x01, 0x00, 0x51, 0x00, 0x00, 0x52]);
+                b
+            } else if topic == LogTopic::NAME {
+                let lh = LogHeader {
+                    msg: header,
+                    level: LOG_WARN,
+                    dropped_before: 2,
+                    node: name_field("plc"),
+                };
+                let mut b = lh.to_wire();
+                b.extend(b"agvloc_plc: PLC silent for 1 s");
                 b
             } else if topic == CameraFrameTopic::NAME {
                 let fh = FrameHeader {
@@ -443,7 +470,14 @@ mod tests {
             assert_eq!(got.header, header, "{topic}");
             let j = to_json(topic, &got.bytes).unwrap();
             assert_eq!(j["header"]["seq"], 41);
-            if !RAW_TOPICS.contains(&topic) {
+            if topic == LogTopic::NAME {
+                assert_eq!(j["payload"]["node"], "plc");
+                assert_eq!(j["payload"]["level"], "warn");
+                assert_eq!(j["payload"]["text"], "agvloc_plc: PLC silent for 1 s");
+                let mut unknown_level = bytes.clone();
+                unknown_level[24..28].copy_from_slice(&9u32.to_le_bytes());
+                assert!(publ.publish_wire(&unknown_level).is_err());
+            } else if !RAW_TOPICS.contains(&topic) {
                 // A raw chunk may have any length; every other form has exactly one.
                 assert!(
                     publ.publish_wire(&bytes[..bytes.len() - 1]).is_err(),

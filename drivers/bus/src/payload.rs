@@ -318,26 +318,88 @@ wire_struct! {
     }
 }
 
+/// `node` as a zero-padded name field (cut to [`NODE_NAME_BYTES`] at a character boundary).
+pub fn name_field(node: &str) -> [u8; NODE_NAME_BYTES] {
+    let mut field = [0u8; NODE_NAME_BYTES];
+    let end = floor_char_boundary(node, NODE_NAME_BYTES);
+    field[..end].copy_from_slice(&node.as_bytes()[..end]);
+    field
+}
+
+/// The name in a zero-padded name field (invalid UTF-8 is replaced).
+pub fn field_name(field: &[u8; NODE_NAME_BYTES]) -> String {
+    let end = field
+        .iter()
+        .position(|&b| b == 0)
+        .unwrap_or(NODE_NAME_BYTES);
+    String::from_utf8_lossy(&field[..end]).into_owned()
+}
+
+/// The largest index ≤ `max` that is a character boundary of `s`.
+pub fn floor_char_boundary(s: &str, max: usize) -> usize {
+    let mut end = s.len().min(max);
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    end
+}
+
 impl Health {
     /// A record for `node` (cut to [`NODE_NAME_BYTES`] at a character boundary).
     pub fn named(node: &str) -> Self {
-        let mut h = Self::default();
-        let mut end = node.len().min(NODE_NAME_BYTES);
-        while !node.is_char_boundary(end) {
-            end -= 1;
+        Self {
+            node: name_field(node),
+            ..Self::default()
         }
-        h.node[..end].copy_from_slice(&node.as_bytes()[..end]);
-        h
     }
 
     /// The node's name (invalid UTF-8 is replaced).
     pub fn node_name(&self) -> String {
-        let end = self
-            .node
-            .iter()
-            .position(|&b| b == 0)
-            .unwrap_or(NODE_NAME_BYTES);
-        String::from_utf8_lossy(&self.node[..end]).into_owned()
+        field_name(&self.node)
+    }
+}
+
+/// `log` level: debug (and trace). The numbers are Foxglove's `LogLevel`s.
+pub const LOG_DEBUG: u32 = 1;
+/// `log` level: info.
+pub const LOG_INFO: u32 = 2;
+/// `log` level: warning.
+pub const LOG_WARN: u32 = 3;
+/// `log` level: error.
+pub const LOG_ERROR: u32 = 4;
+/// Capacity of one `log` line's text, bytes (a longer line is cut at a character boundary).
+pub const LOG_TEXT_BYTES: usize = 1024;
+
+/// The name of a `LOG_*` level (`debug`, `info`, `warn`, `error`), or `None`.
+pub fn log_level_name(level: u32) -> Option<&'static str> {
+    match level {
+        LOG_DEBUG => Some("debug"),
+        LOG_INFO => Some("info"),
+        LOG_WARN => Some("warn"),
+        LOG_ERROR => Some("error"),
+        _ => None,
+    }
+}
+
+wire_struct! {
+    /// The user header of `log`: one line a node logged; its text follows as a UTF-8 `[u8]`
+    /// slice of at most [`LOG_TEXT_BYTES`].
+    pub struct LogHeader as "agvloc.LogHeader" {
+        /// Sequence number and times; `t_event_ns` is when the line was logged.
+        pub msg: MsgHeader,
+        /// `LOG_*`.
+        pub level: u32,
+        /// Lines of this process lost before this one (queue full, bus refused), saturating.
+        pub dropped_before: u32,
+        /// The node that logged it, UTF-8, zero-padded.
+        pub node: [u8; NODE_NAME_BYTES],
+    }
+}
+
+impl LogHeader {
+    /// The node's name (invalid UTF-8 is replaced).
+    pub fn node_name(&self) -> String {
+        field_name(&self.node)
     }
 }
 
@@ -403,6 +465,7 @@ mod tests {
             let _ = VisionBlobs::from_wire(&bytes);
             let _ = FrameHeader::from_wire(&bytes);
             let _ = Health::from_wire(&bytes);
+            let _ = LogHeader::from_wire(&bytes);
         }
     }
 }

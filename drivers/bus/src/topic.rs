@@ -186,9 +186,50 @@ raw_topics! {
     RawPlcTopic = "raw/plc";
 }
 
-/// Every topic name: `camera/frame`, the fixed-size topics, then the raw ones.
+/// `log`: the lines the nodes log (level info and above), a [`LogHeader`] and the text as a
+/// UTF-8 `[u8]` slice (docs/design.md §2).
+#[derive(Debug, Clone, Copy)]
+pub struct LogTopic;
+
+impl SliceTopic for LogTopic {
+    const NAME: &'static str = "log";
+    /// Lines come in bursts (a device that fails logs at every retry): a deep buffer, no
+    /// history; one publisher per process (`agvloc run` and each `--node` process).
+    const QOS: Qos = Qos {
+        history: 0,
+        buffer: 256,
+        safe_overflow: true,
+        max_publishers: 16,
+        max_subscribers: 8,
+    };
+    const DEFAULT_MAX_BYTES: usize = LOG_TEXT_BYTES;
+    type Header = LogHeader;
+    fn msg(h: &LogHeader) -> &MsgHeader {
+        &h.msg
+    }
+    fn msg_mut(h: &mut LogHeader) -> &mut MsgHeader {
+        &mut h.msg
+    }
+    fn check(h: &LogHeader, len: usize) -> Result<(), String> {
+        if log_level_name(h.level).is_none() {
+            return Err(format!(
+                "level {} is none of debug (1), info (2), warn (3), error (4)",
+                h.level
+            ));
+        }
+        if len > LOG_TEXT_BYTES {
+            return Err(format!(
+                "{len} bytes of text exceed a line's {LOG_TEXT_BYTES}"
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Every topic name: `camera/frame`, the fixed-size topics, `log`, then the raw ones.
 pub fn all_topics() -> impl Iterator<Item = &'static str> {
     std::iter::once(CameraFrameTopic::NAME)
         .chain(FIXED_TOPICS.iter().copied())
+        .chain(std::iter::once(LogTopic::NAME))
         .chain(RAW_TOPICS.iter().copied())
 }

@@ -35,7 +35,7 @@ impl GatewayNode {
         let stop = Arc::new(AtomicBool::new(false));
         let (s, c, st) = (shared.clone(), Arc::new(config), stop.clone());
         let server = std::thread::Builder::new()
-            .name("gateway-modbus".into())
+            .name("node-gateway.modbus".into())
             .spawn(move || -> std::io::Result<()> {
                 let rt = tokio::runtime::Builder::new_current_thread()
                     .enable_all()
