@@ -507,7 +507,26 @@ fn a_node_that_keeps_failing_puts_the_system_into_fault_and_the_plc_reads_it() {
             .as_array()
             .is_some_and(|t| t.iter().any(|t| t["name"].as_str() == Some("log")))
     });
-    let daemon = Daemon::start(&config, &[]);
+    // A service manager that does not read: its notification queue is full before the daemon
+    // starts. The daemon's notifications must not hold it up (its loop, and its stop below).
+    let notify_path = config.parent().unwrap().join("notify.sock");
+    let manager = std::os::unix::net::UnixDatagram::bind(&notify_path).unwrap();
+    let filler = std::os::unix::net::UnixDatagram::unbound().unwrap();
+    filler.connect(&notify_path).unwrap();
+    filler.set_nonblocking(true).unwrap();
+    let mut queued = 0;
+    while filler.send(b"STATUS=filler\n").is_ok() {
+        queued += 1;
+        assert!(queued < 100_000, "the queue never fills");
+    }
+    let daemon = Daemon::start_with(
+        &config,
+        &[],
+        &[
+            ("NOTIFY_SOCKET", notify_path.to_str().unwrap()),
+            ("WATCHDOG_USEC", "1000000"),
+        ],
+    );
     wait_until("the supervisor reports the fault", || {
         let s = status(&d);
         node(&s, "supervisor").is_some_and(|r| r["state"] == "fault")
@@ -555,6 +574,7 @@ fn a_node_that_keeps_failing_puts_the_system_into_fault_and_the_plc_reads_it() {
         "{lines:?}"
     );
     let report = daemon.stop();
+    drop(manager);
     let plc = node(report["nodes"].as_array().unwrap(), "plc").unwrap();
     assert_eq!(plc["restarts"], 3, "{plc}");
     let why = plc["failures"][0][1].as_str().unwrap();

@@ -19,7 +19,7 @@ use agvloc_bus::payload::{
     LOG_TEXT_BYTES, LOG_WARN,
 };
 use agvloc_bus::topic::LogTopic;
-use agvloc_bus::{ipc, Bus};
+use agvloc_bus::{ipc, Bus, SlicePublisher};
 use std::fmt::Write as _;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
@@ -32,6 +32,9 @@ use tracing_subscriber::Layer;
 
 /// Lines that may wait for the forwarder.
 pub const QUEUE_LINES: usize = 1024;
+
+/// Lines kept from before the forwarder starts (configuration warnings): the first it sends.
+pub const EARLY_LINES: usize = 256;
 
 /// The forwarder's thread (its own lines are never forwarded: they would feed themselves).
 pub const FORWARDER_THREAD: &str = "log-forwarder";
@@ -47,37 +50,58 @@ pub struct LogLine {
     pub node: String,
     /// `target: message field=value …`, at most [`LOG_TEXT_BYTES`].
     pub text: String,
+    /// Lines lost just before this one (filled in when it is queued).
+    pub dropped_before: u32,
 }
 
-/// Where the layer puts lines: nowhere until a forwarder is attached.
+#[derive(Debug)]
+enum SinkState {
+    /// No forwarder yet: lines wait here (at most [`EARLY_LINES`]).
+    Early(Vec<LogLine>),
+    /// A forwarder takes them.
+    Attached(SyncSender<LogLine>),
+    /// The forwarder has stopped: lines go to the journal only.
+    Closed,
+}
+
+/// Where the layer puts lines: kept until a forwarder is attached, then queued for it.
 #[derive(Debug)]
 pub struct LogSink {
-    tx: Mutex<Option<SyncSender<LogLine>>>,
+    state: Mutex<SinkState>,
     dropped: AtomicU32,
 }
 
 impl LogSink {
-    /// A sink with no forwarder.
+    /// A sink with no forwarder yet.
     pub const fn new() -> Self {
         Self {
-            tx: Mutex::new(None),
+            state: Mutex::new(SinkState::Early(Vec::new())),
             dropped: AtomicU32::new(0),
         }
     }
 
-    fn sender(&self) -> std::sync::MutexGuard<'_, Option<SyncSender<LogLine>>> {
-        self.tx.lock().unwrap_or_else(|p| p.into_inner())
+    fn state(&self) -> std::sync::MutexGuard<'_, SinkState> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Queues `line`; counts it as lost when the queue is full.
-    pub fn push(&self, line: LogLine) {
-        let full = match self.sender().as_ref() {
-            None => return,
-            Some(tx) => matches!(tx.try_send(line), Err(TrySendError::Full(_))),
+    /// Queues `line` with the count of lines lost before it; counts it as lost when the
+    /// queue is full. Never waits.
+    pub fn push(&self, mut line: LogLine) {
+        let mut state = self.state();
+        line.dropped_before = self.take_dropped();
+        let lost = match &mut *state {
+            SinkState::Early(lines) if lines.len() < EARLY_LINES => {
+                lines.push(line);
+                return;
+            }
+            SinkState::Early(_) => line.dropped_before,
+            SinkState::Attached(tx) => match tx.try_send(line) {
+                Ok(()) => return,
+                Err(TrySendError::Full(l) | TrySendError::Disconnected(l)) => l.dropped_before,
+            },
+            SinkState::Closed => return,
         };
-        if full {
-            self.lost(1);
-        }
+        self.lost(lost.saturating_add(1));
     }
 
     fn lost(&self, n: u32) {
@@ -88,16 +112,26 @@ impl LogSink {
             });
     }
 
-    /// Attaches a queue of `capacity` lines and returns its other end.
+    /// Attaches a queue of `capacity` lines (the early lines first) and returns its other end.
     pub fn attach(&self, capacity: usize) -> Receiver<LogLine> {
-        let (tx, rx) = sync_channel(capacity);
-        *self.sender() = Some(tx);
+        let (tx, rx) = sync_channel(capacity.max(1));
+        let mut state = self.state();
+        if let SinkState::Early(lines) = &mut *state {
+            for line in lines.drain(..) {
+                if let Err(TrySendError::Full(l) | TrySendError::Disconnected(l)) =
+                    tx.try_send(line)
+                {
+                    self.lost(l.dropped_before.saturating_add(1));
+                }
+            }
+        }
+        *state = SinkState::Attached(tx);
         rx
     }
 
-    /// Detaches the queue: lines go nowhere again.
+    /// Detaches the queue: lines go to the journal only from now on.
     pub fn detach(&self) {
-        *self.sender() = None;
+        *self.state() = SinkState::Closed;
     }
 
     /// Lines lost since the last call.
@@ -146,14 +180,27 @@ pub fn node_of_thread(thread: Option<&str>) -> Option<&str> {
     (!name.is_empty()).then_some(name)
 }
 
-/// `s` cut to at most `max` bytes at a character boundary, marked with `…` when cut.
-pub fn cut(mut s: String, max: usize) -> String {
-    if s.len() > max {
-        let keep = floor_char_boundary(&s, max.saturating_sub('…'.len_utf8()));
-        s.truncate(keep);
-        s.push('…');
+/// `s` with control characters escaped (as the journal's writer does: a line is one line, and
+/// no escape sequence reaches a terminal), cut to at most `max` bytes at a character
+/// boundary and marked with `…` when cut.
+pub fn clean(s: &str, max: usize) -> String {
+    let mut out = String::with_capacity(s.len().min(max));
+    for c in s.chars() {
+        if c.is_control() && c != '\t' {
+            out.extend(c.escape_default());
+        } else {
+            out.push(c);
+        }
+        if out.len() > max {
+            break;
+        }
     }
-    s
+    if out.len() > max {
+        let keep = floor_char_boundary(&out, max.saturating_sub('…'.len_utf8()));
+        out.truncate(keep);
+        out.push('…');
+    }
+    out
 }
 
 #[derive(Default)]
@@ -163,52 +210,71 @@ struct Fields {
     node: Option<String>,
 }
 
+impl Fields {
+    fn field(&mut self, name: &str, value: std::fmt::Arguments<'_>) {
+        // The `log` crate's records (through tracing-log) carry their origin as `log.*`
+        // fields; the journal's writer leaves them out too.
+        if name.starts_with("log.") {
+            return;
+        }
+        let _ = write!(self.rest, " {name}={value}");
+    }
+}
+
 impl Visit for Fields {
     fn record_str(&mut self, field: &Field, value: &str) {
         match field.name() {
             "node" => self.node = Some(value.to_owned()),
             "message" => self.message.push_str(value),
-            name => {
-                let _ = write!(self.rest, " {name}={value:?}");
-            }
+            name => self.field(name, format_args!("{value:?}")),
         }
     }
 
     fn record_debug(&mut self, field: &Field, value: &dyn std::fmt::Debug) {
         match field.name() {
-            "node" => self.node = Some(format!("{value:?}")),
+            "node" => {
+                let v = format!("{value:?}");
+                let unquoted = v
+                    .strip_prefix('"')
+                    .and_then(|x| x.strip_suffix('"'))
+                    .map(str::to_owned);
+                self.node = Some(unquoted.unwrap_or(v));
+            }
             "message" => {
                 let _ = write!(self.message, "{value:?}");
             }
-            name => {
-                let _ = write!(self.rest, " {name}={value:?}");
-            }
+            name => self.field(name, format_args!("{value:?}")),
         }
     }
 }
 
 impl<S: Subscriber> Layer<S> for BusLogLayer {
     fn on_event(&self, event: &Event<'_>, _ctx: Context<'_, S>) {
+        use tracing_log::NormalizeEvent;
         let thread = std::thread::current();
         if thread.name() == Some(FORWARDER_THREAD) {
             return;
         }
-        let meta = event.metadata();
+        // A `log` record's own target and level, not tracing-log's.
+        let normalized = event.normalized_metadata();
+        let meta = normalized.as_ref().unwrap_or_else(|| event.metadata());
         let mut f = Fields::default();
         event.record(&mut f);
         let node = f
             .node
             .or_else(|| node_of_thread(thread.name()).map(str::to_owned))
             .unwrap_or_default();
-        let text = cut(
-            format!("{}: {}{}", meta.target(), f.message, f.rest),
-            LOG_TEXT_BYTES,
-        );
+        let body = if f.message.is_empty() {
+            f.rest.trim_start().to_owned()
+        } else {
+            f.message + &f.rest
+        };
         self.sink.push(LogLine {
             t_ns: self.clock.now_ns(),
             level: level_of(meta.level()),
             node,
-            text,
+            text: clean(&format!("{}: {body}", meta.target()), LOG_TEXT_BYTES),
+            dropped_before: 0,
         });
     }
 }
@@ -251,7 +317,8 @@ impl LogForwarder {
                         return;
                     }
                 };
-                let mut publish = |line: LogLine| {
+                let publish = |publisher: &mut SlicePublisher<ipc::Service, LogTopic>,
+                               line: LogLine| {
                     let node = if line.node.is_empty() {
                         &default
                     } else {
@@ -264,7 +331,7 @@ impl LogForwarder {
                             t_publish_ns: 0,
                         },
                         level: line.level,
-                        dropped_before: sink.take_dropped(),
+                        dropped_before: line.dropped_before,
                         node: name_field(node),
                     };
                     if publisher.publish(header, line.text.as_bytes()).is_err() {
@@ -273,14 +340,17 @@ impl LogForwarder {
                 };
                 loop {
                     match rx.recv_timeout(Duration::from_millis(100)) {
-                        Ok(line) => publish(line),
-                        Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                        Ok(line) => publish(&mut publisher, line),
+                        Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                            // A reader that joined since gets the last lines (the history).
+                            let _ = publisher.update_connections();
+                        }
                         Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
                     }
                     if st.load(Ordering::SeqCst) {
                         // What was logged before the stop still goes out.
                         while let Ok(line) = rx.try_recv() {
-                            publish(line);
+                            publish(&mut publisher, line);
                         }
                         break;
                     }
@@ -339,6 +409,22 @@ mod tests {
     }
 
     #[test]
+    fn a_forwarder_that_cannot_join_the_bus_says_why_and_lines_stay_in_the_journal() {
+        let sink = sink();
+        let e = LogForwarder::start(sink, "no such/domain", "x", Arc::new(ManualClock::new(0)))
+            .err()
+            .expect("an invalid domain is refused");
+        assert!(e.to_string().contains("cannot be published"), "{e}");
+        with_layer(sink, || tracing::error!("journal only"));
+        assert_eq!(
+            sink.take_dropped(),
+            0,
+            "nothing waits for a forwarder that is not there"
+        );
+        assert!(matches!(*sink.state(), SinkState::Closed));
+    }
+
+    #[test]
     fn thread_names_say_the_node() {
         assert_eq!(node_of_thread(Some("node-plc")), Some("plc"));
         assert_eq!(node_of_thread(Some("node-gateway.modbus")), Some("gateway"));
@@ -348,10 +434,64 @@ mod tests {
     }
 
     #[test]
-    fn long_lines_are_cut_at_a_character_boundary() {
-        let s = cut("ä".repeat(600), LOG_TEXT_BYTES);
+    fn long_lines_are_cut_at_a_character_boundary_and_controls_escaped() {
+        let s = clean(&"ä".repeat(600), LOG_TEXT_BYTES);
         assert!(s.len() <= LOG_TEXT_BYTES && s.ends_with('…'), "{}", s.len());
-        assert_eq!(cut("short".into(), 10), "short");
+        assert_eq!(clean("short", 10), "short");
+        assert_eq!(clean("a\nb\u{1b}[31m\tc", 100), "a\\nb\\u{1b}[31m\tc");
+        let s = clean(&"\n".repeat(2000), LOG_TEXT_BYTES);
+        assert!(
+            s.len() <= LOG_TEXT_BYTES && s.starts_with("\\n\\n"),
+            "{}",
+            s.len()
+        );
+    }
+
+    #[test]
+    fn lines_before_the_forwarder_are_kept_and_go_first() {
+        let sink = sink();
+        with_layer(sink, || {
+            for k in 0..EARLY_LINES + 3 {
+                tracing::warn!(k, "early");
+            }
+        });
+        let rx = sink.attach(QUEUE_LINES);
+        with_layer(sink, || tracing::warn!("late"));
+        let got: Vec<LogLine> = rx.try_iter().collect();
+        assert_eq!(got.len(), EARLY_LINES + 1);
+        assert!(got[0].text.ends_with("early k=0"), "{}", got[0].text);
+        let late = got.last().unwrap();
+        assert!(late.text.ends_with("late"), "{}", late.text);
+        assert_eq!(
+            late.dropped_before, 3,
+            "the 3 beyond the early lines are counted"
+        );
+        sink.detach();
+        with_layer(sink, || tracing::warn!("after the stop"));
+        assert!(rx.try_recv().is_err(), "a stopped sink queues nothing");
+    }
+
+    #[test]
+    fn log_crate_records_read_as_the_journal_shows_them() {
+        let sink = sink();
+        let rx = sink.attach(8);
+        with_layer(sink, || {
+            let record = log::Record::builder()
+                .args(format_args!("connection reset"))
+                .level(log::Level::Warn)
+                .target("tokio_modbus::server")
+                .module_path(Some("tokio_modbus::server::tcp"))
+                .file(Some("/x/server.rs"))
+                .line(Some(9))
+                .build();
+            tracing_log::format_trace(&record).unwrap();
+            tracing::info!(count = 3);
+        });
+        let a = rx.try_recv().unwrap();
+        assert_eq!(a.level, LOG_WARN);
+        assert_eq!(a.text, "tokio_modbus::server: connection reset");
+        let b = rx.try_recv().unwrap();
+        assert_eq!(b.text, "agvloc_runtime::buslog::tests: count=3");
     }
 
     #[test]
@@ -372,6 +512,7 @@ mod tests {
                 level: LOG_WARN,
                 node: String::new(),
                 text: "agvloc_runtime::buslog::tests: PLC silent port=5000".into(),
+                dropped_before: 0,
             }
         );
         let b = got.next().unwrap();
@@ -395,9 +536,10 @@ mod tests {
         assert_eq!(rx.try_iter().count(), 2);
         assert_eq!(sink.take_dropped(), 3);
         assert_eq!(sink.take_dropped(), 0);
-        sink.detach();
-        with_layer(sink, || tracing::warn!("nowhere"));
-        assert_eq!(sink.take_dropped(), 0, "without a queue nothing is lost");
+        // The next line that finds room says how many went before it.
+        sink.lost(3);
+        with_layer(sink, || tracing::info!("room again"));
+        assert_eq!(rx.try_recv().unwrap().dropped_before, 3);
     }
 
     #[test]
@@ -437,6 +579,19 @@ mod tests {
             }
             std::thread::sleep(Duration::from_millis(10));
         }
+        // A reader that joins later (the black box starting, a view) gets the last lines.
+        let late = bus.slice_subscriber::<LogTopic>().unwrap();
+        let mut history = 0;
+        for _ in 0..1000 {
+            while late.receive().unwrap().is_some() {
+                history += 1;
+            }
+            if history >= 2 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        assert_eq!(history, 2, "the history holds both lines");
         drop(fwd);
         assert_eq!(lines.len(), 2, "{lines:?}");
         let (h0, t0) = &lines[0];
@@ -450,12 +605,5 @@ mod tests {
         assert_eq!((h1.level, h1.dropped_before, h1.msg.seq), (LOG_INFO, 0, 1));
         assert_eq!(h1.msg.t_event_ns, 200);
         assert!(t1.ends_with(": IMU reconnected"), "{t1}");
-        // Once stopped, lines go nowhere (and are not counted as lost).
-        tracing::subscriber::with_default(
-            tracing_subscriber::registry()
-                .with(BusLogLayer::new(sink, Arc::new(ManualClock::new(1)))),
-            || tracing::error!("after the stop"),
-        );
-        assert_eq!(sink.take_dropped(), 0);
     }
 }

@@ -137,8 +137,13 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     if let Some(name) = &a.node {
-        let _log = forward_log(&plan.domain, name)?;
-        return run_one(&plan, name);
+        let _log = forward_log(&plan.domain, name);
+        let result = run_one(&plan, name);
+        if let Err(e) = &result {
+            // Its supervisor says that it ended; this says why, on the bus too.
+            tracing::error!("node {name}: {e:#}");
+        }
+        return result;
     }
     // One daemon per domain; simulated sources see the production one (docs/deployment.md).
     let _claim = agvloc_runtime::claim::claim(&ClaimInfo {
@@ -153,7 +158,7 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
             _ => None,
         }),
     })?;
-    let _log = forward_log(&plan.domain, agvloc_runtime::supervisor::SUPERVISOR_NODE)?;
+    let _log = forward_log(&plan.domain, agvloc_runtime::supervisor::SUPERVISOR_NODE);
     let mut supervisor = Supervisor::new(&plan.domain, plan.policy);
     let exe = std::env::current_exe().context("cannot find this program to start its nodes")?;
     for (name, spec) in &plan.nodes {
@@ -223,7 +228,7 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
             replay_done.set(Some(Instant::now()));
         }
     })?;
-    let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+    let _ = notify_systemd(&[sd_notify::NotifyState::Stopping]);
     if a.json {
         print_json(&json!({"nodes": reports}))?;
     }
@@ -231,14 +236,21 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
 }
 
 /// The process's log lines onto the bus's `log` until dropped; the lines of no node are
-/// `node`'s.
-fn forward_log(domain: &str, node: &str) -> anyhow::Result<agvloc_runtime::buslog::LogForwarder> {
-    agvloc_runtime::buslog::LogForwarder::start(
+/// `node`'s. A diagnostic: when it cannot start, the journal says so and the nodes run on.
+fn forward_log(domain: &str, node: &str) -> Option<agvloc_runtime::buslog::LogForwarder> {
+    let started = agvloc_runtime::buslog::LogForwarder::start(
         &agvloc_runtime::buslog::LOG_SINK,
         domain,
         node,
         std::sync::Arc::new(agvloc_bus::clock::MonotonicClock),
-    )
+    );
+    match started {
+        Ok(f) => Some(f),
+        Err(e) => {
+            tracing::error!("{e:#}; the log lines are in the journal only");
+            None
+        }
+    }
 }
 
 /// `--node NAME`: one node in this process, unsupervised (its supervisor is the parent).
@@ -255,9 +267,45 @@ fn run_one(plan: &Plan, name: &str) -> anyhow::Result<()> {
     }
 }
 
+/// Sends systemd `states` (nothing without `NOTIFY_SOCKET`), never waiting: a service manager
+/// whose queue is full (it is not reading; a unix datagram queue holds 10 by default) gets
+/// `WouldBlock`, not a daemon stuck in `send` — its supervisor loop and its stop must go on.
+/// `sd_notify::notify` sends blocking; this is the same message, non-blocking.
+fn notify_systemd(states: &[sd_notify::NotifyState]) -> std::io::Result<()> {
+    use std::fmt::Write as _;
+    use std::os::unix::ffi::OsStrExt;
+    let Some(path) = std::env::var_os("NOTIFY_SOCKET") else {
+        return Ok(());
+    };
+    let mut msg = String::new();
+    for s in states {
+        let _ = writeln!(msg, "{s}");
+    }
+    let sock = std::os::unix::net::UnixDatagram::unbound()?;
+    match path.as_bytes().strip_prefix(b"@") {
+        Some(name) => {
+            use std::os::linux::net::SocketAddrExt;
+            let addr = std::os::unix::net::SocketAddr::from_abstract_name(name)?;
+            sock.connect_addr(&addr)?;
+        }
+        None => sock.connect(&path)?,
+    }
+    sock.set_nonblocking(true)?;
+    let sent = sock.send(msg.as_bytes())?;
+    if sent == msg.len() {
+        Ok(())
+    } else {
+        Err(std::io::Error::new(
+            std::io::ErrorKind::WriteZero,
+            "incomplete notification",
+        ))
+    }
+}
+
 /// Talks to systemd (nothing without `NOTIFY_SOCKET`).
 struct Notifier {
     ready: bool,
+    said_ready: bool,
     watchdog: Option<Duration>,
     last_ping: Instant,
     last_status: Instant,
@@ -271,6 +319,7 @@ impl Notifier {
             sd_notify::watchdog_enabled().map(|d| (d / 2).max(Duration::from_millis(100)));
         Self {
             ready: false,
+            said_ready: false,
             watchdog,
             last_ping: Instant::now(),
             last_status: Instant::now(),
@@ -311,22 +360,27 @@ impl Notifier {
         // retried (an IMU unplugged at boot must not keep the service "starting" until systemd
         // kills it; the status line and `health` say what is missing).
         if !self.ready && t.all_tried {
-            self.ready = true;
-            if t.all_up {
-                tracing::warn!("agvloc run: every node is up");
-            } else {
-                tracing::warn!("agvloc run: started; not every node is up: {text}");
+            if !self.said_ready {
+                self.said_ready = true;
+                if t.all_up {
+                    tracing::warn!("agvloc run: every node is up");
+                } else {
+                    tracing::warn!("agvloc run: started; not every node is up: {text}");
+                }
             }
-            let _ = sd_notify::notify(&[
+            // Sent until it goes (a service manager that is not reading drops it: tried again
+            // at the next tick).
+            self.ready = notify_systemd(&[
                 sd_notify::NotifyState::Ready,
                 sd_notify::NotifyState::Status(&text),
-            ]);
+            ])
+            .is_ok();
         }
         if text != self.last_text || self.last_status.elapsed() > Duration::from_secs(10) {
             if text != self.last_text {
                 tracing::info!("agvloc run: {text}");
             }
-            let _ = sd_notify::notify(&[sd_notify::NotifyState::Status(&text)]);
+            let _ = notify_systemd(&[sd_notify::NotifyState::Status(&text)]);
             self.last_text = text;
             self.last_status = Instant::now();
         }
@@ -337,7 +391,7 @@ impl Notifier {
         let healthy = !has_fusion || t.poses_flowing || t.fusion_alive;
         if let Some(every) = self.watchdog {
             if healthy && self.last_ping.elapsed() >= every {
-                let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+                let _ = notify_systemd(&[sd_notify::NotifyState::Watchdog]);
                 self.last_ping = Instant::now();
             }
         }

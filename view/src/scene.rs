@@ -606,10 +606,10 @@ impl Scene {
         let node = h.node_name();
         if h.dropped_before > 0 {
             let lost = format!(
-                "{} log lines of this process were lost before the next",
+                "{} log lines were lost before this line of {node} (its process's queue was full)",
                 h.dropped_before
             );
-            self.log(log_ns, log::Level::Warning, &node, lost);
+            self.log(log_ns, log::Level::Warning, "log", lost);
         }
         let msg = Log {
             timestamp: Some(self.t(h.msg.t_event_ns)),
@@ -1528,8 +1528,8 @@ mod tests {
                 (
                     9_000,
                     3,
-                    "plc",
-                    "2 log lines of this process were lost before the next"
+                    "log",
+                    "2 log lines were lost before this line of plc (its process's queue was full)"
                 ),
                 (9_000, 2, "plc", "agvloc_plc: PLC connected"),
             ]

@@ -137,8 +137,7 @@ impl<S: ServiceKind, T: SliceTopic> AnyPublisher for SlicePublisher<S, T> {
         SlicePublisher::overflows(self)
     }
     fn update_connections(&self) -> Result<(), BusError> {
-        // Slice topics keep no history: nothing to hand a late joiner.
-        Ok(())
+        SlicePublisher::update_connections(self)
     }
 }
 

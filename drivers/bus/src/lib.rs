@@ -751,6 +751,17 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
     pub fn overflows(&self) -> bool {
         self.service.static_config().has_safe_overflow()
     }
+
+    /// Connects subscribers that joined since the last send and hands them the topic's
+    /// history (`log` keeps one; frames and raw chunks none).
+    pub fn update_connections(&self) -> Result<(), BusError> {
+        self.port
+            .update_connections()
+            .map_err(|e| BusError::Publish {
+                topic: T::NAME,
+                reason: format!("{e:?}"),
+            })
+    }
 }
 
 /// Shared memory loaned for one slice message, not yet written ([`SlicePublisher::loan`]).

@@ -193,14 +193,15 @@ pub struct LogTopic;
 
 impl SliceTopic for LogTopic {
     const NAME: &'static str = "log";
-    /// Lines come in bursts (a device that fails logs at every retry): a deep buffer, no
-    /// history; one publisher per process (`agvloc run` and each `--node` process).
+    /// Lines come in bursts (a device that fails logs at every retry): a deep buffer; a late
+    /// reader (the black box starting, a view) gets the last 64 lines; one publisher per
+    /// process (`agvloc run` and each `--node` process).
     const QOS: Qos = Qos {
-        history: 0,
+        history: 64,
         buffer: 256,
         safe_overflow: true,
         max_publishers: 16,
-        max_subscribers: 8,
+        max_subscribers: 16,
     };
     const DEFAULT_MAX_BYTES: usize = LOG_TEXT_BYTES;
     type Header = LogHeader;
