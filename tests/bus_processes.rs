@@ -113,3 +113,38 @@ fn frames_and_poses_cross_processes_with_late_and_dying_subscribers() {
         assert_eq!(steady_frames.next_json()["header"]["seq"], k);
     }
 }
+
+/// `bus hz` on a topic with a publisher per node or process (`health`, `log`) does not count
+/// their sequence gaps as losses; on its longest duration it ends at its count.
+#[test]
+fn bus_hz_knows_per_publisher_topics() {
+    let d = common::domain("hz");
+    for (topic, gaps) in [
+        ("imu/sample", serde_json::json!(0)),
+        ("log", serde_json::Value::Null),
+    ] {
+        let out = common::run(&[
+            "--domain",
+            &d,
+            "bus",
+            "hz",
+            topic,
+            "--duration-s",
+            "1000000000",
+            "--count",
+            "0",
+            "--json",
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(
+            (j["messages"].as_u64(), &j["sequence_gaps"]),
+            (Some(0), &gaps),
+            "{j}"
+        );
+    }
+}

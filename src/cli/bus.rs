@@ -178,6 +178,13 @@ fn summary(periods_ns: &[f64]) -> serde_json::Value {
     })
 }
 
+/// Whether `topic` has a publisher per node or process by design (its sequence numbers are
+/// per publisher, so gaps between messages say nothing).
+fn several_publishers(topic: &str) -> bool {
+    use agvloc_bus::topic::{HealthTopic, LogTopic, SliceTopic, Topic};
+    topic == <HealthTopic as Topic>::NAME || topic == <LogTopic as SliceTopic>::NAME
+}
+
 fn hz(
     global: &Global,
     topic: &str,
@@ -194,7 +201,7 @@ fn hz(
     let mut sub = dynamic::subscriber(&bus, topic)?;
     let clock = MonotonicClock;
     let start = clock.now_ns();
-    let end = start + (duration_s * 1e9) as u64;
+    let end = start.saturating_add((duration_s * 1e9) as u64);
     let mut stats = RateStats::default();
     let mut n = 0u64;
     let mut last_report = start;
@@ -220,7 +227,9 @@ fn hz(
     let out = json!({
         "topic": topic,
         "messages": n,
-        "sequence_gaps": stats.gaps,
+        // `health` and `log` have a publisher per node or process, each with its own
+        // sequence: a gap between two of them is no loss.
+        "sequence_gaps": if several_publishers(topic) { serde_json::Value::Null } else { json!(stats.gaps) },
         "received": summary(&stats.periods_ns),
         "event_time": summary(&stats.event_periods_ns),
     });
