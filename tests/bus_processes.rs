@@ -122,6 +122,7 @@ fn bus_hz_knows_per_publisher_topics() {
     for (topic, gaps) in [
         ("imu/sample", serde_json::json!(0)),
         ("log", serde_json::Value::Null),
+        ("health", serde_json::Value::Null),
     ] {
         let out = common::run(&[
             "--domain",

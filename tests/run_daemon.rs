@@ -497,8 +497,8 @@ fn a_node_that_keeps_failing_puts_the_system_into_fault_and_the_plc_reads_it() {
     let policy =
         "[supervision]\nmax_restarts = 2\ninitial_delay_s = 0.05\nretry_in_fault_s = 600\n";
     let (config, _mocks) = hall("runfault", &d, plc_port, gw_port, policy);
-    // The nodes' lines on the bus, as an integrator reads them (`log` keeps no history:
-    // subscribed before the daemon starts).
+    // The nodes' lines on the bus, as an integrator reads them (subscribed before the daemon
+    // starts, so that every line is seen, not only `log`'s history).
     let mut echo = Agvloc::spawn(&d, &["bus", "echo", "log", "--jsonl"]);
     wait_until("the echo subscribes to log", || {
         let out = run(&["--domain", &d, "bus", "list", "--json"]);
@@ -537,6 +537,31 @@ fn a_node_that_keeps_failing_puts_the_system_into_fault_and_the_plc_reads_it() {
     wait_until("the registers say fault", || {
         registers(gw_port).is_some_and(|r| r["state_name"] == "fault" && r["fault_code"] == 2)
     });
+    // The manager reads again: the filler, then READY=1, which the daemon kept trying to send.
+    manager.set_nonblocking(true).unwrap();
+    let mut said = Vec::new();
+    wait_until("READY=1 once the manager reads", || {
+        let mut buf = [0u8; 4096];
+        while let Ok(n) = manager.recv(&mut buf) {
+            said.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+        }
+        said.iter().any(|m| m.lines().any(|l| l == "READY=1"))
+    });
+    assert!(
+        said.len() > queued,
+        "{} datagrams after {queued} fillers",
+        said.len()
+    );
+    assert!(said[..queued].iter().all(|m| m == "STATUS=filler\n"));
+    let ready = said
+        .iter()
+        .position(|m| m.starts_with("READY=1\n"))
+        .unwrap();
+    assert!(
+        said[ready].contains("\nSTATUS=") && said[ready].ends_with('\n'),
+        "READY with its status, newline-separated: {:?}",
+        said[ready]
+    );
     let r = registers(gw_port).unwrap();
     assert_eq!(r["pose_valid"], false, "{r}");
     // The supervisor's lines about the PLC node are the PLC node's, with their level and

@@ -112,10 +112,14 @@ impl LogSink {
             });
     }
 
-    /// Attaches a queue of `capacity` lines (the early lines first) and returns its other end.
-    pub fn attach(&self, capacity: usize) -> Receiver<LogLine> {
+    /// Attaches a queue of `capacity` lines (the early lines first) and returns its other end;
+    /// `None` when a forwarder is attached already (a sink has one).
+    pub fn attach(&self, capacity: usize) -> Option<Receiver<LogLine>> {
         let (tx, rx) = sync_channel(capacity.max(1));
         let mut state = self.state();
+        if matches!(*state, SinkState::Attached(_)) {
+            return None;
+        }
         if let SinkState::Early(lines) = &mut *state {
             for line in lines.drain(..) {
                 if let Err(TrySendError::Full(l) | TrySendError::Disconnected(l)) =
@@ -126,7 +130,7 @@ impl LogSink {
             }
         }
         *state = SinkState::Attached(tx);
-        rx
+        Some(rx)
     }
 
     /// Detaches the queue: lines go to the journal only from now on.
@@ -296,7 +300,9 @@ impl LogForwarder {
     ) -> anyhow::Result<Self> {
         let stop = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = sync_channel::<Result<(), String>>(1);
-        let rx = sink.attach(QUEUE_LINES);
+        let Some(rx) = sink.attach(QUEUE_LINES) else {
+            anyhow::bail!("the nodes' log has a forwarder already");
+        };
         let (domain, default, st) = (domain.to_owned(), default_node.to_owned(), stop.clone());
         let spawned = std::thread::Builder::new()
             .name(FORWARDER_THREAD.into())
@@ -455,7 +461,7 @@ mod tests {
                 tracing::warn!(k, "early");
             }
         });
-        let rx = sink.attach(QUEUE_LINES);
+        let rx = sink.attach(QUEUE_LINES).unwrap();
         with_layer(sink, || tracing::warn!("late"));
         let got: Vec<LogLine> = rx.try_iter().collect();
         assert_eq!(got.len(), EARLY_LINES + 1);
@@ -474,7 +480,7 @@ mod tests {
     #[test]
     fn log_crate_records_read_as_the_journal_shows_them() {
         let sink = sink();
-        let rx = sink.attach(8);
+        let rx = sink.attach(8).unwrap();
         with_layer(sink, || {
             let record = log::Record::builder()
                 .args(format_args!("connection reset"))
@@ -497,7 +503,7 @@ mod tests {
     #[test]
     fn lines_carry_level_node_fields_and_time_and_debug_is_left_out() {
         let sink = sink();
-        let rx = sink.attach(8);
+        let rx = sink.attach(8).unwrap();
         with_layer(sink, || {
             tracing::debug!("not on the bus");
             tracing::warn!(port = 5000, "PLC silent");
@@ -527,7 +533,7 @@ mod tests {
     #[test]
     fn a_full_queue_counts_what_it_loses_and_no_line_waits() {
         let sink = sink();
-        let rx = sink.attach(2);
+        let rx = sink.attach(2).unwrap();
         with_layer(sink, || {
             for k in 0..5 {
                 tracing::info!(k, "line");
@@ -579,6 +585,10 @@ mod tests {
             }
             std::thread::sleep(Duration::from_millis(10));
         }
+        // A second forwarder on the same sink is refused and takes nothing from the first.
+        assert!(
+            LogForwarder::start(sink, &domain, "other", Arc::new(ManualClock::new(0))).is_err()
+        );
         // A reader that joins later (the black box starting, a view) gets the last lines.
         let late = bus.slice_subscriber::<LogTopic>().unwrap();
         let mut history = 0;

@@ -368,13 +368,19 @@ impl Notifier {
                     tracing::warn!("agvloc run: started; not every node is up: {text}");
                 }
             }
-            // Sent until it goes (a service manager that is not reading drops it: tried again
-            // at the next tick).
-            self.ready = notify_systemd(&[
+            // Sent until it goes: a service manager that is not reading (its queue full) gets
+            // it at a later tick. Any other failure (no such socket) is said once, not retried.
+            match notify_systemd(&[
                 sd_notify::NotifyState::Ready,
                 sd_notify::NotifyState::Status(&text),
-            ])
-            .is_ok();
+            ]) {
+                Ok(()) => self.ready = true,
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
+                Err(e) => {
+                    self.ready = true;
+                    tracing::error!("agvloc run: cannot tell the service manager it is ready: {e}");
+                }
+            }
         }
         if text != self.last_text || self.last_status.elapsed() > Duration::from_secs(10) {
             if text != self.last_text {
@@ -390,8 +396,12 @@ impl Notifier {
         // a node in fault is the supervisor's to report (the poses say `fault`).
         let healthy = !has_fusion || t.poses_flowing || t.fusion_alive;
         if let Some(every) = self.watchdog {
-            if healthy && self.last_ping.elapsed() >= every {
-                let _ = notify_systemd(&[sd_notify::NotifyState::Watchdog]);
+            // A ping that did not go (a full queue) is tried again at the next tick, not half a
+            // watchdog interval later: one lost ping must not get a working daemon restarted.
+            if healthy
+                && self.last_ping.elapsed() >= every
+                && notify_systemd(&[sd_notify::NotifyState::Watchdog]).is_ok()
+            {
                 self.last_ping = Instant::now();
             }
         }

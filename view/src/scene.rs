@@ -606,7 +606,7 @@ impl Scene {
         let node = h.node_name();
         if h.dropped_before > 0 {
             let lost = format!(
-                "{} log lines were lost before this line of {node} (its process's queue was full)",
+                "{} log lines were lost before this line of {node} (a full queue or a failed publish)",
                 h.dropped_before
             );
             self.log(log_ns, log::Level::Warning, "log", lost);
@@ -1529,7 +1529,7 @@ mod tests {
                     9_000,
                     3,
                     "log",
-                    "2 log lines were lost before this line of plc (its process's queue was full)"
+                    "2 log lines were lost before this line of plc (a full queue or a failed publish)"
                 ),
                 (9_000, 2, "plc", "agvloc_plc: PLC connected"),
             ]
