@@ -178,13 +178,6 @@ fn summary(periods_ns: &[f64]) -> serde_json::Value {
     })
 }
 
-/// Whether `topic` has a publisher per node or process by design (its sequence numbers are
-/// per publisher, so gaps between messages say nothing).
-fn several_publishers(topic: &str) -> bool {
-    use agvloc_bus::topic::{HealthTopic, LogTopic, SliceTopic, Topic};
-    topic == <HealthTopic as Topic>::NAME || topic == <LogTopic as SliceTopic>::NAME
-}
-
 fn hz(
     global: &Global,
     topic: &str,
@@ -227,9 +220,7 @@ fn hz(
     let out = json!({
         "topic": topic,
         "messages": n,
-        // `health` and `log` have a publisher per node or process, each with its own
-        // sequence: a gap between two of them is no loss.
-        "sequence_gaps": if several_publishers(topic) { serde_json::Value::Null } else { json!(stats.gaps) },
+        "sequence_gaps": if agvloc_bus::topic::sequence_per_publisher(topic) { serde_json::Value::Null } else { json!(stats.gaps) },
         "received": summary(&stats.periods_ns),
         "event_time": summary(&stats.event_periods_ns),
     });

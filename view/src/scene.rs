@@ -486,9 +486,8 @@ impl Scene {
         let c = self.counts.entry(topic).or_default();
         c.in_window += 1;
         c.total += 1;
-        // `health` has a publisher per node and `log` one per process, each with its own
-        // sequence: gaps mean nothing there. Elsewhere a step back is a publisher that started again, not a loss.
-        if topic != HealthTopic::NAME && topic != LogTopic::NAME {
+        // A step back is a publisher that started again, not a loss.
+        if !sequence_per_publisher(topic) {
             if let Some(last) = c.last_seq {
                 if seq > last.saturating_add(1) {
                     c.lost = c.lost.saturating_add(seq - last - 1);
@@ -499,8 +498,13 @@ impl Scene {
     }
 
     fn log(&mut self, log_ns: u64, level: log::Level, name: &str, message: String) {
+        self.log_at(log_ns, log_ns, level, name, message);
+    }
+
+    /// A `Log` of what happened at `t_ns`, logged at `log_ns`.
+    fn log_at(&mut self, t_ns: u64, log_ns: u64, level: log::Level, name: &str, message: String) {
         let msg = Log {
-            timestamp: Some(self.t(log_ns)),
+            timestamp: Some(self.t(t_ns)),
             level: level as i32,
             message,
             name: name.into(),
@@ -522,7 +526,7 @@ impl Scene {
                 bad(s, e.to_string());
             }
         };
-        use agvloc_bus::dynamic::decode;
+        use agvloc_bus::dynamic::{decode, decode_slice};
         match topic {
             FusionPoseTopic::NAME | "sim/agvloc" => {
                 let r = decode::<FusionPoseTopic>(bytes).map(|(h, p)| self.fusion(&h, &p, log_ns));
@@ -541,22 +545,14 @@ impl Scene {
                 let r = decode::<HealthTopic>(bytes).map(|(h, p)| self.health(&h, &p, log_ns));
                 fixed(self, r)
             }
-            CameraFrameTopic::NAME => {
-                use agvloc_bus::wire::{Wire, WireField};
-                let n = <FrameHeader as WireField>::WIRE_LEN.min(bytes.len());
-                match FrameHeader::from_wire(&bytes[..n]) {
-                    Ok(h) => self.frame(&h, &bytes[n..], log_ns),
-                    Err(e) => bad(self, e.to_string()),
-                }
-            }
-            LogTopic::NAME => {
-                use agvloc_bus::wire::{Wire, WireField};
-                let n = <LogHeader as WireField>::WIRE_LEN.min(bytes.len());
-                match LogHeader::from_wire(&bytes[..n]) {
-                    Ok(h) => self.log_line(&h, &bytes[n..], log_ns),
-                    Err(e) => bad(self, e.to_string()),
-                }
-            }
+            CameraFrameTopic::NAME => match decode_slice::<CameraFrameTopic>(bytes) {
+                Ok((h, pixels)) => self.frame(&h, pixels, log_ns),
+                Err(e) => bad(self, e.to_string()),
+            },
+            LogTopic::NAME => match decode_slice::<LogTopic>(bytes) {
+                Ok((h, text)) => self.log_line(&h, text, log_ns),
+                Err(e) => bad(self, e.to_string()),
+            },
             "sim/truth" => match serde_json::from_slice::<Value>(bytes) {
                 Ok(v) => {
                     let f = |k: &str| v.get(k).and_then(Value::as_f64);
@@ -611,14 +607,8 @@ impl Scene {
             );
             self.log(log_ns, log::Level::Warning, "log", lost);
         }
-        let msg = Log {
-            timestamp: Some(self.t(h.msg.t_event_ns)),
-            level: level as i32,
-            message: String::from_utf8_lossy(text).into_owned(),
-            name: node,
-            ..Default::default()
-        };
-        self.ch.log.log_with_time(&msg, self.at(log_ns));
+        let text = String::from_utf8_lossy(text).into_owned();
+        self.log_at(h.msg.t_event_ns, log_ns, level, &node, text);
     }
 
     /// A `fusion/pose`.

@@ -99,10 +99,15 @@ fn split_fixed<T: Topic>(bytes: &[u8]) -> Result<(MsgHeader, T::Payload), BusErr
     decode::<T>(bytes).map_err(|e| bad_wire(T::NAME, e))
 }
 
-fn split_slice<T: SliceTopic>(bytes: &[u8]) -> Result<(T::Header, &[u8]), BusError> {
+/// A message of a slice topic from its recorded form: its header and the slice that follows.
+pub fn decode_slice<T: SliceTopic>(bytes: &[u8]) -> Result<(T::Header, &[u8]), WireError> {
     let n = <T::Header as WireField>::WIRE_LEN.min(bytes.len());
-    let header = T::Header::from_wire(&bytes[..n]).map_err(|e| bad_wire(T::NAME, e))?;
+    let header = T::Header::from_wire(&bytes[..n])?;
     Ok((header, &bytes[n..]))
+}
+
+fn split_slice<T: SliceTopic>(bytes: &[u8]) -> Result<(T::Header, &[u8]), BusError> {
+    decode_slice::<T>(bytes).map_err(|e| bad_wire(T::NAME, e))
 }
 
 impl<S: ServiceKind, T: SliceTopic> AnySubscriber for SliceSubscriber<S, T> {

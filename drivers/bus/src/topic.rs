@@ -227,6 +227,13 @@ impl SliceTopic for LogTopic {
     }
 }
 
+/// Whether `topic`'s messages come from a publisher per node (`health`) or per process
+/// (`log`) by design: each publisher has its own sequence, so a gap between two messages is
+/// no loss.
+pub fn sequence_per_publisher(topic: &str) -> bool {
+    topic == HealthTopic::NAME || topic == LogTopic::NAME
+}
+
 /// Every topic name: `camera/frame`, the fixed-size topics, `log`, then the raw ones.
 pub fn all_topics() -> impl Iterator<Item = &'static str> {
     std::iter::once(CameraFrameTopic::NAME)
