@@ -336,9 +336,18 @@ fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
         registers(gw_port).is_some_and(|r| r["state_name"] == "tracking")
     });
 
-    // The black box holds the episode: segments of every topic, the restart inside.
+    // The black box holds the episode: segments of every topic, the restart inside. A
+    // segment begun after the poses flow again holds every topic (one that spans the
+    // restart may have no vision pose: a 2 s segment can lie wholly within it).
     let bb = config.parent().unwrap().join("bb");
-    wait_until("three black-box segments", || segments(&bb).len() >= 3);
+    let before_recovery = segments(&bb);
+    wait_until("two black-box segments after the recovery", || {
+        segments(&bb)
+            .iter()
+            .filter(|p| !before_recovery.contains(p))
+            .count()
+            >= 2
+    });
 
     let report = daemon.stop();
     let nodes = report["nodes"].as_array().unwrap();
@@ -365,8 +374,12 @@ fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
         );
         serde_json::from_slice(&out.stdout).unwrap()
     };
-    let middle = &segs[segs.len() / 2];
-    let i = inspect(middle);
+    // The first segment opened after the recovery; it is closed, for a later one exists.
+    let steady = segs
+        .iter()
+        .find(|p| !before_recovery.contains(p))
+        .expect("a segment after the recovery");
+    let i = inspect(steady);
     assert_eq!(i["end"], "complete", "{i}");
     for topic in [
         "raw/imu",
@@ -383,7 +396,7 @@ fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
         assert!(
             i["channels"][topic]["messages"].as_u64() > Some(0),
             "{topic} in {}: {i}",
-            middle.display()
+            steady.display()
         );
     }
 
@@ -457,7 +470,7 @@ fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
         "--config",
         config.to_str().unwrap(),
         "--replay",
-        middle.to_str().unwrap(),
+        steady.to_str().unwrap(),
         "--json",
     ]);
     assert!(
