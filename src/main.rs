@@ -70,6 +70,10 @@ enum Command {
     Render(cli::vision::RenderArgs),
     /// One image → blobs, correspondence with the target's LEDs, camera pose.
     Locate(cli::vision::LocateArgs),
+    /// The targets of a hall: whether the vision tells them apart, and LED layouts that it can
+    /// (docs/targets.md).
+    #[command(subcommand)]
+    Targets(cli::targets::TargetsCommand),
     /// The calibrations: target placement, rotation centre, control centre (docs/calibration.md).
     #[command(subcommand)]
     Calibrate(cli::calibrate::CalibrateCommand),
@@ -97,6 +101,7 @@ impl Command {
                 | Command::Camera(cli::camera::CameraCommand::Info { .. })
                 | Command::Locate(_)
                 | Command::Calibrate(_)
+                | Command::Targets(_)
                 | Command::Bench(_)
         )
     }
@@ -151,6 +156,7 @@ fn main() -> ExitCode {
         Command::Render(a) => cli::vision::render_cmd(a),
         Command::Locate(a) => cli::vision::locate_cmd(a),
         Command::Calibrate(c) => cli::calibrate::run(c),
+        Command::Targets(c) => cli::targets::run(c),
         Command::Bench(c) => cli::bench::run(&cli.global, c),
         Command::BenchBusReceiver(a) => cli::bench::receiver(&cli.global, a),
     };

@@ -93,6 +93,8 @@ fn record_replay_record_is_identical_and_python_reads_it() {
                 reprojection_rms_px: 0.02,
                 leds_used: 16,
                 frame_seq: k as u32,
+                target_id: 1,
+                camera_id: 0,
             };
             published.push(("vision/pose", poses.publish(5_000 + k, &p).unwrap()));
         }

@@ -5,7 +5,7 @@
 use crate::calibration::ControlStation;
 use crate::camera::Camera;
 use crate::pnp::Pose;
-use crate::target::{Led, Target};
+use crate::target::{Led, Target, TargetSet};
 use crate::vision::Calibration;
 use nalgebra::{Rotation3, Vector3};
 use serde::de::DeserializeOwned;
@@ -133,18 +133,112 @@ struct LedEntry {
 /// Parses a `target.toml`.
 pub fn parse_target(text: &str, path: &str) -> Result<Target, FileError> {
     let f: TargetFile = parse_toml(text, path)?;
-    let leds = f
-        .led
+    Target::new(f.name, leds_of(&f.led)).map_err(|e| FileError::Content {
+        path: path.to_owned(),
+        message: e.to_string(),
+    })
+}
+
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TargetsFile {
+    target: Vec<TargetsEntry>,
+}
+
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TargetsEntry {
+    id: u32,
+    /// A `target.toml` (relative to the set's file), or the LEDs given here with a name.
+    file: Option<String>,
+    name: Option<String>,
+    led: Option<Vec<LedEntry>>,
+}
+
+fn leds_of(entries: &[LedEntry]) -> Vec<Led> {
+    entries
         .iter()
         .map(|l| Led {
             id: l.id,
             position_m: Vector3::new(l.x_mm, l.y_mm, l.z_mm) * 1e-3,
         })
-        .collect();
-    Target::new(f.name, leds).map_err(|e| FileError::Content {
+        .collect()
+}
+
+/// Parses a `targets.toml` (docs/targets.md): `[[target]]` tables, each with its `id` and either
+/// a `file` (a `target.toml`, relative to `path`'s folder) or a `name` and `[[target.led]]`s.
+/// Errors name the file, and the target by its id.
+pub fn parse_targets(text: &str, path: &str) -> Result<TargetSet, FileError> {
+    let f: TargetsFile = parse_toml(text, path)?;
+    let content = |message: String| FileError::Content {
         path: path.to_owned(),
-        message: e.to_string(),
-    })
+        message,
+    };
+    let base = Path::new(path).parent().unwrap_or(Path::new(""));
+    let mut entries = Vec::new();
+    for e in &f.target {
+        let target = match (&e.file, &e.name, &e.led) {
+            (Some(file), None, None) => {
+                let p = base.join(file);
+                load_target(&p).map_err(|err| {
+                    content(format!("target {}: {}: {err}", e.id, p.display()))
+                })?
+            }
+            (None, Some(name), Some(leds)) => Target::new(name.clone(), leds_of(leds))
+                .map_err(|err| content(format!("target {} ({name}): {err}", e.id)))?,
+            _ => {
+                return Err(content(format!(
+                    "target {}: give either `file` (a target.toml) or `name` with its `[[target.led]]`s",
+                    e.id
+                )))
+            }
+        };
+        entries.push((e.id, target));
+    }
+    TargetSet::new(entries).map_err(|err| content(err.to_string()))
+}
+
+/// Reads a `targets.toml`, or a single `target.toml` as a set of one (id 1): a file with
+/// `[[target]]` tables is a set.
+pub fn load_targets(path: &Path) -> Result<TargetSet, FileError> {
+    let text = read(path)?;
+    let name = path.display().to_string();
+    if is_target_set(&text) {
+        parse_targets(&text, &name)
+    } else {
+        parse_target(&text, &name).map(TargetSet::single)
+    }
+}
+
+/// Whether TOML `text` is a `targets.toml` (it has `[[target]]` tables) rather than one
+/// `target.toml`.
+pub fn is_target_set(text: &str) -> bool {
+    toml::from_str::<toml::Table>(text).is_ok_and(|t| t.contains_key("target"))
+}
+
+/// The text of a `targets.toml` for `set`, every target's LEDs given inline.
+pub fn targets_toml(set: &TargetSet) -> String {
+    let mut s = String::from(
+        "# The targets placed in the hall (docs/targets.md): LEDs in the world frame, mm.\n",
+    );
+    for (id, t) in set.iter() {
+        s += &format!("\n[[target]]\nid = {id}\nname = {:?}\n", t.name);
+        for l in &t.leds {
+            s += &led_toml("[[target.led]]", l);
+        }
+    }
+    s
+}
+
+/// One LED as a TOML table `header` (`[[led]]`, `[[target.led]]`), to the micrometre.
+fn led_toml(header: &str, l: &Led) -> String {
+    format!(
+        "{header}\nid = {}\nx_mm = {:.3}\ny_mm = {:.3}\nz_mm = {:.3}\n",
+        l.id,
+        l.position_m[0] * 1e3,
+        l.position_m[1] * 1e3,
+        l.position_m[2] * 1e3
+    )
 }
 
 /// Reads a `camera.toml`.
@@ -161,13 +255,8 @@ pub fn load_target(path: &Path) -> Result<Target, FileError> {
 pub fn target_toml(target: &Target) -> String {
     let mut s = format!("name = {:?}\n", target.name);
     for l in &target.leds {
-        s += &format!(
-            "\n[[led]]\nid = {}\nx_mm = {:.3}\ny_mm = {:.3}\nz_mm = {:.3}\n",
-            l.id,
-            l.position_m[0] * 1e3,
-            l.position_m[1] * 1e3,
-            l.position_m[2] * 1e3
-        );
+        s += "\n";
+        s += &led_toml("[[led]]", l);
     }
     s
 }
@@ -564,6 +653,65 @@ mod tests {
     }
 
     #[test]
+    fn a_target_set_reads_inline_and_from_files_and_names_its_errors() {
+        let dir = std::env::temp_dir().join(format!("agvloc-targets-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let t1 = Target::default();
+        std::fs::write(dir.join("t1.toml"), target_toml(&t1)).unwrap();
+        let moved = Target::new(
+            "T2".into(),
+            t1.leds
+                .iter()
+                .map(|l| Led {
+                    id: l.id,
+                    position_m: l.position_m + Vector3::new(0.0, 4.0, 0.0),
+                })
+                .collect(),
+        )
+        .unwrap();
+        let inline = targets_toml(&TargetSet::new(vec![(2, moved.clone())]).unwrap());
+        let body = inline.split_once("[[target]]").unwrap().1;
+        let text = format!("[[target]]\nid = 1\nfile = \"t1.toml\"\n\n[[target]]{body}");
+        let path = dir.join("targets.toml");
+        std::fs::write(&path, &text).unwrap();
+        let set = load_targets(&path).unwrap();
+        assert_eq!((set.len(), set.id(0), set.id(1)), (2, 1, 2));
+        assert_eq!(set.get(0).unwrap().name, "T1");
+        assert!((set.get(1).unwrap().centre_m - moved.centre_m).norm() < 1e-6);
+        // Written and read back whole.
+        let back = parse_targets(&targets_toml(&set), "x/targets.toml").unwrap();
+        assert_eq!(back.len(), 2);
+        // A single target.toml is a set of one, id 1.
+        let one = load_targets(&dir.join("t1.toml")).unwrap();
+        assert_eq!((one.len(), one.id(0)), (1, 1));
+        // Errors: a missing file, both forms at once, a bad LED, a duplicate id.
+        let p = path.display().to_string();
+        let e = parse_targets("[[target]]\nid = 3\nfile = \"none.toml\"\n", &p).unwrap_err();
+        assert!(
+            e.to_string().contains("target 3") && e.to_string().contains("none.toml"),
+            "{e}"
+        );
+        let e = parse_targets("[[target]]\nid = 3\nfile = \"t1.toml\"\nname = \"X\"\n", &p)
+            .unwrap_err();
+        assert!(e.to_string().contains("either `file`"), "{e}");
+        let e = parse_targets(
+            &format!("{text}\n[[target]]\nid = 2\nfile = \"t1.toml\"\n"),
+            &p,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("appears twice"), "{e}");
+        let e = parse_targets(
+            "[[target]]\nid = 4\nname = \"B\"\n[[target.led]]\nid = 0\nx_mm = nan\ny_mm = 0\nz_mm = 0\n",
+            &p,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("target 4 (B)"), "{e}");
+        let e = parse_targets("[[target]]\nid = 4\nnmae = \"B\"\n", &p).unwrap_err();
+        assert!(matches!(e, FileError::Syntax { line: 3, .. }), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn stations_round_trip_through_their_csv() {
         let v = nalgebra::Vector2::new;
         let a = ControlStation {
@@ -675,6 +823,7 @@ mod tests {
             let _ = parse_calibration(&text, "c.toml");
             let _ = parse_camera(&text, "camera.toml");
             let _ = parse_target(&text, "target.toml");
+            let _ = parse_targets(&text, "/nonexistent/targets.toml");
             let _ = parse_csv::<Row>(&csv, "r.csv");
             let _ = parse_csv::<Row>(&format!("id,x_mm,note\n{csv}"), "r.csv");
         }

@@ -5,6 +5,7 @@
 pub mod blobs;
 pub mod calibration;
 pub mod camera;
+pub mod distinguish;
 pub mod estimator;
 pub mod files;
 pub mod kinematics;

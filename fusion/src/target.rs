@@ -127,6 +127,29 @@ impl Target {
     }
 }
 
+impl Target {
+    /// This target turned by `yaw_rad` about the vertical through the world origin, then moved by
+    /// `offset_m` (a board drawn in its own frame placed in the hall; a rigid motion). Its name
+    /// becomes `name`.
+    pub fn placed(
+        &self,
+        name: &str,
+        yaw_rad: f64,
+        offset_m: Vector3<f64>,
+    ) -> Result<Self, TargetError> {
+        let r = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), yaw_rad);
+        let leds = self
+            .leds
+            .iter()
+            .map(|l| Led {
+                id: l.id,
+                position_m: r * l.position_m + offset_m,
+            })
+            .collect();
+        Self::new(name.to_owned(), leds)
+    }
+}
+
 impl Default for Target {
     /// The project's reference target `T1`, at the world origin facing +x: 4 columns 160 mm
     /// apart, 4 rows 80 mm apart, each column 12 mm higher than the one to its left (every LED
@@ -153,6 +176,157 @@ impl Default for Target {
     }
 }
 
+/// The most targets a set may hold: the search when lost tries every one (≈ 9 ms each).
+pub const MAX_TARGETS: usize = 32;
+
+/// Two targets' LEDs must be at least this far apart (m): closer, they would be one board.
+pub const MIN_TARGET_SEPARATION_M: f64 = 0.1;
+
+/// A target set is unusable.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TargetSetError {
+    /// No target.
+    #[error("no target: a set needs at least one")]
+    Empty,
+    /// More targets than the search when lost can afford.
+    #[error("{0} targets: a set has at most {max}", max = MAX_TARGETS)]
+    TooMany(usize),
+    /// Target id 0 means "no target" on the bus.
+    #[error("target {0:?} has id 0: ids are 1 to 65535 (0 means no target on the bus)")]
+    ZeroId(String),
+    /// An id over 65535 (the PLC's register is 16 bits).
+    #[error("target {name:?} has id {id}: ids are 1 to 65535")]
+    IdTooLarge {
+        /// Its name.
+        name: String,
+        /// Its id.
+        id: u32,
+    },
+    /// Two targets share an id.
+    #[error("target id {0} appears twice")]
+    DuplicateId(u32),
+    /// Two targets share a name.
+    #[error("target name {0:?} appears twice")]
+    DuplicateName(String),
+    /// Two targets' LEDs are closer than [`MIN_TARGET_SEPARATION_M`]: the same board twice, or
+    /// a placement error.
+    #[error("targets {a} and {b} have LEDs {distance_mm:.0} mm apart: two targets' LEDs must be at least 100 mm apart (the same board entered twice?)")]
+    Overlap {
+        /// One target's id.
+        a: u32,
+        /// The other's.
+        b: u32,
+        /// Their closest LEDs' distance, mm.
+        distance_mm: f64,
+    },
+}
+
+/// The targets placed in a hall, each with its id (docs/targets.md): the vision finds which one
+/// it sees and never mixes the LEDs of two in one pose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TargetSet {
+    ids: Vec<u32>,
+    targets: Vec<Target>,
+}
+
+impl From<Target> for TargetSet {
+    fn from(target: Target) -> Self {
+        Self::single(target)
+    }
+}
+
+impl TargetSet {
+    /// A set from `(id, target)` pairs; checks them.
+    pub fn new(entries: Vec<(u32, Target)>) -> Result<Self, TargetSetError> {
+        if entries.is_empty() {
+            return Err(TargetSetError::Empty);
+        }
+        if entries.len() > MAX_TARGETS {
+            return Err(TargetSetError::TooMany(entries.len()));
+        }
+        for (k, (id, t)) in entries.iter().enumerate() {
+            if *id == 0 {
+                return Err(TargetSetError::ZeroId(t.name.clone()));
+            }
+            if *id > u32::from(u16::MAX) {
+                return Err(TargetSetError::IdTooLarge {
+                    name: t.name.clone(),
+                    id: *id,
+                });
+            }
+            for (oid, o) in &entries[..k] {
+                if oid == id {
+                    return Err(TargetSetError::DuplicateId(*id));
+                }
+                if o.name == t.name {
+                    return Err(TargetSetError::DuplicateName(t.name.clone()));
+                }
+                let closest = t
+                    .leds
+                    .iter()
+                    .flat_map(|a| {
+                        o.leds
+                            .iter()
+                            .map(move |b| (a.position_m - b.position_m).norm())
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                if closest < MIN_TARGET_SEPARATION_M {
+                    return Err(TargetSetError::Overlap {
+                        a: *oid,
+                        b: *id,
+                        distance_mm: closest * 1e3,
+                    });
+                }
+            }
+        }
+        let (ids, targets) = entries.into_iter().unzip();
+        Ok(Self { ids, targets })
+    }
+
+    /// A set of one target, with id 1 (a `target.toml` on its own).
+    pub fn single(target: Target) -> Self {
+        Self {
+            ids: vec![1],
+            targets: vec![target],
+        }
+    }
+
+    /// How many targets.
+    pub fn len(&self) -> usize {
+        self.targets.len()
+    }
+
+    /// Never: a set has at least one target.
+    pub fn is_empty(&self) -> bool {
+        self.targets.is_empty()
+    }
+
+    /// The target at `index`.
+    pub fn get(&self, index: usize) -> Option<&Target> {
+        self.targets.get(index)
+    }
+
+    /// The id of the target at `index` (0 if there is none).
+    pub fn id(&self, index: usize) -> u32 {
+        self.ids.get(index).copied().unwrap_or(0)
+    }
+
+    /// The index of the target with `id`.
+    pub fn index_of(&self, id: u32) -> Option<usize> {
+        self.ids.iter().position(|&i| i == id)
+    }
+
+    /// `(id, target)` in the set's order.
+    pub fn iter(&self) -> impl Iterator<Item = (u32, &Target)> {
+        self.ids.iter().copied().zip(&self.targets)
+    }
+
+    /// The targets, in the set's order.
+    pub fn targets(&self) -> &[Target] {
+        &self.targets
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -171,6 +345,50 @@ mod tests {
             h.windows(2).all(|w| w[1] - w[0] > 0.011),
             "distinct heights"
         );
+    }
+
+    fn moved(t: &Target, name: &str, by: Vector3<f64>) -> Target {
+        t.placed(name, 0.0, by).unwrap()
+    }
+
+    #[test]
+    fn a_set_checks_its_ids_names_and_placements() {
+        let t = Target::default();
+        let far = moved(&t, "T2", Vector3::new(0.0, 3.0, 0.0));
+        let set = TargetSet::new(vec![(7, t.clone()), (3, far.clone())]).unwrap();
+        assert_eq!((set.len(), set.id(1), set.index_of(7)), (2, 3, Some(0)));
+        assert_eq!(set.id(5), 0);
+        assert_eq!(TargetSet::new(vec![]), Err(TargetSetError::Empty));
+        assert_eq!(
+            TargetSet::new(vec![(0, t.clone())]),
+            Err(TargetSetError::ZeroId("T1".into()))
+        );
+        assert!(matches!(
+            TargetSet::new(vec![(70_000, t.clone())]),
+            Err(TargetSetError::IdTooLarge { id: 70_000, .. })
+        ));
+        assert_eq!(
+            TargetSet::new(vec![(1, t.clone()), (1, far.clone())]),
+            Err(TargetSetError::DuplicateId(1))
+        );
+        assert_eq!(
+            TargetSet::new(vec![
+                (1, t.clone()),
+                (2, moved(&t, "T1", Vector3::y() * 3.0))
+            ]),
+            Err(TargetSetError::DuplicateName("T1".into()))
+        );
+        // The same board entered twice, 5 cm apart.
+        let e = TargetSet::new(vec![
+            (1, t.clone()),
+            (2, moved(&t, "T9", Vector3::z() * 0.05)),
+        ])
+        .unwrap_err();
+        assert!(
+            matches!(e, TargetSetError::Overlap { a: 1, b: 2, distance_mm } if distance_mm <= 50.0 + 1e-6),
+            "{e}"
+        );
+        assert_eq!(TargetSet::single(t).id(0), 1);
     }
 
     #[test]

@@ -18,7 +18,7 @@
 use crate::blobs::{detect, Blob, DetectorConfig, Image, Pixel};
 use crate::camera::Camera;
 use crate::pnp::{solve_pnp_from, Pose, PoseSolution};
-use crate::target::Target;
+use crate::target::{Target, TargetSet};
 use nalgebra::{Matrix2, Matrix3, SMatrix, Vector2, Vector3};
 use std::time::Instant;
 
@@ -236,7 +236,7 @@ fn verify(
     )
 }
 
-fn better(a: &Correspondence, b: &Option<Correspondence>) -> bool {
+fn better(a: &Correspondence, b: Option<&Correspondence>) -> bool {
     match b {
         None => true,
         Some(b) => {
@@ -407,7 +407,7 @@ fn search(
         }
         if let Some(c) = verify(camera, target, blobs, &p, Method::Search, None, config) {
             let full = c.pairs.len() == target.leds.len().min(blobs.len());
-            if better(&c, &best) {
+            if better(&c, best.as_ref()) {
                 best = Some(c);
             }
             if full {
@@ -416,6 +416,35 @@ fn search(
         }
     }
     best
+}
+
+/// Tracking (1. above): each LED takes the nearest blob to its pixel predicted from `pose`,
+/// then verification.
+fn track(
+    camera: &Camera,
+    target: &Target,
+    blobs: &[Blob],
+    pose: &Pose,
+    config: &VisionConfig,
+) -> Option<Correspondence> {
+    let (pairs, _) = assign(camera, target, blobs, pose, config.tracking_gate_px);
+    verify(
+        camera,
+        target,
+        blobs,
+        &pairs,
+        Method::Tracking,
+        Some(pose),
+        config,
+    )
+}
+
+/// Whether pixel `p` lies on `camera`'s sensor.
+pub fn in_image(camera: &Camera, p: &Vector2<f64>) -> bool {
+    p[0] >= 0.0
+        && p[1] >= 0.0
+        && p[0] <= f64::from(camera.width) - 1.0
+        && p[1] <= f64::from(camera.height) - 1.0
 }
 
 /// Matches blobs to the target's LEDs and finds the camera pose.
@@ -433,19 +462,8 @@ pub fn correspond(
         });
     }
     // A verified hypothesis has every LED whose reprojection has a blob: it is the answer.
-    if let Some(pose) = prediction {
-        let (pairs, _) = assign(camera, target, blobs, pose, config.tracking_gate_px);
-        if let Some(c) = verify(
-            camera,
-            target,
-            blobs,
-            &pairs,
-            Method::Tracking,
-            Some(pose),
-            config,
-        ) {
-            return Ok(c);
-        }
+    if let Some(c) = prediction.and_then(|pose| track(camera, target, blobs, pose, config)) {
+        return Ok(c);
     }
     if blobs.len() == target.leds.len() {
         let mut by_v: Vec<usize> = (0..blobs.len()).collect();
@@ -498,6 +516,107 @@ pub fn correspond(
         search(camera, target, blobs, config)
     };
     found.ok_or(VisionError::NoCorrespondence {
+        blobs: blobs.len(),
+        best_leds: 0,
+        best_rms_px: f64::INFINITY,
+    })
+}
+
+/// A verified correspondence with one target of a set.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Identified {
+    /// The target's index in the set.
+    pub target: usize,
+    /// Its LEDs' correspondence (LED indices are the target's) and the pose.
+    pub correspondence: Correspondence,
+}
+
+/// How many of `target`'s LEDs `pose` projects inside the image, in front of the camera.
+pub fn leds_in_view(camera: &Camera, target: &Target, pose: &Pose) -> usize {
+    target
+        .leds
+        .iter()
+        .filter_map(|l| camera.project(&pose.to_camera(&l.position_m)))
+        .filter(|p| in_image(camera, p))
+        .count()
+}
+
+/// Of the targets' own correspondences with one frame's blobs — `(index, its LED count, its
+/// correspondence)` in the set's order — the one the vision takes: the most LEDs, then the
+/// lowest RMS; a target that matched all its LEDs ends the choice (the later ones are not
+/// computed: the iterator is lazy).
+pub fn choose(
+    candidates: impl IntoIterator<Item = (usize, usize, Option<Correspondence>)>,
+) -> Option<Identified> {
+    let mut best: Option<Identified> = None;
+    for (k, leds, c) in candidates {
+        let Some(c) = c else { continue };
+        let full = c.pairs.len() == leds;
+        if better(&c, best.as_ref().map(|b| &b.correspondence)) {
+            best = Some(Identified {
+                target: k,
+                correspondence: c,
+            });
+        }
+        if full {
+            break;
+        }
+    }
+    best
+}
+
+/// Matches blobs to the LEDs of one target of `set` and finds the camera pose (docs/targets.md):
+/// 1. with a prediction (the camera's pose in the world and the target it last saw), tracking
+///    on that target first, then on every other target the prediction puts at least
+///    `min_leds` LEDs of in the image (most first): a hand-over needs no search;
+/// 2. without one, or when tracking fails, every target's sort by height and search
+///    ([`correspond`]); the one with most LEDs (then the lowest RMS) wins, a target that
+///    matched all its LEDs ends the search.
+///
+/// Every hypothesis is verified against one target's LEDs only: a pose never mixes the LEDs
+/// of two targets. With a set of one this is [`correspond`].
+pub fn correspond_set(
+    camera: &Camera,
+    set: &TargetSet,
+    blobs: &[Blob],
+    prediction: Option<(usize, &Pose)>,
+    config: &VisionConfig,
+) -> Result<Identified, VisionError> {
+    if blobs.len() < config.min_leds {
+        return Err(VisionError::TooFewBlobs {
+            found: blobs.len(),
+            needed: config.min_leds,
+        });
+    }
+    if let Some((last, pose)) = prediction {
+        let mut order: Vec<(usize, usize)> = set
+            .targets()
+            .iter()
+            .enumerate()
+            .filter(|&(k, _)| k != last)
+            .map(|(k, t)| (leds_in_view(camera, t, pose), k))
+            .filter(|&(n, _)| n >= config.min_leds)
+            .collect();
+        order.sort_by_key(|&(n, k)| (std::cmp::Reverse(n), k));
+        let first = set.get(last).map(|_| last);
+        for k in first.into_iter().chain(order.into_iter().map(|(_, k)| k)) {
+            let Some(target) = set.get(k) else { continue };
+            if let Some(c) = track(camera, target, blobs, pose, config) {
+                return Ok(Identified {
+                    target: k,
+                    correspondence: c,
+                });
+            }
+        }
+    }
+    choose(set.targets().iter().enumerate().map(|(k, target)| {
+        (
+            k,
+            target.leds.len(),
+            correspond(camera, target, blobs, None, config).ok(),
+        )
+    }))
+    .ok_or(VisionError::NoCorrespondence {
         blobs: blobs.len(),
         best_leds: 0,
         best_rms_px: f64::INFINITY,
@@ -593,6 +712,8 @@ pub struct Located {
     pub blobs: Vec<Blob>,
     /// The correspondence and pose.
     pub correspondence: Result<Correspondence, VisionError>,
+    /// The index in the set of the target matched (0 with one target, or none matched).
+    pub target: usize,
     /// Time of detection, correspondence (with its PnP) and the PnP alone, µs.
     pub timing_us: (f64, f64, f64),
 }
@@ -605,15 +726,55 @@ pub fn locate<P: Pixel>(
     prediction: Option<&Pose>,
     config: &VisionConfig,
 ) -> Located {
+    timed_locate(
+        camera,
+        image,
+        config,
+        |blobs| correspond(camera, target, blobs, prediction, config).map(|c| (0, c)),
+        |_| target,
+    )
+}
+
+/// Detects, matches and solves one image against a set of targets ([`correspond_set`]).
+pub fn locate_set<P: Pixel>(
+    camera: &Camera,
+    set: &TargetSet,
+    image: &Image<'_, P>,
+    prediction: Option<(usize, &Pose)>,
+    config: &VisionConfig,
+) -> Located {
+    timed_locate(
+        camera,
+        image,
+        config,
+        |blobs| {
+            correspond_set(camera, set, blobs, prediction, config)
+                .map(|i| (i.target, i.correspondence))
+        },
+        |k| set.get(k).unwrap_or(&set.targets()[0]),
+    )
+}
+
+fn timed_locate<'t, P: Pixel>(
+    camera: &Camera,
+    image: &Image<'_, P>,
+    config: &VisionConfig,
+    matcher: impl FnOnce(&[Blob]) -> Result<(usize, Correspondence), VisionError>,
+    target_of: impl FnOnce(usize) -> &'t Target,
+) -> Located {
     let t0 = Instant::now();
     let blobs = detect(image, &config.detector);
     let t1 = Instant::now();
-    let correspondence = correspond(camera, target, &blobs, prediction, config);
+    let matched = matcher(&blobs);
     let t2 = Instant::now();
+    let (target, correspondence) = match matched {
+        Ok((k, c)) => (k, Ok(c)),
+        Err(e) => (0, Err(e)),
+    };
     let pnp_us = match &correspondence {
         Ok(c) => {
             let t = Instant::now();
-            let _ = pnp_on(camera, target, &blobs, &c.pairs, None);
+            let _ = pnp_on(camera, target_of(target), &blobs, &c.pairs, None);
             t.elapsed().as_secs_f64() * 1e6
         }
         Err(_) => 0.0,
@@ -621,6 +782,7 @@ pub fn locate<P: Pixel>(
     Located {
         blobs,
         correspondence,
+        target,
         timing_us: (
             (t1 - t0).as_secs_f64() * 1e6,
             (t2 - t1).as_secs_f64() * 1e6,

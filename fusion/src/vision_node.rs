@@ -16,8 +16,10 @@ use crate::blobs::{detect, detect_in, Blob, Image, Pixel, Window};
 use crate::camera::Camera;
 use crate::pnp::Pose;
 use crate::sr_cdkf::wrap;
-use crate::target::Target;
-use crate::vision::{correspond, rotation_centre_pose, Calibration, Method, VisionConfig};
+use crate::target::TargetSet;
+use crate::vision::{
+    correspond_set, rotation_centre_pose, Calibration, Identified, Method, VisionConfig,
+};
 use nalgebra::{Matrix3, Vector2, Vector3};
 use std::collections::VecDeque;
 
@@ -36,6 +38,8 @@ pub struct Fix {
     pub method: Method,
     /// The platform angle used, rad.
     pub platform_rad: f64,
+    /// The id of the target seen (its `targets.toml` id; 1 for a single `target.toml`).
+    pub target_id: u32,
 }
 
 /// Why a frame gave no pose.
@@ -64,22 +68,24 @@ pub struct FrameOutput {
 type Pending = (
     u64,
     Vec<Blob>,
-    Result<crate::vision::Correspondence, crate::vision::VisionError>,
+    Result<Identified, crate::vision::VisionError>,
 );
 
 /// The vision node.
 #[derive(Debug, Clone)]
 pub struct VisionCore {
     camera: Camera,
-    target: Target,
-    /// The centre the calibration's correction turns about (default: the LEDs' centroid).
-    pub target_centre_m: Vector2<f64>,
+    targets: TargetSet,
+    /// Per target (the set's order), the centre the calibration's correction turns about
+    /// (default: its LEDs' centroid).
+    pub target_centres_m: Vec<Vector2<f64>>,
     calibration: Calibration,
     config: VisionConfig,
     /// The detector for 16-bit frames (the thresholds scaled).
     detector16: crate::blobs::DetectorConfig,
     platform_sd_rad: f64,
-    last: Option<Pose>,
+    /// The last pose and the target it was of.
+    last: Option<(usize, Pose)>,
     platform: VecDeque<(u64, f64)>,
     /// Blobs found, kept while a frame waits for its platform angle.
     pending: VecDeque<Pending>,
@@ -91,20 +97,22 @@ impl VisionCore {
     /// ROI half-size around a predicted LED, px.
     const ROI_PX: f64 = 16.0;
 
-    /// A node for `camera` watching `target`, with `calibration`; the platform reads in steps
-    /// of `platform_step_rad` (its quantisation enters the yaw's variance). `config`'s detector
-    /// is for 8-bit frames; 16-bit frames are detected with its thresholds scaled by 256.
+    /// A node for `camera` watching `targets` (a [`TargetSet`], or one
+    /// [`Target`](crate::target::Target)), with `calibration`; the platform reads in steps of
+    /// `platform_step_rad` (its quantisation enters the yaw's variance). `config`'s detector is
+    /// for 8-bit frames; 16-bit frames are detected with its thresholds scaled by 256.
     pub fn new(
         camera: Camera,
-        target: Target,
+        targets: impl Into<TargetSet>,
         calibration: Calibration,
         config: VisionConfig,
         platform_step_rad: f64,
     ) -> Self {
+        let targets = targets.into();
         Self {
-            target_centre_m: target.centre_m.xy(),
+            target_centres_m: targets.targets().iter().map(|t| t.centre_m.xy()).collect(),
             camera,
-            target,
+            targets,
             calibration,
             detector16: config.detector.for_mono16(),
             config,
@@ -169,7 +177,7 @@ impl VisionCore {
         offset: [usize; 2],
     ) -> Vec<FrameOutput> {
         let shift = Vector2::new(offset[0] as f64, offset[1] as f64);
-        let tracked = self.last.and_then(|last| self.track(image, &last, shift));
+        let tracked = self.last.and_then(|last| self.track(image, last, shift));
         let (blobs, c) = match tracked {
             Some((blobs, c)) => (blobs, Ok(c)),
             None => {
@@ -177,11 +185,14 @@ impl VisionCore {
                 for b in &mut blobs {
                     b.centre += shift;
                 }
-                let c = correspond(&self.camera, &self.target, &blobs, None, &self.config);
+                let c = correspond_set(&self.camera, &self.targets, &blobs, None, &self.config);
                 (blobs, c)
             }
         };
-        self.last = c.as_ref().ok().map(|c| c.solution.pose);
+        self.last = c
+            .as_ref()
+            .ok()
+            .map(|c| (c.target, c.correspondence.solution.pose));
         self.pending.push_back((t_ns, blobs, c));
         self.flush(t_ns, false)
     }
@@ -191,27 +202,37 @@ impl VisionCore {
         self.flush(u64::MAX, true)
     }
 
-    /// Tracking: ROI detection around the LEDs predicted from `last`, matched from it;
-    /// `None` unless it verifies as tracking.
+    /// Tracking: ROI detection around the LEDs the last pose predicts (of every target it
+    /// puts in view: a hand-over is tracked too), matched from it; `None` unless it verifies
+    /// as tracking.
     fn track<P: Pixel>(
         &self,
         image: &Image<'_, P>,
-        last: &Pose,
+        last: (usize, Pose),
         shift: Vector2<f64>,
-    ) -> Option<(Vec<Blob>, crate::vision::Correspondence)> {
+    ) -> Option<(Vec<Blob>, Identified)> {
+        let (target, pose) = last;
         let windows: Vec<Window> = self
-            .target
-            .leds
+            .targets
+            .targets()
             .iter()
-            .filter_map(|l| self.camera.project(&last.to_camera(&l.position_m)))
+            .flat_map(|t| &t.leds)
+            .filter_map(|l| self.camera.project(&pose.to_camera(&l.position_m)))
             .filter_map(|p| Window::around(p - shift, Self::ROI_PX, image.width, image.height))
             .collect();
         let mut blobs = detect_in(image, &windows, self.detector::<P>());
         for b in &mut blobs {
             b.centre += shift;
         }
-        let c = correspond(&self.camera, &self.target, &blobs, Some(last), &self.config).ok()?;
-        (c.method == Method::Tracking).then_some((blobs, c))
+        let c = correspond_set(
+            &self.camera,
+            &self.targets,
+            &blobs,
+            Some((target, &pose)),
+            &self.config,
+        )
+        .ok()?;
+        (c.correspondence.method == Method::Tracking).then_some((blobs, c))
     }
 
     /// The platform's angle at `t_ns`: interpolated between the readings around it, or carried
@@ -254,20 +275,31 @@ impl VisionCore {
                     None => break,
                     Some(Err(e)) => Err(e),
                     Some(Ok(platform_rad)) => {
+                        let centre =
+                            self.target_centres_m
+                                .get(c.target)
+                                .copied()
+                                .unwrap_or_else(|| {
+                                    self.targets
+                                        .get(c.target)
+                                        .map_or_else(Vector2::zeros, |t| t.centre_m.xy())
+                                });
+                        let s = &c.correspondence;
                         let (pose, cov) = rotation_centre_pose(
-                            &c.solution,
+                            &s.solution,
                             platform_rad,
                             self.platform_sd_rad,
                             &self.calibration,
-                            &self.target_centre_m,
+                            &centre,
                         );
                         Ok(Fix {
                             pose,
                             cov,
-                            leds_used: c.pairs.len(),
-                            rms_px: c.solution.rms_px,
-                            method: c.method,
+                            leds_used: s.pairs.len(),
+                            rms_px: s.solution.rms_px,
+                            method: s.method,
                             platform_rad,
+                            target_id: self.targets.id(c.target),
                         })
                     }
                 },
@@ -283,6 +315,7 @@ impl VisionCore {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::target::Target;
 
     /// A frame with a round spot at each LED the camera sees from `pose`.
     fn spots(camera: &Camera, target: &Target, pose: &Pose) -> Vec<u8> {
@@ -409,6 +442,64 @@ mod tests {
             ))
         ));
         assert!(c.last.is_none());
+    }
+
+    #[test]
+    fn when_the_tracked_target_is_hidden_the_other_in_view_is_tracked_and_named() {
+        // Two designed boards 2 m apart facing +x; the camera 6 m out between them (both in the
+        // frame), moving 2 mm a frame. After three frames the first board is hidden.
+        let camera = Camera::default();
+        let a = crate::distinguish::irregular("A", 1, Vector3::zeros());
+        let b = crate::distinguish::irregular("B", 5, Vector3::new(0.0, 2.0, 0.0));
+        let set = TargetSet::new(vec![(7, a.clone()), (9, b.clone())]).unwrap();
+        let mut c = VisionCore::new(
+            camera,
+            set,
+            Calibration::default(),
+            VisionConfig::default(),
+            0.01f64.to_radians(),
+        );
+        let ms = 1_000_000u64;
+        c.platform(0, 0.0);
+        let mut outs = Vec::new();
+        for k in 0..6u64 {
+            let y = 1.0 + 0.002 * k as f64;
+            let pose = Pose::looking(Vector3::new(6.0, y, 0.0), std::f64::consts::PI, 0.0, 0.0);
+            let ib = spots(&camera, &b, &pose);
+            let img: Vec<u8> = if k < 3 {
+                let ia = spots(&camera, &a, &pose);
+                ia.iter().zip(&ib).map(|(p, q)| *p.max(q)).collect()
+            } else {
+                ib
+            };
+            let image = Image::new(camera.width as usize, camera.height as usize, &img).unwrap();
+            outs.extend(c.frame(20 * ms + 40 * ms * k, &image));
+        }
+        outs.extend(c.finish());
+        let fixes: Vec<&Fix> = outs.iter().map(|o| o.fix.as_ref().unwrap()).collect();
+        let seen: Vec<(u32, Method)> = fixes.iter().map(|f| (f.target_id, f.method)).collect();
+        // The first frame searched (A: first in the set, all its LEDs matched), then tracked on
+        // A while it verifies; once A is hidden, tracked on B at once, without a search.
+        use Method::{Search, Tracking};
+        assert_eq!(
+            seen,
+            vec![
+                (7, Search),
+                (7, Tracking),
+                (7, Tracking),
+                (9, Tracking),
+                (9, Tracking),
+                (9, Tracking)
+            ]
+        );
+        for (k, f) in fixes.iter().enumerate() {
+            assert!(
+                (f.pose[1] - (1.0 + 0.002 * k as f64)).abs() < 1e-3,
+                "{k}: {}",
+                f.pose
+            );
+            assert_eq!(f.leds_used, 16, "{k}");
+        }
     }
 
     #[test]

@@ -1,4 +1,4 @@
-//! The calibration files are operator input: camera.toml, target.toml, calibration.toml and the
+//! The calibration files are operator input: camera.toml, target.toml, targets.toml, calibration.toml and the
 //! CSV measurements of `agvloc calibrate` must parse or give an error on any bytes, never
 //! panic; and whatever parses must go through the solvers without a panic.
 #![no_main]
@@ -6,7 +6,7 @@
 use agvloc_fusion::calibration::{control_centre, place_target, rotation_centre, ControlFit};
 use agvloc_fusion::files::{
     parse_balls_csv, parse_calibration, parse_camera, parse_leds_csv, parse_stations_csv,
-    parse_target, parse_views_csv,
+    parse_target, parse_targets, parse_views_csv,
 };
 use libfuzzer_sys::fuzz_target;
 
@@ -15,6 +15,8 @@ fuzz_target!(|data: &[u8]| {
     let _ = parse_calibration(&text, "calibration.toml");
     let _ = parse_camera(&text, "camera.toml");
     let _ = parse_target(&text, "target.toml");
+    // A set's `file` entries resolve under a folder that does not exist: an error, not a read.
+    let _ = parse_targets(&text, "/nonexistent/targets.toml");
     let _ = parse_leds_csv(&text, "leds.csv");
     if let Ok(balls) = parse_balls_csv(&text, "balls.csv") {
         let pairs: Vec<_> = balls.iter().map(|b| (b.cmm_m, b.world_m)).collect();

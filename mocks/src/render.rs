@@ -93,6 +93,8 @@ pub struct Frame {
     pub pixels: Vec<u8>,
     /// Each visible LED: id and true image centre, px.
     pub leds: Vec<(u32, Vector2<f64>)>,
+    /// For each of `leds`, the index of its target in the list rendered (0 with one target).
+    pub led_targets: Vec<usize>,
     /// The spurious spots' centres, px.
     pub spurious: Vec<Vector2<f64>>,
 }
@@ -150,6 +152,17 @@ fn spot_pixels(w: usize, h: usize, s: &Spot, mut f: impl FnMut(usize, f64)) {
 
 /// Renders the target seen from `pose` (world → camera).
 pub fn render(camera: &Camera, target: &Target, pose: &Pose, config: &RenderConfig) -> Frame {
+    render_targets(camera, &[target], pose, config)
+}
+
+/// Renders several targets seen from `pose` in one frame (a hall with more than one in view);
+/// `config.occluded` hides those LED ids on every target. With one target this is [`render`].
+pub fn render_targets(
+    camera: &Camera,
+    targets: &[&Target],
+    pose: &Pose,
+    config: &RenderConfig,
+) -> Frame {
     let (w, h) = (camera.width as usize, camera.height as usize);
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let mut normal = || -> f64 { StandardNormal.sample(&mut rng) };
@@ -158,8 +171,13 @@ pub fn render(camera: &Camera, target: &Target, pose: &Pose, config: &RenderConf
     let mut uniform = || -> f64 { StandardUniform.sample(&mut rng) };
     let mut spots = Vec::new();
     let mut leds = Vec::new();
+    let mut led_targets = Vec::new();
     let mut visible = Vec::new();
-    for led in &target.leds {
+    let all = targets
+        .iter()
+        .enumerate()
+        .flat_map(|(k, t)| t.leds.iter().map(move |l| (k, l)));
+    for (k, led) in all {
         let variation = 1.0 + config.peak_variation * (2.0 * uniform() - 1.0);
         let c = pose.to_camera(&led.position_m);
         let Some(p) = camera.project(&c) else {
@@ -174,6 +192,7 @@ pub fn render(camera: &Camera, target: &Target, pose: &Pose, config: &RenderConf
         let inside = p[0] >= 0.0 && p[1] >= 0.0 && p[0] <= (w - 1) as f64 && p[1] <= (h - 1) as f64;
         if inside {
             leds.push((led.id, p));
+            led_targets.push(k);
             visible.push((p, sigma));
         }
         spots.push(Spot {
@@ -245,6 +264,7 @@ pub fn render(camera: &Camera, target: &Target, pose: &Pose, config: &RenderConf
         height: h,
         pixels,
         leds,
+        led_targets,
         spurious,
     }
 }

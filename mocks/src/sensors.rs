@@ -283,7 +283,7 @@ impl RenderedVision {
             platform_step_rad,
         );
         // The simulated calibration measured about the hall's target centre.
-        core.target_centre_m = target.centre_m;
+        core.target_centres_m = vec![target.centre_m];
         Self {
             actual,
             target: led_target,

@@ -12,7 +12,7 @@ use agvloc_camera::{DeviceSpec, FileOptions, Roi, Settings, Trigger};
 use agvloc_fusion::camera::Camera;
 use agvloc_fusion::kinematics::Geometry;
 use agvloc_fusion::node::{NodeConfig as FusionConfig, NodeSettings, VisionCorrelation};
-use agvloc_fusion::target::Target;
+use agvloc_fusion::target::{Target, TargetSet};
 use agvloc_fusion::vision::{Calibration, VisionConfig};
 use agvloc_gateway::GatewayConfig;
 use agvloc_plc::receiver::{AllowedSources, Listen};
@@ -240,7 +240,8 @@ impl CameraSection {
 pub struct VisionSection {
     /// camera.toml (intrinsics; default the reference camera).
     pub camera: Option<PathBuf>,
-    /// target.toml (default the reference target T1).
+    /// target.toml, or a targets.toml of the hall's targets (docs/targets.md); default the
+    /// reference target T1 (id 1).
     pub target: Option<PathBuf>,
     /// calibration.toml (default neutral).
     pub calibration: Option<PathBuf>,
@@ -417,8 +418,8 @@ impl FusionSection {
 pub struct VisionSetup {
     /// The camera's intrinsics.
     pub camera: Camera,
-    /// The target.
-    pub target: Target,
+    /// The targets (one, id 1, for a `target.toml`).
+    pub targets: TargetSet,
     /// The calibration's vision part.
     pub calibration: Calibration,
     /// The platform's angle step, rad.
@@ -433,10 +434,10 @@ impl VisionSection {
                 .map_err(|e| key_err("camera", e.to_string()))?,
             None => Camera::default(),
         };
-        let target = match &self.target {
-            Some(p) => agvloc_fusion::files::load_target(&resolve(base, p))
+        let targets = match &self.target {
+            Some(p) => agvloc_fusion::files::load_targets(&resolve(base, p))
                 .map_err(|e| key_err("target", e.to_string()))?,
-            None => Target::default(),
+            None => TargetSet::single(Target::default()),
         };
         let calibration = match &self.calibration {
             Some(p) => {
@@ -449,7 +450,7 @@ impl VisionSection {
         let step = within("platform_step_deg", self.platform_step_deg, 0.0, 10.0)?;
         Ok(VisionSetup {
             camera,
-            target,
+            targets,
             calibration,
             platform_step_rad: step.to_radians(),
         })
@@ -461,7 +462,7 @@ impl VisionSetup {
     pub fn core(&self) -> agvloc_fusion::vision_node::VisionCore {
         agvloc_fusion::vision_node::VisionCore::new(
             self.camera,
-            self.target.clone(),
+            self.targets.clone(),
             self.calibration,
             VisionConfig::default(),
             self.platform_step_rad,
@@ -1099,5 +1100,28 @@ mod tests {
         assert_eq!(e.line, 2, "{e}");
         let e = err("domain = \"../x\"\n[fusion]\n");
         assert_eq!(e.line, 1, "{e}");
+    }
+
+    #[test]
+    fn the_vision_takes_a_target_set() {
+        let hall = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../docs/targets/example-hall.toml"
+        );
+        let p = plan(
+            &format!("[vision]\ntarget = \"{hall}\"\n"),
+            Path::new("/etc/agvloc/agvloc.toml"),
+        )
+        .unwrap();
+        let vision = p
+            .nodes
+            .iter()
+            .find_map(|(_, n)| match n {
+                NodeSpec::Vision(v) => Some(v),
+                _ => None,
+            })
+            .unwrap();
+        assert_eq!(vision.targets.len(), 4);
+        assert_eq!((vision.targets.id(0), vision.targets.id(3)), (1, 4));
     }
 }

@@ -49,12 +49,14 @@ pub fn vision_message(t_ns: u64, p: &VisionPose) -> Message {
     }
 }
 
-/// The `vision/pose` payload of a rotation-centre pose.
+/// The `vision/pose` payload of a rotation-centre pose from the LEDs of target `target_id`,
+/// seen by the front (or only) camera.
 pub fn vision_payload(
     pose: &Vector3<f64>,
     cov: &Matrix3<f64>,
     leds: u32,
     frame: u32,
+    target_id: u32,
 ) -> VisionPose {
     VisionPose {
         x_m: pose[0],
@@ -64,6 +66,8 @@ pub fn vision_payload(
         reprojection_rms_px: 0.0,
         leds_used: leds,
         frame_seq: frame,
+        target_id,
+        camera_id: 0,
     }
 }
 
@@ -94,7 +98,7 @@ pub fn fix_payload(o: &FrameOutput, frame_seq: u32) -> Option<VisionPose> {
     let leds = u32::try_from(f.leds_used).unwrap_or(u32::MAX);
     Some(VisionPose {
         reprojection_rms_px: f.rms_px,
-        ..vision_payload(&f.pose, &f.cov, leds, frame_seq)
+        ..vision_payload(&f.pose, &f.cov, leds, frame_seq, f.target_id)
     })
 }
 

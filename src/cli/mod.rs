@@ -40,6 +40,7 @@ pub mod simplot;
 #[cfg(feature = "sim")]
 pub mod simrecord;
 pub mod status;
+pub mod targets;
 pub mod view;
 pub mod vision;
 pub mod visionnode;

@@ -68,7 +68,8 @@ fn describe(spec: &NodeSpec) -> serde_json::Value {
             "follow_window": s.node.window,
         }),
         NodeSpec::Vision(v) => json!({
-            "camera_px": [v.camera.width, v.camera.height], "leds": v.target.leds.len(),
+            "camera_px": [v.camera.width, v.camera.height],
+            "targets": v.targets.iter().map(|(id, t)| json!({"id": id, "name": t.name, "leds": t.leds.len()})).collect::<Vec<_>>(),
         }),
         NodeSpec::Fusion(c) => json!({"output_period_ms": c.output_period_ns as f64 * 1e-6}),
         NodeSpec::Gateway(g) => json!({"bind": g.bind, "writes_enabled": g.writes_enabled}),

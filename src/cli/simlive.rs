@@ -145,7 +145,7 @@ pub fn realtime(
                         let _ = tx.try_send((t, e.t_ns));
                     }
                 }
-                let p = vision_payload(&pose, &cov, 16, frame as u32);
+                let p = vision_payload(&pose, &cov, 16, frame as u32, 1);
                 vision.publish(t, &p)?;
                 Some(vision_message(t, &p))
             }

@@ -145,7 +145,7 @@ pub fn record(
                 (1, p.to_wire(), Some(m))
             }
             Reading::Vision { frame, pose, cov } => {
-                let p = vision_payload(&pose, &cov, 16, frame as u32);
+                let p = vision_payload(&pose, &cov, 16, frame as u32, 1);
                 let m = agvloc_runtime::convert::vision_message(t_event, &p);
                 (2, p.to_wire(), Some(m))
             }

@@ -60,7 +60,7 @@ impl SceneArgs {
                 match spec {
                     NodeSpec::Vision(v) => {
                         c.camera = v.camera;
-                        c.target = v.target.clone();
+                        c.targets = v.targets.clone();
                         c.calibration = v.calibration;
                     }
                     NodeSpec::Fusion(f) => {
@@ -264,6 +264,7 @@ pub fn bench_view(a: ViewBenchArgs) -> anyhow::Result<()> {
         FrameHeader, FusionPose, MsgHeader, PIXEL_FORMAT_MONO8, STATE_TRACKING,
     };
     let (camera, target) = a.setup.load()?;
+    let targets = agvloc_fusion::target::TargetSet::single(target.clone());
     let (w, h, pixels) = match &a.image {
         Some(p) => match super::vision::read_frame(p, &camera)? {
             super::vision::Frame::Mono8(w, h, d) => (w, h, d),
@@ -297,10 +298,10 @@ pub fn bench_view(a: ViewBenchArgs) -> anyhow::Result<()> {
         ..FrameHeader::default()
     };
     let full = header(w, h, 0, 0);
-    let first = agvloc_view::image::annotate(&full, &pixels, &camera, &target, &options)
+    let first = agvloc_view::image::annotate(&full, &pixels, &camera, &targets, &options)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let full_us = time(n, || {
-        agvloc_view::image::annotate(&full, &pixels, &camera, &target, &options)
+        agvloc_view::image::annotate(&full, &pixels, &camera, &targets, &options)
             .map(|a| a.jpeg.len())
     });
     // The camera node's window: 1280 × 1024 centred on the frame (where the servo keeps the
@@ -315,10 +316,10 @@ pub fn bench_view(a: ViewBenchArgs) -> anyhow::Result<()> {
         })
         .collect();
     let win = header(ww, wh, ox, oy);
-    let windowed = agvloc_view::image::annotate(&win, &window, &camera, &target, &options)
+    let windowed = agvloc_view::image::annotate(&win, &window, &camera, &targets, &options)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let window_us = time(n, || {
-        agvloc_view::image::annotate(&win, &window, &camera, &target, &options)
+        agvloc_view::image::annotate(&win, &window, &camera, &targets, &options)
             .map(|a| a.jpeg.len())
     });
     // One pose into a Foxglove context with an MCAP sink in memory (what a client's encoding

@@ -6,13 +6,13 @@ use agvloc_fusion::blobs::{detect, detect_in, Blob, Image, Window};
 use agvloc_fusion::camera::Camera;
 use agvloc_fusion::files;
 use agvloc_fusion::pnp::{epnp, epnp_n1, refine, solve_pnp, Pose};
-use agvloc_fusion::target::Target;
+use agvloc_fusion::target::{Target, TargetSet};
 use agvloc_fusion::vision::{
-    correspond, locate, paper_covariance, rotation_centre_pose, Calibration, Correspondence,
-    Rejected, VisionConfig,
+    correspond, locate, locate_set, paper_covariance, rotation_centre_pose, Calibration,
+    Correspondence, Rejected, VisionConfig,
 };
 #[cfg(feature = "sim")]
-use agvloc_mocks::render::{render, RenderConfig};
+use agvloc_mocks::render::{render, render_targets, RenderConfig};
 use anyhow::{bail, Context};
 use nalgebra::{Vector2, Vector3};
 use serde_json::{json, Value};
@@ -25,22 +25,37 @@ pub struct Setup {
     /// camera.toml (default: docs/design.md §5's 2560×2048, f = 3826 px camera).
     #[arg(long)]
     pub camera: Option<PathBuf>,
-    /// target.toml (default: the reference target T1 at the world origin facing +x).
+    /// target.toml, or a targets.toml of several (docs/targets.md; default: the reference
+    /// target T1 at the world origin facing +x).
     #[arg(long)]
     pub target: Option<PathBuf>,
 }
 
 impl Setup {
-    pub fn load(&self) -> anyhow::Result<(Camera, Target)> {
+    /// The camera and the targets (a `target.toml` is a set of one, id 1).
+    pub fn load_set(&self) -> anyhow::Result<(Camera, TargetSet)> {
         let camera = match &self.camera {
             Some(p) => files::load_camera(p)?,
             None => Camera::default(),
         };
-        let target = match &self.target {
-            Some(p) => files::load_target(p)?,
-            None => Target::default(),
+        let targets = match &self.target {
+            Some(p) => files::load_targets(p)?,
+            None => TargetSet::single(Target::default()),
         };
-        Ok((camera, target))
+        Ok((camera, targets))
+    }
+
+    /// The camera and the one target of a command that works with one.
+    pub fn load(&self) -> anyhow::Result<(Camera, Target)> {
+        let (camera, set) = self.load_set()?;
+        match set.targets() {
+            [one] => Ok((camera, one.clone())),
+            many => bail!(
+                "--target {}: {} targets; this command works with one (give a target.toml)",
+                self.target.as_deref().unwrap_or(Path::new("")).display(),
+                many.len()
+            ),
+        }
     }
 }
 
@@ -137,6 +152,10 @@ pub struct RenderArgs {
     /// Vibration jitter of the whole image, σ in px.
     #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 0.1)]
     jitter_px: f64,
+    /// With a targets.toml: the id of the target `--view` is taken from (default: the first).
+    /// Every target of the set is drawn where the camera sees it.
+    #[arg(long, value_name = "ID")]
+    view_target: Option<u32>,
     /// Print the truth (each LED's image centre, the spurious spots) as one JSON object.
     #[arg(long)]
     json: bool,
@@ -145,8 +164,21 @@ pub struct RenderArgs {
 /// Runs `agvloc render`.
 #[cfg(feature = "sim")]
 pub fn render_cmd(a: RenderArgs) -> anyhow::Result<()> {
-    let (camera, target) = a.setup.load()?;
-    let pose = a.view.pose(&target)?;
+    let (camera, set) = a.setup.load_set()?;
+    let viewed = match a.view_target {
+        Some(id) => set.index_of(id).with_context(|| {
+            format!(
+                "--view-target {id}: no such target (the set has {})",
+                set.iter()
+                    .map(|(i, _)| i.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        })?,
+        None => 0,
+    };
+    let target = set.get(viewed).context("an empty target set")?;
+    let pose = a.view.pose(target)?;
     if !(0.0..=1.0).contains(&a.dust) || !(0.0..=10.0).contains(&a.jitter_px) {
         bail!("--dust must be in 0..1 and --jitter-px in 0..10");
     }
@@ -159,7 +191,8 @@ pub fn render_cmd(a: RenderArgs) -> anyhow::Result<()> {
         jitter_px: a.jitter_px,
         ..RenderConfig::default()
     };
-    let f = render(&camera, &target, &pose, &config);
+    let all: Vec<&Target> = set.targets().iter().collect();
+    let f = render_targets(&camera, &all, &pose, &config);
     image::GrayImage::from_raw(f.width as u32, f.height as u32, f.pixels)
         .context("frame buffer")?
         .save(&a.out)
@@ -176,7 +209,10 @@ pub fn render_cmd(a: RenderArgs) -> anyhow::Result<()> {
         "target": target.leds.iter().map(|l| json!({
             "id": l.id, "x_mm": l.position_m[0] * 1e3, "y_mm": l.position_m[1] * 1e3, "z_mm": l.position_m[2] * 1e3,
         })).collect::<Vec<_>>(),
-        "leds": f.leds.iter().map(|(id, p)| json!({"id": id, "u": p[0], "v": p[1]})).collect::<Vec<_>>(),
+        "view_target_id": set.id(viewed),
+        "leds": f.leds.iter().zip(&f.led_targets).map(|((id, p), k)| json!({
+            "id": id, "target_id": set.id(*k), "u": p[0], "v": p[1],
+        })).collect::<Vec<_>>(),
         "spurious": f.spurious.iter().map(|p| json!({"u": p[0], "v": p[1]})).collect::<Vec<_>>(),
     });
     if a.json {
@@ -285,7 +321,7 @@ pub fn read_frame(path: &Path, camera: &Camera) -> anyhow::Result<Frame> {
 
 /// Runs `agvloc locate`.
 pub fn locate_cmd(a: LocateArgs) -> anyhow::Result<()> {
-    let (camera, target) = a.setup.load()?;
+    let (camera, set) = a.setup.load_set()?;
     let calibration = match &a.calibration {
         Some(p) => files::load_calibration(p)?.vision,
         None => Calibration::default(),
@@ -296,18 +332,20 @@ pub fn locate_cmd(a: LocateArgs) -> anyhow::Result<()> {
     let frame = read_frame(&a.image, &camera)?;
     let mut config = VisionConfig::default();
     let located = match &frame {
-        Frame::Mono8(w, h, d) => locate(&camera, &target, &Image::new(*w, *h, d)?, None, &config),
+        Frame::Mono8(w, h, d) => locate_set(&camera, &set, &Image::new(*w, *h, d)?, None, &config),
         Frame::Mono16(w, h, d) => {
             config.detector = config.detector.for_mono16();
-            locate(&camera, &target, &Image::new(*w, *h, d)?, None, &config)
+            locate_set(&camera, &set, &Image::new(*w, *h, d)?, None, &config)
         }
     };
     let c = located
         .correspondence
         .as_ref()
         .map_err(|e| anyhow::anyhow!("{}: {e}", a.image.display()))?;
+    let target = set.get(located.target).context("the target matched")?;
+    let target_id = set.id(located.target);
     if let Some(out) = &a.annotate {
-        annotate(&frame, &camera, &target, &located.blobs, c, out)?;
+        annotate(&frame, &camera, target, &located.blobs, c, out)?;
     }
     let platform = a.platform_deg.to_radians();
     let (rc, mut cov) = rotation_centre_pose(
@@ -339,6 +377,8 @@ pub fn locate_cmd(a: LocateArgs) -> anyhow::Result<()> {
             "u": b.centre[0], "v": b.centre[1], "pixels": b.pixels, "peak": b.peak,
         })).collect::<Vec<_>>(),
         "matched": c.pairs.len(),
+        "target_id": target_id,
+        "target_name": target.name,
         "led_ids": led_ids,
         "method": c.method.name(),
         "rejected": c.rejected.iter().map(|(i, r)| json!({
@@ -364,9 +404,10 @@ pub fn locate_cmd(a: LocateArgs) -> anyhow::Result<()> {
     } else {
         let cw = c.solution.pose.camera_centre();
         outln!(
-            "{} blobs, {} LEDs matched ({}), reprojection {:.3} px RMS",
+            "{} blobs, {} LEDs of target {target_id} ({}) matched ({}), reprojection {:.3} px RMS",
             located.blobs.len(),
             c.pairs.len(),
+            target.name,
             c.method.name(),
             c.solution.rms_px
         );

@@ -8,8 +8,8 @@
 use agvloc_bus::payload::{FrameHeader, PIXEL_FORMAT_MONO16, PIXEL_FORMAT_MONO8};
 use agvloc_fusion::blobs::{detect, Image};
 use agvloc_fusion::camera::Camera;
-use agvloc_fusion::target::Target;
-use agvloc_fusion::vision::{correspond, VisionConfig};
+use agvloc_fusion::target::TargetSet;
+use agvloc_fusion::vision::{correspond_set, VisionConfig};
 use foxglove::messages::{
     points_annotation, CircleAnnotation, Color, ImageAnnotations, Point2, PointsAnnotation,
     TextAnnotation,
@@ -75,7 +75,7 @@ pub fn annotate(
     header: &FrameHeader,
     pixels: &[u8],
     camera: &Camera,
-    target: &Target,
+    targets: &TargetSet,
     options: &ImageOptions,
 ) -> Result<Annotated, ImageError> {
     let (w, h) = (header.width as usize, header.height as usize);
@@ -134,7 +134,17 @@ pub fn annotate(
             b
         })
         .collect();
-    let matched = correspond(camera, target, &blobs, None, &config).ok();
+    let identified = correspond_set(camera, targets, &blobs, None, &config).ok();
+    let target = identified
+        .as_ref()
+        .and_then(|i| targets.get(i.target))
+        .unwrap_or(&targets.targets()[0]);
+    // With several targets an LED is named with its target's id: `3.12`.
+    let prefix = match &identified {
+        Some(i) if targets.len() > 1 => format!("{}.", targets.id(i.target)),
+        _ => String::new(),
+    };
+    let matched = identified.map(|i| i.correspondence);
 
     let small = shrink(&grey, w, sw, sh, factor);
     let mut jpeg = Vec::new();
@@ -180,7 +190,7 @@ pub fn annotate(
                     x: p.x + radius + 1.0,
                     y: p.y - radius - 1.0,
                 }),
-                text: id.to_string(),
+                text: format!("{prefix}{id}"),
                 font_size: 12.0,
                 text_color: colour(0.1, 0.9, 0.2),
                 background_color: Some(Color {
@@ -255,6 +265,7 @@ fn shrink(grey: &[u8], w: usize, sw: usize, sh: usize, factor: usize) -> Vec<u8>
 #[cfg(test)]
 mod tests {
     use super::*;
+    use agvloc_fusion::target::Target;
 
     #[test]
     fn a_frame_of_the_wrong_size_or_format_is_refused_with_why() {
@@ -268,7 +279,7 @@ mod tests {
             &h,
             &[0; 15],
             &Camera::default(),
-            &Target::default(),
+            &TargetSet::single(Target::default()),
             &ImageOptions::default(),
         );
         assert!(
@@ -280,7 +291,7 @@ mod tests {
             &h,
             &[0; 16],
             &Camera::default(),
-            &Target::default(),
+            &TargetSet::single(Target::default()),
             &ImageOptions::default(),
         );
         assert!(
@@ -300,7 +311,13 @@ mod tests {
                 ..Default::default()
             };
             let px = vec![0u8; (w * h) as usize];
-            match annotate(&hd, &px, &Camera::default(), &Target::default(), &opts) {
+            match annotate(
+                &hd,
+                &px,
+                &Camera::default(),
+                &TargetSet::single(Target::default()),
+                &opts,
+            ) {
                 Ok(a) => {
                     assert!(a.width <= 640 && a.height <= 65_535 && a.width > 0 && a.height > 0)
                 }
@@ -330,7 +347,7 @@ mod tests {
             &h,
             &px,
             &Camera::default(),
-            &Target::default(),
+            &TargetSet::single(Target::default()),
             &ImageOptions::default(),
         )
         .unwrap();

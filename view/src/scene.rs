@@ -15,7 +15,7 @@ use crate::image::{annotate, ImageOptions};
 use agvloc_bus::payload::*;
 use agvloc_bus::topic::*;
 use agvloc_fusion::camera::Camera;
-use agvloc_fusion::target::Target;
+use agvloc_fusion::target::{Target, TargetSet};
 use agvloc_fusion::vision::Calibration;
 use foxglove::messages::{
     line_primitive, log, CameraCalibration, Color, CompressedImage, CubePrimitive,
@@ -73,8 +73,8 @@ pub mod topics {
 pub struct SceneConfig {
     /// The camera's intrinsics (the field of view; the image's calibration).
     pub camera: Camera,
-    /// The target (LEDs in the world).
-    pub target: Target,
+    /// The targets (LEDs in the world; one, id 1, for a `target.toml`).
+    pub targets: TargetSet,
     /// The vision calibration (rotation centre in the camera, yaw offset).
     pub calibration: Calibration,
     /// The rotation centre on the AGV, m (forward, left of the control centre).
@@ -99,7 +99,7 @@ impl Default for SceneConfig {
     fn default() -> Self {
         Self {
             camera: Camera::default(),
-            target: Target::default(),
+            targets: TargetSet::single(Target::default()),
             calibration: Calibration::default(),
             rotation_centre_body_m: [2.83, 0.0],
             agv_size_m: [5.660, 1.835],
@@ -372,6 +372,8 @@ impl Scene {
                 ("valid", "boolean"),
                 ("leds_used", "integer"),
                 ("frame_seq", "integer"),
+                ("target_id", "integer"),
+                ("camera_id", "integer"),
             ],
         );
         let platform_props = properties(
@@ -420,7 +422,7 @@ impl Scene {
             truth_pose: None,
             truth_trajectory: None,
         };
-        let platform_z_m = config.target.centre_m[2];
+        let platform_z_m = config.targets.targets()[0].centre_m[2];
         Ok(Self {
             ctx: ctx.clone(),
             config,
@@ -804,10 +806,14 @@ impl Scene {
                 rgba(1.0, 0.5, 0.1, 0.5),
             );
         }
-        let c = self.config.target.centre_m;
+        // The range to the target seen (the first when its id is not in the set).
+        let seen = self.config.targets.index_of(p.target_id).unwrap_or(0);
+        let c = self.config.targets.targets()[seen].centre_m;
         let v = json!({
             "valid": finite,
             "frame_seq": p.frame_seq,
+            "target_id": p.target_id,
+            "camera_id": p.camera_id,
             "x_m": num(p.x_m), "y_m": num(p.y_m), "yaw_deg": num(p.yaw_rad.to_degrees()),
             "sigma_x_mm": num(geometry::sd(&p.covariance, 0) * 1e3),
             "sigma_y_mm": num(geometry::sd(&p.covariance, 1) * 1e3),
@@ -913,7 +919,7 @@ impl Scene {
             h,
             pixels,
             &self.config.camera,
-            &self.config.target,
+            &self.config.targets,
             &self.config.image,
         ) {
             Ok(a) => {
@@ -1223,57 +1229,71 @@ impl Scene {
             }],
             ..Default::default()
         };
-        let t = &self.config.target;
-        let (centre, yaw, size) = geometry::board(t);
-        let mut board = Frame::planar(centre[0], centre[1], centre[2], yaw);
-        board.translation = centre;
-        let target = SceneEntity {
-            timestamp: Some(ts),
-            frame_id: "world".into(),
-            id: "target".into(),
-            metadata: vec![foxglove::messages::KeyValuePair {
-                key: "name".into(),
-                value: t.name.clone(),
-            }],
-            cubes: vec![CubePrimitive {
-                pose: pose_of(&board),
-                size: vec3(&size),
-                color: rgba(0.15, 0.15, 0.15, 0.8),
-            }],
-            spheres: t
-                .leds
-                .iter()
-                .map(|l| SpherePrimitive {
-                    pose: pose_of(&Frame {
-                        translation: l.position_m,
-                        rotation: UnitQuaternion::identity(),
-                    }),
-                    size: Some(Vector3 {
-                        x: 0.03,
-                        y: 0.03,
-                        z: 0.03,
-                    }),
-                    color: rgba(1.0, 0.2, 0.2, 1.0),
-                })
-                .collect(),
-            texts: t
-                .leds
-                .iter()
-                .map(|l| TextPrimitive {
-                    pose: pose_of(&Frame {
-                        translation: l.position_m + nalgebra::Vector3::new(0.0, 0.0, 0.03),
-                        rotation: UnitQuaternion::identity(),
-                    }),
-                    billboard: true,
-                    font_size: 12.0,
-                    scale_invariant: true,
-                    color: rgba(1.0, 1.0, 1.0, 1.0),
-                    text: l.id.to_string(),
-                })
-                .collect(),
-            ..Default::default()
-        };
-        vec![agv, rotation_centre, fov, target]
+        let several = self.config.targets.len() > 1;
+        let mut entities = vec![agv, rotation_centre, fov];
+        for (id, t) in self.config.targets.iter() {
+            let (centre, yaw, size) = geometry::board(t);
+            let mut board = Frame::planar(centre[0], centre[1], centre[2], yaw);
+            board.translation = centre;
+            let target = SceneEntity {
+                timestamp: Some(ts),
+                frame_id: "world".into(),
+                id: if several {
+                    format!("target/{id}")
+                } else {
+                    "target".into()
+                },
+                metadata: vec![
+                    foxglove::messages::KeyValuePair {
+                        key: "name".into(),
+                        value: t.name.clone(),
+                    },
+                    foxglove::messages::KeyValuePair {
+                        key: "target_id".into(),
+                        value: id.to_string(),
+                    },
+                ],
+                cubes: vec![CubePrimitive {
+                    pose: pose_of(&board),
+                    size: vec3(&size),
+                    color: rgba(0.15, 0.15, 0.15, 0.8),
+                }],
+                spheres: t
+                    .leds
+                    .iter()
+                    .map(|l| SpherePrimitive {
+                        pose: pose_of(&Frame {
+                            translation: l.position_m,
+                            rotation: UnitQuaternion::identity(),
+                        }),
+                        size: Some(Vector3 {
+                            x: 0.03,
+                            y: 0.03,
+                            z: 0.03,
+                        }),
+                        color: rgba(1.0, 0.2, 0.2, 1.0),
+                    })
+                    .collect(),
+                texts: t
+                    .leds
+                    .iter()
+                    .map(|l| TextPrimitive {
+                        pose: pose_of(&Frame {
+                            translation: l.position_m + nalgebra::Vector3::new(0.0, 0.0, 0.03),
+                            rotation: UnitQuaternion::identity(),
+                        }),
+                        billboard: true,
+                        font_size: 12.0,
+                        scale_invariant: true,
+                        color: rgba(1.0, 1.0, 1.0, 1.0),
+                        text: l.id.to_string(),
+                    })
+                    .collect(),
+                ..Default::default()
+            };
+            entities.push(target);
+        }
+        entities
     }
 }
 

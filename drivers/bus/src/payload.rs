@@ -192,7 +192,9 @@ wire_struct! {
 
 wire_struct! {
     /// `vision/pose`: the rotation-centre pose in the world from one frame, stamped at exposure.
-    pub struct VisionPose as "agvloc.VisionPose" {
+    /// Version 2 (`agvloc.VisionPose.v2`) added `target_id` and `camera_id`; recordings of
+    /// version 1 (`agvloc.VisionPose`) are read as version 2 with both 0 ([`vision_pose_v1`]).
+    pub struct VisionPose as "agvloc.VisionPose.v2" {
         /// Position x, metres, world frame.
         pub x_m: f64,
         /// Position y, metres.
@@ -207,6 +209,32 @@ wire_struct! {
         pub leds_used: u32,
         /// Sequence number of the frame the pose came from.
         pub frame_seq: u32,
+        /// The id of the target the LEDs are of (`targets.toml`; 1 for a single
+        /// `target.toml`); 0: not known (a version-1 recording).
+        pub target_id: u32,
+        /// The camera chain the frame came from: 0 the front (or only) camera, 1 the back.
+        pub camera_id: u32,
+    }
+}
+
+/// `vision/pose` before the target and camera ids: its type name, and its payload's length in
+/// bytes (after the [`MsgHeader`]).
+pub mod vision_pose_v1 {
+    /// The type name of version 1.
+    pub const TYPE_NAME: &str = "agvloc.VisionPose";
+    /// Its payload's bytes: 3 + 9 + 1 doubles and 2 u32.
+    pub const PAYLOAD_BYTES: usize = 13 * 8 + 2 * 4;
+
+    /// A recorded version-1 message (header and payload) as version 2: `target_id` and
+    /// `camera_id` 0 appended. `None` if it is not one's length.
+    pub fn upgrade(bytes: &[u8]) -> Option<Vec<u8>> {
+        use crate::wire::Wire;
+        let header = super::MsgHeader::default().to_wire().len();
+        (bytes.len() == header + PAYLOAD_BYTES).then(|| {
+            let mut v = bytes.to_vec();
+            v.extend_from_slice(&[0u8; 8]);
+            v
+        })
     }
 }
 
@@ -421,7 +449,7 @@ mod tests {
         assert_eq!(&b[8..16], &[8, 7, 6, 5, 4, 3, 2, 1]);
         assert_eq!(MsgHeader::struct_format(), "<QQQ");
         assert_eq!(FrameHeader::struct_format(), "<QQQIIIffIII");
-        assert_eq!(VisionPose::struct_format(), "<ddd9ddII");
+        assert_eq!(VisionPose::struct_format(), "<ddd9ddIIII");
         assert_eq!(
             VisionBlobs::struct_format().len(),
             1 + 2 + 4 * MAX_BLOBS,

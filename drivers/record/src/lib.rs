@@ -101,6 +101,20 @@ pub fn bus_channel(topic: &str) -> Result<Channel, agvloc_bus::BusError> {
     })
 }
 
+/// The current schema of a channel recorded with an older layout of its topic: `vision/pose`
+/// as `agvloc.VisionPose` (version 1, before the target and camera ids).
+fn upgraded_schema(topic: &str, encoding: &str, schema: &Option<Schema>) -> Option<Schema> {
+    use agvloc_bus::dynamic::WIRE_ENCODING;
+    use agvloc_bus::payload::vision_pose_v1;
+    let old = schema.as_ref()?;
+    (topic == "vision/pose"
+        && encoding == WIRE_ENCODING
+        && old.encoding == WIRE_ENCODING
+        && old.name == vision_pose_v1::TYPE_NAME)
+        .then(|| bus_channel(topic).ok()?.schema)
+        .flatten()
+}
+
 /// Compression of chunks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Compression {
@@ -492,6 +506,8 @@ pub struct Reader {
     path: PathBuf,
     schemas: HashMap<u16, Schema>,
     channels: HashMap<u16, Arc<Channel>>,
+    /// Channels of an older layout, whose messages are upgraded as they are read.
+    upgraded: std::collections::HashSet<u16>,
     queue: VecDeque<Recorded>,
     end: ReadEnd,
     damage: Damage,
@@ -554,6 +570,7 @@ impl Reader {
             path,
             schemas: HashMap::new(),
             channels: HashMap::new(),
+            upgraded: std::collections::HashSet::new(),
             queue: VecDeque::new(),
             end: ReadEnd::NotYet,
             damage: Damage::default(),
@@ -794,7 +811,14 @@ impl Reader {
                 );
             }
             Record::Channel(c) => {
-                let schema = self.schemas.get(&c.schema_id).cloned();
+                let mut schema = self.schemas.get(&c.schema_id).cloned();
+                // An older layout of a topic is read as the current one (docs/recording.md).
+                if let Some(current) = upgraded_schema(&c.topic, &c.message_encoding, &schema) {
+                    schema = Some(current);
+                    self.upgraded.insert(c.id);
+                } else {
+                    self.upgraded.remove(&c.id);
+                }
                 self.channels.insert(
                     c.id,
                     Arc::new(Channel {
@@ -810,12 +834,19 @@ impl Reader {
                     self.damage.orphaned_messages += 1;
                     return;
                 };
+                let data = if self.upgraded.contains(&header.channel_id) {
+                    // A message of another length is left as it is: decoding it says so.
+                    agvloc_bus::payload::vision_pose_v1::upgrade(&data)
+                        .unwrap_or_else(|| data.into_owned())
+                } else {
+                    data.into_owned()
+                };
                 self.queue.push_back(Recorded {
                     channel: channel.clone(),
                     sequence: header.sequence,
                     log_time_ns: header.log_time,
                     publish_time_ns: header.publish_time,
-                    data: data.into_owned(),
+                    data,
                 });
             }
             _ => {}
@@ -1130,6 +1161,50 @@ mod tests {
             "the first message is due at once"
         );
         assert!(r.next_message(&mut stop).is_none());
+    }
+
+    #[test]
+    fn a_version_1_vision_pose_is_read_as_version_2() {
+        use agvloc_bus::payload::{vision_pose_v1, MsgHeader, VisionPose};
+        use agvloc_bus::wire::Wire;
+        let path = tmp("v1.mcap");
+        let mut rec = Recorder::create(&path, RecorderOptions::default()).unwrap();
+        let mut old = bus_channel("vision/pose").unwrap();
+        old.schema.as_mut().unwrap().name = vision_pose_v1::TYPE_NAME.to_owned();
+        let ch = rec.add_channel(&old).unwrap();
+        let pose = VisionPose {
+            x_m: 12.5,
+            covariance: [1e-6; 9],
+            leds_used: 16,
+            frame_seq: 7,
+            target_id: 9,
+            camera_id: 9,
+            ..VisionPose::default()
+        };
+        // Version 1's bytes: version 2's without its last 8.
+        let mut bytes = MsgHeader {
+            seq: 3,
+            t_event_ns: 10,
+            t_publish_ns: 11,
+        }
+        .to_wire();
+        let v2 = pose.to_wire();
+        bytes.extend_from_slice(&v2[..v2.len() - 8]);
+        assert_eq!(bytes.len(), 24 + vision_pose_v1::PAYLOAD_BYTES);
+        rec.write(ch, 10, 11, bytes.clone()).unwrap();
+        rec.write(ch, 20, 21, vec![1, 2, 3]).unwrap();
+        rec.finish().unwrap();
+        let r = Reader::open(&path).unwrap();
+        let got: Vec<Recorded> = r.into_iter().map(Result::unwrap).collect();
+        let schema = got[0].channel.schema.as_ref().unwrap();
+        assert_eq!(schema.name, "agvloc.VisionPose.v2");
+        let (h, p) =
+            agvloc_bus::dynamic::decode::<agvloc_bus::topic::VisionPoseTopic>(&got[0].data)
+                .unwrap();
+        assert_eq!((h.seq, p.x_m, p.frame_seq), (3, 12.5, 7));
+        assert_eq!((p.target_id, p.camera_id), (0, 0), "not known in version 1");
+        // A message of neither length is left alone, for the decoder to refuse.
+        assert_eq!(got[1].data, vec![1, 2, 3]);
     }
 
     #[test]

@@ -1,0 +1,357 @@
+//! `agvloc targets`: whether the vision can tell a hall's targets apart, and layouts that it can
+//! (docs/targets.md).
+
+use super::{print_json, Reported};
+use agvloc_fusion::camera::Camera;
+use agvloc_fusion::distinguish::{check_involving, irregular, CheckGrid, CheckReport, Confusion};
+use agvloc_fusion::files;
+use agvloc_fusion::target::{Target, MAX_TARGETS};
+use agvloc_fusion::vision::VisionConfig;
+use anyhow::{bail, Context};
+use serde_json::json;
+use std::path::PathBuf;
+
+/// The target-set commands.
+#[derive(Debug, clap::Subcommand)]
+pub enum TargetsCommand {
+    /// Check that the vision tells the targets apart: each seen from a grid of views, all its
+    /// LEDs and random subsets, matched with no prediction against every target. Fails (exit
+    /// 1) on any confusion.
+    Check(CheckArgs),
+    /// Draw new LED layouts that pass the check against the given targets (and each other):
+    /// one target.toml per layout, in the board's own frame.
+    Design(DesignArgs),
+}
+
+/// The grid of the check.
+#[derive(Debug, clap::Args)]
+pub struct GridArgs {
+    /// camera.toml (default: the reference camera, 2560×2048, f = 3826 px).
+    #[arg(long)]
+    camera: Option<PathBuf>,
+    /// Camera–target distances of the views, m.
+    #[arg(long, value_delimiter = ',', default_value = "3.5,5,7,10")]
+    distances_m: Vec<f64>,
+    /// The largest bearing off the board's normal, deg (views every --bearing-step-deg).
+    #[arg(long, default_value_t = 50.0)]
+    max_bearing_deg: f64,
+    /// The step between bearings, deg.
+    #[arg(long, default_value_t = 10.0)]
+    bearing_step_deg: f64,
+    /// Random subsets of the visible LEDs per view (partial occlusion), besides all of them.
+    #[arg(long, default_value_t = 4)]
+    subsets: usize,
+    /// Centroid noise of the blobs, σ in px.
+    #[arg(long, default_value_t = 0.1)]
+    noise_px: f64,
+    /// Seed of the subsets and the noise.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+impl GridArgs {
+    fn load(&self) -> anyhow::Result<(Camera, CheckGrid)> {
+        let camera = match &self.camera {
+            Some(p) => files::load_camera(p)?,
+            None => Camera::default(),
+        };
+        let (max, step) = (self.max_bearing_deg, self.bearing_step_deg);
+        if !(max.is_finite() && (0.0..=85.0).contains(&max)) {
+            bail!("--max-bearing-deg {max}: 0 to 85");
+        }
+        if !(step.is_finite() && step >= 0.5) {
+            bail!("--bearing-step-deg {step}: at least 0.5");
+        }
+        let n = (max / step).floor() as i64;
+        let grid = CheckGrid {
+            distances_m: self.distances_m.clone(),
+            bearings_deg: (-n..=n).map(|k| k as f64 * step).collect(),
+            subsets: self.subsets,
+            noise_px: self.noise_px,
+            seed: self.seed,
+        };
+        grid.validate().map_err(anyhow::Error::msg)?;
+        Ok((camera, grid))
+    }
+}
+
+/// Options of `targets check`.
+#[derive(Debug, clap::Args)]
+pub struct CheckArgs {
+    /// targets.toml files, or target.toml files (a target.toml alone is numbered by its place
+    /// among the files: 1, 2, …).
+    #[arg(required = true)]
+    files: Vec<PathBuf>,
+    #[command(flatten)]
+    grid: GridArgs,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Options of `targets design`.
+#[derive(Debug, clap::Args)]
+pub struct DesignArgs {
+    /// How many layouts.
+    #[arg(long)]
+    count: usize,
+    /// Targets already built that the new layouts must be told apart from (targets.toml or
+    /// target.toml; default none: the new layouts only from each other).
+    #[arg(long)]
+    with: Vec<PathBuf>,
+    /// The first seed tried; each layout takes the next seed that passes.
+    #[arg(long, default_value_t = 1)]
+    layout_seed: u64,
+    /// The layouts' names, comma-separated (default T1, T2, … after the given targets).
+    #[arg(long, value_delimiter = ',')]
+    names: Vec<String>,
+    /// The folder to write NAME.toml into (created if missing).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    grid: GridArgs,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs a `targets` command.
+pub fn run(c: TargetsCommand) -> anyhow::Result<()> {
+    match c {
+        TargetsCommand::Check(a) => check_cmd(a),
+        TargetsCommand::Design(a) => design_cmd(a),
+    }
+}
+
+/// The targets of the files, with ids (a lone target.toml numbered by its place).
+fn load_all(paths: &[PathBuf]) -> anyhow::Result<Vec<(u32, Target)>> {
+    let mut all: Vec<(u32, Target)> = Vec::new();
+    for (k, p) in paths.iter().enumerate() {
+        let text = files::read(p)?;
+        let entries: Vec<(u32, Target)> = if files::is_target_set(&text) {
+            files::load_targets(p)?
+                .iter()
+                .map(|(id, t)| (id, t.clone()))
+                .collect()
+        } else {
+            let id = u32::try_from(k + 1).unwrap_or(u32::MAX);
+            vec![(id, files::parse_target(&text, &p.display().to_string())?)]
+        };
+        for (id, t) in entries {
+            if let Some((_, o)) = all.iter().find(|(i, _)| *i == id) {
+                bail!(
+                    "{}: target id {id} ({}) is already taken by {}: give the targets distinct ids",
+                    p.display(),
+                    t.name,
+                    o.name
+                );
+            }
+            all.push((id, t));
+        }
+    }
+    if all.len() > MAX_TARGETS {
+        bail!("{} targets: at most {MAX_TARGETS}", all.len());
+    }
+    Ok(all)
+}
+
+fn bar(total: usize, hidden: bool) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(total as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} blob sets {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    if hidden {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    bar
+}
+
+fn threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+fn confusion_line(c: &Confusion) -> String {
+    format!(
+        "  target {} seen from {:.1} m, {:+.0}° ({}), {} LEDs: matched as {} with {} LEDs, {:.2} px RMS, camera {:.0} mm off",
+        c.seen,
+        c.distance_m,
+        c.bearing_deg,
+        if c.front { "front" } else { "back" },
+        c.leds_visible,
+        c.matched_as,
+        c.leds_matched,
+        c.rms_px,
+        c.camera_error_mm
+    )
+}
+
+fn report_json(r: &CheckReport, targets: &[(u32, Target)]) -> serde_json::Value {
+    json!({
+        "passed": r.passed(),
+        "targets": targets.iter().map(|(id, t)| json!({"id": id, "name": t.name, "leds": t.leds.len()})).collect::<Vec<_>>(),
+        "blob_sets": r.trials,
+        "confusions": r.confusions,
+        "self_confusions": r.self_confusions,
+        "alone_matches": r.alone.len(),
+        "alone_most_leds": r.alone.iter().map(|c| c.leds_matched).max(),
+        "misses": r.misses.iter().zip(&r.misses_full).map(|((id, m), (_, f))| json!({"id": id, "blob_sets": m, "of_all_leds": f})).collect::<Vec<_>>(),
+    })
+}
+
+fn check_cmd(a: CheckArgs) -> anyhow::Result<()> {
+    let targets = load_all(&a.files)?;
+    let (camera, grid) = a.grid.load()?;
+    let refs: Vec<(u32, &Target)> = targets.iter().map(|(i, t)| (*i, t)).collect();
+    let total = refs.len() * grid.trials_per_target();
+    let b = bar(total, a.json);
+    let r = check_involving(
+        &camera,
+        &refs,
+        &VisionConfig::default(),
+        &grid,
+        None,
+        threads(),
+        &|done, _| b.set_position(done as u64),
+    );
+    b.finish_and_clear();
+    let verdict = if r.passed() {
+        Ok(())
+    } else {
+        Err(anyhow::anyhow!(
+            "{} confusions between targets, {} wrong matches of a target with itself",
+            r.confusions.len(),
+            r.self_confusions.len()
+        ))
+    };
+    if a.json {
+        print_json(&report_json(&r, &targets))?;
+        return verdict.map_err(|e| Reported(e.to_string()).into());
+    }
+    outln!(
+        "{} targets, {} blob sets (each against every target): {}",
+        targets.len(),
+        r.trials,
+        if r.passed() {
+            "told apart"
+        } else {
+            "NOT told apart"
+        }
+    );
+    for c in r.confusions.iter().take(20) {
+        outln!("{}", confusion_line(c));
+    }
+    for c in r.self_confusions.iter().take(20) {
+        outln!("{} (a wrong LED)", confusion_line(c));
+    }
+    if let Some(c) = r.alone.iter().max_by_key(|c| c.leds_matched) {
+        outln!(
+            "  {} blob sets also matched another target tried alone (the vision chose right; at most {} LEDs)",
+            r.alone.len(),
+            c.leds_matched
+        );
+    }
+    for ((id, m), (_, f)) in r.misses.iter().zip(&r.misses_full) {
+        if *m > 0 {
+            outln!(
+                "  target {id} not found in {m} blob sets ({f} of them with all its LEDs in view)"
+            );
+        }
+    }
+    verdict
+}
+
+fn design_cmd(a: DesignArgs) -> anyhow::Result<()> {
+    if !(1..=MAX_TARGETS).contains(&a.count) {
+        bail!("--count {}: 1 to {MAX_TARGETS}", a.count);
+    }
+    let (camera, grid) = a.grid.load()?;
+    let mut set: Vec<(u32, Target)> = load_all(&a.with)?;
+    if set.len() + a.count > MAX_TARGETS {
+        bail!(
+            "{} targets and {} more: at most {MAX_TARGETS}",
+            set.len(),
+            a.count
+        );
+    }
+    let names: Vec<String> = if a.names.is_empty() {
+        (0..a.count)
+            .map(|k| format!("T{}", set.len() + k + 1))
+            .collect()
+    } else if a.names.len() == a.count {
+        a.names.clone()
+    } else {
+        bail!(
+            "--names gives {} names for --count {}",
+            a.names.len(),
+            a.count
+        );
+    };
+    if let Some(n) = names.iter().find(|n| {
+        n.is_empty()
+            || !n
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+    }) {
+        bail!("--names: {n:?} is not a file name of letters, digits, - and _");
+    }
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    let config = VisionConfig::default();
+    let b = bar(0, a.json);
+    let mut seed = a.layout_seed;
+    let mut written = Vec::new();
+    for name in &names {
+        let mut tried = 0u32;
+        let first = seed;
+        let target = loop {
+            tried += 1;
+            if tried > 200 {
+                bail!(
+                    "{name}: no layout passed in the 200 seeds from {first}: the grid may be too strict"
+                );
+            }
+            let t = irregular(name, seed, nalgebra::Vector3::zeros());
+            seed += 1;
+            let id = set.iter().map(|(i, _)| *i).max().unwrap_or(0) + 1;
+            let mut with: Vec<(u32, &Target)> = set.iter().map(|(i, t)| (*i, t)).collect();
+            with.push((id, &t));
+            let total = with.len() * grid.trials_per_target();
+            b.set_length(total as u64);
+            b.set_position(0);
+            b.set_message(format!("{name}, seed {}", seed - 1));
+            let r = check_involving(
+                &camera,
+                &with,
+                &config,
+                &grid,
+                Some(with.len() - 1),
+                threads(),
+                &|done, _| b.set_position(done as u64),
+            );
+            if r.passed() {
+                break (id, t, seed - 1);
+            }
+        };
+        let (id, t, s) = target;
+        let path = a.out.join(format!("{name}.toml"));
+        super::calibrate::write_checked(&path, &files::target_toml(&t), files::parse_target)?;
+        written.push(
+            json!({"name": name, "id": id, "layout_seed": s, "file": path.display().to_string()}),
+        );
+        set.push((id, t));
+    }
+    b.finish_and_clear();
+    if a.json {
+        return print_json(&json!({"layouts": written}));
+    }
+    for w in &written {
+        outln!(
+            "{}: layout seed {}, told apart from the others: {}",
+            w["name"].as_str().unwrap_or_default(),
+            w["layout_seed"],
+            w["file"].as_str().unwrap_or_default()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,204 @@
+//! `agvloc targets check` and `design`, and a frame of two targets through `render` and `locate`,
+//! as a user runs them (docs/targets.md).
+
+// A test may panic: that is how it fails.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::Path;
+
+mod common;
+
+use common::run as agvloc;
+
+fn json(out: &std::process::Output) -> serde_json::Value {
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "{e}: {}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        )
+    })
+}
+
+fn doc(name: &str) -> String {
+    format!("{}/docs/targets/{name}", env!("CARGO_MANIFEST_DIR"))
+}
+
+#[test]
+fn the_example_hall_passes_the_check_and_the_reference_grid_does_not() {
+    let out = agvloc(&["targets", "check", &doc("example-hall.toml"), "--json"]);
+    let r = json(&out);
+    assert!(out.status.success(), "{r}");
+    assert_eq!(r["passed"], true);
+    assert_eq!(r["targets"].as_array().unwrap().len(), 4);
+    assert_eq!(r["blob_sets"], 4 * 4 * 11 * 2 * 5);
+    assert_eq!(r["confusions"], serde_json::json!([]));
+    // The reference target's grid: subsets of 6–7 LEDs fit shifted LEDs (docs/targets.md).
+    let out = agvloc(&["targets", "check", &doc("T1.toml"), "--json"]);
+    let r = json(&out);
+    assert_eq!(out.status.code(), Some(1), "{r}");
+    assert_eq!(r["passed"], false);
+    let wrong = r["self_confusions"].as_array().unwrap();
+    assert!(!wrong.is_empty());
+    for w in wrong {
+        assert!(w["leds_matched"].as_u64() <= Some(9), "{w}");
+        assert!(w["camera_error_mm"].as_f64() > Some(50.0), "{w}");
+    }
+    // Bad input: a clear error, in JSON when asked.
+    let out = agvloc(&["targets", "check", "/nonexistent.toml", "--json"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(json(&out)["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("/nonexistent.toml"));
+    let out = agvloc(&[
+        "targets",
+        "check",
+        &doc("T1.toml"),
+        "--distances-m",
+        "NaN",
+        "--json",
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(json(&out)["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("distance"));
+}
+
+#[test]
+fn a_designed_layout_is_written_and_told_apart() {
+    let d = common::scratch_dir("targets-design");
+    let grid = [
+        "--distances-m",
+        "4,9",
+        "--max-bearing-deg",
+        "40",
+        "--bearing-step-deg",
+        "20",
+        "--subsets",
+        "2",
+    ];
+    let t1 = doc("T1.toml");
+    let mut args = vec![
+        "targets",
+        "design",
+        "--count",
+        "2",
+        "--with",
+        t1.as_str(),
+        "--out",
+        d.to_str().unwrap(),
+        "--json",
+    ];
+    args.extend(grid);
+    let out = agvloc(&args);
+    let r = json(&out);
+    assert!(out.status.success(), "{r}");
+    let layouts = r["layouts"].as_array().unwrap();
+    assert_eq!(layouts.len(), 2);
+    assert_eq!(layouts[0]["name"], "T2");
+    assert_eq!(layouts[1]["id"], 3);
+    // The files are target.tomls the check reads, and the two are told apart from each other.
+    let files: Vec<String> = layouts
+        .iter()
+        .map(|l| l["file"].as_str().unwrap().to_owned())
+        .collect();
+    assert!(Path::new(&files[0]).exists());
+    let mut check = vec![
+        "targets",
+        "check",
+        files[0].as_str(),
+        files[1].as_str(),
+        "--json",
+    ];
+    check.extend(grid);
+    let out = agvloc(&check);
+    let c = json(&out);
+    assert!(out.status.success(), "{c}");
+    assert_eq!(c["confusions"], serde_json::json!([]));
+    let out = agvloc(&[
+        "targets",
+        "design",
+        "--count",
+        "0",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--count 0"));
+}
+
+#[test]
+fn a_frame_of_two_targets_is_rendered_and_located_as_one_of_them() {
+    let d = common::scratch_dir("targets-locate");
+    let frame = d.join("two.png");
+    let hall = doc("example-hall.toml");
+    let out = agvloc(&[
+        "render",
+        "--target",
+        &hall,
+        "--view-target",
+        "2",
+        "--view",
+        "7,10,2",
+        "--out",
+        frame.to_str().unwrap(),
+        "--json",
+    ]);
+    let truth = json(&out);
+    assert!(out.status.success(), "{truth}");
+    assert_eq!(truth["view_target_id"], 2);
+    let per = |id: u64| {
+        truth["leds"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|l| l["target_id"] == id)
+            .count()
+    };
+    assert_eq!((per(1), per(2)), (16, 16), "both boards in the frame");
+    let out = agvloc(&[
+        "locate",
+        "--image",
+        frame.to_str().unwrap(),
+        "--target",
+        &hall,
+        "--json",
+    ]);
+    let r = json(&out);
+    assert!(out.status.success(), "{r}");
+    let id = r["target_id"].as_u64().unwrap();
+    assert!(id == 1 || id == 2, "{r}");
+    assert_eq!(r["matched"], 16);
+    // Every blob the pose uses is an LED of the target named, at its rendered place.
+    let leds = truth["leds"].as_array().unwrap();
+    for (b, led) in r["blobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(r["led_ids"].as_array().unwrap())
+    {
+        let Some(led) = led.as_u64() else { continue };
+        let (u, v) = (b["u"].as_f64().unwrap(), b["v"].as_f64().unwrap());
+        let t = leds
+            .iter()
+            .find(|l| (l["u"].as_f64().unwrap() - u).hypot(l["v"].as_f64().unwrap() - v) < 1.0)
+            .unwrap();
+        assert_eq!(
+            (t["target_id"].as_u64(), t["id"].as_u64()),
+            (Some(id), Some(led))
+        );
+    }
+    let out = agvloc(&[
+        "render",
+        "--target",
+        &hall,
+        "--view-target",
+        "9",
+        "--out",
+        frame.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--view-target 9: no such target"));
+}
