@@ -164,7 +164,10 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) if cli::is_broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {
-            if json && e.downcast_ref::<cli::Reported>().is_none() {
+            let exit = e.downcast_ref::<cli::ExitWith>();
+            let reported =
+                e.downcast_ref::<cli::Reported>().is_some() || exit.is_some_and(|x| x.reported);
+            if json && !reported {
                 let j = cli::error_json(&e);
                 let _ =
                     std::io::Write::write_all(&mut std::io::stdout(), format!("{j}\n").as_bytes());
@@ -173,7 +176,7 @@ fn main() -> ExitCode {
                 &mut std::io::stderr(),
                 format!("error: {e:#}\n").as_bytes(),
             );
-            ExitCode::FAILURE
+            exit.map_or(ExitCode::FAILURE, |x| ExitCode::from(x.code))
         }
     }
 }

@@ -33,10 +33,11 @@ fn the_example_hall_passes_the_check_and_the_reference_grid_does_not() {
     assert_eq!(r["targets"].as_array().unwrap().len(), 4);
     assert_eq!(r["blob_sets"], 4 * 4 * 11 * 2 * 5);
     assert_eq!(r["confusions"], serde_json::json!([]));
-    // The reference target's grid: subsets of 6–7 LEDs fit shifted LEDs (docs/targets.md).
+    // The reference target's grid: subsets of 6–9 LEDs fit shifted LEDs (docs/targets.md).
+    // Not told apart is exit 3 (bad input is 1).
     let out = agvloc(&["targets", "check", &doc("T1.toml"), "--json"]);
     let r = json(&out);
-    assert_eq!(out.status.code(), Some(1), "{r}");
+    assert_eq!(out.status.code(), Some(3), "{r}");
     assert_eq!(r["passed"], false);
     let wrong = r["self_confusions"].as_array().unwrap();
     assert!(!wrong.is_empty());
@@ -105,9 +106,11 @@ fn a_designed_layout_is_written_and_told_apart() {
         .map(|l| l["file"].as_str().unwrap().to_owned())
         .collect();
     assert!(Path::new(&files[0]).exists());
+    // With the --with target too: a lone target.toml takes the lowest free id (T1 first: 1).
     let mut check = vec![
         "targets",
         "check",
+        t1.as_str(),
         files[0].as_str(),
         files[1].as_str(),
         "--json",
@@ -115,8 +118,29 @@ fn a_designed_layout_is_written_and_told_apart() {
     check.extend(grid);
     let out = agvloc(&check);
     let c = json(&out);
-    assert!(out.status.success(), "{c}");
+    // No layout is confused with another; T1's own wrong matches, where this small grid finds
+    // them, fail it (exit 3).
     assert_eq!(c["confusions"], serde_json::json!([]));
+    let own = !c["self_confusions"].as_array().unwrap().is_empty();
+    assert_eq!(out.status.code(), Some(if own { 3 } else { 0 }), "{c}");
+    let ids: Vec<_> = c["targets"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["id"].clone())
+        .collect();
+    assert_eq!(ids, vec![1, 2, 3]);
+    let out = agvloc(&[
+        "targets",
+        "design",
+        "--count",
+        "2",
+        "--names",
+        "A,A",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("\"A\" twice"));
     let out = agvloc(&[
         "targets",
         "design",

@@ -1,8 +1,8 @@
 //! Several targets in one frame (docs/targets.md), on rendered frames (`mocks::render`): the
 //! vision says which target it sees, and a pose never uses the LEDs of two targets.
 //!
-//! The hall's set is `docs/targets/example-hall.toml`: the reference target T1 and three layouts
-//! drawn by `agvloc targets design` that pass `agvloc targets check`.
+//! The hall's set is `docs/targets/example-hall.toml`: four layouts (H1–H4) drawn by `agvloc
+//! targets design` that pass `agvloc targets check`.
 
 // A test may panic: that is how it fails.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -71,8 +71,8 @@ fn two_targets_in_one_frame_are_told_apart_and_never_mixed() {
     let set = hall();
     let config = VisionConfig::default();
     let all: Vec<&Target> = set.targets().iter().collect();
-    // T1 at the origin and T2 1.2 m beside it, both facing +x: cameras in front of the
-    // pair, looking between them, both boards in the frame.
+    // H1 (id 1) at the origin and H2 (id 2) 1.2 m beside it, both facing +x: cameras in front
+    // of the pair, looking between them, both boards in the frame.
     let (t1, t2) = (set.index_of(1).unwrap(), set.index_of(2).unwrap());
     assert_eq!((t1, t2), (0, 1), "the file lists T1 and T2 first");
     let between = (set.get(t1).unwrap().centre_m + set.get(t2).unwrap().centre_m) / 2.0;
@@ -92,8 +92,8 @@ fn two_targets_in_one_frame_are_told_apart_and_never_mixed() {
         let to = between - c;
         let yaw = to[1].atan2(to[0]).to_degrees() + yaw_off;
         let pose = camera_at([c[0], c[1], c[2]], yaw);
-        // All LEDs; then one target's partly hidden (8 LEDs) with lamps; then the nearer
-        // target cut to its first 6 LEDs while the other shows all.
+        // All LEDs; then one board partly hidden (8 LEDs) with lamps; then one board cut to
+        // its first 6 LEDs while the other shows all (which board alternates with the view).
         let hide: [&[u32]; 3] = [
             &[],
             &[0, 2, 4, 6, 8, 10, 12, 14],
@@ -250,12 +250,15 @@ fn a_lost_vision_finds_whichever_target_is_in_view() {
             // in view too (tracking keeps its target), else the one in view; never a mix.
             let other = (k + 1) % set.len();
             let id = correspond_set(&camera, &set, &blobs, Some((other, &pose)), &config).unwrap();
-            let want = if seen[other] >= config.min_leds {
-                other
-            } else {
-                id.target
-            };
-            assert_eq!(id.target, want, "{what}: predicted on {}", set.id(other));
+            // Tracked, not searched: from the predicted target, or one the prediction shows.
+            assert_eq!(
+                id.correspondence.method,
+                agvloc_fusion::vision::Method::Tracking,
+                "{what}"
+            );
+            if seen[other] >= config.min_leds {
+                assert_eq!(id.target, other, "{what}: predicted on {}", set.id(other));
+            }
             assert!(seen[id.target] >= config.min_leds, "{what}");
             all_pairs_of(
                 &set,

@@ -26,7 +26,7 @@ use crate::blobs::Blob;
 use crate::camera::Camera;
 use crate::pnp::Pose;
 use crate::target::{Led, Target};
-use crate::vision::{choose, correspond, in_image, VisionConfig};
+use crate::vision::{choose, correspond, in_image, most_leds, VisionConfig};
 use nalgebra::{Rotation3, Vector2, Vector3};
 use rand_chacha::rand_core::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -97,6 +97,27 @@ impl CheckGrid {
     pub fn trials_per_target(&self) -> usize {
         self.distances_m.len() * self.bearings_deg.len() * 2 * (1 + self.subsets)
     }
+
+    /// The most searches a check may run (each ≈ 2–9 ms: about 3 h on two cores).
+    pub const MAX_SEARCHES: usize = 5_000_000;
+
+    /// [`CheckGrid::validate`], and refuses a check of `targets` targets that would run more
+    /// than [`CheckGrid::MAX_SEARCHES`] searches (every blob set against every target).
+    pub fn validate_for(&self, targets: usize) -> Result<(), String> {
+        self.validate()?;
+        let searches = self
+            .trials_per_target()
+            .saturating_mul(targets)
+            .saturating_mul(targets);
+        if searches > Self::MAX_SEARCHES {
+            return Err(format!(
+                "{targets} targets × {} blob sets each × {targets} targets = {searches} searches: at most {}",
+                self.trials_per_target(),
+                Self::MAX_SEARCHES
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// One blob set matched wrongly.
@@ -129,6 +150,8 @@ pub struct CheckReport {
     pub targets: usize,
     /// Blob sets tried (each against every target).
     pub trials: usize,
+    /// Views that showed fewer than `min_leds` LEDs (no blob set: outside the camera's view).
+    pub empty_views: usize,
     /// Blob sets matched as another target.
     pub confusions: Vec<Confusion>,
     /// Blob sets matched as their own target with a wrong LED.
@@ -260,15 +283,19 @@ pub fn check_involving(
     let total = jobs.len() * (1 + grid.subsets);
     let done = std::sync::atomic::AtomicUsize::new(0);
     let next = std::sync::atomic::AtomicUsize::new(0);
-    type Outcome = (
-        usize,
-        Vec<Confusion>,
-        Vec<Confusion>,
-        Vec<Confusion>,
-        usize,
-        usize,
-    );
-    let run = || -> Vec<Outcome> {
+    /// What one job (a target seen from one view) found.
+    #[derive(Default)]
+    struct Tally {
+        seen: usize,
+        confusions: Vec<Confusion>,
+        self_confusions: Vec<Confusion>,
+        alone: Vec<Confusion>,
+        misses: usize,
+        misses_full: usize,
+        tried: usize,
+        empty: bool,
+    }
+    let run = || -> Vec<Tally> {
         let mut out = Vec::new();
         loop {
             let j = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -281,8 +308,15 @@ pub fn check_involving(
                 grid.seed ^ (j as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
             );
             let sets = blob_sets(camera, target, &pose, grid, config.min_leds, &mut rng);
-            let (mut conf, mut selfc, mut alone, mut miss, mut miss_full) =
-                (Vec::new(), Vec::new(), Vec::new(), 0, 0);
+            let mut tally = Tally {
+                seen: t,
+                tried: sets.len(),
+                empty: sets.is_empty(),
+                ..Tally::default()
+            };
+            // With `involving`, a target already checked is judged only on whether the new one
+            // takes its LEDs (its own faults were there before).
+            let judged = involving.is_none_or(|i| i == t);
             for (k, (leds, blobs)) in sets.iter().enumerate() {
                 let confusion = |id: u32, c: &crate::vision::Correspondence| Confusion {
                     seen: seen_id,
@@ -299,37 +333,36 @@ pub fn check_involving(
                 };
                 // Each target alone, as the search when lost tries them; then the vision's
                 // choice among them (`vision::choose`, as `correspond_set` makes it).
-                let results: Vec<(usize, usize, Option<crate::vision::Correspondence>)> = targets
+                let tried: Vec<usize> = (0..targets.len())
+                    .filter(|&o| involving.is_none_or(|i| i == t || i == o || o == t))
+                    .collect();
+                let results: Vec<(usize, Option<crate::vision::Correspondence>)> = tried
                     .iter()
-                    .enumerate()
-                    .filter(|&(o, _)| involving.is_none_or(|i| i == t || i == o || o == t))
-                    .map(|(o, &(_, other))| {
+                    .map(|&o| {
                         (
                             o,
-                            other.leds.len(),
-                            correspond(camera, other, blobs, None, config).ok(),
+                            correspond(camera, targets[o].1, blobs, None, config).ok(),
                         )
                     })
                     .collect();
-                for (o, _, c) in &results {
-                    if let (Some(c), true) = (c, *o != t) {
-                        alone.push(confusion(targets[*o].0, c));
-                    }
-                }
-                // With `involving`, a target already checked is judged only on whether the new
-                // one takes its LEDs (its own faults were there before).
-                let judged = involving.is_none_or(|i| i == t);
-                match choose(results) {
+                let others: Vec<(usize, crate::vision::Correspondence)> = results
+                    .iter()
+                    .filter(|(o, _)| *o != t)
+                    .filter_map(|(o, c)| Some((*o, c.clone()?)))
+                    .collect();
+                let most = most_leds(tried.iter().map(|&o| targets[o].1), blobs.len());
+                match choose(results, most) {
                     None if !judged => {}
                     Some(chosen) if !judged && chosen.target == t => {}
                     None => {
-                        miss += 1;
+                        tally.misses += 1;
                         if k == 0 {
-                            miss_full += 1;
+                            tally.misses_full += 1;
                         }
                     }
                     Some(chosen) if chosen.target != t => {
-                        conf.push(confusion(targets[chosen.target].0, &chosen.correspondence));
+                        let e = confusion(targets[chosen.target].0, &chosen.correspondence);
+                        tally.confusions.push(e);
                     }
                     Some(chosen) => {
                         let c = &chosen.correspondence;
@@ -338,37 +371,47 @@ pub fn check_involving(
                             .iter()
                             .any(|&(led, blob)| target.leds[led].id != target.leds[leds[blob]].id);
                         if wrong_led {
-                            selfc.push(confusion(seen_id, c));
+                            tally.self_confusions.push(confusion(seen_id, c));
+                        }
+                        // The right target chosen: the others that matched alone are how close
+                        // the layouts come.
+                        for (o, c) in &others {
+                            tally.alone.push(confusion(targets[*o].0, c));
                         }
                     }
                 }
             }
             let n = done.fetch_add(1 + grid.subsets, std::sync::atomic::Ordering::Relaxed);
             progress(n + 1 + grid.subsets, total);
-            out.push((t, conf, selfc, alone, miss, miss_full));
+            out.push(tally);
         }
         out
     };
-    let outcomes: Vec<Outcome> = std::thread::scope(|s| {
+    let tallies: Vec<Tally> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..threads.clamp(1, 64)).map(|_| s.spawn(run)).collect();
         handles
             .into_iter()
-            .flat_map(|h| h.join().unwrap_or_default())
+            .flat_map(|h| match h.join() {
+                Ok(v) => v,
+                // A worker that panicked must not make the check pass: its panic goes on.
+                Err(panic) => std::panic::resume_unwind(panic),
+            })
             .collect()
     });
     let mut report = CheckReport {
         targets: targets.len(),
-        trials: total,
         misses: targets.iter().map(|(id, _)| (*id, 0)).collect(),
         misses_full: targets.iter().map(|(id, _)| (*id, 0)).collect(),
         ..CheckReport::default()
     };
-    for (t, conf, selfc, alone, miss, miss_full) in outcomes {
-        report.confusions.extend(conf);
-        report.self_confusions.extend(selfc);
-        report.alone.extend(alone);
-        report.misses[t].1 += miss;
-        report.misses_full[t].1 += miss_full;
+    for t in tallies {
+        report.trials += t.tried;
+        report.empty_views += usize::from(t.empty);
+        report.confusions.extend(t.confusions);
+        report.self_confusions.extend(t.self_confusions);
+        report.alone.extend(t.alone);
+        report.misses[t.seen].1 += t.misses;
+        report.misses_full[t.seen].1 += t.misses_full;
     }
     let order = |a: &Confusion, b: &Confusion| {
         (
@@ -516,6 +559,31 @@ mod tests {
     }
 
     #[test]
+    fn a_new_layout_is_judged_only_on_its_own_pairs() {
+        // A set whose first member is confused with itself (T1's grid, on some grids) and a
+        // twin of a second: checking a third layout "involving" it ignores the others' faults
+        // but not a confusion with the third.
+        let camera = Camera::default();
+        let config = VisionConfig::default();
+        let grid = small_grid();
+        let b = irregular("B", 7, Vector3::new(0.0, 5.0, 0.0));
+        let twin_of_b = b.placed("B2", 0.0, Vector3::new(0.0, 5.0, 0.0)).unwrap();
+        let c = irregular("C", 5, Vector3::new(0.0, -5.0, 0.0));
+        let list = [(1, &b), (2, &c), (3, &twin_of_b)];
+        let all = check(&camera, &list, &config, &grid, 2, &|_, _| {});
+        assert!(all
+            .confusions
+            .iter()
+            .any(|x| x.seen == 3 && x.matched_as == 1));
+        // Involving C: B and its twin confuse each other, but that is not C's doing.
+        let only_c = check_involving(&camera, &list, &config, &grid, Some(1), 2, &|_, _| {});
+        assert!(only_c.passed(), "{:?}", only_c.confusions);
+        // Involving the twin: caught.
+        let only_twin = check_involving(&camera, &list, &config, &grid, Some(2), 2, &|_, _| {});
+        assert!(!only_twin.passed());
+    }
+
+    #[test]
     fn a_bad_grid_is_refused() {
         let mut g = CheckGrid::default();
         assert!(g.validate().is_ok());
@@ -528,5 +596,12 @@ mod tests {
             ..CheckGrid::default()
         };
         assert!(g.validate().unwrap_err().contains("noise"));
+        let g = CheckGrid {
+            subsets: 100,
+            distances_m: vec![5.0; 100],
+            ..CheckGrid::default()
+        };
+        assert!(g.validate().is_ok());
+        assert!(g.validate_for(32).unwrap_err().contains("searches"));
     }
 }

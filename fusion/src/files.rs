@@ -56,12 +56,34 @@ pub fn parse_toml<T: DeserializeOwned>(text: &str, path: &str) -> Result<T, File
     })
 }
 
-/// Reads a file as text.
+/// The largest input file agvloc reads, bytes (its files are kilobytes; a CSV of a thousand
+/// stations is 100 kB).
+pub const MAX_FILE_BYTES: u64 = 16 << 20;
+
+/// Reads a file as text: a regular file of at most [`MAX_FILE_BYTES`] (not a device, a FIFO or
+/// a folder, which would block or never end).
 pub fn read(path: &Path) -> Result<String, FileError> {
-    std::fs::read_to_string(path).map_err(|error| FileError::Io {
+    let io = |error| FileError::Io {
         path: path.display().to_string(),
         error,
-    })
+    };
+    let meta = std::fs::metadata(path).map_err(io)?;
+    if !meta.is_file() {
+        return Err(FileError::Content {
+            path: path.display().to_string(),
+            message: "not a regular file".into(),
+        });
+    }
+    if meta.len() > MAX_FILE_BYTES {
+        return Err(FileError::Content {
+            path: path.display().to_string(),
+            message: format!(
+                "{} bytes: agvloc's input files are at most {MAX_FILE_BYTES} bytes",
+                meta.len()
+            ),
+        });
+    }
+    std::fs::read_to_string(path).map_err(io)
 }
 
 #[derive(Debug, serde::Deserialize)]
@@ -769,6 +791,12 @@ mod tests {
             load_camera(Path::new("/nonexistent/camera.toml")),
             Err(FileError::Io { .. })
         ));
+        // A device or a folder is refused before a byte is read (/dev/zero never ends).
+        for p in ["/dev/zero", "/tmp"] {
+            let e = parse_targets(&format!("[[target]]\nid = 1\nfile = \"{p}\"\n"), "t.toml")
+                .unwrap_err();
+            assert!(e.to_string().contains("not a regular file"), "{e}");
+        }
     }
 
     #[test]

@@ -543,15 +543,16 @@ pub fn leds_in_view(camera: &Camera, target: &Target, pose: &Pose) -> usize {
 
 /// Of the targets' own correspondences with one frame's blobs — `(index, its LED count, its
 /// correspondence)` in the set's order — the one the vision takes: the most LEDs, then the
-/// lowest RMS; a target that matched all its LEDs ends the choice (the later ones are not
-/// computed: the iterator is lazy).
+/// lowest RMS. A match of `most` LEDs (no target can match more: the most LEDs of any target,
+/// or of blobs) ends the choice; the later ones are not computed (the iterator is lazy).
 pub fn choose(
-    candidates: impl IntoIterator<Item = (usize, usize, Option<Correspondence>)>,
+    candidates: impl IntoIterator<Item = (usize, Option<Correspondence>)>,
+    most: usize,
 ) -> Option<Identified> {
     let mut best: Option<Identified> = None;
-    for (k, leds, c) in candidates {
+    for (k, c) in candidates {
         let Some(c) = c else { continue };
-        let full = c.pairs.len() == leds;
+        let full = c.pairs.len() >= most;
         if better(&c, best.as_ref().map(|b| &b.correspondence)) {
             best = Some(Identified {
                 target: k,
@@ -565,16 +566,59 @@ pub fn choose(
     best
 }
 
+/// The most LEDs any target of `targets` can match with `blobs` blobs.
+pub fn most_leds<'a>(targets: impl IntoIterator<Item = &'a Target>, blobs: usize) -> usize {
+    targets
+        .into_iter()
+        .map(|t| t.leds.len())
+        .max()
+        .unwrap_or(0)
+        .min(blobs)
+}
+
+/// Tracking over a set (1. of [`correspond_set`]): on target `last` from `pose`, then on every
+/// other target `pose` puts at least `min_leds` LEDs of in the image, most first. `None` when
+/// none verifies.
+pub fn track_set(
+    camera: &Camera,
+    set: &TargetSet,
+    blobs: &[Blob],
+    last: usize,
+    pose: &Pose,
+    config: &VisionConfig,
+) -> Option<Identified> {
+    let mut order: Vec<(usize, usize)> = set
+        .targets()
+        .iter()
+        .enumerate()
+        .filter(|&(k, _)| k != last)
+        .map(|(k, t)| (leds_in_view(camera, t, pose), k))
+        .filter(|&(n, _)| n >= config.min_leds)
+        .collect();
+    order.sort_by_key(|&(n, k)| (std::cmp::Reverse(n), k));
+    let first = set.get(last).map(|_| last);
+    first
+        .into_iter()
+        .chain(order.into_iter().map(|(_, k)| k))
+        .find_map(|k| {
+            let c = track(camera, set.get(k)?, blobs, pose, config)?;
+            Some(Identified {
+                target: k,
+                correspondence: c,
+            })
+        })
+}
+
 /// Matches blobs to the LEDs of one target of `set` and finds the camera pose (docs/targets.md):
 /// 1. with a prediction (the camera's pose in the world and the target it last saw), tracking
-///    on that target first, then on every other target the prediction puts at least
-///    `min_leds` LEDs of in the image (most first): a hand-over needs no search;
+///    ([`track_set`]): a hand-over needs no search;
 /// 2. without one, or when tracking fails, every target's sort by height and search
-///    ([`correspond`]); the one with most LEDs (then the lowest RMS) wins, a target that
-///    matched all its LEDs ends the search.
+///    ([`correspond`]); the one with most LEDs (then the lowest RMS) wins ([`choose`]).
 ///
-/// Every hypothesis is verified against one target's LEDs only: a pose never mixes the LEDs
-/// of two targets. With a set of one this is [`correspond`].
+/// Every hypothesis is verified against one target's LED model only: its PnP, reassignment and
+/// tests use that target's LEDs and no other's. (A blob of another target is taken only where it
+/// lies within the 3 px gate of one of this target's reprojected LEDs: two boards overlapping in
+/// the image.) With a set of one this is [`correspond`].
 pub fn correspond_set(
     camera: &Camera,
     set: &TargetSet,
@@ -588,34 +632,18 @@ pub fn correspond_set(
             needed: config.min_leds,
         });
     }
-    if let Some((last, pose)) = prediction {
-        let mut order: Vec<(usize, usize)> = set
-            .targets()
+    if let Some(id) =
+        prediction.and_then(|(last, pose)| track_set(camera, set, blobs, last, pose, config))
+    {
+        return Ok(id);
+    }
+    choose(
+        set.targets()
             .iter()
             .enumerate()
-            .filter(|&(k, _)| k != last)
-            .map(|(k, t)| (leds_in_view(camera, t, pose), k))
-            .filter(|&(n, _)| n >= config.min_leds)
-            .collect();
-        order.sort_by_key(|&(n, k)| (std::cmp::Reverse(n), k));
-        let first = set.get(last).map(|_| last);
-        for k in first.into_iter().chain(order.into_iter().map(|(_, k)| k)) {
-            let Some(target) = set.get(k) else { continue };
-            if let Some(c) = track(camera, target, blobs, pose, config) {
-                return Ok(Identified {
-                    target: k,
-                    correspondence: c,
-                });
-            }
-        }
-    }
-    choose(set.targets().iter().enumerate().map(|(k, target)| {
-        (
-            k,
-            target.leds.len(),
-            correspond(camera, target, blobs, None, config).ok(),
-        )
-    }))
+            .map(|(k, target)| (k, correspond(camera, target, blobs, None, config).ok())),
+        most_leds(set.targets(), blobs.len()),
+    )
     .ok_or(VisionError::NoCorrespondence {
         blobs: blobs.len(),
         best_leds: 0,
@@ -857,6 +885,51 @@ mod tests {
         .unwrap();
         assert_eq!(t.method, Method::Tracking);
         assert_eq!(t.pairs, c.pairs);
+    }
+
+    #[test]
+    fn the_target_with_most_leds_wins_whatever_the_sizes_and_order() {
+        let camera = Camera::default();
+        let t1 = Target::default();
+        // A 6-LED board listed first, 1.2 m beside the 16-LED one: both whole in the frame.
+        let small = Target::new(
+            "S".into(),
+            t1.leds[..6]
+                .iter()
+                .map(|l| crate::target::Led {
+                    id: l.id,
+                    position_m: l.position_m + Vector3::new(0.0, -1.2, 0.0),
+                })
+                .collect(),
+        )
+        .unwrap();
+        let set = TargetSet::new(vec![(5, small.clone()), (6, t1.clone())]).unwrap();
+        let pose = Pose::looking(Vector3::new(6.0, -0.6, 0.1), std::f64::consts::PI, 0.0, 0.0);
+        let mut blobs = blobs_at(&camera, &small, &pose, &[]);
+        blobs.extend(blobs_at(&camera, &t1, &pose, &[]));
+        let id = correspond_set(&camera, &set, &blobs, None, &VisionConfig::default()).unwrap();
+        assert_eq!((id.target, id.correspondence.pairs.len()), (1, 16));
+        // Every pair is a 16-LED board's LED on its own blob (its blobs come after the 6).
+        assert!(id
+            .correspondence
+            .pairs
+            .iter()
+            .all(|&(led, blob)| blob == 6 + led));
+        // Tracking from the pose on the small board keeps it (the platform's choice).
+        let t = correspond_set(
+            &camera,
+            &set,
+            &blobs,
+            Some((0, &pose)),
+            &VisionConfig::default(),
+        )
+        .unwrap();
+        assert_eq!((t.target, t.correspondence.method), (0, Method::Tracking));
+        assert!(t
+            .correspondence
+            .pairs
+            .iter()
+            .all(|&(led, blob)| blob == led));
     }
 
     #[test]

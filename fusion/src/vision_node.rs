@@ -18,7 +18,7 @@ use crate::pnp::Pose;
 use crate::sr_cdkf::wrap;
 use crate::target::TargetSet;
 use crate::vision::{
-    correspond_set, rotation_centre_pose, Calibration, Identified, Method, VisionConfig,
+    correspond_set, rotation_centre_pose, track_set, Calibration, Identified, Method, VisionConfig,
 };
 use nalgebra::{Matrix3, Vector2, Vector3};
 use std::collections::VecDeque;
@@ -224,15 +224,16 @@ impl VisionCore {
         for b in &mut blobs {
             b.centre += shift;
         }
-        let c = correspond_set(
+        // Tracking only: when it fails, the caller searches the whole frame.
+        let c = track_set(
             &self.camera,
             &self.targets,
             &blobs,
-            Some((target, &pose)),
+            target,
+            &pose,
             &self.config,
-        )
-        .ok()?;
-        (c.correspondence.method == Method::Tracking).then_some((blobs, c))
+        )?;
+        Some((blobs, c))
     }
 
     /// The platform's angle at `t_ns`: interpolated between the readings around it, or carried

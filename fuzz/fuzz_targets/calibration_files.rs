@@ -15,7 +15,8 @@ fuzz_target!(|data: &[u8]| {
     let _ = parse_calibration(&text, "calibration.toml");
     let _ = parse_camera(&text, "camera.toml");
     let _ = parse_target(&text, "target.toml");
-    // A set's `file` entries resolve under a folder that does not exist: an error, not a read.
+    // A set's `file` entries resolve under a folder that does not exist (an absolute one is
+    // read: `files::read` takes only regular files of at most 16 MiB).
     let _ = parse_targets(&text, "/nonexistent/targets.toml");
     let _ = parse_leds_csv(&text, "leds.csv");
     if let Ok(balls) = parse_balls_csv(&text, "balls.csv") {

@@ -186,6 +186,27 @@ pub fn is_broken_pipe(e: &anyhow::Error) -> bool {
     })
 }
 
+/// An error that ends the program with its own exit code (any other error is 1): `agvloc
+/// targets check` ends with 3 when the targets are not told apart. `reported`: its `--json`
+/// form is printed already (inside the command's result).
+#[derive(Debug)]
+pub struct ExitWith {
+    /// The exit code.
+    pub code: u8,
+    /// What went wrong.
+    pub message: String,
+    /// Whether `--json` output was printed already.
+    pub reported: bool,
+}
+
+impl std::fmt::Display for ExitWith {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.message)
+    }
+}
+
+impl std::error::Error for ExitWith {}
+
 /// An error whose `--json` form the command has already printed (inside its own result
 /// object): the caller reports it on stderr only, so that stdout stays one object.
 #[derive(Debug)]

@@ -1,7 +1,7 @@
 //! `agvloc targets`: whether the vision can tell a hall's targets apart, and layouts that it can
 //! (docs/targets.md).
 
-use super::{print_json, Reported};
+use super::print_json;
 use agvloc_fusion::camera::Camera;
 use agvloc_fusion::distinguish::{check_involving, irregular, CheckGrid, CheckReport, Confusion};
 use agvloc_fusion::files;
@@ -78,8 +78,8 @@ impl GridArgs {
 /// Options of `targets check`.
 #[derive(Debug, clap::Args)]
 pub struct CheckArgs {
-    /// targets.toml files, or target.toml files (a target.toml alone is numbered by its place
-    /// among the files: 1, 2, …).
+    /// targets.toml files, or target.toml files (a target.toml alone takes the lowest id no
+    /// other target has, in the order given).
     #[arg(required = true)]
     files: Vec<PathBuf>,
     #[command(flatten)]
@@ -126,7 +126,9 @@ pub fn run(c: TargetsCommand) -> anyhow::Result<()> {
 /// The targets of the files, with ids (a lone target.toml numbered by its place).
 fn load_all(paths: &[PathBuf]) -> anyhow::Result<Vec<(u32, Target)>> {
     let mut all: Vec<(u32, Target)> = Vec::new();
-    for (k, p) in paths.iter().enumerate() {
+    // Lone target.tomls (their places in `all`), numbered once the sets' ids are known.
+    let mut lone: Vec<usize> = Vec::new();
+    for p in paths {
         let text = files::read(p)?;
         let entries: Vec<(u32, Target)> = if files::is_target_set(&text) {
             files::load_targets(p)?
@@ -134,11 +136,11 @@ fn load_all(paths: &[PathBuf]) -> anyhow::Result<Vec<(u32, Target)>> {
                 .map(|(id, t)| (id, t.clone()))
                 .collect()
         } else {
-            let id = u32::try_from(k + 1).unwrap_or(u32::MAX);
-            vec![(id, files::parse_target(&text, &p.display().to_string())?)]
+            lone.push(all.len());
+            vec![(0, files::parse_target(&text, &p.display().to_string())?)]
         };
         for (id, t) in entries {
-            if let Some((_, o)) = all.iter().find(|(i, _)| *i == id) {
+            if let Some((_, o)) = all.iter().find(|(i, _)| id != 0 && *i == id) {
                 bail!(
                     "{}: target id {id} ({}) is already taken by {}: give the targets distinct ids",
                     p.display(),
@@ -151,6 +153,13 @@ fn load_all(paths: &[PathBuf]) -> anyhow::Result<Vec<(u32, Target)>> {
     }
     if all.len() > MAX_TARGETS {
         bail!("{} targets: at most {MAX_TARGETS}", all.len());
+    }
+    // A lone target.toml takes the lowest id no set uses, in the order given.
+    for at in lone {
+        let id = (1..)
+            .find(|i| all.iter().all(|(j, _)| j != i))
+            .unwrap_or(u32::MAX);
+        all[at].0 = id;
     }
     Ok(all)
 }
@@ -191,6 +200,7 @@ fn report_json(r: &CheckReport, targets: &[(u32, Target)]) -> serde_json::Value 
         "passed": r.passed(),
         "targets": targets.iter().map(|(id, t)| json!({"id": id, "name": t.name, "leds": t.leds.len()})).collect::<Vec<_>>(),
         "blob_sets": r.trials,
+        "empty_views": r.empty_views,
         "confusions": r.confusions,
         "self_confusions": r.self_confusions,
         "alone_matches": r.alone.len(),
@@ -202,6 +212,8 @@ fn report_json(r: &CheckReport, targets: &[(u32, Target)]) -> serde_json::Value 
 fn check_cmd(a: CheckArgs) -> anyhow::Result<()> {
     let targets = load_all(&a.files)?;
     let (camera, grid) = a.grid.load()?;
+    grid.validate_for(targets.len())
+        .map_err(anyhow::Error::msg)?;
     let refs: Vec<(u32, &Target)> = targets.iter().map(|(i, t)| (*i, t)).collect();
     let total = refs.len() * grid.trials_per_target();
     let b = bar(total, a.json);
@@ -215,18 +227,25 @@ fn check_cmd(a: CheckArgs) -> anyhow::Result<()> {
         &|done, _| b.set_position(done as u64),
     );
     b.finish_and_clear();
-    let verdict = if r.passed() {
-        Ok(())
-    } else {
-        Err(anyhow::anyhow!(
-            "{} confusions between targets, {} wrong matches of a target with itself",
-            r.confusions.len(),
-            r.self_confusions.len()
-        ))
+    // Not told apart: exit 3 (bad input is 1), so that a script tells the two apart.
+    let verdict = |reported: bool| {
+        if r.passed() {
+            Ok(())
+        } else {
+            Err(anyhow::Error::new(super::ExitWith {
+                code: 3,
+                message: format!(
+                    "not told apart: {} confusions between targets, {} wrong matches of a target with itself",
+                    r.confusions.len(),
+                    r.self_confusions.len()
+                ),
+                reported,
+            }))
+        }
     };
     if a.json {
         print_json(&report_json(&r, &targets))?;
-        return verdict.map_err(|e| Reported(e.to_string()).into());
+        return verdict(true);
     }
     outln!(
         "{} targets, {} blob sets (each against every target): {}",
@@ -258,7 +277,7 @@ fn check_cmd(a: CheckArgs) -> anyhow::Result<()> {
             );
         }
     }
-    verdict
+    verdict(false)
 }
 
 fn design_cmd(a: DesignArgs) -> anyhow::Result<()> {
@@ -287,6 +306,21 @@ fn design_cmd(a: DesignArgs) -> anyhow::Result<()> {
             a.count
         );
     };
+    if let Some(n) = names
+        .iter()
+        .enumerate()
+        .find_map(|(k, n)| names[..k].contains(n).then_some(n))
+    {
+        bail!("--names gives {n:?} twice");
+    }
+    if let Some(n) = names
+        .iter()
+        .find(|n| set.iter().any(|(_, t)| &t.name == *n))
+    {
+        bail!("--names: {n:?} is the name of a --with target");
+    }
+    grid.validate_for(set.len() + a.count)
+        .map_err(anyhow::Error::msg)?;
     if let Some(n) = names.iter().find(|n| {
         n.is_empty()
             || !n
@@ -312,14 +346,16 @@ fn design_cmd(a: DesignArgs) -> anyhow::Result<()> {
                 );
             }
             let t = irregular(name, seed, nalgebra::Vector3::zeros());
-            seed += 1;
-            let id = set.iter().map(|(i, _)| *i).max().unwrap_or(0) + 1;
+            seed = seed.wrapping_add(1);
+            let id = (1..=u32::from(u16::MAX))
+                .find(|i| set.iter().all(|(j, _)| j != i))
+                .context("no target id left (1 to 65535)")?;
             let mut with: Vec<(u32, &Target)> = set.iter().map(|(i, t)| (*i, t)).collect();
             with.push((id, &t));
             let total = with.len() * grid.trials_per_target();
             b.set_length(total as u64);
             b.set_position(0);
-            b.set_message(format!("{name}, seed {}", seed - 1));
+            b.set_message(format!("{name}, seed {}", seed.wrapping_sub(1)));
             let r = check_involving(
                 &camera,
                 &with,
@@ -330,7 +366,7 @@ fn design_cmd(a: DesignArgs) -> anyhow::Result<()> {
                 &|done, _| b.set_position(done as u64),
             );
             if r.passed() {
-                break (id, t, seed - 1);
+                break (id, t, seed.wrapping_sub(1));
             }
         };
         let (id, t, s) = target;

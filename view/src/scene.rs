@@ -806,9 +806,14 @@ impl Scene {
                 rgba(1.0, 0.5, 0.1, 0.5),
             );
         }
-        // The range to the target seen (the first when its id is not in the set).
-        let seen = self.config.targets.index_of(p.target_id).unwrap_or(0);
-        let c = self.config.targets.targets()[seen].centre_m;
+        // The range to the target seen; with several targets, none when its id is not in the
+        // set (0: a version-1 recording).
+        let seen = match self.config.targets.index_of(p.target_id) {
+            Some(k) => self.config.targets.get(k),
+            None if self.config.targets.len() == 1 => self.config.targets.get(0),
+            None => None,
+        };
+        let range_m = seen.map(|t| (p.x_m - t.centre_m[0]).hypot(p.y_m - t.centre_m[1]));
         let v = json!({
             "valid": finite,
             "frame_seq": p.frame_seq,
@@ -820,7 +825,7 @@ impl Scene {
             "sigma_yaw_deg": num(geometry::sd(&p.covariance, 2).to_degrees()),
             "reprojection_rms_px": num(p.reprojection_rms_px),
             "leds_used": p.leds_used,
-            "range_m": num((p.x_m - c[0]).hypot(p.y_m - c[1])),
+            "range_m": range_m.map(num),
             "latency_ms": num(h.t_publish_ns as f64 / 1e6 - h.t_event_ns as f64 / 1e6),
         });
         log_json(&self.ch.vision_stats, &v, log_at);
