@@ -447,6 +447,17 @@ pub fn in_image(camera: &Camera, p: &Vector2<f64>) -> bool {
         && p[1] <= f64::from(camera.height) - 1.0
 }
 
+/// A pose needs at least `min_leds` blobs.
+fn enough_blobs(blobs: &[Blob], config: &VisionConfig) -> Result<(), VisionError> {
+    if blobs.len() < config.min_leds {
+        return Err(VisionError::TooFewBlobs {
+            found: blobs.len(),
+            needed: config.min_leds,
+        });
+    }
+    Ok(())
+}
+
 /// Matches blobs to the target's LEDs and finds the camera pose.
 pub fn correspond(
     camera: &Camera,
@@ -455,12 +466,7 @@ pub fn correspond(
     prediction: Option<&Pose>,
     config: &VisionConfig,
 ) -> Result<Correspondence, VisionError> {
-    if blobs.len() < config.min_leds {
-        return Err(VisionError::TooFewBlobs {
-            found: blobs.len(),
-            needed: config.min_leds,
-        });
-    }
+    enough_blobs(blobs, config)?;
     // A verified hypothesis has every LED whose reprojection has a blob: it is the answer.
     if let Some(c) = prediction.and_then(|pose| track(camera, target, blobs, pose, config)) {
         return Ok(c);
@@ -626,12 +632,7 @@ pub fn correspond_set(
     prediction: Option<(usize, &Pose)>,
     config: &VisionConfig,
 ) -> Result<Identified, VisionError> {
-    if blobs.len() < config.min_leds {
-        return Err(VisionError::TooFewBlobs {
-            found: blobs.len(),
-            needed: config.min_leds,
-        });
-    }
+    enough_blobs(blobs, config)?;
     if let Some(id) =
         prediction.and_then(|(last, pose)| track_set(camera, set, blobs, last, pose, config))
     {

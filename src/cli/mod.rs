@@ -160,9 +160,14 @@ pub fn live_bus(global: &Global, name: &str) -> anyhow::Result<Bus<ipc::Service>
 /// A progress bar over `size` bytes (of a file being read), hidden when `hidden` (`--json`:
 /// stdout and stderr stay the program's).
 pub fn bytes_bar(size: u64, hidden: bool) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::new(size);
+    progress_bar(size, "{bar:40} {bytes}/{total_bytes} {msg}", hidden)
+}
+
+/// A progress bar over `len` steps drawn with indicatif's `template`, hidden when `hidden`.
+pub fn progress_bar(len: u64, template: &str, hidden: bool) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {bytes}/{total_bytes} {msg}")
+        indicatif::ProgressStyle::with_template(template)
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     if hidden {

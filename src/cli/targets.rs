@@ -165,15 +165,7 @@ fn load_all(paths: &[PathBuf]) -> anyhow::Result<Vec<(u32, Target)>> {
 }
 
 fn bar(total: usize, hidden: bool) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::new(total as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} blob sets {msg}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    if hidden {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
-    bar
+    super::progress_bar(total as u64, "{bar:40} {pos}/{len} blob sets {msg}", hidden)
 }
 
 fn threads() -> usize {
