@@ -317,6 +317,10 @@ pub fn check_involving(
             // With `involving`, a target already checked is judged only on whether the new one
             // takes its LEDs (its own faults were there before).
             let judged = involving.is_none_or(|i| i == t);
+            // The targets each blob set is tried against.
+            let tried: Vec<usize> = (0..targets.len())
+                .filter(|&o| involving.is_none_or(|i| i == t || i == o || o == t))
+                .collect();
             for (k, (leds, blobs)) in sets.iter().enumerate() {
                 let confusion = |id: u32, c: &crate::vision::Correspondence| Confusion {
                     seen: seen_id,
@@ -333,9 +337,6 @@ pub fn check_involving(
                 };
                 // Each target alone, as the search when lost tries them; then the vision's
                 // choice among them (`vision::choose`, as `correspond_set` makes it).
-                let tried: Vec<usize> = (0..targets.len())
-                    .filter(|&o| involving.is_none_or(|i| i == t || i == o || o == t))
-                    .collect();
                 let results: Vec<(usize, Option<crate::vision::Correspondence>)> = tried
                     .iter()
                     .map(|&o| {

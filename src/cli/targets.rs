@@ -131,7 +131,8 @@ fn load_all(paths: &[PathBuf]) -> anyhow::Result<Vec<(u32, Target)>> {
     for p in paths {
         let text = files::read(p)?;
         let entries: Vec<(u32, Target)> = if files::is_target_set(&text) {
-            files::load_targets(p)?
+            // The text read once: parsed here, its `file` entries relative to `p`'s folder.
+            files::parse_targets(&text, &p.display().to_string())?
                 .iter()
                 .map(|(id, t)| (id, t.clone()))
                 .collect()

@@ -559,16 +559,12 @@ impl<S: ServiceKind, T: Topic> Publisher<S, T> {
                 field: payload.first_non_finite().unwrap_or("?"),
             });
         }
-        let err = |e: String| BusError::Publish {
-            topic: T::NAME,
-            reason: e,
-        };
-        let mut sample = self.port.loan_uninit().map_err(|e| err(format!("{e:?}")))?;
+        let mut sample = self.port.loan_uninit().map_err(publish_error(T::NAME))?;
         *sample.user_header_mut() = header;
         sample
             .write_payload(*payload)
             .send()
-            .map_err(|e| err(format!("{e:?}")))?;
+            .map_err(publish_error(T::NAME))?;
         self.seq = header.seq.wrapping_add(1);
         Ok(())
     }
@@ -589,10 +585,16 @@ impl<S: ServiceKind, T: Topic> Publisher<S, T> {
     pub fn update_connections(&self) -> Result<(), BusError> {
         self.port
             .update_connections()
-            .map_err(|e| BusError::Publish {
-                topic: T::NAME,
-                reason: format!("{e:?}"),
-            })
+            .map_err(publish_error(T::NAME))
+    }
+}
+
+/// The error of a failed loan, send or connection update of a publisher of `topic`: iceoryx2's
+/// error, as it describes itself.
+fn publish_error<E: std::fmt::Debug>(topic: &'static str) -> impl Fn(E) -> BusError {
+    move |e| BusError::Publish {
+        topic,
+        reason: format!("{e:?}"),
     }
 }
 
@@ -670,20 +672,16 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
                 self.max_bytes
             )));
         }
-        let err = |e: String| BusError::Publish {
-            topic: T::NAME,
-            reason: e,
-        };
         let sample = self
             .port
             .loan_slice_uninit(bytes.len())
-            .map_err(|e| err(format!("{e:?}")))?;
+            .map_err(publish_error(T::NAME))?;
         let mut sample = sample.write_from_slice(bytes);
         if stamp {
             T::msg_mut(&mut header).t_publish_ns = self.clock.now_ns();
         }
         *sample.user_header_mut() = header;
-        sample.send().map_err(|e| err(format!("{e:?}")))?;
+        sample.send().map_err(publish_error(T::NAME))?;
         self.seq = T::msg(&header).seq.wrapping_add(1);
         Ok(header)
     }
@@ -705,10 +703,7 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
         let sample = self
             .port
             .loan_slice_uninit(len)
-            .map_err(|e| BusError::Publish {
-                topic: T::NAME,
-                reason: format!("{e:?}"),
-            })?;
+            .map_err(publish_error(T::NAME))?;
         Ok(SliceLoan { sample })
     }
 
@@ -734,10 +729,7 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
         T::msg_mut(&mut header).seq = self.seq;
         T::msg_mut(&mut header).t_publish_ns = self.clock.now_ns();
         *sample.user_header_mut() = header;
-        sample.send().map_err(|e| BusError::Publish {
-            topic: T::NAME,
-            reason: format!("{e:?}"),
-        })?;
+        sample.send().map_err(publish_error(T::NAME))?;
         self.seq = T::msg(&header).seq.wrapping_add(1);
         Ok(header)
     }
@@ -757,10 +749,7 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
     pub fn update_connections(&self) -> Result<(), BusError> {
         self.port
             .update_connections()
-            .map_err(|e| BusError::Publish {
-                topic: T::NAME,
-                reason: format!("{e:?}"),
-            })
+            .map_err(publish_error(T::NAME))
     }
 }
 
