@@ -61,6 +61,7 @@ fn simulated_messages() -> (Vec<Simulated>, Vec<[f64; 3]>) {
             share: 0.5,
             tau_s: 0.1,
         },
+        back: None,
     });
     // The twist of the wheels as they cross the bus (f32 degrees and speeds).
     let odometry_twist = |steer_rad: [f64; 4], speed_mps: [f64; 4]| {
@@ -110,7 +111,12 @@ fn simulated_messages() -> (Vec<Simulated>, Vec<[f64; 3]>) {
                 }),
             ),
             Reading::Vision { pose, cov, .. } => (
-                Message::Vision { t_ns, pose, cov },
+                Message::Vision {
+                    t_ns,
+                    camera: 0,
+                    pose,
+                    cov,
+                },
                 Payload::Vision(VisionPose {
                     x_m: pose[0],
                     y_m: pose[1],

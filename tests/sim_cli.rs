@@ -160,6 +160,55 @@ fn plots_are_written_as_png() {
 }
 
 #[test]
+fn the_long_path_reports_its_hand_overs_and_what_each_camera_gave() {
+    let one = sim_json(&["--scenario", "long-path", "--seed", "3"]);
+    let two = sim_json(&["--scenario", "long-path", "--seed", "3", "--cameras", "2"]);
+    assert_eq!(one["cameras"], 1);
+    assert_eq!(two["cameras"], 2);
+    assert!(one["back_calibration"].is_null());
+    assert!(
+        two["back_calibration"]["residual"]["rotation_centre_mm"]
+            .as_f64()
+            .unwrap()
+            < 2.0
+    );
+    let a = |j: &serde_json::Value, k: &str| j["methods"]["agvloc"][k].as_f64().unwrap();
+    for j in [&one, &two] {
+        assert!(a(j, "availability") >= 0.99, "{j}");
+        assert!(j["methods"]["agvloc"]["failed"].is_null());
+        assert_eq!(
+            j["methods"]["limit"]["failed"],
+            "not modelled for several targets or two cameras"
+        );
+        let hs = j["handovers"].as_array().unwrap();
+        assert!(!hs.is_empty());
+        let mut worst = 0.0f64;
+        for h in hs {
+            assert!(h["from_target"].as_u64().is_some() && h["to_target"].as_u64().is_some());
+            assert!(h["turn_s"].as_f64().unwrap() > 0.0);
+            assert_eq!(h["invalid_s"], 0.0, "{h}");
+            worst = worst.max(h["max_error_mm"].as_f64().unwrap());
+        }
+        assert_eq!(j["handover_max_error_mm"].as_f64().unwrap(), worst);
+    }
+    assert_eq!(one["handovers"].as_array().unwrap().len(), 6);
+    assert_eq!(two["handovers"].as_array().unwrap().len(), 12);
+    let used = |j: &serde_json::Value| -> Vec<u64> {
+        j["agvloc"]["vision_used_by_camera"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .collect()
+    };
+    assert_eq!(used(&one).len(), 1);
+    let u = used(&two);
+    assert!(u.len() == 2 && u.iter().all(|&n| n > 3000), "{u:?}");
+    // The front camera's frames are the same data in both runs.
+    assert_eq!(used(&one)[0], u[0]);
+}
+
+#[test]
 fn bad_arguments_are_refused_clearly() {
     for (args, says) in [
         (&["--scenario", "nowhere"][..], "unknown scenario"),
@@ -183,6 +232,23 @@ fn bad_arguments_are_refused_clearly() {
             "--into-production",
         ),
         (&["--into-production"][..], "--realtime"),
+        (&["--cameras", "3"][..], "--cameras"),
+        (&["--cameras", "2"][..], "needs a long-path scenario"),
+        (
+            &["--scenario", "long-path", "--vision", "render"][..],
+            "draws one target",
+        ),
+        (
+            &[
+                "--scenario",
+                "long-path",
+                "--cameras",
+                "2",
+                "--record",
+                "/tmp/x.mcap",
+            ][..],
+            "carry one camera",
+        ),
     ] {
         let out = sim(args);
         assert!(!out.status.success(), "{args:?}");

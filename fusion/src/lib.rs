@@ -8,6 +8,7 @@ pub mod camera;
 pub mod distinguish;
 pub mod estimator;
 pub mod files;
+pub mod handover;
 pub mod kinematics;
 pub mod motion;
 pub mod mounting;

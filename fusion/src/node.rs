@@ -38,10 +38,12 @@ pub enum Message {
         /// Rate, rad/s.
         omega_radps: f64,
     },
-    /// A vision pose of the rotation centre exposed at `t_ns`.
+    /// A vision pose of a camera's rotation centre exposed at `t_ns`.
     Vision {
         /// Exposure time, ns.
         t_ns: u64,
+        /// Which camera: 0 the front (or only) one, 1 the back one ([`NodeConfig::back`]).
+        camera: u8,
         /// `[x, y, θ]` of the rotation centre.
         pose: Vector3<f64>,
         /// Its covariance.
@@ -73,7 +75,25 @@ pub struct NodeConfig {
     pub vision_extra_cov: Matrix3<f64>,
     /// How vision's errors are correlated from frame to frame.
     pub vision_correlation: VisionCorrelation,
+    /// The second (back) camera's chain, if the AGV has one: its own rotation centre, mount
+    /// vibration and correlation (camera 1 on `vision/pose`).
+    pub back: Option<ChainConfig>,
 }
+
+/// What the node knows of one camera chain: where its rotation centre sits and how its mount
+/// vibrates beyond what a frame's covariance says.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ChainConfig {
+    /// Where the rotation centre sits on the AGV.
+    pub mounting: Mounting,
+    /// Added to every vision covariance of this camera (see [`NodeConfig::vision_extra_cov`]).
+    pub vision_extra_cov: Matrix3<f64>,
+    /// How this camera's errors are correlated from frame to frame.
+    pub vision_correlation: VisionCorrelation,
+}
+
+/// Cameras a node takes vision from: front (0) and back (1).
+pub const MAX_CAMERAS: usize = 2;
 
 /// The fusion node's settings as an integrator writes them (`agvloc fusion`'s flags): the
 /// rotation centre in mm, the mount's vibration σ in mm and degrees, vision's correlation, the
@@ -93,19 +113,67 @@ pub struct NodeSettings {
     pub vision_correlation: VisionCorrelation,
     /// The estimator.
     pub estimator: EstimatorConfig,
+    /// The second (back) camera's chain, if any, as the integrator writes it.
+    pub back: Option<ChainSettings>,
+}
+
+/// A second camera chain's settings as an integrator writes them (the same units as
+/// [`NodeSettings`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ChainSettings {
+    /// Where its rotation centre sits on the AGV.
+    pub mounting: Mounting,
+    /// Its mount's vibration beyond vision's covariance: position σ, mm.
+    pub vision_vibration_mm: f64,
+    /// … and yaw σ, degrees.
+    pub vision_vibration_deg: f64,
+    /// Its vision's correlation in time.
+    pub vision_correlation: VisionCorrelation,
+}
+
+/// The covariance a mount's vibration adds, from σ in mm and degrees.
+fn vibration_cov(mm: f64, deg: f64) -> Matrix3<f64> {
+    let m = mm * 1e-3;
+    let r = deg.to_radians();
+    Matrix3::from_diagonal(&Vector3::new(m * m, m * m, r * r))
+}
+
+impl ChainSettings {
+    /// The chain's configuration.
+    pub fn config(&self) -> ChainConfig {
+        ChainConfig {
+            mounting: self.mounting,
+            vision_extra_cov: vibration_cov(self.vision_vibration_mm, self.vision_vibration_deg),
+            vision_correlation: self.vision_correlation,
+        }
+    }
 }
 
 impl NodeSettings {
     /// The node's configuration.
     pub fn config(&self) -> NodeConfig {
-        let m = self.vision_vibration_mm * 1e-3;
-        let r = self.vision_vibration_deg.to_radians();
         NodeConfig {
             estimator: self.estimator,
             mounting: self.mounting,
             output_period_ns: (1e9 / self.rate_hz).round() as u64,
-            vision_extra_cov: Matrix3::from_diagonal(&Vector3::new(m * m, m * m, r * r)),
+            vision_extra_cov: vibration_cov(self.vision_vibration_mm, self.vision_vibration_deg),
             vision_correlation: self.vision_correlation,
+            back: self.back.map(|b| b.config()),
+        }
+    }
+}
+
+impl NodeConfig {
+    /// Camera `camera`'s chain (0: the front or only one), if the node has it.
+    pub fn chain(&self, camera: u8) -> Option<ChainConfig> {
+        match camera {
+            0 => Some(ChainConfig {
+                mounting: self.mounting,
+                vision_extra_cov: self.vision_extra_cov,
+                vision_correlation: self.vision_correlation,
+            }),
+            1 => self.back,
+            _ => None,
         }
     }
 }
@@ -156,6 +224,13 @@ pub struct NodeStats {
     pub outputs: u64,
     /// Messages the filter refused with an error.
     pub errors: u64,
+    /// Vision poses taken per camera (front, back).
+    pub vision_by_camera: [u64; MAX_CAMERAS],
+    /// … and of those, the ones the filter used (not gated out, not unusable), counted when
+    /// they arrived.
+    pub vision_used_by_camera: [u64; MAX_CAMERAS],
+    /// Vision poses from a camera the node has no chain for, refused.
+    pub unknown_camera: u64,
 }
 
 /// The node.
@@ -166,7 +241,7 @@ pub struct FusionCore {
     previous_telegram_ns: Option<u64>,
     clock_ns: Option<u64>,
     next_output_ns: u64,
-    last_vision_ns: Option<u64>,
+    last_vision_ns: [Option<u64>; MAX_CAMERAS],
     twist_cov_level: Option<Matrix3<f64>>,
     stats: NodeStats,
 }
@@ -186,7 +261,7 @@ impl FusionCore {
             previous_telegram_ns: None,
             clock_ns: None,
             next_output_ns: 0,
-            last_vision_ns: None,
+            last_vision_ns: [None; MAX_CAMERAS],
             twist_cov_level: None,
             stats: NodeStats::default(),
         }
@@ -255,15 +330,41 @@ impl FusionCore {
             Message::YawRate { t_ns, omega_radps } => {
                 (t_ns, Input::YawRate(omega_radps), Some(t_ns))
             }
-            Message::Vision { t_ns, pose, cov } => {
-                let interval_s = self
-                    .last_vision_ns
+            Message::Vision {
+                t_ns,
+                camera,
+                pose,
+                cov,
+            } => {
+                let Some(chain) = self.config.chain(camera) else {
+                    self.stats.unknown_camera += 1;
+                    return Ok(None);
+                };
+                let c = usize::from(camera);
+                // Each camera's frames are correlated with that camera's frames only.
+                let interval_s = self.last_vision_ns[c]
                     .map_or(f64::INFINITY, |p| t_ns.abs_diff(p) as f64 * 1e-9);
-                self.last_vision_ns = Some(t_ns);
-                let factor = self.config.vision_correlation.factor(interval_s);
-                let cov = (cov + self.config.vision_extra_cov) * factor;
-                let (pose, cov) = self.config.mounting.to_control_centre(&pose, &cov);
-                (t_ns, Input::Vision { pose, cov }, None)
+                self.last_vision_ns[c] = Some(t_ns);
+                let factor = chain.vision_correlation.factor(interval_s);
+                let cov = (cov + chain.vision_extra_cov) * factor;
+                let (pose, cov) = chain.mounting.to_control_centre(&pose, &cov);
+                self.stats.vision_by_camera[c] += 1;
+                let before = self.estimator.stats();
+                let r = self.estimator.add(t_ns, Input::Vision { pose, cov });
+                let after = self.estimator.stats();
+                if r.is_ok()
+                    && after.rejected == before.rejected
+                    && after.bad_vision == before.bad_vision
+                    && after.too_old == before.too_old
+                    && after.duplicates == before.duplicates
+                {
+                    self.stats.vision_used_by_camera[c] += 1;
+                }
+                if let Err(e) = r {
+                    self.stats.errors += 1;
+                    return Err(e);
+                }
+                return Ok(None);
             }
             Message::SetPose { t_ns, pose, cov } => (t_ns, Input::SetPose { pose, cov }, None),
         };
@@ -307,6 +408,7 @@ mod tests {
             output_period_ns: period_ns,
             vision_extra_cov: Matrix3::zeros(),
             vision_correlation: VisionCorrelation::default(),
+            back: None,
         }
     }
 
@@ -405,6 +507,82 @@ mod tests {
     }
 
     #[test]
+    fn each_camera_is_carried_by_its_own_chain_and_counted() {
+        // The front rotation centre 2 m ahead, the back one 3 m behind, each with its own
+        // vibration; the AGV at (10, 5) facing +y.
+        let back = ChainSettings {
+            mounting: mounting_from_mm(-3000.0, 0.0),
+            vision_vibration_mm: 1.0,
+            vision_vibration_deg: 0.0,
+            vision_correlation: VisionCorrelation::default(),
+        };
+        let mut c = config(0);
+        c.back = Some(back.config());
+        assert_eq!(c.chain(1).unwrap().vision_extra_cov[(0, 0)], 1e-6);
+        assert!(c.chain(2).is_none());
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        let cov = Matrix3::identity() * 1e-6;
+        let front = |t_ns| Message::Vision {
+            t_ns,
+            camera: 0,
+            pose: Vector3::new(10.0, 7.0, half_pi),
+            cov,
+        };
+        let rear = |t_ns| Message::Vision {
+            t_ns,
+            camera: 1,
+            pose: Vector3::new(10.0, 2.0, half_pi),
+            cov,
+        };
+        let mut n = FusionCore::new(c);
+        for k in 0..5u64 {
+            n.push(front(k * 40_000_000)).unwrap();
+            n.push(rear(k * 40_000_000 + 20_000_000)).unwrap();
+        }
+        // A third camera is no camera of this AGV: refused, not fused.
+        n.push(Message::Vision {
+            t_ns: 300_000_000,
+            camera: 2,
+            pose: Vector3::new(10.0, 7.0, half_pi),
+            cov,
+        })
+        .unwrap();
+        let e = n
+            .push(Message::YawRate {
+                t_ns: 300_000_000,
+                omega_radps: 0.0,
+            })
+            .unwrap()
+            .unwrap();
+        // Both cameras put the control centre at (10, 5): the two chains agree.
+        assert!(
+            (e.pose - Vector3::new(10.0, 5.0, half_pi)).norm() < 1e-9,
+            "{}",
+            e.pose
+        );
+        let s = n.stats();
+        assert_eq!(s.vision_by_camera, [5, 5]);
+        assert_eq!(s.vision_used_by_camera, [5, 5]);
+        assert_eq!(s.unknown_camera, 1);
+        // Without a back chain, camera 1 is refused.
+        let mut single = FusionCore::new(config(0));
+        single.push(rear(0)).unwrap();
+        assert_eq!(single.stats().unknown_camera, 1);
+        assert_eq!(single.stats().vision_by_camera, [0, 0]);
+        // A back camera's pose that disagrees with the front one by 0.5 m is gated out and
+        // not counted as used.
+        n.push(Message::Vision {
+            t_ns: 320_000_000,
+            camera: 1,
+            pose: Vector3::new(10.5, 2.0, half_pi),
+            cov,
+        })
+        .unwrap();
+        assert_eq!(n.stats().vision_by_camera, [5, 6]);
+        assert_eq!(n.stats().vision_used_by_camera, [5, 5]);
+    }
+
+    #[test]
     fn outputs_come_at_the_period_of_message_time_and_describe_the_control_centre() {
         let mut n = FusionCore::new(config(100_000_000));
         let cov = Matrix3::identity() * 1e-6;
@@ -412,6 +590,7 @@ mod tests {
         let half_pi = std::f64::consts::FRAC_PI_2;
         n.push(Message::Vision {
             t_ns: 0,
+            camera: 0,
             pose: Vector3::new(0.0, 2.0, half_pi),
             cov,
         })
@@ -445,6 +624,7 @@ mod tests {
         let mut n = FusionCore::new(config(0));
         n.push(Message::Vision {
             t_ns: 0,
+            camera: 0,
             pose: Vector3::new(2.0, 0.0, 0.0),
             cov: Matrix3::identity() * 1e-8,
         })

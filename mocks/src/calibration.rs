@@ -91,6 +91,8 @@ pub struct Agv {
     pub vibration: Result<VibrationFit, CalibrationError>,
     /// The seed it was drawn from.
     pub seed: u64,
+    /// Where the drawings put its rotation centre.
+    pub drawn: Mounting,
 }
 
 /// Where agvloc's simulated AGV carries its rotation centre according to the drawings.
@@ -109,18 +111,35 @@ pub fn hall_target() -> Target {
 /// A static station: the camera 4–9.5 m from the target, within ±40° of its normal, the AGV
 /// turned up to ±30° from facing it. Returns the control centre's pose and the distance.
 pub fn station(u: &mut dyn FnMut() -> f64) -> (Vector3<f64>, f64) {
+    station_for(u, &drawn_mounting())
+}
+
+/// [`station`] for a camera the drawings put at `drawn`: a camera behind the control centre
+/// (the back one) sees the target with the AGV's back turned to it.
+pub fn station_for(u: &mut dyn FnMut() -> f64, drawn: &Mounting) -> (Vector3<f64>, f64) {
     let d = 4.0 + 5.5 * u();
     let bearing = (u() * 2.0 - 1.0) * 40f64.to_radians();
-    let yaw = std::f64::consts::PI + bearing + (u() * 2.0 - 1.0) * 30f64.to_radians();
-    let mut pose = agv_seeing(d, bearing, yaw);
+    let facing = facing(drawn);
+    let yaw = facing + bearing + (u() * 2.0 - 1.0) * 30f64.to_radians();
+    let mut pose = agv_seeing(d, bearing, yaw, drawn);
     pose[2] = wrap(pose[2]);
     (pose, d)
 }
 
+/// The AGV's yaw for a camera at `drawn` to see the hall's target along its normal: facing it
+/// (π) with the front camera, its back turned to it (0) with the back one.
+fn facing(drawn: &Mounting) -> f64 {
+    if drawn.rotation_centre_body_m[0] < 0.0 {
+        0.0
+    } else {
+        std::f64::consts::PI
+    }
+}
+
 /// The control centre's pose `[x, y, yaw]` (yaw as given) of an AGV at `yaw` whose camera, where
-/// the drawings put it, is `d` m from the hall's target at `bearing` off its normal.
-fn agv_seeing(d: f64, bearing: f64, yaw: f64) -> Vector3<f64> {
-    let forward = drawn_mounting().rotation_centre_body_m[0];
+/// the drawings put it (`drawn`), is `d` m from the hall's target at `bearing` off its normal.
+fn agv_seeing(d: f64, bearing: f64, yaw: f64, drawn: &Mounting) -> Vector3<f64> {
+    let forward = drawn.rotation_centre_body_m[0];
     let cam = Vector2::new(d * bearing.cos(), d * bearing.sin());
     Vector3::new(
         cam[0] - forward * yaw.cos(),
@@ -162,6 +181,48 @@ pub fn calibrated_agv(
     procedure: &Procedure,
     seed: u64,
 ) -> Result<Agv, CalibrationError> {
+    calibrated_chain(model, method, procedure, seed, &drawn_mounting())
+}
+
+/// Where the back camera's rotation centre sits according to the drawings: as far behind the
+/// control centre as the front one is ahead of it (the rear of the 5.66 m AGV).
+pub fn drawn_back_mounting() -> Mounting {
+    Mounting::forward(-drawn_mounting().rotation_centre_body_m[0])
+}
+
+/// What the back camera's chain is drawn and calibrated from: the AGV's seed with this mixed
+/// in (its lens, mount and platform are other parts than the front's).
+pub const BACK_SEED: u64 = 0x4241_434b_4341_4d31;
+
+/// The back camera's chain of the AGV of `seed`, calibrated by the same station procedure as
+/// the front one (the AGV's back turned to the target): its own lens residuals, rotation centre
+/// and platform zero, fitted from its own stations, and its own vibration measurement. Only its
+/// camera fields count; the odometry and IMU are the front chain's [`Agv`]'s.
+pub fn calibrated_back_chain(
+    model: &SensorModel,
+    method: Method,
+    procedure: &Procedure,
+    seed: u64,
+) -> Result<Agv, CalibrationError> {
+    calibrated_chain(
+        model,
+        method,
+        procedure,
+        seed ^ BACK_SEED,
+        &drawn_back_mounting(),
+    )
+}
+
+/// Draws a camera chain of `seed` that the drawings put at `drawn` and calibrates it by
+/// `method`.
+pub fn calibrated_chain(
+    model: &SensorModel,
+    method: Method,
+    procedure: &Procedure,
+    seed: u64,
+    drawn: &Mounting,
+) -> Result<Agv, CalibrationError> {
+    let drawn = *drawn;
     let mut model = *model;
     if method == Method::Ideal {
         model.focal_rel_sd = 0.0;
@@ -169,7 +230,6 @@ pub fn calibrated_agv(
         model.mounting_sd_m = 0.0;
         model.platform_zero_sd_rad = 0.0;
     }
-    let drawn = drawn_mounting();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let hardware = Hardware::draw(&model, &drawn, &mut rng);
     let nominal = Belief::nominal(&drawn);
@@ -196,8 +256,9 @@ pub fn calibrated_agv(
             },
         },
     };
-    let vibration = measure_vibration(&model, &hardware, &belief, seed);
+    let vibration = measure_vibration(&model, &hardware, &belief, seed, &drawn);
     Ok(Agv {
+        drawn,
         model,
         hardware,
         belief,
@@ -222,10 +283,12 @@ pub fn measure_vibration(
     hardware: &Hardware,
     belief: &Belief,
     seed: u64,
+    drawn: &Mounting,
 ) -> Result<VibrationFit, CalibrationError> {
     let (duration, d) = VIBRATION_STANDSTILL;
-    let pose = agv_seeing(d, 0.0, std::f64::consts::PI);
-    let tr = Trajectory::standing(pose, duration, drawn_mounting().rotation_centre_body_m[0]);
+    let facing = facing(drawn);
+    let pose = agv_seeing(d, 0.0, facing, drawn);
+    let tr = Trajectory::standing(pose, duration, drawn.rotation_centre_body_m[0]);
     let mut noise = ChaCha8Rng::seed_from_u64(seed ^ 0x5649_4252_4154_494f);
     let rec = simulate_with(
         &tr,
@@ -263,9 +326,9 @@ pub fn measure_stations(
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x4341_4c49_4252_4154);
     let mut out = Vec::with_capacity(procedure.stations);
     for k in 0..procedure.stations {
-        let (truth, _) = station(&mut || StandardUniform.sample(&mut rng));
+        let (truth, _) = station_for(&mut || StandardUniform.sample(&mut rng), &nominal.mounting);
         let end = procedure.station_s.0;
-        let tr = Trajectory::standing(truth, end, drawn_mounting().rotation_centre_body_m[0]);
+        let tr = Trajectory::standing(truth, end, nominal.mounting.rotation_centre_body_m[0]);
         let mut noise = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(31).wrapping_add(k as u64));
         let rec = simulate_with(
             &tr,
@@ -321,8 +384,9 @@ pub fn working_bias(agv: &Agv) -> (f64, f64) {
         for j in -4..=4 {
             let bearing = (10.0 * j as f64).to_radians();
             for k in -2..=2 {
-                let yaw = std::f64::consts::PI + bearing + (15.0 * k as f64).to_radians();
-                let truth = agv_seeing(d, bearing, yaw);
+                let facing = facing(&agv.drawn);
+                let yaw = facing + bearing + (15.0 * k as f64).to_radians();
+                let truth = agv_seeing(d, bearing, yaw, &agv.drawn);
                 let rc = agv.hardware.mounting.to_rotation_centre(&truth);
                 let los = rc.fixed_rows::<2>(0) - target;
                 let (bias, yaw_bias) = agv.hardware.vision_bias(&los);
@@ -358,7 +422,7 @@ mod tests {
             let h = agv.hardware;
             // Uncalibrated, the drawings' 5 mm (σ) and the lens's bias are all there.
             let raw = Agv {
-                belief: Belief::nominal(&drawn_mounting()),
+                belief: Belief::nominal(&agv.drawn),
                 ..agv.clone()
             };
             let (raw_rms, _) = working_bias(&raw);

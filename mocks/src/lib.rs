@@ -51,6 +51,7 @@ pub mod gv_camera;
 pub mod hall;
 pub mod imu;
 pub mod limit;
+pub mod longpath;
 pub mod platform;
 pub mod plc;
 pub mod pty;

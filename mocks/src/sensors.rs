@@ -386,6 +386,10 @@ pub enum Reading {
     Vision {
         /// Frame number (25 Hz, counting frames the target was visible in or not).
         frame: u64,
+        /// The camera (0 front, 1 back).
+        camera: u8,
+        /// The target it saw (1 with a single target).
+        target: u16,
         /// The rotation centre `[x, y, θ]`, θ the AGV's yaw.
         pose: Vector3<f64>,
         /// Its covariance.
@@ -420,8 +424,13 @@ pub struct Recording {
     pub truth: Vec<TruthSample>,
     /// The events, in event-time order.
     pub events: Vec<Event>,
-    /// The rotation centre's place the system believes (its calibration).
+    /// The rotation centre's place the system believes (its calibration): the front (or
+    /// only) camera's.
     pub mounting: Mounting,
+    /// … and the back camera's, if there is one.
+    pub back_mounting: Option<Mounting>,
+    /// The platforms' hand-overs from target to target (a hall of several targets).
+    pub handovers: Vec<Handover>,
     /// The hardware as it really is.
     pub hardware: Hardware,
     /// The wheel geometry.
@@ -429,6 +438,15 @@ pub struct Recording {
 }
 
 impl Recording {
+    /// Where the system believes camera `camera`'s rotation centre is (none: no such camera).
+    pub fn mounting_of(&self, camera: u8) -> Option<Mounting> {
+        match camera {
+            0 => Some(self.mounting),
+            1 => self.back_mounting,
+            _ => None,
+        }
+    }
+
     /// The truth at `t_ns`, interpolated between the millisecond samples.
     pub fn truth_at(&self, t_ns: u64) -> Vector3<f64> {
         let k = (t_ns / 1_000_000) as usize;
@@ -543,9 +561,116 @@ pub fn simulate_with(
     belief: &Belief,
     rng: &mut ChaCha8Rng,
 ) -> Recording {
+    let chain = Chain {
+        camera: 0,
+        hardware,
+        belief,
+        occlusions,
+        offset_s: 0.0,
+    };
+    simulate_chains(
+        trajectory,
+        &Aim::Fixed(target),
+        (&chain, None),
+        duration_s,
+        model,
+        rng,
+    )
+}
+
+/// A target of a hall: where it really stands and where its calibration (`calibrate target`)
+/// put it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HallTarget {
+    /// Its id.
+    pub id: u16,
+    /// Where it really is.
+    pub placed: Target,
+    /// Where the system believes it is.
+    pub believed: Target,
+}
+
+impl HallTarget {
+    /// The target as the hand-over sees it: where the system believes it is.
+    pub fn placement(&self) -> agvloc_fusion::handover::Placement {
+        agvloc_fusion::handover::Placement {
+            id: self.id,
+            centre_m: self.believed.centre_m,
+            normal_rad: self.believed.normal_rad,
+        }
+    }
+}
+
+/// What the cameras look at.
+#[derive(Debug, Clone, Copy)]
+pub enum Aim<'a> {
+    /// One target, always in the platform's sight (the paper's set-up): id 1, placed exactly
+    /// where it is believed to be.
+    Fixed(&'a Target),
+    /// Several targets: each camera's platform chooses one by the hand-over rule
+    /// ([`agvloc_fusion::handover::choose`]) from the AGV's pose and motion, and turns to a new
+    /// one at `slew_radps`, seeing nothing while it turns. Modelled vision only.
+    Hall {
+        /// The hall's targets.
+        targets: &'a [HallTarget],
+        /// The rule's settings.
+        handover: agvloc_fusion::handover::HandoverConfig,
+        /// The platform's turning speed, rad/s.
+        slew_radps: f64,
+        /// How often the platform decides, s.
+        decide_every_s: f64,
+    },
+}
+
+/// One camera on its platform: the hardware as built (its lens, where its rotation centre
+/// really is, its platform's zero; the wheel and gyro fields of `hardware` are used for camera
+/// 0 only), what the system believes of it, its outages (s) and its frames' offset from camera
+/// 0's clock, s.
+#[derive(Debug, Clone, Copy)]
+pub struct Chain<'a> {
+    /// Its id on `vision/pose` (0 front, 1 back).
+    pub camera: u8,
+    /// The hardware as built.
+    pub hardware: &'a Hardware,
+    /// What the system believes of it.
+    pub belief: &'a Belief,
+    /// When it sees nothing, s.
+    pub occlusions: &'a [(f64, f64)],
+    /// Its first frame's time, s (two cameras are not synchronised).
+    pub offset_s: f64,
+}
+
+/// A camera's platform turned from one target to another.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Handover {
+    /// The camera.
+    pub camera: u8,
+    /// When it decided, s.
+    pub t_s: f64,
+    /// The target it looked at (none: nothing in view before).
+    pub from: Option<u16>,
+    /// The one it turns to (none: nothing in view any more).
+    pub to: Option<u16>,
+    /// How long the turn takes, s (no frames meanwhile).
+    pub turn_s: f64,
+}
+
+/// Simulates `trajectory` for `duration_s` seconds with the sensors of `model`: the front
+/// camera and the back one if there is one (`chains`), looking at what `aim` says, then the
+/// odometry, IMU and platform of the front chain's hardware, with the noise drawn from `rng` in
+/// that order.
+pub fn simulate_chains(
+    trajectory: &Trajectory,
+    aim: &Aim,
+    chains: (&Chain, Option<&Chain>),
+    duration_s: f64,
+    model: &SensorModel,
+    rng: &mut ChaCha8Rng,
+) -> Recording {
     let geometry = Geometry::rectangle(4.0, 1.6).unwrap_or_else(|_| unreachable!());
-    let hw = *hardware;
-    let (focal_err, pp_err, actual) = (hw.focal_err, hw.pp_err, hw.mounting);
+    let (front, back) = chains;
+    let hw = *front.hardware;
+    let actual = hw.mounting;
     let (scales, offsets, bias0) = (hw.wheel_scales, hw.steer_offsets_rad, hw.gyro_bias_radps);
 
     let mut tr = trajectory.clone();
@@ -564,146 +689,27 @@ pub fn simulate_with(
     let mut rec = Recording {
         truth,
         events: Vec::new(),
-        mounting: belief.mounting,
+        mounting: front.belief.mounting,
+        back_mounting: back.map(|c| c.belief.mounting),
         hardware: hw,
         geometry,
+        handovers: Vec::new(),
     };
-    let twist_at = |t_s: f64| tr.twist_at(t_s);
     let n = |hz: f64| (duration_s * hz).floor() as u64;
-
-    // Camera.
-    // The renderer's noise: its own stream, drawn only when frames are rendered.
-    let render_seed = if model.vision == VisionMode::Render {
-        rand_chacha::rand_core::Rng::next_u64(rng)
-    } else {
-        0
-    };
-    let mut renderer = (model.vision == VisionMode::Render).then(|| {
-        let nominal = agvloc_fusion::camera::Camera {
-            fx: model.focal_px,
-            fy: model.focal_px,
-            ..agvloc_fusion::camera::Camera::default()
-        };
-        // The real lens differs from its calibration by the residuals.
-        let actual = agvloc_fusion::camera::Camera {
-            fx: nominal.fx * (1.0 + focal_err),
-            fy: nominal.fy * (1.0 + focal_err),
-            cx: nominal.cx + pp_err * nominal.fx,
-            ..nominal
-        };
-        RenderedVision::new(
-            nominal,
-            actual,
-            target,
-            belief.vision,
-            model.platform_step_rad,
-        )
-    });
-    let mut vib = [0; 3].map(|_| GaussMarkov::new(rng, model.vibration_tau_s));
-    let cam_dt = 1.0 / model.camera_hz;
-    for k in 0..=n(model.camera_hz) {
-        let t_s = k as f64 * cam_dt;
-        let t_ns = (t_s * 1e9).round() as u64;
-        let v: [f64; 3] = std::array::from_fn(|i| vib[i].step(rng, cam_dt));
-        let white = [0; 3].map(|_| normal(rng));
-        let hard = model.hard;
-        // The frame is stamped t_ns; it was exposed a jitter away.
-        let jitter = |sd: f64, rng: &mut ChaCha8Rng| if sd > 0.0 { sd * normal(rng) } else { 0.0 };
-        let exposed_s = t_s + jitter(hard.exposure_jitter_s, rng);
-        let at = |t: f64| (t.max(0.0) * 1e9).round() as u64;
-        let pose = rec.truth_at(at(exposed_s));
-        let rc = actual.to_rotation_centre(&pose);
-        let los = Vector2::new(rc[0], rc[1]) - target.centre_m;
-        let d = los.norm();
-        let bearing = los[1].atan2(los[0]);
-        let alpha = agvloc_fusion::sr_cdkf::wrap(bearing - target.normal_rad);
-        let occluded = occlusions.iter().any(|&(a, b)| t_s >= a && t_s < b);
-        if occluded
-            || d < model.range_m.0
-            || d > model.range_m.1
-            || alpha.abs() > model.max_view_rad
-        {
-            // Nothing to track: the next frame starts from a full-frame search.
-            if let Some(r) = renderer.as_mut() {
-                r.core.lose_track();
-            }
-            continue;
-        }
-        let (major, minor, yaw_sd) = model.vision_sd(d, alpha);
-        let w = model.vision_white_fraction.sqrt();
-        let c = (1.0 - model.vision_white_fraction).sqrt();
-        let e = |i: usize| w * white[i] + c * v[i];
-        let u = los / d;
-        let u_perp = Vector2::new(-u[1], u[0]);
-        // The platform turns the camera to the target; its reading is off by its zero, and
-        // quantised.
-        let platform = agvloc_fusion::sr_cdkf::wrap(bearing + std::f64::consts::PI - pose[2]);
-        let step = model.platform_step_rad;
-        // The angle used for this frame was read a little after the exposure.
-        let read_s = exposed_s + hard.platform_timing_s.0 + jitter(hard.platform_timing_s.1, rng);
-        let read_angle = if read_s == exposed_s {
-            platform
-        } else {
-            let p = rec.truth_at(at(read_s));
-            let rc = actual.to_rotation_centre(&p);
-            let l = Vector2::new(rc[0], rc[1]) - target.centre_m;
-            agvloc_fusion::sr_cdkf::wrap(l[1].atan2(l[0]) + std::f64::consts::PI - p[2])
-        };
-        let reading = ((read_angle - hw.platform_zero_rad) / step).round() * step;
-        // The error ellipse, major axis along the line of sight.
-        let rot = Rotation2::new(bearing).into_inner();
-        let ellipse = rot * Matrix2::new(major * major, 0.0, 0.0, minor * minor) * rot.transpose();
-        let vision = if let Some(r) = renderer.as_mut() {
-            // The camera really moves by the vibration; the rest comes from the frame.
-            let shake = u * (major * c * v[0]) + u_perp * (minor * c * v[1]);
-            let centre = nalgebra::Vector3::new(rc[0] + shake[0], rc[1] + shake[1], 0.0);
-            let yaw = bearing + std::f64::consts::PI + yaw_sd * c * v[2];
-            // What the vision node reports, as deployed: the frame's own covariance. The
-            // mount's vibration is common to all LEDs, so the residuals cannot see it; the
-            // integrator measures it at standstill (`calibrate vibration`) and the fusion node
-            // adds it (`vision_vibration_mm`, `vision_correlation`).
-            let noise_seed = render_seed.wrapping_mul(1_000_003).wrapping_add(k);
-            r.frame(t_ns, noise_seed, centre, yaw, reading)
-        } else {
-            let (bias, yaw_bias) = hw.vision_bias(&los);
-            let mut err = u * (major * e(0)) + u_perp * (minor * e(1)) + bias;
-            let mut yaw_err = 0.0;
-            let (rate, (near, far), yaw_max) = hard.outliers;
-            if rate > 0.0 && uniform(rng) < rate {
-                // A wrong correspondence: the pose is off, the covariance does not know it.
-                let dir = uniform(rng) * std::f64::consts::TAU;
-                let size = near + (far - near) * uniform(rng);
-                err += Vector2::new(dir.cos(), dir.sin()) * size;
-                yaw_err = yaw_max * (2.0 * uniform(rng) - 1.0);
-            }
-            let yaw = pose[2] + yaw_sd * e(2) + yaw_bias + yaw_err
-                - (reading - platform)
-                - belief.vision.yaw_offset_rad;
-            // Vision sees where the camera really is, through the lens as built; the system
-            // corrects it as calibrated, and its mounting carries what is left into the
-            // control centre.
-            let seen = Vector3::new(rc[0] + err[0], rc[1] + err[1], yaw);
-            let mut cov = Matrix3::zeros();
-            cov.fixed_view_mut::<2, 2>(0, 0).copy_from(&ellipse);
-            cov[(2, 2)] = yaw_sd * yaw_sd + step * step / 12.0;
-            Some(
-                belief
-                    .vision
-                    .correction
-                    .apply(&seen, &cov, &target.centre_m),
-            )
-        };
-        if let Some((pose, cov)) = vision {
-            rec.events.push(Event {
-                t_ns,
-                reading: Reading::Vision {
-                    frame: k,
-                    pose,
-                    cov,
-                },
-            });
-        }
+    for chain in std::iter::once(front).chain(back) {
+        camera(&mut rec, &tr, aim, chain, duration_s, model, rng);
     }
+    let twist_at = |t_s: f64| tr.twist_at(t_s);
+    let target = match aim {
+        Aim::Fixed(t) => **t,
+        Aim::Hall { targets, .. } => targets.first().map_or(
+            Target {
+                centre_m: Vector2::zeros(),
+                normal_rad: 0.0,
+            },
+            |t| t.placed,
+        ),
+    };
 
     // Odometry, offset from the camera's clock by 13 ms.
     let mut slip_until = -1.0f64;
@@ -792,6 +798,23 @@ pub fn simulate_with(
     let pf_dt = 1.0 / model.platform_hz;
     for k in 0..=n(model.platform_hz) {
         let t_ns = (k as f64 * pf_dt * 1e9).round() as u64;
+        // The front platform points at the target it chose last (in a hall).
+        let target = match aim {
+            Aim::Fixed(_) => target,
+            Aim::Hall { targets, .. } => {
+                let t_s = t_ns as f64 * 1e-9;
+                let chosen = rec
+                    .handovers
+                    .iter()
+                    .rfind(|h| h.camera == front.camera && h.t_s <= t_s)
+                    .and_then(|h| h.to)
+                    .and_then(|id| targets.iter().find(|t| t.id == id));
+                match chosen {
+                    Some(t) => t.placed,
+                    None => continue,
+                }
+            }
+        };
         let pose = rec.truth_at(t_ns);
         let rc = actual.to_rotation_centre(&pose);
         let bearing = (target.centre_m[1] - rc[1]).atan2(target.centre_m[0] - rc[0]);
@@ -804,6 +827,250 @@ pub fn simulate_with(
     }
     rec.events.sort_by_key(|e| e.t_ns);
     rec
+}
+
+/// One camera's frames through vision (see [`simulate_chains`]): pushed into `rec.events`, and
+/// its platform's hand-overs into `rec.handovers`.
+fn camera(
+    rec: &mut Recording,
+    tr: &Trajectory,
+    aim: &Aim,
+    chain: &Chain,
+    duration_s: f64,
+    model: &SensorModel,
+    rng: &mut ChaCha8Rng,
+) {
+    let hw = *chain.hardware;
+    let belief = chain.belief;
+    let (focal_err, pp_err, actual) = (hw.focal_err, hw.pp_err, hw.mounting);
+    let n = (duration_s * model.camera_hz).floor() as u64;
+    // The renderer's noise: its own stream, drawn only when frames are rendered.
+    let fixed = match aim {
+        Aim::Fixed(t) => Some(**t),
+        Aim::Hall { .. } => None,
+    };
+    let render = model.vision == VisionMode::Render && fixed.is_some();
+    let render_seed = if render {
+        rand_chacha::rand_core::Rng::next_u64(rng)
+    } else {
+        0
+    };
+    let mut renderer = fixed.filter(|_| render).map(|target| {
+        let nominal = agvloc_fusion::camera::Camera {
+            fx: model.focal_px,
+            fy: model.focal_px,
+            ..agvloc_fusion::camera::Camera::default()
+        };
+        // The real lens differs from its calibration by the residuals.
+        let actual = agvloc_fusion::camera::Camera {
+            fx: nominal.fx * (1.0 + focal_err),
+            fy: nominal.fy * (1.0 + focal_err),
+            cx: nominal.cx + pp_err * nominal.fx,
+            ..nominal
+        };
+        RenderedVision::new(
+            nominal,
+            actual,
+            &target,
+            belief.vision,
+            model.platform_step_rad,
+        )
+    });
+    // What the platform looks at: (the target, until when it is still turning to it, s).
+    let mut looking: Option<(HallTarget, f64)> = fixed.map(|t| {
+        (
+            HallTarget {
+                id: 1,
+                placed: t,
+                believed: t,
+            },
+            f64::NEG_INFINITY,
+        )
+    });
+    let mut last_bearing: Option<f64> = None;
+    let mut next_decision_s = f64::NEG_INFINITY;
+    let mut vib = [0; 3].map(|_| GaussMarkov::new(rng, model.vibration_tau_s));
+    let cam_dt = 1.0 / model.camera_hz;
+    for k in 0..=n {
+        let t_s = chain.offset_s + k as f64 * cam_dt;
+        if t_s > duration_s + 1e-9 {
+            break;
+        }
+        let t_ns = (t_s * 1e9).round() as u64;
+        if let Aim::Hall {
+            targets,
+            handover,
+            slew_radps,
+            decide_every_s,
+        } = aim
+        {
+            if t_s >= next_decision_s {
+                next_decision_s = t_s + decide_every_s;
+                // The platform node decides from the AGV's pose and motion and the mounting
+                // it believes (the truth here: the fusion's estimate is millimetres from it,
+                // the rule's steps are 7 cm of driving).
+                let pose = rec.truth_at(t_ns);
+                let b = belief.mounting.rotation_centre_body_m;
+                let path =
+                    agvloc_fusion::handover::camera_path(handover, &pose, &tr.twist_at(t_s), &b);
+                let placements: Vec<_> = targets.iter().map(HallTarget::placement).collect();
+                let current = looking.map(|l| l.0.id);
+                let chosen = agvloc_fusion::handover::choose(handover, &placements, current, &path);
+                if chosen != current {
+                    let next = chosen
+                        .and_then(|id| targets.iter().find(|t| t.id == id))
+                        .copied();
+                    let mut turn_s = 0.0;
+                    if let Some(t) = next {
+                        let bearing = t.placement().bearing_rad(&path[0], pose[2]);
+                        if let Some(from) = last_bearing {
+                            let turn = agvloc_fusion::sr_cdkf::wrap(bearing - from).abs();
+                            turn_s = turn / slew_radps.max(1e-6);
+                        }
+                        last_bearing = Some(bearing);
+                    }
+                    rec.handovers.push(Handover {
+                        camera: chain.camera,
+                        t_s,
+                        from: current,
+                        to: chosen,
+                        turn_s,
+                    });
+                    looking = next.map(|t| (t, t_s + turn_s));
+                } else if let Some((t, _)) = looking {
+                    // Following the target it looks at.
+                    last_bearing = Some(t.placement().bearing_rad(&path[0], pose[2]));
+                }
+            }
+        }
+        let v: [f64; 3] = std::array::from_fn(|i| vib[i].step(rng, cam_dt));
+        let white = [0; 3].map(|_| normal(rng));
+        let hard = model.hard;
+        // The frame is stamped t_ns; it was exposed a jitter away.
+        let jitter = |sd: f64, rng: &mut ChaCha8Rng| if sd > 0.0 { sd * normal(rng) } else { 0.0 };
+        let exposed_s = t_s + jitter(hard.exposure_jitter_s, rng);
+        let at = |t: f64| (t.max(0.0) * 1e9).round() as u64;
+        let Some((seen_target, turning_until)) = looking else {
+            continue;
+        };
+        let target = seen_target.placed;
+        let pose = rec.truth_at(at(exposed_s));
+        let rc = actual.to_rotation_centre(&pose);
+        let los = Vector2::new(rc[0], rc[1]) - target.centre_m;
+        let d = los.norm();
+        let bearing = los[1].atan2(los[0]);
+        let alpha = agvloc_fusion::sr_cdkf::wrap(bearing - target.normal_rad);
+        let occluded = chain.occlusions.iter().any(|&(a, b)| t_s >= a && t_s < b);
+        if occluded
+            || t_s < turning_until
+            || d < model.range_m.0
+            || d > model.range_m.1
+            || alpha.abs() > model.max_view_rad
+        {
+            // Nothing to track: the next frame starts from a full-frame search.
+            if let Some(r) = renderer.as_mut() {
+                r.core.lose_track();
+            }
+            continue;
+        }
+        let (major, minor, yaw_sd) = model.vision_sd(d, alpha);
+        let w = model.vision_white_fraction.sqrt();
+        let c = (1.0 - model.vision_white_fraction).sqrt();
+        let e = |i: usize| w * white[i] + c * v[i];
+        let u = los / d;
+        let u_perp = Vector2::new(-u[1], u[0]);
+        // The platform turns the camera to the target; its reading is off by its zero, and
+        // quantised.
+        let platform = agvloc_fusion::sr_cdkf::wrap(bearing + std::f64::consts::PI - pose[2]);
+        let step = model.platform_step_rad;
+        // The angle used for this frame was read a little after the exposure.
+        let read_s = exposed_s + hard.platform_timing_s.0 + jitter(hard.platform_timing_s.1, rng);
+        let read_angle = if read_s == exposed_s {
+            platform
+        } else {
+            let p = rec.truth_at(at(read_s));
+            let rc = actual.to_rotation_centre(&p);
+            let l = Vector2::new(rc[0], rc[1]) - target.centre_m;
+            agvloc_fusion::sr_cdkf::wrap(l[1].atan2(l[0]) + std::f64::consts::PI - p[2])
+        };
+        let reading = ((read_angle - hw.platform_zero_rad) / step).round() * step;
+        // The error ellipse, major axis along the line of sight.
+        let rot = Rotation2::new(bearing).into_inner();
+        let ellipse = rot * Matrix2::new(major * major, 0.0, 0.0, minor * minor) * rot.transpose();
+        let vision = if let Some(r) = renderer.as_mut() {
+            // The camera really moves by the vibration; the rest comes from the frame.
+            let shake = u * (major * c * v[0]) + u_perp * (minor * c * v[1]);
+            let centre = nalgebra::Vector3::new(rc[0] + shake[0], rc[1] + shake[1], 0.0);
+            let yaw = bearing + std::f64::consts::PI + yaw_sd * c * v[2];
+            // What the vision node reports, as deployed: the frame's own covariance. The
+            // mount's vibration is common to all LEDs, so the residuals cannot see it; the
+            // integrator measures it at standstill (`calibrate vibration`) and the fusion node
+            // adds it (`vision_vibration_mm`, `vision_correlation`).
+            let noise_seed = render_seed.wrapping_mul(1_000_003).wrapping_add(k);
+            r.frame(t_ns, noise_seed, centre, yaw, reading)
+        } else {
+            let (bias, yaw_bias) = hw.vision_bias(&los);
+            let mut err = u * (major * e(0)) + u_perp * (minor * e(1)) + bias;
+            let mut yaw_err = 0.0;
+            let (rate, (near, far), yaw_max) = hard.outliers;
+            if rate > 0.0 && uniform(rng) < rate {
+                // A wrong correspondence: the pose is off, the covariance does not know it.
+                let dir = uniform(rng) * std::f64::consts::TAU;
+                let size = near + (far - near) * uniform(rng);
+                err += Vector2::new(dir.cos(), dir.sin()) * size;
+                yaw_err = yaw_max * (2.0 * uniform(rng) - 1.0);
+            }
+            let yaw = pose[2] + yaw_sd * e(2) + yaw_bias + yaw_err
+                - (reading - platform)
+                - belief.vision.yaw_offset_rad;
+            // Vision sees where the camera really is, through the lens as built, relative to
+            // the target as it really stands, and places it through the target as the system
+            // believes it stands (its placement error); the system corrects it as calibrated,
+            // and its mounting carries what is left into the control centre.
+            let seen = seen_through(
+                &seen_target,
+                &Vector3::new(rc[0] + err[0], rc[1] + err[1], yaw),
+            );
+            let mut cov = Matrix3::zeros();
+            cov.fixed_view_mut::<2, 2>(0, 0).copy_from(&ellipse);
+            cov[(2, 2)] = yaw_sd * yaw_sd + step * step / 12.0;
+            Some(
+                belief
+                    .vision
+                    .correction
+                    .apply(&seen, &cov, &seen_target.believed.centre_m),
+            )
+        };
+        if let Some((pose, cov)) = vision {
+            rec.events.push(Event {
+                t_ns,
+                reading: Reading::Vision {
+                    frame: k,
+                    camera: chain.camera,
+                    target: seen_target.id,
+                    pose,
+                    cov,
+                },
+            });
+        }
+    }
+}
+
+/// A pose `[x, y, θ]` relative to where `target` really stands, as vision reports it through
+/// where the system believes the target stands. Exactly the pose itself for a target placed
+/// where it is believed.
+fn seen_through(target: &HallTarget, pose: &Vector3<f64>) -> Vector3<f64> {
+    let (p, b) = (target.placed, target.believed);
+    if p == b {
+        return *pose;
+    }
+    let rel = Rotation2::new(-p.normal_rad) * (pose.fixed_rows::<2>(0) - p.centre_m);
+    let world = b.centre_m + Rotation2::new(b.normal_rad) * rel;
+    Vector3::new(
+        world[0],
+        world[1],
+        agvloc_fusion::sr_cdkf::wrap(pose[2] + b.normal_rad - p.normal_rad),
+    )
 }
 
 #[cfg(test)]

@@ -20,12 +20,18 @@
 //! settling time on. Everything is a function of the seed.
 
 use crate::calibration::{hall_target, station, Agv};
-use crate::sensors::{simulate_with, HardErrors, Reading, Recording, SensorModel};
+use crate::sensors::{
+    simulate_chains, simulate_with, Aim, Chain, Handover, HardErrors, Reading, Recording,
+    SensorModel,
+};
 use crate::world::Trajectory;
 use agvloc_fusion::estimator::{EstimatorConfig, EstimatorStats, Validity};
+use agvloc_fusion::handover::HandoverConfig;
 use agvloc_fusion::kinematics::{solve, OdometryConfig};
 use agvloc_fusion::mounting::Mounting;
-use agvloc_fusion::node::{FusionCore, Message, NodeConfig, NodeSettings, VisionCorrelation};
+use agvloc_fusion::node::{
+    ChainSettings, FusionCore, Message, NodeConfig, NodeSettings, NodeStats, VisionCorrelation,
+};
 use agvloc_fusion::paper::{PaperConfig, PaperFusion, VisionNoise};
 use agvloc_fusion::sr_cdkf::wrap;
 use nalgebra::{Matrix3, Vector2, Vector3};
@@ -47,6 +53,11 @@ pub enum Scenario {
     /// The Fig. 15 path with every error source of [`HardErrors`] on, the vibration's time
     /// constant unknown (drawn per seed within 0.05–1 s), and two 3 s outages.
     PaperHard,
+    /// The long path past seven targets ([`crate::longpath`]), handing over between them.
+    LongPath,
+    /// The long path with the front camera blocked for 10 s on the straight, and the back one
+    /// (with two cameras) for 10 s later.
+    LongPathBlocked,
 }
 
 named_variants!(
@@ -57,6 +68,8 @@ named_variants!(
         ("paper-static", PaperStatic),
         ("target-loss", TargetLoss),
         ("paper-hard", PaperHard),
+        ("long-path", LongPath),
+        ("long-path-blocked", LongPathBlocked),
     ]
 );
 
@@ -75,15 +88,39 @@ impl Scenario {
         m
     }
 
-    /// The camera's outages, path time, s.
+    /// The (front) camera's outages, path time, s.
     pub fn outages(self) -> Vec<(f64, f64)> {
-        match self {
-            Scenario::TargetLoss => vec![OUTAGE_PATH_S],
-            Scenario::PaperHard => HARD_OUTAGES_PATH_S.to_vec(),
+        self.blocked(0)
+    }
+
+    /// When camera `camera` sees nothing, path time, s.
+    pub fn blocked(self, camera: u8) -> Vec<(f64, f64)> {
+        match (self, camera) {
+            (Scenario::TargetLoss, 0) => vec![OUTAGE_PATH_S],
+            (Scenario::PaperHard, 0) => HARD_OUTAGES_PATH_S.to_vec(),
+            (Scenario::LongPathBlocked, 0) => vec![LONG_PATH_BLOCKED_S[0]],
+            (Scenario::LongPathBlocked, 1) => vec![LONG_PATH_BLOCKED_S[1]],
             _ => Vec::new(),
         }
     }
+
+    /// Whether it drives the long path past several targets.
+    pub fn is_long_path(self) -> bool {
+        matches!(self, Scenario::LongPath | Scenario::LongPathBlocked)
+    }
 }
+
+/// `long-path-blocked`'s outages, path time, s: the front camera on the straight (a worker's
+/// trolley in its line of sight), then the back one (two cameras).
+pub const LONG_PATH_BLOCKED_S: [(f64, f64); 2] = [(60.0, 70.0), (120.0, 130.0)];
+/// The platform's turning speed in a hand-over, °/s (the Pelco-D head of the mock platform,
+/// `mock platform`: 30°/s).
+pub const PLATFORM_SLEW_DPS: f64 = 30.0;
+/// How often the platform node decides which target to look at, s (its 5 Hz servo loop).
+pub const HANDOVER_DECIDE_S: f64 = 0.2;
+/// The back camera's frames are this much later than the front one's, s (half a frame: two
+/// cameras are not synchronised).
+pub const BACK_CAMERA_OFFSET_S: f64 = 0.02;
 
 /// Standstill before the paths start, s.
 pub const SETTLE_S: f64 = 5.0;
@@ -274,6 +311,58 @@ pub struct DeadReckoning {
     pub back_to_tracking_s: f64,
 }
 
+/// One hand-over and agvloc across it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HandoverScore {
+    /// The platform's turn.
+    pub handover: Handover,
+    /// Largest position error of agvloc's valid outputs from the decision to
+    /// [`HANDOVER_AFTER_S`] after the turn, mm (NaN: none valid).
+    pub max_error_mm: f64,
+    /// Time in that window without a valid output, s.
+    pub invalid_s: f64,
+}
+
+/// How long after a hand-over's turn its window lasts, s: the new target's first fixes.
+pub const HANDOVER_AFTER_S: f64 = 2.0;
+
+/// Why the limit row is empty on the long path.
+pub const LIMIT_NOT_MODELLED: &str = "not modelled for several targets or two cameras";
+
+fn handover_score(h: &Handover, agvloc: &[Output]) -> HandoverScore {
+    let (from, to) = (h.t_s, h.t_s + h.turn_s + HANDOVER_AFTER_S);
+    let mut max = f64::NAN;
+    let mut invalid_s = 0.0;
+    for w in agvloc.windows(2) {
+        let o = &w[0];
+        if o.t_s < from || o.t_s >= to {
+            continue;
+        }
+        if o.validity.is_valid() {
+            max = max.max(o.position_error_m() * 1e3);
+        } else {
+            invalid_s += (w[1].t_s - o.t_s).min(to - o.t_s);
+        }
+    }
+    HandoverScore {
+        handover: *h,
+        max_error_mm: max,
+        invalid_s,
+    }
+}
+
+/// The back chain's settings as its calibration gives them, written as the front one's are.
+pub fn chain_settings(back: &Agv) -> ChainSettings {
+    let p = Pipelines::for_agv(back);
+    let (x, y) = Pipelines::mounting_mm(back.belief.mounting);
+    ChainSettings {
+        mounting: agvloc_fusion::node::mounting_from_mm(x, y),
+        vision_vibration_mm: p.agvloc_vision_vibration.0,
+        vision_vibration_deg: p.agvloc_vision_vibration.1,
+        vision_correlation: p.agvloc_vision_correlation,
+    }
+}
+
 /// One static station.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Station {
@@ -306,6 +395,14 @@ pub struct Report {
     pub truth: Vec<(f64, Vector3<f64>)>,
     /// The simulated AGV: its hardware and its calibration.
     pub agv: Agv,
+    /// Cameras on the AGV (2: front and back).
+    pub cameras: u8,
+    /// The back camera's chain, its hardware and calibration (two cameras).
+    pub back: Option<Agv>,
+    /// Every hand-over after the settling, with how agvloc did across it (the long path).
+    pub handovers: Vec<HandoverScore>,
+    /// agvloc's node counters: the vision it took and used per camera (kinematic scenarios).
+    pub agvloc_node: NodeStats,
     /// agvloc's estimator counters (kinematic scenarios).
     pub agvloc_stats: EstimatorStats,
     /// agvloc's odometry scale estimate at the end, and its σ (kinematic scenarios).
@@ -348,6 +445,8 @@ pub struct Pipelines {
     pub tyre_scale_range: f64,
     /// agvloc's estimator settings (the defaults `agvloc fusion` runs with).
     pub agvloc_estimator: EstimatorConfig,
+    /// The back camera's chain as its calibration gives it (two cameras), or none.
+    pub back: Option<ChainSettings>,
 }
 
 impl Pipelines {
@@ -389,6 +488,7 @@ impl Pipelines {
             vision_vibration_deg: self.agvloc_vision_vibration.1,
             vision_correlation: self.agvloc_vision_correlation,
             estimator: self.agvloc_estimator,
+            back: self.back,
         }
     }
 
@@ -456,6 +556,7 @@ impl Default for Pipelines {
             agvloc_vision_vibration: (0.0, 0.0),
             tyre_scale_range: SensorModel::default().tyre_scale_range,
             agvloc_estimator: EstimatorConfig::default(),
+            back: None,
         }
     }
 }
@@ -464,7 +565,7 @@ impl Default for Pipelines {
 enum Msg {
     Twist(agvloc_fusion::kinematics::Odometry),
     Yaw(f64),
-    Vision(Vector3<f64>, Matrix3<f64>),
+    Vision(u8, Vector3<f64>, Matrix3<f64>),
 }
 
 /// Where a reading's topic stands in the fusion node's merge of messages published at the same
@@ -495,18 +596,27 @@ fn arrivals(
                 speed_mps,
             } => Msg::Twist(solve(&rec.geometry, steer_rad, speed_mps, &odo)),
             Reading::YawRate(w) => Msg::Yaw(w),
-            Reading::Vision { frame, pose, cov } => {
+            Reading::Vision {
+                frame,
+                camera,
+                pose,
+                cov,
+                ..
+            } => {
                 let (every, latency) = vision.unwrap_or((1, p.agvloc_vision_s));
                 if frame % every.max(1) != 0 {
                     continue;
                 }
                 arrival = e.t_ns + (latency * NS).round() as u64;
                 let (x, c) = if control_centre {
-                    rec.mounting.to_control_centre(&pose, &cov)
+                    let Some(m) = rec.mounting_of(camera) else {
+                        continue;
+                    };
+                    m.to_control_centre(&pose, &cov)
                 } else {
                     (pose, cov)
                 };
-                Msg::Vision(x, c)
+                Msg::Vision(camera, x, c)
             }
             Reading::Platform(_) => continue,
         };
@@ -543,6 +653,8 @@ pub struct MethodsRun {
     pub agvloc_stats: EstimatorStats,
     /// agvloc's odometry scale estimate at the end, and its σ.
     pub agvloc_scale: (f64, f64),
+    /// agvloc's node counters at the end.
+    pub agvloc_node: NodeStats,
 }
 
 /// The fusion node's message for an odometry solution at `t_ns`, as the PLC driver's
@@ -560,9 +672,14 @@ pub fn twist_message(t_ns: u64, o: &agvloc_fusion::kinematics::Odometry) -> Opti
 pub fn run_methods(rec: &Recording, pipelines: &Pipelines, model: &SensorModel) -> MethodsRun {
     let mut vision_only = Vec::new();
     for e in &rec.events {
-        if let Reading::Vision { pose, cov, .. } = e.reading {
-            let (cc, c) = rec.mounting.to_control_centre(&pose, &cov);
-            vision_only.push(output(rec, e.t_ns, cc, c, Validity::Tracking));
+        if let Reading::Vision {
+            camera, pose, cov, ..
+        } = e.reading
+        {
+            if let Some(m) = rec.mounting_of(camera) {
+                let (cc, c) = m.to_control_centre(&pose, &cov);
+                vision_only.push(output(rec, e.t_ns, cc, c, Validity::Tracking));
+            }
         }
     }
     let paper = |config: PaperConfig, vision: Option<(u64, f64)>| {
@@ -576,7 +693,7 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines, model: &SensorModel) 
                     }
                 }
                 Msg::Yaw(w) => f.on_yaw_rate(t, w),
-                Msg::Vision(x, c) => f.on_vision(t, x, c),
+                Msg::Vision(_, x, c) => f.on_vision(t, x, c),
             }
         }
         outs
@@ -598,7 +715,12 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines, model: &SensorModel) 
         paper_vision,
     );
     let tuned = paper(pipelines.paper_tuned(), None);
-    let limit = crate::limit::run(rec, model, &hall_target());
+    // The limit models one camera on one target.
+    let limit = if rec.handovers.is_empty() && rec.back_mounting.is_none() {
+        crate::limit::run(rec, model, &hall_target())
+    } else {
+        Vec::new()
+    };
     let mut node = FusionCore::new(pipelines.agvloc_node(rec.mounting));
     let mut agvloc = Vec::new();
     let mut scale = (0.0, f64::NAN);
@@ -609,7 +731,12 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines, model: &SensorModel) 
                 None => continue,
             },
             Msg::Yaw(omega_radps) => Message::YawRate { t_ns, omega_radps },
-            Msg::Vision(pose, cov) => Message::Vision { t_ns, pose, cov },
+            Msg::Vision(camera, pose, cov) => Message::Vision {
+                t_ns,
+                camera,
+                pose,
+                cov,
+            },
         };
         // Output at 60 Hz of message time, scored at the time it describes.
         if let Ok(Some(e)) = node.push(message) {
@@ -629,6 +756,7 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines, model: &SensorModel) 
         ],
         agvloc_stats: node.estimator().stats(),
         agvloc_scale: scale,
+        agvloc_node: node.stats(),
     }
 }
 
@@ -656,6 +784,9 @@ pub fn kinematic_recording(
     agv: &Agv,
     duration_s: Option<f64>,
 ) -> (Recording, f64) {
+    if scenario.is_long_path() {
+        return hall_recording(scenario, agv, None, duration_s);
+    }
     let path = Trajectory::paper_fig15().delayed(SETTLE_S);
     let end = duration_s.map_or(path.duration_s(), |d| d + SETTLE_S);
     let occlusions: Vec<(f64, f64)> = scenario
@@ -672,6 +803,67 @@ pub fn kinematic_recording(
         &agv.model,
         &agv.hardware,
         &agv.belief,
+        &mut rng,
+    );
+    (rec, end)
+}
+
+/// The hand-over rule's settings for `model`'s cameras: their band and view angle.
+pub fn handover_config(model: &SensorModel) -> HandoverConfig {
+    HandoverConfig {
+        range_m: model.range_m,
+        max_view_rad: model.max_view_rad,
+        ..HandoverConfig::default()
+    }
+}
+
+/// The simulated sensors of the long path ([`crate::longpath`]) on `agv`, with its back camera
+/// chain if `back` is given, and its end, s. The targets' placements are drawn from the AGV's
+/// seed.
+pub fn hall_recording(
+    scenario: Scenario,
+    agv: &Agv,
+    back: Option<&Agv>,
+    duration_s: Option<f64>,
+) -> (Recording, f64) {
+    let path = crate::longpath::path().delayed(SETTLE_S);
+    let end = duration_s.map_or(path.duration_s(), |d| d + SETTLE_S);
+    let shift = |c: u8| -> Vec<(f64, f64)> {
+        scenario
+            .blocked(c)
+            .iter()
+            .map(|(a, b)| (a + SETTLE_S, b + SETTLE_S))
+            .collect()
+    };
+    let (front_blocked, back_blocked) = (shift(0), shift(1));
+    let targets = crate::longpath::hall(agv.seed);
+    let aim = Aim::Hall {
+        targets: &targets,
+        handover: handover_config(&agv.model),
+        slew_radps: PLATFORM_SLEW_DPS.to_radians(),
+        decide_every_s: HANDOVER_DECIDE_S,
+    };
+    let front = Chain {
+        camera: 0,
+        hardware: &agv.hardware,
+        belief: &agv.belief,
+        occlusions: &front_blocked,
+        offset_s: 0.0,
+    };
+    let back = back.map(|b| Chain {
+        camera: 1,
+        hardware: &b.hardware,
+        belief: &b.belief,
+        occlusions: &back_blocked,
+        offset_s: BACK_CAMERA_OFFSET_S,
+    });
+    let mut rng = agv.rng.clone();
+    let rec = simulate_chains(
+        &path,
+        &aim,
+        (&front, back.as_ref()),
+        end,
+        &agv.model,
         &mut rng,
     );
     (rec, end)
@@ -697,27 +889,69 @@ pub fn run(
     duration_s: Option<f64>,
     progress: &mut dyn FnMut(f64),
 ) -> Report {
-    let pipelines = Pipelines::for_agv(agv);
+    run_cameras(scenario, agv, None, duration_s, progress)
+}
+
+/// [`run`] with the AGV's back camera chain too (`back`, from
+/// [`crate::calibration::calibrated_back_chain`]): the long path's scenarios only (the paper's
+/// have one camera and one target, and take none).
+pub fn run_cameras(
+    scenario: Scenario,
+    agv: &Agv,
+    back: Option<&Agv>,
+    duration_s: Option<f64>,
+    progress: &mut dyn FnMut(f64),
+) -> Report {
+    let mut pipelines = Pipelines::for_agv(agv);
+    let back = back.filter(|_| scenario.is_long_path());
+    pipelines.back = back.map(chain_settings);
     let seed = agv.seed;
     match scenario {
-        Scenario::PaperKinematic | Scenario::TargetLoss | Scenario::PaperHard => {
+        Scenario::PaperKinematic
+        | Scenario::TargetLoss
+        | Scenario::PaperHard
+        | Scenario::LongPath
+        | Scenario::LongPathBlocked => {
             progress(0.0);
-            let (rec, end) = kinematic_recording(scenario, agv, duration_s);
+            let (rec, end) = if scenario.is_long_path() {
+                hall_recording(scenario, agv, back, duration_s)
+            } else {
+                kinematic_recording(scenario, agv, duration_s)
+            };
             progress(0.4);
             let run = run_methods(&rec, &pipelines, &agv.model);
             progress(1.0);
-            let outages = scenario
-                .outages()
+            // An outage of the fusion is one of every camera: with two, none is.
+            let outages = if back.is_some() {
+                Vec::new()
+            } else {
+                scenario
+                    .outages()
+                    .iter()
+                    .map(|(a, b)| (a + SETTLE_S, b + SETTLE_S))
+                    .filter(|(a, _)| *a < end)
+                    .map(|o| dead_reckoning(&run.outputs[AGVLOC], o))
+                    .collect()
+            };
+            let mut methods = score(&run.outputs, SETTLE_S, end);
+            if run.outputs[LIMIT].is_empty() {
+                methods[LIMIT].failure = Some(LIMIT_NOT_MODELLED);
+            }
+            let handovers = rec
+                .handovers
                 .iter()
-                .map(|(a, b)| (a + SETTLE_S, b + SETTLE_S))
-                .filter(|(a, _)| *a < end)
-                .map(|o| dead_reckoning(&run.outputs[AGVLOC], o))
+                .filter(|h| h.t_s >= SETTLE_S)
+                .map(|h| handover_score(h, &run.outputs[AGVLOC]))
                 .collect();
             Report {
                 scenario,
                 seed,
                 duration_s: end,
-                methods: score(&run.outputs, SETTLE_S, end),
+                methods,
+                cameras: 1 + u8::from(back.is_some()),
+                back: back.cloned(),
+                handovers,
+                agvloc_node: run.agvloc_node,
                 outages,
                 stations: Vec::new(),
                 truth: rec
@@ -798,6 +1032,10 @@ pub fn run(
                 outputs: Default::default(),
                 truth: Vec::new(),
                 agv: agv.clone(),
+                cameras: 1,
+                back: None,
+                handovers: Vec::new(),
+                agvloc_node: NodeStats::default(),
                 agvloc_stats: EstimatorStats::default(),
                 agvloc_scale: (0.0, f64::NAN),
             }
@@ -1049,5 +1287,143 @@ mod tests {
         let (a, b) = (kinematic(3), kinematic(3));
         assert_eq!(a.methods, b.methods);
         assert_ne!(a.methods, kinematic(4).methods);
+    }
+}
+
+#[cfg(test)]
+mod long_path_tests {
+    use super::*;
+    use crate::calibration::{calibrated_agv, calibrated_back_chain, Method, Procedure};
+    use crate::longpath;
+
+    fn chains(seed: u64) -> (Agv, Agv) {
+        let model = SensorModel::default();
+        let p = Procedure::default();
+        (
+            calibrated_agv(&model, Method::Agvloc, &p, seed).unwrap(),
+            calibrated_back_chain(&model, Method::Agvloc, &p, seed).unwrap(),
+        )
+    }
+
+    /// Every vision frame of `rec` is of a target its camera really sees in the band: from
+    /// the truth and where the rotation centre really is, not from the hand-over rule.
+    fn frames_are_of_targets_in_view(rec: &Recording, back: Option<&Agv>, model: &SensorModel) {
+        let placed = longpath::placed();
+        for e in &rec.events {
+            let Reading::Vision { camera, target, .. } = e.reading else {
+                continue;
+            };
+            let mounting = match camera {
+                0 => rec.hardware.mounting,
+                _ => back.unwrap().hardware.mounting,
+            };
+            let rc = mounting.to_rotation_centre(&rec.truth_at(e.t_ns));
+            let t = placed.iter().find(|p| p.0 == target).unwrap().1;
+            let los = rc.fixed_rows::<2>(0) - t.centre_m;
+            let alpha = wrap(los[1].atan2(los[0]) - t.normal_rad);
+            let d = los.norm();
+            assert!(
+                (model.range_m.0..=model.range_m.1).contains(&d)
+                    && alpha.abs() <= model.max_view_rad,
+                "camera {camera} saw target {target} from {d} m, {alpha} rad at {} ns",
+                e.t_ns
+            );
+        }
+    }
+
+    #[test]
+    fn the_long_path_hands_over_from_target_to_target_and_stays_valid() {
+        let (front, _) = chains(1);
+        let (rec, end) = hall_recording(Scenario::LongPath, &front, None, None);
+        frames_are_of_targets_in_view(&rec, None, &front.model);
+        // Every target in turn, each seen, none twice.
+        let mut order: Vec<u16> = Vec::new();
+        for e in &rec.events {
+            if let Reading::Vision { target, .. } = e.reading {
+                if order.last() != Some(&target) {
+                    order.push(target);
+                }
+            }
+        }
+        assert_eq!(order, (1..=7).collect::<Vec<u16>>());
+        // The first target is where the platform starts; each turn after it has nothing in
+        // view: no frame between the decision and its end.
+        assert_eq!(rec.handovers[0].from, None);
+        assert_eq!(rec.handovers[0].turn_s, 0.0);
+        for h in &rec.handovers[1..] {
+            let (a, b) = ((h.t_s * 1e9) as u64, ((h.t_s + h.turn_s) * 1e9) as u64);
+            assert!(h.turn_s > 1.0, "{h:?}");
+            assert!(!rec
+                .events
+                .iter()
+                .any(|e| matches!(e.reading, Reading::Vision { .. }) && e.t_ns > a && e.t_ns < b));
+        }
+        let r = run_cameras(Scenario::LongPath, &front, None, None, &mut |_| {});
+        assert!((r.duration_s - end).abs() < 1e-9 && end > SETTLE_S + 190.0);
+        assert_eq!(r.handovers.len(), 6);
+        let a = r.methods[AGVLOC];
+        assert!(a.failure.is_none() && a.availability >= 0.99, "{a:?}");
+        // Across every hand-over the pose stays valid and within a few millimetres.
+        for h in &r.handovers {
+            assert_eq!(h.invalid_s, 0.0, "{h:?}");
+            assert!(h.max_error_mm < 8.0, "{h:?}");
+        }
+        // Vision alone is blind while the platform turns: below the 95 % the others reach.
+        assert!(r.methods[VISION_ONLY].availability < 0.95);
+        assert_eq!(r.methods[LIMIT].failure, Some(LIMIT_NOT_MODELLED));
+        assert_eq!(r.cameras, 1);
+        assert_eq!(r.agvloc_node.vision_by_camera[1], 0);
+    }
+
+    #[test]
+    fn two_cameras_are_both_fused_and_either_one_blocked_leaves_the_pose_valid() {
+        let (front, back) = chains(2);
+        let (rec, _) = hall_recording(Scenario::LongPathBlocked, &front, Some(&back), None);
+        frames_are_of_targets_in_view(&rec, Some(&back), &front.model);
+        // Each camera is blind in its own outage, and only then.
+        for (camera, (a, b)) in [(0u8, LONG_PATH_BLOCKED_S[0]), (1, LONG_PATH_BLOCKED_S[1])] {
+            let (a, b) = ((a + SETTLE_S) * 1e9, (b + SETTLE_S) * 1e9);
+            let seen = |c: u8| {
+                rec.events.iter().any(|e| {
+                    matches!(e.reading, Reading::Vision { camera, .. } if camera == c)
+                        && (e.t_ns as f64) >= a
+                        && (e.t_ns as f64) < b
+                })
+            };
+            assert!(!seen(camera), "camera {camera} saw through its outage");
+            assert!(seen(1 - camera), "the other camera was blind too");
+        }
+        let two = run_cameras(
+            Scenario::LongPathBlocked,
+            &front,
+            Some(&back),
+            None,
+            &mut |_| {},
+        );
+        assert_eq!(two.cameras, 2);
+        let n = two.agvloc_node;
+        assert!(n.vision_used_by_camera.iter().all(|&u| u > 3000), "{n:?}");
+        assert_eq!(n.unknown_camera, 0);
+        let a = two.methods[AGVLOC];
+        assert!(a.failure.is_none() && a.availability > 0.999, "{a:?}");
+        assert!(
+            two.outages.is_empty(),
+            "no outage of the fusion with a camera left"
+        );
+        // With the front camera alone, its 10 s block is an outage the pose does not survive
+        // valid (lost after 5 s): the second camera is what keeps it.
+        let one = run_cameras(Scenario::LongPathBlocked, &front, None, None, &mut |_| {});
+        assert!(one.methods[AGVLOC].availability < 0.99);
+        assert_eq!(one.outages.len(), 1);
+        assert!(one.outages[0].lost_s > 4.0);
+        // The back camera is not given to the paper's scenarios.
+        let paper = run_cameras(
+            Scenario::PaperKinematic,
+            &front,
+            Some(&back),
+            Some(5.0),
+            &mut |_| {},
+        );
+        assert_eq!(paper.cameras, 1);
     }
 }

@@ -408,6 +408,9 @@ impl FusionSection {
             vision_vibration_deg: self.vision_vibration_deg,
             vision_correlation: VisionCorrelation { share, tau_s },
             estimator,
+            // The daemon runs one camera chain; a back camera's poses are refused and counted
+            // (docs/targets.md, "Two cameras").
+            back: None,
         }
         .config())
     }

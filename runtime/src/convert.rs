@@ -44,6 +44,8 @@ pub fn twist_message(t_ns: u64, p: &OdometryTwist) -> Option<Message> {
 pub fn vision_message(t_ns: u64, p: &VisionPose) -> Message {
     Message::Vision {
         t_ns,
+        // A camera id beyond the node's cameras is refused there, and counted.
+        camera: u8::try_from(p.camera_id).unwrap_or(u8::MAX),
         pose: Vector3::new(p.x_m, p.y_m, p.yaw_rad),
         cov: matrix(&p.covariance),
     }

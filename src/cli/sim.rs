@@ -3,9 +3,13 @@
 //! (see `docs/accuracy.md`); or, with `--realtime`, plays the simulated devices onto the bus.
 
 use super::{print_json, Global};
-use agvloc_mocks::calibration::{calibrated_agv, residuals, working_bias, Method, Procedure};
+use agvloc_mocks::calibration::{
+    calibrated_agv, calibrated_back_chain, residuals, working_bias, Agv, Method, Procedure,
+};
 use agvloc_mocks::sensors::SensorModel;
-use agvloc_mocks::sim::{run, Report, Scenario, AGVLOC, LIMIT, METHODS, PAPER, PAPER_TUNED};
+use agvloc_mocks::sim::{
+    run_cameras, Report, Scenario, AGVLOC, LIMIT, METHODS, PAPER, PAPER_TUNED,
+};
 use anyhow::{bail, Context};
 use serde_json::{json, Value};
 use std::path::PathBuf;
@@ -44,10 +48,16 @@ impl From<CalibrationArg> for Method {
 /// Options of `agvloc sim`.
 #[derive(Debug, clap::Args)]
 pub struct SimArgs {
-    /// The scenario: paper-kinematic (Fig. 15's path), paper-static (Table 1's 20 stations)
-    /// or target-loss (the camera blocked for 6 s while driving).
+    /// The scenario: paper-kinematic (Fig. 15's path), paper-static (Table 1's 20 stations),
+    /// target-loss (the camera blocked for 6 s while driving), paper-hard (every error source
+    /// on), long-path (58 m past seven targets, handing over between them) or
+    /// long-path-blocked (the same with each camera blocked for 10 s in turn).
     #[arg(long, default_value = "paper-kinematic")]
     scenario: Scenario,
+    /// Cameras on the simulated AGV: 1 (front) or 2 (front and back, each on its own platform
+    /// with its own calibration; the long-path scenarios only).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
+    cameras: u8,
     /// Seed of every random draw: the same seed gives the same result.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -118,6 +128,25 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
             bail!("--duration must be between 0 and 3600 s, not {d}");
         }
     }
+    if a.cameras == 2 && !a.scenario.is_long_path() {
+        bail!(
+            "--cameras 2 needs a long-path scenario: {} is the paper's set-up of one camera on \
+             one target",
+            a.scenario
+        );
+    }
+    if a.scenario.is_long_path() && a.vision == VisionMode::Render {
+        bail!(
+            "--vision render draws one target; {} has seven (its vision is the error model)",
+            a.scenario
+        );
+    }
+    if a.cameras == 2 && (a.realtime || a.record.is_some()) {
+        bail!(
+            "--cameras 2 is scored only: --record and --realtime carry one camera (the daemon \
+             runs one camera chain, docs/targets.md)"
+        );
+    }
     if a.realtime {
         let domain = super::simulation_domain(global, a.into_production)?;
         let global = super::Global {
@@ -156,7 +185,15 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
         std::fs::write(p, agvloc_fusion::files::stations_csv(&agv.stations))
             .with_context(|| format!("cannot write {}", p.display()))?;
     }
-    let report = run(a.scenario, &agv, a.duration, &mut |f| {
+    let back = if a.cameras == 2 {
+        Some(
+            calibrated_back_chain(&model, a.calibration.into(), &Procedure::default(), a.seed)
+                .context("the simulated calibration of the back camera failed")?,
+        )
+    } else {
+        None
+    };
+    let report = run_cameras(a.scenario, &agv, back.as_ref(), a.duration, &mut |f| {
         bar.set_position((f * 1000.0) as u64)
     });
     let recorded = match &a.record {
@@ -329,8 +366,34 @@ pub fn to_json(r: &Report) -> Value {
         },
         "vibration_calibration": vibration,
         "output_rate_hz": num(r.methods[AGVLOC].output_rate_hz),
-        "calibration": calibration_json(r),
+        "calibration": calibration_json(&r.agv),
+        "cameras": r.cameras,
     });
+    let node = &r.agvloc_node;
+    v["agvloc"]["vision_by_camera"] = json!(node.vision_by_camera[..usize::from(r.cameras)]);
+    v["agvloc"]["vision_used_by_camera"] =
+        json!(node.vision_used_by_camera[..usize::from(r.cameras)]);
+    if let Some(b) = &r.back {
+        v["back_calibration"] = calibration_json(b);
+    }
+    if r.scenario.is_long_path() {
+        v["handovers"] = r
+            .handovers
+            .iter()
+            .map(|h| {
+                json!({
+                    "camera": h.handover.camera,
+                    "t_s": num(h.handover.t_s),
+                    "from_target": h.handover.from,
+                    "to_target": h.handover.to,
+                    "turn_s": num(h.handover.turn_s),
+                    "max_error_mm": num(h.max_error_mm),
+                    "invalid_s": num(h.invalid_s),
+                })
+            })
+            .collect();
+        v["handover_max_error_mm"] = num(handover_max(r));
+    }
     if !r.stations.is_empty() {
         v["stations"] = r
             .stations
@@ -358,8 +421,7 @@ pub fn to_json(r: &Report) -> Value {
 
 /// The simulated AGV's calibration: what was fitted, what the hardware really is, and what
 /// is left (to first order in the modelled vision).
-fn calibration_json(r: &Report) -> Value {
-    let agv = &r.agv;
+fn calibration_json(agv: &Agv) -> Value {
     let h = &agv.hardware;
     let b = &agv.belief;
     let (range, bearing, mounting, yaw) = residuals(agv);
@@ -390,6 +452,15 @@ fn calibration_json(r: &Report) -> Value {
             "working_area_bias_max_mm": num(bias_max * 1e3),
         },
     })
+}
+
+/// The largest error of agvloc's valid outputs across any hand-over, mm (NaN: none).
+fn handover_max(r: &Report) -> f64 {
+    r.handovers
+        .iter()
+        .map(|h| h.max_error_mm)
+        .filter(|e| e.is_finite())
+        .fold(f64::NAN, f64::max)
 }
 
 /// The human-readable table.
@@ -485,6 +556,58 @@ pub fn table(r: &Report) -> String {
         bias_rms * 1e3,
         bias_max * 1e3
     );
+    if let Some(b) = &r.back {
+        let (range, bearing, mounting, yaw) = residuals(b);
+        let (bias_rms, bias_max) = working_bias(b);
+        s += &format!(
+            "back camera's calibration: left {:+.1} ppm of range, {:+.1} µrad of bearing, \
+             {:.2} mm of rotation centre, {:+.4}° of yaw; bias {:.2} mm RMS, {:.2} mm at most\n",
+            range * 1e6,
+            bearing * 1e6,
+            mounting * 1e3,
+            yaw.to_degrees(),
+            bias_rms * 1e3,
+            bias_max * 1e3
+        );
+    }
+    if r.scenario.is_long_path() {
+        let n = &r.agvloc_node;
+        let used: Vec<String> = (0..usize::from(r.cameras))
+            .map(|c| {
+                format!(
+                    "camera {c} {} of {} frames",
+                    n.vision_used_by_camera[c], n.vision_by_camera[c]
+                )
+            })
+            .collect();
+        let turns: Vec<String> = r
+            .handovers
+            .iter()
+            .map(|h| {
+                let id = |t: Option<u16>| t.map_or("-".to_string(), |t| t.to_string());
+                format!(
+                    "  camera {} at {:6.1} s: target {} → {} (turn {:.1} s), agvloc's largest \
+                     error {:.2} mm, {:.2} s not valid\n",
+                    h.handover.camera,
+                    h.handover.t_s,
+                    id(h.handover.from),
+                    id(h.handover.to),
+                    h.handover.turn_s,
+                    h.max_error_mm,
+                    h.invalid_s
+                )
+            })
+            .collect();
+        s += &format!(
+            "\n{} camera(s); agvloc used {}; {} hand-overs, the largest error across one \
+             {:.2} mm:\n{}",
+            r.cameras,
+            used.join(", "),
+            r.handovers.len(),
+            handover_max(r),
+            turns.concat()
+        );
+    }
     for d in &r.outages {
         s += &format!(
             "\ntarget lost for {:.1} s: dead reckoning {:.2} s, max error {:.2} mm, \

@@ -8,7 +8,7 @@
 //! not the frames `vision/pose` came from (that is the sensor model's, as in `sim`).
 
 use super::{live_bus, stop_requested, Global};
-use agvloc_bus::payload::{ImuSample, PlatformState};
+use agvloc_bus::payload::{ImuSample, PlatformState, VisionPose};
 use agvloc_bus::topic::{
     FusionPoseTopic, ImuSampleTopic, OdometryTwistTopic, PlatformStateTopic, PlcWheelsTopic,
     VisionPoseTopic,
@@ -137,7 +137,13 @@ pub fn realtime(
                 twist.publish(t, &p)?;
                 twist_message(t, &p)
             }
-            Reading::Vision { frame, pose, cov } => {
+            Reading::Vision {
+                frame,
+                camera,
+                target,
+                pose,
+                cov,
+            } => {
                 if let Some((tx, _)) = &frames {
                     if e.t_ns >= next_frame_ns {
                         next_frame_ns = e.t_ns.saturating_add(frame_period_ns);
@@ -145,7 +151,10 @@ pub fn realtime(
                         let _ = tx.try_send((t, e.t_ns));
                     }
                 }
-                let p = vision_payload(&pose, &cov, 16, frame as u32, 1);
+                let p = VisionPose {
+                    camera_id: u32::from(camera),
+                    ..vision_payload(&pose, &cov, 16, frame as u32, u32::from(target))
+                };
                 vision.publish(t, &p)?;
                 Some(vision_message(t, &p))
             }

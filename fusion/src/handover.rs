@@ -1,0 +1,314 @@
+//! Which target a camera's platform should look at (docs/targets.md, "Hand-over").
+//!
+//! One target covers a camera only while it is 3.5–10 m away and within the view angle of the
+//! target's normal. Along a long path the platform has to turn from one target to the next
+//! before the first one leaves that band, while the AGV is still covered, so that the fusion
+//! dead-reckons only for the turn itself. The rule, a pure function of where the camera will
+//! be:
+//!
+//! 1. For every target, predict how long the camera stays in view of it from now on
+//!    (continuously, in steps of [`HandoverConfig::step_s`] up to
+//!    [`HandoverConfig::horizon_s`]), along the motion the AGV has now (its pose and body
+//!    twist, held constant).
+//! 2. Keep the current target while it is in view for longer than
+//!    [`HandoverConfig::lead_s`] (no switching back and forth where two overlap).
+//! 3. Otherwise take the target in view for the longest; among those that last the whole
+//!    horizon, the one vision measures best now (the paper's Eq. 11 error at its distance and
+//!    view angle). A current target that still lasts longer than every other is kept.
+//!
+//! `lead_s` must cover the platform's turn and the first fix after it: at 30°/s a 90° turn
+//! takes 3 s.
+
+use crate::kinematics::Twist;
+use crate::motion::propagate;
+use crate::sr_cdkf::wrap;
+use nalgebra::{Vector2, Vector3};
+
+/// Where a target is in the world, as the platform needs it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Placement {
+    /// The target's id (its `targets.toml` id).
+    pub id: u16,
+    /// Its centre, world, m.
+    pub centre_m: Vector2<f64>,
+    /// The direction its normal points to (towards where it can be seen from), rad.
+    pub normal_rad: f64,
+}
+
+impl Placement {
+    /// How the camera at `camera_m` (world, m) sees this target: its distance, m, and the
+    /// angle off the target's normal, rad.
+    pub fn view(&self, camera_m: &Vector2<f64>) -> (f64, f64) {
+        let los = camera_m - self.centre_m;
+        let alpha = wrap(los[1].atan2(los[0]) - self.normal_rad);
+        (los.norm(), alpha)
+    }
+
+    /// The platform's angle (from the AGV's axis, counter-clockwise, rad) that points a camera
+    /// at `camera_m` on an AGV heading `yaw_rad` at this target.
+    pub fn bearing_rad(&self, camera_m: &Vector2<f64>, yaw_rad: f64) -> f64 {
+        let d = self.centre_m - camera_m;
+        wrap(d[1].atan2(d[0]) - yaw_rad)
+    }
+}
+
+/// Settings of the choice.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HandoverConfig {
+    /// Camera–target distances vision works over, m (docs/design.md: 3.5–10 m).
+    pub range_m: (f64, f64),
+    /// Largest view angle off a target's normal, rad.
+    pub max_view_rad: f64,
+    /// How far ahead the camera's path is predicted, s.
+    pub horizon_s: f64,
+    /// The prediction's step, s.
+    pub step_s: f64,
+    /// The current target is kept while it stays in view longer than this, s: the time the
+    /// platform needs to turn to another and find it, with a margin.
+    pub lead_s: f64,
+}
+
+impl Default for HandoverConfig {
+    fn default() -> Self {
+        Self {
+            range_m: (3.5, 10.0),
+            max_view_rad: 50f64.to_radians(),
+            horizon_s: 20.0,
+            step_s: 0.25,
+            lead_s: 5.0,
+        }
+    }
+}
+
+impl HandoverConfig {
+    /// Whether a camera at `camera_m` can see `target`.
+    pub fn in_view(&self, target: &Placement, camera_m: &Vector2<f64>) -> bool {
+        let (d, alpha) = target.view(camera_m);
+        d >= self.range_m.0 && d <= self.range_m.1 && alpha.abs() <= self.max_view_rad
+    }
+}
+
+/// Where a camera mounted `rotation_centre_body_m` from the control centre will be, every
+/// [`HandoverConfig::step_s`] from now up to [`HandoverConfig::horizon_s`], if the AGV at
+/// `pose` keeps its body `twist` (the first point is where it is now).
+pub fn camera_path(
+    config: &HandoverConfig,
+    pose: &Vector3<f64>,
+    twist: &Twist,
+    rotation_centre_body_m: &Vector2<f64>,
+) -> Vec<Vector2<f64>> {
+    let step = config.step_s.max(1e-3);
+    let n = (config.horizon_s / step).floor().clamp(0.0, 100_000.0) as usize;
+    let b = rotation_centre_body_m;
+    let mut p = *pose;
+    let mut out = Vec::with_capacity(n + 1);
+    for k in 0..=n {
+        if k > 0 {
+            p = propagate(&p, twist, step, &Vector3::zeros());
+        }
+        let (s, c) = p[2].sin_cos();
+        out.push(Vector2::new(
+            p[0] + c * b[0] - s * b[1],
+            p[1] + s * b[0] + c * b[1],
+        ));
+    }
+    out
+}
+
+/// How long (s, a multiple of `step_s`) a camera along `path` (see [`camera_path`]) stays in
+/// view of `target`; 0 if it is not in view now.
+pub fn time_in_view(config: &HandoverConfig, target: &Placement, path: &[Vector2<f64>]) -> f64 {
+    let inside = path
+        .iter()
+        .take_while(|c| config.in_view(target, c))
+        .count();
+    inside.saturating_sub(1) as f64 * config.step_s.max(1e-3)
+}
+
+/// What vision's error is at this view, by the paper's Eq. 11 (the ellipse's area, mm²): the
+/// tie-break between targets that all last.
+fn view_cost(target: &Placement, camera_m: &Vector2<f64>) -> f64 {
+    let (d, alpha) = target.view(camera_m);
+    let (qx, qy) = crate::vision::eq11(d, alpha);
+    qx.max(1e-4) * qy.max(1e-4)
+}
+
+/// The target the platform should look at (see the module's rule), or `None` if none is in
+/// view. `path` is where the camera will be ([`camera_path`]); `current` the target it looks
+/// at.
+pub fn choose(
+    config: &HandoverConfig,
+    targets: &[Placement],
+    current: Option<u16>,
+    path: &[Vector2<f64>],
+) -> Option<u16> {
+    let now = *path.first()?;
+    let lasting: Vec<(u16, f64, bool)> = targets
+        .iter()
+        .map(|t| (t.id, time_in_view(config, t, path), config.in_view(t, &now)))
+        .collect();
+    let kept = current.and_then(|id| lasting.iter().find(|l| l.0 == id && l.2));
+    if let Some(k) = kept {
+        if k.1 > config.lead_s {
+            return current;
+        }
+    }
+    let horizon = path.len().saturating_sub(1) as f64 * config.step_s.max(1e-3);
+    let best = targets
+        .iter()
+        .zip(&lasting)
+        .filter(|(_, l)| l.2)
+        .min_by(|(ta, la), (tb, lb)| {
+            // Longest in view first (all that last the horizon count the same); then the
+            // better view; then the lower id (a fixed order).
+            let a = la.1.min(horizon);
+            let b = lb.1.min(horizon);
+            b.total_cmp(&a)
+                .then(view_cost(ta, &now).total_cmp(&view_cost(tb, &now)))
+                .then(ta.id.cmp(&tb.id))
+        })
+        .map(|(t, l)| (t.id, l.1));
+    match (kept, best) {
+        // The current target still lasts at least as long as the best other: stay.
+        (Some(k), Some((_, b))) if k.1 >= b => current,
+        (_, Some((id, _))) => Some(id),
+        (Some(_), None) => current,
+        (None, None) => None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::f64::consts::FRAC_PI_2;
+
+    /// Targets along a wall 6.5 m to the right of a straight path along +x, 12 m apart,
+    /// facing the path.
+    fn wall() -> Vec<Placement> {
+        (0..4)
+            .map(|k| Placement {
+                id: k + 1,
+                centre_m: Vector2::new(2.0 + 12.0 * f64::from(k), -6.5),
+                normal_rad: FRAC_PI_2,
+            })
+            .collect()
+    }
+
+    fn driving(x0: f64) -> Vec<Vector2<f64>> {
+        camera_path(
+            &HandoverConfig::default(),
+            &Vector3::new(x0, 0.0, 0.0),
+            &Twist {
+                vx_mps: 0.3,
+                vy_mps: 0.0,
+                omega_radps: 0.0,
+            },
+            &Vector2::new(2.83, 0.0),
+        )
+    }
+
+    #[test]
+    fn views_and_bearings_are_measured_from_the_normal_and_the_axis() {
+        let t = wall()[0];
+        let (d, alpha) = t.view(&Vector2::new(2.0, 0.0));
+        assert!((d - 6.5).abs() < 1e-12 && alpha.abs() < 1e-12);
+        let (_, alpha) = t.view(&Vector2::new(8.5, 0.0));
+        assert!(
+            (alpha + std::f64::consts::FRAC_PI_4).abs() < 1e-12,
+            "{alpha}"
+        );
+        // An AGV heading +x sees the target to its right: −90°.
+        assert!((t.bearing_rad(&Vector2::new(2.0, 0.0), 0.0) + FRAC_PI_2).abs() < 1e-12);
+        let c = HandoverConfig::default();
+        assert!(c.in_view(&t, &Vector2::new(2.0, 0.0)));
+        assert!(
+            !c.in_view(&t, &Vector2::new(2.0, -4.0)),
+            "3.5 m is the nearest"
+        );
+        assert!(
+            !c.in_view(&t, &Vector2::new(12.0, 0.0)),
+            "57° off the normal"
+        );
+    }
+
+    #[test]
+    fn the_camera_ahead_follows_the_twist() {
+        let at = driving(0.0);
+        assert_eq!(at.len(), 81, "20 s in 0.25 s steps");
+        assert!((at[0] - Vector2::new(2.83, 0.0)).norm() < 1e-12);
+        assert!((at[40] - Vector2::new(5.83, 0.0)).norm() < 1e-12);
+        // Turning in place about the control centre, the camera keeps its 2.83 m: after
+        // π/2 at 0.1 rad/s it is to the left.
+        let c = HandoverConfig {
+            step_s: FRAC_PI_2 / 0.1 / 8.0,
+            horizon_s: FRAC_PI_2 / 0.1,
+            ..HandoverConfig::default()
+        };
+        let turn = camera_path(
+            &c,
+            &Vector3::zeros(),
+            &Twist {
+                vx_mps: 0.0,
+                vy_mps: 0.0,
+                omega_radps: 0.1,
+            },
+            &Vector2::new(2.83, 0.0),
+        );
+        let last = turn.last().unwrap();
+        assert!((last - Vector2::new(0.0, 2.83)).norm() < 1e-9, "{last}");
+    }
+
+    #[test]
+    fn the_current_target_is_kept_while_it_lasts_and_left_in_time() {
+        let c = HandoverConfig::default();
+        let targets = wall();
+        // The camera at x = 2.83: target 1 is straight across; it lasts well beyond the lead.
+        assert_eq!(choose(&c, &targets, None, &driving(0.0)), Some(1));
+        // Where targets 1 and 2 overlap, the current one is kept while it lasts longer than
+        // the lead …
+        let overlap = driving(4.0); // camera at 6.83: 1 is 4.8 m off its normal, 2 is 7.2
+        assert!(c.in_view(&targets[0], &overlap[0]) && c.in_view(&targets[1], &overlap[0]));
+        let left = time_in_view(&c, &targets[0], &overlap);
+        assert!(left > c.lead_s, "{left}");
+        assert_eq!(choose(&c, &targets, Some(1), &overlap), Some(1));
+        assert_eq!(choose(&c, &targets, Some(2), &overlap), Some(2));
+        // … and left before it leaves the band: with less than the lead left, 2 is taken.
+        let late = driving(6.0);
+        let left = time_in_view(&c, &targets[0], &late);
+        assert!(left > 0.0 && left <= c.lead_s, "{left}");
+        assert_eq!(choose(&c, &targets, Some(1), &late), Some(2));
+        // Along the whole wall, every switch goes to the next target, never back, and no
+        // moment is without one in view.
+        let mut current = None;
+        let mut order = Vec::new();
+        for k in 0..=(40.0 / 0.3 / 0.5) as usize {
+            let at = driving(-2.0 + 0.3 * 0.5 * k as f64);
+            current = choose(&c, &targets, current, &at);
+            let id = current.expect("a target in view everywhere along the wall");
+            let t = targets.iter().find(|t| t.id == id).unwrap();
+            assert!(c.in_view(t, &at[0]));
+            if order.last() != Some(&id) {
+                order.push(id);
+            }
+        }
+        assert_eq!(order, vec![1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn among_targets_that_all_last_the_better_view_wins_and_none_in_view_is_none() {
+        let c = HandoverConfig::default();
+        // Standing still 7 m in front of target 1 and 9 m from a second one, both in view for
+        // ever: the nearer, head-on one.
+        let far = Placement {
+            id: 9,
+            centre_m: Vector2::new(2.0, -8.5),
+            normal_rad: FRAC_PI_2,
+        };
+        let still = vec![Vector2::new(2.0, 0.5); 81];
+        let targets = [far, wall()[0]];
+        assert_eq!(choose(&c, &targets, None, &still), Some(1));
+        // Nothing in view: none, and a current target out of view is dropped.
+        let away = vec![Vector2::new(-30.0, 0.0); 81];
+        assert_eq!(choose(&c, &targets, Some(1), &away), None);
+    }
+}
