@@ -77,8 +77,13 @@ fn errors(r: &Report, path: &Path) -> anyhow::Result<PathBuf> {
         .fold(5.0, f64::max)
         .min(60.0)
         * 1.05;
+    let like = if r.scenario.is_long_path() {
+        ""
+    } else {
+        " (paper Fig. 15)"
+    };
     let caption = format!(
-        "{}: position error over time (paper Fig. 15), seed {}",
+        "{}: position error over time{like}, seed {}",
         r.scenario, r.seed
     );
     let desc = ("time (s)", "position error (mm)");
