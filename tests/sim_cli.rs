@@ -193,19 +193,25 @@ fn the_long_path_reports_its_hand_overs_and_what_each_camera_gave() {
     }
     assert_eq!(one["handovers"].as_array().unwrap().len(), 6);
     assert_eq!(two["handovers"].as_array().unwrap().len(), 12);
-    let used = |j: &serde_json::Value| -> Vec<u64> {
-        j["agvloc"]["vision_used_by_camera"]
+    let per_camera = |j: &serde_json::Value, k: &str| -> Vec<u64> {
+        j["agvloc"][k]
             .as_array()
             .unwrap()
             .iter()
             .map(|v| v.as_u64().unwrap())
             .collect()
     };
-    assert_eq!(used(&one).len(), 1);
-    let u = used(&two);
+    assert_eq!(per_camera(&one, "vision_used_by_camera").len(), 1);
+    let u = per_camera(&two, "vision_used_by_camera");
     assert!(u.len() == 2 && u.iter().all(|&n| n > 3000), "{u:?}");
-    // The front camera's frames are the same data in both runs.
-    assert_eq!(used(&one)[0], u[0]);
+    // The front camera's frames are the same in both runs (the back camera's noise is drawn
+    // after the front's, the odometry's and the IMU's), and nearly all of them are used.
+    let (f1, f2) = (
+        per_camera(&one, "vision_by_camera"),
+        per_camera(&two, "vision_by_camera"),
+    );
+    assert_eq!(f1[0], f2[0]);
+    assert!(u[0] * 100 >= f2[0] * 99, "{u:?} of {f2:?}");
 }
 
 #[test]

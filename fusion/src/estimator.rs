@@ -514,17 +514,20 @@ impl Estimator {
 
     /// Takes an input with the time of its event. Late inputs are applied at their own time
     /// and the state re-propagated; the filter's own failures are returned (the estimate is
-    /// then left as it was before this input).
-    pub fn add(&mut self, t_ns: u64, input: Input) -> Result<(), FilterError> {
+    /// then left as it was before this input). Returns whether the input was a vision pose
+    /// the filter took as a fix at its time (not gated out, not unusable, not a duplicate or
+    /// too old; one that started or restarted the filter counts), as of now: a later input
+    /// inserted before it may change that.
+    pub fn add(&mut self, t_ns: u64, input: Input) -> Result<bool, FilterError> {
         if self.events.iter().any(|(t, i)| *t == t_ns && *i == input) {
             self.stats.duplicates += 1;
-            return Ok(());
+            return Ok(false);
         }
         let newest_t = self.events.last().map_or(0, |e| e.0);
         let horizon = newest_t.saturating_sub((self.config.history_s * 1e9) as u64);
         if !self.events.is_empty() && t_ns < horizon.max(self.base.t_ns) {
             self.stats.too_old += 1;
-            return Ok(());
+            return Ok(false);
         }
         let at = self.events.partition_point(|(t, _)| *t <= t_ns);
         if at < self.events.len() {
@@ -549,6 +552,11 @@ impl Estimator {
             return Err(e);
         }
         self.stats.events += 1;
+        let fix = matches!(input, Input::Vision { .. })
+            && self
+                .after
+                .get(at)
+                .is_some_and(|s| s.last_fix_ns == Some(t_ns));
         // Forget what is older than the history (the base keeps the state just before).
         let newest_t = self.events.last().map_or(0, |e| e.0);
         let horizon = newest_t.saturating_sub((self.config.history_s * 1e9) as u64);
@@ -558,7 +566,7 @@ impl Estimator {
             self.events.drain(..drop);
             self.after.drain(..drop);
         }
-        Ok(())
+        Ok(fix)
     }
 
     /// The estimate at `t_ns` (at or after the newest event), predicted with the twist in use.
@@ -785,17 +793,28 @@ mod tests {
     #[test]
     fn outliers_are_gated_and_counted_and_old_events_refused() {
         let mut e = Estimator::new(cfg());
-        e.add(0, Input::Twist(Odometry::exact(twist()))).unwrap();
-        e.add(100 * MS, vision(0.1, 0.0)).unwrap();
-        e.add(200 * MS, vision(0.2, 0.5)).unwrap(); // half a metre off: a reflection
+        assert!(!e.add(0, Input::Twist(Odometry::exact(twist()))).unwrap());
+        // (`cfg` starts the filter from one frame: the first is taken.)
+        assert!(e.add(100 * MS, vision(0.1, 0.0)).unwrap());
+        assert!(
+            !e.add(100 * MS, vision(0.1, 0.0)).unwrap(),
+            "a duplicate is no fix"
+        );
+        // Half a metre off: a reflection, gated out, no fix.
+        assert!(!e.add(200 * MS, vision(0.2, 0.5)).unwrap());
         assert_eq!(e.stats().rejected, 1);
+        assert!(
+            e.add(150 * MS, vision(0.15, 0.0)).unwrap(),
+            "a late frame is a fix"
+        );
         let est = e.estimate(200 * MS).unwrap();
         assert!((est.pose - truth(0.2)).fixed_rows::<2>(0).norm() < 0.01);
         for k in 3..40u64 {
             e.add(k * 100 * MS, Input::Twist(Odometry::exact(twist())))
                 .unwrap();
         }
-        e.add(100 * MS, vision(0.1, 0.0)).unwrap(); // 3.8 s late: beyond the history
+        // 3.8 s late: beyond the history, no fix.
+        assert!(!e.add(100 * MS, vision(0.1, 0.0)).unwrap());
         assert_eq!(e.stats().too_old, 1);
         assert!(wrap(est.pose[2] - truth(0.2)[2]).abs() < 0.01);
     }

@@ -14,7 +14,9 @@
 //!    [`HandoverConfig::lead_s`] (no switching back and forth where two overlap).
 //! 3. Otherwise take the target in view for the longest; among those that last the whole
 //!    horizon, the one vision measures best now (the paper's Eq. 11 error at its distance and
-//!    view angle). A current target that still lasts longer than every other is kept.
+//!    view angle). A switch costs a blind turn, so it is made only to a target that lasts
+//!    `lead_s` longer than the current one; the current one is kept otherwise, until it
+//!    leaves the view.
 //!
 //! `lead_s` must cover the platform's turn and the first fix after it: at 30°/s a 90° turn
 //! takes 3 s.
@@ -72,7 +74,7 @@ impl Default for HandoverConfig {
     fn default() -> Self {
         Self {
             range_m: (3.5, 10.0),
-            max_view_rad: 50f64.to_radians(),
+            max_view_rad: 45f64.to_radians(),
             horizon_s: 20.0,
             step_s: 0.25,
             lead_s: 5.0,
@@ -81,6 +83,21 @@ impl Default for HandoverConfig {
 }
 
 impl HandoverConfig {
+    /// These settings with every value made usable: a step of 0.01–10 s (0.25 s if it is not
+    /// finite), a horizon of 0–600 s (20 s), a lead of 0 to the horizon (5 s).
+    pub fn sane(&self) -> Self {
+        let d = Self::default();
+        let or = |v: f64, default: f64| if v.is_finite() { v } else { default };
+        let horizon_s = or(self.horizon_s, d.horizon_s).clamp(0.0, 600.0);
+        Self {
+            range_m: self.range_m,
+            max_view_rad: self.max_view_rad,
+            horizon_s,
+            step_s: or(self.step_s, d.step_s).clamp(0.01, 10.0),
+            lead_s: or(self.lead_s, d.lead_s).clamp(0.0, horizon_s),
+        }
+    }
+
     /// Whether a camera at `camera_m` can see `target`.
     pub fn in_view(&self, target: &Placement, camera_m: &Vector2<f64>) -> bool {
         let (d, alpha) = target.view(camera_m);
@@ -97,8 +114,9 @@ pub fn camera_path(
     twist: &Twist,
     rotation_centre_body_m: &Vector2<f64>,
 ) -> Vec<Vector2<f64>> {
-    let step = config.step_s.max(1e-3);
-    let n = (config.horizon_s / step).floor().clamp(0.0, 100_000.0) as usize;
+    let config = config.sane();
+    let step = config.step_s;
+    let n = (config.horizon_s / step).floor() as usize;
     let b = rotation_centre_body_m;
     let mut p = *pose;
     let mut out = Vec::with_capacity(n + 1);
@@ -122,7 +140,7 @@ pub fn time_in_view(config: &HandoverConfig, target: &Placement, path: &[Vector2
         .iter()
         .take_while(|c| config.in_view(target, c))
         .count();
-    inside.saturating_sub(1) as f64 * config.step_s.max(1e-3)
+    inside.saturating_sub(1) as f64 * config.sane().step_s
 }
 
 /// What vision's error is at this view, by the paper's Eq. 11 (the ellipse's area, mm²): the
@@ -142,6 +160,7 @@ pub fn choose(
     current: Option<u16>,
     path: &[Vector2<f64>],
 ) -> Option<u16> {
+    let config = &config.sane();
     let now = *path.first()?;
     let lasting: Vec<(u16, f64, bool)> = targets
         .iter()
@@ -153,7 +172,7 @@ pub fn choose(
             return current;
         }
     }
-    let horizon = path.len().saturating_sub(1) as f64 * config.step_s.max(1e-3);
+    let horizon = path.len().saturating_sub(1) as f64 * config.step_s;
     let best = targets
         .iter()
         .zip(&lasting)
@@ -169,8 +188,9 @@ pub fn choose(
         })
         .map(|(t, l)| (t.id, l.1));
     match (kept, best) {
-        // The current target still lasts at least as long as the best other: stay.
-        (Some(k), Some((_, b))) if k.1 >= b => current,
+        // A switch costs a blind turn: it is made only for a target that lasts the lead
+        // longer than the current one.
+        (Some(k), Some((_, b))) if b < k.1 + config.lead_s => current,
         (_, Some((id, _))) => Some(id),
         (Some(_), None) => current,
         (None, None) => None,
@@ -182,17 +202,22 @@ mod tests {
     use super::*;
     use std::f64::consts::FRAC_PI_2;
 
-    /// Targets along a wall 6.5 m to the right of a straight path along +x, 12 m apart,
-    /// facing the path.
+    /// Targets along a wall 6.5 m to the right of a straight path along +x, 10 m apart,
+    /// facing the path (the long path's): each covers the camera 6.5 m either side (45°), and
+    /// two overlap over 3 m.
     fn wall() -> Vec<Placement> {
         (0..4)
             .map(|k| Placement {
                 id: k + 1,
-                centre_m: Vector2::new(2.0 + 12.0 * f64::from(k), -6.5),
+                centre_m: Vector2::new(2.0 + 10.0 * f64::from(k), -6.5),
                 normal_rad: FRAC_PI_2,
             })
             .collect()
     }
+
+    /// Where the control centre is when its camera (2.83 m ahead) is 5.5 m past target 1,
+    /// with 1 m (3.3 s) of target 1's view left and target 2 in view.
+    const WALL_LATE_X: f64 = 4.67;
 
     fn driving(x0: f64) -> Vec<Vector2<f64>> {
         camera_path(
@@ -266,14 +291,14 @@ mod tests {
         assert_eq!(choose(&c, &targets, None, &driving(0.0)), Some(1));
         // Where targets 1 and 2 overlap, the current one is kept while it lasts longer than
         // the lead …
-        let overlap = driving(4.0); // camera at 6.83: 1 is 4.8 m off its normal, 2 is 7.2
+        let overlap = driving(3.17); // camera at 6.0: 4 m past 1, 6 m before 2
         assert!(c.in_view(&targets[0], &overlap[0]) && c.in_view(&targets[1], &overlap[0]));
         let left = time_in_view(&c, &targets[0], &overlap);
         assert!(left > c.lead_s, "{left}");
         assert_eq!(choose(&c, &targets, Some(1), &overlap), Some(1));
         assert_eq!(choose(&c, &targets, Some(2), &overlap), Some(2));
         // … and left before it leaves the band: with less than the lead left, 2 is taken.
-        let late = driving(6.0);
+        let late = driving(WALL_LATE_X);
         let left = time_in_view(&c, &targets[0], &late);
         assert!(left > 0.0 && left <= c.lead_s, "{left}");
         assert_eq!(choose(&c, &targets, Some(1), &late), Some(2));
@@ -281,7 +306,7 @@ mod tests {
         // moment is without one in view.
         let mut current = None;
         let mut order = Vec::new();
-        for k in 0..=(40.0 / 0.3 / 0.5) as usize {
+        for k in 0..=(35.0 / 0.3 / 0.5) as usize {
             let at = driving(-2.0 + 0.3 * 0.5 * k as f64);
             current = choose(&c, &targets, current, &at);
             let id = current.expect("a target in view everywhere along the wall");
@@ -299,16 +324,68 @@ mod tests {
         let c = HandoverConfig::default();
         // Standing still 7 m in front of target 1 and 9 m from a second one, both in view for
         // ever: the nearer, head-on one.
+        // (The far one has the lower id: the id is the last tie-break.)
         let far = Placement {
-            id: 9,
+            id: 1,
             centre_m: Vector2::new(2.0, -8.5),
             normal_rad: FRAC_PI_2,
         };
+        let near = Placement { id: 9, ..wall()[0] };
         let still = vec![Vector2::new(2.0, 0.5); 81];
-        let targets = [far, wall()[0]];
-        assert_eq!(choose(&c, &targets, None, &still), Some(1));
+        let targets = [far, near];
+        assert_eq!(choose(&c, &targets, None, &still), Some(9));
+        // Looking at the far one, it is kept: both last for ever.
+        assert_eq!(choose(&c, &targets, Some(1), &still), Some(1));
         // Nothing in view: none, and a current target out of view is dropped.
         let away = vec![Vector2::new(-30.0, 0.0); 81];
         assert_eq!(choose(&c, &targets, Some(1), &away), None);
+        assert_eq!(choose(&c, &targets, Some(1), &[]), None);
+    }
+
+    #[test]
+    fn a_switch_is_made_only_for_a_target_that_lasts_the_lead_longer() {
+        let c = HandoverConfig::default();
+        let targets = wall();
+        // Where targets 1 and 2 overlap and 1 has less than the lead left.
+        let full = driving(WALL_LATE_X);
+        let left = time_in_view(&c, &targets[0], &full);
+        assert!(left > 0.0 && left < c.lead_s, "{left}");
+        // A path that ends short (the AGV stops): 2 would last less than `left + lead`.
+        let mut path = full.clone();
+        path.truncate(((left + c.lead_s - 1.0) / c.step_s) as usize);
+        let two = time_in_view(&c, &targets[1], &path);
+        assert!(two > left && two < left + c.lead_s, "{two} vs {left}");
+        assert_eq!(choose(&c, &targets, Some(1), &path), Some(1));
+        // With the whole path ahead, 2 lasts long enough: switch.
+        assert_eq!(choose(&c, &targets, Some(1), &full), Some(2));
+    }
+
+    #[test]
+    fn unusable_settings_are_made_usable_and_never_hang() {
+        let bad = HandoverConfig {
+            step_s: f64::INFINITY,
+            horizon_s: f64::NAN,
+            lead_s: -3.0,
+            ..HandoverConfig::default()
+        };
+        let s = bad.sane();
+        assert!(
+            s.step_s == 0.25 && s.horizon_s == 20.0 && s.lead_s == 0.0,
+            "{s:?}"
+        );
+        let huge = HandoverConfig { step_s: 1e9, ..bad };
+        assert_eq!(huge.sane().step_s, 10.0);
+        let path = camera_path(
+            &HandoverConfig {
+                step_s: 0.0,
+                horizon_s: 1e12,
+                ..bad
+            },
+            &Vector3::zeros(),
+            &Twist::default(),
+            &Vector2::new(2.83, 0.0),
+        );
+        assert_eq!(path.len(), 60_001, "600 s in 0.01 s steps at most");
+        assert!(time_in_view(&bad, &wall()[0], &path).is_finite());
     }
 }

@@ -226,8 +226,9 @@ pub struct NodeStats {
     pub errors: u64,
     /// Vision poses taken per camera (front, back).
     pub vision_by_camera: [u64; MAX_CAMERAS],
-    /// … and of those, the ones the filter used (not gated out, not unusable), counted when
-    /// they arrived.
+    /// … and of those, the ones the filter took as a fix (not gated out, not unusable; a
+    /// frame that started the filter counts, one it only kept as a candidate does not), as
+    /// of their arrival.
     pub vision_used_by_camera: [u64; MAX_CAMERAS],
     /// Vision poses from a camera the node has no chain for, refused.
     pub unknown_camera: u64,
@@ -349,20 +350,12 @@ impl FusionCore {
                 let cov = (cov + chain.vision_extra_cov) * factor;
                 let (pose, cov) = chain.mounting.to_control_centre(&pose, &cov);
                 self.stats.vision_by_camera[c] += 1;
-                let before = self.estimator.stats();
-                let r = self.estimator.add(t_ns, Input::Vision { pose, cov });
-                let after = self.estimator.stats();
-                if r.is_ok()
-                    && after.rejected == before.rejected
-                    && after.bad_vision == before.bad_vision
-                    && after.too_old == before.too_old
-                    && after.duplicates == before.duplicates
-                {
-                    self.stats.vision_used_by_camera[c] += 1;
-                }
-                if let Err(e) = r {
-                    self.stats.errors += 1;
-                    return Err(e);
+                match self.estimator.add(t_ns, Input::Vision { pose, cov }) {
+                    Ok(used) => self.stats.vision_used_by_camera[c] += u64::from(used),
+                    Err(e) => {
+                        self.stats.errors += 1;
+                        return Err(e);
+                    }
                 }
                 return Ok(None);
             }
@@ -580,6 +573,73 @@ mod tests {
         .unwrap();
         assert_eq!(n.stats().vision_by_camera, [5, 6]);
         assert_eq!(n.stats().vision_used_by_camera, [5, 5]);
+    }
+
+    /// The position variance after `frames` (time ns, camera) of one pose, all of the rotation
+    /// centre 2 m ahead of a control centre at the origin, on a node configured by `c`.
+    fn variance_after(c: NodeConfig, frames: &[(u64, u8)]) -> f64 {
+        let mut n = FusionCore::new(c);
+        for &(t_ns, camera) in frames {
+            n.push(Message::Vision {
+                t_ns,
+                camera,
+                pose: Vector3::new(2.0, 0.0, 0.0),
+                cov: Matrix3::identity() * 1e-6,
+            })
+            .unwrap();
+        }
+        let last = frames.last().map_or(0, |f| f.0);
+        let e = n
+            .push(Message::YawRate {
+                t_ns: last,
+                omega_radps: 0.0,
+            })
+            .unwrap()
+            .unwrap();
+        e.cov[(0, 0)] + e.cov[(1, 1)]
+    }
+
+    #[test]
+    fn each_camera_is_decorrelated_against_its_own_frames_and_weighed_with_its_own_vibration() {
+        let correlated = VisionCorrelation {
+            share: 1.0,
+            tau_s: 1.0,
+        };
+        let chain = ChainConfig {
+            mounting: Mounting::forward(2.0),
+            vision_extra_cov: Matrix3::zeros(),
+            vision_correlation: correlated,
+        };
+        let mut c = config(0);
+        c.vision_correlation = correlated;
+        c.back = Some(chain);
+        // Frames every 20 ms, alternating cameras: each camera's are 40 ms apart and count
+        // for more than the same frames 20 ms apart from one camera.
+        let alternating: Vec<(u64, u8)> = (0..20u64)
+            .map(|k| (k * 20_000_000, (k % 2) as u8))
+            .collect();
+        let one: Vec<(u64, u8)> = alternating.iter().map(|&(t, _)| (t, 0)).collect();
+        let two_cameras = variance_after(c, &alternating);
+        let one_camera = variance_after(c, &one);
+        assert!(
+            two_cameras < 0.8 * one_camera,
+            "{two_cameras} vs {one_camera}"
+        );
+        // The back chain's vibration is added to the back camera's frames, not the front's.
+        let shaky = NodeConfig {
+            back: Some(ChainConfig {
+                vision_extra_cov: Matrix3::identity() * 25e-6,
+                ..chain
+            }),
+            ..c
+        };
+        let back_only: Vec<(u64, u8)> = (0..10u64).map(|k| (k * 40_000_000, 1)).collect();
+        let front_only: Vec<(u64, u8)> = back_only.iter().map(|&(t, _)| (t, 0)).collect();
+        assert!(variance_after(shaky, &back_only) > 2.0 * variance_after(c, &back_only));
+        assert_eq!(
+            variance_after(shaky, &front_only),
+            variance_after(c, &front_only)
+        );
     }
 
     #[test]

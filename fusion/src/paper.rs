@@ -62,6 +62,10 @@ pub struct PaperConfig {
     /// Added to every reported vision covariance (the mount's measured vibration; used with
     /// [`VisionNoise::Reported`]).
     pub vision_extra_cov: Matrix3<f64>,
+    /// With [`VisionNoise::Reported`], a back camera's correlation and added vibration (its
+    /// own chain's, measured as the front one's), for frames given to
+    /// [`PaperFusion::on_camera_vision`] as camera 1; `None`: the front camera's.
+    pub back_vision: Option<(crate::node::VisionCorrelation, Matrix3<f64>)>,
 }
 
 impl Default for PaperConfig {
@@ -77,6 +81,7 @@ impl Default for PaperConfig {
             gyro_bias_tau_s: 0.0,
             gate_chi2: f64::INFINITY,
             vision_extra_cov: Matrix3::zeros(),
+            back_vision: None,
         }
     }
 }
@@ -92,7 +97,8 @@ pub struct PaperFusion {
     imu_rate: Option<(u64, f64)>,
     gyro_bias: f64,
     window: VecDeque<(u64, Vector3<f64>, Matrix3<f64>)>,
-    last_vision_ns: Option<u64>,
+    /// Each camera's last frame (front, back).
+    last_vision_ns: [Option<u64>; 2],
     pending: Option<(u64, Vector3<f64>, Matrix3<f64>)>,
     last_accepted_ns: Option<u64>,
     vlpo: Vlpo,
@@ -114,7 +120,7 @@ impl PaperFusion {
             imu_rate: None,
             gyro_bias: 0.0,
             window: VecDeque::new(),
-            last_vision_ns: None,
+            last_vision_ns: [None; 2],
             pending: None,
             last_accepted_ns: None,
             vlpo: Vlpo::new(VlpoConfig::default()),
@@ -158,16 +164,33 @@ impl PaperFusion {
     /// A vision pose of the control centre at its exposure time, with the covariance vision
     /// reports (used by VLPO; the filter uses `R_n`).
     pub fn on_vision(&mut self, t_exposure_ns: u64, pose: Vector3<f64>, cov: Matrix3<f64>) {
+        self.on_camera_vision(0, t_exposure_ns, pose, cov);
+    }
+
+    /// [`PaperFusion::on_vision`] from camera `camera` (0 front, 1 back): with reported
+    /// covariances, each camera's frames are decorrelated against its own and given its own
+    /// vibration ([`PaperConfig::back_vision`]).
+    pub fn on_camera_vision(
+        &mut self,
+        camera: u8,
+        t_exposure_ns: u64,
+        pose: Vector3<f64>,
+        cov: Matrix3<f64>,
+    ) {
+        let c = usize::from(camera.min(1));
         let cov = match self.config.vision {
             VisionNoise::Fixed(_) => cov,
-            VisionNoise::Reported(c) => {
-                let interval = self
-                    .last_vision_ns
+            VisionNoise::Reported(front) => {
+                let (correlation, extra) = match (c, self.config.back_vision) {
+                    (1, Some(back)) => back,
+                    _ => (front, self.config.vision_extra_cov),
+                };
+                let interval = self.last_vision_ns[c]
                     .map_or(f64::INFINITY, |t| t_exposure_ns.abs_diff(t) as f64 * 1e-9);
-                (cov + self.config.vision_extra_cov) * c.factor(interval)
+                (cov + extra) * correlation.factor(interval)
             }
         };
-        self.last_vision_ns = Some(t_exposure_ns);
+        self.last_vision_ns[c] = Some(t_exposure_ns);
         self.window.push_back((t_exposure_ns, pose, cov));
         while self.window.len() > self.config.window.max(1) {
             self.window.pop_front();

@@ -656,9 +656,9 @@ pub struct Handover {
 }
 
 /// Simulates `trajectory` for `duration_s` seconds with the sensors of `model`: the front
-/// camera and the back one if there is one (`chains`), looking at what `aim` says, then the
-/// odometry, IMU and platform of the front chain's hardware, with the noise drawn from `rng` in
-/// that order.
+/// camera (`chains.0`) looking at what `aim` says, the odometry, IMU and platform of its
+/// hardware, then the back camera if there is one (`chains.1`), with the noise drawn from `rng`
+/// in that order.
 pub fn simulate_chains(
     trajectory: &Trajectory,
     aim: &Aim,
@@ -696,9 +696,7 @@ pub fn simulate_chains(
         handovers: Vec::new(),
     };
     let n = |hz: f64| (duration_s * hz).floor() as u64;
-    for chain in std::iter::once(front).chain(back) {
-        camera(&mut rec, &tr, aim, chain, duration_s, model, rng);
-    }
+    camera(&mut rec, &tr, aim, front, duration_s, model, rng);
     let twist_at = |t_s: f64| tr.twist_at(t_s);
     let target = match aim {
         Aim::Fixed(t) => **t,
@@ -825,9 +823,17 @@ pub fn simulate_chains(
             reading: Reading::Platform(((a - hw.platform_zero_rad) / step).round() * step),
         });
     }
+    // The back camera last: the front camera, the odometry and the IMU draw the same noise
+    // with or without it (one camera and two are compared on the same data).
+    if let Some(b) = back {
+        camera(&mut rec, &tr, aim, b, duration_s, model, rng);
+    }
     rec.events.sort_by_key(|e| e.t_ns);
     rec
 }
+
+/// How often a platform decides when [`Aim::Hall`]'s rate is not a positive number, s.
+const HANDOVER_DECIDE_DEFAULT_S: f64 = 0.2;
 
 /// One camera's frames through vision (see [`simulate_chains`]): pushed into `rec.events`, and
 /// its platform's hand-overs into `rec.handovers`.
@@ -887,7 +893,10 @@ fn camera(
             f64::NEG_INFINITY,
         )
     });
-    let mut last_bearing: Option<f64> = None;
+    // Where the platform points (its angle from the AGV's axis, rad) as of the last decision,
+    // and the turn it is making: (from, to, start, end, s).
+    let mut pointing: Option<f64> = None;
+    let mut turn: Option<(f64, f64, f64, f64)> = None;
     let mut next_decision_s = f64::NEG_INFINITY;
     let mut vib = [0; 3].map(|_| GaussMarkov::new(rng, model.vibration_tau_s));
     let cam_dt = 1.0 / model.camera_hz;
@@ -905,7 +914,20 @@ fn camera(
         } = aim
         {
             if t_s >= next_decision_s {
-                next_decision_s = t_s + decide_every_s;
+                let every = if decide_every_s.is_finite() && *decide_every_s > 0.0 {
+                    *decide_every_s
+                } else {
+                    HANDOVER_DECIDE_DEFAULT_S
+                };
+                next_decision_s = t_s + every;
+                // Where the head is now: part way through a turn, or where it pointed.
+                let turning = turn.filter(|t| t_s < t.3);
+                let now = match turning {
+                    Some((a, b, t0, t1)) => {
+                        Some(a + agvloc_fusion::sr_cdkf::wrap(b - a) * (t_s - t0) / (t1 - t0))
+                    }
+                    None => pointing,
+                };
                 // The platform node decides from the AGV's pose and motion and the mounting
                 // it believes (the truth here: the fusion's estimate is millimetres from it,
                 // the rule's steps are 7 cm of driving).
@@ -923,11 +945,12 @@ fn camera(
                     let mut turn_s = 0.0;
                     if let Some(t) = next {
                         let bearing = t.placement().bearing_rad(&path[0], pose[2]);
-                        if let Some(from) = last_bearing {
-                            let turn = agvloc_fusion::sr_cdkf::wrap(bearing - from).abs();
-                            turn_s = turn / slew_radps.max(1e-6);
+                        if let Some(from) = now {
+                            let angle = agvloc_fusion::sr_cdkf::wrap(bearing - from).abs();
+                            turn_s = angle / slew_radps.max(1e-6);
+                            turn = Some((from, bearing, t_s, t_s + turn_s));
                         }
-                        last_bearing = Some(bearing);
+                        pointing = Some(bearing);
                     }
                     rec.handovers.push(Handover {
                         camera: chain.camera,
@@ -937,9 +960,9 @@ fn camera(
                         turn_s,
                     });
                     looking = next.map(|t| (t, t_s + turn_s));
-                } else if let Some((t, _)) = looking {
+                } else if let (Some((t, _)), None) = (looking, turning) {
                     // Following the target it looks at.
-                    last_bearing = Some(t.placement().bearing_rad(&path[0], pose[2]));
+                    pointing = Some(t.placement().bearing_rad(&path[0], pose[2]));
                 }
             }
         }

@@ -399,6 +399,9 @@ pub struct Report {
     pub cameras: u8,
     /// The back camera's chain, its hardware and calibration (two cameras).
     pub back: Option<Agv>,
+    /// With two cameras, agvloc while one camera was blocked (the camera, and the block
+    /// scored like an outage; the other camera still sees).
+    pub camera_blocks: Vec<(u8, DeadReckoning)>,
     /// Every hand-over after the settling, with how agvloc did across it (the long path).
     pub handovers: Vec<HandoverScore>,
     /// agvloc's node counters: the vision it took and used per camera (kinematic scenarios).
@@ -528,11 +531,22 @@ impl Pipelines {
     /// 0.1 mrad/√s (0.05 mrad per step); the tyres' documented scale range as a uniform
     /// spread (±3 %: σ 1.7 % of the distance moved); vision's reported covariance with the
     /// measured vibration added (in the control centre's frame) and its correlation; agvloc's
-    /// χ² gate; the gyro bias learnt at standstill.
+    /// χ² gate; the gyro bias learnt at standstill; with two cameras, the back one's own
+    /// vibration and correlation, as agvloc has them.
     pub fn paper_tuned(&self) -> PaperConfig {
         let (mm, deg) = self.agvloc_vision_vibration;
         let (m, r) = (mm * 1e-3, deg.to_radians());
         let estimator = self.agvloc_estimator;
+        let back_vision = self.back.map(|b| {
+            let (m, r) = (
+                b.vision_vibration_mm * 1e-3,
+                b.vision_vibration_deg.to_radians(),
+            );
+            (
+                b.vision_correlation,
+                Matrix3::from_diagonal(&Vector3::new(m * m, m * m, r * r)),
+            )
+        });
         PaperConfig {
             process_sd: [0.000_52, 0.000_52, 0.000_05],
             process_speed_fraction: self.tyre_scale_range / 3f64.sqrt(),
@@ -540,6 +554,7 @@ impl Pipelines {
             gyro_bias_tau_s: estimator.imu_bias_tau_s,
             gate_chi2: estimator.gate_chi2,
             vision_extra_cov: Matrix3::from_diagonal(&Vector3::new(m * m, m * m, r * r)),
+            back_vision,
             ..PaperConfig::default()
         }
     }
@@ -693,7 +708,7 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines, model: &SensorModel) 
                     }
                 }
                 Msg::Yaw(w) => f.on_yaw_rate(t, w),
-                Msg::Vision(_, x, c) => f.on_vision(t, x, c),
+                Msg::Vision(camera, x, c) => f.on_camera_vision(camera, t, x, c),
             }
         }
         outs
@@ -934,9 +949,23 @@ pub fn run_cameras(
                     .collect()
             };
             let mut methods = score(&run.outputs, SETTLE_S, end);
-            if run.outputs[LIMIT].is_empty() {
+            if scenario.is_long_path() {
                 methods[LIMIT].failure = Some(LIMIT_NOT_MODELLED);
             }
+            // With two cameras, how agvloc did while each was blocked.
+            let camera_blocks = match back {
+                Some(_) => (0..2u8)
+                    .flat_map(|c| {
+                        scenario
+                            .blocked(c)
+                            .into_iter()
+                            .map(move |(a, b)| (c, (a + SETTLE_S, b + SETTLE_S)))
+                    })
+                    .filter(|(_, (a, _))| *a < end)
+                    .map(|(c, o)| (c, dead_reckoning(&run.outputs[AGVLOC], o)))
+                    .collect(),
+                None => Vec::new(),
+            };
             let handovers = rec
                 .handovers
                 .iter()
@@ -950,6 +979,7 @@ pub fn run_cameras(
                 methods,
                 cameras: 1 + u8::from(back.is_some()),
                 back: back.cloned(),
+                camera_blocks,
                 handovers,
                 agvloc_node: run.agvloc_node,
                 outages,
@@ -1034,6 +1064,7 @@ pub fn run_cameras(
                 agv: agv.clone(),
                 cameras: 1,
                 back: None,
+                camera_blocks: Vec::new(),
                 handovers: Vec::new(),
                 agvloc_node: NodeStats::default(),
                 agvloc_stats: EstimatorStats::default(),
@@ -1295,6 +1326,7 @@ mod long_path_tests {
     use super::*;
     use crate::calibration::{calibrated_agv, calibrated_back_chain, Method, Procedure};
     use crate::longpath;
+    use crate::sensors::Event;
 
     fn chains(seed: u64) -> (Agv, Agv) {
         let model = SensorModel::default();
@@ -1380,6 +1412,17 @@ mod long_path_tests {
         let (front, back) = chains(2);
         let (rec, _) = hall_recording(Scenario::LongPathBlocked, &front, Some(&back), None);
         frames_are_of_targets_in_view(&rec, Some(&back), &front.model);
+        // One camera and two are compared on the same data: without the back camera every
+        // other reading is the same, bit for bit.
+        let (alone, _) = hall_recording(Scenario::LongPathBlocked, &front, None, None);
+        let not_back = |r: &Recording| -> Vec<Event> {
+            r.events
+                .iter()
+                .filter(|e| !matches!(e.reading, Reading::Vision { camera: 1, .. }))
+                .copied()
+                .collect()
+        };
+        assert_eq!(not_back(&rec), alone.events);
         // Each camera is blind in its own outage, and only then.
         for (camera, (a, b)) in [(0u8, LONG_PATH_BLOCKED_S[0]), (1, LONG_PATH_BLOCKED_S[1])] {
             let (a, b) = ((a + SETTLE_S) * 1e9, (b + SETTLE_S) * 1e9);
@@ -1410,6 +1453,12 @@ mod long_path_tests {
             two.outages.is_empty(),
             "no outage of the fusion with a camera left"
         );
+        assert_eq!(two.camera_blocks.len(), 2);
+        for (c, d) in &two.camera_blocks {
+            assert!((d.outage_s - 10.0).abs() < 1e-9, "camera {c}: {d:?}");
+            assert_eq!(d.lost_s, 0.0, "camera {c}: {d:?}");
+            assert!(d.max_error_mm < 8.0, "camera {c}: {d:?}");
+        }
         // With the front camera alone, its 10 s block is an outage the pose does not survive
         // valid (lost after 5 s): the second camera is what keeps it.
         let one = run_cameras(Scenario::LongPathBlocked, &front, None, None, &mut |_| {});

@@ -357,6 +357,15 @@ pub fn to_json(r: &Report) -> Value {
         },
         "dead_reckoning": dead_reckoning,
         "outages": r.outages.iter().map(outage).collect::<Vec<_>>(),
+        "camera_blocks": r
+            .camera_blocks
+            .iter()
+            .map(|(c, d)| {
+                let mut v = outage(d);
+                v["camera"] = json!(c);
+                v
+            })
+            .collect::<Vec<_>>(),
         "agvloc": {
             "vision_rejected": st.rejected,
             "reinitialisations": st.reinitialisations,
@@ -606,6 +615,13 @@ pub fn table(r: &Report) -> String {
             r.handovers.len(),
             handover_max(r),
             turns.concat()
+        );
+    }
+    for (c, d) in &r.camera_blocks {
+        s += &format!(
+            "\ncamera {c} blocked for {:.1} s, the other still seeing: dead reckoning {:.2} s, \
+             lost {:.2} s, max error {:.2} mm\n",
+            d.outage_s, d.dead_reckoning_s, d.lost_s, d.max_error_mm
         );
     }
     for d in &r.outages {

@@ -239,10 +239,15 @@ impl Node for FusionNode {
         };
         let batch: Vec<_> = held.drain(..ready).collect();
         for (_, msg, n) in batch {
-            if let Message::Vision { .. } = msg {
+            // The LEDs of the last vision pose the node took (not one of a camera it has no
+            // chain for).
+            let taken = self.core.stats().vision_by_camera;
+            let vision = matches!(msg, Message::Vision { .. });
+            let pushed = self.core.push(msg);
+            if vision && self.core.stats().vision_by_camera != taken {
                 self.leds = n;
             }
-            match self.core.push(msg) {
+            match pushed {
                 Ok(Some(e)) => {
                     let mut p = pose_payload(&e, self.leds);
                     if self.system_fault {
@@ -275,7 +280,11 @@ impl Node for FusionNode {
             connected: true,
             messages_in: s.messages,
             messages_out: n.poses,
-            errors: s.errors + n.invalid_twists + n.invalid_imu + n.invalid_vision,
+            errors: s.errors
+                + n.invalid_twists
+                + n.invalid_imu
+                + n.invalid_vision
+                + s.unknown_camera,
             last_error_code: 0,
         }
     }
