@@ -171,6 +171,8 @@ struct TargetsFile {
 #[serde(deny_unknown_fields)]
 struct TargetsEntry {
     id: u32,
+    /// The direction the board faces in the world, degrees (for the platform's hand-over).
+    facing_deg: Option<f64>,
     /// A `target.toml` (relative to the set's file), or the LEDs given here with a name.
     file: Option<String>,
     name: Option<String>,
@@ -217,7 +219,14 @@ pub fn parse_targets(text: &str, path: &str) -> Result<TargetSet, FileError> {
         };
         entries.push((e.id, target));
     }
-    TargetSet::new(entries).map_err(|err| content(err.to_string()))
+    let mut set = TargetSet::new(entries).map_err(|err| content(err.to_string()))?;
+    for e in &f.target {
+        if let Some(deg) = e.facing_deg {
+            set.set_facing(e.id, deg.to_radians())
+                .map_err(|err| content(err.to_string()))?;
+        }
+    }
+    Ok(set)
 }
 
 /// Reads a `targets.toml`, or a single `target.toml` as a set of one (id 1): a file with
@@ -243,8 +252,11 @@ pub fn targets_toml(set: &TargetSet) -> String {
     let mut s = String::from(
         "# The targets placed in the hall (docs/targets.md): LEDs in the world frame, mm.\n",
     );
-    for (id, t) in set.iter() {
+    for (k, (id, t)) in set.iter().enumerate() {
         s += &format!("\n[[target]]\nid = {id}\nname = {:?}\n", t.name);
+        if let Some(f) = set.facing(k) {
+            s += &format!("facing_deg = {:.3}\n", f.to_degrees());
+        }
         for l in &t.leds {
             s += &led_toml("[[target.led]]", l);
         }
@@ -703,6 +715,18 @@ mod tests {
         // Written and read back whole.
         let back = parse_targets(&targets_toml(&set), "x/targets.toml").unwrap();
         assert_eq!(back.len(), 2);
+        // A facing for the hand-over: read, checked against the board, written back.
+        let faced = "[[target]]\nid = 1\nfile = \"t1.toml\"\nfacing_deg = 180\n".to_string();
+        let set = parse_targets(&faced, &dir.join("f.toml").display().to_string()).unwrap();
+        assert!((set.facing(0).unwrap().abs() - std::f64::consts::PI).abs() < 1e-12);
+        let again = parse_targets(&targets_toml(&set), "x/targets.toml").unwrap();
+        assert_eq!(again.facing(0), set.facing(0));
+        let e = parse_targets(
+            &faced.replace("180", "90"),
+            &dir.join("f.toml").display().to_string(),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("off the normal"), "{e}");
         // A single target.toml is a set of one, id 1.
         let one = load_targets(&dir.join("t1.toml")).unwrap();
         assert_eq!((one.len(), one.id(0)), (1, 1));

@@ -143,6 +143,24 @@ pub fn time_in_view(config: &HandoverConfig, target: &Placement, path: &[Vector2
     inside.saturating_sub(1) as f64 * config.sane().step_s
 }
 
+/// Where a platform's head must point to look at `target` from an AGV at `pose` (the control
+/// centre `[x, y, θ]`) whose camera turns about `rotation_centre_body_m`: the head's reading,
+/// degrees in [0, 360), with the calibration's `yaw_offset_rad` (the camera looks along the
+/// AGV's yaw + the head's reading + that offset, as the vision reads it back).
+pub fn head_angle_deg(
+    target: &Placement,
+    pose: &Vector3<f64>,
+    rotation_centre_body_m: &Vector2<f64>,
+    yaw_offset_rad: f64,
+) -> f64 {
+    let (s, c) = pose[2].sin_cos();
+    let b = rotation_centre_body_m;
+    let rc = Vector2::new(pose[0] + c * b[0] - s * b[1], pose[1] + s * b[0] + c * b[1]);
+    (target.bearing_rad(&rc, pose[2]) - yaw_offset_rad)
+        .to_degrees()
+        .rem_euclid(360.0)
+}
+
 /// What vision's error is at this view, by the paper's Eq. 11 (the ellipse's area, mm²): the
 /// tie-break between targets that all last.
 fn view_cost(target: &Placement, camera_m: &Vector2<f64>) -> f64 {
@@ -254,6 +272,23 @@ mod tests {
             !c.in_view(&t, &Vector2::new(12.0, 0.0)),
             "57° off the normal"
         );
+    }
+
+    #[test]
+    fn the_head_points_the_camera_at_the_target_through_the_calibrations_offset() {
+        let t = wall()[0];
+        // The AGV at x = −0.83 heading +x: its camera (2.83 m ahead) straight across from
+        // target 1, which is to its right: the camera must look along −90°.
+        let pose = Vector3::new(-0.83, 0.0, 0.0);
+        let b = Vector2::new(2.83, 0.0);
+        assert!((head_angle_deg(&t, &pose, &b, 0.0) - 270.0).abs() < 1e-9);
+        // A head mounted looking backwards (the offset 180°) reads 90° for the same view.
+        let back = head_angle_deg(&t, &pose, &b, std::f64::consts::PI);
+        assert!((back - 90.0).abs() < 1e-9, "{back}");
+        // Heading +y, the same camera position: the target is behind-right, at −180°.
+        let turned = Vector3::new(2.0, -2.83, FRAC_PI_2);
+        let a = head_angle_deg(&t, &turned, &b, 0.0);
+        assert!((a - 180.0).abs() < 1e-9, "{a}");
     }
 
     #[test]

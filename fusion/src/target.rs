@@ -219,7 +219,34 @@ pub enum TargetSetError {
         /// Their closest LEDs' distance, mm.
         distance_mm: f64,
     },
+    /// A facing given for an id the set does not have.
+    #[error("no target with id {0} to give a facing")]
+    NoSuchTarget(u32),
+    /// A facing that is not a direction.
+    #[error("target {id}: facing {facing_deg}° is not a direction")]
+    BadFacing {
+        /// The target's id.
+        id: u32,
+        /// What was given.
+        facing_deg: f64,
+    },
+    /// A facing that is not the board's normal: its LEDs lie in a plane whose normal points
+    /// elsewhere (a typo, or the board's normal given as its edge).
+    #[error("target {id}: facing {facing_deg:.1}° is {off_deg:.1}° off the normal of its LEDs' plane ({normal_deg:.1}° or its opposite); at most 20° is taken")]
+    FacingOffNormal {
+        /// The target's id.
+        id: u32,
+        /// What was given, degrees.
+        facing_deg: f64,
+        /// The LEDs' plane normal, degrees (either way).
+        normal_deg: f64,
+        /// How far off, degrees.
+        off_deg: f64,
+    },
 }
+
+/// How far a target's given facing may be off its LEDs' plane normal, degrees.
+pub const MAX_FACING_OFF_DEG: f64 = 20.0;
 
 /// The targets placed in a hall, each with its id (docs/targets.md): the vision finds which one
 /// it sees and never mixes the LEDs of two in one pose.
@@ -227,6 +254,9 @@ pub enum TargetSetError {
 pub struct TargetSet {
     ids: Vec<u32>,
     targets: Vec<Target>,
+    /// The direction each target's normal points to in the world (towards where it can be
+    /// seen from), rad, where the installation gave it: what the platform's hand-over needs.
+    facings: Vec<Option<f64>>,
 }
 
 impl From<Target> for TargetSet {
@@ -279,8 +309,13 @@ impl TargetSet {
                 }
             }
         }
-        let (ids, targets) = entries.into_iter().unzip();
-        Ok(Self { ids, targets })
+        let (ids, targets): (Vec<u32>, Vec<Target>) = entries.into_iter().unzip();
+        let facings = vec![None; ids.len()];
+        Ok(Self {
+            ids,
+            targets,
+            facings,
+        })
     }
 
     /// A set of one target, with id 1 (a `target.toml` on its own).
@@ -288,7 +323,57 @@ impl TargetSet {
         Self {
             ids: vec![1],
             targets: vec![target],
+            facings: vec![None],
         }
+    }
+
+    /// Gives target `id` the direction its normal points to in the world (`facing_rad`,
+    /// counter-clockwise from +x): it must be within [`MAX_FACING_OFF_DEG`] of the normal of
+    /// the plane its LEDs lie in (which says the axis, not which side the LEDs face).
+    pub fn set_facing(&mut self, id: u32, facing_rad: f64) -> Result<(), TargetSetError> {
+        let index = self.index_of(id).ok_or(TargetSetError::NoSuchTarget(id))?;
+        if !facing_rad.is_finite() || facing_rad.abs() > 1e3 {
+            return Err(TargetSetError::BadFacing {
+                id,
+                facing_deg: facing_rad.to_degrees(),
+            });
+        }
+        let facing = crate::sr_cdkf::wrap(facing_rad);
+        let n = self.targets[index].normal;
+        let normal = n[1].atan2(n[0]);
+        // The angle between the two lines (either direction of the normal).
+        let off = crate::sr_cdkf::wrap(2.0 * (facing - normal)).abs() / 2.0;
+        if off > MAX_FACING_OFF_DEG.to_radians() {
+            return Err(TargetSetError::FacingOffNormal {
+                id,
+                facing_deg: facing.to_degrees(),
+                normal_deg: normal.to_degrees(),
+                off_deg: off.to_degrees(),
+            });
+        }
+        self.facings[index] = Some(facing);
+        Ok(())
+    }
+
+    /// The facing of the target at `index`, rad, if the installation gave it.
+    pub fn facing(&self, index: usize) -> Option<f64> {
+        self.facings.get(index).copied().flatten()
+    }
+
+    /// Every target as the platform's hand-over sees it (its id, the centre of its LEDs and its
+    /// facing), or the id of the first target without a facing.
+    pub fn placements(&self) -> Result<Vec<crate::handover::Placement>, u32> {
+        self.iter()
+            .enumerate()
+            .map(|(k, (id, t))| {
+                let facing = self.facing(k).ok_or(id)?;
+                Ok(crate::handover::Placement {
+                    id: u16::try_from(id).map_err(|_| id)?,
+                    centre_m: t.centre_m.xy(),
+                    normal_rad: facing,
+                })
+            })
+            .collect()
     }
 
     /// How many targets.
@@ -389,6 +474,46 @@ mod tests {
             "{e}"
         );
         assert_eq!(TargetSet::single(t).id(0), 1);
+    }
+
+    #[test]
+    fn a_facing_must_be_the_boards_normal_and_every_target_needs_one_for_hand_over() {
+        // The reference board faces +x; a copy 3 m away turned to face +y.
+        let t = Target::default();
+        let turned = t
+            .placed(
+                "T2",
+                std::f64::consts::FRAC_PI_2,
+                Vector3::new(0.0, 3.0, 0.0),
+            )
+            .unwrap();
+        let mut set = TargetSet::new(vec![(1, t), (2, turned)]).unwrap();
+        assert_eq!(set.placements(), Err(1), "no facing yet");
+        set.set_facing(1, 0.0).unwrap();
+        assert_eq!(set.placements(), Err(2));
+        // Its LEDs' plane says the axis, not the side: +y and −y are both taken …
+        set.set_facing(2, -std::f64::consts::FRAC_PI_2).unwrap();
+        set.set_facing(2, std::f64::consts::FRAC_PI_2 + 0.2)
+            .unwrap();
+        // … but not 30° off it (the LEDs' plane is within a few degrees of the board's
+        // normal: their depths differ), nor a facing that is no direction, nor an unknown id.
+        let e = set
+            .set_facing(2, std::f64::consts::FRAC_PI_2 + 0.55)
+            .unwrap_err();
+        assert!(
+            matches!(e, TargetSetError::FacingOffNormal { id: 2, off_deg, .. } if off_deg > 25.0),
+            "{e}"
+        );
+        assert!(matches!(
+            set.set_facing(2, f64::NAN),
+            Err(TargetSetError::BadFacing { id: 2, .. })
+        ));
+        assert_eq!(set.set_facing(9, 0.0), Err(TargetSetError::NoSuchTarget(9)));
+        let p = set.placements().unwrap();
+        assert_eq!((p[0].id, p[1].id), (1, 2));
+        assert!((p[1].normal_rad - (std::f64::consts::FRAC_PI_2 + 0.2)).abs() < 1e-12);
+        assert!((p[1].centre_m - set.get(1).unwrap().centre_m.xy()).norm() < 1e-12);
+        assert_eq!(set.facing(0), Some(0.0));
     }
 
     #[test]

@@ -93,6 +93,11 @@ pub struct PlatformSection {
     /// head at a speed to follow the target.
     #[serde(default = "PlatformSection::pan_speed")]
     pub pan_speed_dps: f64,
+    /// Hand over between the targets of `[vision] target` (a targets.toml whose targets all
+    /// have `facing_deg`): choose the target from the fused pose and point at it
+    /// (docs/targets.md, "Hand-over"). Needs `[vision]` and `[fusion]`.
+    #[serde(default)]
+    pub handover: bool,
 }
 
 impl PlatformSection {
@@ -528,6 +533,8 @@ pub struct PlatformSetup {
     pub track: bool,
     /// The head's pan speed at speed 0x3F, deg/s.
     pub pan_speed_dps: f64,
+    /// Whether to hand over between targets.
+    pub handover: bool,
 }
 
 impl PlatformSection {
@@ -563,6 +570,7 @@ impl PlatformSection {
             },
             track: self.track,
             pan_speed_dps: self.pan_speed_dps,
+            handover: self.handover,
         })
     }
 }
@@ -875,10 +883,41 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
         let setup = p.setup().map_err(|e| at("platform", e))?;
         // The servo's camera is the vision's.
         let camera = vision.as_ref().map_or_else(Camera::default, |v| v.camera);
+        let aim = if setup.handover {
+            let refuse = |m: String| at("platform", key_err("handover", m));
+            if !setup.track {
+                return Err(refuse(
+                    "needs track = true (the hand-over points the servo)".into(),
+                ));
+            }
+            let Some(v) = vision.as_ref() else {
+                return Err(refuse("needs [vision] with the hall's targets.toml".into()));
+            };
+            let targets = v.targets.placements().map_err(|id| {
+                refuse(format!(
+                    "needs every target's facing_deg in [vision] target: target {id} has none"
+                ))
+            })?;
+            let Some(f) = &file.fusion else {
+                return Err(refuse(
+                    "needs [fusion] (its rotation centre, and the pose it aims from)".into(),
+                ));
+            };
+            let mounting = f.node_config(base).map_err(|e| at("fusion", e))?.mounting;
+            Some(crate::nodes::serial::Aiming {
+                targets,
+                rotation_centre_body_m: mounting.rotation_centre_body_m,
+                yaw_offset_rad: v.calibration.yaw_offset_rad,
+                handover: agvloc_fusion::handover::HandoverConfig::default(),
+            })
+        } else {
+            None
+        };
         let track = setup.track.then_some(crate::nodes::serial::Tracking {
             fx_px: camera.fx,
             cx_px: camera.cx,
             pan_speed_dps: setup.pan_speed_dps,
+            aim,
         });
         nodes.push(("platform", NodeSpec::Platform(setup, track)));
     }
@@ -945,7 +984,12 @@ impl NodeSpec {
                 let l = s.source.open::<RawPlatformTopic>(Some(bus), host.clone())?;
                 let head = agvloc_platform::PelcoHead::new(l.link, s.head);
                 Ok(Box::new(nodes::serial::PlatformNode::new(
-                    bus, head, l.clock, l.replay, track, None,
+                    bus,
+                    head,
+                    l.clock,
+                    l.replay,
+                    track.clone(),
+                    None,
                 )?))
             }),
             NodeSpec::Imu(src, settings) => Arc::new(move |bus| {
@@ -1126,5 +1170,60 @@ mod tests {
             .unwrap();
         assert_eq!(vision.targets.len(), 4);
         assert_eq!((vision.targets.id(0), vision.targets.id(3)), (1, 4));
+    }
+
+    #[test]
+    fn the_platform_hands_over_between_the_vision_targets_from_the_fusions_pose() {
+        let docs = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/targets/");
+        let text = |target: &str, platform: &str, fusion: bool| {
+            format!(
+                "[vision]\ntarget = \"{docs}{target}\"\n[platform]\nport = \"/dev/null\"\n\
+                 handover = true\n{platform}{}",
+                if fusion {
+                    "[fusion]\nrotation_centre_mm = [2830.0, 10.0]\n"
+                } else {
+                    ""
+                }
+            )
+        };
+        let p = plan(
+            &text("example-hall.toml", "", true),
+            Path::new("/x/agvloc.toml"),
+        )
+        .unwrap();
+        let aim = p
+            .nodes
+            .iter()
+            .find_map(|(_, n)| match n {
+                NodeSpec::Platform(_, Some(t)) => t.aim.clone(),
+                _ => None,
+            })
+            .unwrap();
+        assert_eq!(aim.targets.len(), 4);
+        assert_eq!(aim.targets[3].id, 4);
+        assert!((aim.targets[3].normal_rad.abs() - std::f64::consts::PI).abs() < 1e-9);
+        assert!((aim.targets[2].centre_m - nalgebra::Vector2::new(12.0, 10.0)).norm() < 0.1);
+        assert!((aim.rotation_centre_body_m - nalgebra::Vector2::new(2.83, 0.01)).norm() < 1e-9);
+        // What it needs, each refused with the key and why.
+        let err = |t: String| plan(&t, Path::new("/x/agvloc.toml")).unwrap_err();
+        let e = err(text("T1.toml", "", true));
+        assert!(
+            e.message.contains("[platform] handover") && e.message.contains("facing_deg"),
+            "{e}"
+        );
+        let e = err(text("example-hall.toml", "", false));
+        assert!(e.message.contains("[fusion]"), "{e}");
+        let e = err(text("example-hall.toml", "track = false\n", true));
+        assert!(e.message.contains("track = true"), "{e}");
+        // Without hand-over, no aiming.
+        let p = plan(
+            &text("example-hall.toml", "", true).replace("handover = true\n", ""),
+            Path::new("/x/agvloc.toml"),
+        )
+        .unwrap();
+        assert!(p.nodes.iter().all(|(_, n)| !matches!(
+            n,
+            NodeSpec::Platform(_, Some(crate::nodes::serial::Tracking { aim: Some(_), .. }))
+        )));
     }
 }

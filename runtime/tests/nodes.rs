@@ -478,6 +478,7 @@ fn a_tracking_platform_node_dropped_without_finishing_still_stops_the_head() {
         fx_px: 3826.0,
         cx_px: 1280.0,
         pan_speed_dps: 30.0,
+        aim: None,
     });
     let mut node = PlatformNode::new(&b, head, opened.clock, false, tracking, None).unwrap();
     let mut readings = 0;
@@ -513,4 +514,105 @@ fn a_tracking_platform_node_dropped_without_finishing_still_stops_the_head() {
     drop(node); // as a panic in a step would
     let last = dev.with(|h| h.commands.last().cloned()).unwrap();
     assert_eq!(last, Some(Command::Stop), "the head is left still");
+}
+
+#[test]
+fn a_platform_node_with_hand_over_points_at_each_target_in_turn_from_the_fused_pose() {
+    use agvloc_bus::payload::{FusionPose, STATE_LOST, STATE_TRACKING};
+    use agvloc_bus::topic::{FusionPoseTopic, RawPlatformTopic};
+    use agvloc_fusion::handover::{HandoverConfig, Placement};
+    use agvloc_mocks::platform::{HeadConfig, SimHead};
+    use agvloc_mocks::serial_device::DeviceThread;
+    use agvloc_protocols::pelco_d::Command;
+    use agvloc_runtime::nodes::serial::{Aiming, PlatformNode, SerialSource, Tracking};
+
+    let dir = std::env::temp_dir().join(format!("agvloc-rtaim-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let dev = DeviceThread::spawn(SimHead::new(HeadConfig::default()), dir.join("head")).unwrap();
+    let domain = format!("rtaim{}", std::process::id());
+    let b = bus(&domain, "platform");
+    let opened = SerialSource::Port(dev.path().to_path_buf(), 9600)
+        .open::<RawPlatformTopic>(Some(&b), Arc::new(MonotonicClock))
+        .unwrap();
+    let head =
+        agvloc_platform::PelcoHead::new(opened.link, agvloc_platform::HeadSettings::default());
+    // Two targets 6.5 m right of a path along +x, 10 m apart, facing it; the camera 2.83 m
+    // ahead of the control centre, its head mounted looking backwards (offset 180°).
+    let wall = |id: u16, x: f64| Placement {
+        id,
+        centre_m: nalgebra::Vector2::new(x, -6.5),
+        normal_rad: std::f64::consts::FRAC_PI_2,
+    };
+    let tracking = Some(Tracking {
+        fx_px: 3826.0,
+        cx_px: 1280.0,
+        pan_speed_dps: 30.0,
+        aim: Some(Aiming {
+            targets: vec![wall(1, 2.0), wall(2, 12.0)],
+            rotation_centre_body_m: nalgebra::Vector2::new(2.83, 0.0),
+            yaw_offset_rad: std::f64::consts::PI,
+            handover: HandoverConfig::default(),
+        }),
+    });
+    let mut node = PlatformNode::new(&b, head, opened.clock, false, tracking, None).unwrap();
+    let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
+    let pose = |x: f64, state: u32| FusionPose {
+        x_m: x,
+        vx_mps: 0.3,
+        state,
+        ..FusionPose::default()
+    };
+    let set_pan = |h: &mut SimHead| -> Vec<f64> {
+        h.commands
+            .iter()
+            .filter_map(|c| match c {
+                Command::SetPan { hundredths } => Some(f64::from(*hundredths) / 100.0),
+                _ => None,
+            })
+            .collect()
+    };
+    // The camera straight across from target 1: it looks at 1, at −90° from the AGV's axis,
+    // which the backwards head reads as 90°.
+    let mut sent = Vec::new();
+    step_until(&mut node, || {
+        poses
+            .publish(MonotonicClock.now_ns(), &pose(-0.83, STATE_TRACKING))
+            .unwrap();
+        sent = dev.with(set_pan).unwrap();
+        !sent.is_empty()
+    });
+    assert!((sent[0] - 90.0).abs() < 0.011, "{sent:?}");
+    assert_eq!(node.aimed(), Some((Some(1), 0)));
+    // 1 m before target 1 leaves the view (3.3 s at 0.3 m/s, less than the lead) with target 2
+    // in view for long: it hands over to 2, at atan2(−6.5, 4.5) − 180° = 124.7°.
+    let want = ((-6.5f64).atan2(4.5).to_degrees() - 180.0).rem_euclid(360.0);
+    step_until(&mut node, || {
+        poses
+            .publish(MonotonicClock.now_ns(), &pose(4.67, STATE_TRACKING))
+            .unwrap();
+        sent = dev.with(set_pan).unwrap();
+        sent.last().is_some_and(|d| (d - want).abs() < 0.011)
+    });
+    assert_eq!(node.aimed(), Some((Some(2), 1)));
+    // A pose that is not valid, or one too old, is not aimed from: no further SetPan (the blob
+    // servo, with no blobs and no rotation, holds).
+    let before = dev.with(set_pan).unwrap().len();
+    let mut n = 0;
+    step_until(&mut node, || {
+        let t = MonotonicClock.now_ns();
+        let p = if n % 2 == 0 {
+            (t, pose(20.0, STATE_LOST))
+        } else {
+            (t.saturating_sub(2_000_000_000), pose(20.0, STATE_TRACKING))
+        };
+        poses.publish(p.0, &p.1).unwrap();
+        n += 1;
+        n > 30
+    });
+    assert_eq!(dev.with(set_pan).unwrap().len(), before);
+    assert_eq!(
+        node.aimed(),
+        Some((Some(2), 1)),
+        "no decision without a pose"
+    );
 }

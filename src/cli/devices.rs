@@ -268,6 +268,8 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                     fx_px,
                     cx_px,
                     pan_speed_dps,
+                    // Hand-over needs the hall's targets and the fused pose: `agvloc run`.
+                    aim: None,
                 });
                 let mut node = PlatformNode::new(bus, h, link_clock, replay, tracking, count)?;
                 drive_with(&mut node, bus, &stop_requested, |n| {

@@ -108,7 +108,7 @@ impl SerialSource {
 }
 
 /// How the platform node follows the target.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Tracking {
     /// Camera focal length, pixels.
     pub fx_px: f64,
@@ -116,6 +116,43 @@ pub struct Tracking {
     pub cx_px: f64,
     /// The head's pan speed at Pelco-D speed 0x3F, deg/s (its datasheet).
     pub pan_speed_dps: f64,
+    /// Hand-over between several targets (docs/targets.md): aim from the fused pose.
+    pub aim: Option<Aiming>,
+}
+
+/// What the platform node needs to choose a target and point at it from the fused pose
+/// (`fusion/pose`): the targets' placements, where the camera's rotation centre is on the AGV,
+/// the calibration's yaw offset, and the hand-over rule's settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Aiming {
+    /// The targets (their ids, centres and facings).
+    pub targets: Vec<agvloc_fusion::handover::Placement>,
+    /// The rotation centre, forward and left of the control centre, m.
+    pub rotation_centre_body_m: nalgebra::Vector2<f64>,
+    /// The vision calibration's yaw offset, rad.
+    pub yaw_offset_rad: f64,
+    /// The rule's settings.
+    pub handover: agvloc_fusion::handover::HandoverConfig,
+}
+
+/// A fused pose older than this is not aimed from, ns: the blob servo takes over.
+pub const AIM_POSE_FRESH_NS: u64 = 500_000_000;
+/// How often the platform node decides which target to look at, ns.
+pub const AIM_DECIDE_NS: u64 = 200_000_000;
+/// The head is sent to a new angle only when it differs from the last one sent by more than
+/// this, degrees (a tenth of a pixel's worth at 3826 px focal length is 0.0015°; this is the
+/// head's step ×5).
+pub const AIM_DEADBAND_DEG: f64 = 0.05;
+
+/// The platform node's aiming from the fused pose, and what it decided.
+struct Aim {
+    aiming: Aiming,
+    poses: Subscriber<ipc::Service, agvloc_bus::topic::FusionPoseTopic>,
+    last_pose: Option<(u64, agvloc_bus::payload::FusionPose)>,
+    current: Option<u16>,
+    next_decision_ns: u64,
+    sent_deg: Option<f64>,
+    handovers: u64,
 }
 
 /// One reading of the platform node.
@@ -143,6 +180,7 @@ pub struct PlatformNode {
     clock: Arc<dyn Clock>,
     state: Publisher<ipc::Service, PlatformStateTopic>,
     tracking: Option<Servoing>,
+    aim: Option<Aim>,
     omega: f64,
     /// The head's recent readings (time ns, degrees), for the angle at a frame's exposure.
     pans: std::collections::VecDeque<(u64, f64)>,
@@ -169,6 +207,18 @@ impl PlatformNode {
         track: Option<Tracking>,
         count: Option<u64>,
     ) -> anyhow::Result<Self> {
+        let aim = match track.as_ref().and_then(|t| t.aim.clone()) {
+            Some(aiming) => Some(Aim {
+                aiming,
+                poses: bus.subscriber()?,
+                last_pose: None,
+                current: None,
+                next_decision_ns: 0,
+                sent_deg: None,
+                handovers: 0,
+            }),
+            None => None,
+        };
         let tracking = match track {
             Some(t) => Some((
                 Servo::new(ServoConfig {
@@ -189,6 +239,7 @@ impl PlatformNode {
             head,
             clock,
             tracking,
+            aim,
             omega: 0.0,
             pans: std::collections::VecDeque::new(),
             target: None,
@@ -212,6 +263,12 @@ impl PlatformNode {
     /// The reading of the last step, if it had one.
     pub fn latest(&self) -> Option<PanReading> {
         self.latest
+    }
+
+    /// With hand-over: the target it looks at (none: none in view, or no fresh valid pose
+    /// yet) and how many times it turned to another.
+    pub fn aimed(&self) -> Option<(Option<u16>, u64)> {
+        self.aim.as_ref().map(|a| (a.current, a.handovers))
     }
 
     fn track(&mut self, t: u64, pan: Option<f64>) -> anyhow::Result<()> {
@@ -249,6 +306,31 @@ impl PlatformNode {
         while let Some(m) = twist.receive()? {
             self.omega = m.payload.omega_radps;
         }
+        // With hand-over and a fresh valid pose: the target is chosen and pointed at from the
+        // pose (two boards in view do not pull the head between them); otherwise the blob
+        // servo follows what the camera sees.
+        if let Some(a) = self.aim.as_mut() {
+            if let Some(deg) = a.point(t)? {
+                let far = a.sent_deg.is_none_or(|s| {
+                    agvloc_fusion::sr_cdkf::wrap((deg - s).to_radians()).abs()
+                        > AIM_DEADBAND_DEG.to_radians()
+                });
+                if far {
+                    match self.head.goto_deg(deg) {
+                        Ok(()) => {
+                            a.sent_deg = Some(deg);
+                            self.target = Some(deg);
+                        }
+                        Err(e) => {
+                            self.command_errors += 1;
+                            tracing::warn!(error = %e, "platform: command not acknowledged");
+                        }
+                    }
+                }
+                return Ok(());
+            }
+            a.sent_deg = None;
+        }
         // A command the head does not acknowledge (a lost reply, the head away) is counted
         // and sent again by the servo's next step: not a failure of the node.
         let sent = match servo.update(t, p, sighting, self.omega) {
@@ -261,6 +343,55 @@ impl PlatformNode {
             tracing::warn!(error = %e, "platform: command not acknowledged");
         }
         Ok(())
+    }
+}
+
+impl Aim {
+    /// Takes the newest fused pose and, from it, decides (every [`AIM_DECIDE_NS`]) which
+    /// target to look at: the head's angle for it at host time `t_ns`, or `None` (no fresh
+    /// valid pose, or no target in view).
+    fn point(&mut self, t_ns: u64) -> anyhow::Result<Option<f64>> {
+        use agvloc_fusion::handover::{camera_path, choose, head_angle_deg};
+        while let Some(m) = self.poses.receive()? {
+            self.last_pose = Some((m.header.t_event_ns, m.payload));
+        }
+        let Some((t_pose, p)) = self.last_pose else {
+            return Ok(None);
+        };
+        let pose = nalgebra::Vector3::new(p.x_m, p.y_m, p.yaw_rad);
+        let twist = agvloc_fusion::kinematics::Twist {
+            vx_mps: p.vx_mps,
+            vy_mps: p.vy_mps,
+            omega_radps: p.omega_radps,
+        };
+        let finite = pose.iter().all(|v| v.is_finite())
+            && [twist.vx_mps, twist.vy_mps, twist.omega_radps]
+                .iter()
+                .all(|v| v.is_finite() && v.abs() < 100.0);
+        if !p.is_valid() || !finite || t_ns.saturating_sub(t_pose) > AIM_POSE_FRESH_NS {
+            return Ok(None);
+        }
+        let a = &self.aiming;
+        if t_ns >= self.next_decision_ns {
+            self.next_decision_ns = t_ns.saturating_add(AIM_DECIDE_NS);
+            let path = camera_path(&a.handover, &pose, &twist, &a.rotation_centre_body_m);
+            let chosen = choose(&a.handover, &a.targets, self.current, &path);
+            if chosen != self.current {
+                if let (Some(from), Some(to)) = (self.current, chosen) {
+                    self.handovers += 1;
+                    tracing::info!(from, to, "platform: hand-over");
+                } else if let Some(to) = chosen {
+                    tracing::info!(to, "platform: aiming at a target");
+                } else {
+                    tracing::info!("platform: no target in view; following the blobs");
+                }
+                self.current = chosen;
+            }
+        }
+        let target = self
+            .current
+            .and_then(|id| a.targets.iter().find(|t| t.id == id));
+        Ok(target.map(|t| head_angle_deg(t, &pose, &a.rotation_centre_body_m, a.yaw_offset_rad)))
     }
 }
 
