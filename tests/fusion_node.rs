@@ -338,6 +338,25 @@ fn bad_settings_are_refused_before_the_node_starts() {
             vec!["fusion", "--tyre-scale-range-pct", "50"],
             "--tyre-scale-range-pct",
         ),
+        // A back camera's chain: its vibration needs its rotation centre, and is checked.
+        (
+            vec!["fusion", "--back-vision-vibration-mm", "0.2"],
+            "--back-rotation-centre-mm",
+        ),
+        (
+            vec!["fusion", "--back-rotation-centre-mm", "-2830,NaN"],
+            "--back-rotation-centre-mm",
+        ),
+        (
+            vec![
+                "fusion",
+                "--back-rotation-centre-mm",
+                "-2830,0",
+                "--back-vision-correlation",
+                "1.5,0.1",
+            ],
+            "--back-vision-correlation",
+        ),
     ] {
         let out = common::run(&args);
         assert!(!out.status.success(), "{args:?}");

@@ -245,15 +245,8 @@ fn bad_arguments_are_refused_clearly() {
             "draws one target",
         ),
         (
-            &[
-                "--scenario",
-                "long-path",
-                "--cameras",
-                "2",
-                "--record",
-                "/tmp/x.mcap",
-            ][..],
-            "carry one camera",
+            &["--scenario", "long-path", "--cameras", "2", "--realtime"][..],
+            "plays one camera",
         ),
     ] {
         let out = sim(args);

@@ -35,6 +35,58 @@ fn recorded_poses(path: &std::path::Path) -> (Poses, std::collections::BTreeMap<
     (poses, counts)
 }
 
+/// Replays `f` as fast as possible into `agvloc fusion` run with `flags`, and checks that the
+/// node's poses are `want`, bit for bit.
+fn replay_into_fusion(f: &str, flags: &[String], want: &Poses, tag: &str) {
+    let d = domain(tag);
+    let mut replay = Agvloc::spawn(
+        &d,
+        &[
+            "replay",
+            f,
+            "--speed",
+            "0",
+            "--wait-for-subscribers",
+            "--topic",
+            "odometry/twist",
+            "--topic",
+            "imu/sample",
+            "--topic",
+            "vision/pose",
+            "--json",
+        ],
+    );
+    wait_until("the replay's topics exist", || {
+        Bus::<ipc::Service>::list(&d).unwrap().len() >= 3
+    });
+    let bus = Bus::<ipc::Service>::open(&d, "test", Arc::new(MonotonicClock)).unwrap();
+    let poses = bus.subscriber::<FusionPoseTopic>().unwrap();
+    let count = want.len().to_string();
+    let mut args: Vec<&str> = vec!["fusion"];
+    args.extend(flags.iter().map(String::as_str));
+    args.extend(["--count", count.as_str(), "--json"]);
+    let mut node = Agvloc::spawn(&d, &args);
+    let mut got = Vec::new();
+    let start = Instant::now();
+    while got.len() < want.len() {
+        assert!(start.elapsed() < WATCHDOG, "watchdog: {} poses", got.len());
+        match poses.receive().unwrap() {
+            Some(m) => got.push((
+                m.header.t_event_ns,
+                [m.payload.x_m, m.payload.y_m, m.payload.yaw_rad],
+            )),
+            None => std::thread::sleep(std::time::Duration::from_millis(1)),
+        }
+    }
+    assert_eq!(&got, want, "the node's poses are the recorded row's");
+    let summary = node.next_json();
+    assert_eq!(summary["poses"], want.len());
+    assert!(node.wait_success());
+    let replayed = replay.next_json();
+    assert_eq!(replayed["overflowing_topics"].as_array().unwrap().len(), 0);
+    assert!(replay.wait_success());
+}
+
 #[test]
 fn a_recorded_run_replayed_into_the_fusion_node_gives_agvlocs_row_bit_for_bit() {
     let dir = common::scratch_dir("sim-record");
@@ -92,53 +144,7 @@ fn a_recorded_run_replayed_into_the_fusion_node_gives_agvlocs_row_bit_for_bit() 
     }
 
     // The file replayed as fast as possible into the node run with the printed flags.
-    let d = domain("sim-record");
-    let mut replay = Agvloc::spawn(
-        &d,
-        &[
-            "replay",
-            f,
-            "--speed",
-            "0",
-            "--wait-for-subscribers",
-            "--topic",
-            "odometry/twist",
-            "--topic",
-            "imu/sample",
-            "--topic",
-            "vision/pose",
-            "--json",
-        ],
-    );
-    wait_until("the replay's topics exist", || {
-        Bus::<ipc::Service>::list(&d).unwrap().len() >= 3
-    });
-    let bus = Bus::<ipc::Service>::open(&d, "test", Arc::new(MonotonicClock)).unwrap();
-    let poses = bus.subscriber::<FusionPoseTopic>().unwrap();
-    let count = want.len().to_string();
-    let mut args: Vec<&str> = vec!["fusion"];
-    args.extend(flags.iter().map(String::as_str));
-    args.extend(["--count", count.as_str(), "--json"]);
-    let mut node = Agvloc::spawn(&d, &args);
-    let mut got = Vec::new();
-    let start = Instant::now();
-    while got.len() < want.len() {
-        assert!(start.elapsed() < WATCHDOG, "watchdog: {} poses", got.len());
-        match poses.receive().unwrap() {
-            Some(m) => got.push((
-                m.header.t_event_ns,
-                [m.payload.x_m, m.payload.y_m, m.payload.yaw_rad],
-            )),
-            None => std::thread::sleep(std::time::Duration::from_millis(1)),
-        }
-    }
-    assert_eq!(got, want, "the node's poses are the recorded row's");
-    let summary = node.next_json();
-    assert_eq!(summary["poses"], want.len());
-    assert!(node.wait_success());
-    let replayed = replay.next_json();
-    assert_eq!(replayed["overflowing_topics"].as_array().unwrap().len(), 0);
-    assert!(replay.wait_success());
+    replay_into_fusion(f, &flags, &want, "sim-record");
     assert_eq!(FusionPoseTopic::NAME, "fusion/pose");
 
     // An independent reader (PyPI mcap) decodes the truth channel from its JSON schema.
@@ -169,4 +175,65 @@ print(json.dumps({"n": len(truth), "first": truth[0], "last": truth[-1],
     assert!((x - rec.truth[0].pose[0]).abs() < 1e-9, "{py}");
     let dt = py["last"]["t_ns"].as_u64().unwrap() - py["first"]["t_ns"].as_u64().unwrap();
     assert!(dt > 16_900_000_000, "{py}");
+}
+
+#[test]
+fn two_cameras_on_the_long_path_recorded_and_replayed_give_agvlocs_row_bit_for_bit() {
+    let dir = common::scratch_dir("sim-record-two");
+    let file = dir.join("two.mcap");
+    let f = file.to_str().unwrap();
+    let out = common::run(&[
+        "sim",
+        "--scenario",
+        "long-path",
+        "--cameras",
+        "2",
+        "--seed",
+        "4",
+        "--duration",
+        "30",
+        "--record",
+        f,
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let flags: Vec<String> = report["record"]["fusion_flags"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_owned())
+        .collect();
+    // The back chain is in the printed flags, as its own calibration gave it.
+    let at = flags
+        .iter()
+        .position(|a| a == "--back-rotation-centre-mm")
+        .expect("the back chain's flags");
+    let x: f64 = flags[at + 1].split(',').next().unwrap().parse().unwrap();
+    assert!((x + 2830.0).abs() < 20.0, "{flags:?}");
+    // Both cameras' poses are in the file, each with its camera and the target it saw.
+    let mut cameras = std::collections::BTreeMap::<(u32, u32), usize>::new();
+    for m in agvloc_record::Reader::open(&file).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic == "vision/pose" {
+            let (_, p) =
+                agvloc_bus::dynamic::decode::<agvloc_bus::topic::VisionPoseTopic>(&m.data).unwrap();
+            *cameras.entry((p.camera_id, p.target_id)).or_default() += 1;
+        }
+    }
+    assert!(
+        cameras.keys().any(|k| k.0 == 0) && cameras.keys().any(|k| k.0 == 1),
+        "{cameras:?}"
+    );
+    assert!(
+        cameras.keys().all(|k| (1..=7).contains(&k.1)),
+        "{cameras:?}"
+    );
+    let (want, _) = recorded_poses(&file);
+    assert!(want.len() > 1000, "{}", want.len());
+    replay_into_fusion(f, &flags, &want, "sim-record-two");
 }

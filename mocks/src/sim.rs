@@ -522,6 +522,22 @@ impl Pipelines {
             "--vision-correlation".into(),
             format!("{},{}", c.share, c.tau_s),
         ]
+        .into_iter()
+        .chain(self.back.iter().flat_map(|b| {
+            let (x, y) = Self::mounting_mm(b.mounting);
+            let c = b.vision_correlation;
+            [
+                "--back-rotation-centre-mm".into(),
+                format!("{x},{y}"),
+                "--back-vision-vibration-mm".into(),
+                format!("{}", b.vision_vibration_mm),
+                "--back-vision-vibration-deg".into(),
+                format!("{}", b.vision_vibration_deg),
+                "--back-vision-correlation".into(),
+                format!("{},{}", c.share, c.tau_s),
+            ]
+        }))
+        .collect()
     }
 
     /// `paper_tuned`: the paper's structure with agvloc's knowledge. Process noise per 0.1 s

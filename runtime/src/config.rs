@@ -286,6 +286,69 @@ pub struct FusionSection {
     /// Tyre scale error range, %.
     #[serde(default = "FusionSection::tyre")]
     pub tyre_scale_range_pct: f64,
+    /// A back camera's chain (`[fusion.back]`): its `vision/pose` (camera 1) is fused too.
+    pub back: Option<BackChainSection>,
+}
+
+/// `[fusion.back]`: the back camera's chain, calibrated as the front one is.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BackChainSection {
+    /// Its rotation centre forward and left of the control centre, mm (negative: behind).
+    pub rotation_centre_mm: [f64; 2],
+    /// Its mount's vibration, position σ mm.
+    #[serde(default)]
+    pub vision_vibration_mm: f64,
+    /// … yaw σ degrees.
+    #[serde(default)]
+    pub vision_vibration_deg: f64,
+    /// [SHARE, TAU_S] of its vision's correlated error.
+    #[serde(default)]
+    pub vision_correlation: [f64; 2],
+}
+
+/// Checks a chain's vibration and correlation (`prefix` names the keys in errors).
+fn chain_noise(
+    prefix: &'static [&'static str; 3],
+    mm: f64,
+    deg: f64,
+    correlation: [f64; 2],
+) -> Result<VisionCorrelation, KeyError> {
+    within(prefix[0], mm, 0.0, 1000.0)?;
+    within(prefix[1], deg, 0.0, 1000.0)?;
+    let [share, tau_s] = correlation;
+    if !((0.0..=1.0).contains(&share) && tau_s.is_finite() && (0.0..=60.0).contains(&tau_s)) {
+        return Err(key_err(
+            prefix[2],
+            format!("wants SHARE (0..1), TAU_S (0..60 s), not {share}, {tau_s}"),
+        ));
+    }
+    Ok(VisionCorrelation { share, tau_s })
+}
+
+impl BackChainSection {
+    /// The chain's settings.
+    pub fn settings(&self) -> Result<agvloc_fusion::node::ChainSettings, KeyError> {
+        let [x, y] = self.rotation_centre_mm;
+        within("back.rotation_centre_mm", x, -20_000.0, 20_000.0)?;
+        within("back.rotation_centre_mm", y, -20_000.0, 20_000.0)?;
+        let vision_correlation = chain_noise(
+            &[
+                "back.vision_vibration_mm",
+                "back.vision_vibration_deg",
+                "back.vision_correlation",
+            ],
+            self.vision_vibration_mm,
+            self.vision_vibration_deg,
+            self.vision_correlation,
+        )?;
+        Ok(agvloc_fusion::node::ChainSettings {
+            mounting: agvloc_fusion::node::mounting_from_mm(x, y),
+            vision_vibration_mm: self.vision_vibration_mm,
+            vision_vibration_deg: self.vision_vibration_deg,
+            vision_correlation,
+        })
+    }
 }
 
 impl Default for FusionSection {
@@ -299,6 +362,7 @@ impl Default for FusionSection {
             vision_correlation: [0.0, 0.0],
             process_noise: None,
             tyre_scale_range_pct: Self::tyre(),
+            back: None,
         }
     }
 }
@@ -382,20 +446,16 @@ impl FusionSection {
                 agvloc_fusion::node::mounting_from_mm(x, y)
             }
         };
-        within("vision_vibration_mm", self.vision_vibration_mm, 0.0, 1000.0)?;
-        within(
-            "vision_vibration_deg",
-            self.vision_vibration_deg,
-            0.0,
-            1000.0,
-        )?;
-        let [share, tau_s] = self.vision_correlation;
-        if !((0.0..=1.0).contains(&share) && tau_s.is_finite() && (0.0..=60.0).contains(&tau_s)) {
-            return Err(key_err(
+        let vision_correlation = chain_noise(
+            &[
+                "vision_vibration_mm",
+                "vision_vibration_deg",
                 "vision_correlation",
-                format!("wants SHARE (0..1), TAU_S (0..60 s), not {share}, {tau_s}"),
-            ));
-        }
+            ],
+            self.vision_vibration_mm,
+            self.vision_vibration_deg,
+            self.vision_correlation,
+        )?;
         let tyre = within("tyre_scale_range_pct", self.tyre_scale_range_pct, 0.0, 20.0)?;
         let mut estimator = agvloc_fusion::estimator::EstimatorConfig::default();
         estimator.scale.estimate = tyre > 0.0;
@@ -411,11 +471,15 @@ impl FusionSection {
             mounting,
             vision_vibration_mm: self.vision_vibration_mm,
             vision_vibration_deg: self.vision_vibration_deg,
-            vision_correlation: VisionCorrelation { share, tau_s },
+            vision_correlation,
             estimator,
-            // The daemon runs one camera chain; a back camera's poses are refused and counted
+            // Without `[fusion.back]` a back camera's poses are refused and counted
             // (docs/targets.md, "Two cameras").
-            back: None,
+            back: self
+                .back
+                .as_ref()
+                .map(BackChainSection::settings)
+                .transpose()?,
         }
         .config())
     }
@@ -1170,6 +1234,47 @@ mod tests {
             .unwrap();
         assert_eq!(vision.targets.len(), 4);
         assert_eq!((vision.targets.id(0), vision.targets.id(3)), (1, 4));
+    }
+
+    #[test]
+    fn the_fusion_takes_a_back_camera_chain() {
+        let p = plan(
+            "[fusion]\nrotation_centre_mm = [2830.0, 0.0]\n[fusion.back]\n\
+             rotation_centre_mm = [-2830.0, 5.0]\nvision_vibration_mm = 0.2\n\
+             vision_correlation = [0.5, 0.1]\n",
+            Path::new("/x/agvloc.toml"),
+        )
+        .unwrap();
+        let c = p
+            .nodes
+            .iter()
+            .find_map(|(_, n)| match n {
+                NodeSpec::Fusion(c) => Some(*c),
+                _ => None,
+            })
+            .unwrap();
+        let back = c.back.unwrap();
+        assert!(
+            (back.mounting.rotation_centre_body_m - nalgebra::Vector2::new(-2.83, 0.005)).norm()
+                < 1e-12
+        );
+        assert!((back.vision_extra_cov[(0, 0)] - 0.04e-6).abs() < 1e-15);
+        assert_eq!(back.vision_correlation.share, 0.5);
+        assert!(c.chain(1).is_some() && c.chain(2).is_none());
+        // Without it, none; a bad one is refused with its key.
+        let p = plan("[fusion]\n", Path::new("/x/agvloc.toml")).unwrap();
+        assert!(p
+            .nodes
+            .iter()
+            .all(|(_, n)| !matches!(n, NodeSpec::Fusion(c) if c.back.is_some())));
+        let e = plan(
+            "[fusion]\n[fusion.back]\nrotation_centre_mm = [-2830.0, 0.0]\nvision_correlation = [3.0, 0.1]\n",
+            Path::new("/x/agvloc.toml"),
+        )
+        .unwrap_err();
+        assert!(e.message.contains("back.vision_correlation"), "{e}");
+        let e = plan("[fusion]\n[fusion.back]\n", Path::new("/x/agvloc.toml")).unwrap_err();
+        assert!(e.message.contains("rotation_centre_mm"), "{e}");
     }
 
     #[test]

@@ -19,7 +19,8 @@ pub struct FusionArgs {
         long,
         default_value = "2830,0",
         value_name = "X_MM,Y_MM",
-        conflicts_with = "calibration"
+        conflicts_with = "calibration",
+        allow_hyphen_values = true
     )]
     rotation_centre_mm: String,
     /// Or: calibration.toml from `agvloc calibrate control-centre`, whose
@@ -48,6 +49,20 @@ pub struct FusionArgs {
     /// before vision has seen the AGV move; 0: the speeds are taken at their word).
     #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 3.0)]
     tyre_scale_range_pct: f64,
+    /// A back camera (its vision/pose as camera 1): its rotation centre on the AGV, forward and
+    /// left of the control centre, mm (negative: behind), from its own control-centre
+    /// calibration. Without it, back-camera poses are refused and counted.
+    #[arg(long, value_name = "X_MM,Y_MM", allow_hyphen_values = true)]
+    back_rotation_centre_mm: Option<String>,
+    /// The back camera's mount vibration, position σ in mm (as --vision-vibration-mm).
+    #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 0.0, requires = "back_rotation_centre_mm")]
+    back_vision_vibration_mm: f64,
+    /// The back camera's mount vibration, yaw σ in degrees.
+    #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 0.0, requires = "back_rotation_centre_mm")]
+    back_vision_vibration_deg: f64,
+    /// The back camera's correlation in time, SHARE,TAU_S (as --vision-correlation).
+    #[arg(long, value_name = "SHARE,TAU_S", requires = "back_rotation_centre_mm")]
+    back_vision_correlation: Option<String>,
     /// Stop after this many poses.
     #[arg(long)]
     count: Option<u64>,
@@ -83,6 +98,18 @@ fn section(a: &FusionArgs) -> anyhow::Result<FusionSection> {
             .map(|p| pair(p, "--process-noise", "POS_MM,YAW_DEG"))
             .transpose()?,
         tyre_scale_range_pct: a.tyre_scale_range_pct,
+        back: match &a.back_rotation_centre_mm {
+            Some(rc) => Some(agvloc_runtime::config::BackChainSection {
+                rotation_centre_mm: pair(rc, "--back-rotation-centre-mm", "X_MM,Y_MM")?,
+                vision_vibration_mm: a.back_vision_vibration_mm,
+                vision_vibration_deg: a.back_vision_vibration_deg,
+                vision_correlation: match &a.back_vision_correlation {
+                    Some(c) => pair(c, "--back-vision-correlation", "SHARE,TAU_S")?,
+                    None => [0.0, 0.0],
+                },
+            }),
+            None => None,
+        },
     })
 }
 
@@ -90,7 +117,7 @@ fn section(a: &FusionArgs) -> anyhow::Result<FusionSection> {
 pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
     let config = section(&a)?
         .node_config(std::path::Path::new("."))
-        .map_err(|e| anyhow::anyhow!("--{}: {}", e.key.replace('_', "-"), e.message))?;
+        .map_err(|e| anyhow::anyhow!("--{}: {}", e.key.replace(['_', '.'], "-"), e.message))?;
     let bus = live_bus(global, "fusion")?;
     let mut node = FusionNode::new(&bus, config, a.count)?;
     drive(&mut node, &bus, &stop_requested)?;

@@ -141,11 +141,8 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
             a.scenario
         );
     }
-    if a.cameras == 2 && (a.realtime || a.record.is_some()) {
-        bail!(
-            "--cameras 2 is scored only: --record and --realtime carry one camera (the daemon \
-             runs one camera chain, docs/targets.md)"
-        );
+    if a.cameras == 2 && a.realtime {
+        bail!("--cameras 2 is scored or recorded: --realtime plays one camera's devices");
     }
     if a.realtime {
         let domain = super::simulation_domain(global, a.into_production)?;
@@ -197,7 +194,13 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
         bar.set_position((f * 1000.0) as u64)
     });
     let recorded = match &a.record {
-        Some(p) => Some(super::simrecord::record(p, a.scenario, &agv, a.duration)?),
+        Some(p) => Some(super::simrecord::record(
+            p,
+            a.scenario,
+            &agv,
+            back.as_ref(),
+            a.duration,
+        )?),
         None => None,
     };
     bar.finish_and_clear();

@@ -12,7 +12,8 @@ use agvloc_fusion::node::FusionCore;
 use agvloc_mocks::calibration::Agv;
 use agvloc_mocks::sensors::Reading;
 use agvloc_mocks::sim::{
-    arrival_ns, kinematic_recording, merge_rank, twist_message, Pipelines, Scenario,
+    arrival_ns, chain_settings, hall_recording, kinematic_recording, merge_rank, twist_message,
+    Pipelines, Scenario,
 };
 use agvloc_record::{bus_channel, Channel, Recorder, RecorderOptions, Schema};
 use agvloc_runtime::convert::{pose_payload, vision_payload};
@@ -70,13 +71,22 @@ pub fn record(
     path: &Path,
     scenario: Scenario,
     agv: &Agv,
+    back: Option<&Agv>,
     duration_s: Option<f64>,
 ) -> anyhow::Result<Recorded> {
     if scenario == Scenario::PaperStatic {
-        bail!("--record writes a driving scenario: paper-kinematic, target-loss or paper-hard");
+        bail!(
+            "--record writes a driving scenario: paper-kinematic, target-loss, paper-hard or a \
+             long path"
+        );
     }
-    let (rec, _) = kinematic_recording(scenario, agv, duration_s);
-    let pipelines = Pipelines::for_agv(agv);
+    let back = back.filter(|_| scenario.is_long_path());
+    let (rec, _) = match back {
+        Some(_) => hall_recording(scenario, agv, back, duration_s),
+        None => kinematic_recording(scenario, agv, duration_s),
+    };
+    let mut pipelines = Pipelines::for_agv(agv);
+    pipelines.back = back.map(chain_settings);
     let odometry = OdometryConfig::default();
     // In the order the fusion node merges them: publish time, then topic rank.
     let mut schedule: Vec<_> = rec
