@@ -68,6 +68,9 @@ pub struct HandoverConfig {
     /// The current target is kept while it stays in view longer than this, s: the time the
     /// platform needs to turn to another and find it, with a margin.
     pub lead_s: f64,
+    /// With two cameras, while the other one sees nothing (turning, blocked), a switch waits
+    /// until the current target has less than this left, s ([`choose_giving_way`]).
+    pub give_way_s: f64,
 }
 
 impl Default for HandoverConfig {
@@ -78,6 +81,7 @@ impl Default for HandoverConfig {
             horizon_s: 20.0,
             step_s: 0.25,
             lead_s: 5.0,
+            give_way_s: 1.0,
         }
     }
 }
@@ -95,6 +99,7 @@ impl HandoverConfig {
             horizon_s,
             step_s: or(self.step_s, d.step_s).clamp(0.01, 10.0),
             lead_s: or(self.lead_s, d.lead_s).clamp(0.0, horizon_s),
+            give_way_s: or(self.give_way_s, d.give_way_s).clamp(0.0, horizon_s),
         }
     }
 
@@ -141,6 +146,31 @@ pub fn time_in_view(config: &HandoverConfig, target: &Placement, path: &[Vector2
         .take_while(|c| config.in_view(target, c))
         .count();
     inside.saturating_sub(1) as f64 * config.sane().step_s
+}
+
+/// [`choose`] for one of two cameras: while the other camera sees nothing (`other_blind`:
+/// its platform turning, its view blocked), a turn away from a target still in view for more
+/// than [`HandoverConfig::give_way_s`] waits, so that both are not blind at once.
+pub fn choose_giving_way(
+    config: &HandoverConfig,
+    targets: &[Placement],
+    current: Option<u16>,
+    path: &[Vector2<f64>],
+    other_blind: bool,
+) -> Option<u16> {
+    let chosen = choose(config, targets, current, path);
+    if !other_blind || chosen == current {
+        return chosen;
+    }
+    let config = config.sane();
+    let lasting = current
+        .and_then(|id| targets.iter().find(|t| t.id == id))
+        .map_or(0.0, |t| time_in_view(&config, t, path));
+    if lasting > config.give_way_s {
+        current
+    } else {
+        chosen
+    }
 }
 
 /// Where a platform's head must point to look at `target` from an AGV at `pose` (the control
@@ -393,6 +423,32 @@ mod tests {
         assert_eq!(choose(&c, &targets, Some(1), &path), Some(1));
         // With the whole path ahead, 2 lasts long enough: switch.
         assert_eq!(choose(&c, &targets, Some(1), &full), Some(2));
+    }
+
+    #[test]
+    fn while_the_other_camera_is_blind_a_turn_waits_until_the_target_leaves() {
+        let c = HandoverConfig::default();
+        let targets = wall();
+        let late = driving(WALL_LATE_X);
+        // Alone, it would turn to 2 now (3.3 s of 1 left); with the other camera blind it
+        // keeps 1 …
+        assert_eq!(choose(&c, &targets, Some(1), &late), Some(2));
+        assert_eq!(
+            choose_giving_way(&c, &targets, Some(1), &late, true),
+            Some(1)
+        );
+        assert_eq!(
+            choose_giving_way(&c, &targets, Some(1), &late, false),
+            Some(2)
+        );
+        // … until less than `give_way_s` is left (0.3 m from the edge: 1 s).
+        let last = driving(WALL_LATE_X + 0.75);
+        let left = time_in_view(&c, &targets[0], &last);
+        assert!(left <= c.give_way_s, "{left}");
+        assert_eq!(
+            choose_giving_way(&c, &targets, Some(1), &last, true),
+            Some(2)
+        );
     }
 
     #[test]

@@ -696,7 +696,7 @@ pub fn simulate_chains(
         handovers: Vec::new(),
     };
     let n = |hz: f64| (duration_s * hz).floor() as u64;
-    camera(&mut rec, &tr, aim, front, duration_s, model, rng);
+    camera(&mut rec, &tr, aim, front, &[], duration_s, model, rng);
     let twist_at = |t_s: f64| tr.twist_at(t_s);
     let target = match aim {
         Aim::Fixed(t) => **t,
@@ -826,7 +826,16 @@ pub fn simulate_chains(
     // The back camera last: the front camera, the odometry and the IMU draw the same noise
     // with or without it (one camera and two are compared on the same data).
     if let Some(b) = back {
-        camera(&mut rec, &tr, aim, b, duration_s, model, rng);
+        // The back camera's platform gives way to the front one: it does not start a turn
+        // while the front camera is turning or blocked.
+        let mut front_blind: Vec<(f64, f64)> = rec
+            .handovers
+            .iter()
+            .filter(|h| h.camera == front.camera && h.turn_s > 0.0)
+            .map(|h| (h.t_s, h.t_s + h.turn_s))
+            .collect();
+        front_blind.extend_from_slice(front.occlusions);
+        camera(&mut rec, &tr, aim, b, &front_blind, duration_s, model, rng);
     }
     rec.events.sort_by_key(|e| e.t_ns);
     rec
@@ -837,11 +846,13 @@ const HANDOVER_DECIDE_DEFAULT_S: f64 = 0.2;
 
 /// One camera's frames through vision (see [`simulate_chains`]): pushed into `rec.events`, and
 /// its platform's hand-overs into `rec.handovers`.
+#[allow(clippy::too_many_arguments)]
 fn camera(
     rec: &mut Recording,
     tr: &Trajectory,
     aim: &Aim,
     chain: &Chain,
+    others_blind: &[(f64, f64)],
     duration_s: f64,
     model: &SensorModel,
     rng: &mut ChaCha8Rng,
@@ -937,7 +948,14 @@ fn camera(
                     agvloc_fusion::handover::camera_path(handover, &pose, &tr.twist_at(t_s), &b);
                 let placements: Vec<_> = targets.iter().map(HallTarget::placement).collect();
                 let current = looking.map(|l| l.0.id);
-                let chosen = agvloc_fusion::handover::choose(handover, &placements, current, &path);
+                let other_blind = others_blind.iter().any(|&(a, b)| t_s >= a && t_s < b);
+                let chosen = agvloc_fusion::handover::choose_giving_way(
+                    handover,
+                    &placements,
+                    current,
+                    &path,
+                    other_blind,
+                );
                 if chosen != current {
                     let next = chosen
                         .and_then(|id| targets.iter().find(|t| t.id == id))

@@ -1428,6 +1428,23 @@ mod long_path_tests {
         let (front, back) = chains(2);
         let (rec, _) = hall_recording(Scenario::LongPathBlocked, &front, Some(&back), None);
         frames_are_of_targets_in_view(&rec, Some(&back), &front.model);
+        // The back camera never starts a turn while the front one is turning or blocked,
+        // unless its own target was about to leave.
+        let block = (
+            LONG_PATH_BLOCKED_S[0].0 + SETTLE_S,
+            LONG_PATH_BLOCKED_S[0].1 + SETTLE_S,
+        );
+        for h in rec
+            .handovers
+            .iter()
+            .filter(|h| h.camera == 1 && h.from.is_some())
+        {
+            let front_turning = rec.handovers.iter().any(|f| {
+                f.camera == 0 && f.turn_s > 0.0 && h.t_s >= f.t_s && h.t_s < f.t_s + f.turn_s
+            });
+            let blocked = h.t_s >= block.0 && h.t_s < block.1;
+            assert!(!(front_turning || blocked), "{h:?}");
+        }
         // One camera and two are compared on the same data: without the back camera every
         // other reading is the same, bit for bit.
         let (alone, _) = hall_recording(Scenario::LongPathBlocked, &front, None, None);
@@ -1473,6 +1490,9 @@ mod long_path_tests {
         for (c, d) in &two.camera_blocks {
             assert!((d.outage_s - 10.0).abs() < 1e-9, "camera {c}: {d:?}");
             assert_eq!(d.lost_s, 0.0, "camera {c}: {d:?}");
+            // The back camera waited to turn while the front one was blocked: the fusion
+            // never even dead-reckoned.
+            assert_eq!(d.dead_reckoning_s, 0.0, "camera {c}: {d:?}");
             assert!(d.max_error_mm < 8.0, "camera {c}: {d:?}");
         }
         // With the front camera alone, its 10 s block is an outage the pose does not survive
