@@ -541,9 +541,19 @@ impl Estimator {
             self.after[at - 1]
         };
         self.after.truncate(at);
+        let mut fix = false;
         let result = (at..self.events.len()).try_for_each(|j| {
             let (t, inp) = self.events[j];
+            let before = state;
             self.apply(&mut state, t, &inp)?;
+            if j == at && matches!(inp, Input::Vision { .. }) {
+                // Taken: not gated out (or gated and then restarting the filter from it), not
+                // unusable, and a fix now stamped with its time.
+                fix = state.bad_vision == before.bad_vision
+                    && state.last_fix_ns == Some(t)
+                    && (state.rejected == before.rejected
+                        || state.reinitialisations > before.reinitialisations);
+            }
             self.after.push(state);
             Ok(())
         });
@@ -552,11 +562,6 @@ impl Estimator {
             return Err(e);
         }
         self.stats.events += 1;
-        let fix = matches!(input, Input::Vision { .. })
-            && self
-                .after
-                .get(at)
-                .is_some_and(|s| s.last_fix_ns == Some(t_ns));
         // Forget what is older than the history (the base keeps the state just before).
         let newest_t = self.events.last().map_or(0, |e| e.0);
         let horizon = newest_t.saturating_sub((self.config.history_s * 1e9) as u64);
@@ -807,6 +812,9 @@ mod tests {
             e.add(150 * MS, vision(0.15, 0.0)).unwrap(),
             "a late frame is a fix"
         );
+        // Another camera's frame at the same time, half a metre off: gated, no fix (though the
+        // state already holds a fix of that time).
+        assert!(!e.add(150 * MS, vision(0.15, 0.5)).unwrap());
         let est = e.estimate(200 * MS).unwrap();
         assert!((est.pose - truth(0.2)).fixed_rows::<2>(0).norm() < 0.01);
         for k in 3..40u64 {

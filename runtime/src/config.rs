@@ -849,6 +849,15 @@ pub struct Plan {
 /// The 1-based line of `key` in `[section]` of `text` (the section's header line when the key
 /// is not written; 1 when neither is).
 pub fn line_of(text: &str, section: &str, key: &str) -> usize {
+    // A key of a sub-table (`back.rotation_centre_mm` of `[fusion]`) is in `[fusion.back]`.
+    let sub;
+    let (section, key) = match key.trim().rsplit_once('.') {
+        Some((table, k)) => {
+            sub = format!("{section}.{table}");
+            (sub.as_str(), k)
+        }
+        None => (section, key),
+    };
     let key = key.trim();
     let mut in_section = section.is_empty();
     let mut header = None;
@@ -1273,6 +1282,7 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.message.contains("back.vision_correlation"), "{e}");
+        assert_eq!(e.line, 4, "the key's own line in [fusion.back]: {e}");
         let e = plan("[fusion]\n[fusion.back]\n", Path::new("/x/agvloc.toml")).unwrap_err();
         assert!(e.message.contains("rotation_centre_mm"), "{e}");
     }

@@ -556,9 +556,9 @@ fn a_platform_node_with_hand_over_points_at_each_target_in_turn_from_the_fused_p
     });
     let mut node = PlatformNode::new(&b, head, opened.clock, false, tracking, None).unwrap();
     let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
-    let pose = |x: f64, state: u32| FusionPose {
+    let pose = |x: f64, vx_mps: f64, state: u32| FusionPose {
         x_m: x,
-        vx_mps: 0.3,
+        vx_mps,
         state,
         ..FusionPose::default()
     };
@@ -571,44 +571,66 @@ fn a_platform_node_with_hand_over_points_at_each_target_in_turn_from_the_fused_p
             })
             .collect()
     };
-    // The camera straight across from target 1: it looks at 1, at −90° from the AGV's axis,
-    // which the backwards head reads as 90°.
+    // Standing with the camera straight across from target 1: it looks at 1, at −90° from the
+    // AGV's axis, which the backwards head reads as 90°: absolute moves there (at most 80°
+    // a step, never across 0°/360°).
     let mut sent = Vec::new();
     step_until(&mut node, || {
         poses
-            .publish(MonotonicClock.now_ns(), &pose(-0.83, STATE_TRACKING))
+            .publish(MonotonicClock.now_ns(), &pose(-0.83, 0.0, STATE_TRACKING))
             .unwrap();
         sent = dev.with(set_pan).unwrap();
-        !sent.is_empty()
+        sent.last().is_some_and(|d| (d - 90.0).abs() < 0.011)
     });
-    assert!((sent[0] - 90.0).abs() < 0.011, "{sent:?}");
+    assert!(sent.iter().all(|d| (0.0..=90.01).contains(d)), "{sent:?}");
     assert_eq!(node.aimed(), Some((Some(1), 0)));
-    // 1 m before target 1 leaves the view (3.3 s at 0.3 m/s, less than the lead) with target 2
-    // in view for long: it hands over to 2, at atan2(−6.5, 4.5) − 180° = 124.7°.
+    // Driving at 0.3 m/s, 1 m before target 1 leaves the view (3.3 s, less than the lead) with
+    // target 2 in view for long: it hands over to 2, at atan2(−6.5, 4.5) − 180° = 124.7°
+    // (led by the bearing's rate, under a degree) …
     let want = ((-6.5f64).atan2(4.5).to_degrees() - 180.0).rem_euclid(360.0);
+    let moving = pose(4.67, 0.3, STATE_TRACKING);
     step_until(&mut node, || {
-        poses
-            .publish(MonotonicClock.now_ns(), &pose(4.67, STATE_TRACKING))
-            .unwrap();
+        poses.publish(MonotonicClock.now_ns(), &moving).unwrap();
         sent = dev.with(set_pan).unwrap();
-        sent.last().is_some_and(|d| (d - want).abs() < 0.011)
+        sent.last().is_some_and(|d| (d - want).abs() < 1.0)
     });
     assert_eq!(node.aimed(), Some((Some(2), 1)));
-    // A pose that is not valid, or one too old, is not aimed from: no further SetPan (the blob
-    // servo, with no blobs and no rotation, holds).
-    let before = dev.with(set_pan).unwrap().len();
-    let mut n = 0;
+    // … and once there, follows it by turning at a speed, not by jumps (vision interpolates
+    // the head's angle between its readings).
     step_until(&mut node, || {
-        let t = MonotonicClock.now_ns();
-        let p = if n % 2 == 0 {
-            (t, pose(20.0, STATE_LOST))
-        } else {
-            (t.saturating_sub(2_000_000_000), pose(20.0, STATE_TRACKING))
-        };
-        poses.publish(p.0, &p.1).unwrap();
-        n += 1;
-        n > 30
+        poses.publish(MonotonicClock.now_ns(), &moving).unwrap();
+        dev.with(|h| {
+            h.commands
+                .iter()
+                .rev()
+                .take_while(|c| !matches!(c, Command::SetPan { .. }))
+                .any(|c| matches!(c, Command::PanLeft { .. } | Command::PanRight { .. }))
+        })
+        .unwrap()
     });
+    // A pose that is not valid, then one too old, is not aimed from: no further absolute move,
+    // and no decision.
+    let before = dev.with(set_pan).unwrap().len();
+    for (age_ns, p) in [
+        (0, pose(20.0, 0.3, STATE_LOST)),
+        (2_000_000_000, pose(20.0, 0.3, STATE_TRACKING)),
+    ] {
+        // Five readings of the head (the node decides at each) with only this pose.
+        let mut taken = 0;
+        for _ in 0..100_000 {
+            if taken == 5 {
+                break;
+            }
+            let now = MonotonicClock.now_ns();
+            poses.publish(now.saturating_sub(age_ns), &p).unwrap();
+            match node.step(now).unwrap() {
+                Step::Wait(d) => std::thread::sleep(d.min(std::time::Duration::from_millis(10))),
+                _ if node.latest().is_some() => taken += 1,
+                _ => {}
+            }
+        }
+        assert_eq!(taken, 5, "the head was read");
+    }
     assert_eq!(dev.with(set_pan).unwrap().len(), before);
     assert_eq!(
         node.aimed(),

@@ -124,6 +124,11 @@ impl Servo {
         }
     }
 
+    /// Its settings.
+    pub fn config(&self) -> &ServoConfig {
+        &self.cfg
+    }
+
     /// The current mode.
     pub fn mode(&self) -> Mode {
         self.mode

@@ -139,10 +139,9 @@ pub struct Aiming {
 pub const AIM_POSE_FRESH_NS: u64 = 500_000_000;
 /// How often the platform node decides which target to look at, ns.
 pub const AIM_DECIDE_NS: u64 = 200_000_000;
-/// The head is sent to a new angle only when it differs from the last one sent by more than
-/// this, degrees (a tenth of a pixel's worth at 3826 px focal length is 0.0015°; this is the
-/// head's step ×5).
-pub const AIM_DEADBAND_DEG: f64 = 0.05;
+/// A target is aimed at only if the head can point at it this far inside its soft limits,
+/// degrees (the servo stops turning 2° before a limit).
+pub const AIM_LIMIT_MARGIN_DEG: f64 = 5.0;
 
 /// The platform node's aiming from the fused pose, and what it decided.
 struct Aim {
@@ -151,7 +150,6 @@ struct Aim {
     last_pose: Option<(u64, agvloc_bus::payload::FusionPose)>,
     current: Option<u16>,
     next_decision_ns: u64,
-    sent_deg: Option<f64>,
     handovers: u64,
 }
 
@@ -214,7 +212,6 @@ impl PlatformNode {
                 last_pose: None,
                 current: None,
                 next_decision_ns: 0,
-                sent_deg: None,
                 handovers: 0,
             }),
             None => None,
@@ -307,33 +304,33 @@ impl PlatformNode {
             self.omega = m.payload.omega_radps;
         }
         // With hand-over and a fresh valid pose: the target is chosen and pointed at from the
-        // pose (two boards in view do not pull the head between them); otherwise the blob
-        // servo follows what the camera sees.
+        // pose (two boards in view do not pull the head between them), through the servo as if
+        // the camera saw the target where the pose puts it, so that the head turns smoothly at
+        // the bearing's rate (vision interpolates the angle between readings) and keeps its
+        // limits; otherwise the servo follows what the camera sees.
+        let mut omega = self.omega;
         if let Some(a) = self.aim.as_mut() {
-            if let Some(deg) = a.point(t)? {
-                let far = a.sent_deg.is_none_or(|s| {
-                    agvloc_fusion::sr_cdkf::wrap((deg - s).to_radians()).abs()
-                        > AIM_DEADBAND_DEG.to_radians()
+            let limits = self.head.limits();
+            if let Some((deg, rate_dps)) = a.point(t, limits)? {
+                let (fx, cx) = (servo.config().fx_px, servo.config().cx_px);
+                // The target's bearing from the optical axis, as the servo reads a sighting:
+                // the way the head can turn within its limits (not across 0°/360°), at most
+                // 80° a step.
+                let off = (deg - p).to_radians().clamp(-1.4, 1.4);
+                sighting = Some(Sighting {
+                    mean_u_px: cx - fx * off.tan(),
+                    blobs: usize::MAX,
+                    pan_deg_at_exposure: Some(p),
+                    age_s: 0.0,
                 });
-                if far {
-                    match self.head.goto_deg(deg) {
-                        Ok(()) => {
-                            a.sent_deg = Some(deg);
-                            self.target = Some(deg);
-                        }
-                        Err(e) => {
-                            self.command_errors += 1;
-                            tracing::warn!(error = %e, "platform: command not acknowledged");
-                        }
-                    }
-                }
-                return Ok(());
+                // The servo leads the AGV's rotation by turning against it: the bearing's
+                // rate is that lead.
+                omega = -rate_dps.to_radians();
             }
-            a.sent_deg = None;
         }
         // A command the head does not acknowledge (a lost reply, the head away) is counted
         // and sent again by the servo's next step: not a failure of the node.
-        let sent = match servo.update(t, p, sighting, self.omega) {
+        let sent = match servo.update(t, p, sighting, omega) {
             Action::Goto(d) => self.head.goto_deg(d).map(|()| self.target = Some(d)),
             Action::Turn(speed) => self.head.turn(speed).map(|()| self.target = None),
             Action::Hold => Ok(()),
@@ -348,9 +345,10 @@ impl PlatformNode {
 
 impl Aim {
     /// Takes the newest fused pose and, from it, decides (every [`AIM_DECIDE_NS`]) which
-    /// target to look at: the head's angle for it at host time `t_ns`, or `None` (no fresh
-    /// valid pose, or no target in view).
-    fn point(&mut self, t_ns: u64) -> anyhow::Result<Option<f64>> {
+    /// target to look at: the head's angle for it at host time `t_ns` (the pose carried to
+    /// then by its twist) and that angle's rate, deg/s; or `None` (no fresh valid pose, or no
+    /// target in view that the head can point at within its soft `limits`).
+    fn point(&mut self, t_ns: u64, limits: (f64, f64)) -> anyhow::Result<Option<(f64, f64)>> {
         use agvloc_fusion::handover::{camera_path, choose, head_angle_deg};
         while let Some(m) = self.poses.receive()? {
             self.last_pose = Some((m.header.t_event_ns, m.payload));
@@ -371,11 +369,36 @@ impl Aim {
         if !p.is_valid() || !finite || t_ns.saturating_sub(t_pose) > AIM_POSE_FRESH_NS {
             return Ok(None);
         }
+        // The pose now, and 0.1 s on (for the bearing's rate).
+        let ahead = |dt_s: f64| {
+            agvloc_fusion::motion::propagate(&pose, &twist, dt_s, &nalgebra::Vector3::zeros())
+        };
+        let age_s = t_ns.saturating_sub(t_pose) as f64 * 1e-9;
+        let (now, next) = (ahead(age_s), ahead(age_s + 0.1));
         let a = &self.aiming;
+        let head = |t: &agvloc_fusion::handover::Placement, at: &nalgebra::Vector3<f64>| {
+            head_angle_deg(t, at, &a.rotation_centre_body_m, a.yaw_offset_rad)
+        };
+        // Only targets the head can point at, a margin inside its soft limits.
+        let reachable: Vec<_> = a
+            .targets
+            .iter()
+            .filter(|t| {
+                let d = head(t, &now);
+                d >= limits.0 + AIM_LIMIT_MARGIN_DEG && d <= limits.1 - AIM_LIMIT_MARGIN_DEG
+            })
+            .copied()
+            .collect();
+        if self
+            .current
+            .is_some_and(|id| !reachable.iter().any(|t| t.id == id))
+        {
+            self.next_decision_ns = 0;
+        }
         if t_ns >= self.next_decision_ns {
             self.next_decision_ns = t_ns.saturating_add(AIM_DECIDE_NS);
-            let path = camera_path(&a.handover, &pose, &twist, &a.rotation_centre_body_m);
-            let chosen = choose(&a.handover, &a.targets, self.current, &path);
+            let path = camera_path(&a.handover, &now, &twist, &a.rotation_centre_body_m);
+            let chosen = choose(&a.handover, &reachable, self.current, &path);
             if chosen != self.current {
                 if let (Some(from), Some(to)) = (self.current, chosen) {
                     self.handovers += 1;
@@ -390,8 +413,12 @@ impl Aim {
         }
         let target = self
             .current
-            .and_then(|id| a.targets.iter().find(|t| t.id == id));
-        Ok(target.map(|t| head_angle_deg(t, &pose, &a.rotation_centre_body_m, a.yaw_offset_rad)))
+            .and_then(|id| reachable.iter().find(|t| t.id == id));
+        Ok(target.map(|t| {
+            let (d0, d1) = (head(t, &now), head(t, &next));
+            let rate = agvloc_fusion::sr_cdkf::wrap((d1 - d0).to_radians()).to_degrees() / 0.1;
+            (d0, rate)
+        }))
     }
 }
 
