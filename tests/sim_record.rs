@@ -35,6 +35,28 @@ fn recorded_poses(path: &std::path::Path) -> (Poses, std::collections::BTreeMap<
     (poses, counts)
 }
 
+/// Runs `agvloc sim ARGS --record F --json`: its report and the `agvloc fusion` flags it
+/// printed.
+fn record(args: &[&str], f: &str) -> (serde_json::Value, Vec<String>) {
+    let mut all = vec!["sim"];
+    all.extend_from_slice(args);
+    all.extend(["--record", f, "--json"]);
+    let out = common::run(&all);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let flags = report["record"]["fusion_flags"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_owned())
+        .collect();
+    (report, flags)
+}
+
 /// Replays `f` as fast as possible into `agvloc fusion` run with `flags`, and checks that the
 /// node's poses are `want`, bit for bit.
 fn replay_into_fusion(f: &str, flags: &[String], want: &Poses, tag: &str) {
@@ -92,30 +114,17 @@ fn a_recorded_run_replayed_into_the_fusion_node_gives_agvlocs_row_bit_for_bit() 
     let dir = common::scratch_dir("sim-record");
     let file = dir.join("run.mcap");
     let f = file.to_str().unwrap();
-    let out = common::run(&[
-        "sim",
-        "--scenario",
-        "paper-hard",
-        "--seed",
-        "2",
-        "--duration",
-        "12",
-        "--record",
+    let (report, flags) = record(
+        &[
+            "--scenario",
+            "paper-hard",
+            "--seed",
+            "2",
+            "--duration",
+            "12",
+        ],
         f,
-        "--json",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
     );
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let flags: Vec<String> = report["record"]["fusion_flags"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_str().unwrap().to_owned())
-        .collect();
     let (want, counts) = recorded_poses(&file);
     for t in [
         "odometry/twist",
@@ -182,32 +191,19 @@ fn two_cameras_on_the_long_path_recorded_and_replayed_give_agvlocs_row_bit_for_b
     let dir = common::scratch_dir("sim-record-two");
     let file = dir.join("two.mcap");
     let f = file.to_str().unwrap();
-    let out = common::run(&[
-        "sim",
-        "--scenario",
-        "long-path",
-        "--cameras",
-        "2",
-        "--seed",
-        "4",
-        "--duration",
-        "30",
-        "--record",
+    let (_, flags) = record(
+        &[
+            "--scenario",
+            "long-path",
+            "--cameras",
+            "2",
+            "--seed",
+            "4",
+            "--duration",
+            "30",
+        ],
         f,
-        "--json",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
     );
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let flags: Vec<String> = report["record"]["fusion_flags"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_str().unwrap().to_owned())
-        .collect();
     // The back chain is in the printed flags, as its own calibration gave it.
     let at = flags
         .iter()

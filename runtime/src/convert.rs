@@ -52,13 +52,14 @@ pub fn vision_message(t_ns: u64, p: &VisionPose) -> Message {
 }
 
 /// The `vision/pose` payload of a rotation-centre pose from the LEDs of target `target_id`,
-/// seen by the front (or only) camera.
+/// seen by camera `camera_id` (0 the front or only one, 1 the back one).
 pub fn vision_payload(
     pose: &Vector3<f64>,
     cov: &Matrix3<f64>,
     leds: u32,
     frame: u32,
     target_id: u32,
+    camera_id: u32,
 ) -> VisionPose {
     VisionPose {
         x_m: pose[0],
@@ -69,7 +70,7 @@ pub fn vision_payload(
         leds_used: leds,
         frame_seq: frame,
         target_id,
-        camera_id: 0,
+        camera_id,
     }
 }
 
@@ -100,7 +101,8 @@ pub fn fix_payload(o: &FrameOutput, frame_seq: u32) -> Option<VisionPose> {
     let leds = u32::try_from(f.leds_used).unwrap_or(u32::MAX);
     Some(VisionPose {
         reprojection_rms_px: f.rms_px,
-        ..vision_payload(&f.pose, &f.cov, leds, frame_seq, f.target_id)
+        // The vision node is the front (or only) camera's.
+        ..vision_payload(&f.pose, &f.cov, leds, frame_seq, f.target_id, 0)
     })
 }
 

@@ -456,19 +456,25 @@ fn the_camera_node_publishes_a_folder_s_frames_as_they_are() {
     assert_eq!(node.camera().counters().published, 3);
 }
 
-#[test]
-fn a_tracking_platform_node_dropped_without_finishing_still_stops_the_head() {
+/// A tracking platform node (the paper's camera, a 30°/s head) on a mock Pelco-D head on a
+/// pseudo-terminal, on a bus of its own domain named after `tag`; with `aim`, it hands over.
+fn tracking_platform(
+    tag: &str,
+    aim: Option<agvloc_runtime::nodes::serial::Aiming>,
+) -> (
+    agvloc_mocks::serial_device::DeviceThread<agvloc_mocks::platform::SimHead>,
+    Bus<ipc::Service>,
+    agvloc_runtime::nodes::serial::PlatformNode,
+) {
     use agvloc_bus::topic::RawPlatformTopic;
     use agvloc_mocks::platform::{HeadConfig, SimHead};
     use agvloc_mocks::serial_device::DeviceThread;
-    use agvloc_protocols::pelco_d::Command;
     use agvloc_runtime::nodes::serial::{PlatformNode, SerialSource, Tracking};
 
-    let dir = std::env::temp_dir().join(format!("agvloc-rtplatform-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("agvloc-{tag}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let dev = DeviceThread::spawn(SimHead::new(HeadConfig::default()), dir.join("head")).unwrap();
-    let domain = format!("rtplatform{}", std::process::id());
-    let b = bus(&domain, "platform");
+    let b = bus(&format!("{tag}{}", std::process::id()), "platform");
     let opened = SerialSource::Port(dev.path().to_path_buf(), 9600)
         .open::<RawPlatformTopic>(Some(&b), Arc::new(MonotonicClock))
         .unwrap();
@@ -478,9 +484,17 @@ fn a_tracking_platform_node_dropped_without_finishing_still_stops_the_head() {
         fx_px: 3826.0,
         cx_px: 1280.0,
         pan_speed_dps: 30.0,
-        aim: None,
+        aim,
     });
-    let mut node = PlatformNode::new(&b, head, opened.clock, false, tracking, None).unwrap();
+    let node = PlatformNode::new(&b, head, opened.clock, false, tracking, None).unwrap();
+    (dev, b, node)
+}
+
+#[test]
+fn a_tracking_platform_node_dropped_without_finishing_still_stops_the_head() {
+    use agvloc_protocols::pelco_d::Command;
+
+    let (dev, b, mut node) = tracking_platform("rtplatform", None);
     let mut readings = 0;
     step_until(&mut node, || {
         readings += 1;
@@ -519,23 +533,12 @@ fn a_tracking_platform_node_dropped_without_finishing_still_stops_the_head() {
 #[test]
 fn a_platform_node_with_hand_over_points_at_each_target_in_turn_from_the_fused_pose() {
     use agvloc_bus::payload::{FusionPose, STATE_LOST, STATE_TRACKING};
-    use agvloc_bus::topic::{FusionPoseTopic, RawPlatformTopic};
+    use agvloc_bus::topic::FusionPoseTopic;
     use agvloc_fusion::handover::{HandoverConfig, Placement};
-    use agvloc_mocks::platform::{HeadConfig, SimHead};
-    use agvloc_mocks::serial_device::DeviceThread;
+    use agvloc_mocks::platform::SimHead;
     use agvloc_protocols::pelco_d::Command;
-    use agvloc_runtime::nodes::serial::{Aiming, PlatformNode, SerialSource, Tracking};
+    use agvloc_runtime::nodes::serial::Aiming;
 
-    let dir = std::env::temp_dir().join(format!("agvloc-rtaim-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let dev = DeviceThread::spawn(SimHead::new(HeadConfig::default()), dir.join("head")).unwrap();
-    let domain = format!("rtaim{}", std::process::id());
-    let b = bus(&domain, "platform");
-    let opened = SerialSource::Port(dev.path().to_path_buf(), 9600)
-        .open::<RawPlatformTopic>(Some(&b), Arc::new(MonotonicClock))
-        .unwrap();
-    let head =
-        agvloc_platform::PelcoHead::new(opened.link, agvloc_platform::HeadSettings::default());
     // Two targets 6.5 m right of a path along +x, 10 m apart, facing it; the camera 2.83 m
     // ahead of the control centre, its head mounted looking backwards (offset 180°).
     let wall = |id: u16, x: f64| Placement {
@@ -543,18 +546,13 @@ fn a_platform_node_with_hand_over_points_at_each_target_in_turn_from_the_fused_p
         centre_m: nalgebra::Vector2::new(x, -6.5),
         normal_rad: std::f64::consts::FRAC_PI_2,
     };
-    let tracking = Some(Tracking {
-        fx_px: 3826.0,
-        cx_px: 1280.0,
-        pan_speed_dps: 30.0,
-        aim: Some(Aiming {
-            targets: vec![wall(1, 2.0), wall(2, 12.0)],
-            rotation_centre_body_m: nalgebra::Vector2::new(2.83, 0.0),
-            yaw_offset_rad: std::f64::consts::PI,
-            handover: HandoverConfig::default(),
-        }),
-    });
-    let mut node = PlatformNode::new(&b, head, opened.clock, false, tracking, None).unwrap();
+    let aim = Aiming {
+        targets: vec![wall(1, 2.0), wall(2, 12.0)],
+        rotation_centre_body_m: nalgebra::Vector2::new(2.83, 0.0),
+        yaw_offset_rad: std::f64::consts::PI,
+        handover: HandoverConfig::default(),
+    };
+    let (dev, b, mut node) = tracking_platform("rtaim", Some(aim));
     let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
     let pose = |x: f64, vx_mps: f64, state: u32| FusionPose {
         x_m: x,

@@ -8,7 +8,7 @@
 //! not the frames `vision/pose` came from (that is the sensor model's, as in `sim`).
 
 use super::{live_bus, stop_requested, Global};
-use agvloc_bus::payload::{ImuSample, PlatformState, VisionPose};
+use agvloc_bus::payload::{ImuSample, PlatformState};
 use agvloc_bus::topic::{
     FusionPoseTopic, ImuSampleTopic, OdometryTwistTopic, PlatformStateTopic, PlcWheelsTopic,
     VisionPoseTopic,
@@ -151,10 +151,14 @@ pub fn realtime(
                         let _ = tx.try_send((t, e.t_ns));
                     }
                 }
-                let p = VisionPose {
-                    camera_id: u32::from(camera),
-                    ..vision_payload(&pose, &cov, 16, frame as u32, u32::from(target))
-                };
+                let p = vision_payload(
+                    &pose,
+                    &cov,
+                    16,
+                    frame as u32,
+                    u32::from(target),
+                    u32::from(camera),
+                );
                 vision.publish(t, &p)?;
                 Some(vision_message(t, &p))
             }

@@ -5,7 +5,7 @@
 //! estimator can be scored on the same data, and `agvloc replay` + `agvloc fusion` with the
 //! flags it prints give agvloc's row bit for bit (docs/recording.md).
 
-use agvloc_bus::payload::{ImuSample, MsgHeader, PlatformState, VisionPose};
+use agvloc_bus::payload::{ImuSample, MsgHeader, PlatformState};
 use agvloc_bus::wire::Wire;
 use agvloc_fusion::kinematics::{solve, OdometryConfig};
 use agvloc_fusion::node::FusionCore;
@@ -161,10 +161,14 @@ pub fn record(
                 pose,
                 cov,
             } => {
-                let p = VisionPose {
-                    camera_id: u32::from(camera),
-                    ..vision_payload(&pose, &cov, 16, frame as u32, u32::from(target))
-                };
+                let p = vision_payload(
+                    &pose,
+                    &cov,
+                    16,
+                    frame as u32,
+                    u32::from(target),
+                    u32::from(camera),
+                );
                 let m = agvloc_runtime::convert::vision_message(t_event, &p);
                 (2, p.to_wire(), Some(m))
             }
