@@ -226,3 +226,78 @@ fn a_frame_of_two_targets_is_rendered_and_located_as_one_of_them() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--view-target 9: no such target"));
 }
+
+#[test]
+fn coverage_follows_a_path_through_the_hall_and_finds_where_no_target_is_in_view() {
+    let path = doc("example-hall-path.csv");
+    let hall = doc("example-hall.toml");
+    // The front camera, 2.83 m ahead: a target in view all along; H1 (or H2) → H3 → H4.
+    let out = agvloc(&["targets", "coverage", &hall, "--path", &path, "--json"]);
+    let r = json(&out);
+    assert!(out.status.success(), "{r}");
+    assert_eq!(r["passed"], true);
+    let front = &r["cameras"][0];
+    assert_eq!(front["covered_fraction"], 1.0);
+    let to: Vec<u64> = front["handovers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|h| h["to_target"].as_u64().unwrap())
+        .collect();
+    assert!(
+        to.len() == 3 && to[1..] == [3, 4] && [1, 2].contains(&to[0]),
+        "{r}"
+    );
+    // With a back camera 2.83 m behind: at the start it is too near the pair (under 3.5 m)
+    // and too far off H3's normal: a stretch without a target, exit 3, still one JSON object.
+    let out = agvloc(&[
+        "targets",
+        "coverage",
+        &hall,
+        "--path",
+        &path,
+        "--camera-mm",
+        "2830,0",
+        "--camera-mm",
+        "-2830,0",
+        "--json",
+    ]);
+    let r = json(&out);
+    assert_eq!(out.status.code(), Some(3), "{r}");
+    assert_eq!(r["passed"], false);
+    let back = &r["cameras"][1];
+    let gaps = back["gaps"].as_array().unwrap();
+    assert_eq!(gaps.len(), 1, "{r}");
+    assert_eq!(gaps[0]["from_s"], 0.0);
+    let f = back["covered_fraction"].as_f64().unwrap();
+    let gap = gaps[0]["to_s"].as_f64().unwrap();
+    assert!((f - (1.0 - gap / 50.0)).abs() < 1e-9, "{r}");
+    // Bad input is exit 1: targets without a facing, a path that goes back in time.
+    let out = agvloc(&[
+        "targets",
+        "coverage",
+        &doc("T1.toml"),
+        "--path",
+        &path,
+        "--json",
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(json(&out)["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("facing_deg"));
+    let dir = std::env::temp_dir().join(format!("agvloc-coverage-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let back_in_time = dir.join("p.csv");
+    std::fs::write(&back_in_time, "t_s,x_m,y_m,yaw_deg\n1,0,0,0\n0,1,0,0\n").unwrap();
+    let out = agvloc(&[
+        "targets",
+        "coverage",
+        &hall,
+        "--path",
+        back_in_time.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("back in time"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

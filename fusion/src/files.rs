@@ -519,6 +519,64 @@ pub fn parse_stations_csv(
         .collect())
 }
 
+#[derive(Debug, serde::Deserialize)]
+struct PathRow {
+    t_s: f64,
+    x_m: f64,
+    y_m: f64,
+    yaw_deg: f64,
+}
+
+/// Rows a path CSV may have (a day of driving at 10 Hz).
+pub const MAX_PATH_ROWS: usize = 1_000_000;
+
+/// A path of the AGV's control centre: CSV `t_s,x_m,y_m,yaw_deg` (docs/targets.md), times in
+/// order. Returns `(t_s, [x, y, θ])`.
+pub fn parse_path_csv(
+    text: &str,
+    path: &str,
+) -> Result<Vec<(f64, nalgebra::Vector3<f64>)>, FileError> {
+    let rows = parse_csv::<PathRow>(text, path)?;
+    let content = |message: String| FileError::Content {
+        path: path.to_owned(),
+        message,
+    };
+    if rows.len() < 2 {
+        return Err(content(format!(
+            "{} rows: a path needs at least 2",
+            rows.len()
+        )));
+    }
+    if rows.len() > MAX_PATH_ROWS {
+        return Err(content(format!(
+            "{} rows: at most {MAX_PATH_ROWS}",
+            rows.len()
+        )));
+    }
+    let mut out = Vec::with_capacity(rows.len());
+    for (i, r) in rows.iter().enumerate() {
+        let v = [r.t_s, r.x_m, r.y_m, r.yaw_deg];
+        if !v.iter().all(|x| x.is_finite() && x.abs() < 1e7) {
+            return Err(content(format!(
+                "row {}: a value that is not a number or too large",
+                i + 1
+            )));
+        }
+        if out.last().is_some_and(|(t, _): &(f64, _)| r.t_s < *t) {
+            return Err(content(format!(
+                "row {}: t_s {} goes back in time",
+                i + 1,
+                r.t_s
+            )));
+        }
+        out.push((
+            r.t_s,
+            nalgebra::Vector3::new(r.x_m, r.y_m, r.yaw_deg.to_radians()),
+        ));
+    }
+    Ok(out)
+}
+
 /// The text of a stations CSV ([`parse_stations_csv`] reads it) for `stations`, named 1, 2, …
 /// in order, with their covariance (zeros where a station has none).
 pub fn stations_csv(stations: &[ControlStation]) -> String {
@@ -878,6 +936,23 @@ mod tests {
             let _ = parse_targets(&text, "/nonexistent/targets.toml");
             let _ = parse_csv::<Row>(&csv, "r.csv");
             let _ = parse_csv::<Row>(&format!("id,x_mm,note\n{csv}"), "r.csv");
+            let _ = parse_path_csv(&format!("t_s,x_m,y_m,yaw_deg\n{csv}"), "p.csv");
+        }
+    }
+
+    #[test]
+    fn a_path_reads_in_time_order_and_bad_ones_are_refused() {
+        let p = parse_path_csv("t_s,x_m,y_m,yaw_deg\n0,1,2,90\n0.5,1.1,2,90\n", "p.csv").unwrap();
+        assert_eq!(p.len(), 2);
+        assert!((p[1].1[2] - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+        for (text, says) in [
+            ("t_s,x_m,y_m,yaw_deg\n0,1,2,90\n", "at least 2"),
+            ("t_s,x_m,y_m,yaw_deg\n1,1,2,90\n0,1,2,90\n", "back in time"),
+            ("t_s,x_m,y_m,yaw_deg\n0,1,2,90\n1,nan,2,90\n", "row 2"),
+            ("t_s,x_m,y_m\n0,1,2\n1,1,2\n", "p.csv"),
+        ] {
+            let e = parse_path_csv(text, "p.csv").unwrap_err().to_string();
+            assert!(e.contains(says) && e.contains("p.csv"), "{text}: {e}");
         }
     }
 

@@ -173,6 +173,90 @@ pub fn choose_giving_way(
     }
 }
 
+/// What a placement of targets gives one camera along a known path ([`coverage`]).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Coverage {
+    /// Time along the path with the target looked at in view, s.
+    pub covered_s: f64,
+    /// The path's time, s.
+    pub path_s: f64,
+    /// The stretches without a target in view: (from, to), s.
+    pub gaps: Vec<(f64, f64)>,
+    /// Each hand-over: (when, s; from; to).
+    pub handovers: Vec<(f64, Option<u16>, Option<u16>)>,
+}
+
+/// Runs the rule along `path` (`(t_s, [x, y, θ])` of the control centre, in time order) for a
+/// camera turning about `rotation_centre_body_m`: which target it looks at along the way, the
+/// hand-overs, and where it has none in view. The prediction is the path itself (the route is
+/// known when the placement is planned), sampled every [`HandoverConfig::step_s`]; turning
+/// takes no time here.
+pub fn coverage(
+    config: &HandoverConfig,
+    targets: &[Placement],
+    path: &[(f64, Vector3<f64>)],
+    rotation_centre_body_m: &Vector2<f64>,
+) -> Coverage {
+    let config = config.sane();
+    let camera = |p: &Vector3<f64>| {
+        let (s, c) = p[2].sin_cos();
+        let b = rotation_centre_body_m;
+        Vector2::new(p[0] + c * b[0] - s * b[1], p[1] + s * b[0] + c * b[1])
+    };
+    let (Some(first), Some(last)) = (path.first(), path.last()) else {
+        return Coverage::default();
+    };
+    let (t0, t1) = (first.0, last.0);
+    // The camera every step along the path (the pose at or before each time).
+    let n = ((t1 - t0) / config.step_s).floor().clamp(0.0, 1e6) as usize;
+    let mut k = 0;
+    let cams: Vec<Vector2<f64>> = (0..=n)
+        .map(|i| {
+            let t = t0 + i as f64 * config.step_s;
+            while k + 1 < path.len() && path[k + 1].0 <= t {
+                k += 1;
+            }
+            camera(&path[k].1)
+        })
+        .collect();
+    let ahead = (config.horizon_s / config.step_s).floor() as usize;
+    let mut out = Coverage {
+        path_s: n as f64 * config.step_s,
+        ..Coverage::default()
+    };
+    let mut current = None;
+    let mut gap_from: Option<f64> = None;
+    for i in 0..=n {
+        let t = t0 + i as f64 * config.step_s;
+        let window = &cams[i..(i + ahead + 1).min(cams.len())];
+        let chosen = choose(&config, targets, current, window);
+        if chosen != current {
+            out.handovers.push((t - t0, current, chosen));
+            current = chosen;
+        }
+        let seen = current
+            .and_then(|id| targets.iter().find(|p| p.id == id))
+            .is_some_and(|p| config.in_view(p, &cams[i]));
+        if i < n {
+            if seen {
+                out.covered_s += config.step_s;
+            }
+            match (seen, gap_from) {
+                (false, None) => gap_from = Some(t - t0),
+                (true, Some(a)) => {
+                    out.gaps.push((a, t - t0));
+                    gap_from = None;
+                }
+                _ => {}
+            }
+        }
+    }
+    if let Some(a) = gap_from {
+        out.gaps.push((a, out.path_s));
+    }
+    out
+}
+
 /// Where a platform's head must point to look at `target` from an AGV at `pose` (the control
 /// centre `[x, y, θ]`) whose camera turns about `rotation_centre_body_m`: the head's reading,
 /// degrees in [0, 360), with the calibration's `yaw_offset_rad` (the camera looks along the
@@ -449,6 +533,39 @@ mod tests {
             choose_giving_way(&c, &targets, Some(1), &last, true),
             Some(2)
         );
+    }
+
+    #[test]
+    fn coverage_along_a_path_finds_the_hand_overs_and_the_gaps() {
+        let c = HandoverConfig::default();
+        // Driving 0.3 m/s along the wall from x = −2 to 33 (the camera 0.83–35.8 m): 1 → 2 →
+        // 3 → 4, no gap.
+        let path: Vec<(f64, Vector3<f64>)> = (0..=1167)
+            .map(|k| {
+                let t = k as f64 * 0.1;
+                (t, Vector3::new(-2.0 + 0.3 * t, 0.0, 0.0))
+            })
+            .collect();
+        let b = Vector2::new(2.83, 0.0);
+        let full = coverage(&c, &wall(), &path, &b);
+        let ids: Vec<Option<u16>> = full.handovers.iter().map(|h| h.2).collect();
+        assert_eq!(ids, vec![Some(1), Some(2), Some(3), Some(4)]);
+        assert!(full.gaps.is_empty(), "{:?}", full.gaps);
+        assert!((full.covered_s - full.path_s).abs() < 1e-9);
+        // Without target 3, a gap where only it covers the camera: after 2 (camera x up to
+        // 18.5 m), before 4 (from 25.5 m): 7 m at 0.3 m/s, 23.3 s.
+        let holes: Vec<Placement> = wall().into_iter().filter(|p| p.id != 3).collect();
+        let part = coverage(&c, &holes, &path, &b);
+        assert_eq!(part.gaps.len(), 1, "{:?}", part.gaps);
+        let (a, z) = part.gaps[0];
+        assert!(((z - a) - 7.0 / 0.3).abs() < 0.6, "{:?}", part.gaps);
+        assert!((a - (18.5 - 0.83) / 0.3).abs() < 0.6, "{:?}", part.gaps);
+        assert!((part.path_s - part.covered_s - (z - a)).abs() < 1e-9);
+        assert!(
+            part.handovers.iter().any(|h| h.2.is_none()),
+            "the camera loses its target"
+        );
+        assert_eq!(coverage(&c, &wall(), &[], &b), Coverage::default());
     }
 
     #[test]

@@ -21,6 +21,38 @@ pub enum TargetsCommand {
     /// Draw new LED layouts that pass the check against the given targets (and each other):
     /// one target.toml per layout, in the board's own frame.
     Design(DesignArgs),
+    /// Check a placement along a path: for each camera, which target the hand-over rule looks
+    /// at along the way, where it hands over, and where no target is in view (exit 3 if
+    /// anywhere).
+    Coverage(CoverageArgs),
+}
+
+/// Options of `targets coverage`.
+#[derive(Debug, clap::Args)]
+pub struct CoverageArgs {
+    /// The hall's targets.toml; every target needs its `facing_deg`.
+    targets: PathBuf,
+    /// The AGV's path: CSV `t_s,x_m,y_m,yaw_deg` of its control centre, times in order.
+    #[arg(long)]
+    path: PathBuf,
+    /// A camera's rotation centre forward and left of the control centre, mm (once per
+    /// camera: the front one, then the back one).
+    #[arg(
+        long = "camera-mm",
+        value_name = "X_MM,Y_MM",
+        default_value = "2830,0",
+        allow_hyphen_values = true
+    )]
+    cameras: Vec<String>,
+    /// Camera–target distances vision works over, m.
+    #[arg(long, value_name = "MIN,MAX", default_value = "3.5,10")]
+    range_m: String,
+    /// The largest view angle off a target's normal, degrees.
+    #[arg(long, default_value_t = 45.0)]
+    max_view_deg: f64,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
 }
 
 /// The grid of the check.
@@ -120,7 +152,94 @@ pub fn run(c: TargetsCommand) -> anyhow::Result<()> {
     match c {
         TargetsCommand::Check(a) => check_cmd(a),
         TargetsCommand::Design(a) => design_cmd(a),
+        TargetsCommand::Coverage(a) => coverage_cmd(a),
     }
+}
+
+fn coverage_cmd(a: CoverageArgs) -> anyhow::Result<()> {
+    use agvloc_fusion::handover::{coverage, HandoverConfig};
+    let set = files::load_targets(&a.targets)?;
+    let placements = set.placements().map_err(|id| {
+        anyhow::anyhow!(
+            "{}: target {id} has no facing_deg (the hand-over needs every target's)",
+            a.targets.display()
+        )
+    })?;
+    let name = a.path.display().to_string();
+    let path = files::parse_path_csv(&files::read(&a.path)?, &name)?;
+    let [lo, hi] = super::args::number_pair(&a.range_m, &[','], "--range-m", "MIN,MAX")?;
+    if !(lo.is_finite() && hi.is_finite() && 0.0 < lo && lo < hi && hi <= 100.0) {
+        bail!("--range-m {lo},{hi}: 0 < MIN < MAX ≤ 100 m");
+    }
+    if !(a.max_view_deg.is_finite() && a.max_view_deg > 0.0 && a.max_view_deg < 90.0) {
+        bail!("--max-view-deg {}: between 0 and 90", a.max_view_deg);
+    }
+    if a.cameras.len() > agvloc_fusion::node::MAX_CAMERAS {
+        bail!(
+            "--camera-mm: at most {} cameras",
+            agvloc_fusion::node::MAX_CAMERAS
+        );
+    }
+    let config = HandoverConfig {
+        range_m: (lo, hi),
+        max_view_rad: a.max_view_deg.to_radians(),
+        ..HandoverConfig::default()
+    };
+    let mut cameras = Vec::new();
+    for c in &a.cameras {
+        let [x, y] = super::args::number_pair(c, &[','], "--camera-mm", "X_MM,Y_MM")?;
+        if !(x.is_finite() && y.is_finite() && x.abs() <= 20_000.0 && y.abs() <= 20_000.0) {
+            bail!("--camera-mm {x},{y}: within ±20 m of the control centre");
+        }
+        let rc = nalgebra::Vector2::new(x, y) * 1e-3;
+        cameras.push((rc, coverage(&config, &placements, &path, &rc)));
+    }
+    let gaps: usize = cameras.iter().map(|(_, c)| c.gaps.len()).sum();
+    let id = |t: Option<u16>| t.map_or("-".to_string(), |t| t.to_string());
+    if a.json {
+        print_json(&json!({
+            "targets": placements.len(),
+            "path_s": cameras.first().map(|c| c.1.path_s),
+            "cameras": cameras.iter().enumerate().map(|(k, (rc, c))| json!({
+                "camera": k,
+                "rotation_centre_mm": [rc[0] * 1e3, rc[1] * 1e3],
+                "covered_fraction": if c.path_s > 0.0 { c.covered_s / c.path_s } else { 0.0 },
+                "gaps": c.gaps.iter().map(|g| json!({"from_s": g.0, "to_s": g.1})).collect::<Vec<_>>(),
+                "handovers": c.handovers.iter().map(|h| json!({"t_s": h.0, "from_target": h.1, "to_target": h.2})).collect::<Vec<_>>(),
+            })).collect::<Vec<_>>(),
+            "passed": gaps == 0,
+        }))?;
+    } else {
+        for (k, (rc, c)) in cameras.iter().enumerate() {
+            outln!(
+                "camera {k} ({:.0}, {:.0}) mm: a target in view {:.1} % of {:.1} s; hand-overs: {}",
+                rc[0] * 1e3,
+                rc[1] * 1e3,
+                if c.path_s > 0.0 {
+                    100.0 * c.covered_s / c.path_s
+                } else {
+                    0.0
+                },
+                c.path_s,
+                c.handovers
+                    .iter()
+                    .map(|h| format!("{:.1} s {}→{}", h.0, id(h.1), id(h.2)))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            for g in &c.gaps {
+                outln!("  no target in view from {:.1} s to {:.1} s", g.0, g.1);
+            }
+        }
+    }
+    if gaps > 0 {
+        return Err(anyhow::Error::new(super::ExitWith {
+            code: 3,
+            message: format!("stretches of the path without a target in view: {gaps}"),
+            reported: a.json,
+        }));
+    }
+    Ok(())
 }
 
 /// The targets of the files, with ids (a lone target.toml numbered by its place).
