@@ -527,8 +527,10 @@ struct PathRow {
     yaw_deg: f64,
 }
 
-/// Rows a path CSV may have (a day of driving at 10 Hz).
+/// Rows a path CSV may have.
 pub const MAX_PATH_ROWS: usize = 1_000_000;
+/// The longest path a CSV may describe, s (a day).
+pub const MAX_PATH_S: f64 = 86_400.0;
 
 /// A path of the AGV's control centre: CSV `t_s,x_m,y_m,yaw_deg` (docs/targets.md), times in
 /// order. Returns `(t_s, [x, y, θ])`.
@@ -573,6 +575,12 @@ pub fn parse_path_csv(
             r.t_s,
             nalgebra::Vector3::new(r.x_m, r.y_m, r.yaw_deg.to_radians()),
         ));
+    }
+    let span = out.last().map_or(0.0, |l| l.0) - out[0].0;
+    if span > MAX_PATH_S {
+        return Err(content(format!(
+            "it spans {span:.0} s: at most {MAX_PATH_S:.0} s (a day)"
+        )));
     }
     Ok(out)
 }
@@ -950,6 +958,7 @@ mod tests {
             ("t_s,x_m,y_m,yaw_deg\n1,1,2,90\n0,1,2,90\n", "back in time"),
             ("t_s,x_m,y_m,yaw_deg\n0,1,2,90\n1,nan,2,90\n", "row 2"),
             ("t_s,x_m,y_m\n0,1,2\n1,1,2\n", "p.csv"),
+            ("t_s,x_m,y_m,yaw_deg\n0,1,2,90\n100000,1,2,90\n", "a day"),
         ] {
             let e = parse_path_csv(text, "p.csv").unwrap_err().to_string();
             assert!(e.contains(says) && e.contains("p.csv"), "{text}: {e}");

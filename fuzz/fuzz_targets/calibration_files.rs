@@ -6,7 +6,7 @@
 use agvloc_fusion::calibration::{control_centre, place_target, rotation_centre, ControlFit};
 use agvloc_fusion::files::{
     parse_balls_csv, parse_calibration, parse_camera, parse_leds_csv, parse_stations_csv,
-    parse_target, parse_targets, parse_views_csv,
+    parse_path_csv, parse_target, parse_targets, parse_views_csv,
 };
 use libfuzzer_sys::fuzz_target;
 
@@ -31,5 +31,20 @@ fuzz_target!(|data: &[u8]| {
         let s: Vec<_> = stations.into_iter().map(|(_, s)| s).collect();
         let _ = control_centre(&s, ControlFit::Full);
         let _ = control_centre(&s, ControlFit::Offset);
+    }
+    // A route through a hall of two boards (the placement check's input).
+    if let Ok(route) = parse_path_csv(&text, "route.csv") {
+        let wall = |id: u16, x: f64| agvloc_fusion::handover::Placement {
+            id,
+            centre_m: nalgebra::Vector2::new(x, -6.5),
+            normal_rad: std::f64::consts::FRAC_PI_2,
+        };
+        let config = agvloc_fusion::handover::HandoverConfig::default();
+        let _ = agvloc_fusion::handover::coverage(
+            &config,
+            &[wall(1, 2.0), wall(2, 12.0)],
+            &route,
+            &nalgebra::Vector2::new(2.83, 0.0),
+        );
     }
 });
