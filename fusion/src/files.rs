@@ -520,6 +520,7 @@ pub fn parse_stations_csv(
 }
 
 #[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 struct PathRow {
     t_s: f64,
     x_m: f64,
@@ -538,14 +539,19 @@ pub fn parse_path_csv(
     text: &str,
     path: &str,
 ) -> Result<Vec<(f64, nalgebra::Vector3<f64>)>, FileError> {
-    let rows = parse_csv::<PathRow>(text, path)?;
+    let rows = parse_csv_lines::<PathRow>(text, path)?;
     let content = |message: String| FileError::Content {
         path: path.to_owned(),
         message,
     };
+    let at = |line: usize, message: String| FileError::Syntax {
+        path: path.to_owned(),
+        line,
+        message,
+    };
     if rows.len() < 2 {
         return Err(content(format!(
-            "{} rows: a path needs at least 2",
+            "{} row(s): a path needs at least 2",
             rows.len()
         )));
     }
@@ -556,20 +562,16 @@ pub fn parse_path_csv(
         )));
     }
     let mut out = Vec::with_capacity(rows.len());
-    for (i, r) in rows.iter().enumerate() {
+    for (line, r) in &rows {
         let v = [r.t_s, r.x_m, r.y_m, r.yaw_deg];
         if !v.iter().all(|x| x.is_finite() && x.abs() < 1e7) {
-            return Err(content(format!(
-                "row {}: a value that is not a number or too large",
-                i + 1
-            )));
+            return Err(at(
+                *line,
+                "every value must be a number below 10 000 000 in size".into(),
+            ));
         }
         if out.last().is_some_and(|(t, _): &(f64, _)| r.t_s < *t) {
-            return Err(content(format!(
-                "row {}: t_s {} goes back in time",
-                i + 1,
-                r.t_s
-            )));
+            return Err(at(*line, format!("t_s {} goes back in time", r.t_s)));
         }
         out.push((
             r.t_s,
@@ -956,7 +958,11 @@ mod tests {
         for (text, says) in [
             ("t_s,x_m,y_m,yaw_deg\n0,1,2,90\n", "at least 2"),
             ("t_s,x_m,y_m,yaw_deg\n1,1,2,90\n0,1,2,90\n", "back in time"),
-            ("t_s,x_m,y_m,yaw_deg\n0,1,2,90\n1,nan,2,90\n", "row 2"),
+            ("t_s,x_m,y_m,yaw_deg\n0,1,2,90\n1,nan,2,90\n", "p.csv:3"),
+            (
+                "t_s,x_m,y_m,yaw_deg,speed\n0,1,2,90,1\n1,1,2,90,1\n",
+                "p.csv",
+            ),
             ("t_s,x_m,y_m\n0,1,2\n1,1,2\n", "p.csv"),
             ("t_s,x_m,y_m,yaw_deg\n0,1,2,90\n100000,1,2,90\n", "a day"),
         ] {

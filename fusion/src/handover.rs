@@ -180,16 +180,53 @@ pub struct Coverage {
     pub covered_s: f64,
     /// The path's time, s.
     pub path_s: f64,
-    /// The stretches without a target in view: (from, to), s.
+    /// The stretches without a target in view: (from, to), s from the path's start.
     pub gaps: Vec<(f64, f64)>,
-    /// Each hand-over: (when, s; from; to).
-    pub handovers: Vec<(f64, Option<u16>, Option<u16>)>,
+    /// Each change of target.
+    pub handovers: Vec<CoverageHandover>,
 }
 
-/// Runs the rule along `path` (`(t_s, [x, y, θ])` of the control centre, in time order) for a
-/// camera turning about `rotation_centre_body_m`: which target it looks at along the way, the
-/// hand-overs, and where it has none in view. The prediction is the path itself (the route is
-/// known when the placement is planned), sampled every [`HandoverConfig::step_s`]; turning
+/// A change of target along a path.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CoverageHandover {
+    /// When, s from the path's start.
+    pub t_s: f64,
+    /// The target it looked at.
+    pub from: Option<u16>,
+    /// The one it turns to.
+    pub to: Option<u16>,
+    /// How long the target it leaves was still in view then, s: the room the platform has to
+    /// turn later (0 for a switch forced by losing it).
+    pub overlap_s: f64,
+}
+
+/// The pose on `path` (`(t_s, [x, y, θ])`, in time order) at `t_s`: interpolated between the
+/// rows around it (yaw the short way round), the first or last row outside them. `from` is
+/// where the search starts (times asked for in order).
+fn pose_at(path: &[(f64, Vector3<f64>)], t_s: f64, from: &mut usize) -> Vector3<f64> {
+    while *from + 1 < path.len() && path[*from + 1].0 <= t_s {
+        *from += 1;
+    }
+    let (ta, a) = path[*from];
+    let Some(&(tb, b)) = path.get(*from + 1) else {
+        return a;
+    };
+    if tb <= ta || t_s <= ta {
+        return a;
+    }
+    let f = ((t_s - ta) / (tb - ta)).clamp(0.0, 1.0);
+    Vector3::new(
+        a[0] + (b[0] - a[0]) * f,
+        a[1] + (b[1] - a[1]) * f,
+        wrap(a[2] + wrap(b[2] - a[2]) * f),
+    )
+}
+
+/// Runs the rule along `path` (`(t_s, [x, y, θ])` of the control centre, in time order;
+/// interpolated between rows) for a camera turning about `rotation_centre_body_m`: which
+/// target it looks at along the way, the hand-overs, and where it has none in view. The
+/// prediction is the path itself (the route is known when the placement is planned), sampled
+/// every [`HandoverConfig::step_s`] from the first row to the last, both included; turning
 /// takes no time here.
 pub fn coverage(
     config: &HandoverConfig,
@@ -206,49 +243,77 @@ pub fn coverage(
     let (Some(first), Some(last)) = (path.first(), path.last()) else {
         return Coverage::default();
     };
-    let (t0, t1) = (first.0, last.0);
-    // The camera every step along the path (the pose at or before each time).
-    let n = ((t1 - t0) / config.step_s).floor().clamp(0.0, 1e6) as usize;
+    let (t0, t1) = (first.0, last.0.max(first.0));
+    let step = config.step_s;
+    // Samples every step, and the last row's time.
+    let n = ((t1 - t0) / step).ceil().clamp(0.0, 1e6) as usize;
+    let times: Vec<f64> = (0..=n).map(|i| (t0 + i as f64 * step).min(t1)).collect();
     let mut k = 0;
-    let cams: Vec<Vector2<f64>> = (0..=n)
-        .map(|i| {
-            let t = t0 + i as f64 * config.step_s;
-            while k + 1 < path.len() && path[k + 1].0 <= t {
-                k += 1;
+    let cams: Vec<Vector2<f64>> = times
+        .iter()
+        .map(|&t| camera(&pose_at(path, t, &mut k)))
+        .collect();
+    // For every target, how many samples from each one on it stays in view (one pass back).
+    let runs: Vec<Vec<u32>> = targets
+        .iter()
+        .map(|t| {
+            let mut run = vec![0u32; cams.len() + 1];
+            for i in (0..cams.len()).rev() {
+                run[i] = if config.in_view(t, &cams[i]) {
+                    run[i + 1] + 1
+                } else {
+                    0
+                };
             }
-            camera(&path[k].1)
+            run
         })
         .collect();
-    let ahead = (config.horizon_s / config.step_s).floor() as usize;
+    let ahead = (config.horizon_s / step).floor() as usize;
     let mut out = Coverage {
-        path_s: n as f64 * config.step_s,
+        path_s: t1 - t0,
         ..Coverage::default()
     };
-    let mut current = None;
+    let mut current: Option<u16> = None;
     let mut gap_from: Option<f64> = None;
-    for i in 0..=n {
-        let t = t0 + i as f64 * config.step_s;
-        let window = &cams[i..(i + ahead + 1).min(cams.len())];
-        let chosen = choose(&config, targets, current, window);
+    for i in 0..cams.len() {
+        let t = times[i] - t0;
+        // As `time_in_view` over the next `ahead` samples.
+        let lasting: Vec<(f64, bool)> = runs
+            .iter()
+            .map(|r| {
+                let inside = (r[i] as usize).min(ahead + 1).min(cams.len() - i);
+                (inside.saturating_sub(1) as f64 * step, r[i] > 0)
+            })
+            .collect();
+        let horizon = ahead.min(cams.len() - 1 - i) as f64 * step;
+        let chosen = decide(&config, targets, current, &lasting, horizon, &cams[i]);
         if chosen != current {
-            out.handovers.push((t - t0, current, chosen));
+            let overlap_s = current
+                .and_then(|id| targets.iter().position(|p| p.id == id))
+                .map_or(0.0, |k| lasting[k].0);
+            out.handovers.push(CoverageHandover {
+                t_s: t,
+                from: current,
+                to: chosen,
+                overlap_s,
+            });
             current = chosen;
         }
         let seen = current
-            .and_then(|id| targets.iter().find(|p| p.id == id))
-            .is_some_and(|p| config.in_view(p, &cams[i]));
-        if i < n {
-            if seen {
-                out.covered_s += config.step_s;
+            .and_then(|id| targets.iter().position(|p| p.id == id))
+            .is_some_and(|k| lasting[k].1);
+        // Each sample stands for the time to the next one (the last for none).
+        let dt = times.get(i + 1).map_or(0.0, |next| next - times[i]);
+        if seen {
+            out.covered_s += dt;
+        }
+        match (seen, gap_from) {
+            (false, None) => gap_from = Some(t),
+            (true, Some(a)) => {
+                out.gaps.push((a, t));
+                gap_from = None;
             }
-            match (seen, gap_from) {
-                (false, None) => gap_from = Some(t - t0),
-                (true, Some(a)) => {
-                    out.gaps.push((a, t - t0));
-                    gap_from = None;
-                }
-                _ => {}
-            }
+            _ => {}
         }
     }
     if let Some(a) = gap_from {
@@ -294,9 +359,28 @@ pub fn choose(
 ) -> Option<u16> {
     let config = &config.sane();
     let now = *path.first()?;
+    let lasting: Vec<(f64, bool)> = targets
+        .iter()
+        .map(|t| (time_in_view(config, t, path), config.in_view(t, &now)))
+        .collect();
+    let horizon = path.len().saturating_sub(1) as f64 * config.step_s;
+    decide(config, targets, current, &lasting, horizon, &now)
+}
+
+/// The rule of [`choose`] on each target's time in view (`lasting[k]`: how long, s, and
+/// whether in view now) over a prediction of `horizon` s, the camera at `now`.
+fn decide(
+    config: &HandoverConfig,
+    targets: &[Placement],
+    current: Option<u16>,
+    lasting: &[(f64, bool)],
+    horizon: f64,
+    now: &Vector2<f64>,
+) -> Option<u16> {
     let lasting: Vec<(u16, f64, bool)> = targets
         .iter()
-        .map(|t| (t.id, time_in_view(config, t, path), config.in_view(t, &now)))
+        .zip(lasting)
+        .map(|(t, l)| (t.id, l.0, l.1))
         .collect();
     let kept = current.and_then(|id| lasting.iter().find(|l| l.0 == id && l.2));
     if let Some(k) = kept {
@@ -304,7 +388,6 @@ pub fn choose(
             return current;
         }
     }
-    let horizon = path.len().saturating_sub(1) as f64 * config.step_s;
     let best = targets
         .iter()
         .zip(&lasting)
@@ -315,7 +398,7 @@ pub fn choose(
             let a = la.1.min(horizon);
             let b = lb.1.min(horizon);
             b.total_cmp(&a)
-                .then(view_cost(ta, &now).total_cmp(&view_cost(tb, &now)))
+                .then(view_cost(ta, now).total_cmp(&view_cost(tb, now)))
                 .then(ta.id.cmp(&tb.id))
         })
         .map(|(t, l)| (t.id, l.1));
@@ -525,7 +608,7 @@ mod tests {
             choose_giving_way(&c, &targets, Some(1), &late, false),
             Some(2)
         );
-        // … until less than `give_way_s` is left (0.3 m from the edge: 1 s).
+        // … until less than `give_way_s` is left (0.25 m from the edge: about 0.8 s).
         let last = driving(WALL_LATE_X + 0.75);
         let left = time_in_view(&c, &targets[0], &last);
         assert!(left <= c.give_way_s, "{left}");
@@ -548,7 +631,7 @@ mod tests {
             .collect();
         let b = Vector2::new(2.83, 0.0);
         let full = coverage(&c, &wall(), &path, &b);
-        let ids: Vec<Option<u16>> = full.handovers.iter().map(|h| h.2).collect();
+        let ids: Vec<Option<u16>> = full.handovers.iter().map(|h| h.to).collect();
         assert_eq!(ids, vec![Some(1), Some(2), Some(3), Some(4)]);
         assert!(full.gaps.is_empty(), "{:?}", full.gaps);
         assert!((full.covered_s - full.path_s).abs() < 1e-9);
@@ -562,10 +645,37 @@ mod tests {
         assert!((a - (18.5 - 0.83) / 0.3).abs() < 0.6, "{:?}", part.gaps);
         assert!((part.path_s - part.covered_s - (z - a)).abs() < 1e-9);
         assert!(
-            part.handovers.iter().any(|h| h.2.is_none()),
+            part.handovers.iter().any(|h| h.to.is_none()),
             "the camera loses its target"
         );
         assert_eq!(coverage(&c, &wall(), &[], &b), Coverage::default());
+        // Each planned hand-over leaves the old target while it is still in view (the rule
+        // switches when the next one is in view and the old has less than the lead left).
+        for h in &full.handovers[1..] {
+            assert!(h.overlap_s > 0.0 && h.overlap_s <= c.lead_s, "{h:?}");
+        }
+        // The same route given by its two ends only: interpolated, the same verdict.
+        let ends = [path[0], path[path.len() - 1]];
+        let sparse = coverage(&c, &wall(), &ends, &b);
+        assert!(sparse.gaps.is_empty());
+        assert_eq!(sparse.handovers.len(), 4);
+        let sparse_holes = coverage(&c, &holes, &ends, &b);
+        assert_eq!(sparse_holes.gaps, part.gaps);
+        // The end counts: a last row far from every target is a gap there, and a route of one
+        // moment nowhere near a target is not covered.
+        let mut away = path.clone();
+        away.push((116.8, Vector3::new(500.0, 0.0, 0.0)));
+        let end = coverage(&c, &wall(), &away, &b);
+        assert!(
+            end.gaps
+                .last()
+                .is_some_and(|g| g.1 == end.path_s && g.0 > 116.0),
+            "{:?}",
+            end.gaps
+        );
+        let lone = [(3.0, Vector3::new(500.0, 0.0, 0.0)); 2];
+        let nowhere = coverage(&c, &wall(), &lone, &b);
+        assert_eq!((nowhere.path_s, nowhere.gaps.len()), (0.0, 1));
     }
 
     #[test]

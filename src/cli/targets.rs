@@ -32,11 +32,12 @@ pub enum TargetsCommand {
 pub struct CoverageArgs {
     /// The hall's targets.toml; every target needs its `facing_deg`.
     targets: PathBuf,
-    /// The AGV's path: CSV `t_s,x_m,y_m,yaw_deg` of its control centre, times in order.
+    /// The AGV's path: CSV `t_s,x_m,y_m,yaw_deg` of its control centre, times in order
+    /// (interpolated between rows; the times reported are from its first row).
     #[arg(long)]
     path: PathBuf,
     /// A camera's rotation centre forward and left of the control centre, mm (once per
-    /// camera: the front one, then the back one).
+    /// camera: the front one, then the back one; they are numbered 0, 1 in that order).
     #[arg(
         long = "camera-mm",
         value_name = "X_MM,Y_MM",
@@ -45,10 +46,15 @@ pub struct CoverageArgs {
     )]
     cameras: Vec<String>,
     /// Camera–target distances vision works over, m.
-    #[arg(long, value_name = "MIN,MAX", default_value = "3.5,10")]
+    #[arg(
+        long,
+        value_name = "MIN,MAX",
+        default_value = "3.5,10",
+        allow_hyphen_values = true
+    )]
     range_m: String,
     /// The largest view angle off a target's normal, degrees.
-    #[arg(long, default_value_t = 45.0)]
+    #[arg(long, default_value_t = 45.0, allow_hyphen_values = true)]
     max_view_deg: f64,
     /// Print one JSON object.
     #[arg(long)]
@@ -189,12 +195,21 @@ fn coverage_cmd(a: CoverageArgs) -> anyhow::Result<()> {
     for c in &a.cameras {
         let [x, y] = super::args::number_pair(c, &[','], "--camera-mm", "X_MM,Y_MM")?;
         if !(x.is_finite() && y.is_finite() && x.abs() <= 20_000.0 && y.abs() <= 20_000.0) {
-            bail!("--camera-mm {x},{y}: within ±20 m of the control centre");
+            bail!("--camera-mm {c}: within ±20 m of the control centre");
         }
         let rc = nalgebra::Vector2::new(x, y) * 1e-3;
         cameras.push((rc, coverage(&config, &placements, &path, &rc)));
     }
     let gaps: usize = cameras.iter().map(|(_, c)| c.gaps.len()).sum();
+    let covered = |c: &agvloc_fusion::handover::Coverage| {
+        if c.path_s > 0.0 {
+            c.covered_s / c.path_s
+        } else if c.gaps.is_empty() {
+            1.0
+        } else {
+            0.0
+        }
+    };
     let id = |t: Option<u16>| t.map_or("-".to_string(), |t| t.to_string());
     if a.json {
         print_json(&json!({
@@ -203,9 +218,9 @@ fn coverage_cmd(a: CoverageArgs) -> anyhow::Result<()> {
             "cameras": cameras.iter().enumerate().map(|(k, (rc, c))| json!({
                 "camera": k,
                 "rotation_centre_mm": [rc[0] * 1e3, rc[1] * 1e3],
-                "covered_fraction": if c.path_s > 0.0 { c.covered_s / c.path_s } else { 0.0 },
+                "covered_fraction": covered(c),
                 "gaps": c.gaps.iter().map(|g| json!({"from_s": g.0, "to_s": g.1})).collect::<Vec<_>>(),
-                "handovers": c.handovers.iter().map(|h| json!({"t_s": h.0, "from_target": h.1, "to_target": h.2})).collect::<Vec<_>>(),
+                "handovers": c.handovers.iter().map(|h| json!({"t_s": h.t_s, "from_target": h.from, "to_target": h.to, "overlap_s": h.overlap_s})).collect::<Vec<_>>(),
             })).collect::<Vec<_>>(),
             "passed": gaps == 0,
         }))?;
@@ -215,15 +230,11 @@ fn coverage_cmd(a: CoverageArgs) -> anyhow::Result<()> {
                 "camera {k} ({:.0}, {:.0}) mm: a target in view {:.1} % of {:.1} s; hand-overs: {}",
                 rc[0] * 1e3,
                 rc[1] * 1e3,
-                if c.path_s > 0.0 {
-                    100.0 * c.covered_s / c.path_s
-                } else {
-                    0.0
-                },
+                100.0 * covered(c),
                 c.path_s,
                 c.handovers
                     .iter()
-                    .map(|h| format!("{:.1} s {}→{}", h.0, id(h.1), id(h.2)))
+                    .map(|h| format!("{:.2} s {}→{}", h.t_s, id(h.from), id(h.to)))
                     .collect::<Vec<_>>()
                     .join(", ")
             );
