@@ -466,6 +466,23 @@ fn tracking_platform(
     Bus<ipc::Service>,
     agvloc_runtime::nodes::serial::PlatformNode,
 ) {
+    tracking_platform_within(
+        tag,
+        aim,
+        agvloc_platform::HeadSettings::default().limits_deg,
+    )
+}
+
+/// [`tracking_platform`] with the head's soft limits `limits_deg`.
+fn tracking_platform_within(
+    tag: &str,
+    aim: Option<agvloc_runtime::nodes::serial::Aiming>,
+    limits_deg: (f64, f64),
+) -> (
+    agvloc_mocks::serial_device::DeviceThread<agvloc_mocks::platform::SimHead>,
+    Bus<ipc::Service>,
+    agvloc_runtime::nodes::serial::PlatformNode,
+) {
     use agvloc_bus::topic::RawPlatformTopic;
     use agvloc_mocks::platform::{HeadConfig, SimHead};
     use agvloc_mocks::serial_device::DeviceThread;
@@ -478,8 +495,13 @@ fn tracking_platform(
     let opened = SerialSource::Port(dev.path().to_path_buf(), 9600)
         .open::<RawPlatformTopic>(Some(&b), Arc::new(MonotonicClock))
         .unwrap();
-    let head =
-        agvloc_platform::PelcoHead::new(opened.link, agvloc_platform::HeadSettings::default());
+    let head = agvloc_platform::PelcoHead::new(
+        opened.link,
+        agvloc_platform::HeadSettings {
+            limits_deg,
+            ..agvloc_platform::HeadSettings::default()
+        },
+    );
     let tracking = Some(Tracking {
         fx_px: 3826.0,
         cx_px: 1280.0,
@@ -635,4 +657,61 @@ fn a_platform_node_with_hand_over_points_at_each_target_in_turn_from_the_fused_p
         Some((Some(2), 1)),
         "no decision without a pose"
     );
+}
+
+#[test]
+fn a_target_the_head_cannot_point_at_within_its_limits_is_never_chosen() {
+    use agvloc_bus::payload::{FusionPose, STATE_TRACKING};
+    use agvloc_bus::topic::FusionPoseTopic;
+    use agvloc_fusion::handover::{HandoverConfig, Placement};
+    use agvloc_mocks::platform::SimHead;
+    use agvloc_protocols::pelco_d::Command;
+    use agvloc_runtime::nodes::serial::Aiming;
+
+    // As the hand-over test: target 1 at 90° of the head, target 2 (where the rule would hand
+    // over) at 124.7°; but the head stops at 110°.
+    let wall = |id: u16, x: f64| Placement {
+        id,
+        centre_m: nalgebra::Vector2::new(x, -6.5),
+        normal_rad: std::f64::consts::FRAC_PI_2,
+    };
+    let aim = Aiming {
+        targets: vec![wall(1, 2.0), wall(2, 12.0)],
+        rotation_centre_body_m: nalgebra::Vector2::new(2.83, 0.0),
+        yaw_offset_rad: std::f64::consts::PI,
+        handover: HandoverConfig::default(),
+    };
+    let (dev, b, mut node) = tracking_platform_within("rtlimits", Some(aim), (0.0, 110.0));
+    let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
+    let moving = FusionPose {
+        x_m: 4.67,
+        vx_mps: 0.3,
+        state: STATE_TRACKING,
+        ..FusionPose::default()
+    };
+    // Five readings with the pose where target 1 has 3.3 s left and 2 would be taken: 1 is
+    // kept (2 is beyond the limit), and no move beyond 110° is sent.
+    let mut taken = 0;
+    for _ in 0..100_000 {
+        if taken == 5 {
+            break;
+        }
+        let now = MonotonicClock.now_ns();
+        poses.publish(now, &moving).unwrap();
+        match node.step(now).unwrap() {
+            Step::Wait(d) => std::thread::sleep(d.min(std::time::Duration::from_millis(10))),
+            _ if node.latest().is_some() => taken += 1,
+            _ => {}
+        }
+    }
+    assert_eq!(taken, 5);
+    assert_eq!(node.aimed(), Some((Some(1), 0)));
+    let beyond = dev
+        .with(|h: &mut SimHead| {
+            h.commands.iter().any(|c| {
+                matches!(c, Command::SetPan { hundredths } if f64::from(*hundredths) / 100.0 > 110.0)
+            })
+        })
+        .unwrap();
+    assert!(!beyond, "a move beyond the soft limit");
 }
