@@ -544,9 +544,10 @@ impl Estimator {
         let mut fix = false;
         let result = (at..self.events.len()).try_for_each(|j| {
             let (t, inp) = self.events[j];
-            let before = state;
+            // The state before the inserted event, to judge it (not the replayed ones).
+            let before = (j == at && matches!(inp, Input::Vision { .. })).then_some(state);
             self.apply(&mut state, t, &inp)?;
-            if j == at && matches!(inp, Input::Vision { .. }) {
+            if let Some(before) = before {
                 // Taken: not gated out (or gated and then restarting the filter from it), not
                 // unusable, and a fix now stamped with its time.
                 fix = state.bad_vision == before.bad_vision

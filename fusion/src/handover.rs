@@ -23,6 +23,7 @@
 
 use crate::kinematics::Twist;
 use crate::motion::propagate;
+use crate::mounting::Mounting;
 use crate::sr_cdkf::wrap;
 use nalgebra::{Vector2, Vector3};
 
@@ -122,20 +123,24 @@ pub fn camera_path(
     let config = config.sane();
     let step = config.step_s;
     let n = (config.horizon_s / step).floor() as usize;
-    let b = rotation_centre_body_m;
     let mut p = *pose;
     let mut out = Vec::with_capacity(n + 1);
     for k in 0..=n {
         if k > 0 {
             p = propagate(&p, twist, step, &Vector3::zeros());
         }
-        let (s, c) = p[2].sin_cos();
-        out.push(Vector2::new(
-            p[0] + c * b[0] - s * b[1],
-            p[1] + s * b[0] + c * b[1],
-        ));
+        out.push(camera_at(&p, rotation_centre_body_m));
     }
     out
+}
+
+/// Where the camera's rotation centre is, world xy, with the control centre at `pose`.
+fn camera_at(pose: &Vector3<f64>, rotation_centre_body_m: &Vector2<f64>) -> Vector2<f64> {
+    Mounting {
+        rotation_centre_body_m: *rotation_centre_body_m,
+    }
+    .to_rotation_centre(pose)
+    .xy()
 }
 
 /// How long (s, a multiple of `step_s`) a camera along `path` (see [`camera_path`]) stays in
@@ -235,11 +240,6 @@ pub fn coverage(
     rotation_centre_body_m: &Vector2<f64>,
 ) -> Coverage {
     let config = config.sane();
-    let camera = |p: &Vector3<f64>| {
-        let (s, c) = p[2].sin_cos();
-        let b = rotation_centre_body_m;
-        Vector2::new(p[0] + c * b[0] - s * b[1], p[1] + s * b[0] + c * b[1])
-    };
     let (Some(first), Some(last)) = (path.first(), path.last()) else {
         return Coverage::default();
     };
@@ -251,7 +251,7 @@ pub fn coverage(
     let mut k = 0;
     let cams: Vec<Vector2<f64>> = times
         .iter()
-        .map(|&t| camera(&pose_at(path, t, &mut k)))
+        .map(|&t| camera_at(&pose_at(path, t, &mut k), rotation_centre_body_m))
         .collect();
     // For every target, how many samples from each one on it stays in view (one pass back).
     let runs: Vec<Vec<u32>> = targets
@@ -332,9 +332,7 @@ pub fn head_angle_deg(
     rotation_centre_body_m: &Vector2<f64>,
     yaw_offset_rad: f64,
 ) -> f64 {
-    let (s, c) = pose[2].sin_cos();
-    let b = rotation_centre_body_m;
-    let rc = Vector2::new(pose[0] + c * b[0] - s * b[1], pose[1] + s * b[0] + c * b[1]);
+    let rc = camera_at(pose, rotation_centre_body_m);
     (target.bearing_rad(&rc, pose[2]) - yaw_offset_rad)
         .to_degrees()
         .rem_euclid(360.0)

@@ -909,6 +909,11 @@ fn camera(
     let mut pointing: Option<f64> = None;
     let mut turn: Option<(f64, f64, f64, f64)> = None;
     let mut next_decision_s = f64::NEG_INFINITY;
+    // The targets as the platform knows them (where the system believes they stand).
+    let placements: Vec<_> = match aim {
+        Aim::Hall { targets, .. } => targets.iter().map(HallTarget::placement).collect(),
+        Aim::Fixed(_) => Vec::new(),
+    };
     let mut vib = [0; 3].map(|_| GaussMarkov::new(rng, model.vibration_tau_s));
     let cam_dt = 1.0 / model.camera_hz;
     for k in 0..=n {
@@ -946,7 +951,6 @@ fn camera(
                 let b = belief.mounting.rotation_centre_body_m;
                 let path =
                     agvloc_fusion::handover::camera_path(handover, &pose, &tr.twist_at(t_s), &b);
-                let placements: Vec<_> = targets.iter().map(HallTarget::placement).collect();
                 let current = looking.map(|l| l.0.id);
                 let other_blind = others_blind.iter().any(|&(a, b)| t_s >= a && t_s < b);
                 let chosen = agvloc_fusion::handover::choose_giving_way(

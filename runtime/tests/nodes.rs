@@ -456,6 +456,45 @@ fn the_camera_node_publishes_a_folder_s_frames_as_they_are() {
     assert_eq!(node.camera().counters().published, 3);
 }
 
+/// Two targets 6.5 m right of a path along +x, 10 m apart (at x = 2 and 12 m), facing it; the
+/// camera 2.83 m ahead of the control centre, its head mounted looking backwards (offset 180°).
+fn two_boards() -> agvloc_runtime::nodes::serial::Aiming {
+    let wall = |id: u16, x: f64| agvloc_fusion::handover::Placement {
+        id,
+        centre_m: nalgebra::Vector2::new(x, -6.5),
+        normal_rad: std::f64::consts::FRAC_PI_2,
+    };
+    agvloc_runtime::nodes::serial::Aiming {
+        targets: vec![wall(1, 2.0), wall(2, 12.0)],
+        rotation_centre_body_m: nalgebra::Vector2::new(2.83, 0.0),
+        yaw_offset_rad: std::f64::consts::PI,
+        handover: agvloc_fusion::handover::HandoverConfig::default(),
+    }
+}
+
+/// Steps a platform node until it has read the head `n` times, calling `before` with the host
+/// time before every step.
+fn readings(
+    node: &mut agvloc_runtime::nodes::serial::PlatformNode,
+    n: usize,
+    mut before: impl FnMut(u64),
+) {
+    let mut taken = 0;
+    for _ in 0..100_000 {
+        if taken == n {
+            break;
+        }
+        let now = MonotonicClock.now_ns();
+        before(now);
+        match node.step(now).unwrap() {
+            Step::Wait(d) => std::thread::sleep(d.min(std::time::Duration::from_millis(10))),
+            _ if node.latest().is_some() => taken += 1,
+            _ => {}
+        }
+    }
+    assert_eq!(taken, n, "the head was read");
+}
+
 /// A tracking platform node (the paper's camera, a 30°/s head) on a mock Pelco-D head on a
 /// pseudo-terminal, on a bus of its own domain named after `tag`; with `aim`, it hands over.
 fn tracking_platform(
@@ -556,24 +595,10 @@ fn a_tracking_platform_node_dropped_without_finishing_still_stops_the_head() {
 fn a_platform_node_with_hand_over_points_at_each_target_in_turn_from_the_fused_pose() {
     use agvloc_bus::payload::{FusionPose, STATE_LOST, STATE_TRACKING};
     use agvloc_bus::topic::FusionPoseTopic;
-    use agvloc_fusion::handover::{HandoverConfig, Placement};
     use agvloc_mocks::platform::SimHead;
     use agvloc_protocols::pelco_d::Command;
-    use agvloc_runtime::nodes::serial::Aiming;
 
-    // Two targets 6.5 m right of a path along +x, 10 m apart, facing it; the camera 2.83 m
-    // ahead of the control centre, its head mounted looking backwards (offset 180°).
-    let wall = |id: u16, x: f64| Placement {
-        id,
-        centre_m: nalgebra::Vector2::new(x, -6.5),
-        normal_rad: std::f64::consts::FRAC_PI_2,
-    };
-    let aim = Aiming {
-        targets: vec![wall(1, 2.0), wall(2, 12.0)],
-        rotation_centre_body_m: nalgebra::Vector2::new(2.83, 0.0),
-        yaw_offset_rad: std::f64::consts::PI,
-        handover: HandoverConfig::default(),
-    };
+    let aim = two_boards();
     let (dev, b, mut node) = tracking_platform("rtaim", Some(aim));
     let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
     let pose = |x: f64, vx_mps: f64, state: u32| FusionPose {
@@ -636,20 +661,9 @@ fn a_platform_node_with_hand_over_points_at_each_target_in_turn_from_the_fused_p
         (2_000_000_000, pose(20.0, 0.3, STATE_TRACKING)),
     ] {
         // Five readings of the head (the node decides at each) with only this pose.
-        let mut taken = 0;
-        for _ in 0..100_000 {
-            if taken == 5 {
-                break;
-            }
-            let now = MonotonicClock.now_ns();
+        readings(&mut node, 5, |now| {
             poses.publish(now.saturating_sub(age_ns), &p).unwrap();
-            match node.step(now).unwrap() {
-                Step::Wait(d) => std::thread::sleep(d.min(std::time::Duration::from_millis(10))),
-                _ if node.latest().is_some() => taken += 1,
-                _ => {}
-            }
-        }
-        assert_eq!(taken, 5, "the head was read");
+        });
     }
     assert_eq!(dev.with(set_pan).unwrap().len(), before);
     assert_eq!(
@@ -663,24 +677,12 @@ fn a_platform_node_with_hand_over_points_at_each_target_in_turn_from_the_fused_p
 fn a_target_the_head_cannot_point_at_within_its_limits_is_never_chosen() {
     use agvloc_bus::payload::{FusionPose, STATE_TRACKING};
     use agvloc_bus::topic::FusionPoseTopic;
-    use agvloc_fusion::handover::{HandoverConfig, Placement};
     use agvloc_mocks::platform::SimHead;
     use agvloc_protocols::pelco_d::Command;
-    use agvloc_runtime::nodes::serial::Aiming;
 
     // As the hand-over test: target 1 at 90° of the head, target 2 (where the rule would hand
     // over) at 124.7°; but the head stops at 110°.
-    let wall = |id: u16, x: f64| Placement {
-        id,
-        centre_m: nalgebra::Vector2::new(x, -6.5),
-        normal_rad: std::f64::consts::FRAC_PI_2,
-    };
-    let aim = Aiming {
-        targets: vec![wall(1, 2.0), wall(2, 12.0)],
-        rotation_centre_body_m: nalgebra::Vector2::new(2.83, 0.0),
-        yaw_offset_rad: std::f64::consts::PI,
-        handover: HandoverConfig::default(),
-    };
+    let aim = two_boards();
     let (dev, b, mut node) = tracking_platform_within("rtlimits", Some(aim), (0.0, 110.0));
     let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
     let moving = FusionPose {
@@ -691,20 +693,9 @@ fn a_target_the_head_cannot_point_at_within_its_limits_is_never_chosen() {
     };
     // Five readings with the pose where target 1 has 3.3 s left and 2 would be taken: 1 is
     // kept (2 is beyond the limit), and no move beyond 110° is sent.
-    let mut taken = 0;
-    for _ in 0..100_000 {
-        if taken == 5 {
-            break;
-        }
-        let now = MonotonicClock.now_ns();
+    readings(&mut node, 5, |now| {
         poses.publish(now, &moving).unwrap();
-        match node.step(now).unwrap() {
-            Step::Wait(d) => std::thread::sleep(d.min(std::time::Duration::from_millis(10))),
-            _ if node.latest().is_some() => taken += 1,
-            _ => {}
-        }
-    }
-    assert_eq!(taken, 5);
+    });
     assert_eq!(node.aimed(), Some((Some(1), 0)));
     let beyond = dev
         .with(|h: &mut SimHead| {
