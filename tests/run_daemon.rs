@@ -620,6 +620,140 @@ fn a_node_that_keeps_failing_puts_the_system_into_fault_and_the_plc_reads_it() {
 }
 
 #[test]
+fn a_back_camera_chain_runs_beside_the_front_one_and_both_cameras_reach_the_fusion() {
+    let d = domain("run2cam");
+    let (plc_port, gw_port) = (free_port(), free_port());
+    // The back chain: its own mock head, the same rendered frames as its camera (the AGV stands
+    // with both cameras 6 m before the target: a test of the plumbing, not of geometry), and
+    // the fusion's back chain with the front one's rotation centre, so that both cameras'
+    // poses agree.
+    let back_dir = scratch_dir("run2cam-back");
+    let back_link = back_dir.join("platform");
+    let mut back_head = Agvloc::spawn(
+        &d,
+        &[
+            "mock",
+            "platform",
+            "--link",
+            back_link.to_str().unwrap(),
+            "--json",
+        ],
+    );
+    back_head.next_json(); // ready
+    let extra = format!(
+        "[back.platform]\nport = \"{}\"\ntrack = false\n\
+         [back.camera]\ndevice = \"frames\"\nrate_hz = 10\nloop = true\n\
+         [back.vision]\n\
+         [fusion.back]\nrotation_centre_mm = [2830.0, 0.0]\n\
+         [blackbox]\ndir = \"bb\"\nsegment_s = 2\nframe_every = 1\n",
+        back_link.display()
+    );
+    let (config, _mocks) = hall("run2cam", &d, plc_port, gw_port, &extra);
+    // The nodes' lines, subscribed before the daemon starts.
+    let mut log = Agvloc::spawn(&d, &["bus", "echo", "log", "--jsonl"]);
+    wait_until("the echo subscribes to log", || {
+        let out = run(&["--domain", &d, "bus", "list", "--json"]);
+        let l: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+        l["topics"]
+            .as_array()
+            .is_some_and(|t| t.iter().any(|t| t["name"].as_str() == Some("log")))
+    });
+    let daemon = Daemon::start(&config, &[]);
+    let chains = ["back-camera", "back-platform", "back-vision"];
+    wait_until("every node of both chains reports", || {
+        let s = status(&d);
+        NODES.iter().chain(&chains).all(|n| {
+            node(&s, n).is_some_and(|r| {
+                (r["state"] == "ok" || r["state"] == "degraded") && r["in_rate_hz"].is_number()
+            })
+        })
+    });
+    // Both cameras' poses on the shared vision/pose, each with its camera id …
+    let mut poses = Agvloc::spawn(&d, &["bus", "echo", "vision/pose", "--jsonl"]);
+    let mut cameras = std::collections::BTreeSet::new();
+    for _ in 0..200 {
+        cameras.insert(poses.next_json()["payload"]["camera_id"].as_u64().unwrap());
+        if cameras.len() == 2 {
+            break;
+        }
+    }
+    assert_eq!(cameras, [0, 1].into(), "both cameras publish");
+    drop(poses);
+    // … the back head's readings on its own topic …
+    let out = run(&[
+        "--domain",
+        &d,
+        "bus",
+        "echo",
+        "back/platform/state",
+        "--count",
+        "1",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let state: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(state["topic"], "back/platform/state");
+    assert!(
+        state["messages"][0]["payload"]["angle_deg"].is_number(),
+        "{state}"
+    );
+    // … and the fusion says that both contribute (its lines on `log`), the PLC reads a pose.
+    let mut said = std::collections::BTreeSet::new();
+    while said.len() < 2 {
+        let line = log.next_json();
+        let text = line["payload"]["text"].as_str().unwrap_or("").to_owned();
+        for camera in [
+            "camera 0 (front) contributes",
+            "camera 1 (back) contributes",
+        ] {
+            if text.contains(camera) {
+                assert_eq!(line["payload"]["node"], "fusion", "{line}");
+                said.insert(camera);
+            }
+        }
+    }
+    drop(log);
+    wait_until("the PLC reads a valid tracking pose", || {
+        registers(gw_port).is_some_and(|r| r["state_name"] == "tracking" && r["pose_valid"] == true)
+    });
+    let report = daemon.stop();
+    let names: Vec<_> = report["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n["node"].as_str().unwrap().to_owned())
+        .collect();
+    for n in chains {
+        assert!(names.iter().any(|m| m == n), "{n} in {names:?}");
+    }
+    // The black box holds the back chain's own topics, under their names.
+    let bb = config.parent().unwrap().join("bb");
+    let mut topics = std::collections::BTreeSet::new();
+    for seg in segments(&bb) {
+        // A segment cut by the stop is read as far as it goes.
+        if let Ok(r) = agvloc_record::Reader::open(&seg) {
+            topics.extend(
+                r.into_iter()
+                    .map_while(Result::ok)
+                    .map(|m| m.channel.topic.clone()),
+            );
+        }
+    }
+    for t in [
+        "back/camera/frame",
+        "back/platform/state",
+        "back/vision/blobs",
+        "back/raw/platform",
+    ] {
+        assert!(topics.contains(t), "{t} recorded: {topics:?}");
+    }
+}
+
+#[test]
 fn a_bad_configuration_is_refused_with_its_line_before_anything_starts() {
     let dir = scratch_dir("runbad");
     let config = dir.join("agvloc.toml");

@@ -6,6 +6,7 @@
 use crate::nodes::blackbox::BlackBoxSettings;
 use crate::nodes::serial::SerialSource;
 use crate::supervisor::{Factory, RestartPolicy};
+use agvloc_bus::topic::Chain;
 use agvloc_camera::exposure::ExposureConfig;
 use agvloc_camera::node::{Latch, NodeConfig as CameraConfig};
 use agvloc_camera::{DeviceSpec, FileOptions, Roi, Settings, Trigger};
@@ -59,6 +60,23 @@ pub struct RunFile {
     pub gateway: Option<GatewayConfig>,
     /// The black box: every topic into a ring of recordings.
     pub blackbox: Option<BlackBoxSettings>,
+    /// A second camera chain at the AGV's back (`[back.platform]`, `[back.camera]`,
+    /// `[back.vision]`): camera 1, fused through `[fusion.back]` (docs/targets.md, "Two
+    /// cameras").
+    pub back: Option<BackSections>,
+}
+
+/// `[back.*]`: the back camera chain's sections, with the keys of the front chain's.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BackSections {
+    /// `[back.platform]`: its rotating platform.
+    pub platform: Option<PlatformSection>,
+    /// `[back.camera]`: its camera.
+    pub camera: Option<CameraSection>,
+    /// `[back.vision]`: the vision of its frames (its own intrinsics and calibration; the
+    /// targets are the hall's, as the front's).
+    pub vision: Option<VisionSection>,
 }
 
 fn yes() -> bool {
@@ -496,6 +514,8 @@ pub struct VisionSetup {
     pub calibration: Calibration,
     /// The platform's angle step, rad.
     pub platform_step_rad: f64,
+    /// Its camera chain.
+    pub chain: Chain,
 }
 
 impl VisionSection {
@@ -525,6 +545,7 @@ impl VisionSection {
             targets,
             calibration,
             platform_step_rad: step.to_radians(),
+            chain: Chain::Front,
         })
     }
 }
@@ -599,6 +620,8 @@ pub struct PlatformSetup {
     pub pan_speed_dps: f64,
     /// Whether to hand over between targets.
     pub handover: bool,
+    /// Its camera chain.
+    pub chain: Chain,
 }
 
 impl PlatformSection {
@@ -635,6 +658,7 @@ impl PlatformSection {
             track: self.track,
             pan_speed_dps: self.pan_speed_dps,
             handover: self.handover,
+            chain: Chain::Front,
         })
     }
 }
@@ -679,6 +703,8 @@ pub struct CameraSetup {
     pub node: CameraConfig,
     /// The largest frame, bytes.
     pub max_frame_bytes: usize,
+    /// Its camera chain.
+    pub chain: Chain,
 }
 
 impl CameraSection {
@@ -763,6 +789,7 @@ impl CameraSection {
                 rate_hz: self.rate_hz,
                 looped: self.looped,
                 as_fast_as_possible: false,
+                frames_topic: None,
             },
             node: CameraConfig {
                 latch,
@@ -774,6 +801,7 @@ impl CameraSection {
                 ..CameraConfig::default()
             },
             max_frame_bytes: (self.max_frame_mib << 20) as usize,
+            chain: Chain::Front,
         })
     }
 }
@@ -817,7 +845,7 @@ impl Plan {
             })
             .unwrap_or(10 << 20);
         self.nodes
-            .retain(|(n, _)| matches!(*n, "vision" | "fusion" | "gateway"));
+            .retain(|(n, _)| matches!(*n, "vision" | "back-vision" | "fusion" | "gateway"));
         for (_, spec) in &mut self.nodes {
             if let NodeSpec::Gateway(g) = spec {
                 g.bind = gateway_bind;
@@ -948,52 +976,75 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
         // First: it records the others' start.
         nodes.push(("blackbox", NodeSpec::BlackBox(b)));
     }
-    let vision = match &file.vision {
-        Some(v) => Some(v.setup(base).map_err(|e| at("vision", e))?),
+    // The camera chains: the front one's platform first (its servo), then the IMU and the PLC,
+    // then the front camera and vision, then the back chain's nodes.
+    let back = file.back.clone().unwrap_or_default();
+    let sections = |chain: Chain| match chain {
+        Chain::Front => (&file.platform, &file.camera, &file.vision),
+        Chain::Back => (&back.platform, &back.camera, &back.vision),
+    };
+    let fusion = match &file.fusion {
+        Some(f) => Some(f.node_config(base).map_err(|e| at("fusion", e))?),
         None => None,
     };
-    if let Some(p) = &file.platform {
-        let setup = p.setup().map_err(|e| at("platform", e))?;
-        // The servo's camera is the vision's.
-        let camera = vision.as_ref().map_or_else(Camera::default, |v| v.camera);
-        let aim = if setup.handover {
-            let refuse = |m: String| at("platform", key_err("handover", m));
-            if !setup.track {
-                return Err(refuse(
-                    "needs track = true (the hand-over points the servo)".into(),
-                ));
-            }
-            let Some(v) = vision.as_ref() else {
-                return Err(refuse("needs [vision] with the hall's targets.toml".into()));
-            };
-            let targets = v.targets.placements().map_err(|id| {
-                refuse(format!(
-                    "needs every target's facing_deg in [vision] target: target {id} has none"
-                ))
-            })?;
-            let Some(f) = &file.fusion else {
-                return Err(refuse(
-                    "needs [fusion] (its rotation centre, and the pose it aims from)".into(),
-                ));
-            };
-            let mounting = f.node_config(base).map_err(|e| at("fusion", e))?.mounting;
-            Some(crate::nodes::serial::Aiming {
-                targets,
-                rotation_centre_body_m: mounting.rotation_centre_body_m,
-                yaw_offset_rad: v.calibration.yaw_offset_rad,
-                handover: agvloc_fusion::handover::HandoverConfig::default(),
-            })
-        } else {
-            None
-        };
-        let track = setup.track.then_some(crate::nodes::serial::Tracking {
-            fx_px: camera.fx,
-            cx_px: camera.cx,
-            pan_speed_dps: setup.pan_speed_dps,
-            aim,
+    if back.vision.is_some() && fusion.as_ref().is_some_and(|f| f.back.is_none()) {
+        return Err(ConfigError {
+            path: name.clone(),
+            line: line_of(text, "back.vision", ""),
+            message: "[back.vision] needs [fusion.back] (the back chain's rotation centre and \
+                      vibration): without it the fusion refuses camera 1's poses"
+                .into(),
         });
-        nodes.push(("platform", NodeSpec::Platform(setup, track)));
     }
+    let mut visions = Vec::new();
+    for chain in Chain::ALL {
+        let (_, _, v) = sections(chain);
+        let section = section_name(chain, "vision");
+        visions.push(match v {
+            Some(v) => Some(VisionSetup {
+                chain,
+                ..v.setup(base).map_err(|e| at(&section, e))?
+            }),
+            None => None,
+        });
+    }
+    let mut chains = Vec::new();
+    for chain in Chain::ALL {
+        let k = chain.camera_id() as usize;
+        let (platform, camera, _) = sections(chain);
+        let vision = visions[k].as_ref();
+        let mut front = Vec::new();
+        if let Some(p) = platform {
+            let section = section_name(chain, "platform");
+            let setup = PlatformSetup {
+                chain,
+                ..p.setup().map_err(|e| at(&section, e))?
+            };
+            let other = visions[1 - k]
+                .as_ref()
+                .map(|_| Chain::ALL[1 - k].camera_id());
+            let track = tracking(&setup, vision, fusion.as_ref(), other)
+                .map_err(|m| at(&section, key_err("handover", m)))?;
+            front.push((chain.node("platform"), NodeSpec::Platform(setup, track)));
+        }
+        let mut rest = Vec::new();
+        if let Some(c) = camera {
+            let setup = CameraSetup {
+                chain,
+                ..c.setup(base)
+                    .map_err(|e| at(&section_name(chain, "camera"), e))?
+            };
+            rest.push((chain.node("camera"), NodeSpec::Camera(setup)));
+        }
+        if let Some(v) = vision {
+            rest.push((chain.node("vision"), NodeSpec::Vision(v.clone())));
+        }
+        chains.push((front, rest));
+    }
+    let [(front_platform, front_rest), (back_platform, back_rest)]: [_; 2] = chains
+        .try_into()
+        .unwrap_or_else(|_| unreachable!("two chains"));
+    nodes.extend(front_platform);
     if let Some(s) = &file.imu {
         let (src, settings) = s.setup().map_err(|e| at("imu", e))?;
         nodes.push(("imu", NodeSpec::Imu(src, settings)));
@@ -1002,15 +1053,10 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
         let setup = s.setup(base).map_err(|e| at("plc", e))?;
         nodes.push(("plc", NodeSpec::Plc(setup)));
     }
-    if let Some(s) = &file.camera {
-        let setup = s.setup(base).map_err(|e| at("camera", e))?;
-        nodes.push(("camera", NodeSpec::Camera(setup)));
-    }
-    if let Some(v) = vision {
-        nodes.push(("vision", NodeSpec::Vision(v)));
-    }
-    if let Some(f) = &file.fusion {
-        let c = f.node_config(base).map_err(|e| at("fusion", e))?;
+    nodes.extend(front_rest);
+    nodes.extend(back_platform);
+    nodes.extend(back_rest);
+    if let Some(c) = fusion {
         nodes.push(("fusion", NodeSpec::Fusion(c)));
     }
     if let Some(g) = &file.gateway {
@@ -1035,6 +1081,68 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
     })
 }
 
+/// The section of `chain`'s part `part` (`platform` → `platform` or `back.platform`).
+fn section_name(chain: Chain, part: &str) -> String {
+    match chain {
+        Chain::Front => part.to_owned(),
+        Chain::Back => format!("back.{part}"),
+    }
+}
+
+/// How a platform node tracks: its chain's vision's camera for the servo, and with hand-over
+/// the targets, the chain's rotation centre (the fusion's front or back mounting) and
+/// calibration, and the other camera to give way to; or why it cannot.
+fn tracking(
+    setup: &PlatformSetup,
+    vision: Option<&VisionSetup>,
+    fusion: Option<&FusionConfig>,
+    other: Option<u32>,
+) -> Result<Option<crate::nodes::serial::Tracking>, String> {
+    // The servo's camera is the vision's.
+    let camera = vision.map_or_else(Camera::default, |v| v.camera);
+    let aim = if setup.handover {
+        let vision_section = section_name(setup.chain, "vision");
+        if !setup.track {
+            return Err("needs track = true (the hand-over points the servo)".into());
+        }
+        let Some(v) = vision else {
+            return Err(format!(
+                "needs [{vision_section}] with the hall's targets.toml"
+            ));
+        };
+        let targets = v.targets.placements().map_err(|id| {
+            format!(
+                "needs every target's facing_deg in [{vision_section}] target: target {id} has none"
+            )
+        })?;
+        let Some(f) = fusion else {
+            return Err("needs [fusion] (its rotation centre, and the pose it aims from)".into());
+        };
+        let mounting = match setup.chain {
+            Chain::Front => f.mounting,
+            Chain::Back => match &f.back {
+                Some(b) => b.mounting,
+                None => return Err("needs [fusion.back] (the back chain's rotation centre)".into()),
+            },
+        };
+        Some(crate::nodes::serial::Aiming {
+            targets,
+            rotation_centre_body_m: mounting.rotation_centre_body_m,
+            yaw_offset_rad: v.calibration.yaw_offset_rad,
+            handover: agvloc_fusion::handover::HandoverConfig::default(),
+            give_way_to: other,
+        })
+    } else {
+        None
+    };
+    Ok(setup.track.then_some(crate::nodes::serial::Tracking {
+        fx_px: camera.fx,
+        cx_px: camera.cx,
+        pan_speed_dps: setup.pan_speed_dps,
+        aim,
+    }))
+}
+
 /// Reads and checks the file at `path`.
 pub fn load(path: &Path) -> Result<Plan, ConfigError> {
     let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
@@ -1053,8 +1161,11 @@ impl NodeSpec {
         let host: Arc<dyn Clock> = Arc::new(MonotonicClock);
         match self.clone() {
             NodeSpec::Platform(s, track) => Arc::new(move |bus| {
-                use agvloc_bus::topic::RawPlatformTopic;
-                let l = s.source.open::<RawPlatformTopic>(Some(bus), host.clone())?;
+                use agvloc_bus::topic::{RawPlatformTopic, SliceTopic};
+                let raw = s.chain.topic(RawPlatformTopic::NAME);
+                let l = s
+                    .source
+                    .open_at::<RawPlatformTopic>(raw, Some(bus), host.clone())?;
                 let head = agvloc_platform::PelcoHead::new(l.link, s.head);
                 Ok(Box::new(nodes::serial::PlatformNode::new(
                     bus,
@@ -1063,6 +1174,7 @@ impl NodeSpec {
                     l.replay,
                     track.clone(),
                     None,
+                    s.chain,
                 )?))
             }),
             NodeSpec::Imu(src, settings) => Arc::new(move |bus| {
@@ -1085,7 +1197,10 @@ impl NodeSpec {
                 )?))
             }),
             NodeSpec::Camera(s) => Arc::new(move |bus| {
-                let (spec, files) = (s.spec.clone(), s.files.clone());
+                use agvloc_bus::topic::{CameraFrameTopic, SliceTopic};
+                let (spec, mut files) = (s.spec.clone(), s.files.clone());
+                // A recording as the back camera plays its back camera's frames.
+                files.frames_topic = Some(s.chain.topic(CameraFrameTopic::NAME));
                 let open: nodes::camera::Opener = Box::new(move || {
                     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
                     agvloc_camera::open(&spec, &files, clock)
@@ -1096,6 +1211,7 @@ impl NodeSpec {
                     Some(bus),
                     s.max_frame_bytes,
                     None,
+                    s.chain,
                 )?))
             }),
             NodeSpec::Vision(v) => Arc::new(move |bus| {
@@ -1103,6 +1219,7 @@ impl NodeSpec {
                     bus,
                     v.core(),
                     None,
+                    v.chain,
                 )?))
             }),
             NodeSpec::Fusion(c) => {
@@ -1285,6 +1402,106 @@ mod tests {
         assert_eq!(e.line, 4, "the key's own line in [fusion.back]: {e}");
         let e = plan("[fusion]\n[fusion.back]\n", Path::new("/x/agvloc.toml")).unwrap_err();
         assert!(e.message.contains("rotation_centre_mm"), "{e}");
+    }
+
+    #[test]
+    fn a_back_camera_chain_runs_beside_the_front_one_on_its_own_topics() {
+        let docs = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/targets/");
+        let front = format!(
+            "[platform]\nport = \"/dev/agvloc-platform\"\nhandover = true\n\
+             [camera]\ndevice = \"192.168.10.20\"\n\
+             [vision]\ntarget = \"{docs}example-hall.toml\"\n\
+             [fusion]\nrotation_centre_mm = [2830.0, 0.0]\n"
+        );
+        let back = format!(
+            "[back.platform]\nport = \"/dev/agvloc-platform-back\"\nhandover = true\n\
+             [back.camera]\ndevice = \"192.168.10.21\"\n\
+             [back.vision]\ntarget = \"{docs}example-hall.toml\"\n"
+        );
+        let fusion_back = "[fusion.back]\nrotation_centre_mm = [-2830.0, 0.0]\n";
+        let p = plan(
+            &format!("{front}{back}{fusion_back}"),
+            Path::new("/x/agvloc.toml"),
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let names: Vec<_> = p.nodes.iter().map(|n| n.0).collect();
+        assert_eq!(
+            names,
+            [
+                "platform",
+                "camera",
+                "vision",
+                "back-platform",
+                "back-camera",
+                "back-vision",
+                "fusion"
+            ]
+        );
+        for (name, spec) in &p.nodes {
+            let chain = match spec {
+                NodeSpec::Platform(s, track) => {
+                    // Each platform aims from its own rotation centre and gives way to the
+                    // other camera.
+                    let aim = track.as_ref().and_then(|t| t.aim.clone()).unwrap();
+                    let x = aim.rotation_centre_body_m[0];
+                    match s.chain {
+                        Chain::Front => {
+                            assert!((x - 2.83).abs() < 1e-9 && aim.give_way_to == Some(1))
+                        }
+                        Chain::Back => {
+                            assert!((x + 2.83).abs() < 1e-9 && aim.give_way_to == Some(0))
+                        }
+                    }
+                    s.chain
+                }
+                NodeSpec::Camera(c) => c.chain,
+                NodeSpec::Vision(v) => v.chain,
+                _ => continue,
+            };
+            assert_eq!(*name, chain.node(name.trim_start_matches("back-")));
+            assert_eq!(name.starts_with("back-"), chain == Chain::Back, "{name}");
+        }
+        // A replay keeps both visions.
+        let names: Vec<_> = p
+            .replaying(
+                Path::new("/x/r.mcap"),
+                1.0,
+                "127.0.0.1:1502".parse().unwrap(),
+            )
+            .nodes
+            .into_iter()
+            .map(|n| n.0)
+            .collect();
+        assert_eq!(names, ["replay", "vision", "back-vision", "fusion"]);
+        // The back vision needs the fusion's back chain; the back platform's errors name its
+        // own section.
+        let e = err(&format!("{front}{back}"));
+        assert!(e.message.contains("[fusion.back]"), "{e}");
+        assert_eq!(
+            e.line,
+            line_of(&format!("{front}{back}"), "back.vision", "")
+        );
+        let text = format!("{front}{back}{fusion_back}").replace(
+            "port = \"/dev/agvloc-platform-back\"\n",
+            "port = \"/dev/agvloc-platform-back\"\nlimits_deg = [10.0, 5.0]\n",
+        );
+        let e = err(&text);
+        assert!(e.message.starts_with("[back.platform] limits_deg"), "{e}");
+        assert_eq!(e.line, line_of(&text, "back.platform", "limits_deg"));
+        // Without a front vision, the back platform gives way to no one.
+        let p = plan(
+            &format!("[fusion]\n{back}{fusion_back}"),
+            Path::new("/x/agvloc.toml"),
+        )
+        .unwrap();
+        assert!(p.nodes.iter().any(|(_, n)| matches!(
+            n,
+            NodeSpec::Platform(_, Some(crate::nodes::serial::Tracking { aim: Some(a), .. }))
+                if a.give_way_to.is_none()
+        )));
+        // An unknown key of a back section is refused.
+        let e = err("[back.camera]\ndevice = \"x\"\nexposure = 3\n");
+        assert!(e.message.contains("exposure"), "{e}");
     }
 
     #[test]

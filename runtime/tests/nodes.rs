@@ -10,7 +10,7 @@ use agvloc_bus::payload::{
     STATE_TRACKING,
 };
 use agvloc_bus::topic::{
-    FusionPoseTopic, HealthTopic, ImuSampleTopic, OdometryTwistTopic, VisionPoseTopic,
+    Chain, FusionPoseTopic, HealthTopic, ImuSampleTopic, OdometryTwistTopic, VisionPoseTopic,
 };
 use agvloc_bus::{ipc, Bus};
 use agvloc_runtime::config::FusionSection;
@@ -251,8 +251,23 @@ fn the_plc_node_turns_telegrams_into_wheels_and_the_twist_they_say() {
 
 #[test]
 fn the_vision_node_publishes_what_its_core_computes_from_the_same_frame() {
+    vision_node_of(Chain::Front);
+}
+
+#[test]
+fn a_back_chain_vision_node_takes_the_back_topics_and_says_camera_1() {
+    vision_node_of(Chain::Back);
+}
+
+/// The vision node of `chain`: the frame and the head's angle on the chain's topics in, the
+/// core's pose out on `vision/pose` with the chain's camera id, its blobs on the chain's
+/// `vision/blobs` (and nothing on the other chain's).
+fn vision_node_of(chain: Chain) {
     use agvloc_bus::payload::{FrameHeader, MsgHeader, PlatformState, PIXEL_FORMAT_MONO8};
-    use agvloc_bus::topic::{CameraFrameTopic, PlatformStateTopic};
+    use agvloc_bus::topic::{
+        CameraFrameTopic, PlatformStateTopic, SliceTopic, Topic, VisionBlobsTopic,
+    };
+    use agvloc_bus::Delivery;
     use agvloc_fusion::blobs::Image;
     use agvloc_fusion::camera::Camera;
     use agvloc_fusion::pnp::Pose;
@@ -262,16 +277,33 @@ fn the_vision_node_publishes_what_its_core_computes_from_the_same_frame() {
     use agvloc_runtime::nodes::vision::VisionNode;
     use nalgebra::Vector3;
 
-    let domain = format!("rtvision{}", std::process::id());
+    let domain = format!("rtvision{}{}", chain.camera_id(), std::process::id());
     let b = bus(&domain, "vision");
     let setup = VisionSection::default()
         .setup(std::path::Path::new("."))
         .unwrap();
-    let mut node = VisionNode::new(&b, setup.core(), None).unwrap();
+    let mut node = VisionNode::new(&b, setup.core(), None, chain).unwrap();
+    assert_eq!(node.name(), chain.node("vision"));
     let mut reference = setup.core();
-    let mut frames = b.slice_publisher::<CameraFrameTopic>(8 << 20).unwrap();
-    let mut platform = b.publisher::<PlatformStateTopic>().unwrap();
+    let mut frames = b
+        .slice_publisher_at::<CameraFrameTopic>(
+            chain.topic(CameraFrameTopic::NAME),
+            8 << 20,
+            Delivery::Live,
+            1,
+        )
+        .unwrap();
+    let mut platform = b
+        .publisher_at::<PlatformStateTopic>(chain.topic(PlatformStateTopic::NAME), Delivery::Live)
+        .unwrap();
     let poses = b.subscriber::<VisionPoseTopic>().unwrap();
+    let other = Chain::ALL[1 - chain.camera_id() as usize];
+    let blobs = b
+        .subscriber_at::<VisionBlobsTopic>(chain.topic(VisionBlobsTopic::NAME))
+        .unwrap();
+    let others_blobs = b
+        .subscriber_at::<VisionBlobsTopic>(other.topic(VisionBlobsTopic::NAME))
+        .unwrap();
 
     // The camera 6 m in front of the target, looking at it.
     let (camera, target) = (Camera::default(), Target::default());
@@ -323,7 +355,14 @@ fn the_vision_node_publishes_what_its_core_computes_from_the_same_frame() {
         "the node publishes its core's pose, bit for bit"
     );
     assert_eq!(got.payload.leds_used as usize, fix.leds_used);
+    assert_eq!(got.payload.camera_id, chain.camera_id());
     assert_eq!(node.vision_counters().poses, 1);
+    // The blobs went out before the pose: on this chain's topic, not on the other's.
+    assert!(blobs
+        .receive()
+        .unwrap()
+        .is_some_and(|m| m.payload.count >= 6));
+    assert!(others_blobs.receive().unwrap().is_none());
 }
 
 #[test]
@@ -422,11 +461,19 @@ fn the_camera_node_publishes_a_folder_s_frames_as_they_are() {
             rate_hz: Some(50.0),
             looped: false,
             as_fast_as_possible: true,
+            frames_topic: None,
         };
         agvloc_camera::open(&spec, &files, Arc::new(MonotonicClock))
     });
-    let mut node =
-        CameraBusNode::new(NodeConfig::default(), open, Some(&b), 1 << 20, None).unwrap();
+    let mut node = CameraBusNode::new(
+        NodeConfig::default(),
+        open,
+        Some(&b),
+        1 << 20,
+        None,
+        Chain::Front,
+    )
+    .unwrap();
     let mut got = Vec::new();
     let clock = MonotonicClock;
     for _ in 0..1000 {
@@ -469,6 +516,7 @@ fn two_boards() -> agvloc_runtime::nodes::serial::Aiming {
         rotation_centre_body_m: nalgebra::Vector2::new(2.83, 0.0),
         yaw_offset_rad: std::f64::consts::PI,
         handover: agvloc_fusion::handover::HandoverConfig::default(),
+        give_way_to: None,
     }
 }
 
@@ -547,7 +595,8 @@ fn tracking_platform_within(
         pan_speed_dps: 30.0,
         aim,
     });
-    let node = PlatformNode::new(&b, head, opened.clock, false, tracking, None).unwrap();
+    let node =
+        PlatformNode::new(&b, head, opened.clock, false, tracking, None, Chain::Front).unwrap();
     (dev, b, node)
 }
 
@@ -705,4 +754,59 @@ fn a_target_the_head_cannot_point_at_within_its_limits_is_never_chosen() {
         })
         .unwrap();
     assert!(!beyond, "a move beyond the soft limit");
+}
+
+#[test]
+fn with_two_cameras_a_platform_keeps_its_target_while_the_other_camera_is_blind() {
+    use agvloc_bus::payload::{FusionPose, STATE_TRACKING};
+    use agvloc_bus::topic::FusionPoseTopic;
+
+    // The front chain's platform, giving way to camera 1 (the back one).
+    let aim = agvloc_runtime::nodes::serial::Aiming {
+        give_way_to: Some(1),
+        ..two_boards()
+    };
+    let (_dev, b, mut node) = tracking_platform("rtgiveway", Some(aim));
+    let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
+    let mut vision = b.publisher::<VisionPoseTopic>().unwrap();
+    let fused = |x_m: f64, vx_mps: f64| FusionPose {
+        x_m,
+        vx_mps,
+        state: STATE_TRACKING,
+        ..FusionPose::default()
+    };
+    let seen_by = |camera_id: u32| VisionPose {
+        camera_id,
+        ..VisionPose::default()
+    };
+    // With no target yet it takes one, blind other camera or not.
+    for _ in 0..100 {
+        if node.aimed() == Some((Some(1), 0)) {
+            break;
+        }
+        readings(&mut node, 1, |now| {
+            poses.publish(now, &fused(-0.83, 0.0)).unwrap();
+        });
+    }
+    assert_eq!(node.aimed(), Some((Some(1), 0)));
+    // Where target 1 has 3.3 s left (more than the 1 s of giving way) and the rule alone would
+    // hand over to 2 (the hand-over test): camera 1 has given no pose, and this camera's own
+    // poses do not say that the other sees; it keeps 1, decision after decision.
+    readings(&mut node, 8, |now| {
+        poses.publish(now, &fused(4.67, 0.3)).unwrap();
+        vision.publish(now, &seen_by(0)).unwrap();
+    });
+    assert_eq!(node.aimed(), Some((Some(1), 0)));
+    assert!(node.gave_way() >= 2, "{}", node.gave_way());
+    // Camera 1 sees again: the hand-over is made.
+    for _ in 0..100 {
+        if node.aimed() == Some((Some(2), 1)) {
+            break;
+        }
+        readings(&mut node, 1, |now| {
+            poses.publish(now, &fused(4.67, 0.3)).unwrap();
+            vision.publish(now, &seen_by(1)).unwrap();
+        });
+    }
+    assert_eq!(node.aimed(), Some((Some(2), 1)));
 }

@@ -96,3 +96,24 @@ mod tests {
         assert_eq!(positive_f32("5"), Ok(5.0));
     }
 }
+
+/// `--chain front|back`: the camera chain a node serves: the front one's topics
+/// (`camera/frame`, `platform/state`, `vision/blobs`) or the back one's (`back/…`), and camera
+/// id 0 or 1 on `vision/pose` (docs/targets.md, "Two cameras").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum ChainArg {
+    /// The front camera (camera 0), or the only one.
+    #[default]
+    Front,
+    /// The back camera (camera 1).
+    Back,
+}
+
+impl From<ChainArg> for agvloc_bus::topic::Chain {
+    fn from(c: ChainArg) -> Self {
+        match c {
+            ChainArg::Front => Self::Front,
+            ChainArg::Back => Self::Back,
+        }
+    }
+}

@@ -124,6 +124,7 @@ impl DeviceArgs {
             rate_hz: self.rate_hz,
             looped: self.looped,
             as_fast_as_possible: self.fast,
+            frames_topic: None,
         }
     }
 
@@ -157,9 +158,14 @@ pub struct GrabArgs {
 pub struct StreamArgs {
     #[command(flatten)]
     device: DeviceArgs,
-    /// Publish the frames on `camera/frame`.
+    /// Publish the frames on `camera/frame` (`back/camera/frame` with --chain back).
     #[arg(long)]
     publish: bool,
+    /// With --publish, the camera chain it serves: front (camera/frame, platform/state, camera 0) or back
+    /// (back/camera/frame, back/platform/state, camera 1).
+    #[arg(long, value_enum, default_value_t = super::args::ChainArg::Front)]
+    chain: super::args::ChainArg,
+
     /// Keep the brightest LED's peak in a band below saturation (needs the vision node's
     /// `vision/blobs`).
     #[arg(long)]
@@ -456,7 +462,10 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
     let clock = MonotonicClock;
     let start = clock.now_ns();
     let bus = if a.publish {
-        Some(live_bus(global, "camera")?)
+        Some(live_bus(
+            global,
+            agvloc_bus::topic::Chain::from(a.chain).node("camera"),
+        )?)
     } else {
         None
     };
@@ -466,6 +475,7 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
         bus.as_ref(),
         (a.max_frame_mib << 20) as usize,
         a.count,
+        a.chain.into(),
     )?;
     let mut health = bus
         .as_ref()

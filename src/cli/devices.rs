@@ -54,8 +54,18 @@ impl PortArgs {
         default_baud: u32,
         tap: Option<&agvloc_bus::Bus<agvloc_bus::ipc::Service>>,
     ) -> anyhow::Result<OpenedLink> {
+        self.open_at::<T>(T::NAME, default_baud, tap)
+    }
+
+    /// [`Self::open`] with the raw topic under the name `raw` (a camera chain's).
+    fn open_at<T: SliceTopic<Header = RawHeader>>(
+        &self,
+        raw: &'static str,
+        default_baud: u32,
+        tap: Option<&agvloc_bus::Bus<agvloc_bus::ipc::Service>>,
+    ) -> anyhow::Result<OpenedLink> {
         self.source(default_baud)?
-            .open::<T>(tap, Arc::new(MonotonicClock))
+            .open_at::<T>(raw, tap, Arc::new(MonotonicClock))
     }
 }
 
@@ -118,6 +128,11 @@ pub enum PlatformCommand {
         /// Publish platform/state (and the raw traffic) on the bus.
         #[arg(long)]
         publish: bool,
+        /// With --publish, the camera chain it serves: front (camera/frame, platform/state, camera 0) or back
+        /// (back/camera/frame, back/platform/state, camera 1).
+        #[arg(long, value_enum, default_value_t = super::args::ChainArg::Front)]
+        chain: super::args::ChainArg,
+
         /// Servo tracking: search for the target, then hold it in the image centre, leading the
         /// AGV's rotation from odometry/twist.
         #[arg(long, requires = "publish")]
@@ -141,6 +156,7 @@ type OpenedHead = (PelcoHead<Box<dyn Link>>, Arc<dyn Clock>, bool);
 fn head(
     a: &PlatformArgs,
     tap: Option<&agvloc_bus::Bus<agvloc_bus::ipc::Service>>,
+    chain: agvloc_bus::topic::Chain,
 ) -> anyhow::Result<OpenedHead> {
     anyhow::ensure!(
         a.min_deg.is_finite()
@@ -164,19 +180,25 @@ fn head(
         link,
         clock,
         replay,
-    } = a.port.open::<RawPlatformTopic>(9600, tap)?;
+    } = a
+        .port
+        .open_at::<RawPlatformTopic>(chain.topic(RawPlatformTopic::NAME), 9600, tap)?;
     Ok((PelcoHead::new(link, settings), clock, replay))
 }
 
 /// Runs `agvloc platform …`.
 pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
     let publishing = matches!(a.command, PlatformCommand::Monitor { publish: true, .. });
+    let chain: agvloc_bus::topic::Chain = match a.command {
+        PlatformCommand::Monitor { chain, .. } => chain.into(),
+        _ => agvloc_bus::topic::Chain::Front,
+    };
     let bus = if publishing {
-        Some(live_bus(global, "platform")?)
+        Some(live_bus(global, chain.node("platform"))?)
     } else {
         None
     };
-    let (mut h, link_clock, replay) = head(&a, bus.as_ref())?;
+    let (mut h, link_clock, replay) = head(&a, bus.as_ref(), chain)?;
     match a.command {
         PlatformCommand::Info => {
             let pan = h.pan_deg()?;
@@ -241,6 +263,7 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
         PlatformCommand::Monitor {
             count,
             publish: _,
+            chain: _,
             track,
             fx_px,
             cx_px,
@@ -271,7 +294,8 @@ pub fn platform(global: &Global, a: PlatformArgs) -> anyhow::Result<()> {
                     // Hand-over needs the hall's targets and the fused pose: `agvloc run`.
                     aim: None,
                 });
-                let mut node = PlatformNode::new(bus, h, link_clock, replay, tracking, count)?;
+                let mut node =
+                    PlatformNode::new(bus, h, link_clock, replay, tracking, count, chain)?;
                 drive_with(&mut node, bus, &stop_requested, |n| {
                     if let Some(r) = n.latest() {
                         show(r.t_ns, r.pan_deg)?;

@@ -21,6 +21,10 @@ pub struct VisionNodeArgs {
     /// The platform's angle step, degrees (its quantisation enters the yaw's variance).
     #[arg(value_parser = super::args::positive_f64, long, default_value_t = 0.01)]
     platform_step_deg: f64,
+    /// The camera chain it serves: front (camera/frame, platform/state, camera 0) or back
+    /// (back/camera/frame, back/platform/state, camera 1).
+    #[arg(long, value_enum, default_value_t = super::args::ChainArg::Front)]
+    chain: super::args::ChainArg,
     /// Stop after this many frames.
     #[arg(long)]
     count: Option<u64>,
@@ -40,8 +44,9 @@ pub fn vision_node(global: &Global, a: VisionNodeArgs) -> anyhow::Result<()> {
     let setup = section
         .setup(std::path::Path::new("."))
         .map_err(|e| anyhow::anyhow!("--{}: {}", e.key.replace('_', "-"), e.message))?;
-    let bus = live_bus(global, "vision")?;
-    let mut node = VisionNode::new(&bus, setup.core(), a.count)?;
+    let chain: agvloc_bus::topic::Chain = a.chain.into();
+    let bus = live_bus(global, chain.node("vision"))?;
+    let mut node = VisionNode::new(&bus, setup.core(), a.count, chain)?;
     drive(&mut node, &bus, &stop_requested)?;
     let n = node.vision_counters();
     if a.json {

@@ -52,14 +52,15 @@ fn bad_wire(topic: &'static str, e: impl std::fmt::Display) -> BusError {
 
 impl<S: ServiceKind, T: Topic> AnySubscriber for Subscriber<S, T> {
     fn topic(&self) -> &'static str {
-        T::NAME
+        self.name()
     }
     fn receive(&mut self) -> Result<Option<WireMessage>, BusError> {
+        let topic = self.name();
         Ok(Subscriber::receive(self)?.map(|m| {
             let mut bytes = m.header.to_wire();
             WireField::put(&m.payload, &mut bytes);
             WireMessage {
-                topic: T::NAME,
+                topic,
                 header: m.header,
                 bytes,
             }
@@ -69,7 +70,7 @@ impl<S: ServiceKind, T: Topic> AnySubscriber for Subscriber<S, T> {
 
 impl<S: ServiceKind, T: Topic> AnyPublisher for Publisher<S, T> {
     fn topic(&self) -> &'static str {
-        T::NAME
+        self.name()
     }
     fn publish_wire(&mut self, bytes: &[u8]) -> Result<(), BusError> {
         let (header, payload) = split_fixed::<T>(bytes)?;
@@ -112,14 +113,15 @@ fn split_slice<T: SliceTopic>(bytes: &[u8]) -> Result<(T::Header, &[u8]), BusErr
 
 impl<S: ServiceKind, T: SliceTopic> AnySubscriber for SliceSubscriber<S, T> {
     fn topic(&self) -> &'static str {
-        T::NAME
+        self.name()
     }
     fn receive(&mut self) -> Result<Option<WireMessage>, BusError> {
+        let topic = self.name();
         Ok(SliceSubscriber::receive(self)?.map(|m| {
             let mut bytes = m.header().to_wire();
             bytes.extend_from_slice(m.bytes());
             WireMessage {
-                topic: T::NAME,
+                topic,
                 header: *T::msg(m.header()),
                 bytes,
             }
@@ -129,7 +131,7 @@ impl<S: ServiceKind, T: SliceTopic> AnySubscriber for SliceSubscriber<S, T> {
 
 impl<S: ServiceKind, T: SliceTopic> AnyPublisher for SlicePublisher<S, T> {
     fn topic(&self) -> &'static str {
-        T::NAME
+        self.name()
     }
     fn publish_wire(&mut self, bytes: &[u8]) -> Result<(), BusError> {
         let (header, slice) = split_slice::<T>(bytes)?;
@@ -239,13 +241,14 @@ pub fn topic_name(topic: &str) -> Result<&'static str, BusError> {
         .ok_or_else(|| unknown(topic))
 }
 
-/// A subscriber of `topic`.
+/// A subscriber of `topic` (a back chain topic too: `back/platform/state`).
 pub fn subscriber<S: ServiceKind + 'static>(
     bus: &Bus<S>,
     topic: &str,
 ) -> Result<Box<dyn AnySubscriber>, BusError> {
-    with_slice_topic!(topic, T => return Ok(Box::new(bus.slice_subscriber::<T>()?)), _ => ());
-    with_fixed_topic!(topic, T => Ok(Box::new(bus.subscriber::<T>()?)), _ => Err(unknown(topic)))
+    let at = topic_name(topic)?;
+    with_slice_topic!(base_topic(at), T => return Ok(Box::new(bus.slice_subscriber_at::<T>(at)?)), _ => ());
+    with_fixed_topic!(base_topic(at), T => Ok(Box::new(bus.subscriber_at::<T>(at)?)), _ => Err(unknown(topic)))
 }
 
 /// A publisher of `topic` with `delivery`; slices (frames, raw chunks) of at most
@@ -256,11 +259,12 @@ pub fn publisher<S: ServiceKind + 'static>(
     max_slice_bytes: Option<usize>,
     delivery: crate::Delivery,
 ) -> Result<Box<dyn AnyPublisher>, BusError> {
-    with_slice_topic!(topic, T => {
+    let at = topic_name(topic)?;
+    with_slice_topic!(base_topic(at), T => {
         let max = max_slice_bytes.unwrap_or(T::DEFAULT_MAX_BYTES);
-        return Ok(Box::new(bus.slice_publisher_with::<T>(max, delivery)?));
+        return Ok(Box::new(bus.slice_publisher_at::<T>(at, max, delivery, 2)?));
     }, _ => ());
-    with_fixed_topic!(topic, T => Ok(Box::new(bus.publisher_with::<T>(delivery)?)), _ => Err(unknown(topic)))
+    with_fixed_topic!(base_topic(at), T => Ok(Box::new(bus.publisher_at::<T>(at, delivery)?)), _ => Err(unknown(topic)))
 }
 
 fn schema_doc(
@@ -285,12 +289,14 @@ pub const WIRE_ENCODING: &str = "agvloc.wire.v1";
 /// The schema name of `topic` in recordings: the payload type, or for a slice topic its
 /// header type.
 pub fn schema_name(topic: &str) -> Result<&'static str, BusError> {
+    let topic = base_topic(topic);
     with_slice_topic!(topic, T => return Ok(<T as SliceTopic>::Header::TYPE_NAME), _ => ());
     with_fixed_topic!(topic, T => Ok(<T as Topic>::Payload::TYPE_NAME), _ => Err(unknown(topic)))
 }
 
 /// The schema of `topic`'s recorded form, as JSON (stored in recordings; `docs/recording.md`).
 pub fn schema_json(topic: &str) -> Result<Value, BusError> {
+    let topic = base_topic(topic);
     with_slice_topic!(topic, T => {
         let rest = if topic == CameraFrameTopic::NAME {
             "pixels: u8, rows packed, width*height*bytes_per_pixel(pixel_format) bytes"
@@ -329,7 +335,7 @@ fn hex(bytes: &[u8]) -> String {
 /// summary of its pixels (count, maximum, mean); a raw chunk's is its bytes in hex (the first
 /// 256).
 pub fn to_json(topic: &str, bytes: &[u8]) -> Result<Value, BusError> {
-    let topic = topic_name(topic)?;
+    let topic = base_topic(topic_name(topic)?);
     if topic == CameraFrameTopic::NAME {
         let (h, pixels) = split_slice::<CameraFrameTopic>(bytes)?;
         let max = pixels.iter().copied().max().unwrap_or(0);
@@ -431,7 +437,10 @@ mod tests {
                 t_event_ns: 5,
                 t_publish_ns: 6,
             };
-            let bytes = if RAW_TOPICS.contains(&topic) {
+            let base = base_topic(topic);
+            assert_eq!(sub.topic(), topic);
+            assert_eq!(publ.topic(), topic);
+            let bytes = if RAW_TOPICS.contains(&base) {
                 let rh = RawHeader {
                     msg: header,
                     direction: DIRECTION_TX,
@@ -440,7 +449,7 @@ mod tests {
                 let mut b = rh.to_wire();
                 b.extend([0xFFu8, 0x01, 0x00, 0x51, 0x00, 0x00, 0x52]);
                 b
-            } else if topic == LogTopic::NAME {
+            } else if base == LogTopic::NAME {
                 let lh = LogHeader {
                     msg: header,
                     level: LOG_WARN,
@@ -450,7 +459,7 @@ mod tests {
                 let mut b = lh.to_wire();
                 b.extend(b"agvloc_plc: PLC silent for 1 s");
                 b
-            } else if topic == CameraFrameTopic::NAME {
+            } else if base == CameraFrameTopic::NAME {
                 let fh = FrameHeader {
                     msg: header,
                     width: 4,
@@ -463,7 +472,7 @@ mod tests {
                 b
             } else {
                 let mut b = header.to_wire();
-                with_fixed_topic!(topic, T => {
+                with_fixed_topic!(base, T => {
                     <T as Topic>::Payload::default().put(&mut b)
                 }, _ => unreachable!());
                 b
@@ -481,7 +490,7 @@ mod tests {
                 let mut unknown_level = bytes.clone();
                 unknown_level[24..28].copy_from_slice(&9u32.to_le_bytes());
                 assert!(publ.publish_wire(&unknown_level).is_err());
-            } else if !RAW_TOPICS.contains(&topic) {
+            } else if !RAW_TOPICS.contains(&base) {
                 // A raw chunk may have any length; every other form has exactly one.
                 assert!(
                     publ.publish_wire(&bytes[..bytes.len() - 1]).is_err(),

@@ -354,12 +354,26 @@ impl<S: ServiceKind> Bus<S> {
         }
     }
 
+    /// `name` checked to be `T`'s, or its back chain name ([`topic::Chain::topic`]).
+    fn name_of(base: &'static str, name: &'static str) -> Result<&'static str, BusError> {
+        if topic::base_topic(name) == base {
+            Ok(name)
+        } else {
+            Err(BusError::Service {
+                topic: name,
+                reason: format!("not a name of topic {base}"),
+            })
+        }
+    }
+
     fn fixed_service<T: Topic>(
         &self,
+        at: &'static str,
         delivery: Delivery,
     ) -> Result<PortFactoryOf<S, T::Payload, MsgHeader>, BusError> {
-        let name = Self::service_name(T::NAME)?;
-        join_or_create!(T::NAME, T::QOS, delivery, {
+        let at = Self::name_of(T::NAME, at)?;
+        let name = Self::service_name(at)?;
+        join_or_create!(at, T::QOS, delivery, {
             self.node
                 .service_builder(&name)
                 .publish_subscribe::<T::Payload>()
@@ -369,10 +383,12 @@ impl<S: ServiceKind> Bus<S> {
 
     fn slice_service<T: SliceTopic>(
         &self,
+        at: &'static str,
         delivery: Delivery,
     ) -> Result<PortFactoryOf<S, [u8], T::Header>, BusError> {
-        let name = Self::service_name(T::NAME)?;
-        join_or_create!(T::NAME, T::QOS, delivery, {
+        let at = Self::name_of(T::NAME, at)?;
+        let name = Self::service_name(at)?;
+        join_or_create!(at, T::QOS, delivery, {
             self.node
                 .service_builder(&name)
                 .publish_subscribe::<[u8]>()
@@ -390,29 +406,46 @@ impl<S: ServiceKind> Bus<S> {
         &self,
         delivery: Delivery,
     ) -> Result<Publisher<S, T>, BusError> {
-        let service = self.fixed_service::<T>(delivery)?;
+        self.publisher_at::<T>(T::NAME, delivery)
+    }
+
+    /// A publisher of topic `T` under the name `at`: `T`'s own, or a camera chain's
+    /// ([`topic::Chain::topic`]); any other name is refused.
+    pub fn publisher_at<T: Topic>(
+        &self,
+        at: &'static str,
+        delivery: Delivery,
+    ) -> Result<Publisher<S, T>, BusError> {
+        let service = self.fixed_service::<T>(at, delivery)?;
         let port = with_delivery(service.publisher_builder(), delivery)
             .max_loaned_samples(2)
             .create()
-            .map_err(Self::port_err(T::NAME, "publisher"))?;
+            .map_err(Self::port_err(at, "publisher"))?;
         Ok(Publisher {
             port,
             service,
             seq: 0,
             clock: self.clock.clone(),
+            name: at,
             _topic: PhantomData,
         })
     }
 
     /// A subscriber on topic `T`; it receives the topic's history on joining.
     pub fn subscriber<T: Topic>(&self) -> Result<Subscriber<S, T>, BusError> {
+        self.subscriber_at::<T>(T::NAME)
+    }
+
+    /// A subscriber of topic `T` under the name `at` (see [`Self::publisher_at`]).
+    pub fn subscriber_at<T: Topic>(&self, at: &'static str) -> Result<Subscriber<S, T>, BusError> {
         let port = self
-            .fixed_service::<T>(Delivery::Live)?
+            .fixed_service::<T>(at, Delivery::Live)?
             .subscriber_builder()
             .create()
-            .map_err(Self::port_err(T::NAME, "subscriber"))?;
+            .map_err(Self::port_err(at, "subscriber"))?;
         Ok(Subscriber {
             port,
+            name: at,
             _topic: PhantomData,
         })
     }
@@ -431,7 +464,19 @@ impl<S: ServiceKind> Bus<S> {
         max_bytes: usize,
         delivery: Delivery,
     ) -> Result<SlicePublisher<S, T>, BusError> {
-        self.slice_publisher_full::<T>(max_bytes, delivery, 2)
+        self.slice_publisher_full::<T>(T::NAME, max_bytes, delivery, 2)
+    }
+
+    /// A publisher of the slice topic `T` under the name `at` (see [`Self::publisher_at`]),
+    /// holding up to `loans` loans at once.
+    pub fn slice_publisher_at<T: SliceTopic>(
+        &self,
+        at: &'static str,
+        max_bytes: usize,
+        delivery: Delivery,
+        loans: usize,
+    ) -> Result<SlicePublisher<S, T>, BusError> {
+        self.slice_publisher_full::<T>(at, max_bytes, delivery, loans.max(1))
     }
 
     /// A live publisher of the slice topic `T` that may hold up to `loans` loans at once
@@ -441,38 +486,48 @@ impl<S: ServiceKind> Bus<S> {
         max_bytes: usize,
         loans: usize,
     ) -> Result<SlicePublisher<S, T>, BusError> {
-        self.slice_publisher_full::<T>(max_bytes, Delivery::Live, loans.max(1))
+        self.slice_publisher_full::<T>(T::NAME, max_bytes, Delivery::Live, loans.max(1))
     }
 
     fn slice_publisher_full<T: SliceTopic>(
         &self,
+        at: &'static str,
         max_bytes: usize,
         delivery: Delivery,
         loans: usize,
     ) -> Result<SlicePublisher<S, T>, BusError> {
-        let service = self.slice_service::<T>(delivery)?;
+        let service = self.slice_service::<T>(at, delivery)?;
         let port = with_delivery(service.publisher_builder(), delivery)
             .initial_max_slice_len(max_bytes)
             .max_loaned_samples(loans)
             .create()
-            .map_err(Self::port_err(T::NAME, "publisher"))?;
+            .map_err(Self::port_err(at, "publisher"))?;
         Ok(SlicePublisher {
             port,
             service,
             max_bytes,
             seq: 0,
             clock: self.clock.clone(),
+            name: at,
         })
     }
 
     /// A subscriber of the slice topic `T`.
     pub fn slice_subscriber<T: SliceTopic>(&self) -> Result<SliceSubscriber<S, T>, BusError> {
+        self.slice_subscriber_at::<T>(T::NAME)
+    }
+
+    /// A subscriber of the slice topic `T` under the name `at` (see [`Self::publisher_at`]).
+    pub fn slice_subscriber_at<T: SliceTopic>(
+        &self,
+        at: &'static str,
+    ) -> Result<SliceSubscriber<S, T>, BusError> {
         let port = self
-            .slice_service::<T>(Delivery::Live)?
+            .slice_service::<T>(at, Delivery::Live)?
             .subscriber_builder()
             .create()
-            .map_err(Self::port_err(T::NAME, "subscriber"))?;
-        Ok(SliceSubscriber { port })
+            .map_err(Self::port_err(at, "subscriber"))?;
+        Ok(SliceSubscriber { port, name: at })
     }
 
     /// A publisher of `camera/frame` for frames of at most `max_bytes` pixel bytes.
@@ -526,10 +581,16 @@ pub struct Publisher<S: ServiceKind, T: Topic> {
     service: PortFactoryOf<S, T::Payload, MsgHeader>,
     seq: u64,
     clock: Arc<dyn Clock>,
+    name: &'static str,
     _topic: PhantomData<T>,
 }
 
 impl<S: ServiceKind, T: Topic> Publisher<S, T> {
+    /// The topic's name on the bus: `T`'s, or a camera chain's.
+    pub fn name(&self) -> &'static str {
+        self.name
+    }
+
     /// Publishes `payload` describing an event at `t_event_ns`; the sequence number and publish
     /// time are filled in. Returns the header sent.
     pub fn publish(
@@ -555,16 +616,16 @@ impl<S: ServiceKind, T: Topic> Publisher<S, T> {
         use crate::wire::WireField;
         if !payload.is_finite() {
             return Err(BusError::NotFinite {
-                topic: T::NAME,
+                topic: self.name,
                 field: payload.first_non_finite().unwrap_or("?"),
             });
         }
-        let mut sample = self.port.loan_uninit().map_err(publish_error(T::NAME))?;
+        let mut sample = self.port.loan_uninit().map_err(publish_error(self.name))?;
         *sample.user_header_mut() = header;
         sample
             .write_payload(*payload)
             .send()
-            .map_err(publish_error(T::NAME))?;
+            .map_err(publish_error(self.name))?;
         self.seq = header.seq.wrapping_add(1);
         Ok(())
     }
@@ -585,7 +646,7 @@ impl<S: ServiceKind, T: Topic> Publisher<S, T> {
     pub fn update_connections(&self) -> Result<(), BusError> {
         self.port
             .update_connections()
-            .map_err(publish_error(T::NAME))
+            .map_err(publish_error(self.name))
     }
 }
 
@@ -601,14 +662,20 @@ fn publish_error<E: std::fmt::Debug>(topic: &'static str) -> impl Fn(E) -> BusEr
 /// A typed subscriber of topic `T`.
 pub struct Subscriber<S: ServiceKind, T: Topic> {
     port: IoxSubscriber<S, T::Payload, MsgHeader>,
+    name: &'static str,
     _topic: PhantomData<T>,
 }
 
 impl<S: ServiceKind, T: Topic> Subscriber<S, T> {
+    /// The topic's name on the bus: `T`'s, or a camera chain's.
+    pub fn name(&self) -> &'static str {
+        self.name
+    }
+
     /// The oldest unread message, if any.
     pub fn receive(&self) -> Result<Option<Message<T::Payload>>, BusError> {
         let sample = self.port.receive().map_err(|e| BusError::Receive {
-            topic: T::NAME,
+            topic: self.name,
             reason: format!("{e:?}"),
         })?;
         Ok(sample.map(|s| Message {
@@ -625,12 +692,18 @@ pub struct SlicePublisher<S: ServiceKind, T: SliceTopic> {
     max_bytes: usize,
     seq: u64,
     clock: Arc<dyn Clock>,
+    name: &'static str,
 }
 
 /// The publisher of `camera/frame`.
 pub type FramePublisher<S> = SlicePublisher<S, CameraFrameTopic>;
 
 impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
+    /// The topic's name on the bus: `T`'s, or a camera chain's.
+    pub fn name(&self) -> &'static str {
+        self.name
+    }
+
     /// Copies `bytes` once into shared memory and publishes them with `header`; the header's
     /// sequence number and publish time are filled in (the publish time is taken after the
     /// copy, just before the send). Returns the header sent.
@@ -655,13 +728,13 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
         stamp: bool,
     ) -> Result<T::Header, BusError> {
         let bad = |reason: String| BusError::BadSlice {
-            topic: T::NAME,
+            topic: self.name,
             reason,
         };
         T::check(&header, bytes.len()).map_err(bad)?;
         if !crate::wire::WireField::is_finite(&header) {
             return Err(BusError::NotFinite {
-                topic: T::NAME,
+                topic: self.name,
                 field: crate::wire::WireField::first_non_finite(&header).unwrap_or("?"),
             });
         }
@@ -675,13 +748,13 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
         let sample = self
             .port
             .loan_slice_uninit(bytes.len())
-            .map_err(publish_error(T::NAME))?;
+            .map_err(publish_error(self.name))?;
         let mut sample = sample.write_from_slice(bytes);
         if stamp {
             T::msg_mut(&mut header).t_publish_ns = self.clock.now_ns();
         }
         *sample.user_header_mut() = header;
-        sample.send().map_err(publish_error(T::NAME))?;
+        sample.send().map_err(publish_error(self.name))?;
         self.seq = T::msg(&header).seq.wrapping_add(1);
         Ok(header)
     }
@@ -693,7 +766,7 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
     pub fn loan(&mut self, len: usize) -> Result<SliceLoan<S, T>, BusError> {
         if len > self.max_bytes {
             return Err(BusError::BadSlice {
-                topic: T::NAME,
+                topic: self.name,
                 reason: format!(
                     "a loan of {len} bytes exceeds the publisher's capacity of {} bytes",
                     self.max_bytes
@@ -703,7 +776,7 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
         let sample = self
             .port
             .loan_slice_uninit(len)
-            .map_err(publish_error(T::NAME))?;
+            .map_err(publish_error(self.name))?;
         Ok(SliceLoan { sample })
     }
 
@@ -717,19 +790,19 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
     ) -> Result<T::Header, BusError> {
         let mut sample = loan.sample;
         T::check(&header, sample.payload().len()).map_err(|reason| BusError::BadSlice {
-            topic: T::NAME,
+            topic: self.name,
             reason,
         })?;
         if !crate::wire::WireField::is_finite(&header) {
             return Err(BusError::NotFinite {
-                topic: T::NAME,
+                topic: self.name,
                 field: crate::wire::WireField::first_non_finite(&header).unwrap_or("?"),
             });
         }
         T::msg_mut(&mut header).seq = self.seq;
         T::msg_mut(&mut header).t_publish_ns = self.clock.now_ns();
         *sample.user_header_mut() = header;
-        sample.send().map_err(publish_error(T::NAME))?;
+        sample.send().map_err(publish_error(self.name))?;
         self.seq = T::msg(&header).seq.wrapping_add(1);
         Ok(header)
     }
@@ -749,7 +822,7 @@ impl<S: ServiceKind, T: SliceTopic> SlicePublisher<S, T> {
     pub fn update_connections(&self) -> Result<(), BusError> {
         self.port
             .update_connections()
-            .map_err(publish_error(T::NAME))
+            .map_err(publish_error(self.name))
     }
 }
 
@@ -840,16 +913,22 @@ impl<S: ServiceKind, T: SliceTopic> SliceSample<S, T> {
 /// A subscriber of a slice topic.
 pub struct SliceSubscriber<S: ServiceKind, T: SliceTopic> {
     port: IoxSubscriber<S, [u8], T::Header>,
+    name: &'static str,
 }
 
 /// A subscriber of `camera/frame`.
 pub type FrameSubscriber<S> = SliceSubscriber<S, CameraFrameTopic>;
 
 impl<S: ServiceKind, T: SliceTopic> SliceSubscriber<S, T> {
+    /// The topic's name on the bus: `T`'s, or a camera chain's.
+    pub fn name(&self) -> &'static str {
+        self.name
+    }
+
     /// The oldest unread message, if any, without copying it.
     pub fn receive(&self) -> Result<Option<SliceSample<S, T>>, BusError> {
         let sample = self.port.receive().map_err(|e| BusError::Receive {
-            topic: T::NAME,
+            topic: self.name,
             reason: format!("{e:?}"),
         })?;
         Ok(sample.map(|sample| SliceSample { sample }))
@@ -910,6 +989,64 @@ mod tests {
             .publisher_with::<ImuSampleTopic>(Delivery::Lossless)
             .unwrap();
         assert!(l.overflows() && r.overflows());
+    }
+
+    #[test]
+    fn each_camera_chain_has_its_own_topics_and_shares_vision_pose() {
+        let b = bus("chains", Arc::new(ManualClock::new(0)));
+        let back = Chain::Back.topic(PlatformStateTopic::NAME);
+        assert_eq!(back, "back/platform/state");
+        assert_eq!(
+            Chain::Front.topic(PlatformStateTopic::NAME),
+            "platform/state"
+        );
+        assert_eq!(Chain::Back.topic(VisionPoseTopic::NAME), "vision/pose");
+        assert_eq!(Chain::Back.node("vision"), "back-vision");
+        assert_eq!(Chain::of_camera(1), Some(Chain::Back));
+        assert_eq!(Chain::of_camera(2), None);
+        let mut p = b
+            .publisher_at::<PlatformStateTopic>(back, Delivery::Live)
+            .unwrap();
+        assert_eq!(p.name(), back);
+        let front = b.subscriber::<PlatformStateTopic>().unwrap();
+        let rear = b.subscriber_at::<PlatformStateTopic>(back).unwrap();
+        let state = PlatformState {
+            angle_deg: 181.5,
+            ..Default::default()
+        };
+        p.publish(7, &state).unwrap();
+        assert_eq!(rear.receive().unwrap().unwrap().payload, state);
+        assert!(
+            front.receive().unwrap().is_none(),
+            "the front chain's topic is apart"
+        );
+        // The back frames are a frame topic of their own.
+        let mut f = b
+            .slice_publisher_at::<CameraFrameTopic>(
+                Chain::Back.topic(CameraFrameTopic::NAME),
+                16,
+                Delivery::Live,
+                1,
+            )
+            .unwrap();
+        let fs = b.frame_subscriber().unwrap();
+        let header = FrameHeader {
+            width: 4,
+            height: 4,
+            pixel_format: PIXEL_FORMAT_MONO8,
+            ..Default::default()
+        };
+        f.publish(header, &[0; 16]).unwrap();
+        assert!(fs.receive().unwrap().is_none());
+        // A name that is not the topic's is refused, with the name.
+        let e = b
+            .subscriber_at::<PlatformStateTopic>("back/vision/blobs")
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("back/vision/blobs"), "{e}");
+        assert!(b
+            .subscriber_at::<PlatformStateTopic>("platform/other")
+            .is_err());
     }
 
     #[test]

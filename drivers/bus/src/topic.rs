@@ -234,10 +234,91 @@ pub fn sequence_per_publisher(topic: &str) -> bool {
     topic == HealthTopic::NAME || topic == LogTopic::NAME
 }
 
-/// Every topic name: `camera/frame`, the fixed-size topics, `log`, then the raw ones.
+/// Every topic name: `camera/frame`, the fixed-size topics, `log`, the raw ones, then the back
+/// camera chain's own ([`Chain::Back`]).
 pub fn all_topics() -> impl Iterator<Item = &'static str> {
     std::iter::once(CameraFrameTopic::NAME)
         .chain(FIXED_TOPICS.iter().copied())
         .chain(std::iter::once(LogTopic::NAME))
         .chain(RAW_TOPICS.iter().copied())
+        .chain(BACK_TOPICS.iter().copied())
+}
+
+/// The topics each camera chain (camera, platform, vision) has its own of: the front chain's
+/// under their plain names, the back chain's under `back/` ([`BACK_TOPICS`], in the same
+/// order). `vision/pose` is shared: its `camera_id` says whose it is.
+pub const CHAIN_TOPICS: &[&str] = &[
+    CameraFrameTopic::NAME,
+    PlatformStateTopic::NAME,
+    VisionBlobsTopic::NAME,
+    RawPlatformTopic::NAME,
+];
+
+/// The back chain's names of [`CHAIN_TOPICS`]: the same payloads, schemas and quality of
+/// service under `back/`.
+pub const BACK_TOPICS: &[&str] = &[
+    "back/camera/frame",
+    "back/platform/state",
+    "back/vision/blobs",
+    "back/raw/platform",
+];
+
+/// One camera chain: a camera on its rotating platform and the vision of its frames
+/// (docs/design.md §2). The front chain is camera 0, the back chain camera 1.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Chain {
+    /// Camera 0: the plain topic and node names.
+    #[default]
+    Front,
+    /// Camera 1: its topics under `back/`, its nodes `back-camera`, `back-platform`,
+    /// `back-vision`.
+    Back,
+}
+
+impl Chain {
+    /// Both chains, front first.
+    pub const ALL: [Chain; 2] = [Chain::Front, Chain::Back];
+
+    /// Its `camera_id` on `vision/pose`.
+    pub fn camera_id(self) -> u32 {
+        match self {
+            Chain::Front => 0,
+            Chain::Back => 1,
+        }
+    }
+
+    /// The chain of `camera_id`, if there is one.
+    pub fn of_camera(camera_id: u32) -> Option<Chain> {
+        Chain::ALL.into_iter().find(|c| c.camera_id() == camera_id)
+    }
+
+    /// This chain's name of `topic`: its own for a topic of [`CHAIN_TOPICS`], the shared one
+    /// for every other.
+    pub fn topic(self, topic: &'static str) -> &'static str {
+        match (self, CHAIN_TOPICS.iter().position(|t| *t == topic)) {
+            (Chain::Back, Some(k)) => BACK_TOPICS[k],
+            _ => topic,
+        }
+    }
+
+    /// This chain's name of node `node` (`camera`, `platform`, `vision`): `back-…` for the back
+    /// chain.
+    pub fn node(self, node: &'static str) -> &'static str {
+        match (self, node) {
+            (Chain::Back, "camera") => "back-camera",
+            (Chain::Back, "platform") => "back-platform",
+            (Chain::Back, "vision") => "back-vision",
+            _ => node,
+        }
+    }
+}
+
+/// The topic whose payload, schema and quality of service `name` has: itself, or for a back
+/// chain topic the front chain's (`back/platform/state` → `platform/state`).
+pub fn base_topic(name: &str) -> &str {
+    match BACK_TOPICS.iter().position(|t| *t == name) {
+        Some(k) => CHAIN_TOPICS[k],
+        None => name,
+    }
 }

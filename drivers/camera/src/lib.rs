@@ -501,6 +501,9 @@ pub struct FileOptions {
     pub looped: bool,
     /// Hand out frames as fast as they are asked for, not at their times.
     pub as_fast_as_possible: bool,
+    /// A recording's frames: this topic's (`back/camera/frame` for a back camera); none:
+    /// `camera/frame`.
+    pub frames_topic: Option<&'static str>,
 }
 
 /// Opens the camera `spec` names.

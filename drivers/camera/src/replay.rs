@@ -20,6 +20,7 @@ use std::time::Duration;
 /// Recorded frames as a camera.
 pub struct RecordedFrames {
     path: PathBuf,
+    topic: &'static str,
     reader: Reader,
     looped: bool,
     pacer: Pacer,
@@ -43,6 +44,7 @@ impl RecordedFrames {
         let reader = Reader::open(path).map_err(|e| file_err(path, e.to_string()))?;
         let mut s = Self {
             path: path.to_owned(),
+            topic: options.frames_topic.unwrap_or(CameraFrameTopic::NAME),
             reader,
             looped: options.looped,
             pacer: Pacer::new(clock, options.as_fast_as_possible),
@@ -55,7 +57,7 @@ impl RecordedFrames {
         };
         s.pending = s.read_frame()?;
         let Some((h, _)) = &s.pending else {
-            return Err(file_err(path, "holds no camera/frame messages"));
+            return Err(file_err(path, format!("holds no {} messages", s.topic)));
         };
         s.first = Some(*h);
         Ok(s)
@@ -68,7 +70,7 @@ impl RecordedFrames {
             .to_string();
         for m in self.reader.by_ref() {
             let m = m.map_err(|e| file_err(&self.path, e.to_string()))?;
-            if m.channel.topic != CameraFrameTopic::NAME {
+            if m.channel.topic != self.topic {
                 continue;
             }
             if let Some(s) = &m.channel.schema {

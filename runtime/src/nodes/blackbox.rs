@@ -10,7 +10,7 @@
 
 use crate::{Counters, Node, Step};
 use agvloc_bus::dynamic::{self, AnySubscriber};
-use agvloc_bus::topic::{all_topics, CameraFrameTopic, SliceTopic};
+use agvloc_bus::topic::{all_topics, base_topic, CameraFrameTopic, SliceTopic};
 use agvloc_bus::{ipc, Bus};
 use agvloc_record::{bus_channel, ChannelId, Compression, Recorder, RecorderOptions};
 use std::collections::VecDeque;
@@ -124,7 +124,7 @@ impl BlackBoxNode {
         })?;
         let mut taps = Vec::new();
         for topic in all_topics() {
-            if topic == CameraFrameTopic::NAME && settings.frame_every == 0 {
+            if base_topic(topic) == CameraFrameTopic::NAME && settings.frame_every == 0 {
                 continue;
             }
             taps.push((dynamic::subscriber(bus, topic)?, topic));
@@ -250,7 +250,7 @@ impl Node for BlackBoxNode {
         for (k, (sub, topic)) in self.taps.iter_mut().enumerate() {
             while let Some(m) = sub.receive()? {
                 got = true;
-                if *topic == CameraFrameTopic::NAME {
+                if base_topic(topic) == CameraFrameTopic::NAME {
                     self.frames_seen += 1;
                     if !(self.frames_seen - 1)
                         .is_multiple_of(u64::from(self.settings.frame_every.max(1)))

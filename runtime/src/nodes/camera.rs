@@ -3,7 +3,9 @@
 //! `vision/blobs` and `vision/pose`.
 
 use crate::{Counters, Node, Step};
-use agvloc_bus::topic::{CameraFrameTopic, VisionBlobsTopic, VisionPoseTopic};
+use agvloc_bus::topic::{
+    CameraFrameTopic, Chain, SliceTopic, Topic, VisionBlobsTopic, VisionPoseTopic,
+};
 use agvloc_bus::{ipc, Bus, FramePublisher, Subscriber};
 use agvloc_camera::node::{self, Discard, FrameSink, NodeConfig, State};
 use agvloc_camera::{Camera, CameraError};
@@ -43,6 +45,7 @@ pub struct CameraBusNode {
     discard: Discard,
     blob_view: Option<(usize, f64)>,
     count: Option<u64>,
+    chain: Chain,
 }
 
 impl CameraBusNode {
@@ -54,13 +57,18 @@ impl CameraBusNode {
         bus: Option<&Bus<ipc::Service>>,
         max_frame_bytes: usize,
         count: Option<u64>,
+        chain: Chain,
     ) -> anyhow::Result<Self> {
         let node = node::CameraNode::new(config, open).map_err(anyhow::Error::msg)?;
         let bus = match bus {
             Some(b) => Some(Feedback {
-                frames: b
-                    .slice_publisher_loans::<CameraFrameTopic>(max_frame_bytes, frame_loans())?,
-                blobs: b.subscriber()?,
+                frames: b.slice_publisher_at::<CameraFrameTopic>(
+                    chain.topic(CameraFrameTopic::NAME),
+                    max_frame_bytes,
+                    agvloc_bus::Delivery::Live,
+                    frame_loans(),
+                )?,
+                blobs: b.subscriber_at(chain.topic(VisionBlobsTopic::NAME))?,
                 poses: b.subscriber()?,
                 seen: VecDeque::new(),
                 posed: BTreeSet::new(),
@@ -73,6 +81,7 @@ impl CameraBusNode {
             discard: Discard::default(),
             blob_view: None,
             count,
+            chain,
         })
     }
 
@@ -120,8 +129,12 @@ impl CameraBusNode {
             self.blob_view = Some((n, list.iter().map(|b| b.2).fold(0.0, f64::max)));
             f.seen.push_back((m.header.t_event_ns, list, now));
         }
+        // `vision/pose` is shared by the cameras: this one's poses only.
+        let camera = self.chain.camera_id();
         while let Some(pm) = f.poses.receive()? {
-            f.posed.insert(pm.header.t_event_ns);
+            if pm.payload.camera_id == camera {
+                f.posed.insert(pm.header.t_event_ns);
+            }
         }
         while let Some((t, _, seen_ns)) = f.seen.front() {
             let has_pose = f.posed.contains(t);
@@ -141,7 +154,7 @@ impl CameraBusNode {
 
 impl Node for CameraBusNode {
     fn name(&self) -> &'static str {
-        "camera"
+        self.chain.node("camera")
     }
 
     fn step(&mut self, now_ns: u64) -> anyhow::Result<Step> {

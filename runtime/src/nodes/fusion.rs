@@ -18,7 +18,7 @@ use agvloc_bus::topic::{
     VisionPoseTopic,
 };
 use agvloc_bus::{ipc, Bus, Publisher, Subscriber};
-use agvloc_fusion::node::{FusionCore, Message, NodeConfig};
+use agvloc_fusion::node::{FusionCore, Message, NodeConfig, MAX_CAMERAS};
 use nalgebra::{Matrix3, Vector3};
 use std::time::Duration;
 
@@ -33,6 +33,45 @@ const REORDER_NS: u64 = 20_000_000;
 const RESTART_NS: u64 = 10_000_000_000;
 /// Idle time (on the clock passed in) after which everything held is processed.
 const IDLE_NS: u64 = 30_000_000;
+/// With two cameras, one that has given no pose the filter used for this long of message time
+/// is said not to contribute (on `log`), ns: longer than a hand-over's turn (2.5–3.4 s on the
+/// long path), so that a turn is not reported.
+pub const CONTRIBUTING_NS: u64 = 5_000_000_000;
+
+/// Which cameras contribute to the fused pose: each one that gave a pose the filter used within
+/// [`CONTRIBUTING_NS`] of message time.
+#[derive(Debug, Clone, Default)]
+pub struct Contribution {
+    used: [u64; MAX_CAMERAS],
+    last_used_ns: [Option<u64>; MAX_CAMERAS],
+    contributing: [bool; MAX_CAMERAS],
+}
+
+impl Contribution {
+    /// Takes the filter's count of used poses per camera after a message of time `t_ns`;
+    /// returns the cameras whose contribution changed, with whether they contribute now.
+    pub fn observe(&mut self, t_ns: u64, used: [u64; MAX_CAMERAS]) -> Vec<(usize, bool)> {
+        let mut changed = Vec::new();
+        for (c, n) in used.into_iter().enumerate() {
+            if n > self.used[c] {
+                self.last_used_ns[c] = Some(t_ns);
+            }
+            self.used[c] = n;
+            let now =
+                self.last_used_ns[c].is_some_and(|t| t_ns.saturating_sub(t) <= CONTRIBUTING_NS);
+            if now != self.contributing[c] {
+                self.contributing[c] = now;
+                changed.push((c, now));
+            }
+        }
+        changed
+    }
+
+    /// Whether each camera contributes now.
+    pub fn contributing(&self) -> [bool; MAX_CAMERAS] {
+        self.contributing
+    }
+}
 
 /// The node's counters beyond the core's.
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
@@ -71,6 +110,7 @@ pub struct FusionNode {
     system_fault: bool,
     count: Option<u64>,
     n: FusionCounters,
+    contribution: Contribution,
 }
 
 impl FusionNode {
@@ -96,6 +136,7 @@ impl FusionNode {
             system_fault: false,
             count,
             n: FusionCounters::default(),
+            contribution: Contribution::default(),
         })
     }
 
@@ -164,6 +205,32 @@ impl FusionNode {
             }
         }
         Ok(got)
+    }
+
+    /// With a back camera's chain: says on `log` when a camera starts or stops contributing.
+    fn report_cameras(&mut self, t_ns: u64) {
+        if self.config.back.is_none() {
+            return;
+        }
+        let used = self.core.stats().vision_used_by_camera;
+        for (camera, now) in self.contribution.observe(t_ns, used) {
+            let which = if camera == 0 { "front" } else { "back" };
+            if now {
+                tracing::info!(camera, "fusion: camera {camera} ({which}) contributes");
+            } else {
+                tracing::warn!(
+                    camera,
+                    "fusion: camera {camera} ({which}) has given no usable pose for {} s",
+                    CONTRIBUTING_NS / 1_000_000_000
+                );
+            }
+        }
+    }
+
+    /// Whether each camera (front, back) contributes to the pose now: it gave a pose the
+    /// filter used within [`CONTRIBUTING_NS`].
+    pub fn cameras_contributing(&self) -> [bool; MAX_CAMERAS] {
+        self.contribution.contributing()
     }
 
     fn inputs(&mut self) -> anyhow::Result<bool> {
@@ -242,11 +309,18 @@ impl Node for FusionNode {
             // The LEDs of the last vision pose the node took (not one of a camera it has no
             // chain for).
             let taken = self.core.stats().vision_by_camera;
+            let t_ns = match &msg {
+                Message::Twist { t_ns, .. }
+                | Message::YawRate { t_ns, .. }
+                | Message::Vision { t_ns, .. }
+                | Message::SetPose { t_ns, .. } => *t_ns,
+            };
             let vision = matches!(msg, Message::Vision { .. });
             let pushed = self.core.push(msg);
             if vision && self.core.stats().vision_by_camera != taken {
                 self.leds = n;
             }
+            self.report_cameras(t_ns);
             match pushed {
                 Ok(Some(e)) => {
                     let mut p = pose_payload(&e, self.leds);
@@ -287,5 +361,30 @@ impl Node for FusionNode {
                 + s.unknown_camera,
             last_error_code: 0,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Contribution, CONTRIBUTING_NS};
+
+    #[test]
+    fn a_camera_contributes_while_its_poses_are_used_and_stops_after_the_window() {
+        let s = 1_000_000_000u64;
+        let mut c = Contribution::default();
+        // The front camera's first used pose; the back one's pose taken but gated out.
+        assert_eq!(c.observe(s, [1, 0]), [(0, true)]);
+        assert_eq!(c.observe(2 * s, [1, 0]), []);
+        assert_eq!(c.observe(3 * s, [2, 1]), [(1, true)]);
+        // A turn of 4 s without a used front pose is not reported …
+        assert_eq!(c.observe(3 * s + CONTRIBUTING_NS - s, [2, 2]), []);
+        assert_eq!(c.contributing(), [true, true]);
+        // … a block beyond the window is, once; and the return.
+        let late = 3 * s + CONTRIBUTING_NS + 1;
+        assert_eq!(c.observe(late, [2, 3]), [(0, false)]);
+        assert_eq!(c.observe(late + s, [2, 4]), []);
+        assert_eq!(c.contributing(), [false, true]);
+        assert_eq!(c.observe(late + 2 * s, [3, 5]), [(0, true)]);
+        assert_eq!(c.contributing(), [true, true]);
     }
 }

@@ -14,11 +14,14 @@ use std::collections::HashMap;
 use std::path::Path;
 use std::sync::Arc;
 
-/// The topics of the device nodes: what a replay re-publishes. The processing nodes' own
-/// outputs in the file (`vision/*`, `fusion/pose`) are left out: the nodes make them anew.
+/// The topics of the device nodes: what a replay re-publishes (the back camera chain's too).
+/// The processing nodes' own outputs in the file (`vision/*`, `fusion/pose`) are left out:
+/// the nodes make them anew.
 pub const DEVICE_TOPICS: &[&str] = &[
     "camera/frame",
     "platform/state",
+    "back/camera/frame",
+    "back/platform/state",
     "imu/sample",
     "plc/wheels",
     "odometry/twist",
@@ -49,7 +52,8 @@ impl ReplayNode {
     ) -> anyhow::Result<Self> {
         let mut publishers = HashMap::new();
         for &t in DEVICE_TOPICS {
-            let max = (t == "camera/frame").then_some(max_frame_bytes);
+            let max =
+                (agvloc_bus::topic::base_topic(t) == "camera/frame").then_some(max_frame_bytes);
             publishers.insert(t, dynamic::publisher(bus, t, max, Delivery::Lossless)?);
         }
         let mut rest = recordings(file)?;

@@ -6,8 +6,8 @@ use crate::{Counters, Node, Step};
 use agvloc_bus::clock::Clock;
 use agvloc_bus::payload::{MsgHeader, PlatformState, RawHeader, DIRECTION_RX, DIRECTION_TX};
 use agvloc_bus::topic::{
-    GatewayCommandTopic, ImuSampleTopic, OdometryTwistTopic, PlatformStateTopic, SliceTopic,
-    VisionBlobsTopic,
+    Chain, GatewayCommandTopic, ImuSampleTopic, OdometryTwistTopic, PlatformStateTopic, SliceTopic,
+    Topic, VisionBlobsTopic, VisionPoseTopic,
 };
 use agvloc_bus::{ipc, Bus, Publisher, Subscriber};
 use agvloc_imu::{ImuReading, XbusImu};
@@ -47,9 +47,20 @@ impl SerialSource {
         tap: Option<&Bus<ipc::Service>>,
         host: Arc<dyn Clock>,
     ) -> anyhow::Result<OpenedLink> {
+        self.open_at::<T>(T::NAME, tap, host)
+    }
+
+    /// [`Self::open`] with the raw topic under the name `raw` (a camera chain's:
+    /// `back/raw/platform`).
+    pub fn open_at<T: SliceTopic<Header = RawHeader>>(
+        &self,
+        raw: &'static str,
+        tap: Option<&Bus<ipc::Service>>,
+        host: Arc<dyn Clock>,
+    ) -> anyhow::Result<OpenedLink> {
         let (link, clock, replay): (Box<dyn Link>, Arc<dyn Clock>, bool) = match self {
             SerialSource::Replay(rec) => {
-                let l = ReplayLink::open(rec, T::NAME)?;
+                let l = ReplayLink::open(rec, raw)?;
                 let clock = Arc::new(l.reception_clock());
                 (Box::new(l), clock, true)
             }
@@ -66,7 +77,8 @@ impl SerialSource {
                 replay,
             });
         };
-        let mut raw = bus.slice_publisher::<T>(T::DEFAULT_MAX_BYTES)?;
+        let mut raw =
+            bus.slice_publisher_at::<T>(raw, T::DEFAULT_MAX_BYTES, agvloc_bus::Delivery::Live, 2)?;
         // What was received is stamped once: the time the tap records is the time the driver
         // reads (a shared cell), so that replaying the recording gives the same outputs.
         let received = Arc::new(AtomicU64::new(clock.now_ns()));
@@ -133,12 +145,20 @@ pub struct Aiming {
     pub yaw_offset_rad: f64,
     /// The rule's settings.
     pub handover: agvloc_fusion::handover::HandoverConfig,
+    /// With two cameras: the other camera's id on `vision/pose`. While it is blind (no pose
+    /// of it for [`AIM_OTHER_BLIND_NS`]: turning, blocked, away), this one does not turn to
+    /// another target until its own has less than the rule's `give_way_s` left, so that the
+    /// two are not blind together.
+    pub give_way_to: Option<u32>,
 }
 
 /// A fused pose older than this is not aimed from, ns: the blob servo takes over.
 pub const AIM_POSE_FRESH_NS: u64 = 500_000_000;
 /// How often the platform node decides which target to look at, ns.
 pub const AIM_DECIDE_NS: u64 = 200_000_000;
+/// The other camera is blind when its last `vision/pose` is older than this, ns (a camera
+/// gives 10–25 poses a second).
+pub const AIM_OTHER_BLIND_NS: u64 = 500_000_000;
 /// A target is aimed at only if the head can point at it this far inside its soft limits,
 /// degrees (the servo stops turning 2° before a limit).
 pub const AIM_LIMIT_MARGIN_DEG: f64 = 5.0;
@@ -151,6 +171,9 @@ struct Aim {
     current: Option<u16>,
     next_decision_ns: u64,
     handovers: u64,
+    /// With another camera: its poses, and the time of its newest.
+    other: Option<(Subscriber<ipc::Service, VisionPoseTopic>, Option<u64>)>,
+    gave_way: u64,
 }
 
 /// One reading of the platform node.
@@ -192,11 +215,13 @@ pub struct PlatformNode {
     latest: Option<PanReading>,
     command_errors: u64,
     stopped: bool,
+    chain: Chain,
 }
 
 impl PlatformNode {
-    /// The node on `bus` driving `head` (its link opened by [`SerialSource::open`], readings
-    /// stamped on `clock`); `track` turns the servo on; it ends after `count` readings.
+    /// The node of camera chain `chain` on `bus` driving `head` (its link opened by
+    /// [`SerialSource::open`], readings stamped on `clock`); `track` turns the servo on; it
+    /// ends after `count` readings.
     pub fn new(
         bus: &Bus<ipc::Service>,
         head: PelcoHead<Box<dyn Link>>,
@@ -204,15 +229,21 @@ impl PlatformNode {
         replay: bool,
         track: Option<Tracking>,
         count: Option<u64>,
+        chain: Chain,
     ) -> anyhow::Result<Self> {
         let aim = match track.as_ref().and_then(|t| t.aim.clone()) {
             Some(aiming) => Some(Aim {
+                other: match aiming.give_way_to {
+                    Some(_) => Some((bus.subscriber()?, None)),
+                    None => None,
+                },
                 aiming,
                 poses: bus.subscriber()?,
                 last_pose: None,
                 current: None,
                 next_decision_ns: 0,
                 handovers: 0,
+                gave_way: 0,
             }),
             None => None,
         };
@@ -225,14 +256,18 @@ impl PlatformNode {
                     limits_deg: head.limits(),
                     ..Default::default()
                 }),
-                bus.subscriber()?,
+                bus.subscriber_at(chain.topic(VisionBlobsTopic::NAME))?,
                 bus.subscriber()?,
                 bus.subscriber()?,
             )),
             None => None,
         };
         Ok(Self {
-            state: bus.publisher()?,
+            state: bus.publisher_at(
+                chain.topic(PlatformStateTopic::NAME),
+                agvloc_bus::Delivery::Live,
+            )?,
+            chain,
             head,
             clock,
             tracking,
@@ -266,6 +301,12 @@ impl PlatformNode {
     /// yet) and how many times it turned to another.
     pub fn aimed(&self) -> Option<(Option<u16>, u64)> {
         self.aim.as_ref().map(|a| (a.current, a.handovers))
+    }
+
+    /// With hand-over and another camera: the decisions at which it kept its target because
+    /// the other camera was blind.
+    pub fn gave_way(&self) -> u64 {
+        self.aim.as_ref().map_or(0, |a| a.gave_way)
     }
 
     fn track(&mut self, t: u64, pan: Option<f64>) -> anyhow::Result<()> {
@@ -349,10 +390,21 @@ impl Aim {
     /// then by its twist) and that angle's rate, deg/s; or `None` (no fresh valid pose, or no
     /// target in view that the head can point at within its soft `limits`).
     fn point(&mut self, t_ns: u64, limits: (f64, f64)) -> anyhow::Result<Option<(f64, f64)>> {
-        use agvloc_fusion::handover::{camera_path, choose, head_angle_deg};
+        use agvloc_fusion::handover::{camera_path, choose, choose_giving_way, head_angle_deg};
         while let Some(m) = self.poses.receive()? {
             self.last_pose = Some((m.header.t_event_ns, m.payload));
         }
+        let other_blind = match (&mut self.other, self.aiming.give_way_to) {
+            (Some((poses, newest)), Some(camera)) => {
+                while let Some(m) = poses.receive()? {
+                    if m.payload.camera_id == camera {
+                        *newest = Some(newest.unwrap_or(0).max(m.header.t_event_ns));
+                    }
+                }
+                newest.is_none_or(|t| t_ns.saturating_sub(t) > AIM_OTHER_BLIND_NS)
+            }
+            _ => false,
+        };
         let Some((t_pose, p)) = self.last_pose else {
             return Ok(None);
         };
@@ -398,7 +450,16 @@ impl Aim {
         if t_ns >= self.next_decision_ns {
             self.next_decision_ns = t_ns.saturating_add(AIM_DECIDE_NS);
             let path = camera_path(&a.handover, &now, &twist, &a.rotation_centre_body_m);
-            let chosen = choose(&a.handover, &reachable, self.current, &path);
+            let free = choose(&a.handover, &reachable, self.current, &path);
+            let chosen = if other_blind {
+                choose_giving_way(&a.handover, &reachable, self.current, &path, true)
+            } else {
+                free
+            };
+            if chosen != free {
+                self.gave_way += 1;
+                tracing::debug!("platform: the other camera is blind; keeping the target");
+            }
             if chosen != self.current {
                 if let (Some(from), Some(to)) = (self.current, chosen) {
                     self.handovers += 1;
@@ -437,7 +498,7 @@ pub fn pan_at(pans: &std::collections::VecDeque<(u64, f64)>, t_ns: u64) -> Optio
 
 impl Node for PlatformNode {
     fn name(&self) -> &'static str {
-        "platform"
+        self.chain.node("platform")
     }
 
     fn step(&mut self, now_ns: u64) -> anyhow::Result<Step> {

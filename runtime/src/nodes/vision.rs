@@ -4,7 +4,10 @@
 
 use crate::convert::{blobs_payload, feed_frame, fix_payload};
 use crate::{Counters, Node, Step};
-use agvloc_bus::topic::{PlatformStateTopic, VisionBlobsTopic, VisionPoseTopic};
+use agvloc_bus::topic::{
+    CameraFrameTopic, Chain, PlatformStateTopic, SliceTopic, Topic, VisionBlobsTopic,
+    VisionPoseTopic,
+};
 use agvloc_bus::{ipc, Bus, FrameSubscriber, Publisher, Subscriber};
 use agvloc_fusion::vision_node::{FrameError, FrameOutput, VisionCore};
 use std::collections::VecDeque;
@@ -38,6 +41,7 @@ pub struct VisionNode {
     seqs: VecDeque<(u64, u32)>,
     count: Option<u64>,
     n: VisionCounters,
+    chain: Chain,
 }
 
 impl VisionNode {
@@ -46,16 +50,19 @@ impl VisionNode {
         bus: &Bus<ipc::Service>,
         core: VisionCore,
         count: Option<u64>,
+        chain: Chain,
     ) -> anyhow::Result<Self> {
+        let live = agvloc_bus::Delivery::Live;
         Ok(Self {
-            frames: bus.frame_subscriber()?,
-            platform: bus.subscriber()?,
+            frames: bus.slice_subscriber_at(chain.topic(CameraFrameTopic::NAME))?,
+            platform: bus.subscriber_at(chain.topic(PlatformStateTopic::NAME))?,
             poses: bus.publisher()?,
-            blobs: bus.publisher()?,
+            blobs: bus.publisher_at(chain.topic(VisionBlobsTopic::NAME), live)?,
             core,
             seqs: VecDeque::new(),
             count,
             n: VisionCounters::default(),
+            chain,
         })
     }
 
@@ -86,7 +93,8 @@ impl VisionNode {
                     tracing::debug!("vision: frame at {} ns: {e}", o.t_ns);
                 }
             }
-            if let Some(p) = fix_payload(&o, seq) {
+            if let Some(mut p) = fix_payload(&o, seq) {
+                p.camera_id = self.chain.camera_id();
                 self.poses.publish(o.t_ns, &p)?;
             }
         }
@@ -116,7 +124,7 @@ impl VisionNode {
 
 impl Node for VisionNode {
     fn name(&self) -> &'static str {
-        "vision"
+        self.chain.node("vision")
     }
 
     fn step(&mut self, _now_ns: u64) -> anyhow::Result<Step> {
