@@ -313,7 +313,9 @@ pub struct FusionSection {
 #[serde(deny_unknown_fields)]
 pub struct BackChainSection {
     /// Its rotation centre forward and left of the control centre, mm (negative: behind).
-    pub rotation_centre_mm: [f64; 2],
+    pub rotation_centre_mm: Option<[f64; 2]>,
+    /// Or the back chain's calibration.toml with `rotation_centre_body_mm`.
+    pub calibration: Option<PathBuf>,
     /// Its mount's vibration, position σ mm.
     #[serde(default)]
     pub vision_vibration_mm: f64,
@@ -344,12 +346,61 @@ fn chain_noise(
     Ok(VisionCorrelation { share, tau_s })
 }
 
+/// A chain's rotation centre on the AGV: `rotation_centre_mm`, or the `calibration` file's
+/// (resolved against `base`), or `default` when neither is given (`keys` name the two in
+/// errors; none: one of them is required).
+fn mounting_of(
+    keys: [&'static str; 2],
+    rotation_centre_mm: Option<[f64; 2]>,
+    calibration: Option<&Path>,
+    default: Option<[f64; 2]>,
+    base: &Path,
+) -> Result<agvloc_fusion::mounting::Mounting, KeyError> {
+    let [rc_key, file_key] = keys;
+    match (calibration, rotation_centre_mm.or(default)) {
+        (Some(_), Some(_)) if rotation_centre_mm.is_some() => Err(key_err(
+            rc_key,
+            "give rotation_centre_mm or calibration, not both",
+        )),
+        (Some(p), _) => {
+            let p = resolve(base, p);
+            let c = agvloc_fusion::files::load_calibration(&p)
+                .map_err(|e| key_err(file_key, e.to_string()))?;
+            match c.rotation_centre_body_m {
+                Some(b) => Ok(agvloc_fusion::mounting::Mounting {
+                    rotation_centre_body_m: b,
+                }),
+                None => Err(key_err(
+                    file_key,
+                    format!(
+                        "{}: no rotation_centre_body_mm (run `agvloc calibrate control-centre` first)",
+                        p.display()
+                    ),
+                )),
+            }
+        }
+        (None, Some([x, y])) => {
+            within(rc_key, x, -20_000.0, 20_000.0)?;
+            within(rc_key, y, -20_000.0, 20_000.0)?;
+            Ok(agvloc_fusion::node::mounting_from_mm(x, y))
+        }
+        (None, None) => Err(key_err(
+            rc_key,
+            "needs rotation_centre_mm (or calibration: the chain's calibration.toml)",
+        )),
+    }
+}
+
 impl BackChainSection {
-    /// The chain's settings.
-    pub fn settings(&self) -> Result<agvloc_fusion::node::ChainSettings, KeyError> {
-        let [x, y] = self.rotation_centre_mm;
-        within("back.rotation_centre_mm", x, -20_000.0, 20_000.0)?;
-        within("back.rotation_centre_mm", y, -20_000.0, 20_000.0)?;
+    /// The chain's settings; its calibration file is resolved against `base`.
+    pub fn settings(&self, base: &Path) -> Result<agvloc_fusion::node::ChainSettings, KeyError> {
+        let mounting = mounting_of(
+            ["back.rotation_centre_mm", "back.calibration"],
+            self.rotation_centre_mm,
+            self.calibration.as_deref(),
+            None,
+            base,
+        )?;
         let vision_correlation = chain_noise(
             &[
                 "back.vision_vibration_mm",
@@ -361,7 +412,7 @@ impl BackChainSection {
             self.vision_correlation,
         )?;
         Ok(agvloc_fusion::node::ChainSettings {
-            mounting: agvloc_fusion::node::mounting_from_mm(x, y),
+            mounting,
             vision_vibration_mm: self.vision_vibration_mm,
             vision_vibration_deg: self.vision_vibration_deg,
             vision_correlation,
@@ -431,39 +482,13 @@ impl FusionSection {
     /// The fusion node's configuration; files are resolved against `base`.
     pub fn node_config(&self, base: &Path) -> Result<FusionConfig, KeyError> {
         within("rate_hz", self.rate_hz, 10.0, 1000.0)?;
-        let mounting = match (&self.calibration, self.rotation_centre_mm) {
-            (Some(_), Some(_)) => {
-                return Err(key_err(
-                    "rotation_centre_mm",
-                    "give rotation_centre_mm or calibration, not both",
-                ))
-            }
-            (Some(p), None) => {
-                let p = resolve(base, p);
-                let c = agvloc_fusion::files::load_calibration(&p)
-                    .map_err(|e| key_err("calibration", e.to_string()))?;
-                match c.rotation_centre_body_m {
-                    Some(b) => agvloc_fusion::mounting::Mounting {
-                        rotation_centre_body_m: b,
-                    },
-                    None => {
-                        return Err(key_err(
-                            "calibration",
-                            format!(
-                                "{}: no rotation_centre_body_mm (run `agvloc calibrate control-centre` first)",
-                                p.display()
-                            ),
-                        ))
-                    }
-                }
-            }
-            (None, c) => {
-                let [x, y] = c.unwrap_or([2830.0, 0.0]);
-                within("rotation_centre_mm", x, -20_000.0, 20_000.0)?;
-                within("rotation_centre_mm", y, -20_000.0, 20_000.0)?;
-                agvloc_fusion::node::mounting_from_mm(x, y)
-            }
-        };
+        let mounting = mounting_of(
+            ["rotation_centre_mm", "calibration"],
+            self.rotation_centre_mm,
+            self.calibration.as_deref(),
+            Some([2830.0, 0.0]),
+            base,
+        )?;
         let vision_correlation = chain_noise(
             &[
                 "vision_vibration_mm",
@@ -493,11 +518,7 @@ impl FusionSection {
             estimator,
             // Without `[fusion.back]` a back camera's poses are refused and counted
             // (docs/targets.md, "Two cameras").
-            back: self
-                .back
-                .as_ref()
-                .map(BackChainSection::settings)
-                .transpose()?,
+            back: self.back.as_ref().map(|b| b.settings(base)).transpose()?,
         }
         .config())
     }
@@ -1402,6 +1423,45 @@ mod tests {
         assert_eq!(e.line, 4, "the key's own line in [fusion.back]: {e}");
         let e = plan("[fusion]\n[fusion.back]\n", Path::new("/x/agvloc.toml")).unwrap_err();
         assert!(e.message.contains("rotation_centre_mm"), "{e}");
+        // Or from the back chain's calibration.toml, beside the file.
+        let dir = std::env::temp_dir().join(format!("agvloc-cfg-back-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(
+            dir.join("calibration-back.toml"),
+            "yaw_offset_deg = 179.5\nrotation_centre_body_mm = [-2825.0, 3.0]\n",
+        )
+        .unwrap();
+        let config = dir.join("agvloc.toml");
+        let p = plan(
+            "[fusion]\n[fusion.back]\ncalibration = \"calibration-back.toml\"\n",
+            &config,
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let back = p
+            .nodes
+            .iter()
+            .find_map(|(_, n)| match n {
+                NodeSpec::Fusion(c) => c.back,
+                _ => None,
+            })
+            .unwrap();
+        assert!(
+            (back.mounting.rotation_centre_body_m - nalgebra::Vector2::new(-2.825, 0.003)).norm()
+                < 1e-12
+        );
+        let e = plan(
+            "[fusion]\n[fusion.back]\ncalibration = \"calibration-back.toml\"\nrotation_centre_mm = [1.0, 2.0]\n",
+            &config,
+        )
+        .unwrap_err();
+        assert!(e.message.contains("not both"), "{e}");
+        let e = plan(
+            "[fusion]\n[fusion.back]\ncalibration = \"missing.toml\"\n",
+            &config,
+        )
+        .unwrap_err();
+        assert!(e.message.contains("back.calibration"), "{e}");
+        assert_eq!(e.line, 3, "{e}");
     }
 
     #[test]

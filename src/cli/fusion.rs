@@ -100,7 +100,8 @@ fn section(a: &FusionArgs) -> anyhow::Result<FusionSection> {
         tyre_scale_range_pct: a.tyre_scale_range_pct,
         back: match &a.back_rotation_centre_mm {
             Some(rc) => Some(agvloc_runtime::config::BackChainSection {
-                rotation_centre_mm: pair(rc, "--back-rotation-centre-mm", "X_MM,Y_MM")?,
+                rotation_centre_mm: Some(pair(rc, "--back-rotation-centre-mm", "X_MM,Y_MM")?),
+                calibration: None,
                 vision_vibration_mm: a.back_vision_vibration_mm,
                 vision_vibration_deg: a.back_vision_vibration_deg,
                 vision_correlation: match &a.back_vision_correlation {
