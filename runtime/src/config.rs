@@ -857,13 +857,15 @@ impl Plan {
     /// configured, the gateway on `gateway_bind` (never the PLC's address: a replay must not
     /// reach the PLC) with its command block closed.
     pub fn replaying(mut self, file: &Path, speed: f64, gateway_bind: SocketAddr) -> Self {
+        // The largest frame of either camera (one replay publishes both chains' frames).
         let max_frame = self
             .nodes
             .iter()
-            .find_map(|(_, s)| match s {
+            .filter_map(|(_, s)| match s {
                 NodeSpec::Camera(c) => Some(c.max_frame_bytes),
                 _ => None,
             })
+            .max()
             .unwrap_or(10 << 20);
         self.nodes
             .retain(|(n, _)| matches!(*n, "vision" | "back-vision" | "fusion" | "gateway"));
@@ -1017,6 +1019,20 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
                 .into(),
         });
     }
+    // The two chains' devices are their own: one head or camera driven by two nodes would
+    // fight.
+    let same = |section: &str, key: &'static str, what: &str| ConfigError {
+        path: name.clone(),
+        line: line_of(text, section, key),
+        message: format!(
+            "[{section}] {key}: the front chain's {what} too; each camera chain has its own"
+        ),
+    };
+    if let (Some(f), Some(b)) = (&file.platform, &back.platform) {
+        if f.port == b.port {
+            return Err(same("back.platform", "port", "head"));
+        }
+    }
     let mut visions = Vec::new();
     for chain in Chain::ALL {
         let (_, _, v) = sections(chain);
@@ -1041,9 +1057,8 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
                 chain,
                 ..p.setup().map_err(|e| at(&section, e))?
             };
-            let other = visions[1 - k]
-                .as_ref()
-                .map(|_| Chain::ALL[1 - k].camera_id());
+            // The back platform gives way to the front camera (a fixed priority).
+            let other = (chain == Chain::Back && visions[0].is_some()).then_some(Chain::Front);
             let track = tracking(&setup, vision, fusion.as_ref(), other)
                 .map_err(|m| at(&section, key_err("handover", m)))?;
             front.push((chain.node("platform"), NodeSpec::Platform(setup, track)));
@@ -1061,6 +1076,22 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
             rest.push((chain.node("vision"), NodeSpec::Vision(v.clone())));
         }
         chains.push((front, rest));
+    }
+    // A device camera (not a folder or a recording, which both may read) is one chain's.
+    let camera_of = |rest: &Vec<(&'static str, NodeSpec)>| {
+        rest.iter().find_map(|(_, n)| match n {
+            NodeSpec::Camera(c)
+                if !matches!(c.spec, DeviceSpec::Sequence(_) | DeviceSpec::Replay(_)) =>
+            {
+                Some(c.spec.clone())
+            }
+            _ => None,
+        })
+    };
+    if let (Some(f), Some(b)) = (camera_of(&chains[0].1), camera_of(&chains[1].1)) {
+        if f == b {
+            return Err(same("back.camera", "device", "camera"));
+        }
     }
     let [(front_platform, front_rest), (back_platform, back_rest)]: [_; 2] = chains
         .try_into()
@@ -1117,7 +1148,7 @@ fn tracking(
     setup: &PlatformSetup,
     vision: Option<&VisionSetup>,
     fusion: Option<&FusionConfig>,
-    other: Option<u32>,
+    other: Option<Chain>,
 ) -> Result<Option<crate::nodes::serial::Tracking>, String> {
     // The servo's camera is the vision's.
     let camera = vision.map_or_else(Camera::default, |v| v.camera);
@@ -1500,17 +1531,17 @@ mod tests {
         for (name, spec) in &p.nodes {
             let chain = match spec {
                 NodeSpec::Platform(s, track) => {
-                    // Each platform aims from its own rotation centre and gives way to the
-                    // other camera.
+                    // Each platform aims from its own rotation centre; the back one gives way
+                    // to the front camera, the front one to no one.
                     let aim = track.as_ref().and_then(|t| t.aim.clone()).unwrap();
                     let x = aim.rotation_centre_body_m[0];
                     match s.chain {
                         Chain::Front => {
-                            assert!((x - 2.83).abs() < 1e-9 && aim.give_way_to == Some(1))
+                            assert!((x - 2.83).abs() < 1e-9 && aim.give_way_to.is_none())
                         }
-                        Chain::Back => {
-                            assert!((x + 2.83).abs() < 1e-9 && aim.give_way_to == Some(0))
-                        }
+                        Chain::Back => assert!(
+                            (x + 2.83).abs() < 1e-9 && aim.give_way_to == Some(Chain::Front)
+                        ),
                     }
                     s.chain
                 }
@@ -1559,6 +1590,19 @@ mod tests {
             NodeSpec::Platform(_, Some(crate::nodes::serial::Tracking { aim: Some(a), .. }))
                 if a.give_way_to.is_none()
         )));
+        // The back chain's head and camera are not the front one's (a folder both may read).
+        let e = err(&format!("{front}{back}{fusion_back}").replace("platform-back", "platform"));
+        assert!(
+            e.message
+                .starts_with("[back.platform] port: the front chain's head"),
+            "{e}"
+        );
+        let e = err(&format!("{front}{back}{fusion_back}").replace("10.21", "10.20"));
+        assert!(
+            e.message
+                .starts_with("[back.camera] device: the front chain's camera"),
+            "{e}"
+        );
         // An unknown key of a back section is refused.
         let e = err("[back.camera]\ndevice = \"x\"\nexposure = 3\n");
         assert!(e.message.contains("exposure"), "{e}");

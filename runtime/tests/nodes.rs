@@ -560,11 +560,42 @@ fn tracking_platform(
     )
 }
 
+/// [`tracking_platform`] of camera chain `chain`.
+fn tracking_platform_of(
+    tag: &str,
+    aim: Option<agvloc_runtime::nodes::serial::Aiming>,
+    chain: Chain,
+) -> (
+    agvloc_mocks::serial_device::DeviceThread<agvloc_mocks::platform::SimHead>,
+    Bus<ipc::Service>,
+    agvloc_runtime::nodes::serial::PlatformNode,
+) {
+    tracking_platform_full(
+        tag,
+        aim,
+        agvloc_platform::HeadSettings::default().limits_deg,
+        chain,
+    )
+}
+
 /// [`tracking_platform`] with the head's soft limits `limits_deg`.
 fn tracking_platform_within(
     tag: &str,
     aim: Option<agvloc_runtime::nodes::serial::Aiming>,
     limits_deg: (f64, f64),
+) -> (
+    agvloc_mocks::serial_device::DeviceThread<agvloc_mocks::platform::SimHead>,
+    Bus<ipc::Service>,
+    agvloc_runtime::nodes::serial::PlatformNode,
+) {
+    tracking_platform_full(tag, aim, limits_deg, Chain::Front)
+}
+
+fn tracking_platform_full(
+    tag: &str,
+    aim: Option<agvloc_runtime::nodes::serial::Aiming>,
+    limits_deg: (f64, f64),
+    chain: Chain,
 ) -> (
     agvloc_mocks::serial_device::DeviceThread<agvloc_mocks::platform::SimHead>,
     Bus<ipc::Service>,
@@ -595,8 +626,7 @@ fn tracking_platform_within(
         pan_speed_dps: 30.0,
         aim,
     });
-    let node =
-        PlatformNode::new(&b, head, opened.clock, false, tracking, None, Chain::Front).unwrap();
+    let node = PlatformNode::new(&b, head, opened.clock, false, tracking, None, chain).unwrap();
     (dev, b, node)
 }
 
@@ -757,29 +787,41 @@ fn a_target_the_head_cannot_point_at_within_its_limits_is_never_chosen() {
 }
 
 #[test]
-fn with_two_cameras_a_platform_keeps_its_target_while_the_other_camera_is_blind() {
-    use agvloc_bus::payload::{FusionPose, STATE_TRACKING};
-    use agvloc_bus::topic::FusionPoseTopic;
+fn the_back_platform_keeps_its_target_while_the_front_camera_is_blind() {
+    use agvloc_bus::payload::{FusionPose, PlatformState, STATE_TRACKING};
+    use agvloc_bus::topic::{FusionPoseTopic, PlatformStateTopic, Topic};
 
-    // The front chain's platform, giving way to camera 1 (the back one).
+    // The back chain's platform (the two-board geometry of the hand-over test), giving way to
+    // the front camera.
     let aim = agvloc_runtime::nodes::serial::Aiming {
-        give_way_to: Some(1),
+        give_way_to: Some(Chain::Front),
         ..two_boards()
     };
-    let (_dev, b, mut node) = tracking_platform("rtgiveway", Some(aim));
+    let (_dev, b, mut node) = tracking_platform_of("rtgiveway", Some(aim), Chain::Back);
+    assert_eq!(node.name(), "back-platform");
     let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
     let mut vision = b.publisher::<VisionPoseTopic>().unwrap();
+    let mut front_head = b.publisher::<PlatformStateTopic>().unwrap();
+    assert_eq!(
+        PlatformStateTopic::NAME,
+        Chain::Front.topic("platform/state")
+    );
     let fused = |x_m: f64, vx_mps: f64| FusionPose {
         x_m,
         vx_mps,
         state: STATE_TRACKING,
         ..FusionPose::default()
     };
-    let seen_by = |camera_id: u32| VisionPose {
-        camera_id,
+    let seen_by = |chain: Chain| VisionPose {
+        camera_id: chain.camera_id(),
         ..VisionPose::default()
     };
-    // With no target yet it takes one, blind other camera or not.
+    let head = |angle_deg: f64, target_angle_deg: f64| PlatformState {
+        angle_deg,
+        target_angle_deg,
+        ..PlatformState::default()
+    };
+    // With no target yet it takes one, whatever the front camera does.
     for _ in 0..100 {
         if node.aimed() == Some((Some(1), 0)) {
             break;
@@ -790,23 +832,91 @@ fn with_two_cameras_a_platform_keeps_its_target_while_the_other_camera_is_blind(
     }
     assert_eq!(node.aimed(), Some((Some(1), 0)));
     // Where target 1 has 3.3 s left (more than the 1 s of giving way) and the rule alone would
-    // hand over to 2 (the hand-over test): camera 1 has given no pose, and this camera's own
-    // poses do not say that the other sees; it keeps 1, decision after decision.
+    // hand over to 2 (the hand-over test): this camera sees (its own poses), the front one has
+    // given no pose: it keeps 1, decision after decision.
     readings(&mut node, 8, |now| {
         poses.publish(now, &fused(4.67, 0.3)).unwrap();
-        vision.publish(now, &seen_by(0)).unwrap();
+        vision.publish(now, &seen_by(Chain::Back)).unwrap();
     });
     assert_eq!(node.aimed(), Some((Some(1), 0)));
-    assert!(node.gave_way() >= 2, "{}", node.gave_way());
-    // Camera 1 sees again: the hand-over is made.
+    let waited = node.gave_way();
+    assert!(waited >= 2, "{waited}");
+    // The front camera sees, but its head is turning (30° from where it was sent): still blind.
+    readings(&mut node, 8, |now| {
+        poses.publish(now, &fused(4.67, 0.3)).unwrap();
+        vision.publish(now, &seen_by(Chain::Back)).unwrap();
+        vision.publish(now, &seen_by(Chain::Front)).unwrap();
+        front_head.publish(now, &head(100.0, 130.0)).unwrap();
+    });
+    assert_eq!(node.aimed(), Some((Some(1), 0)));
+    assert!(node.gave_way() > waited);
+    // Its head there, the front camera sees: the hand-over is made.
     for _ in 0..100 {
         if node.aimed() == Some((Some(2), 1)) {
             break;
         }
         readings(&mut node, 1, |now| {
             poses.publish(now, &fused(4.67, 0.3)).unwrap();
-            vision.publish(now, &seen_by(1)).unwrap();
+            vision.publish(now, &seen_by(Chain::Back)).unwrap();
+            vision.publish(now, &seen_by(Chain::Front)).unwrap();
+            front_head.publish(now, &head(130.0, 130.0)).unwrap();
         });
     }
     assert_eq!(node.aimed(), Some((Some(2), 1)));
+}
+
+#[test]
+fn the_back_platform_turns_when_its_own_target_runs_out_or_it_is_blind_itself() {
+    use agvloc_bus::payload::{FusionPose, STATE_TRACKING};
+    use agvloc_bus::topic::FusionPoseTopic;
+
+    for (x_m, own_sees) in [(5.5, true), (4.67, false)] {
+        let aim = agvloc_runtime::nodes::serial::Aiming {
+            give_way_to: Some(Chain::Front),
+            ..two_boards()
+        };
+        let tag = format!("rtgiveup{}", u8::from(own_sees));
+        let (_dev, b, mut node) = tracking_platform_of(&tag, Some(aim), Chain::Back);
+        let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
+        let mut vision = b.publisher::<VisionPoseTopic>().unwrap();
+        let fused = |x_m: f64, vx_mps: f64| FusionPose {
+            x_m,
+            vx_mps,
+            state: STATE_TRACKING,
+            ..FusionPose::default()
+        };
+        for _ in 0..100 {
+            if node.aimed() == Some((Some(1), 0)) {
+                break;
+            }
+            readings(&mut node, 1, |now| {
+                poses.publish(now, &fused(-0.83, 0.0)).unwrap();
+            });
+        }
+        assert_eq!(node.aimed(), Some((Some(1), 0)));
+        // The front camera blind all along (no pose of it). Target 1 with 0.5 s left: less
+        // than the 1 s of giving way, it turns. Or this camera blind itself (no pose of its
+        // own): waiting would gain nothing, it turns.
+        for _ in 0..100 {
+            if node.aimed() == Some((Some(2), 1)) {
+                break;
+            }
+            readings(&mut node, 1, |now| {
+                poses.publish(now, &fused(x_m, 0.3)).unwrap();
+                if own_sees {
+                    let p = VisionPose {
+                        camera_id: 1,
+                        ..VisionPose::default()
+                    };
+                    vision.publish(now, &p).unwrap();
+                }
+            });
+        }
+        assert_eq!(
+            node.aimed(),
+            Some((Some(2), 1)),
+            "x {x_m} m, own sees {own_sees}"
+        );
+        assert_eq!(node.gave_way(), 0);
+    }
 }

@@ -140,11 +140,13 @@ struct RateStats {
     last_event_ns: Option<u64>,
     event_periods_ns: Vec<f64>,
     gaps: u64,
-    last_seq: Option<u64>,
+    /// Per publisher's stream (`vision/pose`: per camera, each vision publishes its own
+    /// sequence), the last sequence number.
+    last_seq: std::collections::BTreeMap<u32, u64>,
 }
 
 impl RateStats {
-    fn add(&mut self, rx_ns: u64, header: &agvloc_bus::payload::MsgHeader) {
+    fn add(&mut self, rx_ns: u64, header: &agvloc_bus::payload::MsgHeader, stream: u32) {
         if let Some(last) = self.last_rx_ns {
             self.periods_ns.push(rx_ns.saturating_sub(last) as f64);
         }
@@ -154,12 +156,22 @@ impl RateStats {
                 .push(header.t_event_ns as f64 - e as f64);
         }
         self.last_event_ns = Some(header.t_event_ns);
-        if let Some(s) = self.last_seq {
+        if let Some(s) = self.last_seq.insert(stream, header.seq) {
             if header.seq != s.wrapping_add(1) {
                 self.gaps += 1;
             }
         }
-        self.last_seq = Some(header.seq);
+    }
+}
+
+/// The publisher's stream a message is of: its camera for `vision/pose` (one vision node per
+/// camera chain, each with its own sequence), 0 for every other topic.
+fn stream_of(topic: &str, bytes: &[u8]) -> u32 {
+    use agvloc_bus::topic::{Topic, VisionPoseTopic};
+    if topic == VisionPoseTopic::NAME {
+        dynamic::decode::<VisionPoseTopic>(bytes).map_or(0, |(_, p)| p.camera_id)
+    } else {
+        0
     }
 }
 
@@ -200,7 +212,7 @@ fn hz(
     let mut last_report = start;
     loop {
         while let Some(m) = sub.receive()? {
-            stats.add(clock.now_ns(), &m.header);
+            stats.add(clock.now_ns(), &m.header, stream_of(topic, &m.bytes));
             n += 1;
             if count.is_some_and(|c| n >= c) {
                 break;

@@ -38,6 +38,10 @@ pub struct VibrationArgs {
     /// minute or more, the target in view.
     #[arg(long)]
     recording: PathBuf,
+    /// The camera whose poses to take: 0 the front (or only) one, 1 the back one (its result
+    /// is `[fusion.back]`'s). A recording of two cameras is refused without it.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(0..=1))]
+    camera: Option<u32>,
     /// Print one JSON object.
     #[arg(long)]
     json: bool,
@@ -385,11 +389,13 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
     }
 }
 
-/// The `vision/pose` messages of a recording as vibration samples.
-fn vision_samples(path: &Path) -> anyhow::Result<Vec<VisionSample>> {
+/// The `vision/pose` messages of a recording, of `camera` (none: the only camera in it), as
+/// vibration samples: two cameras' poses are never mixed.
+fn vision_samples(path: &Path, camera: Option<u32>) -> anyhow::Result<Vec<VisionSample>> {
     use agvloc_bus::topic::{Topic, VisionPoseTopic};
     let reader = agvloc_record::Reader::open(path)?;
     let mut out = Vec::new();
+    let mut cameras = std::collections::BTreeSet::new();
     for m in reader {
         let m = m?;
         if m.channel.topic != VisionPoseTopic::NAME {
@@ -401,18 +407,28 @@ fn vision_samples(path: &Path) -> anyhow::Result<Vec<VisionSample>> {
                 path.display()
             )
         })?;
+        cameras.insert(p.camera_id);
+        if camera.is_some_and(|c| c != p.camera_id) {
+            continue;
+        }
         out.push(VisionSample {
             t_s: h.t_event_ns as f64 * 1e-9,
             pose: nalgebra::Vector3::new(p.x_m, p.y_m, p.yaw_rad),
             cov: nalgebra::Matrix3::from_row_slice(&p.covariance),
         });
     }
+    if camera.is_none() && cameras.len() > 1 {
+        bail!(
+            "{}: it holds the poses of cameras {cameras:?}: say which with --camera",
+            path.display()
+        );
+    }
     out.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
     Ok(out)
 }
 
 fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
-    let samples = vision_samples(&a.recording)?;
+    let samples = vision_samples(&a.recording, a.camera)?;
     let f = vibration(&samples).map_err(|e| anyhow::anyhow!("{}: {e}", a.recording.display()))?;
     // A moving AGV is not a vibration: refuse what a standstill cannot explain.
     if f.spread_sd[0].hypot(f.spread_sd[1]) > 0.05 {

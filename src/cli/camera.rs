@@ -129,8 +129,18 @@ impl DeviceArgs {
     }
 
     fn open(&self) -> anyhow::Result<Box<dyn Camera>> {
+        self.open_of(agvloc_bus::topic::Chain::Front)
+    }
+
+    /// The camera of chain `chain`: a recording plays that chain's frames.
+    fn open_of(&self, chain: agvloc_bus::topic::Chain) -> anyhow::Result<Box<dyn Camera>> {
+        use agvloc_bus::topic::{CameraFrameTopic, SliceTopic};
         let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
-        Ok(agvloc_camera::open(&self.spec()?, &self.files(), clock)?)
+        let files = FileOptions {
+            frames_topic: Some(chain.topic(CameraFrameTopic::NAME)),
+            ..self.files()
+        };
+        Ok(agvloc_camera::open(&self.spec()?, &files, clock)?)
     }
 }
 
@@ -451,9 +461,10 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
         ..NodeConfig::default()
     };
     let device = a.device.clone();
+    let chain: agvloc_bus::topic::Chain = a.chain.into();
     let open: Opener = Box::new(move || {
         device
-            .open()
+            .open_of(chain)
             .map_err(|e| agvloc_camera::CameraError::Device {
                 device: device.device.clone(),
                 reason: format!("{e:#}"),
@@ -462,10 +473,7 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
     let clock = MonotonicClock;
     let start = clock.now_ns();
     let bus = if a.publish {
-        Some(live_bus(
-            global,
-            agvloc_bus::topic::Chain::from(a.chain).node("camera"),
-        )?)
+        Some(live_bus(global, chain.node("camera"))?)
     } else {
         None
     };
@@ -479,7 +487,7 @@ fn stream(global: &Global, a: StreamArgs) -> anyhow::Result<()> {
     )?;
     let mut health = bus
         .as_ref()
-        .map(|b| HealthReporter::new(b, "camera"))
+        .map(|b| HealthReporter::new(b, chain.node("camera")))
         .transpose()?;
     let mut last_print = start;
     let mut printed = 0u64;

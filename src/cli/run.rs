@@ -130,7 +130,7 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
         );
         for n in nodes {
             outln!(
-                "  {:<9} {}",
+                "  {:<13} {}",
                 n["node"].as_str().unwrap_or(""),
                 n["settings"]
             );
@@ -196,9 +196,14 @@ pub fn run(global: &Global, a: RunArgs) -> anyhow::Result<()> {
         } else {
             Worker::Thread(spec.factory())
         };
-        // Every node's fault is the system's, but the black box's: a full disk must not
-        // stop the AGV (its own `health` says so).
-        supervisor.add(name, worker, *name != "blackbox");
+        // Every node's fault is the system's, but the black box's (a full disk must not stop
+        // the AGV) and the back camera chain's (a second camera is redundancy: the front one
+        // and the odometry carry the pose without it); their own `health` says so.
+        let critical = !matches!(
+            *name,
+            "blackbox" | "back-camera" | "back-platform" | "back-vision"
+        );
+        supervisor.add(name, worker, critical);
     }
     tracing::warn!(
         "agvloc run: {} nodes ({}) on bus domain `{}`",

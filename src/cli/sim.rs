@@ -387,6 +387,7 @@ pub fn to_json(r: &Report) -> Value {
         json!(node.vision_used_by_camera[..usize::from(r.cameras)]);
     if let Some(b) = &r.back {
         v["back_calibration"] = calibration_json(b);
+        v["chain_relation"] = relation_json(&r.agv, b);
     }
     if r.scenario.is_long_path() {
         v["handovers"] = r
@@ -463,6 +464,25 @@ fn calibration_json(agv: &Agv) -> Value {
             "working_area_bias_rms_mm": num(bias_rms * 1e3),
             "working_area_bias_max_mm": num(bias_max * 1e3),
         },
+    })
+}
+
+/// The relation between the two camera chains as their calibrations give it (the back
+/// rotation centre from the front one, and the difference of their yaw offsets' errors)
+/// against the hardware's: what the two chains disagree by when both see.
+fn relation_json(front: &Agv, back: &Agv) -> Value {
+    let fitted =
+        back.belief.mounting.rotation_centre_body_m - front.belief.mounting.rotation_centre_body_m;
+    let hardware = back.hardware.mounting.rotation_centre_body_m
+        - front.hardware.mounting.rotation_centre_body_m;
+    // Each chain's yaw error as its calibration left it.
+    let yaw_err = |a: &Agv| residuals(a).3;
+    let mm = |v: nalgebra::Vector2<f64>| json!([num(v[0] * 1e3), num(v[1] * 1e3)]);
+    json!({
+        "back_from_front_mm": mm(fitted),
+        "hardware_back_from_front_mm": mm(hardware),
+        "error_mm": num((fitted - hardware).norm() * 1e3),
+        "yaw_error_deg": num(agvloc_fusion::sr_cdkf::wrap(yaw_err(back) - yaw_err(front)).to_degrees()),
     })
 }
 

@@ -49,7 +49,7 @@ pub fn status(global: &Global, a: StatusArgs) -> anyhow::Result<()> {
     }
     let rate = |r: Option<f64>| r.map_or("-".to_owned(), |v| format!("{v:.1}"));
     outln!(
-        "{:<12} {:<9} {:>7} {:>9} {:>9} {:>8} {:>8}  last error",
+        "{:<14} {:<9} {:>7} {:>9} {:>9} {:>8} {:>8}  last error",
         "node",
         "state",
         "age s",
@@ -60,7 +60,7 @@ pub fn status(global: &Global, a: StatusArgs) -> anyhow::Result<()> {
     );
     for n in &nodes {
         outln!(
-            "{:<12} {:<9} {:>7.1} {:>9} {:>9} {:>8} {:>8}  {}",
+            "{:<14} {:<9} {:>7.1} {:>9} {:>9} {:>8} {:>8}  {}",
             n.node,
             n.state,
             n.age_s,

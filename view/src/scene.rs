@@ -575,7 +575,7 @@ impl Scene {
             other => {
                 // Topics that are only counted: their rate is what the view shows of them.
                 if let Ok(name) = agvloc_bus::dynamic::topic_name(other) {
-                    if !name.starts_with("raw/") {
+                    if !agvloc_bus::topic::base_topic(name).starts_with("raw/") {
                         let seq = bytes
                             .get(..8)
                             .and_then(|b| b.try_into().ok())
@@ -790,7 +790,13 @@ impl Scene {
 
     /// A `vision/pose`.
     pub fn vision(&mut self, h: &MsgHeader, p: &VisionPose, log_ns: u64) {
-        self.count(VisionPoseTopic::NAME, h.seq);
+        // Each camera's vision publishes its own sequence: counted apart.
+        let stream = if p.camera_id == Chain::Back.camera_id() {
+            BACK_VISION_POSE
+        } else {
+            VisionPoseTopic::NAME
+        };
+        self.count(stream, h.seq);
         let finite = [p.x_m, p.y_m, p.yaw_rad].iter().all(|v| v.is_finite());
         let ts = self.t(h.t_event_ns);
         let log_at = self.at(log_ns);
@@ -1302,6 +1308,10 @@ impl Scene {
     }
 }
 
+/// The back camera's `vision/pose` in `/rates` (`back_vision_pose_hz`, `…_lost`): its vision
+/// node's own sequence, counted apart from the front one's.
+const BACK_VISION_POSE: &str = "back/vision/pose";
+
 /// A bus topic as a field name: `fusion/pose` → `fusion_pose` (Foxglove's message paths do
 /// not take a `/` in a field).
 fn rate_key(topic: &str) -> String {
@@ -1312,10 +1322,17 @@ fn rate_key(topic: &str) -> String {
 /// `<topic>_lost` (sequence gaps since the view started), and the images sent.
 fn rates_schema() -> Value {
     let mut m = Map::new();
+    // The back camera chain's topics, and its camera's `vision/pose` (counted apart).
+    let back = agvloc_bus::topic::BACK_TOPICS
+        .iter()
+        .copied()
+        .filter(|t| !agvloc_bus::topic::base_topic(t).starts_with("raw/"));
     let topics = agvloc_bus::topic::FIXED_TOPICS
         .iter()
         .copied()
-        .chain([CameraFrameTopic::NAME, LogTopic::NAME]);
+        .chain([CameraFrameTopic::NAME, LogTopic::NAME])
+        .chain(back)
+        .chain([BACK_VISION_POSE]);
     for t in topics {
         let key = rate_key(t);
         m.insert(

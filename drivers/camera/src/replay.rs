@@ -77,8 +77,11 @@ impl RecordedFrames {
                 if s.data != expected.as_bytes() {
                     return Err(file_err(
                         &self.path,
-                        "its camera/frame messages have another layout than this agvloc's \
-                         (recorded by another version; docs/recording.md)",
+                        format!(
+                            "its {} messages have another layout than this agvloc's \
+                             (recorded by another version; docs/recording.md)",
+                            self.topic
+                        ),
                     ));
                 }
             }
@@ -87,7 +90,8 @@ impl RecordedFrames {
                 return Err(file_err(
                     &self.path,
                     format!(
-                        "camera/frame message {} is {} bytes, shorter than its header",
+                        "{} message {} is {} bytes, shorter than its header",
+                        self.topic,
                         m.sequence,
                         m.data.len()
                     ),
@@ -96,14 +100,14 @@ impl RecordedFrames {
             let h = FrameHeader::from_wire(&m.data[..n]).map_err(|e| {
                 file_err(
                     &self.path,
-                    format!("camera/frame message {}: {e}", m.sequence),
+                    format!("{} message {}: {e}", self.topic, m.sequence),
                 )
             })?;
             let pixels = m.data[n..].to_vec();
             CameraFrameTopic::check(&h, pixels.len()).map_err(|e| {
                 file_err(
                     &self.path,
-                    format!("camera/frame message {}: {e}", m.sequence),
+                    format!("{} message {}: {e}", self.topic, m.sequence),
                 )
             })?;
             return Ok(Some((h, pixels)));

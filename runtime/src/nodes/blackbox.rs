@@ -107,7 +107,8 @@ pub struct BlackBoxNode {
     recorder: Option<(Recorder, Vec<ChannelId>, PathBuf, u64)>,
     ring: VecDeque<(PathBuf, u64)>,
     segment_bytes: u64,
-    frames_seen: u64,
+    /// Frames seen per camera chain (front, back): each camera's are thinned on its own.
+    frames_seen: [u64; 2],
     messages: u64,
     errors: u64,
     segments_written: u64,
@@ -136,7 +137,7 @@ impl BlackBoxNode {
             recorder: None,
             ring,
             segment_bytes: 0,
-            frames_seen: 0,
+            frames_seen: [0; 2],
             messages: 0,
             errors: 0,
             segments_written: 0,
@@ -251,10 +252,9 @@ impl Node for BlackBoxNode {
             while let Some(m) = sub.receive()? {
                 got = true;
                 if base_topic(topic) == CameraFrameTopic::NAME {
-                    self.frames_seen += 1;
-                    if !(self.frames_seen - 1)
-                        .is_multiple_of(u64::from(self.settings.frame_every.max(1)))
-                    {
+                    let seen = &mut self.frames_seen[usize::from(*topic != CameraFrameTopic::NAME)];
+                    *seen += 1;
+                    if !(*seen - 1).is_multiple_of(u64::from(self.settings.frame_every.max(1))) {
                         continue;
                     }
                 }

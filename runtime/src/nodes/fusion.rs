@@ -39,18 +39,22 @@ const IDLE_NS: u64 = 30_000_000;
 pub const CONTRIBUTING_NS: u64 = 5_000_000_000;
 
 /// Which cameras contribute to the fused pose: each one that gave a pose the filter used within
-/// [`CONTRIBUTING_NS`] of message time.
+/// [`CONTRIBUTING_NS`] of message time. A camera that never does is reported once the first
+/// window since the first message has passed.
 #[derive(Debug, Clone, Default)]
 pub struct Contribution {
+    first_ns: Option<u64>,
     used: [u64; MAX_CAMERAS],
     last_used_ns: [Option<u64>; MAX_CAMERAS],
-    contributing: [bool; MAX_CAMERAS],
+    /// As last reported (none: not yet judged).
+    contributing: [Option<bool>; MAX_CAMERAS],
 }
 
 impl Contribution {
     /// Takes the filter's count of used poses per camera after a message of time `t_ns`;
     /// returns the cameras whose contribution changed, with whether they contribute now.
     pub fn observe(&mut self, t_ns: u64, used: [u64; MAX_CAMERAS]) -> Vec<(usize, bool)> {
+        let first = *self.first_ns.get_or_insert(t_ns);
         let mut changed = Vec::new();
         for (c, n) in used.into_iter().enumerate() {
             if n > self.used[c] {
@@ -59,8 +63,10 @@ impl Contribution {
             self.used[c] = n;
             let now =
                 self.last_used_ns[c].is_some_and(|t| t_ns.saturating_sub(t) <= CONTRIBUTING_NS);
-            if now != self.contributing[c] {
-                self.contributing[c] = now;
+            // A camera not heard from yet is judged after a first window.
+            let judged = now || t_ns.saturating_sub(first) > CONTRIBUTING_NS;
+            if judged && self.contributing[c] != Some(now) {
+                self.contributing[c] = Some(now);
                 changed.push((c, now));
             }
         }
@@ -69,7 +75,7 @@ impl Contribution {
 
     /// Whether each camera contributes now.
     pub fn contributing(&self) -> [bool; MAX_CAMERAS] {
-        self.contributing
+        self.contributing.map(|c| c == Some(true))
     }
 }
 
@@ -375,6 +381,12 @@ mod tests {
         // The front camera's first used pose; the back one's pose taken but gated out.
         assert_eq!(c.observe(s, [1, 0]), [(0, true)]);
         assert_eq!(c.observe(2 * s, [1, 0]), []);
+        // A camera never used from the start is reported after the first window.
+        let mut never = Contribution::default();
+        assert_eq!(never.observe(s, [1, 0]), [(0, true)]);
+        assert_eq!(never.observe(s + CONTRIBUTING_NS - 1, [2, 0]), []);
+        assert_eq!(never.observe(s + CONTRIBUTING_NS + 1, [3, 0]), [(1, false)]);
+        assert_eq!(never.observe(s + CONTRIBUTING_NS + 2, [4, 0]), []);
         assert_eq!(c.observe(3 * s, [2, 1]), [(1, true)]);
         // A turn of 4 s without a used front pose is not reported …
         assert_eq!(c.observe(3 * s + CONTRIBUTING_NS - s, [2, 2]), []);

@@ -145,11 +145,15 @@ pub struct Aiming {
     pub yaw_offset_rad: f64,
     /// The rule's settings.
     pub handover: agvloc_fusion::handover::HandoverConfig,
-    /// With two cameras: the other camera's id on `vision/pose`. While it is blind (no pose
-    /// of it for [`AIM_OTHER_BLIND_NS`]: turning, blocked, away), this one does not turn to
-    /// another target until its own has less than the rule's `give_way_s` left, so that the
-    /// two are not blind together.
-    pub give_way_to: Option<u32>,
+    /// With two cameras, on the back chain's platform: the chain it gives way to (the front
+    /// one). While that camera is blind — its head turning (`platform/state`: more than
+    /// [`AIM_TURNING_DEG`] from where it was sent) or no `vision/pose` of it for
+    /// [`AIM_OTHER_BLIND_NS`] (blocked, away) — and this camera sees (a pose of its own within
+    /// that time), this one does not turn to another target until its own has less than the
+    /// rule's `give_way_s` left, so that the two are not blind together. The front platform
+    /// gives way to no one (a fixed priority: two platforms deciding at once cannot both wait
+    /// or both turn), as in the simulator.
+    pub give_way_to: Option<Chain>,
 }
 
 /// A fused pose older than this is not aimed from, ns: the blob servo takes over.
@@ -159,6 +163,9 @@ pub const AIM_DECIDE_NS: u64 = 200_000_000;
 /// The other camera is blind when its last `vision/pose` is older than this, ns (a camera
 /// gives 10–25 poses a second).
 pub const AIM_OTHER_BLIND_NS: u64 = 500_000_000;
+/// The other head is turning when it is further than this from the angle it was sent to,
+/// degrees (the hand-over aims by absolute moves beyond 2°, and follows by speed within).
+pub const AIM_TURNING_DEG: f64 = 2.0;
 /// A target is aimed at only if the head can point at it this far inside its soft limits,
 /// degrees (the servo stops turning 2° before a limit).
 pub const AIM_LIMIT_MARGIN_DEG: f64 = 5.0;
@@ -171,9 +178,47 @@ struct Aim {
     current: Option<u16>,
     next_decision_ns: u64,
     handovers: u64,
-    /// With another camera: its poses, and the time of its newest.
-    other: Option<(Subscriber<ipc::Service, VisionPoseTopic>, Option<u64>)>,
+    /// With another camera to give way to: what says whether it or this one is blind.
+    other: Option<Blindness>,
     gave_way: u64,
+}
+
+/// Whether the camera a platform gives way to is blind, and whether its own camera sees: from
+/// `vision/pose` (both cameras' poses) and the other chain's `platform/state`.
+struct Blindness {
+    poses: Subscriber<ipc::Service, VisionPoseTopic>,
+    heads: Subscriber<ipc::Service, PlatformStateTopic>,
+    /// The chains: this one, the other.
+    chains: (Chain, Chain),
+    /// The newest pose time of each, ns.
+    newest_ns: (Option<u64>, Option<u64>),
+    other_turning: bool,
+}
+
+impl Blindness {
+    /// Takes what arrived; `(other blind, own sees)` at host time `t_ns`.
+    fn judge(&mut self, t_ns: u64) -> anyhow::Result<(bool, bool)> {
+        let (own, other) = self.chains;
+        while let Some(m) = self.poses.receive()? {
+            let t = Some(m.header.t_event_ns);
+            if m.payload.camera_id == own.camera_id() {
+                self.newest_ns.0 = self.newest_ns.0.max(t);
+            } else if m.payload.camera_id == other.camera_id() {
+                self.newest_ns.1 = self.newest_ns.1.max(t);
+            }
+        }
+        while let Some(m) = self.heads.receive()? {
+            let s = m.payload;
+            let off = (s.target_angle_deg - s.angle_deg + 540.0).rem_euclid(360.0) - 180.0;
+            self.other_turning = off.abs() > AIM_TURNING_DEG;
+        }
+        let fresh =
+            |t: Option<u64>| t.is_some_and(|t| t_ns.saturating_sub(t) <= AIM_OTHER_BLIND_NS);
+        Ok((
+            self.other_turning || !fresh(self.newest_ns.1),
+            fresh(self.newest_ns.0),
+        ))
+    }
 }
 
 /// One reading of the platform node.
@@ -234,7 +279,13 @@ impl PlatformNode {
         let aim = match track.as_ref().and_then(|t| t.aim.clone()) {
             Some(aiming) => Some(Aim {
                 other: match aiming.give_way_to {
-                    Some(_) => Some((bus.subscriber()?, None)),
+                    Some(other) => Some(Blindness {
+                        poses: bus.subscriber()?,
+                        heads: bus.subscriber_at(other.topic(PlatformStateTopic::NAME))?,
+                        chains: (chain, other),
+                        newest_ns: (None, None),
+                        other_turning: false,
+                    }),
                     None => None,
                 },
                 aiming,
@@ -394,16 +445,13 @@ impl Aim {
         while let Some(m) = self.poses.receive()? {
             self.last_pose = Some((m.header.t_event_ns, m.payload));
         }
-        let other_blind = match (&mut self.other, self.aiming.give_way_to) {
-            (Some((poses, newest)), Some(camera)) => {
-                while let Some(m) = poses.receive()? {
-                    if m.payload.camera_id == camera {
-                        *newest = Some(newest.unwrap_or(0).max(m.header.t_event_ns));
-                    }
-                }
-                newest.is_none_or(|t| t_ns.saturating_sub(t) > AIM_OTHER_BLIND_NS)
+        // Give way only where it helps: the other camera blind, this one seeing.
+        let give_way = match self.other.as_mut() {
+            Some(b) => {
+                let (other_blind, own_sees) = b.judge(t_ns)?;
+                other_blind && own_sees
             }
-            _ => false,
+            None => false,
         };
         let Some((t_pose, p)) = self.last_pose else {
             return Ok(None);
@@ -451,7 +499,7 @@ impl Aim {
             self.next_decision_ns = t_ns.saturating_add(AIM_DECIDE_NS);
             let path = camera_path(&a.handover, &now, &twist, &a.rotation_centre_body_m);
             let free = choose(&a.handover, &reachable, self.current, &path);
-            let chosen = if other_blind {
+            let chosen = if give_way {
                 choose_giving_way(&a.handover, &reachable, self.current, &path, true)
             } else {
                 free
