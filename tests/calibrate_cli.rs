@@ -425,6 +425,12 @@ fn the_simulators_stations_give_the_simulators_calibration() {
 
 /// Records the simulated vision of `rec` as `vision/pose` into an MCAP file.
 fn record_vision(rec: &agvloc_mocks::sensors::Recording, path: &Path) {
+    record_cameras(rec, path, &[0]);
+}
+
+/// [`record_vision`], every pose once per camera of `cameras` (as two cameras' visions would
+/// publish it).
+fn record_cameras(rec: &agvloc_mocks::sensors::Recording, path: &Path, cameras: &[u32]) {
     use agvloc_bus::payload::{MsgHeader, VisionPose};
     use agvloc_bus::wire::Wire;
     let mut r =
@@ -441,17 +447,20 @@ fn record_vision(rec: &agvloc_mocks::sensors::Recording, path: &Path) {
                 t_event_ns: t,
                 t_publish_ns: t + 20_000_000,
             };
-            let p = VisionPose {
-                x_m: pose[0],
-                y_m: pose[1],
-                yaw_rad: pose[2],
-                covariance: std::array::from_fn(|i| cov[(i / 3, i % 3)]),
-                leds_used: 16,
-                ..VisionPose::default()
-            };
-            let mut data = h.to_wire();
-            data.extend(p.to_wire());
-            r.write(ch, t + 20_000_000, t + 20_000_000, data).unwrap();
+            for &camera_id in cameras {
+                let p = VisionPose {
+                    x_m: pose[0],
+                    y_m: pose[1],
+                    yaw_rad: pose[2],
+                    covariance: std::array::from_fn(|i| cov[(i / 3, i % 3)]),
+                    leds_used: 16,
+                    camera_id,
+                    ..VisionPose::default()
+                };
+                let mut data = h.to_wire();
+                data.extend(p.to_wire());
+                r.write(ch, t + 20_000_000, t + 20_000_000, data).unwrap();
+            }
         }
     }
     r.finish().unwrap();
@@ -497,6 +506,38 @@ fn the_vibration_is_measured_from_a_standstill_recording() {
         .as_str()
         .unwrap()
         .contains("--vision-correlation 0."));
+
+    // Two cameras' poses in one recording are never mixed: it asks which; each camera alone
+    // gives its own frames.
+    let both = d.join("two-cameras.mcap");
+    record_cameras(&rec, &both, &[0, 1]);
+    let e = failure(&agvloc(&[
+        "calibrate",
+        "vibration",
+        "--recording",
+        s(&both),
+    ]));
+    assert!(e.contains("--camera"), "{e}");
+    let back = ok_json(&agvloc(&[
+        "calibrate",
+        "vibration",
+        "--recording",
+        s(&both),
+        "--camera",
+        "1",
+        "--json",
+    ]));
+    assert_eq!(back["frames"], 2251);
+    assert_eq!(back["vision_vibration_mm"], v["vision_vibration_mm"]);
+    let e = failure(&agvloc(&[
+        "calibrate",
+        "vibration",
+        "--recording",
+        s(&both),
+        "--camera",
+        "2",
+    ]));
+    assert!(e.contains("camera"), "{e}");
 
     // A recording of the AGV driving is refused.
     let driving = agvloc_mocks::sim::kinematic_recording(

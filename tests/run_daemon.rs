@@ -645,7 +645,7 @@ fn a_back_camera_chain_runs_beside_the_front_one_and_both_cameras_reach_the_fusi
          [back.camera]\ndevice = \"frames\"\nrate_hz = 10\nloop = true\n\
          [back.vision]\n\
          [fusion.back]\nrotation_centre_mm = [2830.0, 0.0]\n\
-         [blackbox]\ndir = \"bb\"\nsegment_s = 2\nframe_every = 1\n",
+         [blackbox]\ndir = \"bb\"\nsegment_s = 2\nframe_every = 2\n",
         back_link.display()
     );
     let (config, _mocks) = hall("run2cam", &d, plc_port, gw_port, &extra);
@@ -733,14 +733,21 @@ fn a_back_camera_chain_runs_beside_the_front_one_and_both_cameras_reach_the_fusi
     // The black box holds the back chain's own topics, under their names.
     let bb = config.parent().unwrap().join("bb");
     let mut topics = std::collections::BTreeSet::new();
+    // The segment with the most back frames, to replay.
+    let mut richest = (0, None);
     for seg in segments(&bb) {
         // A segment cut by the stop is read as far as it goes.
         if let Ok(r) = agvloc_record::Reader::open(&seg) {
-            topics.extend(
-                r.into_iter()
-                    .map_while(Result::ok)
-                    .map(|m| m.channel.topic.clone()),
-            );
+            let names: Vec<String> = r
+                .into_iter()
+                .map_while(Result::ok)
+                .map(|m| m.channel.topic.clone())
+                .collect();
+            let back_frames = names.iter().filter(|t| *t == "back/camera/frame").count();
+            if back_frames > richest.0 {
+                richest = (back_frames, Some(seg.clone()));
+            }
+            topics.extend(names);
         }
     }
     for t in [
@@ -750,6 +757,55 @@ fn a_back_camera_chain_runs_beside_the_front_one_and_both_cameras_reach_the_fusi
         "back/raw/platform",
     ] {
         assert!(topics.contains(t), "{t} recorded: {topics:?}");
+    }
+    // Replayed, the recording's back frames and head go to the back vision again: camera 1's
+    // poses on vision/pose.
+    let seg = richest.1.expect("a segment with back frames");
+    let rd = domain("run2camreplay");
+    let mut poses = Agvloc::spawn(&rd, &["bus", "echo", "vision/pose", "--jsonl"]);
+    wait_until("the echo subscribes", || {
+        let out = run(&["--domain", &rd, "bus", "list", "--json"]);
+        let l: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+        l["topics"].as_array().is_some_and(|t| {
+            t.iter().any(|t| {
+                t["name"]
+                    .as_str()
+                    .is_some_and(|n| n.contains("vision/pose"))
+            })
+        })
+    });
+    let out = run(&[
+        "--domain",
+        &rd,
+        "run",
+        "--config",
+        config.to_str().unwrap(),
+        "--replay",
+        seg.to_str().unwrap(),
+        "--speed",
+        "4",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let names: Vec<_> = r["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n["node"].as_str().unwrap().to_owned())
+        .collect();
+    assert_eq!(
+        names,
+        ["back-vision", "fusion", "gateway", "replay", "vision"],
+        "{r}"
+    );
+    let mut cameras = std::collections::BTreeSet::new();
+    while cameras.len() < 2 {
+        cameras.insert(poses.next_json()["payload"]["camera_id"].as_u64().unwrap());
     }
 }
 

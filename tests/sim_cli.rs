@@ -166,6 +166,16 @@ fn the_long_path_reports_its_hand_overs_and_what_each_camera_gave() {
     assert_eq!(one["cameras"], 1);
     assert_eq!(two["cameras"], 2);
     assert!(one["back_calibration"].is_null());
+    // The two chains' calibrated relation: the back rotation centre 5.66 m behind the front
+    // one, as the hardware's within the calibration's millimetres.
+    let rel = &two["chain_relation"];
+    assert!(
+        (rel["back_from_front_mm"][0].as_f64().unwrap() + 5660.0).abs() < 30.0,
+        "{rel}"
+    );
+    assert!(rel["error_mm"].as_f64().unwrap() < 3.0, "{rel}");
+    assert!(rel["yaw_error_deg"].as_f64().unwrap().abs() < 0.1, "{rel}");
+    assert!(one["chain_relation"].is_null());
     assert!(
         two["back_calibration"]["residual"]["rotation_centre_mm"]
             .as_f64()
