@@ -188,6 +188,52 @@ fn hall(
     (config, mocks)
 }
 
+/// Waits until topic `topic` is on the bus of `domain` (a subscriber just started makes it).
+fn wait_for_topic(domain: &str, topic: &str) {
+    wait_until(&format!("{topic} on the bus"), || {
+        let out = run(&["--domain", domain, "bus", "list", "--json"]);
+        let l: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+        l["topics"]
+            .as_array()
+            .is_some_and(|t| t.iter().any(|t| t["name"].as_str() == Some(topic)))
+    });
+}
+
+/// `agvloc run --config CONFIG --replay FILE --json ARGS…` on `domain`, which must succeed:
+/// its report, and the names of its nodes.
+fn replayed(
+    domain: &str,
+    config: &Path,
+    file: &Path,
+    args: &[&str],
+) -> (serde_json::Value, Vec<String>) {
+    let mut all = vec![
+        "--domain",
+        domain,
+        "run",
+        "--config",
+        config.to_str().unwrap(),
+        "--replay",
+        file.to_str().unwrap(),
+        "--json",
+    ];
+    all.extend(args);
+    let out = run(&all);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let names = r["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n["node"].as_str().unwrap().to_owned())
+        .collect();
+    (r, names)
+}
+
 const NODES: [&str; 7] = [
     "camera", "fusion", "gateway", "imu", "platform", "plc", "vision",
 ];
@@ -452,39 +498,8 @@ fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
         &rd,
         &["bus", "echo", "fusion/pose", "--count", "3", "--json"],
     );
-    wait_until("the echo subscribes", || {
-        let out = run(&["--domain", &rd, "bus", "list", "--json"]);
-        let l: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
-        l["topics"].as_array().is_some_and(|t| {
-            t.iter().any(|t| {
-                t["name"]
-                    .as_str()
-                    .is_some_and(|n| n.contains("fusion/pose"))
-            })
-        })
-    });
-    let out = run(&[
-        "--domain",
-        &rd,
-        "run",
-        "--config",
-        config.to_str().unwrap(),
-        "--replay",
-        steady.to_str().unwrap(),
-        "--json",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let names: Vec<_> = r["nodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|n| n["node"].as_str().unwrap().to_owned())
-        .collect();
+    wait_for_topic(&rd, "fusion/pose");
+    let (r, names) = replayed(&rd, &config, steady, &[]);
     assert_eq!(names, ["fusion", "gateway", "replay", "vision"], "{r}");
     for n in r["nodes"].as_array().unwrap() {
         assert_eq!(
@@ -513,13 +528,7 @@ fn a_node_that_keeps_failing_puts_the_system_into_fault_and_the_plc_reads_it() {
     // The nodes' lines on the bus, as an integrator reads them (subscribed before the daemon
     // starts, so that every line is seen, not only `log`'s history).
     let mut echo = Agvloc::spawn(&d, &["bus", "echo", "log", "--jsonl"]);
-    wait_until("the echo subscribes to log", || {
-        let out = run(&["--domain", &d, "bus", "list", "--json"]);
-        let l: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
-        l["topics"]
-            .as_array()
-            .is_some_and(|t| t.iter().any(|t| t["name"].as_str() == Some("log")))
-    });
+    wait_for_topic(&d, "log");
     // A service manager that does not read: its notification queue is full before the daemon
     // starts. The daemon's notifications must not hold it up (its loop, and its stop below).
     let notify_path = config.parent().unwrap().join("notify.sock");
@@ -651,13 +660,7 @@ fn a_back_camera_chain_runs_beside_the_front_one_and_both_cameras_reach_the_fusi
     let (config, _mocks) = hall("run2cam", &d, plc_port, gw_port, &extra);
     // The nodes' lines, subscribed before the daemon starts.
     let mut log = Agvloc::spawn(&d, &["bus", "echo", "log", "--jsonl"]);
-    wait_until("the echo subscribes to log", || {
-        let out = run(&["--domain", &d, "bus", "list", "--json"]);
-        let l: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
-        l["topics"]
-            .as_array()
-            .is_some_and(|t| t.iter().any(|t| t["name"].as_str() == Some("log")))
-    });
+    wait_for_topic(&d, "log");
     let daemon = Daemon::start(&config, &[]);
     let chains = ["back-camera", "back-platform", "back-vision"];
     wait_until("every node of both chains reports", || {
@@ -763,41 +766,8 @@ fn a_back_camera_chain_runs_beside_the_front_one_and_both_cameras_reach_the_fusi
     let seg = richest.1.expect("a segment with back frames");
     let rd = domain("run2camreplay");
     let mut poses = Agvloc::spawn(&rd, &["bus", "echo", "vision/pose", "--jsonl"]);
-    wait_until("the echo subscribes", || {
-        let out = run(&["--domain", &rd, "bus", "list", "--json"]);
-        let l: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
-        l["topics"].as_array().is_some_and(|t| {
-            t.iter().any(|t| {
-                t["name"]
-                    .as_str()
-                    .is_some_and(|n| n.contains("vision/pose"))
-            })
-        })
-    });
-    let out = run(&[
-        "--domain",
-        &rd,
-        "run",
-        "--config",
-        config.to_str().unwrap(),
-        "--replay",
-        seg.to_str().unwrap(),
-        "--speed",
-        "4",
-        "--json",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let names: Vec<_> = r["nodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|n| n["node"].as_str().unwrap().to_owned())
-        .collect();
+    wait_for_topic(&rd, "vision/pose");
+    let (r, names) = replayed(&rd, &config, &seg, &["--speed", "4"]);
     assert_eq!(
         names,
         ["back-vision", "fusion", "gateway", "replay", "vision"],

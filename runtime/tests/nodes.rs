@@ -786,9 +786,35 @@ fn a_target_the_head_cannot_point_at_within_its_limits_is_never_chosen() {
     assert!(!beyond, "a move beyond the soft limit");
 }
 
+/// A valid fused pose on the two boards' path: at `x_m`, driving at `vx_mps`.
+fn fused(x_m: f64, vx_mps: f64) -> agvloc_bus::payload::FusionPose {
+    agvloc_bus::payload::FusionPose {
+        x_m,
+        vx_mps,
+        state: STATE_TRACKING,
+        ..agvloc_bus::payload::FusionPose::default()
+    }
+}
+
+/// Steps a hand-over platform standing across from target 1 until it aims at it.
+fn aim_at_first(
+    node: &mut agvloc_runtime::nodes::serial::PlatformNode,
+    poses: &mut agvloc_bus::Publisher<ipc::Service, FusionPoseTopic>,
+) {
+    for _ in 0..100 {
+        if node.aimed() == Some((Some(1), 0)) {
+            break;
+        }
+        readings(node, 1, |now| {
+            poses.publish(now, &fused(-0.83, 0.0)).unwrap();
+        });
+    }
+    assert_eq!(node.aimed(), Some((Some(1), 0)));
+}
+
 #[test]
 fn the_back_platform_keeps_its_target_while_the_front_camera_is_blind() {
-    use agvloc_bus::payload::{FusionPose, PlatformState, STATE_TRACKING};
+    use agvloc_bus::payload::PlatformState;
     use agvloc_bus::topic::{FusionPoseTopic, PlatformStateTopic, Topic};
 
     // The back chain's platform (the two-board geometry of the hand-over test), giving way to
@@ -806,12 +832,6 @@ fn the_back_platform_keeps_its_target_while_the_front_camera_is_blind() {
         PlatformStateTopic::NAME,
         Chain::Front.topic("platform/state")
     );
-    let fused = |x_m: f64, vx_mps: f64| FusionPose {
-        x_m,
-        vx_mps,
-        state: STATE_TRACKING,
-        ..FusionPose::default()
-    };
     let seen_by = |chain: Chain| VisionPose {
         camera_id: chain.camera_id(),
         ..VisionPose::default()
@@ -822,15 +842,7 @@ fn the_back_platform_keeps_its_target_while_the_front_camera_is_blind() {
         ..PlatformState::default()
     };
     // With no target yet it takes one, whatever the front camera does.
-    for _ in 0..100 {
-        if node.aimed() == Some((Some(1), 0)) {
-            break;
-        }
-        readings(&mut node, 1, |now| {
-            poses.publish(now, &fused(-0.83, 0.0)).unwrap();
-        });
-    }
-    assert_eq!(node.aimed(), Some((Some(1), 0)));
+    aim_at_first(&mut node, &mut poses);
     // Where target 1 has 3.3 s left (more than the 1 s of giving way) and the rule alone would
     // hand over to 2 (the hand-over test): this camera sees (its own poses), the front one has
     // given no pose: it keeps 1, decision after decision.
@@ -867,7 +879,6 @@ fn the_back_platform_keeps_its_target_while_the_front_camera_is_blind() {
 
 #[test]
 fn the_back_platform_turns_when_its_own_target_runs_out_or_it_is_blind_itself() {
-    use agvloc_bus::payload::{FusionPose, STATE_TRACKING};
     use agvloc_bus::topic::FusionPoseTopic;
 
     for (x_m, own_sees) in [(5.5, true), (4.67, false)] {
@@ -879,21 +890,7 @@ fn the_back_platform_turns_when_its_own_target_runs_out_or_it_is_blind_itself() 
         let (_dev, b, mut node) = tracking_platform_of(&tag, Some(aim), Chain::Back);
         let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
         let mut vision = b.publisher::<VisionPoseTopic>().unwrap();
-        let fused = |x_m: f64, vx_mps: f64| FusionPose {
-            x_m,
-            vx_mps,
-            state: STATE_TRACKING,
-            ..FusionPose::default()
-        };
-        for _ in 0..100 {
-            if node.aimed() == Some((Some(1), 0)) {
-                break;
-            }
-            readings(&mut node, 1, |now| {
-                poses.publish(now, &fused(-0.83, 0.0)).unwrap();
-            });
-        }
-        assert_eq!(node.aimed(), Some((Some(1), 0)));
+        aim_at_first(&mut node, &mut poses);
         // The front camera blind all along (no pose of it). Target 1 with 0.5 s left: less
         // than the 1 s of giving way, it turns. Or this camera blind itself (no pose of its
         // own): waiting would gain nothing, it turns.
