@@ -952,13 +952,17 @@ fn camera(
                 let path =
                     agvloc_fusion::handover::camera_path(handover, &pose, &tr.twist_at(t_s), &b);
                 let current = looking.map(|l| l.0.id);
+                // It gives way while the other camera is blind and its own sees (the daemon's
+                // platform node: waiting blind itself would gain nothing).
                 let other_blind = others_blind.iter().any(|&(a, b)| t_s >= a && t_s < b);
+                let own_blind = turning.is_some()
+                    || chain.occlusions.iter().any(|&(a, b)| t_s >= a && t_s < b);
                 let chosen = agvloc_fusion::handover::choose_giving_way(
                     handover,
                     &placements,
                     current,
                     &path,
-                    other_blind,
+                    other_blind && !own_blind,
                 );
                 if chosen != current {
                     let next = chosen
