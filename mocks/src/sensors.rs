@@ -955,8 +955,8 @@ fn camera(
                 // It gives way while the other camera is blind and its own sees (the daemon's
                 // platform node: waiting blind itself would gain nothing).
                 let other_blind = others_blind.iter().any(|&(a, b)| t_s >= a && t_s < b);
-                let own_blind = turning.is_some()
-                    || chain.occlusions.iter().any(|&(a, b)| t_s >= a && t_s < b);
+                let own_blind =
+                    turning.is_some() || chain.occlusions.iter().any(|&(a, b)| t_s >= a && t_s < b);
                 let chosen = agvloc_fusion::handover::choose_giving_way(
                     handover,
                     &placements,

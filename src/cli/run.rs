@@ -54,7 +54,10 @@ pub struct RunArgs {
 fn describe(spec: &NodeSpec) -> serde_json::Value {
     match spec {
         NodeSpec::Platform(s, track) => json!({
-            "source": s.source.path(), "address": s.head.address, "tracking": track.is_some(),
+            "chain": s.chain, "source": s.source.path(), "address": s.head.address,
+            "tracking": track.is_some(),
+            "handover": track.as_ref().is_some_and(|t| t.aim.is_some()),
+            "gives_way_to": track.as_ref().and_then(|t| t.aim.as_ref()).and_then(|a| a.give_way_to),
         }),
         NodeSpec::Imu(src, s) => {
             json!({"source": src.path(), "rate_hz": s.rate_hz, "configure": s.configure})
@@ -64,14 +67,18 @@ fn describe(spec: &NodeSpec) -> serde_json::Value {
             "twist": s.geometry.is_some(),
         }),
         NodeSpec::Camera(s) => json!({
-            "device": format!("{:?}", s.spec), "exposure_control": s.node.exposure.is_some(),
+            "chain": s.chain, "device": format!("{:?}", s.spec), "exposure_control": s.node.exposure.is_some(),
             "follow_window": s.node.window,
         }),
         NodeSpec::Vision(v) => json!({
+            "chain": v.chain, "camera_id": v.chain.camera_id(),
             "camera_px": [v.camera.width, v.camera.height],
             "targets": v.targets.iter().map(|(id, t)| json!({"id": id, "name": t.name, "leds": t.leds.len()})).collect::<Vec<_>>(),
         }),
-        NodeSpec::Fusion(c) => json!({"output_period_ms": c.output_period_ns as f64 * 1e-6}),
+        NodeSpec::Fusion(c) => json!({
+            "output_period_ms": c.output_period_ns as f64 * 1e-6,
+            "cameras": if c.back.is_some() { 2 } else { 1 },
+        }),
         NodeSpec::Gateway(g) => json!({"bind": g.bind, "writes_enabled": g.writes_enabled}),
         NodeSpec::Replay(f, speed, _) => json!({"file": f, "speed": speed}),
         NodeSpec::BlackBox(b) => json!({
