@@ -448,8 +448,10 @@ fn record_cameras(rec: &agvloc_mocks::sensors::Recording, path: &Path, cameras: 
                 t_publish_ns: t + 20_000_000,
             };
             for &camera_id in cameras {
+                // Each further camera's mount shakes more: 0.4 mm more, frame by frame.
+                let shake = 4e-4 * f64::from(camera_id) * if seq % 2 == 0 { 1.0 } else { -1.0 };
                 let p = VisionPose {
-                    x_m: pose[0],
+                    x_m: pose[0] + shake,
                     y_m: pose[1],
                     yaw_rad: pose[2],
                     covariance: std::array::from_fn(|i| cov[(i / 3, i % 3)]),
@@ -528,7 +530,28 @@ fn the_vibration_is_measured_from_a_standstill_recording() {
         "--json",
     ]));
     assert_eq!(back["frames"], 2251);
-    assert_eq!(back["vision_vibration_mm"], v["vision_vibration_mm"]);
+    // Its own poses (it shakes more), for the back chain's flags.
+    let (b, f) = (
+        back["vision_vibration_mm"].as_f64().unwrap(),
+        v["vision_vibration_mm"].as_f64().unwrap(),
+    );
+    assert!(b > f + 0.1, "back {b} mm, front {f} mm");
+    assert_eq!(back["fusion_section"], "[fusion.back]");
+    assert!(back["fusion_flags"]
+        .as_str()
+        .unwrap()
+        .starts_with("--back-vision-vibration-mm "));
+    let front = ok_json(&agvloc(&[
+        "calibrate",
+        "vibration",
+        "--recording",
+        s(&both),
+        "--camera",
+        "0",
+        "--json",
+    ]));
+    assert_eq!(front["vision_vibration_mm"], v["vision_vibration_mm"]);
+    assert_eq!(front["fusion_section"], "[fusion]");
     let e = failure(&agvloc(&[
         "calibrate",
         "vibration",

@@ -137,12 +137,11 @@ fn echo(
 struct RateStats {
     last_rx_ns: Option<u64>,
     periods_ns: Vec<f64>,
-    last_event_ns: Option<u64>,
     event_periods_ns: Vec<f64>,
     gaps: u64,
     /// Per publisher's stream (`vision/pose`: per camera, each vision publishes its own
-    /// sequence), the last sequence number.
-    last_seq: std::collections::BTreeMap<u32, u64>,
+    /// sequence and its own exposures), the last sequence number and event time.
+    last: std::collections::BTreeMap<u32, (u64, u64)>,
 }
 
 impl RateStats {
@@ -151,12 +150,9 @@ impl RateStats {
             self.periods_ns.push(rx_ns.saturating_sub(last) as f64);
         }
         self.last_rx_ns = Some(rx_ns);
-        if let Some(e) = self.last_event_ns {
+        if let Some((s, e)) = self.last.insert(stream, (header.seq, header.t_event_ns)) {
             self.event_periods_ns
                 .push(header.t_event_ns as f64 - e as f64);
-        }
-        self.last_event_ns = Some(header.t_event_ns);
-        if let Some(s) = self.last_seq.insert(stream, header.seq) {
             if header.seq != s.wrapping_add(1) {
                 self.gaps += 1;
             }

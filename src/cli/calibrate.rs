@@ -441,9 +441,15 @@ fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
     let extra_mm = (f.extra_sd[0].powi(2) + f.extra_sd[1].powi(2)).sqrt() / 2f64.sqrt() * 1e3;
     let extra_deg = f.extra_sd[2].to_degrees();
     let c = f.correlation;
+    // The back camera's values are its chain's: `[fusion.back]`, the --back-… flags.
+    let (p, section) = if a.camera == Some(1) {
+        ("--back-", "[fusion.back]")
+    } else {
+        ("--", "[fusion]")
+    };
     let flags = format!(
-        "--vision-vibration-mm {extra_mm:.3} --vision-vibration-deg {extra_deg:.5} \
-         --vision-correlation {:.2},{:.3}",
+        "{p}vision-vibration-mm {extra_mm:.3} {p}vision-vibration-deg {extra_deg:.5} \
+         {p}vision-correlation {:.2},{:.3}",
         c.share, c.tau_s
     );
     if a.json {
@@ -463,6 +469,7 @@ fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
             "fit_rms": f.fit_rms,
             "poor_fit": f.poor_fit,
             "fusion_flags": flags,
+            "fusion_section": section,
         }))
     } else {
         outln!(
@@ -498,7 +505,8 @@ fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
             );
         }
         outln!(
-            "correlated share {:.2}, time constant {:.3} s; for the fusion node:",
+            "correlated share {:.2}, time constant {:.3} s; for the fusion node ({section} of \
+             agvloc.toml, vision_vibration_mm, vision_vibration_deg, vision_correlation):",
             c.share,
             c.tau_s
         );
