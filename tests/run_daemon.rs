@@ -629,6 +629,40 @@ fn a_node_that_keeps_failing_puts_the_system_into_fault_and_the_plc_reads_it() {
 }
 
 #[test]
+fn a_back_camera_chain_that_keeps_failing_is_its_own_fault_not_the_systems() {
+    let d = domain("runbackfault");
+    let (plc_port, gw_port) = (free_port(), free_port());
+    // The back head is not there: its platform node fails at every start.
+    let missing = scratch_dir("runbackfault-back").join("no-such-head");
+    let extra = format!(
+        "[supervision]\nmax_restarts = 2\ninitial_delay_s = 0.05\nretry_in_fault_s = 600\n\
+         [back.platform]\nport = \"{}\"\ntrack = false\n\
+         [back.camera]\ndevice = \"frames\"\nrate_hz = 10\nloop = true\n\
+         [back.vision]\n\
+         [fusion.back]\nrotation_centre_mm = [2830.0, 0.0]\n",
+        missing.display()
+    );
+    let (config, _mocks) = hall("runbackfault", &d, plc_port, gw_port, &extra);
+    let daemon = Daemon::start(&config, &[]);
+    wait_until("the back platform is in fault", || {
+        let s = status(&d);
+        node(&s, "back-platform")
+            .is_some_and(|r| r["state"] == "fault" && r["last_error_code"] == 101)
+    });
+    // The system is not: the supervisor is degraded at worst, and the PLC reads a valid
+    // tracking pose from the front camera.
+    wait_until("the PLC reads a valid tracking pose", || {
+        registers(gw_port).is_some_and(|r| r["state_name"] == "tracking" && r["pose_valid"] == true)
+    });
+    let s = status(&d);
+    let sup = node(&s, "supervisor").unwrap();
+    assert_ne!(sup["state"], "fault", "{sup}");
+    let report = daemon.stop();
+    let back = node(report["nodes"].as_array().unwrap(), "back-platform").unwrap();
+    assert_eq!(back["restarts"], 3, "{back}");
+}
+
+#[test]
 fn a_back_camera_chain_runs_beside_the_front_one_and_both_cameras_reach_the_fusion() {
     let d = domain("run2cam");
     let (plc_port, gw_port) = (free_port(), free_port());
