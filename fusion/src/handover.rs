@@ -164,7 +164,24 @@ pub fn choose_giving_way(
     other_blind: bool,
 ) -> Option<u16> {
     let chosen = choose(config, targets, current, path);
-    if !other_blind || chosen == current {
+    if other_blind {
+        held_back(config, targets, current, path, chosen)
+    } else {
+        chosen
+    }
+}
+
+/// The giving-way step of [`choose_giving_way`] on a choice already made (`chosen`, by
+/// [`choose`]): the current target, while it stays in view for more than
+/// [`HandoverConfig::give_way_s`], or `chosen`.
+pub fn held_back(
+    config: &HandoverConfig,
+    targets: &[Placement],
+    current: Option<u16>,
+    path: &[Vector2<f64>],
+    chosen: Option<u16>,
+) -> Option<u16> {
+    if chosen == current {
         return chosen;
     }
     let config = config.sane();

@@ -60,6 +60,18 @@ pub enum Message {
     },
 }
 
+impl Message {
+    /// The time it describes, ns.
+    pub fn t_ns(&self) -> u64 {
+        match *self {
+            Message::Twist { t_ns, .. }
+            | Message::YawRate { t_ns, .. }
+            | Message::Vision { t_ns, .. }
+            | Message::SetPose { t_ns, .. } => t_ns,
+        }
+    }
+}
+
 /// Settings of the node.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NodeConfig {

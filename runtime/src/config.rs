@@ -1045,24 +1045,29 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
             None => None,
         });
     }
-    let mut chains = Vec::new();
-    for chain in Chain::ALL {
-        let k = chain.camera_id() as usize;
+    // One chain's platform node, and its camera and vision nodes.
+    type ChainNodes = (
+        Option<(&'static str, NodeSpec)>,
+        Vec<(&'static str, NodeSpec)>,
+    );
+    let chain_nodes = |chain: Chain| -> Result<ChainNodes, ConfigError> {
         let (platform, camera, _) = sections(chain);
-        let vision = visions[k].as_ref();
-        let mut front = Vec::new();
-        if let Some(p) = platform {
-            let section = section_name(chain, "platform");
-            let setup = PlatformSetup {
-                chain,
-                ..p.setup().map_err(|e| at(&section, e))?
-            };
-            // The back platform gives way to the front camera (a fixed priority).
-            let other = (chain == Chain::Back && visions[0].is_some()).then_some(Chain::Front);
-            let track = tracking(&setup, vision, fusion.as_ref(), other)
-                .map_err(|m| at(&section, key_err("handover", m)))?;
-            front.push((chain.node("platform"), NodeSpec::Platform(setup, track)));
-        }
+        let vision = visions[chain.camera_id() as usize].as_ref();
+        let platform = match platform {
+            Some(p) => {
+                let section = section_name(chain, "platform");
+                let setup = PlatformSetup {
+                    chain,
+                    ..p.setup().map_err(|e| at(&section, e))?
+                };
+                // The back platform gives way to the front camera (a fixed priority).
+                let other = (chain == Chain::Back && visions[0].is_some()).then_some(Chain::Front);
+                let track = tracking(&setup, vision, fusion.as_ref(), other)
+                    .map_err(|m| at(&section, key_err("handover", m)))?;
+                Some((chain.node("platform"), NodeSpec::Platform(setup, track)))
+            }
+            None => None,
+        };
         let mut rest = Vec::new();
         if let Some(c) = camera {
             let setup = CameraSetup {
@@ -1075,10 +1080,12 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
         if let Some(v) = vision {
             rest.push((chain.node("vision"), NodeSpec::Vision(v.clone())));
         }
-        chains.push((front, rest));
-    }
+        Ok((platform, rest))
+    };
+    let (front_platform, front_rest) = chain_nodes(Chain::Front)?;
+    let (back_platform, back_rest) = chain_nodes(Chain::Back)?;
     // A device camera (not a folder or a recording, which both may read) is one chain's.
-    let camera_of = |rest: &Vec<(&'static str, NodeSpec)>| {
+    let camera_of = |rest: &[(&'static str, NodeSpec)]| {
         rest.iter().find_map(|(_, n)| match n {
             NodeSpec::Camera(c)
                 if !matches!(c.spec, DeviceSpec::Sequence(_) | DeviceSpec::Replay(_)) =>
@@ -1088,14 +1095,11 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
             _ => None,
         })
     };
-    if let (Some(f), Some(b)) = (camera_of(&chains[0].1), camera_of(&chains[1].1)) {
+    if let (Some(f), Some(b)) = (camera_of(&front_rest), camera_of(&back_rest)) {
         if f == b {
             return Err(same("back.camera", "device", "camera"));
         }
     }
-    let [(front_platform, front_rest), (back_platform, back_rest)]: [_; 2] = chains
-        .try_into()
-        .unwrap_or_else(|_| unreachable!("two chains"));
     nodes.extend(front_platform);
     if let Some(s) = &file.imu {
         let (src, settings) = s.setup().map_err(|e| at("imu", e))?;

@@ -543,64 +543,34 @@ fn readings(
     assert_eq!(taken, n, "the head was read");
 }
 
+/// The three parts of a test's platform node: the mock head, the bus, the node.
+type TestPlatform = (
+    agvloc_mocks::serial_device::DeviceThread<agvloc_mocks::platform::SimHead>,
+    Bus<ipc::Service>,
+    agvloc_runtime::nodes::serial::PlatformNode,
+);
+
 /// A tracking platform node (the paper's camera, a 30°/s head) on a mock Pelco-D head on a
 /// pseudo-terminal, on a bus of its own domain named after `tag`; with `aim`, it hands over.
 fn tracking_platform(
     tag: &str,
     aim: Option<agvloc_runtime::nodes::serial::Aiming>,
-) -> (
-    agvloc_mocks::serial_device::DeviceThread<agvloc_mocks::platform::SimHead>,
-    Bus<ipc::Service>,
-    agvloc_runtime::nodes::serial::PlatformNode,
-) {
-    tracking_platform_within(
+) -> TestPlatform {
+    tracking_platform_with(
         tag,
         aim,
         agvloc_platform::HeadSettings::default().limits_deg,
+        Chain::Front,
     )
 }
 
-/// [`tracking_platform`] of camera chain `chain`.
-fn tracking_platform_of(
-    tag: &str,
-    aim: Option<agvloc_runtime::nodes::serial::Aiming>,
-    chain: Chain,
-) -> (
-    agvloc_mocks::serial_device::DeviceThread<agvloc_mocks::platform::SimHead>,
-    Bus<ipc::Service>,
-    agvloc_runtime::nodes::serial::PlatformNode,
-) {
-    tracking_platform_full(
-        tag,
-        aim,
-        agvloc_platform::HeadSettings::default().limits_deg,
-        chain,
-    )
-}
-
-/// [`tracking_platform`] with the head's soft limits `limits_deg`.
-fn tracking_platform_within(
-    tag: &str,
-    aim: Option<agvloc_runtime::nodes::serial::Aiming>,
-    limits_deg: (f64, f64),
-) -> (
-    agvloc_mocks::serial_device::DeviceThread<agvloc_mocks::platform::SimHead>,
-    Bus<ipc::Service>,
-    agvloc_runtime::nodes::serial::PlatformNode,
-) {
-    tracking_platform_full(tag, aim, limits_deg, Chain::Front)
-}
-
-fn tracking_platform_full(
+/// [`tracking_platform`] with the head's soft limits `limits_deg`, of camera chain `chain`.
+fn tracking_platform_with(
     tag: &str,
     aim: Option<agvloc_runtime::nodes::serial::Aiming>,
     limits_deg: (f64, f64),
     chain: Chain,
-) -> (
-    agvloc_mocks::serial_device::DeviceThread<agvloc_mocks::platform::SimHead>,
-    Bus<ipc::Service>,
-    agvloc_runtime::nodes::serial::PlatformNode,
-) {
+) -> TestPlatform {
     use agvloc_bus::topic::RawPlatformTopic;
     use agvloc_mocks::platform::{HeadConfig, SimHead};
     use agvloc_mocks::serial_device::DeviceThread;
@@ -762,7 +732,8 @@ fn a_target_the_head_cannot_point_at_within_its_limits_is_never_chosen() {
     // As the hand-over test: target 1 at 90° of the head, target 2 (where the rule would hand
     // over) at 124.7°; but the head stops at 110°.
     let aim = two_boards();
-    let (dev, b, mut node) = tracking_platform_within("rtlimits", Some(aim), (0.0, 110.0));
+    let (dev, b, mut node) =
+        tracking_platform_with("rtlimits", Some(aim), (0.0, 110.0), Chain::Front);
     let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
     let moving = FusionPose {
         x_m: 4.67,
@@ -823,7 +794,12 @@ fn the_back_platform_keeps_its_target_while_the_front_camera_is_blind() {
         give_way_to: Some(Chain::Front),
         ..two_boards()
     };
-    let (_dev, b, mut node) = tracking_platform_of("rtgiveway", Some(aim), Chain::Back);
+    let (_dev, b, mut node) = tracking_platform_with(
+        "rtgiveway",
+        Some(aim),
+        agvloc_platform::HeadSettings::default().limits_deg,
+        Chain::Back,
+    );
     assert_eq!(node.name(), "back-platform");
     let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
     let mut vision = b.publisher::<VisionPoseTopic>().unwrap();
@@ -887,7 +863,12 @@ fn the_back_platform_turns_when_its_own_target_runs_out_or_it_is_blind_itself() 
             ..two_boards()
         };
         let tag = format!("rtgiveup{}", u8::from(own_sees));
-        let (_dev, b, mut node) = tracking_platform_of(&tag, Some(aim), Chain::Back);
+        let (_dev, b, mut node) = tracking_platform_with(
+            &tag,
+            Some(aim),
+            agvloc_platform::HeadSettings::default().limits_deg,
+            Chain::Back,
+        );
         let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
         let mut vision = b.publisher::<VisionPoseTopic>().unwrap();
         aim_at_first(&mut node, &mut poses);

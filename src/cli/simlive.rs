@@ -8,7 +8,7 @@
 //! not the frames `vision/pose` came from (that is the sensor model's, as in `sim`).
 
 use super::{live_bus, stop_requested, Global};
-use agvloc_bus::payload::{ImuSample, PlatformState};
+use agvloc_bus::payload::ImuSample;
 use agvloc_bus::topic::{
     FusionPoseTopic, ImuSampleTopic, OdometryTwistTopic, PlatformStateTopic, PlcWheelsTopic,
     VisionPoseTopic,
@@ -19,7 +19,7 @@ use agvloc_mocks::calibration::{calibrated_agv, Method, Procedure};
 use agvloc_mocks::sensors::{Reading, SensorModel};
 use agvloc_mocks::sim::{arrival_ns, kinematic_recording, Pipelines, Scenario};
 use agvloc_protocols::plc_telegram::Telegram;
-use agvloc_runtime::convert::{pose_payload, twist_message, vision_message, vision_payload};
+use agvloc_runtime::convert::{pose_payload, twist_message, vision_message};
 use agvloc_runtime::{Counters, HealthReporter};
 use anyhow::bail;
 use std::time::Duration;
@@ -95,16 +95,7 @@ pub fn realtime(
         let t = t0 + e.t_ns;
         let message = match e.reading {
             Reading::Platform(a) => {
-                let deg = a.to_degrees().rem_euclid(360.0);
-                platform.publish(
-                    t,
-                    &PlatformState {
-                        angle_deg: deg,
-                        target_angle_deg: deg,
-                        moving: 0,
-                        faults: 0,
-                    },
-                )?;
+                platform.publish(t, &super::simrecord::simulated_head(a))?;
                 None
             }
             Reading::YawRate(w) => {
@@ -151,14 +142,7 @@ pub fn realtime(
                         let _ = tx.try_send((t, e.t_ns));
                     }
                 }
-                let p = vision_payload(
-                    &pose,
-                    &cov,
-                    16,
-                    frame as u32,
-                    u32::from(target),
-                    u32::from(camera),
-                );
+                let p = super::simrecord::simulated_vision(frame, camera, target, &pose, &cov);
                 vision.publish(t, &p)?;
                 Some(vision_message(t, &p))
             }

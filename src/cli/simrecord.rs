@@ -161,27 +161,11 @@ pub fn record(
                 pose,
                 cov,
             } => {
-                let p = vision_payload(
-                    &pose,
-                    &cov,
-                    16,
-                    frame as u32,
-                    u32::from(target),
-                    u32::from(camera),
-                );
+                let p = simulated_vision(frame, camera, target, &pose, &cov);
                 let m = agvloc_runtime::convert::vision_message(t_event, &p);
                 (2, p.to_wire(), Some(m))
             }
-            Reading::Platform(a) => {
-                let deg = a.to_degrees().rem_euclid(360.0);
-                let p = PlatformState {
-                    angle_deg: deg,
-                    target_angle_deg: deg,
-                    moving: 0,
-                    faults: 0,
-                };
-                (3, p.to_wire(), None)
-            }
+            Reading::Platform(a) => (3, simulated_head(a).to_wire(), None),
         };
         let header = MsgHeader {
             seq: seq[i],
@@ -217,4 +201,34 @@ pub fn record(
         messages: counts,
         fusion_flags: pipelines.agvloc_flags(rec.mounting),
     })
+}
+
+/// The `vision/pose` a simulated vision reading (`Reading::Vision`) is published as, by `sim
+/// --record` and `sim --realtime` alike: its frame, camera and target, 16 LEDs.
+pub(super) fn simulated_vision(
+    frame: u64,
+    camera: u8,
+    target: u16,
+    pose: &nalgebra::Vector3<f64>,
+    cov: &nalgebra::Matrix3<f64>,
+) -> agvloc_bus::payload::VisionPose {
+    vision_payload(
+        pose,
+        cov,
+        16,
+        frame as u32,
+        u32::from(target),
+        u32::from(camera),
+    )
+}
+
+/// The `platform/state` of a simulated head reading of `angle_rad` (still, no faults).
+pub(super) fn simulated_head(angle_rad: f64) -> PlatformState {
+    let deg = angle_rad.to_degrees().rem_euclid(360.0);
+    PlatformState {
+        angle_deg: deg,
+        target_angle_deg: deg,
+        moving: 0,
+        faults: 0,
+    }
 }

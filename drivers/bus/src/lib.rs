@@ -464,19 +464,7 @@ impl<S: ServiceKind> Bus<S> {
         max_bytes: usize,
         delivery: Delivery,
     ) -> Result<SlicePublisher<S, T>, BusError> {
-        self.slice_publisher_full::<T>(T::NAME, max_bytes, delivery, 2)
-    }
-
-    /// A publisher of the slice topic `T` under the name `at` (see [`Self::publisher_at`]),
-    /// holding up to `loans` loans at once.
-    pub fn slice_publisher_at<T: SliceTopic>(
-        &self,
-        at: &'static str,
-        max_bytes: usize,
-        delivery: Delivery,
-        loans: usize,
-    ) -> Result<SlicePublisher<S, T>, BusError> {
-        self.slice_publisher_full::<T>(at, max_bytes, delivery, loans.max(1))
+        self.slice_publisher_at::<T>(T::NAME, max_bytes, delivery, 2)
     }
 
     /// A live publisher of the slice topic `T` that may hold up to `loans` loans at once
@@ -486,10 +474,12 @@ impl<S: ServiceKind> Bus<S> {
         max_bytes: usize,
         loans: usize,
     ) -> Result<SlicePublisher<S, T>, BusError> {
-        self.slice_publisher_full::<T>(T::NAME, max_bytes, Delivery::Live, loans.max(1))
+        self.slice_publisher_at::<T>(T::NAME, max_bytes, Delivery::Live, loans)
     }
 
-    fn slice_publisher_full<T: SliceTopic>(
+    /// A publisher of the slice topic `T` under the name `at` (see [`Self::publisher_at`]),
+    /// holding up to `loans` loans at once (at least one).
+    pub fn slice_publisher_at<T: SliceTopic>(
         &self,
         at: &'static str,
         max_bytes: usize,
@@ -499,7 +489,7 @@ impl<S: ServiceKind> Bus<S> {
         let service = self.slice_service::<T>(at, delivery)?;
         let port = with_delivery(service.publisher_builder(), delivery)
             .initial_max_slice_len(max_bytes)
-            .max_loaned_samples(loans)
+            .max_loaned_samples(loans.max(1))
             .create()
             .map_err(Self::port_err(at, "publisher"))?;
         Ok(SlicePublisher {

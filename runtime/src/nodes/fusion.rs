@@ -315,12 +315,7 @@ impl Node for FusionNode {
             // The LEDs of the last vision pose the node took (not one of a camera it has no
             // chain for).
             let taken = self.core.stats().vision_by_camera;
-            let t_ns = match &msg {
-                Message::Twist { t_ns, .. }
-                | Message::YawRate { t_ns, .. }
-                | Message::Vision { t_ns, .. }
-                | Message::SetPose { t_ns, .. } => *t_ns,
-            };
+            let t_ns = msg.t_ns();
             let vision = matches!(msg, Message::Vision { .. });
             let pushed = self.core.push(msg);
             if vision && self.core.stats().vision_by_camera != taken {

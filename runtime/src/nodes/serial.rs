@@ -441,7 +441,7 @@ impl Aim {
     /// then by its twist) and that angle's rate, deg/s; or `None` (no fresh valid pose, or no
     /// target in view that the head can point at within its soft `limits`).
     fn point(&mut self, t_ns: u64, limits: (f64, f64)) -> anyhow::Result<Option<(f64, f64)>> {
-        use agvloc_fusion::handover::{camera_path, choose, choose_giving_way, head_angle_deg};
+        use agvloc_fusion::handover::{camera_path, choose, head_angle_deg, held_back};
         while let Some(m) = self.poses.receive()? {
             self.last_pose = Some((m.header.t_event_ns, m.payload));
         }
@@ -500,7 +500,7 @@ impl Aim {
             let path = camera_path(&a.handover, &now, &twist, &a.rotation_centre_body_m);
             let free = choose(&a.handover, &reachable, self.current, &path);
             let chosen = if give_way {
-                choose_giving_way(&a.handover, &reachable, self.current, &path, true)
+                held_back(&a.handover, &reachable, self.current, &path, free)
             } else {
                 free
             };
