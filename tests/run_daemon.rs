@@ -770,21 +770,14 @@ fn a_back_camera_chain_runs_beside_the_front_one_and_both_cameras_reach_the_fusi
     // The black box holds the back chain's own topics, under their names.
     let bb = config.parent().unwrap().join("bb");
     let mut topics = std::collections::BTreeSet::new();
-    // The segment with the most back frames, to replay.
-    let mut richest = (0, None);
     for seg in segments(&bb) {
         // A segment cut by the stop is read as far as it goes.
         if let Ok(r) = agvloc_record::Reader::open(&seg) {
-            let names: Vec<String> = r
-                .into_iter()
-                .map_while(Result::ok)
-                .map(|m| m.channel.topic.clone())
-                .collect();
-            let back_frames = names.iter().filter(|t| *t == "back/camera/frame").count();
-            if back_frames > richest.0 {
-                richest = (back_frames, Some(seg.clone()));
-            }
-            topics.extend(names);
+            topics.extend(
+                r.into_iter()
+                    .map_while(Result::ok)
+                    .map(|m| m.channel.topic.clone()),
+            );
         }
     }
     for t in [
@@ -797,11 +790,11 @@ fn a_back_camera_chain_runs_beside_the_front_one_and_both_cameras_reach_the_fusi
     }
     // Replayed, the recording's back frames and head go to the back vision again: camera 1's
     // poses on vision/pose.
-    let seg = richest.1.expect("a segment with back frames");
+    // The whole ring, in real time (the visions come up while its first seconds play).
     let rd = domain("run2camreplay");
     let mut poses = Agvloc::spawn(&rd, &["bus", "echo", "vision/pose", "--jsonl"]);
     wait_for_topic(&rd, "vision/pose");
-    let (r, names) = replayed(&rd, &config, &seg, &["--speed", "4"]);
+    let (r, names) = replayed(&rd, &config, &bb, &[]);
     assert_eq!(
         names,
         ["back-vision", "fusion", "gateway", "replay", "vision"],
