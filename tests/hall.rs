@@ -26,11 +26,17 @@ static ONE_HALL: Mutex<()> = Mutex::new(());
 /// before the first event to three after the last, the poses, the health reports and each of
 /// `recorded` (raw device traffic, the topics the episode is about).
 fn hall(scenario: &str, seed: u64, duration_s: u32, recorded: &[&str]) -> Value {
+    hall_of(scenario, 1, seed, duration_s, recorded)
+}
+
+/// [`hall`] with `cameras` camera chains.
+fn hall_of(scenario: &str, cameras: u8, seed: u64, duration_s: u32, recorded: &[&str]) -> Value {
     let _one = ONE_HALL.lock().unwrap_or_else(|e| e.into_inner());
-    let dir = scratch_dir(&format!("hall-{scenario}"));
+    let dir = scratch_dir(&format!("hall-{scenario}-{cameras}"));
     let child =
         std::process::Command::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/hall-run"))
             .args(["--scenario", scenario, "--seed", &seed.to_string()])
+            .args(["--cameras", &cameras.to_string()])
             .args(["--duration-s", &duration_s.to_string()])
             .arg("--out")
             .arg(&dir)
@@ -40,7 +46,8 @@ fn hall(scenario: &str, seed: u64, duration_s: u32, recorded: &[&str]) -> Value 
             .spawn()
             .expect("scripts/hall-run starts");
     // A watchdog against a hang, far beyond the run's own length: not a timing assertion.
-    let watchdog = Watchdog::guard(child.id());
+    let limit = std::time::Duration::from_secs(u64::from(duration_s) * 3 + 60);
+    let watchdog = Watchdog::guard_for(child.id(), limit);
     let out = child.wait_with_output().expect("hall-run ends");
     watchdog.disarm();
     let text = String::from_utf8_lossy(&out.stdout);
@@ -252,6 +259,42 @@ fn garbage_on_the_serial_lines_changes_nothing_the_plc_sees() {
         extra >= 4_500,
         "raw/imu: {extra} bytes more in the burst: {burst} {before}"
     );
+    let st = states(&s);
+    assert!(first(&st, "lost", 10.0).is_none(), "{st:?}");
+}
+
+#[test]
+fn on_the_long_path_both_cameras_hand_over_from_board_to_board_and_the_pose_stays_valid() {
+    // The long path's first 90 s with two cameras: seven boards of their own layouts, the
+    // daemon's platform nodes choosing and turning each head, the front camera blocked 65-75 s.
+    let s = hall_of(
+        "long-path-blocked",
+        2,
+        3,
+        90,
+        &["vision/pose", "back/camera/frame", "back/platform/state"],
+    );
+    assert!(s["hall"]["back_frames"].as_u64().unwrap() > 100, "{s}");
+    // The heads turned from board to board, as the heads themselves moved: the front one past
+    // L1, L2, L3, the back one (2.8 m behind it) later; each to the next board along the row.
+    let h = &s["handovers"];
+    let each = h["each"].as_array().unwrap();
+    let count = |camera: u64| each.iter().filter(|t| t["camera"] == camera).count();
+    assert!(count(0) >= 2 && count(1) >= 1, "{h}");
+    for t in each {
+        let (a, b) = (t["from_target"].as_u64(), t["to_target"].as_u64());
+        assert!(
+            a.zip(b).is_some_and(|(a, b)| b == a + 1),
+            "a turn from {a:?} to {b:?}: {t}"
+        );
+    }
+    // What the PLC read through every hand-over and the block: valid all the time, within a
+    // few millimetres, never lost (the other camera sees while one turns or is blocked).
+    assert!(h["availability"].as_f64().unwrap() >= 0.99, "{h}");
+    assert!(h["position_max_mm"].as_f64().unwrap() < 20.0, "{h}");
+    assert!(s["availability"].as_f64().unwrap() >= 0.99, "{s}");
+    let rmse = s["position_rmse_mm"].as_f64().unwrap();
+    assert!(rmse < 10.0, "RMSE {rmse} mm: {s}");
     let st = states(&s);
     assert!(first(&st, "lost", 10.0).is_none(), "{st:?}");
 }

@@ -15,7 +15,7 @@
 //!   at the reference exposure, and the frames cycle through them.
 #![allow(unsafe_code)]
 
-use crate::render::{render, RenderConfig};
+use crate::render::{render_targets, RenderConfig};
 use agvloc_fusion::camera::Camera;
 use agvloc_fusion::pnp::Pose;
 use agvloc_fusion::target::Target;
@@ -59,6 +59,10 @@ pub struct MockCameraConfig {
     pub camera: Camera,
     /// The target.
     pub target: Target,
+    /// More targets drawn in the same frames (a hall of several; with `source` only: the
+    /// fixed views draw `target` alone). The camera is taken to be in front of every board
+    /// (an LED seen from behind its board would be drawn too).
+    pub more_targets: Vec<Target>,
     /// The views: fixed poses shown `frames_per_view` frames each, cycled.
     pub views: Vec<Pose>,
     /// Frames each view is shown for.
@@ -98,6 +102,7 @@ struct Fill {
     source: Option<(ViewSource, std::time::Instant)>,
     camera: Camera,
     target: Target,
+    more_targets: Vec<Target>,
     render: RenderConfig,
     reference_exposure_us: f64,
     bright_at_m: Option<f64>,
@@ -129,7 +134,7 @@ pub enum MockCameraError {
 
 fn render_view(
     camera: &Camera,
-    target: &Target,
+    targets: &[&Target],
     pose: &Pose,
     config: &RenderConfig,
     seed: u64,
@@ -138,7 +143,7 @@ fn render_view(
         seed,
         ..config.clone()
     };
-    render(camera, target, pose, &c).pixels
+    render_targets(camera, targets, pose, &c).pixels
 }
 
 /// The fake device's fill callback: the window's part of the current view, scaled by exposure
@@ -213,9 +218,11 @@ unsafe extern "C" fn fill_pattern(
         stride = (w, 0, 0);
         match &pose {
             Some(p) => {
+                let targets: Vec<&Target> =
+                    std::iter::once(&f.target).chain(&f.more_targets).collect();
                 src = render_view(
                     &window,
-                    &f.target,
+                    &targets,
                     p,
                     &f.render,
                     f.render.seed.wrapping_add(k),
@@ -328,7 +335,7 @@ impl MockGvCamera {
                     .map(|s| {
                         render_view(
                             &c.camera,
-                            &c.target,
+                            &[&c.target],
                             pose,
                             &c.render,
                             c.render
@@ -349,6 +356,7 @@ impl MockGvCamera {
             source: config_source.map(|s| (s, std::time::Instant::now())),
             camera: config.camera,
             target: config.target.clone(),
+            more_targets: config.more_targets.clone(),
             render: config.render.clone(),
             reference_exposure_us: config.reference_exposure_us,
             bright_at_m: config.bright_at_m,

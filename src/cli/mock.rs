@@ -41,15 +41,19 @@ pub struct HallArgs {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// What happens: nominal, target-blocked, imu-unplug, plc-stop, camera-restart,
-    /// serial-garbage.
+    /// serial-garbage (the paper's path and target), or long-path, long-path-blocked (sim's
+    /// long path past seven targets, handing over; docs/targets.md).
     #[arg(long, default_value = "nominal")]
     scenario: agvloc_mocks::hall::HallScenario,
-    /// How long to play, s (default: the whole path, 5 s standing then the paper's 55 s; at most
-    /// 4 h: the truth is written ahead).
+    /// Camera chains: 1, or 2 (front and back; the long path only).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
+    cameras: u8,
+    /// How long to play, s (default: the whole path: 5 s standing then the paper's 55 s, or the
+    /// long path's 193 s; at most 4 h: the truth is written ahead).
     #[arg(long, value_parser = super::args::positive_f64)]
     duration_s: Option<f64>,
     /// Where the serial devices appear: DIR/platform and DIR/imu (symlinks to their
-    /// pseudo-terminals).
+    /// pseudo-terminals), and DIR/platform-back for the back camera's head.
     #[arg(long, default_value = "/tmp/agvloc-hall")]
     dir: PathBuf,
     /// Where the PLC sends its telegrams (UDP). Not the production port (30100) by default.
@@ -58,6 +62,11 @@ pub struct HallArgs {
     /// The camera's GigE Vision address.
     #[arg(long, default_value = "127.0.0.1")]
     camera_address: String,
+    /// The back camera's GigE Vision address (two cameras): another loopback address, which
+    /// must be on the loopback interface (`ip addr add 127.0.0.2/8 dev lo` in the private
+    /// network namespace, as scripts/hall-run does).
+    #[arg(long, default_value = "127.0.0.2")]
+    back_camera_address: String,
     /// No camera (the serial devices and the PLC only; no network namespace needed).
     #[arg(long)]
     no_camera: bool,
@@ -65,8 +74,9 @@ pub struct HallArgs {
     #[arg(long, default_value_t = 25.0, value_parser = super::args::positive_f64)]
     camera_rate_hz: f64,
     /// Write the agvloc.toml that points `agvloc run` at these devices here (and the files it
-    /// names beside it: hall-camera.toml, hall-target.toml, hall-calibration.toml,
-    /// hall-agv.toml).
+    /// names beside it: hall-camera.toml, hall-target.toml or hall-targets.toml,
+    /// hall-calibration.toml, hall-agv.toml; with two cameras hall-camera-back.toml and
+    /// hall-calibration-back.toml).
     #[arg(long)]
     write_config: Option<PathBuf>,
     /// The gateway address the written config gives `agvloc run`.
@@ -279,7 +289,9 @@ pub fn run(global: &super::Global, cmd: MockCommand) -> anyhow::Result<()> {
 }
 
 fn hall(global: &super::Global, a: HallArgs) -> anyhow::Result<()> {
-    use agvloc_mocks::hall::{DaemonSetup, HallRun, HallSetup, HallWorld, LONGEST_HALL_S};
+    use agvloc_mocks::hall::{
+        ChainSetup, DaemonSetup, HallRun, HallSetup, HallWorld, LONGEST_HALL_S,
+    };
     use anyhow::Context as _;
     // The domain the written config gives `agvloc run`: the simulation's, or the one given;
     // never the production one (a simulated hall runs beside it, never in it).
@@ -305,8 +317,21 @@ fn hall(global: &super::Global, a: HallArgs) -> anyhow::Result<()> {
             a.seed, a.scenario
         );
     }
-    let world = HallWorld::new(a.seed, a.scenario, a.duration_s)
-        .context("the simulated calibration failed")?;
+    if a.cameras == 2 && !a.scenario.is_long_path() {
+        anyhow::bail!(
+            "--cameras 2 needs --scenario long-path or long-path-blocked (the paper's path has \
+             one target, in front of the AGV): not {}",
+            a.scenario
+        );
+    }
+    if a.cameras == 2 && !a.no_camera && a.back_camera_address == a.camera_address {
+        anyhow::bail!(
+            "--back-camera-address {}: the back camera needs an address of its own (two fake \
+             GigE Vision devices cannot share one)",
+            a.back_camera_address
+        );
+    }
+    let world = HallWorld::new(a.seed, a.scenario, a.duration_s, a.cameras)?;
     std::fs::create_dir_all(&a.dir).with_context(|| format!("cannot make {}", a.dir.display()))?;
     let setup = HallSetup {
         platform_link: a.dir.join("platform"),
@@ -315,6 +340,11 @@ fn hall(global: &super::Global, a: HallArgs) -> anyhow::Result<()> {
         camera_address: (!a.no_camera).then(|| a.camera_address.clone()),
         camera_serial: "HALL01".into(),
         camera_rate_hz: a.camera_rate_hz,
+        back: (a.cameras == 2).then(|| ChainSetup {
+            platform_link: a.dir.join("platform-back"),
+            camera_address: (!a.no_camera).then(|| a.back_camera_address.clone()),
+            camera_serial: "HALL02".into(),
+        }),
     };
     let mut run = HallRun::start(world, setup.clone())?;
     let t0_ns = run.t0_ns();
@@ -327,7 +357,7 @@ fn hall(global: &super::Global, a: HallArgs) -> anyhow::Result<()> {
             blackbox: a.blackbox.clone(),
             domain,
         };
-        write_hall_config(p, &run.world().config_files(&setup, &daemon))?;
+        write_hall_config(p, &run.world().config_files(&setup, &daemon)?)?;
     }
     let ready = json!({
         "ready": true,
@@ -335,14 +365,19 @@ fn hall(global: &super::Global, a: HallArgs) -> anyhow::Result<()> {
         "scenario": a.scenario.name(),
         "t0_ms": t0_ns as f64 * 1e-6,
         "duration_s": run.world().duration_s,
-        "platform": run.platform_path(),
+        "cameras": run.world().cameras(),
+        "platform": run.platform_path(0),
+        "back_platform": run.platform_path(1),
         "imu": run.imu_path(),
         "plc_to": a.plc_to.to_string(),
         "camera": setup.camera_address,
+        "back_camera": setup.back.as_ref().and_then(|b| b.camera_address.clone()),
+        "targets": run.world().boards.iter().map(|b| b.id).collect::<Vec<_>>(),
         "config": a.write_config,
         "truth": a.truth,
         "events": run.world().events.iter().map(|(t, h)| json!({
-            "event": h.name(), "t_s": t, "t_ms": (t0_ns as f64 * 1e-6 + t * 1e3),
+            "event": h.name(), "camera": h.camera(), "t_s": t,
+            "t_ms": (t0_ns as f64 * 1e-6 + t * 1e3),
         })).collect::<Vec<_>>(),
         // When each telegram is due to leave the PLC, agvloc's clock (for latencies).
         "telegram_t_ms": run.world().wheels().iter()
@@ -351,10 +386,18 @@ fn hall(global: &super::Global, a: HallArgs) -> anyhow::Result<()> {
     if a.json {
         println!("{ready}");
     } else {
+        let back = match (run.platform_path(1), &setup.back) {
+            (Some(p), Some(b)) => format!(
+                "; back platform {}, back camera {}",
+                p.display(),
+                b.camera_address.as_deref().unwrap_or("none")
+            ),
+            _ => String::new(),
+        };
         outln!(
-            "hall playing for {:.0} s: platform {}, IMU {}, PLC → udp://{}, camera {}; Ctrl-C stops it",
+            "hall playing for {:.0} s: platform {}, IMU {}, PLC → udp://{}, camera {}{back}; Ctrl-C stops it",
             run.world().duration_s,
-            run.platform_path().display(),
+            run.platform_path(0).map(|p| p.display().to_string()).unwrap_or_default(),
             run.imu_path().display(),
             a.plc_to,
             setup.camera_address.as_deref().unwrap_or("none"),
@@ -366,7 +409,22 @@ fn hall(global: &super::Global, a: HallArgs) -> anyhow::Result<()> {
     let events: Vec<_> = summary
         .events
         .iter()
-        .map(|(t, ns, h)| json!({"event": h.name(), "t_s": t, "t_ms": *ns as f64 * 1e-6}))
+        .map(|(t, ns, h)| {
+            json!({"event": h.name(), "camera": h.camera(), "t_s": t, "t_ms": *ns as f64 * 1e-6})
+        })
+        .collect();
+    let ms = |t_s: f64| t0_ns as f64 * 1e-6 + t_s * 1e3;
+    let turns: Vec<_> = summary
+        .turns
+        .iter()
+        .map(|t| {
+            json!({
+                "camera": t.camera, "from_s": t.from_s, "to_s": t.to_s,
+                "from_ms": ms(t.from_s), "to_ms": ms(t.to_s),
+                "from_deg": t.from_deg, "to_deg": t.to_deg,
+                "from_target": t.from_target, "to_target": t.to_target,
+            })
+        })
         .collect();
     let rate = if summary.played_s > 0.0 {
         summary.frames as f64 / summary.played_s
@@ -378,17 +436,24 @@ fn hall(global: &super::Global, a: HallArgs) -> anyhow::Result<()> {
             "played_s": summary.played_s,
             "telegrams": summary.telegrams,
             "frames": summary.frames,
+            "back_frames": summary.back_frames,
             "camera_rate_hz": rate,
             "camera_fill_us": summary.fill_us.map(|(min, p50)| json!({"min": min, "p50": p50})),
             "events": events,
+            "turns": turns,
         }))
     } else {
         outln!(
-            "played {:.1} s: {} telegrams, {} frames ({rate:.1} Hz), {} events",
+            "played {:.1} s: {} telegrams, {} frames ({rate:.1} Hz){}, {} events, {} head turns",
             summary.played_s,
             summary.telegrams,
             summary.frames,
-            events.len()
+            summary
+                .back_frames
+                .map(|f| format!(", {f} back frames"))
+                .unwrap_or_default(),
+            events.len(),
+            turns.len()
         );
         Ok(())
     }
@@ -396,22 +461,26 @@ fn hall(global: &super::Global, a: HallArgs) -> anyhow::Result<()> {
 
 /// Writes the hall's run file and the files it names, each checked by its reader first and
 /// written atomically; the run file last, checked as `agvloc run` reads it.
-fn write_hall_config(path: &std::path::Path, files: &[(String, String)]) -> anyhow::Result<()> {
+fn write_hall_config(
+    path: &std::path::Path,
+    files: &[(String, agvloc_mocks::hall::ConfigFile, String)],
+) -> anyhow::Result<()> {
     use agvloc_fusion::files;
+    use agvloc_mocks::hall::ConfigFile;
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
     };
     std::fs::create_dir_all(&dir)?;
-    for (name, text) in files.iter().filter(|(n, _)| n != "agvloc.toml") {
+    use super::calibrate::write_checked as write;
+    for (name, kind, text) in files.iter().filter(|(_, k, _)| *k != ConfigFile::Run) {
         let p = dir.join(name);
-        match name.as_str() {
-            "hall-camera.toml" => super::calibrate::write_checked(&p, text, files::parse_camera)?,
-            "hall-target.toml" => super::calibrate::write_checked(&p, text, files::parse_target)?,
-            "hall-calibration.toml" => {
-                super::calibrate::write_checked(&p, text, files::parse_calibration)?
-            }
-            _ => super::calibrate::write_checked(&p, text, |t, n| {
+        match kind {
+            ConfigFile::Camera => write(&p, text, files::parse_camera)?,
+            ConfigFile::Target => write(&p, text, files::parse_target)?,
+            ConfigFile::Targets => write(&p, text, files::parse_targets)?,
+            ConfigFile::Calibration => write(&p, text, files::parse_calibration)?,
+            ConfigFile::Geometry | ConfigFile::Run => write(&p, text, |t, n| {
                 agvloc_plc::geometry::parse(t, n).map_err(|e| files::FileError::Content {
                     path: n.to_owned(),
                     message: e.to_string(),
@@ -421,10 +490,10 @@ fn write_hall_config(path: &std::path::Path, files: &[(String, String)]) -> anyh
     }
     let run = files
         .iter()
-        .find(|(n, _)| n == "agvloc.toml")
-        .map(|(_, t)| t.as_str())
+        .find(|(_, k, _)| *k == ConfigFile::Run)
+        .map(|(_, _, t)| t.as_str())
         .unwrap_or_default();
-    super::calibrate::write_checked(path, run, |t, _| {
+    write(path, run, |t, _| {
         agvloc_runtime::config::plan(t, path)
             .map(|_| ())
             .map_err(|e| files::FileError::Content {
@@ -468,6 +537,7 @@ fn camera(a: CameraArgs) -> anyhow::Result<()> {
         serial: a.serial.clone(),
         camera: cam,
         target,
+        more_targets: Vec::new(),
         views,
         frames_per_view: a.frames_per_view,
         source: None,

@@ -119,21 +119,24 @@ pub struct Watchdog {
 impl Watchdog {
     /// Arms a watchdog for process `pid`.
     pub fn guard(pid: u32) -> Self {
+        Self::guard_for(pid, 2 * WATCHDOG)
+    }
+
+    /// Arms a watchdog for process `pid` that kills it after `limit` (a process that is meant
+    /// to run long: far beyond its own length, never a timing assertion).
+    pub fn guard_for(pid: u32, limit: Duration) -> Self {
         let done = Arc::new(AtomicBool::new(false));
         let flag = done.clone();
         std::thread::spawn(move || {
             let start = Instant::now();
-            while start.elapsed() < 2 * WATCHDOG {
+            while start.elapsed() < limit {
                 if flag.load(Ordering::SeqCst) {
                     return;
                 }
                 std::thread::sleep(Duration::from_millis(50));
             }
             if !flag.load(Ordering::SeqCst) {
-                eprintln!(
-                    "watchdog: killing pid {pid}, still running after {:?}",
-                    2 * WATCHDOG
-                );
+                eprintln!("watchdog: killing pid {pid}, still running after {limit:?}");
                 let _ = Command::new("kill").arg("-9").arg(pid.to_string()).status();
             }
         });
