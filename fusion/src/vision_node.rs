@@ -11,6 +11,17 @@
 //!   [`VisionCore::MAX_WAIT_NS`] of message time has passed; then the angle is carried on from
 //!   the last two readings. Without any reading within 0.5 s of the exposure the frame gives no
 //!   pose ([`FrameError::NoPlatformAngle`]).
+//! - **Not while the head turns to another target.** A frame exposed while the head turns
+//!   faster than [`VisionCore::MAX_PLATFORM_DPS`] (the readings around it, or the two before
+//!   it, say how fast), or next to a reading taken while the head was still more than
+//!   [`VisionCore::GOTO_DEG`] from the angle it was sent to ([`VisionCore::platform_toward`]: a
+//!   turn that starts or ends between two readings averages to less), gives no pose
+//!   ([`FrameError::PlatformTurning`]). In a hand-over's turn (30°/s) a reading's time is
+//!   uncertain by a few milliseconds (the reply's transmission and reading: 7 bytes of Pelco-D
+//!   are 7.3 ms at 9600 Bd), which is 0.1–0.2° of angle: 2–3 mrad of yaw, 15–25 mm across the
+//!   line of sight at 8 m, far beyond the frame's own error, and the head stops between two
+//!   readings. The servo following a target by speed turns at the AGV's yaw rate plus the
+//!   bearing's, a few degrees a second, and its search sweep at 9.5°/s; neither is affected.
 
 use crate::blobs::{detect, detect_in, Blob, Image, Pixel, Window};
 use crate::camera::Camera;
@@ -51,6 +62,12 @@ pub enum FrameError {
     /// No platform reading near the exposure.
     #[error("no platform angle within 0.5 s of the exposure")]
     NoPlatformAngle,
+    /// The head was turning to another angle at the exposure.
+    #[error("the platform was turning at the exposure ({rate_dps:.1}°/s, or on its way to a commanded angle)")]
+    PlatformTurning {
+        /// Its rate, °/s.
+        rate_dps: f64,
+    },
 }
 
 /// What one frame gave.
@@ -62,6 +79,18 @@ pub struct FrameOutput {
     pub blobs: Vec<Blob>,
     /// The pose, or why there is none.
     pub fix: Result<Fix, FrameError>,
+}
+
+/// The platform's angle at an exposure.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Angle {
+    /// The angle, rad.
+    rad: f64,
+    /// Its rate, rad/ns.
+    rate: f64,
+    /// Whether a reading around the exposure was taken while the head turned to a commanded
+    /// angle.
+    goto: bool,
 }
 
 /// A frame whose blobs and correspondence are known, waiting for its platform angle.
@@ -86,7 +115,9 @@ pub struct VisionCore {
     platform_sd_rad: f64,
     /// The last pose and the target it was of.
     last: Option<(usize, Pose)>,
-    platform: VecDeque<(u64, f64)>,
+    /// The platform's readings: time, angle (rad), whether the head was on its way to an angle
+    /// more than [`VisionCore::GOTO_DEG`] away.
+    platform: VecDeque<(u64, f64, bool)>,
     /// Blobs found, kept while a frame waits for its platform angle.
     pending: VecDeque<Pending>,
 }
@@ -141,21 +172,44 @@ impl VisionCore {
         self.last = None;
     }
 
-    /// A platform reading (its time, its angle in rad); returns the frames it completes.
+    /// A platform reading (its time, its angle in rad) of a head at rest or following by speed;
+    /// returns the frames it completes.
     pub fn platform(&mut self, t_ns: u64, angle_rad: f64) -> Vec<FrameOutput> {
+        self.platform_toward(t_ns, angle_rad, angle_rad)
+    }
+
+    /// A platform reading with the angle the head was last sent to (`platform/state`'s
+    /// `target_angle_deg`, rad): more than [`Self::GOTO_DEG`] from its angle and moved since the
+    /// reading before, the head is turning to it, and the frames exposed next to this reading
+    /// give no pose. Returns the frames it completes.
+    pub fn platform_toward(
+        &mut self,
+        t_ns: u64,
+        angle_rad: f64,
+        target_rad: f64,
+    ) -> Vec<FrameOutput> {
         if !angle_rad.is_finite() {
             return Vec::new();
         }
-        let at = self.platform.partition_point(|(t, _)| *t <= t_ns);
+        let at = self.platform.partition_point(|(t, _, _)| *t <= t_ns);
         if at > 0 && self.platform[at - 1].0 == t_ns {
             return self.flush(t_ns, false);
         }
-        self.platform.insert(at, (t_ns, angle_rad));
+        // Short of where it was sent and still moving: on its way. (A head that stopped short,
+        // at a mechanical stop, is not turning.)
+        let short = target_rad.is_finite()
+            && wrap(target_rad - angle_rad).abs() > Self::GOTO_DEG.to_radians();
+        let moved = at
+            .checked_sub(1)
+            .map(|i| self.platform[i].1)
+            .is_some_and(|a| wrap(angle_rad - a).abs() > Self::MOVED_DEG.to_radians());
+        let goto = short && moved;
+        self.platform.insert(at, (t_ns, angle_rad, goto));
         // Two seconds are enough for any frame still to come.
         while self
             .platform
             .front()
-            .is_some_and(|(t, _)| t_ns.saturating_sub(*t) > 2_000_000_000)
+            .is_some_and(|(t, _, _)| t_ns.saturating_sub(*t) > 2_000_000_000)
         {
             self.platform.pop_front();
         }
@@ -236,32 +290,53 @@ impl VisionCore {
         Some((blobs, c))
     }
 
-    /// The platform's angle at `t_ns`: interpolated between the readings around it, or carried
-    /// on from the last two when `force` (or the newest is past the wait); `None` when it
-    /// cannot be known yet (or ever).
-    fn angle_at(&self, t_ns: u64, now_ns: u64, force: bool) -> Option<Result<f64, FrameError>> {
-        let at = self.platform.partition_point(|(t, _)| *t <= t_ns);
+    /// A frame exposed while the head turns faster than this gives no pose, °/s (see the
+    /// module's text).
+    pub const MAX_PLATFORM_DPS: f64 = 15.0;
+
+    /// A head further than this from the angle it was last sent to is still turning to it (a
+    /// hand-over's or a re-aim's absolute move), degrees: ten steps of its 0.01° resolution.
+    /// Following by speed, the platform node sends no angle (`platform/state` then gives the
+    /// angle itself), and an arrived head reads where it was sent.
+    pub const GOTO_DEG: f64 = 0.1;
+
+    /// A head whose reading changed by more than this since the one before is moving, degrees
+    /// (half its resolution; `platform/state`'s `moving` uses the same).
+    pub const MOVED_DEG: f64 = 0.005;
+
+    /// The platform's angle at `t_ns`, its rate there (rad, rad/ns), and whether either reading
+    /// around it was taken while the head turned to a commanded angle: interpolated between the
+    /// readings around it, or carried on from the last two when `force` (or the newest is past
+    /// the wait); `None` when it cannot be known yet (or ever).
+    fn angle_at(&self, t_ns: u64, now_ns: u64, force: bool) -> Option<Result<Angle, FrameError>> {
+        let at = self.platform.partition_point(|(t, _, _)| *t <= t_ns);
         let near = |t: u64| t.abs_diff(t_ns) <= 500_000_000;
+        // The rate between reading `i` and the one before it, if that one is near.
+        let rate_before = |i: usize| {
+            let (t1, a1, _) = self.platform[i];
+            i.checked_sub(1)
+                .map(|j| self.platform[j])
+                .filter(|(t0, _, _)| t1 > *t0 && t1 - t0 <= 500_000_000)
+                .map_or(0.0, |(t0, a0, _)| wrap(a1 - a0) / ((t1 - t0) as f64))
+        };
+        let angle = |rad: f64, rate: f64, goto: bool| Some(Ok(Angle { rad, rate, goto }));
         match (
             at.checked_sub(1).map(|i| self.platform[i]),
             self.platform.get(at),
         ) {
-            (Some((t0, a0)), Some(&(t1, a1))) if near(t0) && near(t1) => {
+            (Some((t0, a0, g0)), Some(&(t1, a1, g1))) if near(t0) && near(t1) => {
                 let f = (t_ns - t0) as f64 / (t1 - t0).max(1) as f64;
-                Some(Ok(wrap(a0 + f * wrap(a1 - a0))))
+                let rate = wrap(a1 - a0) / (t1 - t0).max(1) as f64;
+                angle(wrap(a0 + f * wrap(a1 - a0)), rate, g0 || g1)
             }
-            (Some((t0, a0)), _) if t0 == t_ns => Some(Ok(a0)),
+            (Some((t0, a0, g0)), _) if t0 == t_ns => angle(a0, rate_before(at - 1), g0),
             _ if !(force || now_ns.saturating_sub(t_ns) >= Self::MAX_WAIT_NS) => None,
-            (Some((t0, a0)), _) if near(t0) => {
+            (Some((t0, a0, g0)), _) if near(t0) => {
                 // Carried on from the last two readings.
-                let rate = at
-                    .checked_sub(2)
-                    .map(|i| self.platform[i])
-                    .filter(|(tp, _)| t0 > *tp && t0 - tp <= 500_000_000)
-                    .map_or(0.0, |(tp, ap)| wrap(a0 - ap) / ((t0 - tp) as f64));
-                Some(Ok(wrap(a0 + rate * (t_ns - t0) as f64)))
+                let rate = rate_before(at - 1);
+                angle(wrap(a0 + rate * (t_ns - t0) as f64), rate, g0)
             }
-            (_, Some(&(t1, a1))) if near(t1) => Some(Ok(a1)),
+            (_, Some(&(t1, a1, g1))) if near(t1) => angle(a1, 0.0, g1),
             _ => Some(Err(FrameError::NoPlatformAngle)),
         }
     }
@@ -275,7 +350,16 @@ impl VisionCore {
                 Ok(c) => match self.angle_at(t_ns, now_ns, force) {
                     None => break,
                     Some(Err(e)) => Err(e),
-                    Some(Ok(platform_rad)) => {
+                    Some(Ok(a))
+                        if a.goto || (a.rate * 1e9).to_degrees().abs() > Self::MAX_PLATFORM_DPS =>
+                    {
+                        Err(FrameError::PlatformTurning {
+                            rate_dps: (a.rate * 1e9).to_degrees(),
+                        })
+                    }
+                    Some(Ok(Angle {
+                        rad: platform_rad, ..
+                    })) => {
                         let centre =
                             self.target_centres_m
                                 .get(c.target)
@@ -368,23 +452,84 @@ mod tests {
         let ms = 1_000_000u64;
         c.platform(0, 0.1);
         c.platform(100 * ms, 0.2);
-        let a = |c: &VisionCore, t: u64, now: u64| c.angle_at(t, now, false);
-        assert!((a(&c, 40 * ms, 100 * ms).unwrap().unwrap() - 0.14).abs() < 1e-12);
-        // After the newest reading: wait, then carry the turn on.
+        let a = |c: &VisionCore, t: u64, now: u64| {
+            c.angle_at(t, now, false)
+                .map(|r| r.map(|a| (a.rad, a.rate)))
+        };
+        let (angle, rate) = a(&c, 40 * ms, 100 * ms).unwrap().unwrap();
+        assert!((angle - 0.14).abs() < 1e-12);
+        // 0.1 rad in 100 ms.
+        assert!((rate * 1e9 - 1.0).abs() < 1e-9, "{rate}");
+        // After the newest reading: wait, then carry the turn on, at its rate.
         assert_eq!(a(&c, 150 * ms, 160 * ms), None);
-        let carried = a(&c, 150 * ms, 300 * ms).unwrap().unwrap();
+        let (carried, rate) = a(&c, 150 * ms, 300 * ms).unwrap().unwrap();
         assert!((carried - 0.25).abs() < 1e-12, "{carried}");
+        assert!((rate * 1e9 - 1.0).abs() < 1e-9, "{rate}");
         // Across the half turn: the short way round.
         let mut w = core();
         w.platform(0, std::f64::consts::PI - 0.01);
         w.platform(100 * ms, -std::f64::consts::PI + 0.01);
-        let mid = a(&w, 50 * ms, 100 * ms).unwrap().unwrap();
+        let (mid, rate) = a(&w, 50 * ms, 100 * ms).unwrap().unwrap();
         assert!(wrap(mid - std::f64::consts::PI).abs() < 1e-9, "{mid}");
+        assert!((rate * 1e9 - 0.2).abs() < 1e-9, "{rate}");
         // Nothing near the exposure: no angle, said so.
         assert_eq!(
             a(&c, 2_000 * ms, 2_500 * ms),
             Some(Err(FrameError::NoPlatformAngle))
         );
+    }
+
+    #[test]
+    fn a_frame_exposed_while_the_head_turns_to_another_target_gives_no_pose() {
+        // The same view, the head following at 3°/s or turning at a hand-over's 30°/s between
+        // the two readings around the exposure.
+        let camera = Camera::default();
+        let target = Target::default();
+        let ms = 1_000_000u64;
+        let img = spots(&camera, &target, &facing(&target, 0.0));
+        let image = Image::new(camera.width as usize, camera.height as usize, &img).unwrap();
+        for dps in [3.0, 9.5, 14.0, 16.0, 30.0, -30.0] {
+            let mut c = core();
+            c.platform(0, 0.3);
+            let mut outs = c.frame(50 * ms, &image);
+            outs.extend(c.platform(100 * ms, 0.3 + (dps * 0.1f64).to_radians()));
+            assert_eq!(outs.len(), 1);
+            match &outs[0].fix {
+                Ok(_) => assert!(dps.abs() <= VisionCore::MAX_PLATFORM_DPS, "{dps}°/s"),
+                Err(FrameError::PlatformTurning { rate_dps }) => {
+                    assert!(dps.abs() > VisionCore::MAX_PLATFORM_DPS, "{dps}°/s");
+                    assert!((rate_dps - dps).abs() < 1e-6, "{rate_dps}");
+                }
+                Err(e) => panic!("{dps}°/s: {e}"),
+            }
+        }
+        // A turn that starts between two readings (70 ms after the first, at 30°/s: 0.9° by
+        // the second, 9°/s on average; the frame 80 ms after the first): the second reading says the head is on its way to an
+        // angle 20° off, and the frame gives no pose; the same frame with the head at rest
+        // and sent nowhere gives one. So does a turn that ends between two readings (0.6° to
+        // go at the first: there 20 ms later, 6°/s on average). Each reading is (angle, the
+        // angle it was sent to), after one 100 ms before at `before`.
+        let turn = |before: f64, first: (f64, f64), second: (f64, f64)| {
+            let mut c = core();
+            c.platform_toward(0, before.to_radians(), first.1.to_radians());
+            let mut outs = c.platform_toward(100 * ms, first.0.to_radians(), first.1.to_radians());
+            outs.extend(c.frame(180 * ms, &image));
+            outs.extend(c.platform_toward(200 * ms, second.0.to_radians(), second.1.to_radians()));
+            outs.remove(0).fix
+        };
+        assert!(matches!(
+            turn(17.0, (17.0, 17.0), (17.9, 37.0)),
+            Err(FrameError::PlatformTurning { .. })
+        ));
+        assert!(matches!(
+            turn(33.4, (36.4, 37.0), (37.0, 37.0)),
+            Err(FrameError::PlatformTurning { .. })
+        ));
+        // Following by speed (sent nowhere: the angle itself), arrived within its resolution
+        // of where it was sent, or stopped short of it (a mechanical stop): poses.
+        assert!(turn(16.7, (17.0, 17.0), (17.3, 17.3)).is_ok());
+        assert!(turn(16.99, (17.0, 17.05), (17.01, 17.05)).is_ok());
+        assert!(turn(17.0, (17.0, 17.8), (17.0, 17.8)).is_ok());
     }
 
     #[test]

@@ -560,9 +560,10 @@ impl HallWorld {
     /// The yaw of camera `camera`'s optical axis with its head reading `head_deg`, rad.
     fn axis_yaw(&self, camera: u8, t_s: f64, head_deg: f64) -> f64 {
         let chain = self.chain(camera);
-        self.truth(t_s)[2]
-            + (head_deg + chain.head_mount_deg).to_radians()
-            + chain.agv.hardware.platform_zero_rad
+        // Added in the order the one-camera hall always added them (bit for bit the same).
+        let platform =
+            (head_deg + chain.head_mount_deg).to_radians() + chain.agv.hardware.platform_zero_rad;
+        self.truth(t_s)[2] + platform
     }
 
     /// The board nearest camera `camera`'s optical axis with its head reading `head_deg`, and
@@ -587,6 +588,13 @@ impl HallWorld {
         if self.blocked(camera, t_s) {
             return None;
         }
+        self.in_sight(camera, t_s, head_deg)
+    }
+
+    /// The board camera `camera` points at with its head reading `head_deg` at world time
+    /// `t_s`, blocked or not: the one nearest its optical axis within the whole sensor's half
+    /// field of view (the follow window, following the board, may hold less).
+    pub fn in_sight(&self, camera: u8, t_s: f64, head_deg: f64) -> Option<u16> {
         let lens = self.chain(camera).actual_camera;
         let half_fov = (lens.cx.max(f64::from(lens.width) - lens.cx) / lens.fx).atan();
         self.nearest_board(camera, t_s, head_deg)
@@ -1013,7 +1021,8 @@ impl HallSetup {
 }
 
 /// One turn of a head, as the head moved (faster than [`TURN_DPS`]), whoever sent it: a
-/// hand-over, or a search.
+/// hand-over, or a re-aim at the same board (the servo's search sweep, 9.5°/s on the mock
+/// head, is slower and not reported).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Turn {
     /// The camera (0 front, 1 back).
@@ -1033,8 +1042,9 @@ pub struct Turn {
 }
 
 /// A head turning faster than this is turning to another target, °/s: the servo follows a
-/// target at the AGV's yaw rate plus the bearing's (at most 5–6 °/s on the long path), a
-/// hand-over turns at the head's goto speed (30 °/s).
+/// target at the AGV's yaw rate plus the bearing's (at most about 6°/s on the long path: 2.6°/s
+/// of bearing passing a board 6.5 m away at 0.3 m/s, 3.4°/s of yaw round the nose), its search
+/// sweeps at 9.5°/s, a hand-over turns at the head's goto speed (30°/s).
 pub const TURN_DPS: f64 = 12.0;
 
 /// A turn smaller than this is not reported, degrees.
@@ -1419,9 +1429,9 @@ impl HallRun {
 
     /// Samples every head for its turns.
     fn watch_heads(&mut self, now_s: f64) {
-        let at = std::time::Instant::now();
         for (k, head) in self.heads.iter().enumerate() {
-            let Some(pan) = head.with(|h| h.pan_deg_at(at)) else {
+            // The clock read under the head's lock: never behind what another thread read.
+            let Some(pan) = head.with(|h| h.pan_deg_at(std::time::Instant::now())) else {
                 continue;
             };
             let Some(watch) = self.turns.get_mut(k) else {
@@ -1435,8 +1445,8 @@ impl HallRun {
                     to_s: te,
                     from_deg: ps,
                     to_deg: pe,
-                    from_target: self.world.looked_at(camera, ts, ps),
-                    to_target: self.world.looked_at(camera, te, pe),
+                    from_target: self.world.in_sight(camera, ts, ps),
+                    to_target: self.world.in_sight(camera, te, pe),
                 });
             }
         }
@@ -1654,6 +1664,21 @@ mod tests {
             "{turns:?}"
         );
         assert!(((pe - ps) - 60.0).abs() < 1.0, "{turns:?}");
+        // Across 0°/360° (the readings wrap), sampled unevenly: one turn of 40°, and a
+        // reading that jumps from 359.9° to 0.1° is no turn at all.
+        let mut w = TurnWatch::default();
+        let mut turns = Vec::new();
+        let mut t = 0.0;
+        let mut pan: f64 = 350.0;
+        for k in 0..200 {
+            t += if k % 3 == 0 { 0.02 } else { 0.045 };
+            pan = (pan + if (2.0..3.3).contains(&t) { 1.0 } else { 0.05 }).rem_euclid(360.0);
+            turns.extend(w.sample(t, pan));
+        }
+        assert_eq!(turns.len(), 1, "{turns:?}");
+        let (_, ps, _, pe) = turns[0];
+        let swing = (pe - ps + 180.0).rem_euclid(360.0) - 180.0;
+        assert!(swing > 20.0 && pe < 180.0 && ps > 180.0, "{turns:?}");
     }
 
     #[test]

@@ -92,6 +92,11 @@ impl SimHead {
     }
 
     fn advance(&mut self, now: Instant) {
+        // A time before the last one (two threads reading the head) moves nothing, and is not
+        // kept: the head never integrates a span twice.
+        if self.last.is_some_and(|l| now < l) {
+            return;
+        }
         let dt = self
             .last
             .map_or(0.0, |l| now.duration_since(l).as_secs_f64());

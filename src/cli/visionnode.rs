@@ -56,6 +56,7 @@ pub fn vision_node(global: &Global, a: VisionNodeArgs) -> anyhow::Result<()> {
             "tracked": n.tracked,
             "no_pose": n.no_pose,
             "no_platform_angle": n.no_platform_angle,
+            "platform_turning": n.platform_turning,
             "bad_frames": n.bad_frames,
         }))?;
     }

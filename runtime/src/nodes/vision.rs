@@ -26,6 +26,8 @@ pub struct VisionCounters {
     pub no_pose: u64,
     /// Frames without a platform angle at their time.
     pub no_platform_angle: u64,
+    /// Frames exposed while the head turned to another target (no pose).
+    pub platform_turning: u64,
     /// Frames refused (size, format).
     pub bad_frames: u64,
 }
@@ -88,6 +90,7 @@ impl VisionNode {
                     }
                 }
                 Err(FrameError::NoPlatformAngle) => self.n.no_platform_angle += 1,
+                Err(FrameError::PlatformTurning { .. }) => self.n.platform_turning += 1,
                 Err(FrameError::Vision(e)) => {
                     self.n.no_pose += 1;
                     tracing::debug!("vision: frame at {} ns: {e}", o.t_ns);
@@ -109,7 +112,10 @@ impl VisionNode {
         while let Some(m) = self.platform.receive()? {
             any = true;
             let angle = m.payload.angle_deg.to_radians();
-            let outs = self.core.platform(m.header.t_event_ns, angle);
+            let target = m.payload.target_angle_deg.to_radians();
+            let outs = self
+                .core
+                .platform_toward(m.header.t_event_ns, angle, target);
             self.publish(outs)?;
         }
         Ok(any)
@@ -118,7 +124,7 @@ impl VisionNode {
     fn done(&self) -> bool {
         let n = &self.n;
         self.count
-            .is_some_and(|c| n.poses + n.no_pose + n.no_platform_angle >= c)
+            .is_some_and(|c| n.poses + n.no_pose + n.no_platform_angle + n.platform_turning >= c)
     }
 }
 
