@@ -294,11 +294,12 @@ impl VisionCore {
     /// module's text).
     pub const MAX_PLATFORM_DPS: f64 = 15.0;
 
-    /// A head further than this from the angle it was last sent to is still turning to it (a
-    /// hand-over's or a re-aim's absolute move), degrees: ten steps of its 0.01° resolution.
-    /// Following by speed, the platform node sends no angle (`platform/state` then gives the
-    /// angle itself), and an arrived head reads where it was sent.
-    pub const GOTO_DEG: f64 = 0.1;
+    /// A moving head further than this from the angle it was last sent to is turning to it (a
+    /// hand-over's or a re-aim's move), degrees. The platform node follows a target by speed
+    /// (`pan_speed_dps`; `platform/state` then gives the angle itself as the target) or by
+    /// small absolute moves, within 2°, as the give-way rule reads it (`AIM_TURNING_DEG`). (A
+    /// whole-hall run with 0.1° refused every frame of a servo following by small moves.)
+    pub const GOTO_DEG: f64 = 2.0;
 
     /// A head whose reading changed by more than this since the one before is moving, degrees
     /// (half its resolution; `platform/state`'s `moving` uses the same).
@@ -506,9 +507,9 @@ mod tests {
         // A turn that starts between two readings (70 ms after the first, at 30°/s: 0.9° by
         // the second, 9°/s on average; the frame 80 ms after the first): the second reading says the head is on its way to an
         // angle 20° off, and the frame gives no pose; the same frame with the head at rest
-        // and sent nowhere gives one. So does a turn that ends between two readings (0.6° to
-        // go at the first: there 20 ms later, 6°/s on average). Each reading is (angle, the
-        // angle it was sent to), after one 100 ms before at `before`.
+        // and sent nowhere gives one. So does a turn that ends between two readings (2.1° to
+        // go at the first). Each reading is (angle, the angle it was sent to), after one
+        // 100 ms before at `before`.
         let turn = |before: f64, first: (f64, f64), second: (f64, f64)| {
             let mut c = core();
             c.platform_toward(0, before.to_radians(), first.1.to_radians());
@@ -522,14 +523,14 @@ mod tests {
             Err(FrameError::PlatformTurning { .. })
         ));
         assert!(matches!(
-            turn(33.4, (36.4, 37.0), (37.0, 37.0)),
+            turn(31.9, (34.9, 37.0), (37.0, 37.0)),
             Err(FrameError::PlatformTurning { .. })
         ));
-        // Following by speed (sent nowhere: the angle itself), arrived within its resolution
-        // of where it was sent, or stopped short of it (a mechanical stop): poses.
+        // Following by speed (sent nowhere: the angle itself), by a small move (1° ahead), or
+        // stopped 3° short of where it was sent (a mechanical stop): poses.
         assert!(turn(16.7, (17.0, 17.0), (17.3, 17.3)).is_ok());
-        assert!(turn(16.99, (17.0, 17.05), (17.01, 17.05)).is_ok());
-        assert!(turn(17.0, (17.0, 17.8), (17.0, 17.8)).is_ok());
+        assert!(turn(16.8, (17.0, 18.0), (17.4, 18.0)).is_ok());
+        assert!(turn(17.0, (17.0, 20.0), (17.0, 20.0)).is_ok());
     }
 
     #[test]
