@@ -106,8 +106,11 @@ fn the_node_publishes_what_the_library_computes_and_where_the_camera_was() {
     let mut got_blobs = 0;
     let send_reading = |platform: &mut agvloc_bus::Publisher<ipc::Service, PlatformStateTopic>,
                         t: u64| {
+        // A head following by speed: sent nowhere, its state gives its own angle as the
+        // target (as the platform node publishes it).
         let s = PlatformState {
             angle_deg: platform_deg(t),
+            target_angle_deg: platform_deg(t),
             ..PlatformState::default()
         };
         platform.publish(base + t, &s).unwrap();

@@ -95,7 +95,10 @@ wire_struct! {
     pub struct PlatformState as "agvloc.PlatformState" {
         /// Measured pan angle, degrees, in [0, 360).
         pub angle_deg: f64,
-        /// Commanded pan angle, degrees.
+        /// Commanded pan angle, degrees: where the head was last sent, or its own angle while
+        /// it follows by speed or has not been sent anywhere. Vision refuses the frames next to
+        /// a reading of a moving head more than 2° from it (docs/vision.md), so a producer must
+        /// not leave it at 0 for a head that is not going there.
         pub target_angle_deg: f64,
         /// 1 while the platform is moving, else 0.
         pub moving: u32,
