@@ -280,13 +280,7 @@ impl HallChain {
             fy: agv.model.focal_px,
             ..Camera::default()
         };
-        let hw = agv.hardware;
-        let actual_camera = Camera {
-            fx: nominal_camera.fx * (1.0 + hw.focal_err),
-            fy: nominal_camera.fy * (1.0 + hw.focal_err),
-            cx: nominal_camera.cx + hw.pp_err * nominal_camera.fx,
-            ..nominal_camera
-        };
+        let actual_camera = agv.hardware.lens_as_built(&nominal_camera);
         Self {
             agv,
             nominal_camera,

@@ -199,6 +199,20 @@ pub struct Hardware {
 }
 
 impl Hardware {
+    /// The lens as built: `nominal` (the lab calibration) off by this AGV's focal and
+    /// principal-point residuals.
+    pub fn lens_as_built(
+        &self,
+        nominal: &agvloc_fusion::camera::Camera,
+    ) -> agvloc_fusion::camera::Camera {
+        agvloc_fusion::camera::Camera {
+            fx: nominal.fx * (1.0 + self.focal_err),
+            fy: nominal.fy * (1.0 + self.focal_err),
+            cx: nominal.cx + self.pp_err * nominal.fx,
+            ..*nominal
+        }
+    }
+
     /// Draws the hardware of `model` for an AGV whose rotation centre the drawings put at
     /// `drawn`.
     pub fn draw(model: &SensorModel, drawn: &Mounting, rng: &mut ChaCha8Rng) -> Self {
@@ -344,12 +358,7 @@ pub fn camera_frame(
         fy: focal_px,
         ..agvloc_fusion::camera::Camera::default()
     };
-    let actual = agvloc_fusion::camera::Camera {
-        fx: nominal.fx * (1.0 + rec.hardware.focal_err),
-        fy: nominal.fy * (1.0 + rec.hardware.focal_err),
-        cx: nominal.cx + rec.hardware.pp_err * nominal.fx,
-        ..nominal
-    };
+    let actual = rec.hardware.lens_as_built(&nominal);
     let config = crate::render::RenderConfig {
         seed,
         jitter_px: 0.0,
@@ -859,7 +868,7 @@ fn camera(
 ) {
     let hw = *chain.hardware;
     let belief = chain.belief;
-    let (focal_err, pp_err, actual) = (hw.focal_err, hw.pp_err, hw.mounting);
+    let actual = hw.mounting;
     let n = (duration_s * model.camera_hz).floor() as u64;
     // The renderer's noise: its own stream, drawn only when frames are rendered.
     let fixed = match aim {
@@ -879,12 +888,7 @@ fn camera(
             ..agvloc_fusion::camera::Camera::default()
         };
         // The real lens differs from its calibration by the residuals.
-        let actual = agvloc_fusion::camera::Camera {
-            fx: nominal.fx * (1.0 + focal_err),
-            fy: nominal.fy * (1.0 + focal_err),
-            cx: nominal.cx + pp_err * nominal.fx,
-            ..nominal
-        };
+        let actual = hw.lens_as_built(&nominal);
         RenderedVision::new(
             nominal,
             actual,
