@@ -14,6 +14,8 @@
 //! It changes nothing in what `agvloc sim` measures; it is the instrument behind the
 //! "beyond seed 10" paragraph of `docs/accuracy.md`.
 
+mod common;
+
 use agvloc_fusion::node::VisionCorrelation;
 use agvloc_mocks::calibration::{calibrated_agv, Method, Procedure};
 use agvloc_mocks::sensors::{SensorModel, VisionMode};
@@ -36,13 +38,7 @@ const VARIANTS: [Variant; 8] = [
     ),
     (
         "odometry ideal",
-        |m| {
-            m.wheel_speed_sd = (0.0, 0.0);
-            m.wheel_scale_sd = 0.0;
-            m.steer_sd_rad = (0.0, 0.0);
-            m.slip.2 = 0.0;
-            m.tyre_scale_range = 0.0;
-        },
+        common::odometry_ideal,
         |_| {},
     ),
     (
@@ -82,15 +78,7 @@ fn main() {
     if render {
         args.remove(0);
     }
-    let seeds: Result<Vec<u64>, _> = args.iter().map(|s| s.parse()).collect();
-    let seeds = match seeds {
-        Ok(s) if !s.is_empty() => s,
-        Ok(_) => vec![1],
-        Err(e) => {
-            eprintln!("error_budget: [--render] SEED...: seeds are whole numbers ({e})");
-            std::process::exit(2);
-        }
-    };
+    let seeds = common::seeds("error_budget", "[--render] SEED...", &args);
     println!(
         "{:>4}  {:<28} {:>12} {:>10} {:>7}",
         "seed", "variant", "paper", "agvloc", "ratio"
