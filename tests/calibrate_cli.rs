@@ -456,6 +456,7 @@ fn record_cameras(rec: &agvloc_mocks::sensors::Recording, path: &Path, cameras: 
                     yaw_rad: pose[2],
                     covariance: std::array::from_fn(|i| cov[(i / 3, i % 3)]),
                     leds_used: 16,
+                    target_id: 1,
                     camera_id,
                     ..VisionPose::default()
                 };
@@ -508,6 +509,32 @@ fn the_vibration_is_measured_from_a_standstill_recording() {
         .as_str()
         .unwrap()
         .contains("--vision-correlation 0."));
+    assert!(v["vision_vibration_at_m"].is_null(), "{v}");
+    // Told the hall's targets, it says how far from its target the AGV stood: the rotation
+    // centre at (6.0, 0.5) m, the target (H1 of the example hall) at the origin.
+    let hall = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/docs/targets/example-hall.toml"
+    );
+    let at = ok_json(&agvloc(&[
+        "calibrate",
+        "vibration",
+        "--recording",
+        s(&mcap),
+        "--targets",
+        hall,
+        "--json",
+    ]));
+    let at_m = at["vision_vibration_at_m"].as_f64().unwrap();
+    let h1 = agvloc_fusion::files::load_targets(Path::new(hall))
+        .unwrap()
+        .sights()[0];
+    let want = (nalgebra::Vector2::new(6.0, 0.5) - h1.centre_m).norm();
+    assert!((at_m - want).abs() < 0.01, "{at} against {want}");
+    assert!(at["fusion_flags"]
+        .as_str()
+        .unwrap()
+        .contains(&format!("--vision-vibration-at-m {at_m:.2}")));
 
     // Two cameras' poses in one recording are never mixed: it asks which; each camera alone
     // gives its own frames.

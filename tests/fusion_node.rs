@@ -56,6 +56,7 @@ fn simulated_messages() -> (Vec<Simulated>, Vec<[f64; 3]>) {
         mounting: Mounting::forward(2.83),
         output_period_ns: 100_000_000,
         vision_extra_cov: nalgebra::Matrix3::zeros(),
+        vision_vibration_at_m: 0.0,
         // As `--vision-correlation 0.5,0.1`: the simulator's vibration.
         vision_correlation: agvloc_fusion::node::VisionCorrelation {
             share: 0.5,
@@ -116,6 +117,7 @@ fn simulated_messages() -> (Vec<Simulated>, Vec<[f64; 3]>) {
                     camera: 0,
                     pose,
                     cov,
+                    sight: None,
                 },
                 Payload::Vision(VisionPose {
                     x_m: pose[0],

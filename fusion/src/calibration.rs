@@ -519,6 +519,10 @@ pub struct VibrationFit {
     pub reported_sd: [f64; 3],
     /// The spread beyond the reported covariance (0 where vision reports enough).
     pub extra_sd: [f64; 3],
+    /// Where the rotation centre stood: the median position of the frames, world, m. Its
+    /// distance from the target is where `extra_sd` holds (the fusion's
+    /// `vision_vibration_at_m`, [`VibrationFit::distance_m`]).
+    pub centre_m: [f64; 2],
     /// The autocorrelation of the position errors at lags of 1, 2, … frames.
     pub autocorrelation: Vec<f64>,
     /// The fitted correlation: `autocorrelation[k−1] ≈ share·φ^k`, φ = exp(−interval/τ).
@@ -531,6 +535,13 @@ pub struct VibrationFit {
     /// The fit is not to be trusted: its misfit is above [`POOR_FIT_RMS`], or more than 5 % of
     /// the frames were outliers.
     pub poor_fit: bool,
+}
+
+impl VibrationFit {
+    /// How far the rotation centre stood from the target placed at `p`, m.
+    pub fn distance_m(&self, p: &crate::handover::Placement) -> f64 {
+        (nalgebra::Vector2::new(self.centre_m[0], self.centre_m[1]) - p.centre_m).norm()
+    }
 }
 
 /// A frame this many robust standard deviations from the median on any axis is an outlier.
@@ -693,6 +704,7 @@ pub fn vibration(samples: &[VisionSample]) -> Result<VibrationFit, CalibrationEr
         spread_sd: var.map(f64::sqrt),
         reported_sd: reported.map(f64::sqrt),
         extra_sd: std::array::from_fn(|j| (var[j] - reported[j]).max(0.0).sqrt()),
+        centre_m: [centre[0], centre[1]],
         autocorrelation,
         correlation,
         outliers,

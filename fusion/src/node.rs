@@ -48,6 +48,10 @@ pub enum Message {
         pose: Vector3<f64>,
         /// Its covariance.
         cov: Matrix3<f64>,
+        /// Where the camera saw its target from, if the sender knows the target's placement:
+        /// the chain's vibration is then grown to that distance and view angle
+        /// ([`NodeConfig::vision_vibration_at_m`]).
+        sight: Option<Sight>,
     },
     /// The control centre is at `pose` at `t_ns` (the PLC's "set pose" command).
     SetPose {
@@ -72,6 +76,66 @@ impl Message {
     }
 }
 
+/// How a camera saw the target of a frame: from how far and how far off its normal.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sight {
+    /// Rotation centre to the target's centre, m.
+    pub distance_m: f64,
+    /// The line of sight's angle off the target's normal, rad.
+    pub view_rad: f64,
+    /// The line of sight's direction in the world, from the target to the rotation centre,
+    /// rad.
+    pub bearing_rad: f64,
+}
+
+impl Sight {
+    /// The sight of a rotation centre at `centre_m` (world) on the target placed at `p`.
+    pub fn of(p: &crate::handover::Placement, centre_m: &nalgebra::Vector2<f64>) -> Self {
+        let (distance_m, view_rad) = p.view(centre_m);
+        let los = centre_m - p.centre_m;
+        Self {
+            distance_m,
+            view_rad,
+            bearing_rad: los[1].atan2(los[0]),
+        }
+    }
+}
+
+/// The mount's vibration a frame seen from `sight` carries, from the `extra` covariance
+/// measured at a standstill `at_m` from a target, head-on (`calibrate vibration`). The paper
+/// measured vision's error as an ellipse along the line of sight that grows with distance
+/// and view angle (Eq. 11, [`crate::vision::eq11_growth`]) and traces it to the vibration; so
+/// the measured position variance (its mean over x and y) is taken as that ellipse's at the
+/// standstill, and the frame gets the ellipse at its own sight, turned along its line of
+/// sight. Yaw's σ grows ∝ distance. Unchanged without a sight or with `at_m` 0.
+pub fn vibration_at(extra: &Matrix3<f64>, at_m: f64, sight: Option<Sight>) -> Matrix3<f64> {
+    let Some(s) = sight.filter(|s| {
+        at_m > 0.0
+            && at_m.is_finite()
+            && s.distance_m.is_finite()
+            && s.view_rad.is_finite()
+            && s.bearing_rad.is_finite()
+    }) else {
+        return *extra;
+    };
+    // The ellipse's semi-axes in units of its major one at 6 m head-on.
+    let (qx6, qy6) = crate::vision::eq11(6.0, 0.0);
+    let minor_6m = (qy6 / qx6).sqrt();
+    let axes = |d: f64, a: f64| {
+        let (major, minor, yaw) = crate::vision::eq11_growth(d, a);
+        (major * major, (minor * minor_6m).powi(2), yaw)
+    };
+    let (major2, minor2, yaw) = axes(s.distance_m, s.view_rad);
+    let (major2_at, minor2_at, yaw_at) = axes(at_m, 0.0);
+    let per = (extra[(0, 0)] + extra[(1, 1)]) / (major2_at + minor2_at);
+    let r = nalgebra::Rotation2::new(s.bearing_rad).into_inner();
+    let pos = r * nalgebra::Matrix2::new(per * major2, 0.0, 0.0, per * minor2) * r.transpose();
+    let mut out = Matrix3::zeros();
+    out.fixed_view_mut::<2, 2>(0, 0).copy_from(&pos);
+    out[(2, 2)] = extra[(2, 2)] * (yaw / yaw_at).powi(2);
+    out
+}
+
 /// Settings of the node.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NodeConfig {
@@ -85,6 +149,10 @@ pub struct NodeConfig {
     /// which a frame's own covariance cannot see (it moves all LEDs together). Measure it with
     /// the AGV standing, as the spread of `vision/pose` beyond what its covariance says.
     pub vision_extra_cov: Matrix3<f64>,
+    /// The distance from the target `vision_extra_cov` was measured at, m (the standstill of
+    /// `calibrate vibration`): a frame whose message says where it was seen from gets the
+    /// vibration grown to that sight ([`vibration_at`]). 0: the same at every distance.
+    pub vision_vibration_at_m: f64,
     /// How vision's errors are correlated from frame to frame.
     pub vision_correlation: VisionCorrelation,
     /// The second (back) camera's chain, if the AGV has one: its own rotation centre, mount
@@ -100,6 +168,8 @@ pub struct ChainConfig {
     pub mounting: Mounting,
     /// Added to every vision covariance of this camera (see [`NodeConfig::vision_extra_cov`]).
     pub vision_extra_cov: Matrix3<f64>,
+    /// Where that was measured, m (see [`NodeConfig::vision_vibration_at_m`]).
+    pub vision_vibration_at_m: f64,
     /// How this camera's errors are correlated from frame to frame.
     pub vision_correlation: VisionCorrelation,
 }
@@ -121,6 +191,8 @@ pub struct NodeSettings {
     pub vision_vibration_mm: f64,
     /// … and yaw σ, degrees.
     pub vision_vibration_deg: f64,
+    /// … measured this far from the target, m (0: the same at every distance).
+    pub vision_vibration_at_m: f64,
     /// Vision's correlation in time.
     pub vision_correlation: VisionCorrelation,
     /// The estimator.
@@ -139,6 +211,8 @@ pub struct ChainSettings {
     pub vision_vibration_mm: f64,
     /// … and yaw σ, degrees.
     pub vision_vibration_deg: f64,
+    /// … measured this far from the target, m (0: the same at every distance).
+    pub vision_vibration_at_m: f64,
     /// Its vision's correlation in time.
     pub vision_correlation: VisionCorrelation,
 }
@@ -156,6 +230,7 @@ impl ChainSettings {
         ChainConfig {
             mounting: self.mounting,
             vision_extra_cov: vibration_cov(self.vision_vibration_mm, self.vision_vibration_deg),
+            vision_vibration_at_m: self.vision_vibration_at_m,
             vision_correlation: self.vision_correlation,
         }
     }
@@ -169,6 +244,7 @@ impl NodeSettings {
             mounting: self.mounting,
             output_period_ns: (1e9 / self.rate_hz).round() as u64,
             vision_extra_cov: vibration_cov(self.vision_vibration_mm, self.vision_vibration_deg),
+            vision_vibration_at_m: self.vision_vibration_at_m,
             vision_correlation: self.vision_correlation,
             back: self.back.map(|b| b.config()),
         }
@@ -182,6 +258,7 @@ impl NodeConfig {
             0 => Some(ChainConfig {
                 mounting: self.mounting,
                 vision_extra_cov: self.vision_extra_cov,
+                vision_vibration_at_m: self.vision_vibration_at_m,
                 vision_correlation: self.vision_correlation,
             }),
             1 => self.back,
@@ -348,6 +425,7 @@ impl FusionCore {
                 camera,
                 pose,
                 cov,
+                sight,
             } => {
                 let Some(chain) = self.config.chain(camera) else {
                     self.stats.unknown_camera += 1;
@@ -359,7 +437,9 @@ impl FusionCore {
                     .map_or(f64::INFINITY, |p| t_ns.abs_diff(p) as f64 * 1e-9);
                 self.last_vision_ns[c] = Some(t_ns);
                 let factor = chain.vision_correlation.factor(interval_s);
-                let cov = (cov + chain.vision_extra_cov) * factor;
+                let extra =
+                    vibration_at(&chain.vision_extra_cov, chain.vision_vibration_at_m, sight);
+                let cov = (cov + extra) * factor;
                 let (pose, cov) = chain.mounting.to_control_centre(&pose, &cov);
                 self.stats.vision_by_camera[c] += 1;
                 match self.estimator.add(t_ns, Input::Vision { pose, cov }) {
@@ -412,6 +492,7 @@ mod tests {
             mounting: Mounting::forward(2.0),
             output_period_ns: period_ns,
             vision_extra_cov: Matrix3::zeros(),
+            vision_vibration_at_m: 0.0,
             vision_correlation: VisionCorrelation::default(),
             back: None,
         }
@@ -512,6 +593,74 @@ mod tests {
     }
 
     #[test]
+    fn the_vibration_grows_with_the_distance_it_is_seen_from_as_eq_11_does() {
+        // 1 mm (x and y) and 0.01° measured 6 m from the target, head-on.
+        let extra = vibration_cov(1.0, 0.01);
+        let at = |d: f64, a: f64, bearing: f64| {
+            vibration_at(
+                &extra,
+                6.0,
+                Some(Sight {
+                    distance_m: d,
+                    view_rad: a,
+                    bearing_rad: bearing,
+                }),
+            )
+        };
+        // Eq. 11's variances with the paper's constants, written out independently.
+        let qx = |d: f64, a: f64| {
+            -0.05373 + 18.2 * (d - 12.29f64).exp() * (10.0 * a.cos().abs() + a.sin().abs())
+        };
+        let qy = |d: f64, a: f64| {
+            -0.01638 + 1.095 * (d - 9.598f64).exp() * (a.cos().abs() + 10.0 * a.sin().abs())
+        };
+        // The line of sight along +x: the ellipse's major axis is x.
+        let here = at(6.0, 0.0, 0.0);
+        // Where it was measured, the mean variance is what was measured, shaped as Eq. 11.
+        let mean = 0.5 * (here[(0, 0)] + here[(1, 1)]);
+        assert!((mean - 1e-6).abs() < 1e-15, "{mean}");
+        let ratio = here[(0, 0)] / here[(1, 1)];
+        assert!((ratio / (qx(6.0, 0.0) / qy(6.0, 0.0)) - 1.0).abs() < 1e-9);
+        // At 9.4 m head-on the variances are Eq. 11's at 9.4 m in the same measure.
+        let far = at(9.4, 0.0, 0.0);
+        let per = 2e-6 / (qx(6.0, 0.0) + qy(6.0, 0.0));
+        assert!((far[(0, 0)] / (per * qx(9.4, 0.0)) - 1.0).abs() < 1e-9);
+        assert!((far[(1, 1)] / (per * qy(9.4, 0.0)) - 1.0).abs() < 1e-9);
+        // About 8 mm along the line of sight there (the mount's half of Eq. 11's 12 mm).
+        assert!(
+            (far[(0, 0)].sqrt() - 8.2e-3).abs() < 0.2e-3,
+            "{}",
+            far[(0, 0)].sqrt()
+        );
+        // Turned with the line of sight: along +y the axes swap.
+        let turned = at(9.4, 0.0, std::f64::consts::FRAC_PI_2);
+        assert!((turned[(1, 1)] - far[(0, 0)]).abs() < 1e-15);
+        assert!((turned[(0, 0)] - far[(1, 1)]).abs() < 1e-15);
+        // Off the normal the lateral axis grows (Eq. 11's 10·|sin α|).
+        let off = at(9.4, 0.6, 0.0);
+        assert!(off[(1, 1)] > 4.0 * far[(1, 1)]);
+        // Yaw ∝ distance.
+        assert!((far[(2, 2)].sqrt() - 0.01f64.to_radians() * 9.4 / 6.0).abs() < 1e-12);
+        // Near, where Eq. 11's fit falls to zero, PnP's depth ∝ d² holds.
+        let near = at(3.0, 0.0, 0.0);
+        assert!((near[(0, 0)] / (per * qx(6.0, 0.0) / 16.0) - 1.0).abs() < 1e-9);
+        // Without a sight, or measured nowhere (0), the extra is as given.
+        assert_eq!(vibration_at(&extra, 6.0, None), extra);
+        let sight = Some(Sight {
+            distance_m: 9.4,
+            view_rad: 0.0,
+            bearing_rad: 0.0,
+        });
+        assert_eq!(vibration_at(&extra, 0.0, sight), extra);
+        let nan = Some(Sight {
+            distance_m: f64::NAN,
+            view_rad: 0.0,
+            bearing_rad: 0.0,
+        });
+        assert_eq!(vibration_at(&extra, 6.0, nan), extra);
+    }
+
+    #[test]
     fn each_camera_is_carried_by_its_own_chain_and_counted() {
         // The front rotation centre 2 m ahead, the back one 3 m behind, each with its own
         // vibration; the AGV at (10, 5) facing +y.
@@ -519,6 +668,7 @@ mod tests {
             mounting: mounting_from_mm(-3000.0, 0.0),
             vision_vibration_mm: 1.0,
             vision_vibration_deg: 0.0,
+            vision_vibration_at_m: 0.0,
             vision_correlation: VisionCorrelation::default(),
         };
         let mut c = config(0);
@@ -532,12 +682,14 @@ mod tests {
             camera: 0,
             pose: Vector3::new(10.0, 7.0, half_pi),
             cov,
+            sight: None,
         };
         let rear = |t_ns| Message::Vision {
             t_ns,
             camera: 1,
             pose: Vector3::new(10.0, 2.0, half_pi),
             cov,
+            sight: None,
         };
         let mut n = FusionCore::new(c);
         for k in 0..5u64 {
@@ -550,6 +702,7 @@ mod tests {
             camera: 2,
             pose: Vector3::new(10.0, 7.0, half_pi),
             cov,
+            sight: None,
         })
         .unwrap();
         let e = n
@@ -581,6 +734,7 @@ mod tests {
             camera: 1,
             pose: Vector3::new(10.5, 2.0, half_pi),
             cov,
+            sight: None,
         })
         .unwrap();
         assert_eq!(n.stats().vision_by_camera, [5, 6]);
@@ -597,6 +751,7 @@ mod tests {
                 camera,
                 pose: Vector3::new(2.0, 0.0, 0.0),
                 cov: Matrix3::identity() * 1e-6,
+                sight: None,
             })
             .unwrap();
         }
@@ -620,6 +775,7 @@ mod tests {
         let chain = ChainConfig {
             mounting: Mounting::forward(2.0),
             vision_extra_cov: Matrix3::zeros(),
+            vision_vibration_at_m: 0.0,
             vision_correlation: correlated,
         };
         let mut c = config(0);
@@ -665,6 +821,7 @@ mod tests {
             camera: 0,
             pose: Vector3::new(0.0, 2.0, half_pi),
             cov,
+            sight: None,
         })
         .unwrap();
         let mut outs = Vec::new();
@@ -699,6 +856,7 @@ mod tests {
             camera: 0,
             pose: Vector3::new(2.0, 0.0, 0.0),
             cov: Matrix3::identity() * 1e-8,
+            sight: None,
         })
         .unwrap();
         n

@@ -62,10 +62,14 @@ pub struct PaperConfig {
     /// Added to every reported vision covariance (the mount's measured vibration; used with
     /// [`VisionNoise::Reported`]).
     pub vision_extra_cov: Matrix3<f64>,
-    /// With [`VisionNoise::Reported`], a back camera's correlation and added vibration (its
-    /// own chain's, measured as the front one's), for frames given to
+    /// The distance from the target that vibration was measured at, m: a frame given with its
+    /// sight gets it grown to that sight as agvloc's node does
+    /// ([`crate::node::vibration_at`]); 0: the same at every distance.
+    pub vision_vibration_at_m: f64,
+    /// With [`VisionNoise::Reported`], a back camera's correlation, added vibration and where
+    /// that was measured (its own chain's, measured as the front one's), for frames given to
     /// [`PaperFusion::on_camera_vision`] as camera 1; `None`: the front camera's.
-    pub back_vision: Option<(crate::node::VisionCorrelation, Matrix3<f64>)>,
+    pub back_vision: Option<(crate::node::VisionCorrelation, Matrix3<f64>, f64)>,
 }
 
 impl Default for PaperConfig {
@@ -81,6 +85,7 @@ impl Default for PaperConfig {
             gyro_bias_tau_s: 0.0,
             gate_chi2: f64::INFINITY,
             vision_extra_cov: Matrix3::zeros(),
+            vision_vibration_at_m: 0.0,
             back_vision: None,
         }
     }
@@ -164,27 +169,34 @@ impl PaperFusion {
     /// A vision pose of the control centre at its exposure time, with the covariance vision
     /// reports (used by VLPO; the filter uses `R_n`).
     pub fn on_vision(&mut self, t_exposure_ns: u64, pose: Vector3<f64>, cov: Matrix3<f64>) {
-        self.on_camera_vision(0, t_exposure_ns, pose, cov);
+        self.on_camera_vision(0, t_exposure_ns, pose, cov, None);
     }
 
     /// [`PaperFusion::on_vision`] from camera `camera` (0 front, 1 back): with reported
     /// covariances, each camera's frames are decorrelated against its own and given its own
-    /// vibration ([`PaperConfig::back_vision`]).
+    /// vibration ([`PaperConfig::back_vision`]), grown to where the frame was seen from
+    /// (`sight`, if known).
     pub fn on_camera_vision(
         &mut self,
         camera: u8,
         t_exposure_ns: u64,
         pose: Vector3<f64>,
         cov: Matrix3<f64>,
+        sight: Option<crate::node::Sight>,
     ) {
         let c = usize::from(camera.min(1));
         let cov = match self.config.vision {
             VisionNoise::Fixed(_) => cov,
             VisionNoise::Reported(front) => {
-                let (correlation, extra) = match (c, self.config.back_vision) {
+                let (correlation, extra, at_m) = match (c, self.config.back_vision) {
                     (1, Some(back)) => back,
-                    _ => (front, self.config.vision_extra_cov),
+                    _ => (
+                        front,
+                        self.config.vision_extra_cov,
+                        self.config.vision_vibration_at_m,
+                    ),
                 };
+                let extra = crate::node::vibration_at(&extra, at_m, sight);
                 let interval = self.last_vision_ns[c]
                     .map_or(f64::INFINITY, |t| t_exposure_ns.abs_diff(t) as f64 * 1e-9);
                 (cov + extra) * correlation.factor(interval)

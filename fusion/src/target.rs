@@ -376,6 +376,23 @@ impl TargetSet {
             .collect()
     }
 
+    /// Every target as the fusion's vibration at distance sees it: as
+    /// [`TargetSet::placements`], a target without a facing facing along its LEDs' normal
+    /// (a single `target.toml`), and an id beyond `u16` left out.
+    pub fn sights(&self) -> Vec<crate::handover::Placement> {
+        self.iter()
+            .enumerate()
+            .filter_map(|(k, (id, t))| {
+                let facing = self.facing(k).unwrap_or(t.normal[1].atan2(t.normal[0]));
+                Some(crate::handover::Placement {
+                    id: u16::try_from(id).ok()?,
+                    centre_m: t.centre_m.xy(),
+                    normal_rad: facing,
+                })
+            })
+            .collect()
+    }
+
     /// How many targets.
     pub fn len(&self) -> usize {
         self.targets.len()

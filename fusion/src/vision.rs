@@ -725,6 +725,22 @@ pub fn eq11(d_m: f64, alpha: f64) -> (f64, f64) {
     (qx, qy)
 }
 
+/// How much vision's error at camera–target distance `d_m` and view angle `alpha` (rad) is of
+/// its error at 6 m head-on: factors for the ellipse's major semi-axis (along the line of
+/// sight), its minor one, and yaw. The major and minor axes grow as Eq. 11's standard
+/// deviations where its fit holds; nearer, where the fit falls to zero (about 4.2 m), as PnP's
+/// physics does, depth ∝ d² and lateral ∝ d; yaw ∝ d. The one shape of vision's error in
+/// the repository: the simulator's vision model and the fusion's vibration at distance
+/// (`node::NodeConfig::vision_vibration_at_m`) both use it.
+pub fn eq11_growth(d_m: f64, alpha: f64) -> (f64, f64, f64) {
+    let (qx6, qy6) = eq11(6.0, 0.0);
+    let (qx, qy) = eq11(d_m, alpha);
+    let r = d_m / 6.0;
+    let major = (qx.max(0.0) / qx6).sqrt().max(r * r);
+    let minor = (qy.max(0.0) / qy6).sqrt().max(r);
+    (major, minor, r)
+}
+
 /// The paper's Eq. 10 position covariance (m²) of a vision result: the Eq. 11 ellipse turned
 /// by β ≈ α (`line_of_sight_rad`, the direction of the line of sight in the world). Where Eq. 11
 /// gives less than 0.01 mm², 0.01 mm² is used.

@@ -36,11 +36,7 @@ const VARIANTS: [Variant; 8] = [
         |m| m.vision_white_fraction = 1.0,
         |_| {},
     ),
-    (
-        "odometry ideal",
-        common::odometry_ideal,
-        |_| {},
-    ),
+    ("odometry ideal", common::odometry_ideal, |_| {}),
     (
         "tyres exact (no scale error)",
         |m| m.tyre_scale_range = 0.0,

@@ -27,11 +27,7 @@ const VARIANTS: [Variant; 7] = [
         |m| m.vision_white_fraction = 1.0,
         Method::Agvloc,
     ),
-    (
-        "odometry ideal",
-        common::odometry_ideal,
-        Method::Agvloc,
-    ),
+    ("odometry ideal", common::odometry_ideal, Method::Agvloc),
     ("no wheel slip", |m| m.slip.2 = 0.0, Method::Agvloc),
     (
         "wheel speeds exact",

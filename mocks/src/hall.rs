@@ -784,11 +784,14 @@ impl HallWorld {
         let vibration = |camera: u8| {
             let p = self.pipelines(camera);
             let (mm, deg) = p.agvloc_vision_vibration;
+            let at_m = p.agvloc_vision_vibration_at_m;
             let c = p.agvloc_vision_correlation;
             format!(
-                "# As `agvloc calibrate vibration{}` measured them on this AGV at standstill.\n\
+                "# As `agvloc calibrate vibration{}` measured them on this AGV at standstill,\n\
+                 # {at_m} m from the target.\n\
                  vision_vibration_mm = {mm}\n\
                  vision_vibration_deg = {deg}\n\
+                 vision_vibration_at_m = {at_m}\n\
                  vision_correlation = [{}, {}]\n",
                 if camera == 1 { " --camera 1" } else { "" },
                 c.share,

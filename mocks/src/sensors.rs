@@ -444,6 +444,9 @@ pub struct Recording {
     pub hardware: Hardware,
     /// The wheel geometry.
     pub geometry: Geometry,
+    /// The targets where the system believes they stand (their placement from
+    /// `calibrate target`), by id: what a deployed fusion node knows of them.
+    pub placements: Vec<agvloc_fusion::handover::Placement>,
 }
 
 impl Recording {
@@ -513,12 +516,12 @@ impl SensorModel {
     pub fn vision_sd(&self, d_m: f64, alpha: f64) -> (f64, f64, f64) {
         let (qx6, qy6) = eq11(6.0, 0.0);
         let minor_6m = self.vision_major_6m_m * (qy6 / qx6).sqrt();
-        let (qx, qy) = eq11(d_m, alpha);
-        let r = d_m / 6.0;
-        let major = (self.vision_major_6m_m * (qx.max(0.0) / qx6).sqrt())
-            .max(self.vision_major_6m_m * r * r);
-        let minor = (minor_6m * (qy.max(0.0) / qy6).sqrt()).max(minor_6m * r);
-        (major, minor, self.vision_yaw_6m_rad * r)
+        let (major, minor, yaw) = agvloc_fusion::vision::eq11_growth(d_m, alpha);
+        (
+            self.vision_major_6m_m * major,
+            minor_6m * minor,
+            self.vision_yaw_6m_rad * yaw,
+        )
     }
 }
 
@@ -703,6 +706,14 @@ pub fn simulate_chains(
         hardware: hw,
         geometry,
         handovers: Vec::new(),
+        placements: match aim {
+            Aim::Fixed(t) => vec![agvloc_fusion::handover::Placement {
+                id: 1,
+                centre_m: t.centre_m,
+                normal_rad: t.normal_rad,
+            }],
+            Aim::Hall { targets, .. } => targets.iter().map(HallTarget::placement).collect(),
+        },
     };
     let n = |hz: f64| (duration_s * hz).floor() as u64;
     camera(&mut rec, &tr, aim, front, &[], duration_s, model, rng);

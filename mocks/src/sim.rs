@@ -30,7 +30,8 @@ use agvloc_fusion::handover::HandoverConfig;
 use agvloc_fusion::kinematics::{solve, OdometryConfig};
 use agvloc_fusion::mounting::Mounting;
 use agvloc_fusion::node::{
-    ChainSettings, FusionCore, Message, NodeConfig, NodeSettings, NodeStats, VisionCorrelation,
+    ChainSettings, FusionCore, Message, NodeConfig, NodeSettings, NodeStats, Sight,
+    VisionCorrelation,
 };
 use agvloc_fusion::paper::{PaperConfig, PaperFusion, VisionNoise};
 use agvloc_fusion::sr_cdkf::wrap;
@@ -359,6 +360,7 @@ pub fn chain_settings(back: &Agv) -> ChainSettings {
         mounting: agvloc_fusion::node::mounting_from_mm(x, y),
         vision_vibration_mm: p.agvloc_vision_vibration.0,
         vision_vibration_deg: p.agvloc_vision_vibration.1,
+        vision_vibration_at_m: p.agvloc_vision_vibration_at_m,
         vision_correlation: p.agvloc_vision_correlation,
     }
 }
@@ -444,6 +446,8 @@ pub struct Pipelines {
     /// The vibration beyond what vision reports, as printed likewise: position σ (mm) and
     /// yaw σ (degrees).
     pub agvloc_vision_vibration: (f64, f64),
+    /// … measured at the standstill this far from the target, m (0: not grown with distance).
+    pub agvloc_vision_vibration_at_m: f64,
     /// The tyres' documented scale range, relative (what an integrator knows of them).
     pub tyre_scale_range: f64,
     /// agvloc's estimator settings (the defaults `agvloc fusion` runs with).
@@ -457,7 +461,7 @@ impl Pipelines {
     /// measurement failed).
     pub fn for_agv(agv: &Agv) -> Self {
         // As `calibrate vibration` prints them for the node's flags.
-        let (correlation, vibration) = match &agv.vibration {
+        let (correlation, vibration, at_m) = match &agv.vibration {
             Ok(f) => {
                 let e = (f.extra_sd[0].powi(2) + f.extra_sd[1].powi(2)).sqrt() / 2f64.sqrt();
                 (
@@ -466,13 +470,23 @@ impl Pipelines {
                         tau_s: written(f.correlation.tau_s, 3),
                     },
                     (written(e * 1e3, 3), written(f.extra_sd[2].to_degrees(), 5)),
+                    // The standstill stood in front of the one target of the calibrations.
+                    written(
+                        f.distance_m(&agvloc_fusion::handover::Placement {
+                            id: 1,
+                            centre_m: crate::calibration::hall_target().centre_m,
+                            normal_rad: 0.0,
+                        }),
+                        2,
+                    ),
                 )
             }
-            Err(_) => (VisionCorrelation::default(), (0.0, 0.0)),
+            Err(_) => (VisionCorrelation::default(), (0.0, 0.0), 0.0),
         };
         Self {
             agvloc_vision_correlation: correlation,
             agvloc_vision_vibration: vibration,
+            agvloc_vision_vibration_at_m: at_m,
             tyre_scale_range: agv.model.tyre_scale_range,
             ..Self::default()
         }
@@ -489,6 +503,7 @@ impl Pipelines {
             mounting: agvloc_fusion::node::mounting_from_mm(x, y),
             vision_vibration_mm: self.agvloc_vision_vibration.0,
             vision_vibration_deg: self.agvloc_vision_vibration.1,
+            vision_vibration_at_m: self.agvloc_vision_vibration_at_m,
             vision_correlation: self.agvloc_vision_correlation,
             estimator: self.agvloc_estimator,
             back: self.back,
@@ -519,6 +534,8 @@ impl Pipelines {
             format!("{mm}"),
             "--vision-vibration-deg".into(),
             format!("{deg}"),
+            "--vision-vibration-at-m".into(),
+            format!("{}", self.agvloc_vision_vibration_at_m),
             "--vision-correlation".into(),
             format!("{},{}", c.share, c.tau_s),
         ]
@@ -533,6 +550,8 @@ impl Pipelines {
                 format!("{}", b.vision_vibration_mm),
                 "--back-vision-vibration-deg".into(),
                 format!("{}", b.vision_vibration_deg),
+                "--back-vision-vibration-at-m".into(),
+                format!("{}", b.vision_vibration_at_m),
                 "--back-vision-correlation".into(),
                 format!("{},{}", c.share, c.tau_s),
             ]
@@ -561,6 +580,7 @@ impl Pipelines {
             (
                 b.vision_correlation,
                 Matrix3::from_diagonal(&Vector3::new(m * m, m * m, r * r)),
+                0.0,
             )
         });
         PaperConfig {
@@ -570,6 +590,10 @@ impl Pipelines {
             gyro_bias_tau_s: estimator.imu_bias_tau_s,
             gate_chi2: estimator.gate_chi2,
             vision_extra_cov: Matrix3::from_diagonal(&Vector3::new(m * m, m * m, r * r)),
+            // The vibration the same at every distance: given agvloc's growth with distance
+            // too, this row did worse on 6 of 10 seeds of `--vision render` (median 4.70 mm
+            // against 3.59; docs/accuracy.md), so it keeps its better setting.
+            vision_vibration_at_m: 0.0,
             back_vision,
             ..PaperConfig::default()
         }
@@ -585,6 +609,7 @@ impl Default for Pipelines {
             imu_s: 0.002,
             agvloc_vision_correlation: VisionCorrelation::default(),
             agvloc_vision_vibration: (0.0, 0.0),
+            agvloc_vision_vibration_at_m: 0.0,
             tyre_scale_range: SensorModel::default().tyre_scale_range,
             agvloc_estimator: EstimatorConfig::default(),
             back: None,
@@ -596,7 +621,7 @@ impl Default for Pipelines {
 enum Msg {
     Twist(agvloc_fusion::kinematics::Odometry),
     Yaw(f64),
-    Vision(u8, Vector3<f64>, Matrix3<f64>),
+    Vision(u8, Vector3<f64>, Matrix3<f64>, Option<Sight>),
 }
 
 /// Where a reading's topic stands in the fusion node's merge of messages published at the same
@@ -630,9 +655,9 @@ fn arrivals(
             Reading::Vision {
                 frame,
                 camera,
+                target,
                 pose,
                 cov,
-                ..
             } => {
                 let (every, latency) = vision.unwrap_or((1, p.agvloc_vision_s));
                 if frame % every.max(1) != 0 {
@@ -647,7 +672,14 @@ fn arrivals(
                 } else {
                     (pose, cov)
                 };
-                Msg::Vision(camera, x, c)
+                // Where the rotation centre saw its target from, as a deployed fusion node
+                // works it out: the pose vision gave, the placement it believes.
+                let sight = rec
+                    .placements
+                    .iter()
+                    .find(|p| p.id == target)
+                    .map(|p| Sight::of(p, &pose.xy()));
+                Msg::Vision(camera, x, c, sight)
             }
             Reading::Platform(_) => continue,
         };
@@ -724,7 +756,7 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines, model: &SensorModel) 
                     }
                 }
                 Msg::Yaw(w) => f.on_yaw_rate(t, w),
-                Msg::Vision(camera, x, c) => f.on_camera_vision(camera, t, x, c),
+                Msg::Vision(camera, x, c, sight) => f.on_camera_vision(camera, t, x, c, sight),
             }
         }
         outs
@@ -762,11 +794,12 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines, model: &SensorModel) 
                 None => continue,
             },
             Msg::Yaw(omega_radps) => Message::YawRate { t_ns, omega_radps },
-            Msg::Vision(camera, pose, cov) => Message::Vision {
+            Msg::Vision(camera, pose, cov, sight) => Message::Vision {
                 t_ns,
                 camera,
                 pose,
                 cov,
+                sight,
             },
         };
         // Output at 60 Hz of message time, scored at the time it describes.

@@ -296,6 +296,11 @@ pub struct FusionSection {
     /// Mount vibration, yaw σ degrees.
     #[serde(default)]
     pub vision_vibration_deg: f64,
+    /// The distance from the target the vibration was measured at, m (`calibrate vibration`'s
+    /// standstill): frames of the `[vision]` targets are given it grown to their distance and
+    /// view angle. 0 (the default): the same at every distance.
+    #[serde(default)]
+    pub vision_vibration_at_m: f64,
     /// [SHARE, TAU_S] of vision's correlated error.
     #[serde(default)]
     pub vision_correlation: [f64; 2],
@@ -322,6 +327,9 @@ pub struct BackChainSection {
     /// … yaw σ degrees.
     #[serde(default)]
     pub vision_vibration_deg: f64,
+    /// … measured this far from the target, m (0: the same at every distance).
+    #[serde(default)]
+    pub vision_vibration_at_m: f64,
     /// [SHARE, TAU_S] of its vision's correlated error.
     #[serde(default)]
     pub vision_correlation: [f64; 2],
@@ -415,6 +423,10 @@ impl BackChainSection {
             mounting,
             vision_vibration_mm: self.vision_vibration_mm,
             vision_vibration_deg: self.vision_vibration_deg,
+            vision_vibration_at_m: at_distance(
+                "back.vision_vibration_at_m",
+                self.vision_vibration_at_m,
+            )?,
             vision_correlation,
         })
     }
@@ -428,6 +440,7 @@ impl Default for FusionSection {
             calibration: None,
             vision_vibration_mm: 0.0,
             vision_vibration_deg: 0.0,
+            vision_vibration_at_m: 0.0,
             vision_correlation: [0.0, 0.0],
             process_noise: None,
             tyre_scale_range_pct: Self::tyre(),
@@ -467,6 +480,15 @@ fn within(key: &'static str, v: f64, lo: f64, hi: f64) -> Result<f64, KeyError> 
     } else {
         Err(key_err(key, format!("{v} is outside {lo} ..= {hi}")))
     }
+}
+
+/// A vibration's measuring distance: 0 (not grown with distance) or 1–30 m, the distances a
+/// standstill can see a target from.
+fn at_distance(key: &'static str, v: f64) -> Result<f64, KeyError> {
+    if v == 0.0 {
+        return Ok(0.0);
+    }
+    within(key, v, 1.0, 30.0)
 }
 
 /// Resolves a path of the file relative to its folder.
@@ -514,6 +536,10 @@ impl FusionSection {
             mounting,
             vision_vibration_mm: self.vision_vibration_mm,
             vision_vibration_deg: self.vision_vibration_deg,
+            vision_vibration_at_m: at_distance(
+                "vision_vibration_at_m",
+                self.vision_vibration_at_m,
+            )?,
             vision_correlation,
             estimator,
             // Without `[fusion.back]` a back camera's poses are refused and counted
@@ -840,8 +866,9 @@ pub enum NodeSpec {
     Camera(CameraSetup),
     /// The vision node.
     Vision(VisionSetup),
-    /// The fusion node.
-    Fusion(FusionConfig),
+    /// The fusion node, and where the `[vision]` targets stand (each with its facing, or its
+    /// LEDs' normal), for the vibration at distance.
+    Fusion(FusionConfig, Vec<agvloc_fusion::handover::Placement>),
     /// The gateway.
     Gateway(GatewayConfig),
     /// The black box.
@@ -1113,7 +1140,14 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
     nodes.extend(back_platform);
     nodes.extend(back_rest);
     if let Some(c) = fusion {
-        nodes.push(("fusion", NodeSpec::Fusion(c)));
+        // The hall's targets are the front chain's vision's (the back one's are the same).
+        let placements = visions
+            .iter()
+            .flatten()
+            .next()
+            .map(|v| v.targets.sights())
+            .unwrap_or_default();
+        nodes.push(("fusion", NodeSpec::Fusion(c, placements)));
     }
     if let Some(g) = &file.gateway {
         g.validate(&name).map_err(|e| ConfigError {
@@ -1278,9 +1312,12 @@ impl NodeSpec {
                     v.chain,
                 )?))
             }),
-            NodeSpec::Fusion(c) => {
-                Arc::new(move |bus| Ok(Box::new(nodes::fusion::FusionNode::new(bus, c, None)?)))
-            }
+            NodeSpec::Fusion(c, placements) => Arc::new(move |bus| {
+                Ok(Box::new(
+                    nodes::fusion::FusionNode::new(bus, c, None)?
+                        .with_placements(placements.clone()),
+                ))
+            }),
             NodeSpec::Gateway(g) => {
                 Arc::new(move |bus| Ok(Box::new(nodes::gateway::GatewayNode::new(bus, g.clone())?)))
             }
@@ -1419,6 +1456,49 @@ mod tests {
     }
 
     #[test]
+    fn the_fusion_grows_the_vibration_to_the_vision_targets_distance() {
+        let hall = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../docs/targets/example-hall.toml"
+        );
+        let text = format!(
+            "[vision]\ntarget = \"{hall}\"\n[fusion]\nvision_vibration_mm = 1.0\n\
+             vision_vibration_at_m = 6.0\n[fusion.back]\nrotation_centre_mm = [-2830.0, 0.0]\n\
+             vision_vibration_at_m = 5.5\n"
+        );
+        let p = plan(&text, Path::new("/etc/agvloc/agvloc.toml")).unwrap();
+        let (c, placements) = p
+            .nodes
+            .iter()
+            .find_map(|(_, n)| match n {
+                NodeSpec::Fusion(c, t) => Some((*c, t.clone())),
+                _ => None,
+            })
+            .unwrap();
+        assert_eq!(c.vision_vibration_at_m, 6.0);
+        assert_eq!(c.back.unwrap().vision_vibration_at_m, 5.5);
+        // The four targets of the example hall, with the facings the file gives (H3 faces −y).
+        assert_eq!(placements.len(), 4);
+        assert_eq!(placements[2].id, 3);
+        assert!((placements[2].normal_rad + std::f64::consts::FRAC_PI_2).abs() < 1e-9);
+        // Without it the vibration is the same at every distance; out of range is refused
+        // with its line.
+        let p = plan("[fusion]\n", Path::new("/x/agvloc.toml")).unwrap();
+        assert!(p.nodes.iter().any(
+            |(_, n)| matches!(n, NodeSpec::Fusion(c, t) if c.vision_vibration_at_m == 0.0 && t.is_empty())
+        ));
+        for bad in ["0.5", "nan", "inf", "-6.0", "31.0"] {
+            let e = plan(
+                &format!("[fusion]\nvision_vibration_at_m = {bad}\n"),
+                Path::new("/x/agvloc.toml"),
+            )
+            .unwrap_err();
+            assert!(e.message.contains("vision_vibration_at_m"), "{bad}: {e}");
+            assert_eq!(e.line, 2, "{e}");
+        }
+    }
+
+    #[test]
     fn the_fusion_takes_a_back_camera_chain() {
         let p = plan(
             "[fusion]\nrotation_centre_mm = [2830.0, 0.0]\n[fusion.back]\n\
@@ -1431,7 +1511,7 @@ mod tests {
             .nodes
             .iter()
             .find_map(|(_, n)| match n {
-                NodeSpec::Fusion(c) => Some(*c),
+                NodeSpec::Fusion(c, _) => Some(*c),
                 _ => None,
             })
             .unwrap();
@@ -1448,7 +1528,7 @@ mod tests {
         assert!(p
             .nodes
             .iter()
-            .all(|(_, n)| !matches!(n, NodeSpec::Fusion(c) if c.back.is_some())));
+            .all(|(_, n)| !matches!(n, NodeSpec::Fusion(c, _) if c.back.is_some())));
         let e = plan(
             "[fusion]\n[fusion.back]\nrotation_centre_mm = [-2830.0, 0.0]\nvision_correlation = [3.0, 0.1]\n",
             Path::new("/x/agvloc.toml"),
@@ -1476,7 +1556,7 @@ mod tests {
             .nodes
             .iter()
             .find_map(|(_, n)| match n {
-                NodeSpec::Fusion(c) => c.back,
+                NodeSpec::Fusion(c, _) => c.back,
                 _ => None,
             })
             .unwrap();

@@ -8,8 +8,9 @@ use agvloc_bus::payload::{
 };
 use agvloc_fusion::blobs::Image;
 use agvloc_fusion::estimator::{Estimate, Validity};
+use agvloc_fusion::handover::Placement;
 use agvloc_fusion::kinematics::Twist;
-use agvloc_fusion::node::Message;
+use agvloc_fusion::node::{Message, Sight};
 use agvloc_fusion::vision_node::{FrameOutput, VisionCore};
 use agvloc_plc::{TWIST_INVALID, TWIST_SLIP};
 use nalgebra::{Matrix3, Vector3};
@@ -40,14 +41,20 @@ pub fn twist_message(t_ns: u64, p: &OdometryTwist) -> Option<Message> {
     })
 }
 
-/// The fusion message of a `vision/pose`.
-pub fn vision_message(t_ns: u64, p: &VisionPose) -> Message {
+/// The fusion message of a `vision/pose`, with where it was seen from if its target is one of
+/// `placements` (where the system believes the hall's targets stand).
+pub fn vision_message(t_ns: u64, p: &VisionPose, placements: &[Placement]) -> Message {
+    let sight = placements
+        .iter()
+        .find(|t| u32::from(t.id) == p.target_id)
+        .map(|t| Sight::of(t, &nalgebra::Vector2::new(p.x_m, p.y_m)));
     Message::Vision {
         t_ns,
         // A camera id beyond the node's cameras is refused there, and counted.
         camera: u8::try_from(p.camera_id).unwrap_or(u8::MAX),
         pose: Vector3::new(p.x_m, p.y_m, p.yaw_rad),
         cov: matrix(&p.covariance),
+        sight,
     }
 }
 

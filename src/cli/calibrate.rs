@@ -42,6 +42,11 @@ pub struct VibrationArgs {
     /// is `[fusion.back]`'s). A recording of two cameras is refused without it.
     #[arg(long, value_parser = clap::value_parser!(u32).range(0..=1))]
     camera: Option<u32>,
+    /// The hall's targets (targets.toml, or the one target.toml): with them it also prints how
+    /// far from its target the AGV stood (`vision_vibration_at_m`), so that the fusion grows
+    /// the vibration to each frame's own distance (docs/fusion.md).
+    #[arg(long, value_name = "FILE")]
+    targets: Option<PathBuf>,
     /// Print one JSON object.
     #[arg(long)]
     json: bool,
@@ -391,11 +396,17 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
 
 /// The `vision/pose` messages of a recording, of `camera` (none: the only camera in it), as
 /// vibration samples: two cameras' poses are never mixed.
-fn vision_samples(path: &Path, camera: Option<u32>) -> anyhow::Result<Vec<VisionSample>> {
+/// The `vision/pose` frames of `camera` in a recording, in time order, and the ids of the
+/// targets they saw.
+fn vision_samples(
+    path: &Path,
+    camera: Option<u32>,
+) -> anyhow::Result<(Vec<VisionSample>, std::collections::BTreeSet<u32>)> {
     use agvloc_bus::topic::{Topic, VisionPoseTopic};
     let reader = agvloc_record::Reader::open(path)?;
     let mut out = Vec::new();
     let mut cameras = std::collections::BTreeSet::new();
+    let mut seen = std::collections::BTreeSet::new();
     for m in reader {
         let m = m?;
         if m.channel.topic != VisionPoseTopic::NAME {
@@ -411,6 +422,7 @@ fn vision_samples(path: &Path, camera: Option<u32>) -> anyhow::Result<Vec<Vision
         if camera.is_some_and(|c| c != p.camera_id) {
             continue;
         }
+        seen.insert(p.target_id);
         out.push(VisionSample {
             t_s: h.t_event_ns as f64 * 1e-9,
             pose: nalgebra::Vector3::new(p.x_m, p.y_m, p.yaw_rad),
@@ -424,11 +436,40 @@ fn vision_samples(path: &Path, camera: Option<u32>) -> anyhow::Result<Vec<Vision
         );
     }
     out.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
-    Ok(out)
+    Ok((out, seen))
+}
+
+/// How far from its target the standstill of `f` stood, m: the one target its frames saw,
+/// found in the targets file `targets`.
+fn standstill_distance(
+    f: &agvloc_fusion::calibration::VibrationFit,
+    seen: &std::collections::BTreeSet<u32>,
+    targets: &Path,
+) -> anyhow::Result<f64> {
+    let set = agvloc_fusion::files::load_targets(targets)
+        .map_err(|e| anyhow::anyhow!("--targets: {e}"))?;
+    let id = match seen.iter().collect::<Vec<_>>()[..] {
+        [id] => *id,
+        _ => {
+            bail!("the standstill's frames saw targets {seen:?}: record it with one target in view")
+        }
+    };
+    // A version-1 recording says no target (0): the file's only one.
+    let placement = set
+        .sights()
+        .into_iter()
+        .find(|p| u32::from(p.id) == id || (id == 0 && set.len() == 1))
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "--targets {}: no target {id}, which the frames saw",
+                targets.display()
+            )
+        })?;
+    Ok(f.distance_m(&placement))
 }
 
 fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
-    let samples = vision_samples(&a.recording, a.camera)?;
+    let (samples, seen) = vision_samples(&a.recording, a.camera)?;
     let f = vibration(&samples).map_err(|e| anyhow::anyhow!("{}: {e}", a.recording.display()))?;
     // A moving AGV is not a vibration: refuse what a standstill cannot explain.
     if f.spread_sd[0].hypot(f.spread_sd[1]) > 0.05 {
@@ -447,11 +488,18 @@ fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
     } else {
         ("--", "[fusion]")
     };
-    let flags = format!(
+    let at_m = match &a.targets {
+        Some(t) => Some(standstill_distance(&f, &seen, t)?),
+        None => None,
+    };
+    let mut flags = format!(
         "{p}vision-vibration-mm {extra_mm:.3} {p}vision-vibration-deg {extra_deg:.5} \
          {p}vision-correlation {:.2},{:.3}",
         c.share, c.tau_s
     );
+    if let Some(d) = at_m {
+        flags += &format!(" {p}vision-vibration-at-m {d:.2}");
+    }
     if a.json {
         print_json(&json!({
             "frames": f.frames,
@@ -462,6 +510,7 @@ fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
             "reported_sd_deg": f.reported_sd[2].to_degrees(),
             "vision_vibration_mm": extra_mm,
             "vision_vibration_deg": extra_deg,
+            "vision_vibration_at_m": at_m,
             "autocorrelation": f.autocorrelation,
             "correlation_share": c.share,
             "correlation_tau_s": c.tau_s,
@@ -504,9 +553,17 @@ fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
                 f.outliers
             );
         }
+        match at_m {
+            Some(d) => outln!("the AGV stood {d:.2} m from its target"),
+            None => outln!(
+                "(with --targets it also says how far from its target the AGV stood, \
+                 vision_vibration_at_m)"
+            ),
+        }
         outln!(
             "correlated share {:.2}, time constant {:.3} s; for the fusion node ({section} of \
-             agvloc.toml, vision_vibration_mm, vision_vibration_deg, vision_correlation):",
+             agvloc.toml, vision_vibration_mm, vision_vibration_deg, vision_vibration_at_m, \
+             vision_correlation):",
             c.share,
             c.tau_s
         );

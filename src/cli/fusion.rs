@@ -2,6 +2,7 @@
 //! section of agvloc.toml, checked by the same code.
 
 use super::{live_bus, print_json, stop_requested, Global};
+use agvloc_fusion::handover::Placement;
 use agvloc_runtime::config::FusionSection;
 use agvloc_runtime::drive;
 use agvloc_runtime::nodes::fusion::FusionNode;
@@ -34,6 +35,26 @@ pub struct FusionArgs {
     /// The mount's vibration, yaw σ in degrees, added likewise.
     #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 0.0)]
     vision_vibration_deg: f64,
+    /// The distance from the target the vibration was measured at, m (`calibrate vibration`
+    /// prints it): a frame of a target in --targets or --placement gets the vibration grown to
+    /// its own distance and view angle, as the paper's Eq. 11 grows vision's error (docs/fusion.md).
+    /// 0: the same at every distance.
+    #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 0.0)]
+    vision_vibration_at_m: f64,
+    /// The hall's targets (targets.toml, or one target.toml), where the system believes they
+    /// stand: what the vibration at distance measures a frame's sight against.
+    #[arg(long, value_name = "FILE")]
+    targets: Option<std::path::PathBuf>,
+    /// Or one target's placement, ID,X_M,Y_M,FACING_RAD (its centre in the world, m, and the
+    /// direction it faces, radians: what `agvloc sim --record` prints, exactly), repeated for
+    /// each target.
+    #[arg(
+        long,
+        value_name = "ID,X_M,Y_M,FACING_RAD",
+        allow_hyphen_values = true,
+        conflicts_with = "targets"
+    )]
+    placement: Vec<String>,
     /// How vision's errors are correlated in time: the SHARE (0..1) of a frame's variance that
     /// follows a Gauss–Markov process with time constant TAU_S (measure both with the AGV
     /// standing, from the autocorrelation of vision/pose; docs/fusion.md). Frames then count
@@ -60,6 +81,10 @@ pub struct FusionArgs {
     /// The back camera's mount vibration, yaw σ in degrees.
     #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 0.0, requires = "back_rotation_centre_mm")]
     back_vision_vibration_deg: f64,
+    /// Where the back camera's vibration was measured from its target, m (as
+    /// --vision-vibration-at-m).
+    #[arg(value_parser = super::args::non_negative_f64, long, default_value_t = 0.0, requires = "back_rotation_centre_mm")]
+    back_vision_vibration_at_m: f64,
     /// The back camera's correlation in time, SHARE,TAU_S (as --vision-correlation).
     #[arg(long, value_name = "SHARE,TAU_S", requires = "back_rotation_centre_mm")]
     back_vision_correlation: Option<String>,
@@ -91,6 +116,7 @@ fn section(a: &FusionArgs) -> anyhow::Result<FusionSection> {
         calibration: a.calibration.clone(),
         vision_vibration_mm: a.vision_vibration_mm,
         vision_vibration_deg: a.vision_vibration_deg,
+        vision_vibration_at_m: a.vision_vibration_at_m,
         vision_correlation: pair(&a.vision_correlation, "--vision-correlation", "SHARE,TAU_S")?,
         process_noise: a
             .process_noise
@@ -104,6 +130,7 @@ fn section(a: &FusionArgs) -> anyhow::Result<FusionSection> {
                 calibration: None,
                 vision_vibration_mm: a.back_vision_vibration_mm,
                 vision_vibration_deg: a.back_vision_vibration_deg,
+                vision_vibration_at_m: a.back_vision_vibration_at_m,
                 vision_correlation: match &a.back_vision_correlation {
                     Some(c) => pair(c, "--back-vision-correlation", "SHARE,TAU_S")?,
                     None => [0.0, 0.0],
@@ -114,13 +141,47 @@ fn section(a: &FusionArgs) -> anyhow::Result<FusionSection> {
     })
 }
 
+/// A `--placement ID,X_M,Y_M,FACING_RAD`.
+fn placement(s: &str) -> anyhow::Result<Placement> {
+    let bad = || anyhow::anyhow!("--placement wants ID,X_M,Y_M,FACING_RAD, not `{s}`");
+    let p: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [id, x, y, facing] = p[..] else {
+        return Err(bad());
+    };
+    let id: u16 = id.parse().map_err(|_| bad())?;
+    let num = |v: &str| {
+        v.parse::<f64>()
+            .ok()
+            .filter(|v| v.is_finite() && v.abs() <= 1e4)
+    };
+    match (num(x), num(y), num(facing)) {
+        (Some(x), Some(y), Some(f)) if f.abs() <= 2.0 * std::f64::consts::TAU => Ok(Placement {
+            id,
+            centre_m: nalgebra::Vector2::new(x, y),
+            normal_rad: f,
+        }),
+        _ => Err(bad()),
+    }
+}
+
+/// The targets' placements of `--targets` or `--placement`.
+fn placements(a: &FusionArgs) -> anyhow::Result<Vec<Placement>> {
+    match &a.targets {
+        Some(f) => Ok(agvloc_fusion::files::load_targets(f)
+            .map_err(|e| anyhow::anyhow!("--targets: {e}"))?
+            .sights()),
+        None => a.placement.iter().map(|p| placement(p)).collect(),
+    }
+}
+
 /// Runs the fusion node.
 pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
     let config = section(&a)?
         .node_config(std::path::Path::new("."))
         .map_err(|e| anyhow::anyhow!("--{}: {}", e.key.replace(['_', '.'], "-"), e.message))?;
+    let placements = placements(&a)?;
     let bus = live_bus(global, "fusion")?;
-    let mut node = FusionNode::new(&bus, config, a.count)?;
+    let mut node = FusionNode::new(&bus, config, a.count)?.with_placements(placements);
     drive(&mut node, &bus, &stop_requested)?;
     if a.json {
         let s = node.core().stats();

@@ -75,7 +75,7 @@ fn describe(spec: &NodeSpec) -> serde_json::Value {
             "camera_px": [v.camera.width, v.camera.height],
             "targets": v.targets.iter().map(|(id, t)| json!({"id": id, "name": t.name, "leds": t.leds.len()})).collect::<Vec<_>>(),
         }),
-        NodeSpec::Fusion(c) => json!({
+        NodeSpec::Fusion(c, _) => json!({
             "output_period_ms": c.output_period_ns as f64 * 1e-6,
             "cameras": if c.back.is_some() { 2 } else { 1 },
         }),

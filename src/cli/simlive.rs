@@ -144,7 +144,7 @@ pub fn realtime(
                 }
                 let p = super::simrecord::simulated_vision(frame, camera, target, &pose, &cov);
                 vision.publish(t, &p)?;
-                Some(vision_message(t, &p))
+                Some(vision_message(t, &p, &rec.placements))
             }
         };
         published += 1;

@@ -162,7 +162,7 @@ pub fn record(
                 cov,
             } => {
                 let p = simulated_vision(frame, camera, target, &pose, &cov);
-                let m = agvloc_runtime::convert::vision_message(t_event, &p);
+                let m = agvloc_runtime::convert::vision_message(t_event, &p, &rec.placements);
                 (2, p.to_wire(), Some(m))
             }
             Reading::Platform(a) => (3, simulated_head(a).to_wire(), None),
@@ -199,7 +199,19 @@ pub fn record(
     Ok(Recorded {
         path: path.display().to_string(),
         messages: counts,
-        fusion_flags: pipelines.agvloc_flags(rec.mounting),
+        fusion_flags: pipelines
+            .agvloc_flags(rec.mounting)
+            .into_iter()
+            .chain(rec.placements.iter().flat_map(|t| {
+                [
+                    "--placement".to_owned(),
+                    format!(
+                        "{},{},{},{}",
+                        t.id, t.centre_m[0], t.centre_m[1], t.normal_rad
+                    ),
+                ]
+            }))
+            .collect(),
     })
 }
 

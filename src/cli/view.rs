@@ -63,7 +63,7 @@ impl SceneArgs {
                         c.targets = v.targets.clone();
                         c.calibration = v.calibration;
                     }
-                    NodeSpec::Fusion(f) => {
+                    NodeSpec::Fusion(f, _) => {
                         let b = f.mounting.rotation_centre_body_m;
                         c.rotation_centre_body_m = [b[0], b[1]];
                     }

@@ -5,7 +5,11 @@ use agvloc_mocks::sensors::SensorModel;
 
 /// The seeds of `args` (default: seed 1), or the example's usage on stderr and exit 2.
 pub fn seeds(example: &str, usage: &str, args: &[String]) -> Vec<u64> {
-    match args.iter().map(|s| s.parse()).collect::<Result<Vec<u64>, _>>() {
+    match args
+        .iter()
+        .map(|s| s.parse())
+        .collect::<Result<Vec<u64>, _>>()
+    {
         Ok(s) if !s.is_empty() => s,
         Ok(_) => vec![1],
         Err(e) => {

@@ -18,6 +18,7 @@ use agvloc_bus::topic::{
     VisionPoseTopic,
 };
 use agvloc_bus::{ipc, Bus, Publisher, Subscriber};
+use agvloc_fusion::handover::Placement;
 use agvloc_fusion::node::{FusionCore, Message, NodeConfig, MAX_CAMERAS};
 use nalgebra::{Matrix3, Vector3};
 use std::time::Duration;
@@ -117,6 +118,7 @@ pub struct FusionNode {
     count: Option<u64>,
     n: FusionCounters,
     contribution: Contribution,
+    placements: Vec<Placement>,
 }
 
 impl FusionNode {
@@ -143,7 +145,16 @@ impl FusionNode {
             count,
             n: FusionCounters::default(),
             contribution: Contribution::default(),
+            placements: Vec::new(),
         })
+    }
+
+    /// The node told where the hall's targets stand (their placement from `calibrate
+    /// target`): each vision pose's vibration is then grown to the distance and view angle it
+    /// was seen from ([`agvloc_fusion::node::NodeConfig::vision_vibration_at_m`]).
+    pub fn with_placements(mut self, placements: Vec<Placement>) -> Self {
+        self.placements = placements;
+        self
     }
 
     /// The core (its statistics, its estimator).
@@ -267,7 +278,7 @@ impl FusionNode {
                 self.n.invalid_vision += 1;
                 continue;
             }
-            let msg = vision_message(m.header.t_event_ns, &m.payload);
+            let msg = vision_message(m.header.t_event_ns, &m.payload, &self.placements);
             self.held
                 .push((key(&m.header, 2), msg, m.payload.leds_used));
         }
