@@ -359,6 +359,37 @@ fn bad_settings_are_refused_before_the_node_starts() {
             ],
             "--back-vision-correlation",
         ),
+        // The vibration at distance needs the targets, each placed once, in the hall, by id.
+        (
+            vec!["fusion", "--vision-vibration-at-m", "6"],
+            "--targets FILE or --placement",
+        ),
+        (
+            vec![
+                "fusion",
+                "--vision-vibration-at-m",
+                "0.5",
+                "--placement",
+                "1,0,0,0",
+            ],
+            "vision-vibration-at-m",
+        ),
+        (vec!["fusion", "--placement", "0,0,0,0"], "1 ..= 65535"),
+        (
+            vec!["fusion", "--placement", "1,0,0"],
+            "ID,X_M,Y_M,FACING_RAD",
+        ),
+        (vec!["fusion", "--placement", "1,6000,0,0"], "X_M"),
+        (vec!["fusion", "--placement", "1,0,NaN,0"], "Y_M"),
+        (vec!["fusion", "--placement", "1,0,0,90"], "FACING_RAD"),
+        (
+            vec!["fusion", "--placement", "2,0,0,0", "--placement", "2,1,0,0"],
+            "placed twice",
+        ),
+        (
+            vec!["fusion", "--targets", "/nonexistent/targets.toml"],
+            "/nonexistent/targets.toml",
+        ),
     ] {
         let out = common::run(&args);
         assert!(!out.status.success(), "{args:?}");

@@ -211,6 +211,25 @@ fn two_cameras_on_the_long_path_recorded_and_replayed_give_agvlocs_row_bit_for_b
         .expect("the back chain's flags");
     let x: f64 = flags[at + 1].split(',').next().unwrap().parse().unwrap();
     assert!((x + 2830.0).abs() < 20.0, "{flags:?}");
+    // The vibration grows with distance for both chains, from the standstill's 6 m, measured
+    // against the seven boards' placements: the replay below checks the node does the same.
+    let value = |flag: &str| -> f64 {
+        let at = flags.iter().position(|a| a == flag).expect(flag);
+        flags[at + 1].parse().unwrap()
+    };
+    assert!(
+        (value("--vision-vibration-at-m") - 6.0).abs() < 0.05,
+        "{flags:?}"
+    );
+    assert!(
+        (value("--back-vision-vibration-at-m") - 6.0).abs() < 0.05,
+        "{flags:?}"
+    );
+    assert_eq!(
+        flags.iter().filter(|a| *a == "--placement").count(),
+        7,
+        "{flags:?}"
+    );
     // Both cameras' poses are in the file, each with its camera and the target it saw.
     let mut cameras = std::collections::BTreeMap::<(u32, u32), usize>::new();
     for m in agvloc_record::Reader::open(&file).unwrap() {

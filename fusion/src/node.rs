@@ -106,8 +106,12 @@ impl Sight {
 /// measured vision's error as an ellipse along the line of sight that grows with distance
 /// and view angle (Eq. 11, [`crate::vision::eq11_growth`]) and traces it to the vibration; so
 /// the measured position variance (its mean over x and y) is taken as that ellipse's at the
-/// standstill, and the frame gets the ellipse at its own sight, turned along its line of
-/// sight. Yaw's σ grows ∝ distance. Unchanged without a sight or with `at_m` 0.
+/// standstill, and a frame seen from further away gets the ellipse at its own sight, turned
+/// along its line of sight. Nearer than the standstill it keeps the standstill's size (turned
+/// and shaped for its view angle): a real mount's vibration need not shrink as Eq. 11's error
+/// does, and a fusion that believed it would be over-confident there. Yaw's σ grows ∝
+/// distance, and likewise never below the measured one. Unchanged without a sight, with
+/// `at_m` 0, or where the growth is not a finite number.
 pub fn vibration_at(extra: &Matrix3<f64>, at_m: f64, sight: Option<Sight>) -> Matrix3<f64> {
     let Some(s) = sight.filter(|s| {
         at_m > 0.0
@@ -125,7 +129,7 @@ pub fn vibration_at(extra: &Matrix3<f64>, at_m: f64, sight: Option<Sight>) -> Ma
         let (major, minor, yaw) = crate::vision::eq11_growth(d, a);
         (major * major, (minor * minor_6m).powi(2), yaw)
     };
-    let (major2, minor2, yaw) = axes(s.distance_m, s.view_rad);
+    let (major2, minor2, yaw) = axes(s.distance_m.max(at_m), s.view_rad);
     let (major2_at, minor2_at, yaw_at) = axes(at_m, 0.0);
     let per = (extra[(0, 0)] + extra[(1, 1)]) / (major2_at + minor2_at);
     let r = nalgebra::Rotation2::new(s.bearing_rad).into_inner();
@@ -133,7 +137,11 @@ pub fn vibration_at(extra: &Matrix3<f64>, at_m: f64, sight: Option<Sight>) -> Ma
     let mut out = Matrix3::zeros();
     out.fixed_view_mut::<2, 2>(0, 0).copy_from(&pos);
     out[(2, 2)] = extra[(2, 2)] * (yaw / yaw_at).powi(2);
-    out
+    if out.iter().all(|v| v.is_finite()) {
+        out
+    } else {
+        *extra
+    }
 }
 
 /// Settings of the node.
@@ -593,6 +601,23 @@ mod tests {
     }
 
     #[test]
+    fn a_sight_is_the_distance_view_angle_and_bearing_from_the_target() {
+        let t = crate::handover::Placement {
+            id: 3,
+            centre_m: nalgebra::Vector2::new(12.0, 10.0),
+            normal_rad: -std::f64::consts::FRAC_PI_2,
+        };
+        // 6 m straight out along the normal (−y), then 6 m out and 6 m to the side.
+        let s = Sight::of(&t, &nalgebra::Vector2::new(12.0, 4.0));
+        assert!((s.distance_m - 6.0).abs() < 1e-12 && s.view_rad.abs() < 1e-12);
+        assert!((s.bearing_rad + std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+        let s = Sight::of(&t, &nalgebra::Vector2::new(18.0, 4.0));
+        assert!((s.distance_m - 72f64.sqrt()).abs() < 1e-12);
+        assert!((s.view_rad - std::f64::consts::FRAC_PI_4).abs() < 1e-12);
+        assert!((s.bearing_rad + std::f64::consts::FRAC_PI_4).abs() < 1e-12);
+    }
+
+    #[test]
     fn the_vibration_grows_with_the_distance_it_is_seen_from_as_eq_11_does() {
         // 1 mm (x and y) and 0.01° measured 6 m from the target, head-on.
         let extra = vibration_cov(1.0, 0.01);
@@ -626,7 +651,7 @@ mod tests {
         let per = 2e-6 / (qx(6.0, 0.0) + qy(6.0, 0.0));
         assert!((far[(0, 0)] / (per * qx(9.4, 0.0)) - 1.0).abs() < 1e-9);
         assert!((far[(1, 1)] / (per * qy(9.4, 0.0)) - 1.0).abs() < 1e-9);
-        // About 8 mm along the line of sight there (the mount's half of Eq. 11's 12 mm).
+        // About 8 mm along the line of sight there (1 mm at 6 m is 1.4 mm along it).
         assert!(
             (far[(0, 0)].sqrt() - 8.2e-3).abs() < 0.2e-3,
             "{}",
@@ -641,9 +666,23 @@ mod tests {
         assert!(off[(1, 1)] > 4.0 * far[(1, 1)]);
         // Yaw ∝ distance.
         assert!((far[(2, 2)].sqrt() - 0.01f64.to_radians() * 9.4 / 6.0).abs() < 1e-12);
-        // Near, where Eq. 11's fit falls to zero, PnP's depth ∝ d² holds.
-        let near = at(3.0, 0.0, 0.0);
-        assert!((near[(0, 0)] / (per * qx(6.0, 0.0) / 16.0) - 1.0).abs() < 1e-9);
+        // Nearer than the standstill it keeps the standstill's size.
+        assert_eq!(at(3.0, 0.0, 0.0), here);
+        // Anchored elsewhere: measured at 8 m, a frame at 9.4 m gets Eq. 11's growth from 8 m.
+        let from_8 = vibration_at(
+            &extra,
+            8.0,
+            Some(Sight {
+                distance_m: 9.4,
+                view_rad: 0.0,
+                bearing_rad: 0.0,
+            }),
+        );
+        let per_8 = 2e-6 / (qx(8.0, 0.0) + qy(8.0, 0.0));
+        assert!((from_8[(0, 0)] / (per_8 * qx(9.4, 0.0)) - 1.0).abs() < 1e-9);
+        assert!((from_8[(1, 1)] / (per_8 * qy(9.4, 0.0)) - 1.0).abs() < 1e-9);
+        // A sight absurdly far (a placement typed in mm) overflows Eq. 11: the extra as given.
+        assert_eq!(at(2000.0, 0.0, 0.0), extra);
         // Without a sight, or measured nowhere (0), the extra is as given.
         assert_eq!(vibration_at(&extra, 6.0, None), extra);
         let sight = Some(Sight {

@@ -727,9 +727,10 @@ pub fn eq11(d_m: f64, alpha: f64) -> (f64, f64) {
 
 /// How much vision's error at camera–target distance `d_m` and view angle `alpha` (rad) is of
 /// its error at 6 m head-on: factors for the ellipse's major semi-axis (along the line of
-/// sight), its minor one, and yaw. The major and minor axes grow as Eq. 11's standard
-/// deviations where its fit holds; nearer, where the fit falls to zero (about 4.2 m), as PnP's
-/// physics does, depth ∝ d² and lateral ∝ d; yaw ∝ d. The one shape of vision's error in
+/// sight), its minor one, and yaw. Each axis is the larger of Eq. 11's standard deviation
+/// and PnP's physics through the same 6 m value (depth ∝ d², lateral ∝ d): beyond 6 m Eq. 11's
+/// exponential grows faster, nearer it falls faster (to zero at 4.2 m for Q_x, 5.4 m for Q_y)
+/// and the physics holds. Yaw ∝ d. The one shape of vision's error in
 /// the repository: the simulator's vision model and the fusion's vibration at distance
 /// (`node::NodeConfig::vision_vibration_at_m`) both use it.
 pub fn eq11_growth(d_m: f64, alpha: f64) -> (f64, f64, f64) {

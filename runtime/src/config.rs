@@ -485,10 +485,13 @@ fn within(key: &'static str, v: f64, lo: f64, hi: f64) -> Result<f64, KeyError> 
 /// A vibration's measuring distance: 0 (not grown with distance) or 1–30 m, the distances a
 /// standstill can see a target from.
 fn at_distance(key: &'static str, v: f64) -> Result<f64, KeyError> {
-    if v == 0.0 {
-        return Ok(0.0);
+    if v == 0.0 || (v.is_finite() && (1.0..=30.0).contains(&v)) {
+        return Ok(v);
     }
-    within(key, v, 1.0, 30.0)
+    Err(key_err(
+        key,
+        format!("{v}: 0 (the same at every distance) or the standstill's distance, 1 ..= 30 m"),
+    ))
 }
 
 /// Resolves a path of the file relative to its folder.
@@ -1140,13 +1143,49 @@ pub fn plan(text: &str, path: &Path) -> Result<Plan, ConfigError> {
     nodes.extend(back_platform);
     nodes.extend(back_rest);
     if let Some(c) = fusion {
-        // The hall's targets are the front chain's vision's (the back one's are the same).
-        let placements = visions
+        // The hall's targets, where the fusion measures each frame's sight: both chains' vision
+        // must name the same ones (one hall, one placement per id).
+        let sights: Vec<_> = visions
             .iter()
             .flatten()
+            .map(|v| (v.chain, v.targets.sights()))
+            .collect();
+        if let [(_, front), (back_chain, back)] = &sights[..] {
+            if front != back {
+                return Err(ConfigError {
+                    path: name.clone(),
+                    line: line_of(text, &section_name(*back_chain, "vision"), "target"),
+                    message: "[back.vision] target: not the same targets as [vision]'s; the \
+                              fusion measures both cameras' frames against one hall's placements"
+                        .into(),
+                });
+            }
+        }
+        let placements = sights
+            .into_iter()
             .next()
-            .map(|v| v.targets.sights())
+            .map(|(_, p)| p)
             .unwrap_or_default();
+        // A vibration to grow with distance needs the targets to measure it against.
+        let grows = [
+            ("vision_vibration_at_m", c.vision_vibration_at_m),
+            (
+                "back.vision_vibration_at_m",
+                c.back.map_or(0.0, |b| b.vision_vibration_at_m),
+            ),
+        ];
+        if let Some((key, _)) = grows.iter().find(|(_, v)| *v > 0.0) {
+            if placements.is_empty() {
+                return Err(ConfigError {
+                    path: name.clone(),
+                    line: line_of(text, "fusion", key),
+                    message: format!(
+                        "[fusion] {key}: needs [vision] with the hall's targets, to measure each \
+                         frame's distance against"
+                    ),
+                });
+            }
+        }
         nodes.push(("fusion", NodeSpec::Fusion(c, placements)));
     }
     if let Some(g) = &file.gateway {
@@ -1481,6 +1520,14 @@ mod tests {
         assert_eq!(placements.len(), 4);
         assert_eq!(placements[2].id, 3);
         assert!((placements[2].normal_rad + std::f64::consts::FRAC_PI_2).abs() < 1e-9);
+        // Without [vision]'s targets it has nothing to measure a sight against: refused.
+        let e = plan(
+            "[fusion]\nvision_vibration_at_m = 6.0\n",
+            Path::new("/x/agvloc.toml"),
+        )
+        .unwrap_err();
+        assert!(e.message.contains("needs [vision]"), "{e}");
+        assert_eq!(e.line, 2, "{e}");
         // Without it the vibration is the same at every distance; out of range is refused
         // with its line.
         let p = plan("[fusion]\n", Path::new("/x/agvloc.toml")).unwrap();

@@ -395,18 +395,17 @@ fn control_centre_cmd(a: ControlCentreArgs) -> anyhow::Result<()> {
 }
 
 /// The `vision/pose` messages of a recording, of `camera` (none: the only camera in it), as
-/// vibration samples: two cameras' poses are never mixed.
-/// The `vision/pose` frames of `camera` in a recording, in time order, and the ids of the
-/// targets they saw.
+/// vibration samples in time order (two cameras' poses are never mixed), and how many frames
+/// saw each target id.
 fn vision_samples(
     path: &Path,
     camera: Option<u32>,
-) -> anyhow::Result<(Vec<VisionSample>, std::collections::BTreeSet<u32>)> {
+) -> anyhow::Result<(Vec<VisionSample>, std::collections::BTreeMap<u32, usize>)> {
     use agvloc_bus::topic::{Topic, VisionPoseTopic};
     let reader = agvloc_record::Reader::open(path)?;
     let mut out = Vec::new();
     let mut cameras = std::collections::BTreeSet::new();
-    let mut seen = std::collections::BTreeSet::new();
+    let mut seen = std::collections::BTreeMap::new();
     for m in reader {
         let m = m?;
         if m.channel.topic != VisionPoseTopic::NAME {
@@ -422,7 +421,7 @@ fn vision_samples(
         if camera.is_some_and(|c| c != p.camera_id) {
             continue;
         }
-        seen.insert(p.target_id);
+        *seen.entry(p.target_id).or_default() += 1;
         out.push(VisionSample {
             t_s: h.t_event_ns as f64 * 1e-9,
             pose: nalgebra::Vector3::new(p.x_m, p.y_m, p.yaw_rad),
@@ -439,34 +438,51 @@ fn vision_samples(
     Ok((out, seen))
 }
 
-/// How far from its target the standstill of `f` stood, m: the one target its frames saw,
-/// found in the targets file `targets`.
-fn standstill_distance(
+/// How far from its target the standstill of `f` stood, m, and how far off the target's
+/// normal, degrees: the target nearly all its frames saw (`seen`: frames per id; a stray
+/// frame matched to another target is one of the outliers the fit leaves out), found in the
+/// targets file `targets`.
+fn standstill_sight(
     f: &agvloc_fusion::calibration::VibrationFit,
-    seen: &std::collections::BTreeSet<u32>,
+    seen: &std::collections::BTreeMap<u32, usize>,
     targets: &Path,
-) -> anyhow::Result<f64> {
+) -> anyhow::Result<(f64, f64)> {
     let set = agvloc_fusion::files::load_targets(targets)
         .map_err(|e| anyhow::anyhow!("--targets: {e}"))?;
-    let id = match seen.iter().collect::<Vec<_>>()[..] {
-        [id] => *id,
-        _ => {
-            bail!("the standstill's frames saw targets {seen:?}: record it with one target in view")
-        }
-    };
-    // A version-1 recording says no target (0): the file's only one.
+    let total: usize = seen.values().sum();
+    let (&id, &n) = seen
+        .iter()
+        .max_by_key(|(_, n)| **n)
+        .ok_or_else(|| anyhow::anyhow!("the recording holds no frames"))?;
+    if n * 100 < total * 95 {
+        bail!("the standstill's frames saw targets {seen:?} (frames per id): record it with one target in view");
+    }
+    if id == 0 {
+        bail!("the recording's poses say no target (a version-1 recording): --targets cannot place it");
+    }
     let placement = set
         .sights()
         .into_iter()
-        .find(|p| u32::from(p.id) == id || (id == 0 && set.len() == 1))
+        .find(|p| u32::from(p.id) == id)
         .ok_or_else(|| {
             anyhow::anyhow!(
                 "--targets {}: no target {id}, which the frames saw",
                 targets.display()
             )
         })?;
-    Ok(f.distance_m(&placement))
+    let centre = nalgebra::Vector2::new(f.centre_m[0], f.centre_m[1]);
+    let (d, view) = placement.view(&centre);
+    // Eq. 11's view-angle term makes the angle matter: a head-on standstill is what the
+    // fusion's growth starts from.
+    let view_deg = agvloc_fusion::sr_cdkf::wrap(2.0 * view).abs().to_degrees() / 2.0;
+    if !(1.0..=30.0).contains(&d) {
+        bail!("the AGV stood {d:.2} m from target {id}: a standstill for the vibration is 1–30 m from it (5–7 m is best)");
+    }
+    Ok((d, view_deg))
 }
+
+/// A standstill further off its target's normal than this, degrees, is warned about.
+const STANDSTILL_MAX_VIEW_DEG: f64 = 15.0;
 
 fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
     let (samples, seen) = vision_samples(&a.recording, a.camera)?;
@@ -488,10 +504,13 @@ fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
     } else {
         ("--", "[fusion]")
     };
-    let at_m = match &a.targets {
-        Some(t) => Some(standstill_distance(&f, &seen, t)?),
+    let sight = match &a.targets {
+        Some(t) => Some(standstill_sight(&f, &seen, t)?),
         None => None,
     };
+    let at_m = sight.map(|(d, _)| d);
+    // Off the normal Eq. 11's error is larger than head-on: the growth would start too high.
+    let off_normal = sight.is_some_and(|(_, v)| v > STANDSTILL_MAX_VIEW_DEG);
     let mut flags = format!(
         "{p}vision-vibration-mm {extra_mm:.3} {p}vision-vibration-deg {extra_deg:.5} \
          {p}vision-correlation {:.2},{:.3}",
@@ -511,6 +530,8 @@ fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
             "vision_vibration_mm": extra_mm,
             "vision_vibration_deg": extra_deg,
             "vision_vibration_at_m": at_m,
+            "standstill_view_deg": sight.map(|(_, v)| v),
+            "off_normal": off_normal,
             "autocorrelation": f.autocorrelation,
             "correlation_share": c.share,
             "correlation_tau_s": c.tau_s,
@@ -553,12 +574,20 @@ fn vibration_cmd(a: VibrationArgs) -> anyhow::Result<()> {
                 f.outliers
             );
         }
-        match at_m {
-            Some(d) => outln!("the AGV stood {d:.2} m from its target"),
+        match sight {
+            Some((d, v)) => {
+                outln!("the AGV stood {d:.2} m from its target, {v:.1}° off its normal")
+            }
             None => outln!(
                 "(with --targets it also says how far from its target the AGV stood, \
                  vision_vibration_at_m)"
             ),
+        }
+        if off_normal {
+            outln!(
+                "warning: more than {STANDSTILL_MAX_VIEW_DEG}° off the target's normal: the \
+                 fusion grows the vibration from a head-on standstill; record again facing it"
+            );
         }
         outln!(
             "correlated share {:.2}, time constant {:.3} s; for the fusion node ({section} of \

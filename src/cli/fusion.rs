@@ -6,6 +6,7 @@ use agvloc_fusion::handover::Placement;
 use agvloc_runtime::config::FusionSection;
 use agvloc_runtime::drive;
 use agvloc_runtime::nodes::fusion::FusionNode;
+use anyhow::bail;
 use serde_json::json;
 
 /// Options of `agvloc fusion`.
@@ -143,35 +144,56 @@ fn section(a: &FusionArgs) -> anyhow::Result<FusionSection> {
 
 /// A `--placement ID,X_M,Y_M,FACING_RAD`.
 fn placement(s: &str) -> anyhow::Result<Placement> {
-    let bad = || anyhow::anyhow!("--placement wants ID,X_M,Y_M,FACING_RAD, not `{s}`");
+    let form = "ID,X_M,Y_M,FACING_RAD";
     let p: Vec<&str> = s.split(',').map(str::trim).collect();
     let [id, x, y, facing] = p[..] else {
-        return Err(bad());
+        bail!("--placement wants {form}, not `{s}`");
     };
-    let id: u16 = id.parse().map_err(|_| bad())?;
-    let num = |v: &str| {
+    let id: u16 = match id.parse() {
+        Ok(0) | Err(_) => bail!("--placement `{s}`: the id is a target's, 1 ..= 65535"),
+        Ok(id) => id,
+    };
+    // A hall is within a kilometre; a facing within a turn either way.
+    let num = |v: &str, what: &str, max: f64| {
         v.parse::<f64>()
             .ok()
-            .filter(|v| v.is_finite() && v.abs() <= 1e4)
+            .filter(|v| v.is_finite() && v.abs() <= max)
+            .ok_or_else(|| anyhow::anyhow!("--placement `{s}`: {what} is a number within ±{max}"))
     };
-    match (num(x), num(y), num(facing)) {
-        (Some(x), Some(y), Some(f)) if f.abs() <= 2.0 * std::f64::consts::TAU => Ok(Placement {
-            id,
-            centre_m: nalgebra::Vector2::new(x, y),
-            normal_rad: f,
-        }),
-        _ => Err(bad()),
-    }
+    Ok(Placement {
+        id,
+        centre_m: nalgebra::Vector2::new(num(x, "X_M", 1000.0)?, num(y, "Y_M", 1000.0)?),
+        normal_rad: num(facing, "FACING_RAD (radians)", std::f64::consts::TAU)?,
+    })
 }
 
-/// The targets' placements of `--targets` or `--placement`.
+/// The targets' placements of `--targets` or `--placement` (each id once).
 fn placements(a: &FusionArgs) -> anyhow::Result<Vec<Placement>> {
-    match &a.targets {
-        Some(f) => Ok(agvloc_fusion::files::load_targets(f)
+    let p: Vec<Placement> = match &a.targets {
+        Some(f) => agvloc_fusion::files::load_targets(f)
             .map_err(|e| anyhow::anyhow!("--targets: {e}"))?
-            .sights()),
-        None => a.placement.iter().map(|p| placement(p)).collect(),
+            .sights(),
+        None => a
+            .placement
+            .iter()
+            .map(|p| placement(p))
+            .collect::<anyhow::Result<_>>()?,
+    };
+    if let Some(t) = p
+        .iter()
+        .find(|t| p.iter().filter(|u| u.id == t.id).count() > 1)
+    {
+        bail!("--placement: target {} is placed twice", t.id);
     }
+    let grows = a.vision_vibration_at_m > 0.0 || a.back_vision_vibration_at_m > 0.0;
+    if grows && p.is_empty() {
+        bail!(
+            "--vision-vibration-at-m needs the targets to measure each frame's distance \
+             against: --targets FILE or --placement {}",
+            "ID,X_M,Y_M,FACING_RAD"
+        );
+    }
+    Ok(p)
 }
 
 /// Runs the fusion node.
