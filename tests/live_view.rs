@@ -8,7 +8,8 @@
 
 mod common;
 
-use agvloc_bus::payload::{FrameHeader, MsgHeader, PIXEL_FORMAT_MONO8};
+use agvloc_bus::payload::{FrameHeader, MsgHeader, PlatformState, PIXEL_FORMAT_MONO8};
+use agvloc_bus::topic::{CameraFrameTopic, Chain, SliceTopic};
 use agvloc_bus::wire::Wire;
 use agvloc_record::{bus_channel, Reader, Recorder, RecorderOptions};
 use common::{foxglove_reader as reader, run, scratch_dir, Agvloc};
@@ -264,6 +265,67 @@ fn an_exported_simulation_decodes_completely_and_carries_the_recordings_poses_an
 #[test]
 fn an_exported_frame_shows_its_blobs_with_the_led_ids_the_renderer_drew() {
     let dir = scratch_dir("export-frame");
+    exported_frame(&dir, Chain::Front, &[]);
+}
+
+/// With a back camera chain in the config (`[back.vision]`, `[fusion.back]`), the back
+/// camera's frames are shown as the front one's are, on `/back/camera/…`, and its platform
+/// turns its own frames at its own rotation centre.
+#[test]
+fn a_back_cameras_frame_and_platform_are_exported_on_channels_of_their_own() {
+    let dir = scratch_dir("export-back");
+    let config = dir.join("agvloc.toml");
+    std::fs::write(
+        &config,
+        "[vision]\n[back.vision]\n[fusion]\nrotation_centre_mm = [2830.0, 0.0]\n\
+         [fusion.back]\nrotation_centre_mm = [-2830.0, 15.0]\n",
+    )
+    .unwrap();
+    let j = exported_frame(&dir, Chain::Back, &["--config", config.to_str().unwrap()]);
+    // The back head at 180°: its platform 2.83 m behind the control centre, turned about.
+    let tf: Vec<&Value> = items(&j, "/tf")
+        .iter()
+        .flat_map(|m| m["value"]["transforms"].as_array().unwrap())
+        .collect();
+    let back = tf
+        .iter()
+        .find(|t| t["parent_frame_id"] == "agv" && t["child_frame_id"] == "back_platform")
+        .unwrap_or_else(|| panic!("agv → back_platform: {tf:?}"));
+    assert!(
+        (back["translation"]["x"].as_f64().unwrap() + 2.83).abs() < 1e-9,
+        "{back}"
+    );
+    assert!(
+        (back["translation"]["y"].as_f64().unwrap() - 0.015).abs() < 1e-9,
+        "{back}"
+    );
+    assert!(
+        wrap(yaw(&back["rotation"]) - std::f64::consts::PI).abs() < 1e-9,
+        "{back}"
+    );
+    assert!(tf
+        .iter()
+        .any(|t| t["parent_frame_id"] == "back_platform" && t["child_frame_id"] == "back_camera"));
+    assert!(
+        !tf.iter().any(|t| t["child_frame_id"] == "platform"),
+        "no front head in it"
+    );
+    let stats = &items(&j, "/back/platform/stats")[0]["value"];
+    assert_eq!(stats["angle_deg"], 180.0);
+    assert!(
+        j["messages"].get("/camera/image").is_none(),
+        "no front frame in it"
+    );
+}
+
+/// A rendered frame on `chain`'s `camera/frame`, with its platform's state at 180° (the back
+/// chain's), exported with `export_args`: every LED the renderer drew is annotated on the
+/// chain's image. The reader's JSON.
+fn exported_frame(dir: &Path, chain: Chain, export_args: &[&str]) -> Value {
+    let prefix = match chain {
+        Chain::Front => "",
+        Chain::Back => "/back",
+    };
     let png = dir.join("frame.png");
     let out = run_ok(&[
         "render",
@@ -281,8 +343,27 @@ fn an_exported_frame_shows_its_blobs_with_the_led_ids_the_renderer_drew() {
     let rec = dir.join("frame.mcap");
     let mut r = Recorder::create(&rec, RecorderOptions::default()).unwrap();
     let ch = r
-        .add_channel(&bus_channel("camera/frame").unwrap())
+        .add_channel(&bus_channel(chain.topic(CameraFrameTopic::NAME)).unwrap())
         .unwrap();
+    if chain == Chain::Back {
+        let state = r
+            .add_channel(&bus_channel("back/platform/state").unwrap())
+            .unwrap();
+        let h = MsgHeader {
+            seq: 0,
+            t_event_ns: 990_000_000,
+            t_publish_ns: 995_000_000,
+        };
+        let mut bytes = h.to_wire();
+        bytes.extend(
+            PlatformState {
+                angle_deg: 180.0,
+                ..Default::default()
+            }
+            .to_wire(),
+        );
+        r.write(state, 995_000_000, 995_000_000, bytes).unwrap();
+    }
     let header = FrameHeader {
         msg: MsgHeader {
             seq: 0,
@@ -301,13 +382,18 @@ fn an_exported_frame_shows_its_blobs_with_the_led_ids_the_renderer_drew() {
     r.finish().unwrap();
 
     let fox = dir.join("fox.mcap");
-    let out = export_ok(&rec, &fox);
+    let out = export(&rec, &fox, export_args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let summary: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(summary["scene"]["images"], 1);
 
     let j = reader(&["mcap", fox.to_str().unwrap()]);
     assert_clean(&j);
-    let image = &items(&j, "/camera/image")[0]["value"];
+    let image = &items(&j, &format!("{prefix}/camera/image"))[0]["value"];
     assert_eq!(image["format"], "jpeg");
     assert_eq!(
         image["data"]["head"].as_str().unwrap()[..4],
@@ -316,7 +402,7 @@ fn an_exported_frame_shows_its_blobs_with_the_led_ids_the_renderer_drew() {
     );
     assert_eq!(image["timestamp"].as_u64().unwrap(), 1_000_000_000);
     // 2560 × 2048 shrunk by 4 to fit 640 px; the calibration says so.
-    let cal = &items(&j, "/camera/calibration")[0]["value"];
+    let cal = &items(&j, &format!("{prefix}/camera/calibration"))[0]["value"];
     assert_eq!(
         (cal["width"].as_u64(), cal["height"].as_u64()),
         (Some(640), Some(512))
@@ -328,7 +414,7 @@ fn an_exported_frame_shows_its_blobs_with_the_led_ids_the_renderer_drew() {
 
     // Every LED the renderer drew has a green circle at its pixel (in the small image) and its
     // id beside it.
-    let ann = &items(&j, "/camera/annotations")[0]["value"];
+    let ann = &items(&j, &format!("{prefix}/camera/annotations"))[0]["value"];
     let circles = ann["circles"].as_array().unwrap();
     let texts = ann["texts"].as_array().unwrap();
     let leds = truth["leds"].as_array().unwrap();
@@ -362,6 +448,7 @@ fn an_exported_frame_shows_its_blobs_with_the_led_ids_the_renderer_drew() {
             led["id"]
         );
     }
+    j
 }
 
 #[test]

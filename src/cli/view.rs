@@ -4,11 +4,12 @@
 use super::args::{frame_rate_hz, positive_f64};
 use super::{domain_given, print_json, Global};
 use agvloc_bus::clock::{Clock, MonotonicClock};
+use agvloc_bus::topic::Chain;
 use agvloc_bus::Bus;
 use agvloc_runtime::config::{self, NodeSpec};
 use agvloc_view::image::ImageOptions;
 use agvloc_view::live::{unix_offset_ns, LiveView, ServerOptions};
-use agvloc_view::SceneConfig;
+use agvloc_view::{BackChain, SceneConfig};
 use anyhow::{bail, Context as _};
 use serde_json::json;
 use std::path::PathBuf;
@@ -19,8 +20,9 @@ use std::time::Duration;
 #[derive(Debug, clap::Args)]
 pub struct SceneArgs {
     /// agvloc.toml: the camera, target and calibrations to draw with (its `[vision]` and
-    /// `[fusion]` files) and, for `view`, its bus domain. Default: the embedded camera and
-    /// target of `agvloc sim`, the rotation centre 2830 mm ahead of the control centre.
+    /// `[fusion]` files; with `[back.vision]` and `[fusion.back]` the back camera's too) and,
+    /// for `view`, its bus domain. Default: the embedded camera and target of `agvloc sim`, the
+    /// rotation centre 2830 mm ahead of the control centre, no back camera.
     #[arg(long)]
     config: Option<PathBuf>,
     /// The most fused poses sent per second (default: `view` 20, `export` every pose).
@@ -56,8 +58,13 @@ impl SceneArgs {
         let mut domain = None;
         if let Some(path) = &self.config {
             let plan = config::load(path)?;
+            // Each chain's camera and calibration from its vision, its rotation centre from
+            // the fusion (the back chain drawn where the config has both).
+            let mut back_vision = None;
+            let mut back_centre = None;
             for (_, spec) in &plan.nodes {
                 match spec {
+                    NodeSpec::Vision(v) if v.chain == Chain::Back => back_vision = Some(v),
                     NodeSpec::Vision(v) => {
                         c.camera = v.camera;
                         c.targets = v.targets.clone();
@@ -66,10 +73,21 @@ impl SceneArgs {
                     NodeSpec::Fusion(f, _) => {
                         let b = f.mounting.rotation_centre_body_m;
                         c.rotation_centre_body_m = [b[0], b[1]];
+                        back_centre = f.back.as_ref().map(|k| {
+                            let b = k.mounting.rotation_centre_body_m;
+                            [b[0], b[1]]
+                        });
                     }
                     _ => {}
                 }
             }
+            c.back = back_vision
+                .zip(back_centre)
+                .map(|(v, rotation_centre_body_m)| BackChain {
+                    camera: v.camera,
+                    calibration: v.calibration,
+                    rotation_centre_body_m,
+                });
             domain = Some(plan.domain);
         }
         c.check().map_err(|e| anyhow::anyhow!(e))?;

@@ -11,6 +11,7 @@
 use crate::scene::{Scene, SceneConfig, SceneStats};
 use crate::ViewError;
 use agvloc_bus::dynamic::{self, AnySubscriber};
+use agvloc_bus::topic::{CameraFrameTopic, Chain, SliceTopic};
 use agvloc_bus::{ipc, Bus, FrameSubscriber};
 use foxglove::{Context, WebSocketServer, WebSocketServerHandle};
 
@@ -43,6 +44,7 @@ pub const TOPICS: &[&str] = &[
     "fusion/pose",
     "vision/pose",
     "platform/state",
+    "back/platform/state",
     "health",
     "imu/sample",
     "odometry/twist",
@@ -60,7 +62,8 @@ pub struct LiveView {
     server: WebSocketServerHandle,
     scene: Scene,
     subscribers: Vec<Box<dyn AnySubscriber>>,
-    frames: Option<FrameSubscriber<ipc::Service>>,
+    /// Each chain's frames: the front camera's, and the back one's with a back chain.
+    frames: Vec<(Chain, FrameSubscriber<ipc::Service>)>,
 }
 
 impl LiveView {
@@ -81,18 +84,20 @@ impl LiveView {
             subscribers.push(dynamic::subscriber(bus, t)?);
         }
         // The frames topic admits a few subscribers (vision, black box, recorder…): without a
-        // place the view goes on without images, and says so.
-        let frames = if config.image_hz > 0.0 {
-            match bus.frame_subscriber() {
-                Ok(f) => Some(f),
-                Err(e) => {
-                    tracing::warn!("no camera images: {e}");
-                    None
+        // place the view goes on without that camera's images, and says so.
+        let mut frames = Vec::new();
+        if config.image_hz > 0.0 {
+            let chains = [Chain::Front]
+                .into_iter()
+                .chain(config.back.map(|_| Chain::Back));
+            for chain in chains {
+                let topic = chain.topic(CameraFrameTopic::NAME);
+                match bus.slice_subscriber_at::<CameraFrameTopic>(topic) {
+                    Ok(f) => frames.push((chain, f)),
+                    Err(e) => tracing::warn!("no images of {topic}: {e}"),
                 }
             }
-        } else {
-            None
-        };
+        }
         let server = WebSocketServer::new()
             .name(options.name.clone())
             .bind(options.host.clone(), options.port)
@@ -123,9 +128,9 @@ impl LiveView {
         self.server.client_count()
     }
 
-    /// Whether the view gets camera frames.
+    /// Whether the view gets camera frames (of the front camera, at least).
     pub fn has_images(&self) -> bool {
-        self.frames.is_some()
+        !self.frames.is_empty()
     }
 
     /// Converts what the subscribers hold (at most [`MAX_PER_POLL`] messages of each topic,
@@ -140,7 +145,7 @@ impl LiveView {
                 n += 1;
             }
         }
-        if let Some(frames) = &self.frames {
+        for (chain, frames) in &self.frames {
             // The newest frame is the one shown; the older ones are counted and let go.
             // At most two samples are held at once (the newest and the one received), which is
             // the bus's `subscriber_max_borrowed_samples`.
@@ -148,13 +153,13 @@ impl LiveView {
             for _ in 0..MAX_PER_POLL {
                 let Some(f) = frames.receive()? else { break };
                 if let Some(old) = newest.replace(f) {
-                    self.scene.count_frame(old.header());
+                    self.scene.count_frame(*chain, old.header());
                 }
                 n += 1;
             }
             if let Some(f) = newest {
                 let h = *f.header();
-                self.scene.frame(&h, f.bytes(), h.msg.t_publish_ns);
+                self.scene.frame(*chain, &h, f.bytes(), h.msg.t_publish_ns);
             }
         }
         self.scene.tick(now_ns);

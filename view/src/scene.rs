@@ -61,6 +61,15 @@ pub mod topics {
     pub const VISION_STATS: &str = "/vision/stats";
     /// The platform's angle and faults, JSON.
     pub const PLATFORM_STATS: &str = "/platform/stats";
+    /// The back camera's frame (`back/camera/frame`), small, `CompressedImage`; with a back
+    /// chain in the scene's config ([`super::SceneConfig::back`]).
+    pub const BACK_IMAGE: &str = "/back/camera/image";
+    /// Blobs, LED ids and reprojected LEDs on the back camera's image, `ImageAnnotations`.
+    pub const BACK_ANNOTATIONS: &str = "/back/camera/annotations";
+    /// The back camera's small image's intrinsics, `CameraCalibration`.
+    pub const BACK_CALIBRATION: &str = "/back/camera/calibration";
+    /// The back platform's angle and faults (`back/platform/state`), JSON.
+    pub const BACK_PLATFORM_STATS: &str = "/back/platform/stats";
     /// Message rates per bus topic and what the view lost or could not show, JSON, 1 Hz.
     pub const RATES: &str = "/rates";
     /// Every node's last `health` report, JSON, 1 Hz (for a client that joins late; the
@@ -93,6 +102,21 @@ pub struct SceneConfig {
     pub ellipse_scale: f64,
     /// Seconds of trajectory kept.
     pub trail_s: f64,
+    /// The second (back) camera chain, if the AGV has one: drawn beside the front one, its
+    /// images and platform on channels of their own (docs/live-view.md).
+    pub back: Option<BackChain>,
+}
+
+/// What the view draws a back camera chain with: the front chain's fields of
+/// [`SceneConfig`], its own.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BackChain {
+    /// The back camera's intrinsics.
+    pub camera: Camera,
+    /// Its vision calibration (rotation centre in the camera, yaw offset).
+    pub calibration: Calibration,
+    /// Its rotation centre on the AGV, m (forward, left of the control centre).
+    pub rotation_centre_body_m: [f64; 2],
 }
 
 impl Default for SceneConfig {
@@ -108,6 +132,7 @@ impl Default for SceneConfig {
             image: ImageOptions::default(),
             ellipse_scale: 100.0,
             trail_s: 120.0,
+            back: None,
         }
     }
 }
@@ -139,7 +164,42 @@ impl SceneConfig {
         ] {
             within(name, v, 0.1, 50.0)?;
         }
+        for (chain, rc) in [
+            (Chain::Front, Some(self.rotation_centre_body_m)),
+            (Chain::Back, self.back.map(|b| b.rotation_centre_body_m)),
+        ] {
+            for (axis, v) in ["x", "y"].iter().zip(rc.into_iter().flatten()) {
+                within(
+                    &format!("{chain:?} rotation centre {axis} (m)").to_lowercase(),
+                    v,
+                    -50.0,
+                    50.0,
+                )?;
+            }
+        }
         Ok(())
+    }
+
+    /// What `chain` is drawn with: its camera, calibration and rotation centre on the AGV;
+    /// `None` for a back chain the config has not.
+    fn chain(&self, chain: Chain) -> Option<BackChain> {
+        match chain {
+            Chain::Front => Some(BackChain {
+                camera: self.camera,
+                calibration: self.calibration,
+                rotation_centre_body_m: self.rotation_centre_body_m,
+            }),
+            Chain::Back => self.back,
+        }
+    }
+}
+
+/// The Foxglove frames of a chain's platform and camera: `platform`, `camera` for the front
+/// one, `back_platform`, `back_camera` for the back one.
+pub fn frame_ids(chain: Chain) -> (&'static str, &'static str) {
+    match chain {
+        Chain::Front => ("platform", "camera"),
+        Chain::Back => ("back_platform", "back_camera"),
     }
 }
 
@@ -281,17 +341,54 @@ struct Channels {
     tf: Channel<FrameTransforms>,
     scene: Channel<SceneUpdate>,
     covariance: Channel<SceneUpdate>,
-    image: Channel<CompressedImage>,
-    annotations: Channel<ImageAnnotations>,
-    calibration: Channel<CameraCalibration>,
+    /// The front chain's image and platform, then the back one's (with a back chain).
+    chains: Vec<ChainChannels>,
     log: Channel<Log>,
     fusion_stats: Arc<RawChannel>,
     vision_stats: Arc<RawChannel>,
-    platform_stats: Arc<RawChannel>,
     rates: Arc<RawChannel>,
     health: Arc<RawChannel>,
     truth_pose: Option<Channel<PoseInFrame>>,
     truth_trajectory: Option<Channel<PosesInFrame>>,
+}
+
+/// One camera chain's channels.
+struct ChainChannels {
+    image: Channel<CompressedImage>,
+    annotations: Channel<ImageAnnotations>,
+    calibration: Channel<CameraCalibration>,
+    platform_stats: Arc<RawChannel>,
+}
+
+impl ChainChannels {
+    fn new(
+        ctx: &Arc<Context>,
+        chain: Chain,
+        platform_props: Value,
+    ) -> Result<Self, crate::ViewError> {
+        let (image, annotations, calibration, platform, schema) = match chain {
+            Chain::Front => (
+                topics::IMAGE,
+                topics::ANNOTATIONS,
+                topics::CALIBRATION,
+                topics::PLATFORM_STATS,
+                "agvloc.view.PlatformStats",
+            ),
+            Chain::Back => (
+                topics::BACK_IMAGE,
+                topics::BACK_ANNOTATIONS,
+                topics::BACK_CALIBRATION,
+                topics::BACK_PLATFORM_STATS,
+                "agvloc.view.BackPlatformStats",
+            ),
+        };
+        Ok(Self {
+            image: ctx.channel_builder(image).build(),
+            annotations: ctx.channel_builder(annotations).build(),
+            calibration: ctx.channel_builder(calibration).build(),
+            platform_stats: json_channel(ctx, platform, schema, platform_props)?,
+        })
+    }
 }
 
 /// The converter: feed it bus messages in publish-time order; it logs Foxglove messages.
@@ -310,7 +407,8 @@ pub struct Scene {
     truth_trail: VecDeque<(u64, [f64; 3])>,
     truth: VecDeque<(u64, [f64; 3])>,
     pending_stats: VecDeque<(u64, Option<[f64; 3]>, Value)>,
-    last_image_ns: Option<u64>,
+    /// Per chain (front, back): the last image's time.
+    last_image_ns: [Option<u64>; 2],
     last_tick_ns: Option<u64>,
     last_log_ns: u64,
     platform_z_m: f64,
@@ -387,9 +485,11 @@ impl Scene {
             tf: ctx.channel_builder(topics::TF).build(),
             scene: ctx.channel_builder(topics::SCENE).build(),
             covariance: ctx.channel_builder(topics::COVARIANCE).build(),
-            image: ctx.channel_builder(topics::IMAGE).build(),
-            annotations: ctx.channel_builder(topics::ANNOTATIONS).build(),
-            calibration: ctx.channel_builder(topics::CALIBRATION).build(),
+            chains: Chain::ALL
+                .into_iter()
+                .filter(|&c| config.chain(c).is_some())
+                .map(|c| ChainChannels::new(ctx, c, platform_props.clone()))
+                .collect::<Result<_, _>>()?,
             log: ctx.channel_builder(topics::LOG).build(),
             fusion_stats: json_channel(
                 ctx,
@@ -402,12 +502,6 @@ impl Scene {
                 topics::VISION_STATS,
                 "agvloc.view.VisionStats",
                 vision_props,
-            )?,
-            platform_stats: json_channel(
-                ctx,
-                topics::PLATFORM_STATS,
-                "agvloc.view.PlatformStats",
-                platform_props,
             )?,
             rates: json_channel(ctx, topics::RATES, "agvloc.view.Rates", rates_schema())?,
             health: json_channel(
@@ -438,7 +532,7 @@ impl Scene {
             truth_trail: VecDeque::new(),
             truth: VecDeque::new(),
             pending_stats: VecDeque::new(),
-            last_image_ns: None,
+            last_image_ns: [None; 2],
             last_tick_ns: None,
             last_log_ns: 0,
             platform_z_m,
@@ -448,22 +542,18 @@ impl Scene {
     /// The JSON channels' topics and JSON Schemas (what a plot's message path may name).
     pub fn json_schemas(&self) -> Vec<(String, Value)> {
         let c = &self.ch;
-        [
-            &c.fusion_stats,
-            &c.vision_stats,
-            &c.platform_stats,
-            &c.rates,
-            &c.health,
-        ]
-        .iter()
-        .map(|ch| {
-            let schema = ch
-                .schema()
-                .and_then(|s| serde_json::from_slice(&s.data).ok())
-                .unwrap_or(Value::Null);
-            (ch.topic().to_owned(), schema)
-        })
-        .collect()
+        [&c.fusion_stats, &c.vision_stats]
+            .into_iter()
+            .chain(c.chains.iter().map(|k| &k.platform_stats))
+            .chain([&c.rates, &c.health])
+            .map(|ch| {
+                let schema = ch
+                    .schema()
+                    .and_then(|s| serde_json::from_slice(&s.data).ok())
+                    .unwrap_or(Value::Null);
+                (ch.topic().to_owned(), schema)
+            })
+            .collect()
     }
 
     /// What was sent and lost so far.
@@ -539,16 +629,28 @@ impl Scene {
                 fixed(self, r)
             }
             PlatformStateTopic::NAME => {
-                let r =
-                    decode::<PlatformStateTopic>(bytes).map(|(h, p)| self.platform(&h, &p, log_ns));
+                let r = decode::<PlatformStateTopic>(bytes)
+                    .map(|(h, p)| self.platform(Chain::Front, &h, &p, log_ns));
                 fixed(self, r)
+            }
+            // The back chain's, where the config has one (otherwise only counted, below).
+            t if t == Chain::Back.topic(PlatformStateTopic::NAME) && self.config.back.is_some() => {
+                let r = decode::<PlatformStateTopic>(bytes)
+                    .map(|(h, p)| self.platform(Chain::Back, &h, &p, log_ns));
+                fixed(self, r)
+            }
+            t if t == Chain::Back.topic(CameraFrameTopic::NAME) && self.config.back.is_some() => {
+                match decode_slice::<CameraFrameTopic>(bytes) {
+                    Ok((h, pixels)) => self.frame(Chain::Back, &h, pixels, log_ns),
+                    Err(e) => bad(self, e.to_string()),
+                }
             }
             HealthTopic::NAME => {
                 let r = decode::<HealthTopic>(bytes).map(|(h, p)| self.health(&h, &p, log_ns));
                 fixed(self, r)
             }
             CameraFrameTopic::NAME => match decode_slice::<CameraFrameTopic>(bytes) {
-                Ok((h, pixels)) => self.frame(&h, pixels, log_ns),
+                Ok((h, pixels)) => self.frame(Chain::Front, &h, pixels, log_ns),
                 Err(e) => bad(self, e.to_string()),
             },
             LogTopic::NAME => match decode_slice::<LogTopic>(bytes) {
@@ -837,26 +939,34 @@ impl Scene {
         log_json(&self.ch.vision_stats, &v, log_at);
     }
 
-    /// A `platform/state`: the AGV → platform → camera transforms at its time.
-    pub fn platform(&mut self, h: &MsgHeader, p: &PlatformState, log_ns: u64) {
-        self.count(PlatformStateTopic::NAME, h.seq);
+    /// A `platform/state` of `chain` (`back/platform/state` for the back one): the AGV →
+    /// platform → camera transforms at its time ([`frame_ids`]). Counted only for a chain the
+    /// config has not.
+    pub fn platform(&mut self, chain: Chain, h: &MsgHeader, p: &PlatformState, log_ns: u64) {
+        self.count(chain.topic(PlatformStateTopic::NAME), h.seq);
+        let (Some(c), Some(ch)) = (
+            self.config.chain(chain),
+            self.ch.chains.get(chain_index(chain)),
+        ) else {
+            return;
+        };
         let ts = self.t(h.t_event_ns);
         let log_at = self.at(log_ns);
         if p.angle_deg.is_finite() {
             let platform = geometry::platform_in_agv(
-                self.config.rotation_centre_body_m,
+                c.rotation_centre_body_m,
                 self.platform_z_m,
                 p.angle_deg.to_radians(),
-                self.config.calibration.yaw_offset_rad,
+                c.calibration.yaw_offset_rad,
             );
-            let camera =
-                geometry::camera_in_platform(&self.config.calibration.rotation_centre_cam_m);
+            let camera = geometry::camera_in_platform(&c.calibration.rotation_centre_cam_m);
+            let (platform_id, camera_id) = frame_ids(chain);
             if platform.is_finite() && camera.is_finite() {
                 self.ch.tf.log_with_time(
                     &FrameTransforms {
                         transforms: vec![
-                            transform(ts, "agv", "platform", &platform),
-                            transform(ts, "platform", "camera", &camera),
+                            transform(ts, "agv", platform_id, &platform),
+                            transform(ts, platform_id, camera_id, &camera),
                         ],
                     },
                     log_at,
@@ -869,7 +979,7 @@ impl Scene {
             "moving": p.moving,
             "faults": p.faults,
         });
-        log_json(&self.ch.platform_stats, &v, log_at);
+        log_json(&ch.platform_stats, &v, log_at);
     }
 
     /// A `health` report: a `Log` line when a node appears or its status or error changes.
@@ -900,53 +1010,60 @@ impl Scene {
         self.log(log_ns, level, &node, msg);
     }
 
-    /// A `camera/frame` that is counted, not shown (an older one of several waiting).
-    pub fn count_frame(&mut self, h: &FrameHeader) {
-        self.count(CameraFrameTopic::NAME, h.msg.seq);
+    /// A `camera/frame` of `chain` that is counted, not shown (an older one of several
+    /// waiting).
+    pub fn count_frame(&mut self, chain: Chain, h: &FrameHeader) {
+        self.count(chain.topic(CameraFrameTopic::NAME), h.msg.seq);
     }
 
-    /// A `camera/frame`: at most `image_hz` of them become a small annotated JPEG.
-    pub fn frame(&mut self, h: &FrameHeader, pixels: &[u8], log_ns: u64) {
-        self.count(CameraFrameTopic::NAME, h.msg.seq);
+    /// A `camera/frame` of `chain` (`back/camera/frame` for the back one): at most `image_hz`
+    /// of each chain's become a small annotated JPEG, in the chain's camera frame.
+    pub fn frame(&mut self, chain: Chain, h: &FrameHeader, pixels: &[u8], log_ns: u64) {
+        self.count(chain.topic(CameraFrameTopic::NAME), h.msg.seq);
         if self.config.image_hz <= 0.0 {
             return;
         }
+        let (Some(chain_config), Some(ch)) = (
+            self.config.chain(chain),
+            self.ch.chains.get(chain_index(chain)),
+        ) else {
+            return;
+        };
         // Nobody to show it to (no client, no file): no detection, no JPEG.
-        if !self.ch.image.has_sinks() && !self.ch.annotations.has_sinks() {
+        if !ch.image.has_sinks() && !ch.annotations.has_sinks() {
             return;
         }
         let t = h.msg.t_event_ns;
         let period = (1e9 / self.config.image_hz) as u64;
-        if self
-            .last_image_ns
-            .is_some_and(|last| t >= last && t < last.saturating_add(period))
-        {
+        let last_image = &mut self.last_image_ns[chain_index(chain)];
+        if last_image.is_some_and(|last| t >= last && t < last.saturating_add(period)) {
             return;
         }
-        self.last_image_ns = Some(t);
+        *last_image = Some(t);
         let ts = self.t(t);
         let log_at = self.at(log_ns);
+        let frame_id = frame_ids(chain).1;
         match annotate(
             h,
             pixels,
-            &self.config.camera,
+            &chain_config.camera,
             &self.config.targets,
             &self.config.image,
         ) {
             Ok(a) => {
                 self.stats.images += 1;
                 self.stats.image_bytes += a.jpeg.len() as u64;
-                let c = &self.config.camera;
+                let c = &chain_config.camera;
                 let f = a.factor as f64;
                 // The small image's pinhole: the sensor's, shifted by the window and scaled.
                 let fx = c.fx / f;
                 let fy = c.fy / f;
                 let cx = (c.cx - a.offset_px[0] as f64 + 0.5) / f - 0.5;
                 let cy = (c.cy - a.offset_px[1] as f64 + 0.5) / f - 0.5;
-                self.ch.calibration.log_with_time(
+                ch.calibration.log_with_time(
                     &CameraCalibration {
                         timestamp: Some(ts),
-                        frame_id: "camera".into(),
+                        frame_id: frame_id.into(),
                         width: a.width,
                         height: a.height,
                         distortion_model: "plumb_bob".into(),
@@ -957,10 +1074,10 @@ impl Scene {
                     },
                     log_at,
                 );
-                self.ch.image.log_with_time(
+                ch.image.log_with_time(
                     &CompressedImage {
                         timestamp: Some(ts),
-                        frame_id: "camera".into(),
+                        frame_id: frame_id.into(),
                         data: a.jpeg.into(),
                         format: "jpeg".into(),
                     },
@@ -977,7 +1094,7 @@ impl Scene {
                     x.timestamp = Some(ts);
                 }
                 ann.timestamp = Some(ts);
-                self.ch.annotations.log_with_time(&ann, log_at);
+                ch.annotations.log_with_time(&ann, log_at);
             }
             Err(e) => {
                 self.stats.bad_frames += 1;
@@ -1202,46 +1319,56 @@ impl Scene {
             ],
             ..Default::default()
         };
-        let rotation_centre = SceneEntity {
-            timestamp: Some(ts),
-            frame_id: "platform".into(),
-            id: "platform".into(),
-            frame_locked: true,
-            spheres: vec![SpherePrimitive {
-                pose: pose_of(&Frame::planar(0.0, 0.0, 0.0, 0.0)),
-                size: Some(Vector3 {
-                    x: 0.15,
-                    y: 0.15,
-                    z: 0.15,
-                }),
-                color: rgba(0.9, 0.9, 0.9, 0.8),
-            }],
-            ..Default::default()
-        };
-        let fov = SceneEntity {
-            timestamp: Some(ts),
-            frame_id: "camera".into(),
-            id: "field_of_view".into(),
-            frame_locked: true,
-            metadata: vec![foxglove::messages::KeyValuePair {
-                key: "drawn".into(),
-                value: "image corners, 3.5 m and 10 m (the working band)".into(),
-            }],
-            lines: vec![LinePrimitive {
-                r#type: line_primitive::Type::LineList as i32,
-                pose: pose_of(&Frame::planar(0.0, 0.0, 0.0, 0.0)),
-                thickness: 0.015,
-                points: geometry::frustum(&self.config.camera, 3.5, 10.0)
-                    .iter()
-                    .map(point)
-                    .collect(),
-                color: rgba(1.0, 0.9, 0.2, 0.8),
+        let mut entities = vec![agv];
+        // Each chain's rotation centre and field of view, in its own frames.
+        for chain in Chain::ALL {
+            let Some(c) = self.config.chain(chain) else {
+                continue;
+            };
+            let (platform_id, camera_id) = frame_ids(chain);
+            entities.push(SceneEntity {
+                timestamp: Some(ts),
+                frame_id: platform_id.into(),
+                id: platform_id.into(),
+                frame_locked: true,
+                spheres: vec![SpherePrimitive {
+                    pose: pose_of(&Frame::planar(0.0, 0.0, 0.0, 0.0)),
+                    size: Some(Vector3 {
+                        x: 0.15,
+                        y: 0.15,
+                        z: 0.15,
+                    }),
+                    color: rgba(0.9, 0.9, 0.9, 0.8),
+                }],
                 ..Default::default()
-            }],
-            ..Default::default()
-        };
+            });
+            entities.push(SceneEntity {
+                timestamp: Some(ts),
+                frame_id: camera_id.into(),
+                id: match chain {
+                    Chain::Front => "field_of_view".into(),
+                    Chain::Back => "back_field_of_view".into(),
+                },
+                frame_locked: true,
+                metadata: vec![foxglove::messages::KeyValuePair {
+                    key: "drawn".into(),
+                    value: "image corners, 3.5 m and 10 m (the working band)".into(),
+                }],
+                lines: vec![LinePrimitive {
+                    r#type: line_primitive::Type::LineList as i32,
+                    pose: pose_of(&Frame::planar(0.0, 0.0, 0.0, 0.0)),
+                    thickness: 0.015,
+                    points: geometry::frustum(&c.camera, 3.5, 10.0)
+                        .iter()
+                        .map(point)
+                        .collect(),
+                    color: rgba(1.0, 0.9, 0.2, 0.8),
+                    ..Default::default()
+                }],
+                ..Default::default()
+            });
+        }
         let several = self.config.targets.len() > 1;
-        let mut entities = vec![agv, rotation_centre, fov];
         for (id, t) in self.config.targets.iter() {
             let (centre, yaw, size) = geometry::board(t);
             let mut board = Frame::planar(centre[0], centre[1], centre[2], yaw);
@@ -1306,6 +1433,11 @@ impl Scene {
         }
         entities
     }
+}
+
+/// Where a chain's channels and state are kept: the front one first.
+fn chain_index(chain: Chain) -> usize {
+    chain.camera_id() as usize
 }
 
 /// The back camera's `vision/pose` in `/rates` (`back_vision_pose_hz`, `…_lost`): its vision
@@ -1434,6 +1566,20 @@ mod tests {
         n
     }
 
+    /// The default scene with a back camera chain: the front one's camera and calibration,
+    /// its rotation centre 2.83 m behind the control centre, turned about.
+    fn two_camera_config() -> SceneConfig {
+        let front = SceneConfig::default();
+        SceneConfig {
+            back: Some(BackChain {
+                camera: front.camera,
+                calibration: front.calibration,
+                rotation_centre_body_m: [-2.83, 0.01],
+            }),
+            ..front
+        }
+    }
+
     /// Recorded bytes of `topic` from arbitrary bytes: exactly the topic's length (so that they
     /// decode, with whatever numbers they hold) or any length.
     fn bytes_for(topic: &str, raw: &[u8], exact: bool) -> Vec<u8> {
@@ -1441,7 +1587,9 @@ mod tests {
         let len = match topic {
             "fusion/pose" | "sim/agvloc" => MsgHeader::WIRE_LEN + FusionPose::WIRE_LEN,
             "vision/pose" => MsgHeader::WIRE_LEN + VisionPose::WIRE_LEN,
-            "platform/state" => MsgHeader::WIRE_LEN + PlatformState::WIRE_LEN,
+            "platform/state" | "back/platform/state" => {
+                MsgHeader::WIRE_LEN + PlatformState::WIRE_LEN
+            }
             "health" => MsgHeader::WIRE_LEN + Health::WIRE_LEN,
             _ => raw.len(),
         };
@@ -1462,13 +1610,16 @@ mod tests {
             topic in prop::sample::select(vec![
                 "fusion/pose", "sim/agvloc", "vision/pose", "platform/state", "health",
                 "camera/frame", "sim/truth", "imu/sample", "raw/imu", "log", "nonsense",
+                "back/platform/state", "back/camera/frame", "back/vision/blobs",
             ]),
             raw in prop::collection::vec(any::<u8>(), 1..400),
             exact in any::<bool>(),
             log_ns in prop::collection::vec(any::<u64>(), 3),
+            two_cameras in any::<bool>(),
         ) {
             let (ctx, sink) = recorded();
-            let mut scene = Scene::new(&ctx, SceneConfig::default(), 0).unwrap();
+            let config = if two_cameras { two_camera_config() } else { SceneConfig::default() };
+            let mut scene = Scene::new(&ctx, config, 0).unwrap();
             let bytes = bytes_for(topic, &raw, exact);
             for t in &log_ns {
                 scene.wire(topic, &bytes, *t);
@@ -1489,7 +1640,7 @@ mod tests {
             state in 0u32..6,
         ) {
             let (ctx, sink) = recorded();
-            let mut scene = Scene::new(&ctx, SceneConfig::default(), 0).unwrap();
+            let mut scene = Scene::new(&ctx, two_camera_config(), 0).unwrap();
             let h = MsgHeader { seq, t_event_ns: t, t_publish_ns: t.wrapping_sub(1) };
             let mut cov = [0.0; 9];
             cov.copy_from_slice(&xs[3..12]);
@@ -1499,13 +1650,154 @@ mod tests {
             scene.fusion(&h, &f, t);
             let v = VisionPose { x_m: xs[0], y_m: xs[1], yaw_rad: xs[2], covariance: cov, ..Default::default() };
             scene.vision(&h, &v, t);
-            scene.platform(&h, &PlatformState { angle_deg: xs[4], ..Default::default() }, t);
+            for chain in Chain::ALL {
+                scene.platform(chain, &h, &PlatformState { angle_deg: xs[4], ..Default::default() }, t);
+            }
             scene.truth(t.saturating_add(1), [xs[1], xs[0], xs[2]], t);
             scene.fusion(&h, &f, t.saturating_add(1));
             scene.tick(t);
             scene.finish(t);
             drop(scene);
             prop_assert!(assert_all_finite(sink) > 0);
+        }
+    }
+
+    /// A back camera chain is drawn in frames of its own (`back_platform`, `back_camera`) at
+    /// its own rotation centre and calibration, its platform and image on channels of their
+    /// own; without one in the config its topics are only counted.
+    #[test]
+    fn a_back_chain_is_drawn_in_frames_of_its_own() {
+        use agvloc_bus::wire::Wire;
+        use foxglove::messages as m;
+        use foxglove::Decode;
+        let msg = |header: MsgHeader, payload: &dyn Fn() -> Vec<u8>| {
+            let mut b = header.to_wire();
+            b.extend(payload());
+            b
+        };
+        let h = |seq: u64, t: u64| MsgHeader {
+            seq,
+            t_event_ns: t,
+            t_publish_ns: t + 1_000,
+        };
+        let state = |angle_deg: f64| {
+            move || {
+                PlatformState {
+                    angle_deg,
+                    ..Default::default()
+                }
+                .to_wire()
+            }
+        };
+        // A 64 × 48 dark frame (no LEDs), as a camera node publishes it.
+        let frame = |seq: u64, t: u64| {
+            let fh = FrameHeader {
+                msg: h(seq, t),
+                width: 64,
+                height: 48,
+                pixel_format: PIXEL_FORMAT_MONO8,
+                ..Default::default()
+            };
+            let mut b = fh.to_wire();
+            b.extend(vec![3u8; 64 * 48]);
+            b
+        };
+        let mut config = two_camera_config();
+        let back_offset = 0.1;
+        config.back.as_mut().unwrap().calibration.yaw_offset_rad = back_offset;
+        let front_offset = config.calibration.yaw_offset_rad;
+        for two in [true, false] {
+            let (ctx, sink) = recorded();
+            let c = if two {
+                config.clone()
+            } else {
+                SceneConfig::default()
+            };
+            let mut scene = Scene::new(&ctx, c, 0).unwrap();
+            scene.wire("platform/state", &msg(h(1, 1_000), &state(10.0)), 2_000);
+            scene.wire(
+                "back/platform/state",
+                &msg(h(1, 1_000), &state(190.0)),
+                2_000,
+            );
+            scene.wire("camera/frame", &frame(1, 3_000), 4_000);
+            scene.wire("back/camera/frame", &frame(1, 3_000), 4_000);
+            scene.tick(5_000);
+            let stats = scene.stats();
+            assert_eq!(stats.messages_in.get("back/platform/state"), Some(&1));
+            assert_eq!(stats.messages_in.get("back/camera/frame"), Some(&1));
+            assert_eq!(stats.images, if two { 2 } else { 1 });
+            drop(scene);
+            let bytes = sink.close().unwrap().into_inner();
+            let mut tf = BTreeMap::new();
+            let mut images = BTreeMap::new();
+            let mut platform_angles = BTreeMap::new();
+            let mut scene_ids = Vec::new();
+            for r in agvloc_record::Reader::from_bytes(bytes, "view").unwrap() {
+                let r = r.unwrap();
+                match r.channel.topic.as_str() {
+                    topics::TF => {
+                        for t in m::FrameTransforms::decode(&r.data[..]).unwrap().transforms {
+                            let q = t.rotation.unwrap();
+                            let yaw = 2.0 * q.z.atan2(q.w);
+                            let p = t.translation.unwrap();
+                            tf.insert((t.parent_frame_id, t.child_frame_id), (p.x, p.y, yaw));
+                        }
+                    }
+                    topics::IMAGE | topics::BACK_IMAGE => {
+                        let i = m::CompressedImage::decode(&r.data[..]).unwrap();
+                        images.insert(r.channel.topic.clone(), i.frame_id);
+                    }
+                    topics::PLATFORM_STATS | topics::BACK_PLATFORM_STATS => {
+                        let v: Value = serde_json::from_slice(&r.data).unwrap();
+                        platform_angles.insert(r.channel.topic.clone(), v["angle_deg"].clone());
+                    }
+                    topics::SCENE => {
+                        for e in m::SceneUpdate::decode(&r.data[..]).unwrap().entities {
+                            scene_ids.push((e.id, e.frame_id));
+                        }
+                    }
+                    _ => {}
+                }
+            }
+            let wrap = agvloc_fusion::sr_cdkf::wrap;
+            let front = tf[&("agv".to_owned(), "platform".to_owned())];
+            assert!(
+                (front.0 - 2.83).abs() < 1e-12 && front.1.abs() < 1e-12,
+                "{front:?}"
+            );
+            assert!(wrap(front.2 - 10f64.to_radians() - front_offset).abs() < 1e-9);
+            assert!(tf.contains_key(&("platform".to_owned(), "camera".to_owned())));
+            assert_eq!(
+                images.get(topics::IMAGE).map(String::as_str),
+                Some("camera")
+            );
+            assert_eq!(platform_angles[topics::PLATFORM_STATS], json!(10.0));
+            let has = |id: &str, frame: &str| {
+                scene_ids
+                    .iter()
+                    .any(|(i, f)| i.as_str() == id && f.as_str() == frame)
+            };
+            assert!(has("platform", "platform") && has("field_of_view", "camera"));
+            let back_key = ("agv".to_owned(), "back_platform".to_owned());
+            if two {
+                let back = tf[&back_key];
+                assert!((back.0 + 2.83).abs() < 1e-12 && (back.1 - 0.01).abs() < 1e-12);
+                assert!(wrap(back.2 - 190f64.to_radians() - back_offset).abs() < 1e-9);
+                assert!(tf.contains_key(&("back_platform".to_owned(), "back_camera".to_owned())));
+                assert_eq!(
+                    images.get(topics::BACK_IMAGE).map(String::as_str),
+                    Some("back_camera")
+                );
+                assert_eq!(platform_angles[topics::BACK_PLATFORM_STATS], json!(190.0));
+                assert!(has("back_platform", "back_platform"));
+                assert!(has("back_field_of_view", "back_camera"));
+            } else {
+                assert!(!tf.contains_key(&back_key), "{tf:?}");
+                assert!(!images.contains_key(topics::BACK_IMAGE));
+                assert!(!platform_angles.contains_key(topics::BACK_PLATFORM_STATS));
+                assert!(!scene_ids.iter().any(|(i, _)| i.starts_with("back_")));
+            }
         }
     }
 
@@ -1574,16 +1866,36 @@ mod tests {
         );
     }
 
-    /// docs/foxglove/agvloc-layout.json names only channels the view sends, and only fields
-    /// their schemas declare.
+    /// docs/foxglove/agvloc-layout.json (one camera) and agvloc-layout-two-cameras.json name
+    /// only channels the view sends, and only fields their schemas declare.
     #[test]
-    fn the_layout_names_only_channels_and_fields_the_view_sends() {
-        let layout: Value =
-            serde_json::from_str(include_str!("../../docs/foxglove/agvloc-layout.json")).unwrap();
+    fn the_layouts_name_only_channels_and_fields_the_view_sends() {
+        for (layout, config) in [
+            (
+                include_str!("../../docs/foxglove/agvloc-layout.json"),
+                SceneConfig::default(),
+            ),
+            (
+                include_str!("../../docs/foxglove/agvloc-layout-two-cameras.json"),
+                two_camera_config(),
+            ),
+        ] {
+            let two = config.back.is_some();
+            layout_names_what_is_sent(&serde_json::from_str(layout).unwrap(), config, two);
+        }
+    }
+
+    fn layout_names_what_is_sent(layout: &Value, config: SceneConfig, two: bool) {
         let ctx = Context::new();
-        let scene = Scene::new(&ctx, SceneConfig::default(), 0).unwrap();
+        let scene = Scene::new(&ctx, config, 0).unwrap();
         let json: BTreeMap<String, Value> = scene.json_schemas().into_iter().collect();
-        let all = [
+        let back = [
+            topics::BACK_IMAGE,
+            topics::BACK_ANNOTATIONS,
+            topics::BACK_CALIBRATION,
+            topics::BACK_PLATFORM_STATS,
+        ];
+        let mut all = vec![
             topics::FUSION_POSE,
             topics::VISION_POSE,
             topics::TRUTH_POSE,
@@ -1602,6 +1914,9 @@ mod tests {
             topics::RATES,
             topics::HEALTH,
         ];
+        if two {
+            all.extend(back);
+        }
         // Every string that starts with a '/' is a topic, perhaps with a field path.
         fn strings(v: &Value, out: &mut Vec<String>) {
             match v {
