@@ -34,7 +34,7 @@ fn failure(out: &Output) -> String {
     e
 }
 
-fn dir(tag: &str) -> PathBuf {
+fn dir(tag: &str) -> common::Scratch {
     common::scratch_dir(&format!("cal-{tag}"))
 }
 

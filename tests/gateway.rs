@@ -26,6 +26,8 @@ struct Gateway {
     addr: String,
     status: Arc<Mutex<Vec<serde_json::Value>>>,
     _watchdog: Watchdog,
+    /// Its config's directory, removed after the process is stopped (`Drop`).
+    _dir: common::Scratch,
 }
 
 impl Gateway {
@@ -75,6 +77,7 @@ impl Gateway {
             addr,
             status,
             _watchdog: watchdog,
+            _dir: dir,
         }
     }
 

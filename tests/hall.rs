@@ -14,7 +14,7 @@
 
 mod common;
 
-use common::{json_file, scratch_dir, Watchdog};
+use common::{json_file, scratch_dir, Scratch, Watchdog};
 use serde_json::Value;
 use std::sync::Mutex;
 
@@ -25,12 +25,18 @@ static ONE_HALL: Mutex<()> = Mutex::new(());
 /// reports). For a scenario with events, the black box must hold the episode: from a second
 /// before the first event to three after the last, the poses, the health reports and each of
 /// `recorded` (raw device traffic, the topics the episode is about).
-fn hall(scenario: &str, seed: u64, duration_s: u32, recorded: &[&str]) -> Value {
+fn hall(scenario: &str, seed: u64, duration_s: u32, recorded: &[&str]) -> (Scratch, Value) {
     hall_of(scenario, 1, seed, duration_s, recorded)
 }
 
 /// [`hall`] with `cameras` camera chains.
-fn hall_of(scenario: &str, cameras: u8, seed: u64, duration_s: u32, recorded: &[&str]) -> Value {
+fn hall_of(
+    scenario: &str,
+    cameras: u8,
+    seed: u64,
+    duration_s: u32,
+    recorded: &[&str],
+) -> (Scratch, Value) {
     let _one = ONE_HALL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch_dir(&format!("hall-{scenario}-{cameras}"));
     let child =
@@ -95,7 +101,7 @@ fn hall_of(scenario: &str, cameras: u8, seed: u64, duration_s: u32, recorded: &[
     assert!(max < 50.0, "a valid pose {max} mm off the truth: {score}");
     let mut score = score;
     score["dir"] = Value::String(dir.display().to_string());
-    score
+    (dir, score)
 }
 
 /// What the black box of the hall in `dir` holds between two times of agvloc's clock, ms
@@ -179,7 +185,7 @@ fn bit_dropped_and_back(score: &Value, name: &str, a_s: f64, b_s: f64, c_s: f64)
 
 #[test]
 fn the_plc_reads_the_pose_of_the_simulated_hall_through_every_wire() {
-    let s = hall("nominal", 2, 40, &[]);
+    let (_dir, s) = hall("nominal", 2, 40, &[]);
     // Every telegram of the 40 s went out (10 Hz).
     assert_eq!(s["hall"]["telegrams"], 400, "{s}");
     // A PLC polling at 10 Hz for the 30 s after settling: valid poses all the time, every one
@@ -194,7 +200,7 @@ fn the_plc_reads_the_pose_of_the_simulated_hall_through_every_wire() {
 #[test]
 fn a_blocked_target_goes_tracking_dead_reckoning_lost_and_back_to_tracking() {
     // Blocked 13-19 s of world time.
-    let s = hall("target-blocked", 2, 35, &["camera/frame", "vision/blobs"]);
+    let (_dir, s) = hall("target-blocked", 2, 35, &["camera/frame", "vision/blobs"]);
     let st = states(&s);
     let dr = first(&st, "dead_reckoning", 13.0).expect("dead reckoning after the block");
     let lost = first(&st, "lost", dr).expect("lost 5 s after the last fix");
@@ -212,7 +218,7 @@ fn a_blocked_target_goes_tracking_dead_reckoning_lost_and_back_to_tracking() {
 #[test]
 fn an_unplugged_imu_is_reported_and_the_pose_stays_valid() {
     // Unplugged 15-20 s.
-    let s = hall("imu-unplug", 2, 35, &["raw/imu", "imu/sample"]);
+    let (_dir, s) = hall("imu-unplug", 2, 35, &["raw/imu", "imu/sample"]);
     assert!(bit_dropped_and_back(&s, "imu", 15.0, 20.5, 35.0), "{s}");
     assert!(s["availability"].as_f64().unwrap() >= 0.99, "{s}");
 }
@@ -220,7 +226,7 @@ fn an_unplugged_imu_is_reported_and_the_pose_stays_valid() {
 #[test]
 fn a_plc_that_stops_and_resumes_with_a_jump_is_reported_and_followed_again() {
     // Silent 15-17 s, then the sequence 500 ahead.
-    let s = hall("plc-stop", 2, 35, &["raw/plc", "odometry/twist"]);
+    let (_dir, s) = hall("plc-stop", 2, 35, &["raw/plc", "odometry/twist"]);
     assert!(
         bit_dropped_and_back(&s, "odometry", 15.0, 17.5, 35.0),
         "{s}"
@@ -231,7 +237,7 @@ fn a_plc_that_stops_and_resumes_with_a_jump_is_reported_and_followed_again() {
 #[test]
 fn a_camera_that_goes_away_and_comes_back_is_followed_again() {
     // Gone 15-18 s.
-    let s = hall("camera-restart", 2, 35, &["camera/frame"]);
+    let (_dir, s) = hall("camera-restart", 2, 35, &["camera/frame"]);
     let st = states(&s);
     let dr = first(&st, "dead_reckoning", 15.0).expect("dead reckoning without the camera");
     assert!((15.0..17.0).contains(&dr), "{st:?}");
@@ -243,13 +249,12 @@ fn a_camera_that_goes_away_and_comes_back_is_followed_again() {
 #[test]
 fn garbage_on_the_serial_lines_changes_nothing_the_plc_sees() {
     // Half a second of random bytes on the IMU's and the platform's lines at 15 s.
-    let s = hall("serial-garbage", 2, 35, &["raw/imu", "raw/platform"]);
+    let (dir, s) = hall("serial-garbage", 2, 35, &["raw/imu", "raw/platform"]);
     assert!(s["availability"].as_f64().unwrap() >= 0.99, "{s}");
     // The garbage reached the IMU's driver: the raw traffic the black box recorded in the
     // burst's 0.6 s carries the 10 × 512 random bytes beyond what the same time before held.
     // (The platform's driver discards what waits unread before each command, so its line's
     // garbage is dropped unseen: the head's replies are all the PLC's pose depends on.)
-    let dir = std::path::PathBuf::from(s["dir"].as_str().unwrap());
     let t0 = json_file(&dir, "ready.json")["t0_ms"].as_f64().unwrap();
     let burst = blackbox(&dir, t0 + 15_000.0, t0 + 15_600.0);
     let before = blackbox(&dir, t0 + 13_000.0, t0 + 13_600.0);
@@ -267,7 +272,7 @@ fn garbage_on_the_serial_lines_changes_nothing_the_plc_sees() {
 fn on_the_long_path_both_cameras_hand_over_from_board_to_board_and_the_pose_stays_valid() {
     // The long path's first 90 s with two cameras: seven boards of their own layouts, the
     // daemon's platform nodes choosing and turning each head, the front camera blocked 65-75 s.
-    let s = hall_of(
+    let (_dir, s) = hall_of(
         "long-path-blocked",
         2,
         3,

@@ -32,14 +32,14 @@ const PLAN: &[(u64, &str)] = &[
 /// Telegrams that never reach the estimator: lost in one way or another, or late.
 const UNUSABLE: &[u64] = &[5, 14, 20, 31, 37, 43];
 
-/// An agv.toml of its own for each caller: tests run in parallel, and one rewriting a shared
-/// file while another's child reads it made the reader see it empty.
-fn geometry_file() -> std::path::PathBuf {
+/// An agv.toml of its own for each caller, in a directory of its own (removed when that is
+/// dropped): tests run in parallel, and one rewriting a shared file while another's child
+/// reads it made the reader see it empty.
+fn geometry_file() -> (common::Scratch, std::path::PathBuf) {
     static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-    let dir = std::env::temp_dir().join(format!("agvloc-plc-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let p = dir.join(format!("agv-{k}.toml"));
+    let dir = common::scratch_dir(&format!("plc-{k}"));
+    let p = dir.join("agv.toml");
     let mut s = String::new();
     for (name, x, y) in [
         ("FL", 2000, 800),
@@ -50,7 +50,7 @@ fn geometry_file() -> std::path::PathBuf {
         s += &format!("[[wheel]]\nname = \"{name}\"\nx_mm = {x}.0\ny_mm = {y}.0\n");
     }
     std::fs::write(&p, s).unwrap();
-    p
+    (dir, p)
 }
 
 /// Starts `agvloc [--domain D] plc monitor ARGS…` and returns it with the address it listens
@@ -138,7 +138,7 @@ fn exit_json(child: std::process::Child) -> serde_json::Value {
 }
 
 fn run(scheme: &str) -> serde_json::Value {
-    let geometry = geometry_file();
+    let (_geometry_dir, geometry) = geometry_file();
     let valid = N - UNUSABLE.len() as u64;
     let listen = format!("{scheme}://127.0.0.1:0");
     let count = valid.to_string();
@@ -229,8 +229,7 @@ fn udp_every_fault_is_counted_and_nothing_invalid_is_accepted() {
 #[test]
 fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
     let domain = format!("it{}plcrec", std::process::id());
-    let dir = std::env::temp_dir().join(format!("agvloc-plc-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::scratch_dir("plc-recorded");
     let file = dir.join("plc.mcap");
     let agvloc = || {
         let mut c = Command::new(env!("CARGO_BIN_EXE_agvloc"));
@@ -261,7 +260,7 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
         common::wait_until("the recorder subscribes", || probe.subscribers() == 1);
     }
     let valid = N - UNUSABLE.len() as u64;
-    let geometry = geometry_file();
+    let (_geometry_dir, geometry) = geometry_file();
     let (monitor, addr, _monitor_watchdog) = spawn_monitor(
         Some(&domain),
         &[
@@ -319,6 +318,7 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
     let live = exit_json(monitor);
     assert_eq!(rec["topics"]["raw/plc"], chunks);
 
+    let (_geometry_dir, geometry) = geometry_file();
     let out = agvloc()
         .args([
             "plc",
@@ -328,7 +328,7 @@ fn recorded_raw_traffic_replays_through_the_driver_with_the_same_result() {
             "--json",
             "--geometry",
         ])
-        .arg(geometry_file())
+        .arg(&geometry)
         .output()
         .unwrap();
     assert!(
@@ -392,7 +392,7 @@ fn tcp_resynchronises_on_the_magic_and_counts_every_fault() {
 /// sent at once would overflow a UDP receive buffer, which may drop them.)
 #[test]
 fn the_simulated_plc_follows_the_world_simulator() {
-    let geometry = geometry_file();
+    let (_geometry_dir, geometry) = geometry_file();
     let geometry = geometry.to_str().unwrap().to_owned();
     let (monitor, addr, _watchdog) = spawn_monitor(
         None,

@@ -35,12 +35,6 @@ fn content(path: &Path) -> Vec<(String, u64, u64, Vec<u8>)> {
     out
 }
 
-fn tmpdir() -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("agvloc-it-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 // Counts stay within each topic's subscriber buffer, so no message can be dropped however
 // the processes are scheduled.
 const POSES: u64 = 20;
@@ -52,7 +46,7 @@ const TOTAL: u64 = POSES + IMU + RAW + FRAMES;
 #[test]
 fn record_replay_record_is_identical_and_python_reads_it() {
     let d = domain("rec");
-    let dir = tmpdir();
+    let dir = common::scratch_dir("record-replay");
     let a = dir.join("a.mcap");
     let b = dir.join("b.mcap");
     let a_s = a.to_str().unwrap();

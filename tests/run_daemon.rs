@@ -98,14 +98,15 @@ fn free_port() -> u16 {
 }
 
 /// Rendered frames of the target, the mock platform and IMU on pseudo-terminals, and a
-/// config; returns the config's path and the mocks (stopped when dropped).
+/// config; returns the directory (removed when dropped), the config's path and the mocks
+/// (stopped when dropped).
 fn hall(
     tag: &str,
     d: &str,
     plc_port: u16,
     gateway_port: u16,
     extra: &str,
-) -> (std::path::PathBuf, Vec<Agvloc>) {
+) -> (common::Scratch, std::path::PathBuf, Vec<Agvloc>) {
     let dir = scratch_dir(tag);
     let frames = dir.join("frames");
     std::fs::create_dir_all(&frames).unwrap();
@@ -185,7 +186,7 @@ fn hall(
         ),
     )
     .unwrap();
-    (config, mocks)
+    (dir, config, mocks)
 }
 
 /// Waits until topic `topic` is on the bus of `domain` (a subscriber just started makes it).
@@ -297,7 +298,7 @@ fn the_whole_system_comes_up_and_a_killed_node_is_restarted() {
     let d = domain("run");
     let (plc_port, gw_port) = (free_port(), free_port());
     let blackbox = "[blackbox]\ndir = \"bb\"\nsegment_s = 2\nframe_every = 1\n";
-    let (config, _mocks) = hall("run", &d, plc_port, gw_port, blackbox);
+    let (_dir, config, _mocks) = hall("run", &d, plc_port, gw_port, blackbox);
     // systemd's side of sd_notify: a datagram socket the daemon reports to.
     let notify_path = config.parent().unwrap().join("notify.sock");
     let notify = std::os::unix::net::UnixDatagram::bind(&notify_path).unwrap();
@@ -524,7 +525,7 @@ fn a_node_that_keeps_failing_puts_the_system_into_fault_and_the_plc_reads_it() {
     let _squatter = std::net::UdpSocket::bind(("127.0.0.1", plc_port)).unwrap();
     let policy =
         "[supervision]\nmax_restarts = 2\ninitial_delay_s = 0.05\nretry_in_fault_s = 600\n";
-    let (config, _mocks) = hall("runfault", &d, plc_port, gw_port, policy);
+    let (_dir, config, _mocks) = hall("runfault", &d, plc_port, gw_port, policy);
     // The nodes' lines on the bus, as an integrator reads them (subscribed before the daemon
     // starts, so that every line is seen, not only `log`'s history).
     let mut echo = Agvloc::spawn(&d, &["bus", "echo", "log", "--jsonl"]);
@@ -642,7 +643,7 @@ fn a_back_camera_chain_that_keeps_failing_is_its_own_fault_not_the_systems() {
          [fusion.back]\nrotation_centre_mm = [2830.0, 0.0]\n",
         missing.display()
     );
-    let (config, _mocks) = hall("runbackfault", &d, plc_port, gw_port, &extra);
+    let (_dir, config, _mocks) = hall("runbackfault", &d, plc_port, gw_port, &extra);
     let daemon = Daemon::start(&config, &[]);
     wait_until("the back platform is in fault", || {
         let s = status(&d);
@@ -691,7 +692,7 @@ fn a_back_camera_chain_runs_beside_the_front_one_and_both_cameras_reach_the_fusi
          [blackbox]\ndir = \"bb\"\nsegment_s = 2\nframe_every = 2\n",
         back_link.display()
     );
-    let (config, _mocks) = hall("run2cam", &d, plc_port, gw_port, &extra);
+    let (_dir, config, _mocks) = hall("run2cam", &d, plc_port, gw_port, &extra);
     // The nodes' lines, subscribed before the daemon starts.
     let mut log = Agvloc::spawn(&d, &["bus", "echo", "log", "--jsonl"]);
     wait_for_topic(&d, "log");

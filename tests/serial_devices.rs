@@ -51,16 +51,17 @@ fn sample_counters(out: &serde_json::Value) -> Vec<u64> {
         .collect()
 }
 
-fn port_path(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("agvloc-serial-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+/// `name` in a scratch directory of its own (removed when the first is dropped).
+fn port_path(name: &str) -> (common::Scratch, PathBuf) {
+    let dir = common::scratch_dir(&format!("serial-{name}"));
+    let path = dir.join(name);
+    (dir, path)
 }
 
 #[test]
 fn imu_faults_are_counted_and_only_valid_samples_are_published() {
     let d = domain("imu");
-    let link = port_path("imu-faults");
+    let (_dir, link) = port_path("imu-faults");
     let link_s = link.to_str().unwrap();
     // Packets (from 0 after GoToMeasurement): 3 corrupt, 6 dropped, 9 after garbage, 12 twice,
     // 15 NaN, 18 cut short, 21 on another bus id.
@@ -148,7 +149,7 @@ fn imu_faults_are_counted_and_only_valid_samples_are_published() {
 #[test]
 fn platform_faults_are_counted_and_only_true_angles_are_published() {
     let d = domain("plat");
-    let link = port_path("platform-faults");
+    let (_dir, link) = port_path("platform-faults");
     let link_s = link.to_str().unwrap();
     let mut mock = Agvloc::spawn(
         &d,
@@ -236,12 +237,13 @@ fn platform_faults_are_counted_and_only_true_angles_are_published() {
 
 #[test]
 fn platform_driver_survives_unplug_and_replug() {
+    let (_dir, link) = port_path("platform-replug");
     let dev = DeviceThread::spawn(
         SimHead::new(HeadConfig {
             goto_speed_dps: 1e6,
             ..Default::default()
         }),
-        port_path("platform-replug"),
+        link,
     )
     .unwrap();
     let mut cfg = SerialConfig::new(dev.path(), 9600);
@@ -276,8 +278,8 @@ fn platform_driver_survives_unplug_and_replug() {
 
 #[test]
 fn imu_driver_reconfigures_after_unplug_and_replug() {
-    let dev =
-        DeviceThread::spawn(SimImu::new(ImuConfig::default()), port_path("imu-replug")).unwrap();
+    let (_dir, link) = port_path("imu-replug");
+    let dev = DeviceThread::spawn(SimImu::new(ImuConfig::default()), link).unwrap();
     let mut cfg = SerialConfig::new(dev.path(), 115_200);
     cfg.reopen_interval = Duration::from_millis(5);
     let settings = ImuSettings {
@@ -325,7 +327,7 @@ fn recorded_imu_traffic_replays_through_the_driver() {
     use agvloc_record::{Recorder, RecorderOptions};
     use std::time::Instant;
 
-    let file = port_path("imu.mcap");
+    let (_dir, file) = port_path("imu.mcap");
     let mut rec = Recorder::create(&file, RecorderOptions::default()).unwrap();
     let ch = rec
         .add_channel(&agvloc_record::bus_channel("raw/imu").unwrap())
@@ -396,8 +398,8 @@ fn live_and_replayed(
     replay: &[&str],
 ) -> (serde_json::Value, serde_json::Value) {
     let d = domain(tag);
-    let port = port_path(&format!("{tag}-port"));
-    let rec = port_path(&format!("{tag}.mcap"));
+    let (_port_dir, port) = port_path(&format!("{tag}-port"));
+    let (_rec_dir, rec) = port_path(&format!("{tag}.mcap"));
     let port_s = port.to_str().unwrap();
     let mut m = mock.to_vec();
     m.extend(["--link", port_s, "--json"]);

@@ -146,8 +146,9 @@ fn target_loss_reports_dead_reckoning_and_static_reports_stations() {
 
 #[test]
 fn plots_are_written_as_png() {
-    let dir = std::env::temp_dir().join(format!("agvloc-plots-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    // A directory sim makes itself, inside this test's scratch.
+    let scratch = common::scratch_dir("plots");
+    let dir = scratch.join("plots");
     let v = sim_json(&["--duration", "10", "--plots", dir.to_str().unwrap()]);
     let plots = v["plots"].as_array().unwrap();
     assert_eq!(plots.len(), 3);
@@ -156,7 +157,6 @@ fn plots_are_written_as_png() {
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
         assert!(bytes.len() > 10_000, "a plot, not an empty image");
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

@@ -286,8 +286,7 @@ fn coverage_follows_a_path_through_the_hall_and_finds_where_no_target_is_in_view
         .as_str()
         .unwrap()
         .contains("facing_deg"));
-    let dir = std::env::temp_dir().join(format!("agvloc-coverage-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::scratch_dir("coverage");
     let back_in_time = dir.join("p.csv");
     std::fs::write(&back_in_time, "t_s,x_m,y_m,yaw_deg\n1,0,0,0\n0,1,0,0\n").unwrap();
     let out = agvloc(&[
@@ -299,5 +298,4 @@ fn coverage_follows_a_path_through_the_hall_and_finds_where_no_target_is_in_view
     ]);
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("back in time"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }

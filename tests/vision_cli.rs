@@ -5,13 +5,13 @@
 // A test may panic: that is how it fails.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 mod common;
 
 use common::run as agvloc;
 
-fn dir(tag: &str) -> PathBuf {
+fn dir(tag: &str) -> common::Scratch {
     common::scratch_dir(&format!("vision-{tag}"))
 }
 

@@ -756,8 +756,7 @@ mod tests {
 
     #[test]
     fn a_target_set_reads_inline_and_from_files_and_names_its_errors() {
-        let dir = std::env::temp_dir().join(format!("agvloc-targets-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = crate::scratch::scratch_dir("targets");
         let t1 = Target::default();
         std::fs::write(dir.join("t1.toml"), target_toml(&t1)).unwrap();
         let moved = Target::new(

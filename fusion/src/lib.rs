@@ -21,3 +21,8 @@ pub mod twist_log;
 pub mod vision;
 pub mod vision_node;
 pub mod vlpo;
+
+/// The tests' scratch directories (shared with the workspace's integration tests).
+#[cfg(test)]
+#[path = "../../tests/common/scratch.rs"]
+mod scratch;

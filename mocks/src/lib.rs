@@ -60,3 +60,8 @@ pub mod sensors;
 pub mod serial_device;
 pub mod sim;
 pub mod world;
+
+/// The tests' scratch directories (shared with the workspace's integration tests).
+#[cfg(test)]
+#[path = "../../tests/common/scratch.rs"]
+mod scratch;

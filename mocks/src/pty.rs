@@ -195,8 +195,7 @@ mod tests {
 
     #[test]
     fn a_serial_driver_talks_to_a_pseudo_terminal_and_survives_a_replug() {
-        let dir = std::env::temp_dir().join(format!("agvloc-pty-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = crate::scratch::scratch_dir("pty");
         let mut port = ReplugPort::new(dir.join("ttyTEST")).unwrap();
         let mut cfg = SerialConfig::new(port.path(), 115_200);
         cfg.reopen_interval = Duration::from_millis(1);

@@ -1586,8 +1586,7 @@ mod tests {
         let e = plan("[fusion]\n[fusion.back]\n", Path::new("/x/agvloc.toml")).unwrap_err();
         assert!(e.message.contains("rotation_centre_mm"), "{e}");
         // Or from the back chain's calibration.toml, beside the file.
-        let dir = std::env::temp_dir().join(format!("agvloc-cfg-back-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = crate::scratch::scratch_dir("cfg-back");
         std::fs::write(
             dir.join("calibration-back.toml"),
             "yaw_offset_deg = 179.5\nrotation_centre_body_mm = [-2825.0, 3.0]\n",

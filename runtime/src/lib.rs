@@ -187,3 +187,8 @@ pub fn drive_with<N: Node + ?Sized>(
     finished?;
     Ok(ended)
 }
+
+/// The tests' scratch directories (shared with the workspace's integration tests).
+#[cfg(test)]
+#[path = "../../tests/common/scratch.rs"]
+mod scratch;

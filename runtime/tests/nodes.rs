@@ -19,6 +19,9 @@ use agvloc_runtime::supervisor::SUPERVISOR_NODE;
 use agvloc_runtime::{Node, Step};
 use std::sync::Arc;
 
+#[path = "../../tests/common/scratch.rs"]
+mod scratch;
+
 fn bus(domain: &str, name: &str) -> Bus<ipc::Service> {
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
     Bus::open(domain, name, clock).unwrap()
@@ -432,9 +435,7 @@ fn the_camera_node_publishes_a_folder_s_frames_as_they_are() {
     use agvloc_camera::{DeviceSpec, FileOptions};
     use agvloc_runtime::nodes::camera::{CameraBusNode, Opener};
 
-    let dir = std::env::temp_dir().join(format!("agvloc-rtcamera-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch::scratch_dir("rtcamera");
     let frames: Vec<Vec<u8>> = (0..3u8)
         .map(|k| {
             (0..64 * 48)
@@ -455,7 +456,7 @@ fn the_camera_node_publishes_a_folder_s_frames_as_they_are() {
     let domain = format!("rtcamera{}", std::process::id());
     let b = bus(&domain, "camera");
     let sub = b.slice_subscriber::<CameraFrameTopic>().unwrap();
-    let spec = DeviceSpec::Sequence(dir.clone());
+    let spec = DeviceSpec::Sequence(dir.to_path_buf());
     let open: Opener = Box::new(move || {
         let files = FileOptions {
             rate_hz: Some(50.0),
@@ -543,8 +544,10 @@ fn readings(
     assert_eq!(taken, n, "the head was read");
 }
 
-/// The three parts of a test's platform node: the mock head, the bus, the node.
+/// The parts of a test's platform node: the directory of the head's pseudo-terminal link
+/// (removed when dropped), the mock head, the bus, the node.
 type TestPlatform = (
+    scratch::Scratch,
     agvloc_mocks::serial_device::DeviceThread<agvloc_mocks::platform::SimHead>,
     Bus<ipc::Service>,
     agvloc_runtime::nodes::serial::PlatformNode,
@@ -576,8 +579,7 @@ fn tracking_platform_with(
     use agvloc_mocks::serial_device::DeviceThread;
     use agvloc_runtime::nodes::serial::{PlatformNode, SerialSource, Tracking};
 
-    let dir = std::env::temp_dir().join(format!("agvloc-{tag}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch::scratch_dir(tag);
     let dev = DeviceThread::spawn(SimHead::new(HeadConfig::default()), dir.join("head")).unwrap();
     let b = bus(&format!("{tag}{}", std::process::id()), "platform");
     let opened = SerialSource::Port(dev.path().to_path_buf(), 9600)
@@ -597,14 +599,14 @@ fn tracking_platform_with(
         aim,
     });
     let node = PlatformNode::new(&b, head, opened.clock, false, tracking, None, chain).unwrap();
-    (dev, b, node)
+    (dir, dev, b, node)
 }
 
 #[test]
 fn a_tracking_platform_node_dropped_without_finishing_still_stops_the_head() {
     use agvloc_protocols::pelco_d::Command;
 
-    let (dev, b, mut node) = tracking_platform("rtplatform", None);
+    let (_dir, dev, b, mut node) = tracking_platform("rtplatform", None);
     let mut readings = 0;
     step_until(&mut node, || {
         readings += 1;
@@ -648,7 +650,7 @@ fn a_platform_node_with_hand_over_points_at_each_target_in_turn_from_the_fused_p
     use agvloc_protocols::pelco_d::Command;
 
     let aim = two_boards();
-    let (dev, b, mut node) = tracking_platform("rtaim", Some(aim));
+    let (_dir, dev, b, mut node) = tracking_platform("rtaim", Some(aim));
     let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
     let pose = |x: f64, vx_mps: f64, state: u32| FusionPose {
         x_m: x,
@@ -732,7 +734,7 @@ fn a_target_the_head_cannot_point_at_within_its_limits_is_never_chosen() {
     // As the hand-over test: target 1 at 90° of the head, target 2 (where the rule would hand
     // over) at 124.7°; but the head stops at 110°.
     let aim = two_boards();
-    let (dev, b, mut node) =
+    let (_dir, dev, b, mut node) =
         tracking_platform_with("rtlimits", Some(aim), (0.0, 110.0), Chain::Front);
     let mut poses = b.publisher::<FusionPoseTopic>().unwrap();
     let moving = FusionPose {
@@ -794,7 +796,7 @@ fn the_back_platform_keeps_its_target_while_the_front_camera_is_blind() {
         give_way_to: Some(Chain::Front),
         ..two_boards()
     };
-    let (_dev, b, mut node) = tracking_platform_with(
+    let (_dir, _dev, b, mut node) = tracking_platform_with(
         "rtgiveway",
         Some(aim),
         agvloc_platform::HeadSettings::default().limits_deg,
@@ -863,7 +865,7 @@ fn the_back_platform_turns_when_its_own_target_runs_out_or_it_is_blind_itself() 
             ..two_boards()
         };
         let tag = format!("rtgiveup{}", u8::from(own_sees));
-        let (_dev, b, mut node) = tracking_platform_with(
+        let (_dir, _dev, b, mut node) = tracking_platform_with(
             &tag,
             Some(aim),
             agvloc_platform::HeadSettings::default().limits_deg,

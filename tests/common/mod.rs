@@ -43,13 +43,9 @@ pub fn run(args: &[&str]) -> std::process::Output {
         .unwrap_or_else(|e| panic!("cannot run agvloc: {e}"))
 }
 
-/// An empty directory of this test process's own, `tag` telling tests apart.
-pub fn scratch_dir(tag: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("agvloc-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap_or_else(|e| panic!("cannot create {}: {e}", d.display()));
-    d
-}
+mod scratch;
+#[allow(unused_imports)] // Each test binary uses its own part of the helpers.
+pub use scratch::{scratch_dir, Scratch};
 
 /// A bus domain no other test (or running system) uses.
 pub fn domain(tag: &str) -> String {

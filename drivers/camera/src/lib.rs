@@ -555,6 +555,11 @@ pub fn backends() -> Vec<&'static str> {
     b
 }
 
+/// The tests' scratch directories (shared with the workspace's integration tests).
+#[cfg(test)]
+#[path = "../../../tests/common/scratch.rs"]
+mod scratch;
+
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]

@@ -240,15 +240,16 @@ mod tests {
     use agvloc_bus::payload::{MsgHeader, PIXEL_FORMAT_MONO8};
     use agvloc_record::{bus_channel, Recorder, RecorderOptions};
 
-    fn recording(tag: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("agvloc-replay-{tag}-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d.join("frames.mcap")
+    /// A recording's path in a scratch directory of its own (removed when that is dropped).
+    fn recording(tag: &str) -> (crate::scratch::Scratch, PathBuf) {
+        let d = crate::scratch::scratch_dir(&format!("replay-{tag}"));
+        let path = d.join("frames.mcap");
+        (d, path)
     }
 
     #[test]
     fn recorded_frames_come_back_with_their_windows_times_and_settings() {
-        let path = recording("ok");
+        let (_path_dir, path) = recording("ok");
         let mut r = Recorder::create(&path, RecorderOptions::default()).unwrap();
         let frames = r
             .add_channel(&bus_channel("camera/frame").unwrap())
@@ -307,7 +308,7 @@ mod tests {
 
     #[test]
     fn a_recording_without_frames_or_with_bad_ones_is_refused() {
-        let path = recording("none");
+        let (_path_dir, path) = recording("none");
         let mut r = Recorder::create(&path, RecorderOptions::default()).unwrap();
         let other = r
             .add_channel(&bus_channel("platform/state").unwrap())
@@ -324,7 +325,7 @@ mod tests {
         .to_string();
         assert!(e.contains("no camera/frame"), "{e}");
 
-        let bad = recording("bad");
+        let (_bad_dir, bad) = recording("bad");
         let mut r = Recorder::create(&bad, RecorderOptions::default()).unwrap();
         let frames = r
             .add_channel(&bus_channel("camera/frame").unwrap())

@@ -477,11 +477,8 @@ mod tests {
     use crate::NoLoans;
     use agvloc_bus::clock::ManualClock;
 
-    fn dir(tag: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("agvloc-seq-{tag}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
-        std::fs::create_dir_all(&d).unwrap();
-        d
+    fn dir(tag: &str) -> crate::scratch::Scratch {
+        crate::scratch::scratch_dir(&format!("seq-{tag}"))
     }
 
     fn write_grey(path: &Path, w: u32, h: u32, v: u8) {

@@ -1011,6 +1011,11 @@ impl Replayer {
     }
 }
 
+/// The tests' scratch directories (shared with the workspace's integration tests).
+#[cfg(test)]
+#[path = "../../../tests/common/scratch.rs"]
+mod scratch;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1028,10 +1033,11 @@ mod tests {
         }
     }
 
-    fn tmp(name: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("agvloc-record-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        dir.join(name)
+    /// `name` in a scratch directory of its own (removed when the first is dropped).
+    fn tmp(name: &str) -> (crate::scratch::Scratch, PathBuf) {
+        let dir = crate::scratch::scratch_dir(&format!("record-{name}"));
+        let path = dir.join(name);
+        (dir, path)
     }
 
     fn read_all(path: &Path) -> (Vec<(String, u64, Vec<u8>)>, ReadEnd) {
@@ -1046,7 +1052,7 @@ mod tests {
 
     #[test]
     fn messages_come_back_in_time_order_with_their_channels() {
-        let path = tmp("order.mcap");
+        let (_path_dir, path) = tmp("order.mcap");
         let mut rec = Recorder::create(&path, RecorderOptions::default()).unwrap();
         let a = rec.add_channel(&channel("a")).unwrap();
         let b = rec.add_channel(&channel("b")).unwrap();
@@ -1068,7 +1074,7 @@ mod tests {
 
     #[test]
     fn a_truncated_file_reads_up_to_its_last_complete_chunk() {
-        let path = tmp("cut.mcap");
+        let (_path_dir, path) = tmp("cut.mcap");
         let opts = RecorderOptions {
             flush_interval_ns: 10,
             reorder_window_ns: 0,
@@ -1085,7 +1091,7 @@ mod tests {
         assert_eq!(all.len(), 100);
         let mut seen_partial = false;
         for cut in (8..full.len()).step_by(97) {
-            let cut_path = tmp(&format!("cut-{cut}.mcap"));
+            let (_cut_path_dir, cut_path) = tmp(&format!("cut-{cut}.mcap"));
             std::fs::write(&cut_path, &full[..cut]).unwrap();
             let mut r = Reader::open(&cut_path).unwrap();
             let mut n = 0;
@@ -1109,7 +1115,7 @@ mod tests {
 
     #[test]
     fn replay_drives_the_replay_clock_and_paces_by_log_time() {
-        let path = tmp("pace.mcap");
+        let (_path_dir, path) = tmp("pace.mcap");
         let mut rec = Recorder::create(&path, RecorderOptions::default()).unwrap();
         let a = rec.add_channel(&channel("a")).unwrap();
         for t in [1_000_000_000u64, 1_500_000_000, 3_500_000_000] {
@@ -1167,7 +1173,7 @@ mod tests {
     fn a_version_1_vision_pose_is_read_as_version_2() {
         use agvloc_bus::payload::{vision_pose_v1, MsgHeader, VisionPose};
         use agvloc_bus::wire::Wire;
-        let path = tmp("v1.mcap");
+        let (_path_dir, path) = tmp("v1.mcap");
         let mut rec = Recorder::create(&path, RecorderOptions::default()).unwrap();
         let mut old = bus_channel("vision/pose").unwrap();
         old.schema.as_mut().unwrap().name = vision_pose_v1::TYPE_NAME.to_owned();
@@ -1209,13 +1215,13 @@ mod tests {
 
     #[test]
     fn garbage_and_empty_files_are_errors_naming_the_file() {
-        let path = tmp("garbage.mcap");
+        let (_path_dir, path) = tmp("garbage.mcap");
         std::fs::write(&path, b"this is not an mcap file at all").unwrap();
         let e = Reader::open(&path).err().unwrap();
         assert!(e.to_string().contains("garbage.mcap"), "{e}");
-        let missing = Reader::open(tmp("missing.mcap")).err().unwrap();
+        let missing = Reader::open(tmp("missing.mcap").1).err().unwrap();
         assert!(missing.to_string().contains("missing.mcap"));
-        let empty = tmp("empty.mcap");
+        let (_empty_dir, empty) = tmp("empty.mcap");
         std::fs::write(&empty, b"").unwrap();
         let e = Reader::open(&empty).err().unwrap().to_string();
         assert!(e.contains("empty.mcap") && e.contains("empty"), "{e}");
@@ -1224,8 +1230,18 @@ mod tests {
     }
 
     /// A recording of `n` messages of 1000 bytes each on two channels, one chunk per 10.
-    fn chunky(name: &str, n: u64) -> (PathBuf, Vec<(String, u64, Vec<u8>)>) {
-        let path = tmp(name);
+    /// A recording of `n` messages in many chunks, in its scratch directory (returned first:
+    /// the file lives as long as it).
+    #[allow(clippy::type_complexity)]
+    fn chunky(
+        name: &str,
+        n: u64,
+    ) -> (
+        crate::scratch::Scratch,
+        PathBuf,
+        Vec<(String, u64, Vec<u8>)>,
+    ) {
+        let (dir, path) = tmp(name);
         let opts = RecorderOptions {
             flush_interval_ns: 95,
             reorder_window_ns: 0,
@@ -1242,12 +1258,12 @@ mod tests {
         rec.finish().unwrap();
         let (all, end) = read_all(&path);
         assert_eq!((all.len() as u64, end), (n, ReadEnd::Complete));
-        (path, all)
+        (dir, path, all)
     }
 
     #[test]
     fn a_flipped_bit_costs_one_chunk_not_the_file() {
-        let (path, all) = chunky("flip.mcap", 200);
+        let (_dir, path, all) = chunky("flip.mcap", 200);
         let full = std::fs::read(&path).unwrap();
         let mut rng = 0x2545_f491_4f6c_dd1du64;
         let mut partial = 0;
@@ -1289,7 +1305,7 @@ mod tests {
     fn a_damaged_chunk_length_costs_that_chunk_only() {
         // A length made longer (but still inside the file) must not swallow the chunks it
         // now spans: the reader resynchronises after the bad chunk's start.
-        let (path, all) = chunky("length.mcap", 200);
+        let (_dir, path, all) = chunky("length.mcap", 200);
         let mut bytes = std::fs::read(&path).unwrap();
         let mut at = 8usize;
         let mut chunks = Vec::new();
@@ -1324,7 +1340,7 @@ mod tests {
     #[test]
     fn a_half_written_chunk_ends_the_read_cleanly_after_the_last_whole_one() {
         // A chunk torn by a crash (its length is right but its bytes stop) behaves like a cut.
-        let (path, all) = chunky("torn.mcap", 100);
+        let (_dir, path, all) = chunky("torn.mcap", 100);
         let full = std::fs::read(&path).unwrap();
         for cut in (8..full.len()).step_by(131) {
             let mut r = Reader::from_bytes(full[..cut].to_vec(), "torn.mcap").unwrap();
@@ -1341,13 +1357,13 @@ mod tests {
 
     #[test]
     fn recover_writes_a_complete_file_with_everything_readable() {
-        let (path, all) = chunky("damaged.mcap", 100);
+        let (_dir, path, all) = chunky("damaged.mcap", 100);
         let full = std::fs::read(&path).unwrap();
-        let cut = tmp("damaged-cut.mcap");
+        let (_cut_dir, cut) = tmp("damaged-cut.mcap");
         std::fs::write(&cut, &full[..full.len() * 2 / 3]).unwrap();
         let (before, end) = read_all(&cut);
         assert_eq!(end, ReadEnd::Truncated);
-        let out = tmp("recovered.mcap");
+        let (_out_dir, out) = tmp("recovered.mcap");
         let r = recover(&cut, &out).unwrap();
         assert_eq!(r.messages, before.len() as u64);
         assert!(!r.was_complete);
@@ -1360,7 +1376,7 @@ mod tests {
     fn tick_keeps_the_order_of_messages_from_the_past() {
         // A replay's messages carry log times long before the host's now: ticking between
         // them must not write them out before the reorder window has had its chance.
-        let path = tmp("past.mcap");
+        let (_path_dir, path) = tmp("past.mcap");
         let mut rec = Recorder::create(&path, RecorderOptions::default()).unwrap();
         let a = rec.add_channel(&channel("a")).unwrap();
         let now = 1_000_000_000_000u64;
@@ -1376,7 +1392,7 @@ mod tests {
 
     #[test]
     fn a_quiet_recording_is_flushed_by_tick() {
-        let path = tmp("quiet.mcap");
+        let (_path_dir, path) = tmp("quiet.mcap");
         let opts = RecorderOptions {
             flush_interval_ns: 1_000,
             reorder_window_ns: 100,
@@ -1416,7 +1432,7 @@ mod tests {
             msgs in proptest::collection::vec((0u8..3, 0u64..400_000_000, 0usize..3000), 1..80),
             cuts in proptest::collection::vec(0.0f64..1.0, 8),
         ) {
-            let path = tmp(&format!("prop-{}.mcap", msgs.len() * 7919 + msgs[0].2));
+            let (_path_dir, path) = tmp(&format!("prop-{}.mcap", msgs.len() * 7919 + msgs[0].2));
             let mut rec = Recorder::create(&path, RecorderOptions {
                 flush_interval_ns: 50_000_000,
                 ..Default::default()

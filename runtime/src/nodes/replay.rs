@@ -150,9 +150,7 @@ impl Node for ReplayNode {
 mod tests {
     #[test]
     fn a_folder_is_its_recordings_in_name_order_and_a_file_is_itself() {
-        let dir = std::env::temp_dir().join(format!("agvloc-replay-dir-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = crate::scratch::scratch_dir("replay-dir");
         for n in [
             "blackbox-2.mcap",
             "notes.txt",
