@@ -394,6 +394,14 @@ fn exported_frame(dir: &Path, chain: Chain, export_args: &[&str]) -> Value {
     let j = reader(&["mcap", fox.to_str().unwrap()]);
     assert_clean(&j);
     let image = &items(&j, &format!("{prefix}/camera/image"))[0]["value"];
+    let camera_frame = match chain {
+        Chain::Front => "camera",
+        Chain::Back => "back_camera",
+    };
+    assert_eq!(
+        image["frame_id"], camera_frame,
+        "in its chain's camera frame"
+    );
     assert_eq!(image["format"], "jpeg");
     assert_eq!(
         image["data"]["head"].as_str().unwrap()[..4],
@@ -403,6 +411,7 @@ fn exported_frame(dir: &Path, chain: Chain, export_args: &[&str]) -> Value {
     assert_eq!(image["timestamp"].as_u64().unwrap(), 1_000_000_000);
     // 2560 × 2048 shrunk by 4 to fit 640 px; the calibration says so.
     let cal = &items(&j, &format!("{prefix}/camera/calibration"))[0]["value"];
+    assert_eq!(cal["frame_id"], camera_frame);
     assert_eq!(
         (cal["width"].as_u64(), cal["height"].as_u64()),
         (Some(640), Some(512))

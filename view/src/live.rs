@@ -50,6 +50,7 @@ pub const TOPICS: &[&str] = &[
     "odometry/twist",
     "plc/wheels",
     "vision/blobs",
+    "back/vision/blobs",
     "gateway/command",
     "log",
 ];
@@ -128,7 +129,7 @@ impl LiveView {
         self.server.client_count()
     }
 
-    /// Whether the view gets camera frames (of the front camera, at least).
+    /// Whether the view gets camera frames (of either camera).
     pub fn has_images(&self) -> bool {
         !self.frames.is_empty()
     }
