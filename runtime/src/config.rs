@@ -876,9 +876,22 @@ pub enum NodeSpec {
     Gateway(GatewayConfig),
     /// The black box.
     BlackBox(BlackBoxSettings),
-    /// A recording's device topics, re-published (in place of the device nodes): the file,
-    /// the speed, the largest frame in bytes.
-    Replay(PathBuf, f64, usize),
+    /// A recording's device topics, re-published (in place of the device nodes).
+    Replay(ReplaySetup),
+}
+
+/// What the replay node of [`Plan::replaying`] plays, and for whom.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplaySetup {
+    /// The recording (or a folder of them).
+    pub file: PathBuf,
+    /// 1 real time, 0 as fast as taken.
+    pub speed: f64,
+    /// The largest frame, bytes.
+    pub max_frame_bytes: usize,
+    /// The plan's nodes that take its topics (vision, fusion): the replay starts once each
+    /// has reported on `health` (they start beside it), so that nothing is played to nobody.
+    pub consumers: Vec<&'static str>,
 }
 
 impl Plan {
@@ -899,6 +912,14 @@ impl Plan {
             .unwrap_or(10 << 20);
         self.nodes
             .retain(|(n, _)| matches!(*n, "vision" | "back-vision" | "fusion" | "gateway"));
+        // Those that take the replayed topics: the visions (frames, the head's state) and the
+        // fusion (odometry, IMU, the gateway's commands). The gateway takes none of them.
+        let consumers = self
+            .nodes
+            .iter()
+            .filter(|(_, s)| matches!(s, NodeSpec::Vision(_) | NodeSpec::Fusion(..)))
+            .map(|(n, _)| *n)
+            .collect();
         for (_, spec) in &mut self.nodes {
             if let NodeSpec::Gateway(g) = spec {
                 g.bind = gateway_bind;
@@ -909,7 +930,12 @@ impl Plan {
             0,
             (
                 "replay",
-                NodeSpec::Replay(file.to_path_buf(), speed, max_frame),
+                NodeSpec::Replay(ReplaySetup {
+                    file: file.to_path_buf(),
+                    speed,
+                    max_frame_bytes: max_frame,
+                    consumers,
+                }),
             ),
         );
         self
@@ -1360,10 +1386,11 @@ impl NodeSpec {
             NodeSpec::Gateway(g) => {
                 Arc::new(move |bus| Ok(Box::new(nodes::gateway::GatewayNode::new(bus, g.clone())?)))
             }
-            NodeSpec::Replay(file, speed, max_frame) => Arc::new(move |bus| {
-                Ok(Box::new(nodes::replay::ReplayNode::new(
-                    bus, &file, speed, max_frame,
-                )?))
+            NodeSpec::Replay(r) => Arc::new(move |bus| {
+                Ok(Box::new(
+                    nodes::replay::ReplayNode::new(bus, &r.file, r.speed, r.max_frame_bytes)?
+                        .for_consumers(bus, &r.consumers)?,
+                ))
             }),
             NodeSpec::BlackBox(b) => Arc::new(move |bus| {
                 Ok(Box::new(nodes::blackbox::BlackBoxNode::new(
@@ -1428,8 +1455,10 @@ mod tests {
                     assert_eq!(g.bind.to_string(), "127.0.0.1:1502");
                     assert!(!g.writes_enabled);
                 }
-                NodeSpec::Replay(_, speed, max_frame) => {
-                    assert_eq!((*speed, *max_frame), (2.0, 20 << 20));
+                NodeSpec::Replay(r) => {
+                    assert_eq!((r.speed, r.max_frame_bytes), (2.0, 20 << 20));
+                    // It plays once the vision and the fusion have started.
+                    assert_eq!(r.consumers, ["vision", "fusion"]);
                 }
                 _ => {}
             }
@@ -1682,18 +1711,18 @@ mod tests {
             assert_eq!(*name, chain.node(name.trim_start_matches("back-")));
             assert_eq!(name.starts_with("back-"), chain == Chain::Back, "{name}");
         }
-        // A replay keeps both visions.
-        let names: Vec<_> = p
-            .replaying(
-                Path::new("/x/r.mcap"),
-                1.0,
-                "127.0.0.1:1502".parse().unwrap(),
-            )
-            .nodes
-            .into_iter()
-            .map(|n| n.0)
-            .collect();
+        // A replay keeps both visions, and waits for both (and the fusion) to start.
+        let replay = p.replaying(
+            Path::new("/x/r.mcap"),
+            1.0,
+            "127.0.0.1:1502".parse().unwrap(),
+        );
+        let names: Vec<_> = replay.nodes.iter().map(|n| n.0).collect();
         assert_eq!(names, ["replay", "vision", "back-vision", "fusion"]);
+        let NodeSpec::Replay(r) = &replay.nodes[0].1 else {
+            panic!("not a replay: {:?}", replay.nodes[0]);
+        };
+        assert_eq!(r.consumers, ["vision", "back-vision", "fusion"]);
         // The back vision needs the fusion's back chain; the back platform's errors name its
         // own section.
         let e = err(&format!("{front}{back}"));

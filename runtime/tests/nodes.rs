@@ -900,3 +900,94 @@ fn the_back_platform_turns_when_its_own_target_runs_out_or_it_is_blind_itself() 
         assert_eq!(node.gave_way(), 0);
     }
 }
+
+/// `run --replay`'s replay plays nothing before the nodes that take its topics have started
+/// (they start beside it) and said so on `health`: the fusion's first odometry is the
+/// recording's first, however late it came up. Another subscriber, or the supervisor's report
+/// of a fusion that failed, does not count. Without the report it plays after
+/// `CONSUMER_WAIT` of its clock (passed in: no real waiting here).
+#[test]
+fn a_replay_waits_for_its_consumers_before_its_first_message() {
+    use agvloc_bus::wire::Wire;
+    use agvloc_record::{bus_channel, Recorder, RecorderOptions};
+    use agvloc_runtime::nodes::replay::{ReplayNode, CONSUMER_WAIT};
+    use agvloc_runtime::supervisor::ERROR_RESTARTING;
+
+    let dir = scratch::scratch_dir("rtreplay-wait");
+    let file = dir.join("odometry.mcap");
+    let mut rec = Recorder::create(&file, RecorderOptions::default()).unwrap();
+    let ch = rec
+        .add_channel(&bus_channel("odometry/twist").unwrap())
+        .unwrap();
+    for k in 0..5u64 {
+        let t = 1_000_000_000 + k * 10_000_000;
+        let h = agvloc_bus::payload::MsgHeader {
+            seq: k,
+            t_event_ns: t,
+            t_publish_ns: t,
+        };
+        let mut bytes = h.to_wire();
+        bytes.extend(
+            OdometryTwist {
+                vx_mps: 0.1 * k as f64,
+                ..Default::default()
+            }
+            .to_wire(),
+        );
+        rec.write(ch, t, t, bytes).unwrap();
+    }
+    rec.finish().unwrap();
+
+    for reported in [true, false] {
+        let b = bus(
+            &format!("rtreplaywait{reported}{}", std::process::id()),
+            "replay",
+        );
+        let mut node = ReplayNode::new(&b, &file, 0.0, 1 << 20)
+            .unwrap()
+            .for_consumers(&b, &["fusion"])
+            .unwrap();
+        // A subscriber that is not the fusion (a live view, say), and the supervisor saying
+        // the fusion failed and restarts: nothing is played, however often it is stepped.
+        let twist = b.subscriber::<OdometryTwistTopic>().unwrap();
+        let mut health = b.publisher::<HealthTopic>().unwrap();
+        let restarting = Health {
+            last_error_code: ERROR_RESTARTING,
+            ..Health::named("fusion")
+        };
+        health.publish(0, &restarting).unwrap();
+        for _ in 0..3 {
+            assert!(matches!(node.step(0).unwrap(), Step::Wait(_)));
+        }
+        assert_eq!(node.counters().messages_out, 0);
+        if reported {
+            // The fusion's own first report: it plays, every message from the first.
+            let own = Health {
+                status: HEALTH_OK,
+                ..Health::named("fusion")
+            };
+            health.publish(1, &own).unwrap();
+            let mut steps = 0;
+            while node.step(1).unwrap() != Step::Ended {
+                steps += 1;
+                assert!(steps < 100, "the replay did not end");
+            }
+            let mut seqs = Vec::new();
+            while let Some(m) = twist.receive().unwrap() {
+                seqs.push(m.header.seq);
+            }
+            assert_eq!(seqs, [0, 1, 2, 3, 4]);
+        } else {
+            // Just short of the wait: still nothing; at it, everything.
+            let wait = CONSUMER_WAIT.as_nanos() as u64;
+            assert!(matches!(node.step(wait - 1).unwrap(), Step::Wait(_)));
+            assert_eq!(node.counters().messages_out, 0);
+            let mut steps = 0;
+            while node.step(wait).unwrap() != Step::Ended {
+                steps += 1;
+                assert!(steps < 100, "the replay did not end");
+            }
+            assert_eq!(node.counters().messages_out, 5);
+        }
+    }
+}

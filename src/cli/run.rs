@@ -80,7 +80,7 @@ fn describe(spec: &NodeSpec) -> serde_json::Value {
             "cameras": if c.back.is_some() { 2 } else { 1 },
         }),
         NodeSpec::Gateway(g) => json!({"bind": g.bind, "writes_enabled": g.writes_enabled}),
-        NodeSpec::Replay(f, speed, _) => json!({"file": f, "speed": speed}),
+        NodeSpec::Replay(r) => json!({"file": r.file, "speed": r.speed, "waits_for": r.consumers}),
         NodeSpec::BlackBox(b) => json!({
             "dir": b.dir, "max_total_mib": b.max_total_mib, "frame_every": b.frame_every,
         }),

@@ -4,11 +4,22 @@
 //! (`agvloc run --config F --replay FILE`, docs/deployment.md). A folder is its recordings
 //! (`*.mcap`, a black box's ring) one after the other, in the order of their names (the black
 //! box names its segments by their start).
+//!
+//! The processing nodes start beside it (threads, or processes with `--split`): with
+//! [`ReplayNode::for_consumers`] the replay plays its first message only once each of them
+//! has reported on `health` itself, which it does only after it has subscribed to its
+//! topics (or, if one never does, after [`CONSUMER_WAIT`], saying which), so that the start
+//! of an incident is not played to nobody. Another subscriber (a live view, `bus echo`) does
+//! not count. From then on its topics are lossless: a slow consumer slows the replay down
+//! instead of losing messages.
 
+use crate::supervisor::{ERROR_FINISHED, ERROR_IN_FAULT, ERROR_RESTARTING};
 use crate::{Counters, Node, Step};
 use agvloc_bus::clock::ManualClock;
 use agvloc_bus::dynamic::{self, AnyPublisher};
-use agvloc_bus::{ipc, Bus, Delivery};
+use agvloc_bus::payload::HEALTH_FAULT;
+use agvloc_bus::topic::HealthTopic;
+use agvloc_bus::{ipc, Bus, Delivery, Subscriber};
 use agvloc_record::{Reader, Replayer};
 use std::collections::HashMap;
 use std::path::Path;
@@ -28,6 +39,11 @@ pub const DEVICE_TOPICS: &[&str] = &[
     "gateway/command",
 ];
 
+/// How long the replay waits for the consumers of [`ReplayNode::for_consumers`] before it
+/// plays without them: far beyond a node's start (a vision loading its targets), short of
+/// an operator's patience.
+pub const CONSUMER_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
+
 /// The replay node.
 pub struct ReplayNode {
     replayer: Replayer,
@@ -38,6 +54,15 @@ pub struct ReplayNode {
     publishers: HashMap<&'static str, Box<dyn AnyPublisher>>,
     published: u64,
     skipped: u64,
+    /// The nodes to wait for before the first message, `health` to hear them on, and since
+    /// when it waits (`None`: not yet stepped).
+    waiting: Option<Waiting>,
+}
+
+struct Waiting {
+    nodes: Vec<&'static str>,
+    health: Subscriber<ipc::Service, HealthTopic>,
+    since_ns: Option<u64>,
 }
 
 impl ReplayNode {
@@ -69,7 +94,62 @@ impl ReplayNode {
             publishers,
             published: 0,
             skipped: 0,
+            waiting: None,
         })
+    }
+
+    /// Plays nothing until each node of `nodes` (by its name on `health`) has reported
+    /// itself, at most [`CONSUMER_WAIT`].
+    pub fn for_consumers(
+        mut self,
+        bus: &Bus<ipc::Service>,
+        nodes: &[&'static str],
+    ) -> anyhow::Result<Self> {
+        self.waiting = if nodes.is_empty() {
+            None
+        } else {
+            Some(Waiting {
+                nodes: nodes.to_vec(),
+                health: bus.subscriber()?,
+                since_ns: None,
+            })
+        };
+        Ok(self)
+    }
+
+    /// Whether to play now: once every awaited node has reported, or the wait is over.
+    fn consumers_ready(&mut self, now_ns: u64) -> anyhow::Result<bool> {
+        let Some(w) = &mut self.waiting else {
+            return Ok(true);
+        };
+        let since = *w.since_ns.get_or_insert(now_ns);
+        while let Some(m) = w.health.receive()? {
+            // The node's own report (the supervisor's for a node that failed or ended carries
+            // its codes): the node was built, so its subscribers are there.
+            let h = m.payload;
+            let own = !matches!(
+                h.last_error_code,
+                ERROR_RESTARTING | ERROR_IN_FAULT | ERROR_FINISHED
+            ) && h.status != HEALTH_FAULT;
+            if own {
+                let name = h.node_name();
+                w.nodes.retain(|n| *n != name);
+            }
+        }
+        if w.nodes.is_empty() {
+            self.waiting = None;
+            return Ok(true);
+        }
+        if now_ns.saturating_sub(since) >= CONSUMER_WAIT.as_nanos() as u64 {
+            tracing::warn!(
+                "{} did not report within {} s: replaying without waiting for it",
+                w.nodes.join(", "),
+                CONSUMER_WAIT.as_secs()
+            );
+            self.waiting = None;
+            return Ok(true);
+        }
+        Ok(false)
     }
 }
 
@@ -107,7 +187,10 @@ impl Node for ReplayNode {
         "replay"
     }
 
-    fn step(&mut self, _now_ns: u64) -> anyhow::Result<Step> {
+    fn step(&mut self, now_ns: u64) -> anyhow::Result<Step> {
+        if !self.consumers_ready(now_ns)? {
+            return Ok(Step::Wait(std::time::Duration::from_millis(5)));
+        }
         // The wait before a message is as long as the recording's gap (a stop waits for it).
         let mut sleep = |d: std::time::Duration| {
             std::thread::sleep(d);
