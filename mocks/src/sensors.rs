@@ -500,6 +500,15 @@ impl GaussMarkov {
     }
 }
 
+/// The turn a head makes, signed (rad), from pointing `from` to pointing `to` (angles from the
+/// AGV's axis) when its reading (the angle less its `zero`) never crosses 0°/360°: as the
+/// daemon's platform node turns it (docs/targets.md, "Hand-over"), the long way round where
+/// the short one would cross.
+fn head_turn(from: f64, to: f64, zero: f64) -> f64 {
+    let reading = |a: f64| (a - zero).rem_euclid(std::f64::consts::TAU);
+    reading(to) - reading(from)
+}
+
 fn normal(rng: &mut ChaCha8Rng) -> f64 {
     StandardNormal.sample(rng)
 }
@@ -955,7 +964,7 @@ fn camera(
                 let turning = turn.filter(|t| t_s < t.3);
                 let now = match turning {
                     Some((a, b, t0, t1)) => {
-                        Some(a + agvloc_fusion::sr_cdkf::wrap(b - a) * (t_s - t0) / (t1 - t0))
+                        Some(a + head_turn(a, b, hw.platform_zero_rad) * (t_s - t0) / (t1 - t0))
                     }
                     None => pointing,
                 };
@@ -987,7 +996,7 @@ fn camera(
                     if let Some(t) = next {
                         let bearing = t.placement().bearing_rad(&path[0], pose[2]);
                         if let Some(from) = now {
-                            let angle = agvloc_fusion::sr_cdkf::wrap(bearing - from).abs();
+                            let angle = head_turn(from, bearing, hw.platform_zero_rad).abs();
                             turn_s = angle / slew_radps.max(1e-6);
                             turn = Some((from, bearing, t_s, t_s + turn_s));
                         }
@@ -1140,6 +1149,22 @@ fn seen_through(target: &HallTarget, pose: &Vector3<f64>) -> Vector3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A head turns the way its reading does not cross 0°/360°: the short way where that does
+    /// not cross, the long way round where it would (as the daemon turns it).
+    #[test]
+    fn a_head_never_turns_across_its_zero() {
+        let d = f64::to_radians;
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        assert!(close(head_turn(d(80.0), d(100.0), 0.0), d(20.0)));
+        assert!(close(head_turn(d(100.0), d(80.0), 0.0), d(-20.0)));
+        // Across the reading's zero: the long way.
+        assert!(close(head_turn(d(-10.0), d(10.0), 0.0), d(-340.0)));
+        assert!(close(head_turn(d(10.0), d(-10.0), 0.0), d(340.0)));
+        // The zero is the head's, not the AGV's axis: 80° → 100° crosses a zero at 90°.
+        assert!(close(head_turn(d(80.0), d(100.0), d(90.0)), d(-340.0)));
+        assert!(close(head_turn(d(100.0), d(120.0), d(90.0)), d(20.0)));
+    }
 
     fn recording(seed: u64) -> Recording {
         let tr = Trajectory::paper_fig15();
