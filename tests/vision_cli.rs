@@ -117,7 +117,6 @@ fn a_rendered_frame_is_located_with_the_json_contract() {
     let w: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(w["matched"], 14);
     assert_eq!(w["led_ids"], v["led_ids"]);
-    let _ = std::fs::remove_dir_all(&d);
 }
 
 #[test]
@@ -175,5 +174,4 @@ fn bad_input_gives_a_clear_error_and_a_non_zero_exit() {
         assert!(err.contains(says), "{args:?}: {err}");
         assert!(!err.contains("panicked"), "{args:?}: {err}");
     }
-    let _ = std::fs::remove_dir_all(&d);
 }

@@ -821,7 +821,6 @@ mod tests {
         assert!(e.to_string().contains("target 4 (B)"), "{e}");
         let e = parse_targets("[[target]]\nid = 4\nnmae = \"B\"\n", &p).unwrap_err();
         assert!(matches!(e, FileError::Syntax { line: 3, .. }), "{e}");
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -54,14 +54,16 @@ pub struct ReplayNode {
     publishers: HashMap<&'static str, Box<dyn AnyPublisher>>,
     published: u64,
     skipped: u64,
-    /// The nodes to wait for before the first message, `health` to hear them on, and since
-    /// when it waits (`None`: not yet stepped).
+    /// Whom it waits for before the first message (`None`: nobody, or no longer).
     waiting: Option<Waiting>,
 }
 
 struct Waiting {
+    /// The nodes not yet heard from.
     nodes: Vec<&'static str>,
+    /// Where they report.
     health: Subscriber<ipc::Service, HealthTopic>,
+    /// Since when it waits (`None`: not yet stepped).
     since_ns: Option<u64>,
 }
 
@@ -254,6 +256,5 @@ mod tests {
         );
         let one = dir.join("blackbox-1.mcap");
         assert_eq!(super::recordings(&one).unwrap(), std::slice::from_ref(&one));
-        let _ = std::fs::remove_dir_all(&dir);
     }
 }
