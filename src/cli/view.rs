@@ -9,7 +9,7 @@ use agvloc_bus::Bus;
 use agvloc_runtime::config::{self, NodeSpec};
 use agvloc_view::image::ImageOptions;
 use agvloc_view::live::{unix_offset_ns, LiveView, ServerOptions};
-use agvloc_view::{BackChain, SceneConfig};
+use agvloc_view::{ChainView, SceneConfig};
 use anyhow::{bail, Context as _};
 use serde_json::json;
 use std::path::PathBuf;
@@ -83,7 +83,7 @@ impl SceneArgs {
             }
             c.back = back_vision
                 .zip(back_centre)
-                .map(|(v, rotation_centre_body_m)| BackChain {
+                .map(|(v, rotation_centre_body_m)| ChainView {
                     camera: v.camera,
                     calibration: v.calibration,
                     rotation_centre_body_m,

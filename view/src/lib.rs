@@ -20,7 +20,7 @@ pub mod scene;
 
 /// The Foxglove SDK the view is built on (its `Context` and sinks, for callers that add one).
 pub use foxglove;
-pub use scene::{BackChain, Scene, SceneConfig, SceneStats};
+pub use scene::{ChainView, Scene, SceneConfig, SceneStats};
 
 /// Why the view or an export could not go on.
 #[derive(Debug, thiserror::Error)]

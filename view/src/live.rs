@@ -88,10 +88,7 @@ impl LiveView {
         // place the view goes on without that camera's images, and says so.
         let mut frames = Vec::new();
         if config.image_hz > 0.0 {
-            let chains = [Chain::Front]
-                .into_iter()
-                .chain(config.back.map(|_| Chain::Back));
-            for chain in chains {
+            for (chain, _) in config.chains() {
                 let topic = chain.topic(CameraFrameTopic::NAME);
                 match bus.slice_subscriber_at::<CameraFrameTopic>(topic) {
                     Ok(f) => frames.push((chain, f)),

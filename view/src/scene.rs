@@ -104,14 +104,14 @@ pub struct SceneConfig {
     pub trail_s: f64,
     /// The second (back) camera chain, if the AGV has one: drawn beside the front one, its
     /// images and platform on channels of their own (docs/live-view.md).
-    pub back: Option<BackChain>,
+    pub back: Option<ChainView>,
 }
 
-/// What the view draws a back camera chain with: the front chain's fields of
-/// [`SceneConfig`], its own.
+/// What the view draws one camera chain with: the front one's are [`SceneConfig`]'s own
+/// fields, the back one's [`SceneConfig::back`].
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct BackChain {
-    /// The back camera's intrinsics.
+pub struct ChainView {
+    /// The camera's intrinsics.
     pub camera: Camera,
     /// Its vision calibration (rotation centre in the camera, yaw offset).
     pub calibration: Calibration,
@@ -164,11 +164,8 @@ impl SceneConfig {
         ] {
             within(name, v, 0.1, 50.0)?;
         }
-        for (chain, rc) in [
-            (Chain::Front, Some(self.rotation_centre_body_m)),
-            (Chain::Back, self.back.map(|b| b.rotation_centre_body_m)),
-        ] {
-            for (axis, v) in ["x", "y"].iter().zip(rc.into_iter().flatten()) {
+        for (chain, c) in self.chains() {
+            for (axis, v) in ["x", "y"].into_iter().zip(c.rotation_centre_body_m) {
                 within(
                     &format!("{chain:?} rotation centre {axis} (m)").to_lowercase(),
                     v,
@@ -182,15 +179,22 @@ impl SceneConfig {
 
     /// What `chain` is drawn with: its camera, calibration and rotation centre on the AGV;
     /// `None` for a back chain the config has not.
-    fn chain(&self, chain: Chain) -> Option<BackChain> {
+    pub fn chain(&self, chain: Chain) -> Option<ChainView> {
         match chain {
-            Chain::Front => Some(BackChain {
+            Chain::Front => Some(ChainView {
                 camera: self.camera,
                 calibration: self.calibration,
                 rotation_centre_body_m: self.rotation_centre_body_m,
             }),
             Chain::Back => self.back,
         }
+    }
+
+    /// The chains it draws, front first, each with what it is drawn with.
+    pub fn chains(&self) -> impl Iterator<Item = (Chain, ChainView)> + '_ {
+        Chain::ALL
+            .into_iter()
+            .filter_map(|c| self.chain(c).map(|v| (c, v)))
     }
 }
 
@@ -485,10 +489,9 @@ impl Scene {
             tf: ctx.channel_builder(topics::TF).build(),
             scene: ctx.channel_builder(topics::SCENE).build(),
             covariance: ctx.channel_builder(topics::COVARIANCE).build(),
-            chains: Chain::ALL
-                .into_iter()
-                .filter(|&c| config.chain(c).is_some())
-                .map(|c| ChainChannels::new(ctx, c, platform_props.clone()))
+            chains: config
+                .chains()
+                .map(|(c, _)| ChainChannels::new(ctx, c, platform_props.clone()))
                 .collect::<Result<_, _>>()?,
             log: ctx.channel_builder(topics::LOG).build(),
             fusion_stats: json_channel(
@@ -1321,10 +1324,7 @@ impl Scene {
         };
         let mut entities = vec![agv];
         // Each chain's rotation centre and field of view, in its own frames.
-        for chain in Chain::ALL {
-            let Some(c) = self.config.chain(chain) else {
-                continue;
-            };
+        for (chain, c) in self.config.chains() {
             let (platform_id, camera_id) = frame_ids(chain);
             entities.push(SceneEntity {
                 timestamp: Some(ts),
@@ -1571,7 +1571,7 @@ mod tests {
     fn two_camera_config() -> SceneConfig {
         let front = SceneConfig::default();
         SceneConfig {
-            back: Some(BackChain {
+            back: Some(ChainView {
                 camera: front.camera,
                 calibration: front.calibration,
                 rotation_centre_body_m: [-2.83, 0.01],
