@@ -51,7 +51,7 @@ pub struct FusionArgs {
     /// each target.
     #[arg(
         long,
-        value_name = "ID,X_M,Y_M,FACING_RAD",
+        value_name = PLACEMENT_FORM,
         allow_hyphen_values = true,
         conflicts_with = "targets"
     )]
@@ -142,12 +142,14 @@ fn section(a: &FusionArgs) -> anyhow::Result<FusionSection> {
     })
 }
 
+/// How a `--placement` is written.
+const PLACEMENT_FORM: &str = "ID,X_M,Y_M,FACING_RAD";
+
 /// A `--placement ID,X_M,Y_M,FACING_RAD`.
 fn placement(s: &str) -> anyhow::Result<Placement> {
-    let form = "ID,X_M,Y_M,FACING_RAD";
     let p: Vec<&str> = s.split(',').map(str::trim).collect();
     let [id, x, y, facing] = p[..] else {
-        bail!("--placement wants {form}, not `{s}`");
+        bail!("--placement wants {PLACEMENT_FORM}, not `{s}`");
     };
     let id: u16 = match id.parse() {
         Ok(0) | Err(_) => bail!("--placement `{s}`: the id is a target's, 1 ..= 65535"),
@@ -190,7 +192,7 @@ fn placements(a: &FusionArgs) -> anyhow::Result<Vec<Placement>> {
         bail!(
             "--vision-vibration-at-m needs the targets to measure each frame's distance \
              against: --targets FILE or --placement {}",
-            "ID,X_M,Y_M,FACING_RAD"
+            PLACEMENT_FORM
         );
     }
     Ok(p)
