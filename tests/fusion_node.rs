@@ -142,19 +142,18 @@ fn simulated_messages() -> (Vec<Simulated>, Vec<[f64; 3]>) {
 }
 
 /// `agvloc fusion` as the library reference is configured, ending after `poses` poses.
-fn spawn_node(domain: &str, poses: usize) -> Agvloc {
+fn spawn_node(domain: &str, poses: usize, more: &[&str]) -> Agvloc {
     let count = poses.to_string();
-    Agvloc::spawn(
-        domain,
-        &[
-            "fusion",
-            "--vision-correlation",
-            "0.5,0.1",
-            "--count",
-            &count,
-            "--json",
-        ],
-    )
+    let mut args = vec![
+        "fusion",
+        "--vision-correlation",
+        "0.5,0.1",
+        "--count",
+        &count,
+        "--json",
+    ];
+    args.extend_from_slice(more);
+    Agvloc::spawn(domain, &args)
 }
 
 /// The node's poses, taken from `poses` until `n` have come.
@@ -191,7 +190,7 @@ fn the_node_publishes_what_the_library_computes_from_the_same_messages() {
     let mut imu = bus.publisher::<ImuSampleTopic>().unwrap();
     let mut vision = bus.publisher::<VisionPoseTopic>().unwrap();
     let poses = bus.subscriber::<FusionPoseTopic>().unwrap();
-    let mut node = spawn_node(&d, want.len());
+    let mut node = spawn_node(&d, want.len(), &[]);
     wait_until("the node subscribes", || {
         twist.subscribers() == 1 && imu.subscribers() == 1 && vision.subscribers() == 1
     });
@@ -285,8 +284,8 @@ fn replay_as_fast_as_possible_loses_nothing_for_the_fusion_node() {
             Bus::<ipc::Service>::list(&d).unwrap().len() >= 3
         });
         let bus = Bus::<ipc::Service>::open(&d, "test", Arc::new(MonotonicClock)).unwrap();
-        let poses = bus.subscriber::<FusionPoseTopic>().unwrap();
-        let mut node = spawn_node(&d, want.len());
+        let (_created, poses) = common::lossless_pose_reader(&bus);
+        let mut node = spawn_node(&d, want.len(), &["--lossless"]);
         let mut got = Vec::new();
         take_poses(&poses, want.len(), &mut got);
         assert_poses_are(&got, &want);

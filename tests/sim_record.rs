@@ -82,11 +82,11 @@ fn replay_into_fusion(f: &str, flags: &[String], want: &Poses, tag: &str) {
         Bus::<ipc::Service>::list(&d).unwrap().len() >= 3
     });
     let bus = Bus::<ipc::Service>::open(&d, "test", Arc::new(MonotonicClock)).unwrap();
-    let poses = bus.subscriber::<FusionPoseTopic>().unwrap();
+    let (_created, poses) = common::lossless_pose_reader(&bus);
     let count = want.len().to_string();
     let mut args: Vec<&str> = vec!["fusion"];
     args.extend(flags.iter().map(String::as_str));
-    args.extend(["--count", count.as_str(), "--json"]);
+    args.extend(["--count", count.as_str(), "--lossless", "--json"]);
     let mut node = Agvloc::spawn(&d, &args);
     let mut got = Vec::new();
     let start = Instant::now();

@@ -1379,7 +1379,7 @@ impl NodeSpec {
             }),
             NodeSpec::Fusion(c, placements) => Arc::new(move |bus| {
                 Ok(Box::new(
-                    nodes::fusion::FusionNode::new(bus, c, None)?
+                    nodes::fusion::FusionNode::new(bus, c, None, agvloc_bus::Delivery::Live)?
                         .with_placements(placements.clone()),
                 ))
             }),

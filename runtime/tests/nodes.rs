@@ -61,7 +61,7 @@ fn the_fusion_node_fuses_on_message_time_and_marks_poses_while_the_system_is_in_
     .node_config(std::path::Path::new("."))
     .unwrap();
     let node_bus = bus(&domain, "fusion");
-    let mut node = FusionNode::new(&node_bus, config, None).unwrap();
+    let mut node = FusionNode::new(&node_bus, config, None, agvloc_bus::Delivery::Live).unwrap();
     let mut now = 0u64;
 
     // The AGV standing at (4, 2) m, yaw 30°: two seconds of 50 Hz IMU, 10 Hz odometry and

@@ -2,6 +2,7 @@
 //! section of agvloc.toml, checked by the same code.
 
 use super::{live_bus, print_json, stop_requested, Global};
+use agvloc_bus::Delivery;
 use agvloc_fusion::handover::Placement;
 use agvloc_runtime::config::FusionSection;
 use agvloc_runtime::drive;
@@ -92,6 +93,13 @@ pub struct FusionArgs {
     /// Stop after this many poses.
     #[arg(long)]
     count: Option<u64>,
+    /// Hold the fusion while a reader of fusion/pose is full, as a replay holds for its
+    /// readers, instead of dropping the reader's oldest poses: for a replay as fast as possible
+    /// (`agvloc replay --speed 0`) whose reader must get every pose. The reader must create
+    /// fusion/pose without overflow (a lossless publisher), or start after this node; never on
+    /// the AGV, where a reader must not hold the fusion.
+    #[arg(long)]
+    lossless: bool,
     /// At the end, print the counters as one JSON object.
     #[arg(long)]
     json: bool,
@@ -205,7 +213,18 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("--{}: {}", e.key.replace(['_', '.'], "-"), e.message))?;
     let placements = placements(&a)?;
     let bus = live_bus(global, "fusion")?;
-    let mut node = FusionNode::new(&bus, config, a.count)?.with_placements(placements);
+    let delivery = if a.lossless {
+        Delivery::Lossless
+    } else {
+        Delivery::Live
+    };
+    let mut node = FusionNode::new(&bus, config, a.count, delivery)?.with_placements(placements);
+    if a.lossless && node.output_overflows() {
+        eprintln!(
+            "warning: fusion/pose already existed with overflow (a reader started first): a \
+             slow reader of it still loses poses; create it without overflow first"
+        );
+    }
     drive(&mut node, &bus, &stop_requested)?;
     if a.json {
         let s = node.core().stats();

@@ -245,7 +245,7 @@ pub fn sim(global: &Global, a: SimArgs) -> anyhow::Result<()> {
             );
             outln!(
                 "  agvloc replay {} --speed 0 --wait-for-subscribers --topic odometry/twist \
-                 --topic imu/sample --topic vision/pose & agvloc fusion {}",
+                 --topic imu/sample --topic vision/pose & agvloc fusion --lossless {}",
                 r.path,
                 r.fusion_flags.join(" ")
             );

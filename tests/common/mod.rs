@@ -219,3 +219,21 @@ pub fn json_file(dir: &std::path::Path, name: &str) -> serde_json::Value {
     let text = std::fs::read_to_string(dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
     serde_json::from_str(text.trim()).unwrap_or_else(|e| panic!("{name} is not JSON ({e}): {text}"))
 }
+
+/// A reader of `fusion/pose` that gets every pose of an `agvloc fusion --lossless` node fed
+/// by a replay as fast as possible: the topic created without overflow (the publisher
+/// returned, which only holds it so, must live as long as the reader), then subscribed. A
+/// plain subscriber would create it with overflow, and a test thread descheduled while the
+/// node publishes more than the topic's buffer would lose the oldest poses.
+pub fn lossless_pose_reader(
+    bus: &agvloc_bus::Bus<agvloc_bus::ipc::Service>,
+) -> (
+    agvloc_bus::Publisher<agvloc_bus::ipc::Service, agvloc_bus::topic::FusionPoseTopic>,
+    agvloc_bus::Subscriber<agvloc_bus::ipc::Service, agvloc_bus::topic::FusionPoseTopic>,
+) {
+    let holder = bus
+        .publisher_with(agvloc_bus::Delivery::Lossless)
+        .expect("fusion/pose created without overflow");
+    assert!(!holder.overflows(), "fusion/pose existed before the reader");
+    (holder, bus.subscriber().expect("fusion/pose subscribed"))
+}

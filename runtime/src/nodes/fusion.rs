@@ -17,7 +17,7 @@ use agvloc_bus::topic::{
     FusionPoseTopic, GatewayCommandTopic, HealthTopic, ImuSampleTopic, OdometryTwistTopic,
     VisionPoseTopic,
 };
-use agvloc_bus::{ipc, Bus, Publisher, Subscriber};
+use agvloc_bus::{ipc, Bus, Delivery, Publisher, Subscriber};
 use agvloc_fusion::handover::Placement;
 use agvloc_fusion::node::{FusionCore, Message, NodeConfig, MAX_CAMERAS};
 use nalgebra::{Matrix3, Vector3};
@@ -122,11 +122,16 @@ pub struct FusionNode {
 }
 
 impl FusionNode {
-    /// The node on `bus`, stopping after `count` poses if given.
+    /// The node on `bus`, stopping after `count` poses if given, publishing `fusion/pose`
+    /// with `delivery`: [`Delivery::Live`] on the AGV (a slow reader loses its oldest poses
+    /// and never holds the fusion), [`Delivery::Lossless`] for a replay as fast as possible
+    /// whose reader must get every pose (it then holds the fusion while it is full; the topic
+    /// must have been created without overflow, see [`FusionNode::output_overflows`]).
     pub fn new(
         bus: &Bus<ipc::Service>,
         config: NodeConfig,
         count: Option<u64>,
+        delivery: Delivery,
     ) -> anyhow::Result<Self> {
         Ok(Self {
             twist: bus.subscriber()?,
@@ -134,7 +139,7 @@ impl FusionNode {
             vision: bus.subscriber()?,
             commands: bus.subscriber()?,
             health: bus.subscriber()?,
-            out: bus.publisher()?,
+            out: bus.publisher_with(delivery)?,
             core: FusionCore::new(config),
             config,
             held: Vec::new(),
@@ -155,6 +160,12 @@ impl FusionNode {
     pub fn with_placements(mut self, placements: Vec<Placement>) -> Self {
         self.placements = placements;
         self
+    }
+
+    /// Whether `fusion/pose` drops a full reader's oldest poses: it was created by a live node
+    /// or reader (with overflow), so even a [`Delivery::Lossless`] node cannot hold for one.
+    pub fn output_overflows(&self) -> bool {
+        self.out.overflows()
     }
 
     /// The core (its statistics, its estimator).
