@@ -358,6 +358,31 @@ fn bad_settings_are_refused_before_the_node_starts() {
             ],
             "--back-vision-correlation",
         ),
+        // The chains' relation: both σ above 0 (or both 0), numbers, and a back chain.
+        (
+            vec![
+                "fusion",
+                "--back-rotation-centre-mm",
+                "-2830,0",
+                "--back-relation-sd",
+                "1,0",
+            ],
+            "--back-relation-sd",
+        ),
+        (
+            vec![
+                "fusion",
+                "--back-rotation-centre-mm",
+                "-2830,0",
+                "--back-relation-sd",
+                "1,inf",
+            ],
+            "--back-relation-sd",
+        ),
+        (
+            vec!["fusion", "--back-relation-sd", "1,0.01"],
+            "--back-rotation-centre-mm",
+        ),
         // The vibration at distance needs the targets, each placed once, in the hall, by id.
         (
             vec!["fusion", "--vision-vibration-at-m", "6"],

@@ -575,6 +575,34 @@ impl Estimator {
         Ok(fix)
     }
 
+    /// The filter's motion from `t_from` to `t_to` (world frame: x, y, yaw differences), both
+    /// within the history: its state just after the last event at or before the earlier time,
+    /// carried by the odometry and IMU events between them alone (a vision fix between them
+    /// does not move it). `None` before the filter starts or outside the history.
+    pub fn motion(&self, t_from: u64, t_to: u64) -> Option<Vector3<f64>> {
+        let (t1, t2) = (t_from.min(t_to), t_from.max(t_to));
+        let at = self.events.partition_point(|(t, _)| *t <= t1);
+        let mut s = if at == 0 {
+            self.base
+        } else {
+            self.after[at - 1]
+        };
+        if s.t_ns > t1 {
+            return None;
+        }
+        self.predict_to(&mut s, t1).ok()?;
+        let start = s.filter?.x.fixed_rows::<3>(0).into_owned();
+        for (t, input) in self.events[at..].iter().take_while(|(t, _)| *t <= t2) {
+            if matches!(input, Input::Twist(_) | Input::YawRate(_)) {
+                self.apply(&mut s, *t, input).ok()?;
+            }
+        }
+        self.predict_to(&mut s, t2).ok()?;
+        let mut d = s.filter?.x.fixed_rows::<3>(0) - start;
+        d[2] = wrap(d[2]);
+        Some(if t_from <= t_to { d } else { -d })
+    }
+
     /// The estimate at `t_ns` (at or after the newest event), predicted with the twist in use.
     pub fn estimate(&self, t_ns: u64) -> Result<Estimate, FilterError> {
         let mut s = *self.newest();

@@ -15,6 +15,7 @@ pub mod mounting;
 pub mod node;
 pub mod paper;
 pub mod pnp;
+pub mod relation;
 pub mod sr_cdkf;
 pub mod target;
 pub mod twist_log;

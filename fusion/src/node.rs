@@ -13,6 +13,7 @@
 use crate::estimator::{Estimate, Estimator, EstimatorConfig, Input, Odometry};
 use crate::kinematics::Twist;
 use crate::mounting::Mounting;
+use crate::relation::{ChainRelation, Frame, RelationEstimate, RelationModel};
 use crate::sr_cdkf::FilterError;
 use nalgebra::{Matrix3, Vector3};
 
@@ -180,6 +181,9 @@ pub struct ChainConfig {
     pub vision_vibration_at_m: f64,
     /// How this camera's errors are correlated from frame to frame.
     pub vision_correlation: VisionCorrelation,
+    /// The back chain's: how its relation to the front chain is estimated online
+    /// ([`crate::relation`]). Unused for the front chain.
+    pub relation: RelationModel,
 }
 
 /// Cameras a node takes vision from: front (0) and back (1).
@@ -223,6 +227,8 @@ pub struct ChainSettings {
     pub vision_vibration_at_m: f64,
     /// Its vision's correlation in time.
     pub vision_correlation: VisionCorrelation,
+    /// How its relation to the front chain is estimated online (the back chain's).
+    pub relation: RelationModel,
 }
 
 /// The covariance a mount's vibration adds, from σ in mm and degrees.
@@ -240,6 +246,7 @@ impl ChainSettings {
             vision_extra_cov: vibration_cov(self.vision_vibration_mm, self.vision_vibration_deg),
             vision_vibration_at_m: self.vision_vibration_at_m,
             vision_correlation: self.vision_correlation,
+            relation: self.relation,
         }
     }
 }
@@ -268,6 +275,7 @@ impl NodeConfig {
                 vision_extra_cov: self.vision_extra_cov,
                 vision_vibration_at_m: self.vision_vibration_at_m,
                 vision_correlation: self.vision_correlation,
+                relation: self.back.map_or(RelationModel::default(), |b| b.relation),
             }),
             1 => self.back,
             _ => None,
@@ -342,6 +350,11 @@ pub struct FusionCore {
     last_vision_ns: [Option<u64>; MAX_CAMERAS],
     twist_cov_level: Option<Matrix3<f64>>,
     stats: NodeStats,
+    /// With a back chain whose relation is estimated: the relation filter, and each camera's
+    /// last frame the filter took and no pair has used yet (time, control-centre pose and
+    /// covariance as its calibration gives them).
+    relation: Option<ChainRelation>,
+    unpaired: [Option<(u64, Frame)>; MAX_CAMERAS],
 }
 
 /// Telegrams the odometry's noise level is averaged over (while moving).
@@ -362,6 +375,44 @@ impl FusionCore {
             last_vision_ns: [None; MAX_CAMERAS],
             twist_cov_level: None,
             stats: NodeStats::default(),
+            relation: config.back.filter(|b| b.relation.enabled()).map(|b| {
+                ChainRelation::new(
+                    b.relation,
+                    config.mounting.rotation_centre_body_m,
+                    b.mounting.rotation_centre_body_m,
+                )
+            }),
+            unpaired: [None; MAX_CAMERAS],
+        }
+    }
+
+    /// The relation between the chains as estimated so far (two cameras, relation estimated).
+    pub fn chain_relation(&self) -> Option<RelationEstimate> {
+        self.relation.map(|r| r.estimate())
+    }
+
+    /// A frame of `camera` the filter took (its rotation centre's pose and covariance as
+    /// vision gave them): paired with the other camera's last unpaired one if their exposures
+    /// are close enough, the pair goes to the relation filter.
+    fn pair(&mut self, camera: usize, t_ns: u64, frame: Frame) {
+        let Some(relation) = self.relation.as_mut() else {
+            return;
+        };
+        let other = 1 - camera;
+        let within = (relation.model().pair_within_s * 1e9) as u64;
+        match self.unpaired[other] {
+            Some((t_o, frame_o)) if t_o.abs_diff(t_ns) <= within => {
+                let ((tf, front), (tb, back)) = if camera == 0 {
+                    ((t_ns, frame), (t_o, frame_o))
+                } else {
+                    ((t_o, frame_o), (t_ns, frame))
+                };
+                if let Some(motion) = self.estimator.motion(tf, tb) {
+                    relation.update(t_ns.max(t_o), &front, &back, &motion);
+                }
+                self.unpaired = [None; MAX_CAMERAS];
+            }
+            _ => self.unpaired[camera] = Some((t_ns, frame)),
         }
     }
 
@@ -447,11 +498,33 @@ impl FusionCore {
                 let factor = chain.vision_correlation.factor(interval_s);
                 let extra =
                     vibration_at(&chain.vision_extra_cov, chain.vision_vibration_at_m, sight);
-                let cov = (cov + extra) * factor;
-                let (pose, cov) = chain.mounting.to_control_centre(&pose, &cov);
+                let rc_cov = (cov + extra) * factor;
+                let rc = pose;
+                let (pose, cov) = chain.mounting.to_control_centre(&rc, &rc_cov);
+                // Moved by the chain's share of the relation between the chains, if estimated.
+                let (fused, fused_cov) = match &self.relation {
+                    Some(r) => r.correct(camera, &pose, &cov, sight),
+                    None => (pose, cov),
+                };
                 self.stats.vision_by_camera[c] += 1;
-                match self.estimator.add(t_ns, Input::Vision { pose, cov }) {
-                    Ok(used) => self.stats.vision_used_by_camera[c] += u64::from(used),
+                match self.estimator.add(
+                    t_ns,
+                    Input::Vision {
+                        pose: fused,
+                        cov: fused_cov,
+                    },
+                ) {
+                    Ok(used) => {
+                        self.stats.vision_used_by_camera[c] += u64::from(used);
+                        if used {
+                            let frame = Frame {
+                                pose: rc,
+                                cov: rc_cov,
+                                sight,
+                            };
+                            self.pair(c, t_ns, frame);
+                        }
+                    }
                     Err(e) => {
                         self.stats.errors += 1;
                         return Err(e);
@@ -490,6 +563,7 @@ impl FusionCore {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::Vector2;
 
     fn config(period_ns: u64) -> NodeConfig {
         NodeConfig {
@@ -709,6 +783,7 @@ mod tests {
             vision_vibration_deg: 0.0,
             vision_vibration_at_m: 0.0,
             vision_correlation: VisionCorrelation::default(),
+            relation: RelationModel::default(),
         };
         let mut c = config(0);
         c.back = Some(back.config());
@@ -780,6 +855,77 @@ mod tests {
         assert_eq!(n.stats().vision_used_by_camera, [5, 5]);
     }
 
+    /// The back chain's rotation centre is 1.5 mm further back and 0.8 mm further left than its
+    /// calibration says: the node learns the difference from the pairs of frames, takes half
+    /// of it out of each chain, and reports it; with the relation off it does neither.
+    #[test]
+    fn the_node_learns_what_the_two_chains_disagree_by() {
+        let half_pi = std::f64::consts::FRAC_PI_2;
+        let cov = Matrix3::from_diagonal(&Vector3::new(1e-6, 1e-6, 1e-8));
+        let built = Vector2::new(-3.0015, 0.0008);
+        // The AGV at (10, 5) facing +y; the rotation centres where they are.
+        let cc = Vector3::new(10.0, 5.0, half_pi);
+        let at = |r: Vector2<f64>, k: u64, i: u64| {
+            let o = nalgebra::Rotation2::new(half_pi) * r;
+            let n = |j: u64| crate::relation::test_noise(k * 4 + i, j) * 0.3;
+            Vector3::new(10.0 + o[0] + n(0) * 3e-3, 5.0 + o[1] + n(1) * 3e-3, half_pi)
+        };
+        let run = |relation: RelationModel| {
+            let mut c = config(0);
+            c.back = Some(ChainConfig {
+                mounting: mounting_from_mm(-3000.0, 0.0),
+                vision_extra_cov: Matrix3::zeros(),
+                vision_vibration_at_m: 0.0,
+                vision_correlation: VisionCorrelation::default(),
+                relation,
+            });
+            let mut n = FusionCore::new(c);
+            let mut last = None;
+            for k in 0..400u64 {
+                for (camera, r, dt) in [(0, Vector2::new(2.0, 0.0), 0), (1, built, 20_000_000)] {
+                    let t_ns = k * 40_000_000 + dt;
+                    let pose = at(r, k, u64::from(camera));
+                    n.push(Message::Vision {
+                        t_ns,
+                        camera,
+                        pose,
+                        cov,
+                        sight: None,
+                    })
+                    .unwrap();
+                    last = n
+                        .push(Message::YawRate {
+                            t_ns,
+                            omega_radps: 0.0,
+                        })
+                        .unwrap()
+                        .or(last);
+                }
+            }
+            (n.chain_relation(), last.unwrap())
+        };
+        let (rel, e) = run(RelationModel::default());
+        let rel = rel.unwrap();
+        assert_eq!(rel.pairs, 400);
+        // A rotation centre 1.5 mm further back than calibrated puts the control centre 1.5 mm
+        // further back: back minus front is (-1.5, +0.8) mm.
+        for (k, want) in [(0, -1.5e-3), (1, 0.8e-3)] {
+            assert!(
+                (rel.d[k] - want).abs() < 3.0 * rel.sd[k] && rel.sd[k] < 0.2e-3,
+                "axis {k}: {} ± {}",
+                rel.d[k],
+                rel.sd[k]
+            );
+        }
+        // The pose sits at the mean of the two chains' errors: half of it, in the world (the
+        // AGV faces +y: its x is the world's y).
+        let mean = Vector2::new(-0.4e-3, -0.75e-3);
+        let off = e.pose.fixed_rows::<2>(0) - cc.fixed_rows::<2>(0);
+        assert!((off - mean).norm() < 0.3e-3, "{off} against {mean}");
+        let (none, _) = run(RelationModel::with_prior(0.0, 0.0));
+        assert!(none.is_none());
+    }
+
     /// The position variance after `frames` (time ns, camera) of one pose, all of the rotation
     /// centre 2 m ahead of a control centre at the origin, on a node configured by `c`.
     fn variance_after(c: NodeConfig, frames: &[(u64, u8)]) -> f64 {
@@ -816,6 +962,8 @@ mod tests {
             vision_extra_cov: Matrix3::zeros(),
             vision_vibration_at_m: 0.0,
             vision_correlation: correlated,
+            // Off: this is about each chain's own noise, not what the two disagree by.
+            relation: RelationModel::with_prior(0.0, 0.0),
         };
         let mut c = config(0);
         c.vision_correlation = correlated;

@@ -362,6 +362,7 @@ pub fn chain_settings(back: &Agv) -> ChainSettings {
         vision_vibration_deg: p.agvloc_vision_vibration.1,
         vision_vibration_at_m: p.agvloc_vision_vibration_at_m,
         vision_correlation: p.agvloc_vision_correlation,
+        relation: agvloc_fusion::relation::RelationModel::default(),
     }
 }
 
@@ -412,6 +413,8 @@ pub struct Report {
     pub agvloc_stats: EstimatorStats,
     /// agvloc's odometry scale estimate at the end, and its σ (kinematic scenarios).
     pub agvloc_scale: (f64, f64),
+    /// agvloc's estimate of the relation between the chains at the end (two cameras).
+    pub agvloc_relation: Option<agvloc_fusion::relation::RelationEstimate>,
 }
 
 impl Report {
@@ -716,6 +719,8 @@ pub struct MethodsRun {
     pub agvloc_stats: EstimatorStats,
     /// agvloc's odometry scale estimate at the end, and its σ.
     pub agvloc_scale: (f64, f64),
+    /// agvloc's estimate of the relation between the chains at the end (two cameras).
+    pub agvloc_relation: Option<agvloc_fusion::relation::RelationEstimate>,
     /// agvloc's node counters at the end.
     pub agvloc_node: NodeStats,
 }
@@ -820,6 +825,7 @@ pub fn run_methods(rec: &Recording, pipelines: &Pipelines, model: &SensorModel) 
         ],
         agvloc_stats: node.estimator().stats(),
         agvloc_scale: scale,
+        agvloc_relation: node.chain_relation(),
         agvloc_node: node.stats(),
     }
 }
@@ -1043,6 +1049,7 @@ pub fn run_cameras(
                 agv: agv.clone(),
                 agvloc_stats: run.agvloc_stats,
                 agvloc_scale: run.agvloc_scale,
+                agvloc_relation: run.agvloc_relation,
             }
         }
         Scenario::PaperStatic => {
@@ -1118,6 +1125,7 @@ pub fn run_cameras(
                 agvloc_node: NodeStats::default(),
                 agvloc_stats: EstimatorStats::default(),
                 agvloc_scale: (0.0, f64::NAN),
+                agvloc_relation: None,
             }
         }
     }

@@ -333,6 +333,30 @@ pub struct BackChainSection {
     /// [SHARE, TAU_S] of its vision's correlated error.
     #[serde(default)]
     pub vision_correlation: [f64; 2],
+    /// [MM, DEG]: how far the two chains' calibrations may disagree (σ, position per axis and
+    /// yaw), the prior of their relation as the fusion estimates it online; [0, 0] takes the
+    /// calibrations at their word (docs/fusion.md).
+    #[serde(default = "BackChainSection::relation")]
+    pub relation_sd: [f64; 2],
+}
+
+/// Checks the prior of the relation between the chains: both off, or both positive and no
+/// larger than a calibration could be off (`key` names it in errors).
+fn relation_model(
+    key: &'static str,
+    [mm, deg]: [f64; 2],
+) -> Result<agvloc_fusion::relation::RelationModel, KeyError> {
+    let off = mm == 0.0 && deg == 0.0;
+    let on = mm > 0.0 && mm <= 100.0 && deg > 0.0 && deg <= 5.0;
+    if !(off || on) {
+        return Err(key_err(
+            key,
+            format!(
+                "{mm}, {deg}: give 0, 0 (off) or a position σ in 0–100 mm and a yaw σ in 0–5 deg, both above 0"
+            ),
+        ));
+    }
+    Ok(agvloc_fusion::relation::RelationModel::with_prior(mm, deg))
 }
 
 /// Checks a chain's vibration and correlation (`prefix` names the keys in errors).
@@ -400,6 +424,10 @@ fn mounting_of(
 }
 
 impl BackChainSection {
+    fn relation() -> [f64; 2] {
+        agvloc_fusion::relation::DEFAULT_PRIOR_SD
+    }
+
     /// The chain's settings; its calibration file is resolved against `base`.
     pub fn settings(&self, base: &Path) -> Result<agvloc_fusion::node::ChainSettings, KeyError> {
         let mounting = mounting_of(
@@ -428,6 +456,7 @@ impl BackChainSection {
                 self.vision_vibration_at_m,
             )?,
             vision_correlation,
+            relation: relation_model("back.relation_sd", self.relation_sd)?,
         })
     }
 }
@@ -1614,6 +1643,41 @@ mod tests {
         assert_eq!(e.line, 4, "the key's own line in [fusion.back]: {e}");
         let e = plan("[fusion]\n[fusion.back]\n", Path::new("/x/agvloc.toml")).unwrap_err();
         assert!(e.message.contains("rotation_centre_mm"), "{e}");
+        // The relation between the chains: learnt by default, off with [0, 0], else refused
+        // unless both σ are above 0 and within reason.
+        let relation = |line: &str| {
+            plan(
+                &format!("[fusion]\n[fusion.back]\nrotation_centre_mm = [-2830.0, 0.0]\n{line}"),
+                Path::new("/x/agvloc.toml"),
+            )
+            .map(|p| {
+                p.nodes
+                    .iter()
+                    .find_map(|(_, n)| match n {
+                        NodeSpec::Fusion(c, _) => c.back.map(|b| b.relation),
+                        _ => None,
+                    })
+                    .unwrap()
+            })
+        };
+        assert_eq!(
+            relation("").unwrap(),
+            agvloc_fusion::relation::RelationModel::default()
+        );
+        assert!(!relation("relation_sd = [0.0, 0.0]\n").unwrap().enabled());
+        let wide = relation("relation_sd = [3.0, 0.05]\n").unwrap();
+        assert!((wide.prior_sd_m - 3e-3).abs() < 1e-15 && wide.enabled());
+        for bad in [
+            "[1.0, 0.0]",
+            "[-1.0, 0.01]",
+            "[1000.0, 0.01]",
+            "[1.0, 90.0]",
+            "[nan, 0.01]",
+        ] {
+            let e = relation(&format!("relation_sd = {bad}\n")).unwrap_err();
+            assert!(e.message.contains("back.relation_sd"), "{bad}: {e}");
+            assert_eq!(e.line, 4, "{bad}: {e}");
+        }
         // Or from the back chain's calibration.toml, beside the file.
         let dir = crate::scratch::scratch_dir("cfg-back");
         std::fs::write(

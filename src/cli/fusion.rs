@@ -90,6 +90,12 @@ pub struct FusionArgs {
     /// The back camera's correlation in time, SHARE,TAU_S (as --vision-correlation).
     #[arg(long, value_name = "SHARE,TAU_S", requires = "back_rotation_centre_mm")]
     back_vision_correlation: Option<String>,
+    /// How far the two chains' calibrations may disagree, σ of position (mm, per axis) and
+    /// yaw (degrees): the prior of their relation, which the node estimates online from the
+    /// moments both cameras see a target and takes out of both chains' poses (docs/fusion.md).
+    /// 0,0 takes the calibrations at their word. Default 1,0.01.
+    #[arg(long, value_name = "MM,DEG", requires = "back_rotation_centre_mm")]
+    back_relation_sd: Option<String>,
     /// Stop after this many poses.
     #[arg(long)]
     count: Option<u64>,
@@ -143,6 +149,10 @@ fn section(a: &FusionArgs) -> anyhow::Result<FusionSection> {
                 vision_correlation: match &a.back_vision_correlation {
                     Some(c) => pair(c, "--back-vision-correlation", "SHARE,TAU_S")?,
                     None => [0.0, 0.0],
+                },
+                relation_sd: match &a.back_relation_sd {
+                    Some(r) => pair(r, "--back-relation-sd", "MM,DEG")?,
+                    None => agvloc_fusion::relation::DEFAULT_PRIOR_SD,
                 },
             }),
             None => None,
@@ -246,6 +256,7 @@ pub fn fusion(global: &Global, a: FusionArgs) -> anyhow::Result<()> {
             "late": e.late,
             "duplicates": e.duplicates,
             "too_old": e.too_old,
+            "chain_relation": super::chain_relation_json(node.core().chain_relation()),
         }))?;
     }
     Ok(())

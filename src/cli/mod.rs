@@ -176,6 +176,40 @@ pub fn progress_bar(len: u64, template: &str, hidden: bool) -> indicatif::Progre
     bar
 }
 
+/// The fusion's estimate of the relation between its two camera chains as JSON (`agvloc
+/// fusion --json`, `agvloc sim --json`): the back chain's fixed offset minus the front one's
+/// in the AGV's frame, each chain's (front, back) range scale and bearing, their σ, and the
+/// pairs of frames it was learnt from. Null without one.
+pub fn chain_relation_json(
+    e: Option<agvloc_fusion::relation::RelationEstimate>,
+) -> serde_json::Value {
+    let Some(e) = e else {
+        return serde_json::Value::Null;
+    };
+    // Rounded to a micrometre / microdegree, so that the same run prints the same bytes; a
+    // value that is not finite (never expected) is null.
+    let r = |v: f64, k: f64| {
+        if v.is_finite() {
+            serde_json::json!((v * k * 1e3).round() / 1e3)
+        } else {
+            serde_json::Value::Null
+        }
+    };
+    let deg = 180.0 / std::f64::consts::PI;
+    serde_json::json!({
+        "back_minus_front_mm": [r(e.d[0], 1e3), r(e.d[1], 1e3)],
+        "back_minus_front_yaw_deg": r(e.d[2], deg),
+        "sd_mm": [r(e.sd[0], 1e3), r(e.sd[1], 1e3)],
+        "sd_yaw_deg": r(e.sd[2], deg),
+        "range_scale_ppm": [r(e.range_scale[0].0, 1e6), r(e.range_scale[1].0, 1e6)],
+        "range_scale_sd_ppm": [r(e.range_scale[0].1, 1e6), r(e.range_scale[1].1, 1e6)],
+        "bearing_urad": [r(e.bearing_rad[0].0, 1e6), r(e.bearing_rad[1].0, 1e6)],
+        "bearing_sd_urad": [r(e.bearing_rad[0].1, 1e6), r(e.bearing_rad[1].1, 1e6)],
+        "pairs": e.pairs,
+        "rejected_pairs": e.rejected,
+    })
+}
+
 /// Prints one JSON object on stdout.
 pub fn print_json(value: &serde_json::Value) -> anyhow::Result<()> {
     outln!("{}", serde_json::to_string(value)?);

@@ -388,6 +388,7 @@ pub fn to_json(r: &Report) -> Value {
     if let Some(b) = &r.back {
         v["back_calibration"] = calibration_json(b);
         v["chain_relation"] = relation_json(&r.agv, b);
+        v["chain_relation"]["online"] = super::chain_relation_json(r.agvloc_relation);
     }
     if r.scenario.is_long_path() {
         v["handovers"] = r
@@ -482,6 +483,10 @@ fn relation_json(front: &Agv, back: &Agv) -> Value {
         "back_from_front_mm": mm(fitted),
         "hardware_back_from_front_mm": mm(hardware),
         "error_mm": num((fitted - hardware).norm() * 1e3),
+        // What the fusion's online relation should find of it: a rotation centre fitted e too
+        // far out puts that chain's control centre e short (less the range-scale part, which
+        // depends on where the cameras look).
+        "mount_back_minus_front_mm": mm(hardware - fitted),
         "yaw_error_deg": num(agvloc_fusion::sr_cdkf::wrap(yaw_err(back) - yaw_err(front)).to_degrees()),
     })
 }

@@ -119,7 +119,11 @@ pub struct FusionNode {
     n: FusionCounters,
     contribution: Contribution,
     placements: Vec<Placement>,
+    relation_logged_ns: u64,
 }
+
+/// How often (message time) the node logs the relation between its two chains, ns.
+const RELATION_LOG_NS: u64 = 60_000_000_000;
 
 impl FusionNode {
     /// The node on `bus`, stopping after `count` poses if given, publishing `fusion/pose`
@@ -151,6 +155,7 @@ impl FusionNode {
             n: FusionCounters::default(),
             contribution: Contribution::default(),
             placements: Vec::new(),
+            relation_logged_ns: 0,
         })
     }
 
@@ -235,10 +240,25 @@ impl FusionNode {
         Ok(got)
     }
 
-    /// With a back camera's chain: says on `log` when a camera starts or stops contributing.
+    /// With a back camera's chain: says on `log` when a camera starts or stops contributing,
+    /// and every [`RELATION_LOG_NS`] of message time what the two chains disagree by.
     fn report_cameras(&mut self, t_ns: u64) {
         if self.config.back.is_none() {
             return;
+        }
+        if let Some(r) = self.core.chain_relation() {
+            if r.pairs > 0 && t_ns >= self.relation_logged_ns.saturating_add(RELATION_LOG_NS) {
+                self.relation_logged_ns = t_ns;
+                tracing::info!(
+                    pairs = r.pairs,
+                    back_minus_front_x_mm = r.d[0] * 1e3,
+                    back_minus_front_y_mm = r.d[1] * 1e3,
+                    sd_mm = r.sd[0].max(r.sd[1]) * 1e3,
+                    front_range_scale_ppm = r.range_scale[0].0 * 1e6,
+                    back_range_scale_ppm = r.range_scale[1].0 * 1e6,
+                    "fusion: the chains' relation, as learnt from both cameras' frames"
+                );
+            }
         }
         let used = self.core.stats().vision_used_by_camera;
         for (camera, now) in self.contribution.observe(t_ns, used) {
