@@ -227,8 +227,9 @@ pub struct ChainSettings {
     pub vision_vibration_at_m: f64,
     /// Its vision's correlation in time.
     pub vision_correlation: VisionCorrelation,
-    /// How its relation to the front chain is estimated online (the back chain's).
-    pub relation: RelationModel,
+    /// The prior σ of its relation to the front chain, [mm, degrees], which the node learns
+    /// online ([`RelationModel::with_prior`]; [0, 0]: not learnt).
+    pub relation_sd: [f64; 2],
 }
 
 /// The covariance a mount's vibration adds, from σ in mm and degrees.
@@ -246,7 +247,7 @@ impl ChainSettings {
             vision_extra_cov: vibration_cov(self.vision_vibration_mm, self.vision_vibration_deg),
             vision_vibration_at_m: self.vision_vibration_at_m,
             vision_correlation: self.vision_correlation,
-            relation: self.relation,
+            relation: RelationModel::with_prior(self.relation_sd[0], self.relation_sd[1]),
         }
     }
 }
@@ -783,7 +784,7 @@ mod tests {
             vision_vibration_deg: 0.0,
             vision_vibration_at_m: 0.0,
             vision_correlation: VisionCorrelation::default(),
-            relation: RelationModel::default(),
+            relation_sd: crate::relation::DEFAULT_PRIOR_SD,
         };
         let mut c = config(0);
         c.back = Some(back.config());

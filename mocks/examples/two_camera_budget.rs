@@ -12,32 +12,43 @@
 
 mod common;
 
+use agvloc_fusion::relation::DEFAULT_PRIOR_SD;
 use agvloc_mocks::calibration::{calibrated_agv, calibrated_back_chain, Method, Procedure};
 use agvloc_mocks::sensors::SensorModel;
-use agvloc_mocks::sim::{run_cameras, Scenario, AGVLOC};
+use agvloc_mocks::sim::{run_cameras_with, Scenario, AGVLOC};
 
-/// A name, what it switches off in the model, and the calibration the AGV gets.
-type Variant = (&'static str, fn(&mut SensorModel), Method);
+/// A name, what it switches off in the model, the calibration the AGV gets, and whether the
+/// fusion learns the two chains' relation (docs/fusion.md).
+type Variant = (&'static str, fn(&mut SensorModel), Method, bool);
 
-const VARIANTS: [Variant; 7] = [
-    ("as simulated", |_| {}, Method::Agvloc),
-    ("calibration ideal", |_| {}, Method::Ideal),
+const VARIANTS: [Variant; 8] = [
+    ("as simulated", |_| {}, Method::Agvloc, true),
+    ("relation not learnt", |_| {}, Method::Agvloc, false),
+    ("calibration ideal", |_| {}, Method::Ideal, true),
     (
         "vision white (no vibration)",
         |m| m.vision_white_fraction = 1.0,
         Method::Agvloc,
+        true,
     ),
-    ("odometry ideal", common::odometry_ideal, Method::Agvloc),
-    ("no wheel slip", |m| m.slip.2 = 0.0, Method::Agvloc),
+    (
+        "odometry ideal",
+        common::odometry_ideal,
+        Method::Agvloc,
+        true,
+    ),
+    ("no wheel slip", |m| m.slip.2 = 0.0, Method::Agvloc, true),
     (
         "wheel speeds exact",
         |m| m.wheel_speed_sd = (0.0, 0.0),
         Method::Agvloc,
+        true,
     ),
     (
         "steering exact",
         |m| m.steer_sd_rad = (0.0, 0.0),
         Method::Agvloc,
+        true,
     ),
 ];
 
@@ -51,7 +62,7 @@ fn main() {
     // Per variant, the sums of squared RMSEs over the seeds (the docs' RMS over seeds).
     let mut sums = [(0.0f64, 0.0f64); VARIANTS.len()];
     for &seed in &seeds {
-        for (i, (name, switch_off, method)) in VARIANTS.iter().enumerate() {
+        for (i, (name, switch_off, method, learnt)) in VARIANTS.iter().enumerate() {
             let mut model = SensorModel::default();
             switch_off(&mut model);
             let p = Procedure::default();
@@ -64,8 +75,21 @@ fn main() {
                     continue;
                 }
             };
+            let relation = if *learnt {
+                DEFAULT_PRIOR_SD
+            } else {
+                [0.0, 0.0]
+            };
             let rmse = |back: Option<_>| {
-                run_cameras(Scenario::LongPath, &front, back, None, &mut |_| {}).methods[AGVLOC]
+                run_cameras_with(
+                    Scenario::LongPath,
+                    &front,
+                    back,
+                    relation,
+                    None,
+                    &mut |_| {},
+                )
+                .methods[AGVLOC]
                     .position_rmse_mm
             };
             let (one, two) = (rmse(None), rmse(Some(&back)));

@@ -362,7 +362,7 @@ pub fn chain_settings(back: &Agv) -> ChainSettings {
         vision_vibration_deg: p.agvloc_vision_vibration.1,
         vision_vibration_at_m: p.agvloc_vision_vibration_at_m,
         vision_correlation: p.agvloc_vision_correlation,
-        relation: agvloc_fusion::relation::RelationModel::default(),
+        relation_sd: agvloc_fusion::relation::DEFAULT_PRIOR_SD,
     }
 }
 
@@ -557,6 +557,8 @@ impl Pipelines {
                 format!("{}", b.vision_vibration_at_m),
                 "--back-vision-correlation".into(),
                 format!("{},{}", c.share, c.tau_s),
+                "--back-relation-sd".into(),
+                format!("{},{}", b.relation_sd[0], b.relation_sd[1]),
             ]
         }))
         .collect()
@@ -972,9 +974,33 @@ pub fn run_cameras(
     duration_s: Option<f64>,
     progress: &mut dyn FnMut(f64),
 ) -> Report {
+    run_cameras_with(
+        scenario,
+        agv,
+        back,
+        agvloc_fusion::relation::DEFAULT_PRIOR_SD,
+        duration_s,
+        progress,
+    )
+}
+
+/// [`run_cameras`] with agvloc's fusion learning the two chains' relation from the prior
+/// `relation_sd` ([mm, degrees]; an instrument: [0, 0] takes the calibrations at their word,
+/// as before the fusion learnt it).
+pub fn run_cameras_with(
+    scenario: Scenario,
+    agv: &Agv,
+    back: Option<&Agv>,
+    relation_sd: [f64; 2],
+    duration_s: Option<f64>,
+    progress: &mut dyn FnMut(f64),
+) -> Report {
     let mut pipelines = Pipelines::for_agv(agv);
     let back = back.filter(|_| scenario.is_long_path());
-    pipelines.back = back.map(chain_settings);
+    pipelines.back = back.map(|b| ChainSettings {
+        relation_sd,
+        ..chain_settings(b)
+    });
     let seed = agv.seed;
     match scenario {
         Scenario::PaperKinematic
@@ -1551,5 +1577,48 @@ mod long_path_tests {
             &mut |_| {},
         );
         assert_eq!(paper.cameras, 1);
+    }
+
+    /// Seed 10's back lens is left 202 ppm off in range by its station calibration (the
+    /// simulator knows it: `residuals`): over the long path the fusion's relation between the
+    /// chains finds it, and the front lens's, within their σ, and two cameras then do better
+    /// than with the calibrations taken at their word.
+    #[test]
+    fn the_fusion_finds_what_the_back_chains_calibration_left() {
+        use crate::calibration::residuals;
+        use agvloc_fusion::relation::DEFAULT_PRIOR_SD;
+        let (front, back) = chains(10);
+        let run = |relation| {
+            run_cameras_with(
+                Scenario::LongPath,
+                &front,
+                Some(&back),
+                relation,
+                None,
+                &mut |_| {},
+            )
+        };
+        let learnt = run(DEFAULT_PRIOR_SD);
+        let r = learnt.agvloc_relation.expect("two cameras: a relation");
+        assert!(r.pairs > 3000 && r.rejected < r.pairs / 100, "{r:?}");
+        let left = [residuals(&front).0, residuals(&back).0];
+        assert!(left[1] > 150e-6, "the back lens as simulated: {left:?}");
+        for c in 0..2 {
+            let (got, sd) = r.range_scale[c];
+            assert!(sd < 60e-6, "{r:?}");
+            assert!(
+                (got - left[c]).abs() < 2.5 * sd,
+                "camera {c}: {got} against {left:?} ± {sd}"
+            );
+        }
+        let word = run([0.0, 0.0]);
+        assert!(word.agvloc_relation.is_none());
+        let rmse = |r: &Report| r.methods[AGVLOC].position_rmse_mm;
+        assert!(
+            rmse(&learnt) < rmse(&word) - 0.05,
+            "{} {}",
+            rmse(&learnt),
+            rmse(&word)
+        );
     }
 }

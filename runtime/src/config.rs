@@ -342,10 +342,7 @@ pub struct BackChainSection {
 
 /// Checks the prior of the relation between the chains: both off, or both positive and no
 /// larger than a calibration could be off (`key` names it in errors).
-fn relation_model(
-    key: &'static str,
-    [mm, deg]: [f64; 2],
-) -> Result<agvloc_fusion::relation::RelationModel, KeyError> {
+fn relation_sd(key: &'static str, [mm, deg]: [f64; 2]) -> Result<[f64; 2], KeyError> {
     let off = mm == 0.0 && deg == 0.0;
     let on = mm > 0.0 && mm <= 100.0 && deg > 0.0 && deg <= 5.0;
     if !(off || on) {
@@ -356,7 +353,7 @@ fn relation_model(
             ),
         ));
     }
-    Ok(agvloc_fusion::relation::RelationModel::with_prior(mm, deg))
+    Ok([mm, deg])
 }
 
 /// Checks a chain's vibration and correlation (`prefix` names the keys in errors).
@@ -456,7 +453,7 @@ impl BackChainSection {
                 self.vision_vibration_at_m,
             )?,
             vision_correlation,
-            relation: relation_model("back.relation_sd", self.relation_sd)?,
+            relation_sd: relation_sd("back.relation_sd", self.relation_sd)?,
         })
     }
 }
