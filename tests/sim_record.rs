@@ -58,8 +58,8 @@ fn record(args: &[&str], f: &str) -> (serde_json::Value, Vec<String>) {
 }
 
 /// Replays `f` as fast as possible into `agvloc fusion` run with `flags`, and checks that the
-/// node's poses are `want`, bit for bit.
-fn replay_into_fusion(f: &str, flags: &[String], want: &Poses, tag: &str) {
+/// node's poses are `want`, bit for bit. Returns the node's `--json` summary.
+fn replay_into_fusion(f: &str, flags: &[String], want: &Poses, tag: &str) -> serde_json::Value {
     let d = domain(tag);
     let mut replay = Agvloc::spawn(
         &d,
@@ -107,6 +107,7 @@ fn replay_into_fusion(f: &str, flags: &[String], want: &Poses, tag: &str) {
     let replayed = replay.next_json();
     assert_eq!(replayed["overflowing_topics"].as_array().unwrap().len(), 0);
     assert!(replay.wait_success());
+    summary
 }
 
 #[test]
@@ -153,7 +154,9 @@ fn a_recorded_run_replayed_into_the_fusion_node_gives_agvlocs_row_bit_for_bit() 
     }
 
     // The file replayed as fast as possible into the node run with the printed flags.
-    replay_into_fusion(f, &flags, &want, "sim-record");
+    let summary = replay_into_fusion(f, &flags, &want, "sim-record");
+    // One camera: no relation between chains to learn.
+    assert!(summary["chain_relation"].is_null(), "{summary}");
     assert_eq!(FusionPoseTopic::NAME, "fusion/pose");
 
     // An independent reader (PyPI mcap) decodes the truth channel from its JSON schema.
@@ -250,5 +253,21 @@ fn two_cameras_on_the_long_path_recorded_and_replayed_give_agvlocs_row_bit_for_b
     );
     let (want, _) = recorded_poses(&file);
     assert!(want.len() > 1000, "{}", want.len());
-    replay_into_fusion(f, &flags, &want, "sim-record-two");
+    let summary = replay_into_fusion(f, &flags, &want, "sim-record-two");
+    // The node learnt the two chains' relation from pairs of their frames (the printed
+    // --back-relation-sd is its prior), with every number finite.
+    let relation = &summary["chain_relation"];
+    assert!(relation["pairs"].as_u64().unwrap() > 200, "{summary}");
+    for key in [
+        "back_minus_front_mm",
+        "sd_mm",
+        "range_scale_ppm",
+        "bearing_urad",
+    ] {
+        assert!(
+            relation[key].as_array().unwrap().iter().all(|v| v.is_f64()),
+            "{key}: {relation}"
+        );
+    }
+    assert!(flags.iter().any(|a| a == "--back-relation-sd"), "{flags:?}");
 }
