@@ -927,6 +927,70 @@ mod tests {
         assert!(none.is_none());
     }
 
+    proptest::proptest! {
+        /// Two cameras' frames of any finite values (absurd poses, covariances, sights; a
+        /// camera the node has no chain for), interleaved with odometry: nothing panics, every
+        /// pose put out is finite or flagged, and the relation the node reports is finite.
+        #[test]
+        fn any_frames_of_two_cameras_leave_every_number_finite(
+            frames in proptest::collection::vec(
+                (
+                    0u8..3,
+                    proptest::array::uniform3(-1e6f64..1e6),
+                    proptest::array::uniform3(1e-12f64..1e3),
+                    proptest::option::of((0.0f64..1e9, -10.0f64..10.0)),
+                    0u64..60_000_000,
+                ),
+                1..120,
+            )
+        ) {
+            let mut c = config(0);
+            c.back = Some(ChainConfig {
+                mounting: mounting_from_mm(-3000.0, 0.0),
+                vision_extra_cov: Matrix3::zeros(),
+                vision_vibration_at_m: 0.0,
+                vision_correlation: VisionCorrelation::default(),
+                relation: RelationModel::default(),
+            });
+            let mut n = FusionCore::new(c);
+            let mut t_ns = 0u64;
+            for (camera, pose, var, sight, dt) in frames {
+                t_ns += dt;
+                let sight = sight.map(|(distance_m, bearing_rad)| Sight {
+                    distance_m,
+                    view_rad: 0.0,
+                    bearing_rad,
+                });
+                let _ = n.push(Message::Vision {
+                    t_ns,
+                    camera,
+                    pose: Vector3::from(pose),
+                    cov: Matrix3::from_diagonal(&Vector3::from(var)),
+                    sight,
+                });
+                let twist = Message::Twist {
+                    t_ns: t_ns + 1,
+                    twist: Twist { vx_mps: 0.3, vy_mps: 0.0, omega_radps: 0.01 },
+                    cov: Matrix3::identity() * 1e-4,
+                    slip: false,
+                };
+                if let Ok(Some(e)) = n.push(twist) {
+                    let finite = e.pose.iter().chain(e.cov.iter()).all(|v| v.is_finite());
+                    proptest::prop_assert!(finite || !e.validity.is_valid(), "{e:?}");
+                }
+                t_ns += 1;
+            }
+            if let Some(r) = n.chain_relation() {
+                let all = r.d.iter().chain(r.sd.iter()).copied().chain(
+                    r.range_scale.iter().chain(r.bearing_rad.iter()).flat_map(|(a, b)| [*a, *b]),
+                );
+                for v in all {
+                    proptest::prop_assert!(v.is_finite(), "{r:?}");
+                }
+            }
+        }
+    }
+
     /// The position variance after `frames` (time ns, camera) of one pose, all of the rotation
     /// centre 2 m ahead of a control centre at the origin, on a node configured by `c`.
     fn variance_after(c: NodeConfig, frames: &[(u64, u8)]) -> f64 {

@@ -140,10 +140,16 @@ fn to_world(yaw: f64) -> Matrix3<f64> {
     j
 }
 
+/// Beyond this distance from its target a sight is no sight a camera could have (a pose far
+/// outside the hall): its frame carries no lens terms, m.
+const MAX_SIGHT_M: f64 = 1000.0;
+
 /// How a chain's range scale and bearing move its rotation centre seen from `sight` (world
-/// frame): the columns `r·u` and `r·u⊥`. Zero without a sight.
+/// frame): the columns `r·u` and `r·u⊥`. Zero without a sight (or one beyond [`MAX_SIGHT_M`]).
 fn lens_columns(sight: Option<Sight>) -> [Vector2<f64>; 2] {
-    match sight.filter(|s| s.distance_m.is_finite() && s.bearing_rad.is_finite()) {
+    let usable =
+        |s: &Sight| (0.0..=MAX_SIGHT_M).contains(&s.distance_m) && s.bearing_rad.is_finite();
+    match sight.filter(usable) {
         Some(s) => {
             let (sn, cs) = s.bearing_rad.sin_cos();
             let u = Vector2::new(cs, sn) * s.distance_m;
@@ -520,7 +526,7 @@ mod tests {
             view_rad: 0.0,
             bearing_rad: 0.0,
         };
-        // A sight that is no sight leaves the lens's terms out, as none.
+        // A sight that is no sight (infinitely or absurdly far) leaves the lens's terms out.
         let with = Frame {
             sight: Some(far),
             ..frame(p)
