@@ -747,6 +747,36 @@ mod tests {
         ev
     }
 
+    /// The motion between two moments is the odometry's between them, both ways round, and a
+    /// vision fix between them (which moves the estimate) does not move it.
+    #[test]
+    fn the_motion_between_two_moments_is_the_odometrys_alone() {
+        let mut e = Estimator::new(cfg());
+        assert!(e.motion(0, MS).is_none(), "no filter yet");
+        for (t, input) in session().into_iter().map(|(_, t, i)| (t, i)) {
+            e.add(t, input).unwrap();
+        }
+        let (a, b) = (2_010 * MS, 2_230 * MS);
+        let m = e.motion(a, b).unwrap();
+        // The truth's own motion over 0.22 s at 0.5 m/s (the twist is exact here), to what the
+        // filter's yaw and scale leave: micrometres of 0.11 m.
+        let want = truth(2.23) - truth(2.01);
+        assert!((m - want).norm() < 3e-5, "{} off {want}", m - want);
+        let back = e.motion(b, a).unwrap();
+        assert!((back + m).norm() < 1e-15, "{back} against {m}");
+        // A fix at 2.2 s lies between them; the motion is the same without it.
+        let mut without = Estimator::new(cfg());
+        for (t, input) in session().into_iter().map(|(_, t, i)| (t, i)) {
+            if t != 2_200 * MS || matches!(input, Input::Twist(_)) {
+                without.add(t, input).unwrap();
+            }
+        }
+        let m2 = without.motion(a, b).unwrap();
+        assert!((m2 - m).norm() < 1e-4, "{m2} against {m}");
+        // Older than the history: none.
+        assert!(e.motion(0, MS).is_none());
+    }
+
     #[test]
     fn late_vision_applied_at_its_exposure_beats_applying_it_on_arrival() {
         let mut compensated = Estimator::new(cfg());

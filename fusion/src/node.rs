@@ -352,8 +352,8 @@ pub struct FusionCore {
     twist_cov_level: Option<Matrix3<f64>>,
     stats: NodeStats,
     /// With a back chain whose relation is estimated: the relation filter, and each camera's
-    /// last frame the filter took and no pair has used yet (time, control-centre pose and
-    /// covariance as its calibration gives them).
+    /// last frame the filter took and no pair has used yet (time, and the rotation centre's
+    /// pose, covariance and sight as vision gave them).
     relation: Option<ChainRelation>,
     unpaired: [Option<(u64, Frame)>; MAX_CAMERAS],
 }
@@ -862,14 +862,15 @@ mod tests {
     #[test]
     fn the_node_learns_what_the_two_chains_disagree_by() {
         let half_pi = std::f64::consts::FRAC_PI_2;
-        let cov = Matrix3::from_diagonal(&Vector3::new(1e-6, 1e-6, 1e-8));
+        let cov = Matrix3::from_diagonal(&Vector3::new(1e-7, 1e-7, 1e-9));
         let built = Vector2::new(-3.0015, 0.0008);
         // The AGV at (10, 5) facing +y; the rotation centres where they are.
         let cc = Vector3::new(10.0, 5.0, half_pi);
         let at = |r: Vector2<f64>, k: u64, i: u64| {
             let o = nalgebra::Rotation2::new(half_pi) * r;
-            let n = |j: u64| crate::relation::test_noise(k * 4 + i, j) * 0.3;
-            Vector3::new(10.0 + o[0] + n(0) * 3e-3, 5.0 + o[1] + n(1) * 3e-3, half_pi)
+            // White, 0.3 mm: as the covariance says.
+            let n = |j: u64| crate::relation::test_noise(k * 4 + i, j) * 0.3e-3;
+            Vector3::new(10.0 + o[0] + n(0), 5.0 + o[1] + n(1), half_pi)
         };
         let run = |relation: RelationModel| {
             let mut c = config(0);
@@ -881,9 +882,14 @@ mod tests {
                 relation,
             });
             let mut n = FusionCore::new(c);
-            let mut last = None;
-            for k in 0..400u64 {
+            // The poses of the last 2 s.
+            let mut last = Vec::new();
+            // 16 s of both cameras, then 4 s of the front one alone (the back one blocked).
+            for k in 0..500u64 {
                 for (camera, r, dt) in [(0, Vector2::new(2.0, 0.0), 0), (1, built, 20_000_000)] {
+                    if camera == 1 && k >= 400 {
+                        continue;
+                    }
                     let t_ns = k * 40_000_000 + dt;
                     let pose = at(r, k, u64::from(camera));
                     n.push(Message::Vision {
@@ -894,16 +900,17 @@ mod tests {
                         sight: None,
                     })
                     .unwrap();
-                    last = n
-                        .push(Message::YawRate {
-                            t_ns,
-                            omega_radps: 0.0,
-                        })
-                        .unwrap()
-                        .or(last);
+                    let e = n.push(Message::YawRate {
+                        t_ns,
+                        omega_radps: 0.0,
+                    });
+                    if let (Some(e), true) = (e.unwrap(), k >= 450) {
+                        last.push(e.pose.fixed_rows::<2>(0) - cc.fixed_rows::<2>(0));
+                    }
                 }
             }
-            (n.chain_relation(), last.unwrap())
+            let mean = last.iter().sum::<Vector2<f64>>() / last.len() as f64;
+            (n.chain_relation(), mean)
         };
         let (rel, e) = run(RelationModel::default());
         let rel = rel.unwrap();
@@ -918,13 +925,17 @@ mod tests {
                 rel.sd[k]
             );
         }
-        // The pose sits at the mean of the two chains' errors: half of it, in the world (the
-        // AGV faces +y: its x is the world's y).
+        // After 2–4 s of the front camera alone the pose still sits (on average over those 2 s)
+        // at the mean of the two chains' errors, where both had put it: half of d, in the world
+        // (the AGV faces +y: its x is the world's y).
         let mean = Vector2::new(-0.4e-3, -0.75e-3);
-        let off = e.pose.fixed_rows::<2>(0) - cc.fixed_rows::<2>(0);
-        assert!((off - mean).norm() < 0.3e-3, "{off} against {mean}");
-        let (none, _) = run(RelationModel::with_prior(0.0, 0.0));
+        assert!((e - mean).norm() < 0.15e-3, "{e} against {mean}");
+        // Not learnt, the pose follows whichever chain it sees, and moves off the mean towards
+        // the front one's (here exact) once the back camera is gone.
+        let (none, alone) = run(RelationModel::with_prior(0.0, 0.0));
         assert!(none.is_none());
+        assert!((alone - mean).norm() > 0.3e-3, "{alone}");
+        assert!(alone.norm() < e.norm() - 0.2e-3, "{alone} {e}");
     }
 
     proptest::proptest! {

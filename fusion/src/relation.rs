@@ -75,8 +75,8 @@ pub const DEFAULT_PRIOR_SD: [f64; 2] = [1.0, 0.01];
 
 impl RelationModel {
     /// The model with the prior σ of `d`, `mm` (position, per axis) and `deg` (yaw), as an
-    /// integrator writes them (`[fusion.back] relation_sd`, `--back-relation-sd`); 0, 0 turns
-    /// it off.
+    /// integrator writes them (`[fusion.back] relation_sd`, `--back-relation-sd`, which check
+    /// them); 0, 0 turns it off, and so does either one not above 0.
     pub fn with_prior(mm: f64, deg: f64) -> Self {
         Self {
             prior_sd_m: mm * 1e-3,
@@ -267,12 +267,14 @@ impl ChainRelation {
         let lever = lever * lever.transpose() * yaw_var;
         let xy = r.fixed_view::<2, 2>(0, 0) + lever;
         r.fixed_view_mut::<2, 2>(0, 0).copy_from(&xy);
+        // A pair of frames whose covariances are no covariances (not finite, not positive
+        // definite: device data) measures nothing.
         let finite = y
             .iter()
             .chain(h.iter())
             .chain(r.iter())
             .all(|v| v.is_finite());
-        finite.then_some((y, h, r))
+        (finite && r.cholesky().is_some()).then_some((y, h, r))
     }
 
     /// Takes a pair at message time `t_ns`: the front and back cameras' frames and the
@@ -317,11 +319,10 @@ impl ChainRelation {
         true
     }
 
-    /// Camera `camera`'s pose `pose` (control centre, world) and covariance, seen from
-    /// `sight`, with its chain's estimated range scale and bearing taken out and moved by its
-    /// share of `d` (the front one, 0, half of it towards the back one; the back one, 1, half
-    /// towards the front), the uncertainty of that correction added. Other cameras are
-    /// returned as they are.
+    /// Camera `camera`'s pose `pose` (control centre, world), seen from `sight`, with its
+    /// chain's estimated range scale and bearing taken out and moved by its share of `d` (the
+    /// front one, 0, half of it towards the back one; the back one, 1, half towards the
+    /// front); its covariance as it is. Other cameras are returned as they are.
     pub fn correct(
         &self,
         camera: u8,
@@ -343,7 +344,12 @@ impl ChainRelation {
             a[(0, col)] = -v[0];
             a[(1, col)] = -v[1];
         }
-        (pose + a * self.x, cov + a * self.p * a.transpose())
+        // The covariance is left as it is: like the calibration it refines, the correction is
+        // taken at its word. Its uncertainty is a bias fixed over many frames, which added to
+        // each frame as independent noise would weigh a camera down for something averaging
+        // cannot remove, and for ever where the geometry never tells the lenses apart (a back
+        // camera configured but dead would leave the front one weighed down).
+        (pose + a * self.x, *cov)
     }
 }
 
@@ -395,9 +401,10 @@ mod tests {
     /// frames 20 ms apart with white noise of 1.5 mm / 0.02°. Seen from a nearly fixed
     /// direction, the four lens terms move the chains along two world directions only: what
     /// shows is their sum, and the mounts' difference (fixed on the turning AGV) apart from it.
-    /// Each estimate is within its σ of the truth, the corrected chains agree to a fraction of
-    /// what they disagreed by, and without the lens terms the mounts' difference is found to
-    /// 0.1 mm.
+    /// Each estimate is within 3 σ of the truth (σ near the prior where the geometry cannot
+    /// tell the terms apart), the corrected chains agree to a fraction of what they disagreed
+    /// by, and without the lens terms the mounts' difference, the back platform's 0.2 mrad
+    /// included, is found to 0.1 mm and 20 µrad.
     #[test]
     fn pairs_of_a_driving_agv_make_the_two_chains_agree() {
         let built = [Vector2::new(2.83, 0.0), Vector2::new(-2.83, 0.0)];
@@ -451,9 +458,17 @@ mod tests {
             );
         };
         // A rotation centre fitted `e` too far out puts the control centre `e` short.
-        let want = -(e[1] - e[0]);
+        // The back platform's zero 0.2 mrad off: its yaw, and through the 2.83 m from its
+        // rotation centre to the control centre, its position too (a quarter turn J of r·δ).
+        let yaw = [0.0, 2e-4];
+        let lever = |c: usize| {
+            let v = built[c] * yaw[c];
+            Vector2::new(-v[1], v[0])
+        };
+        let want_xy = -(e[1] - e[0]) - (lever(1) - lever(0));
+        let want = Vector3::new(want_xy[0], want_xy[1], yaw[1] - yaw[0]);
 
-        let lens = [(150e-6, 60e-6, 0.0), (-250e-6, -60e-6, 0.0)];
+        let lens = [(150e-6, 60e-6, yaw[0]), (-250e-6, -60e-6, yaw[1])];
         let rel = run(lens, RelationModel::default());
         let est = rel.estimate();
         // The gate at 99.9 % refuses about 3 of 3000 pairs of Gaussian noise.
@@ -492,11 +507,12 @@ mod tests {
             bearing_sd_rad: 1e-9,
             ..RelationModel::default()
         };
-        let est = run([(0.0, 0.0, 0.0); 2], exact).estimate();
-        for k in 0..2 {
+        let est = run([(0.0, 0.0, yaw[0]), (0.0, 0.0, yaw[1])], exact).estimate();
+        for k in 0..3 {
             within(est.d[k], want[k], est.sd[k], "d");
-            assert!(est.sd[k] < 0.1e-3, "{:?}", est.sd);
         }
+        assert!(est.sd[0] < 0.1e-3 && est.sd[1] < 0.1e-3, "{:?}", est.sd);
+        assert!(est.sd[2] < 2e-5, "{:?}", est.sd);
     }
 
     #[test]
@@ -536,11 +552,17 @@ mod tests {
         assert!(rel.estimate().d.iter().all(|v| v.is_finite()));
         // Another camera is returned as it is.
         assert_eq!(rel.correct(2, &p, &cov, None), (p, cov));
-        // Before any pair, the correction moves nothing and adds a quarter of d's prior.
+        // Before any pair, the correction moves nothing and leaves the covariance as it is.
         let fresh = ChainRelation::new(RelationModel::default(), rf, rb);
-        let (q, c) = fresh.correct(1, &p, &cov, None);
-        assert_eq!(q, p);
-        assert!((c[(0, 0)] - (1e-6 + 0.25e-6)).abs() < 1e-15, "{c}");
+        assert_eq!(fresh.correct(1, &p, &cov, None), (p, cov));
+        // A frame whose covariance is no covariance makes no pair.
+        let bad = Frame {
+            cov: Matrix3::from_diagonal(&Vector3::new(-1.0, 1e-6, 1e-6)),
+            ..frame(p)
+        };
+        let before = rel.estimate();
+        assert!(!rel.update(5, &bad, &bad, &Vector3::zeros()));
+        assert_eq!(rel.estimate(), before);
     }
 
     #[test]

@@ -186,21 +186,23 @@ pub fn chain_relation_json(
     let Some(e) = e else {
         return serde_json::Value::Null;
     };
-    // Rounded to a micrometre / microdegree, so that the same run prints the same bytes; a
-    // value that is not finite (never expected) is null.
-    let r = |v: f64, k: f64| {
+    // Rounded to a thousandth of the unit (µm, ppm, µrad) and a microdegree, so that the same
+    // run prints the same bytes; a value that is not finite (never expected) is null.
+    let round = |v: f64, k: f64, decimals: i32| {
+        let d = 10f64.powi(decimals);
         if v.is_finite() {
-            serde_json::json!((v * k * 1e3).round() / 1e3)
+            serde_json::json!((v * k * d).round() / d)
         } else {
             serde_json::Value::Null
         }
     };
+    let r = |v: f64, k: f64| round(v, k, 3);
     let deg = 180.0 / std::f64::consts::PI;
     serde_json::json!({
         "back_minus_front_mm": [r(e.d[0], 1e3), r(e.d[1], 1e3)],
-        "back_minus_front_yaw_deg": r(e.d[2], deg),
+        "back_minus_front_yaw_deg": round(e.d[2], deg, 6),
         "sd_mm": [r(e.sd[0], 1e3), r(e.sd[1], 1e3)],
-        "sd_yaw_deg": r(e.sd[2], deg),
+        "sd_yaw_deg": round(e.sd[2], deg, 6),
         "range_scale_ppm": [r(e.range_scale[0].0, 1e6), r(e.range_scale[1].0, 1e6)],
         "range_scale_sd_ppm": [r(e.range_scale[0].1, 1e6), r(e.range_scale[1].1, 1e6)],
         "bearing_urad": [r(e.bearing_rad[0].0, 1e6), r(e.bearing_rad[1].0, 1e6)],
