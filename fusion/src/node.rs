@@ -856,6 +856,20 @@ mod tests {
         assert_eq!(n.stats().vision_used_by_camera, [5, 5]);
     }
 
+    /// [`config`] with a back chain 3 m behind the control centre, without vibration, its
+    /// relation to the front one learnt as `relation` says.
+    fn with_back(relation: RelationModel) -> NodeConfig {
+        let mut c = config(0);
+        c.back = Some(ChainConfig {
+            mounting: mounting_from_mm(-3000.0, 0.0),
+            vision_extra_cov: Matrix3::zeros(),
+            vision_vibration_at_m: 0.0,
+            vision_correlation: VisionCorrelation::default(),
+            relation,
+        });
+        c
+    }
+
     /// The back chain's rotation centre is 1.5 mm further back and 0.8 mm further left than its
     /// calibration says: the node learns the difference from the pairs of frames, takes half
     /// of it out of each chain, and reports it; with the relation off it does neither.
@@ -873,15 +887,7 @@ mod tests {
             Vector3::new(10.0 + o[0] + n(0), 5.0 + o[1] + n(1), half_pi)
         };
         let run = |relation: RelationModel| {
-            let mut c = config(0);
-            c.back = Some(ChainConfig {
-                mounting: mounting_from_mm(-3000.0, 0.0),
-                vision_extra_cov: Matrix3::zeros(),
-                vision_vibration_at_m: 0.0,
-                vision_correlation: VisionCorrelation::default(),
-                relation,
-            });
-            let mut n = FusionCore::new(c);
+            let mut n = FusionCore::new(with_back(relation));
             // The poses of the last 2 s.
             let mut last = Vec::new();
             // 16 s of both cameras, then 4 s of the front one alone (the back one blocked).
@@ -955,15 +961,7 @@ mod tests {
                 1..120,
             )
         ) {
-            let mut c = config(0);
-            c.back = Some(ChainConfig {
-                mounting: mounting_from_mm(-3000.0, 0.0),
-                vision_extra_cov: Matrix3::zeros(),
-                vision_vibration_at_m: 0.0,
-                vision_correlation: VisionCorrelation::default(),
-                relation: RelationModel::default(),
-            });
-            let mut n = FusionCore::new(c);
+            let mut n = FusionCore::new(with_back(RelationModel::default()));
             let mut t_ns = 0u64;
             for (camera, pose, var, sight, dt) in frames {
                 t_ns += dt;
