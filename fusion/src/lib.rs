@@ -25,5 +25,7 @@ pub mod vlpo;
 
 /// The tests' scratch directories (shared with the workspace's integration tests).
 #[cfg(test)]
+mod gauss;
+#[cfg(test)]
 #[path = "../../tests/common/scratch.rs"]
 mod scratch;

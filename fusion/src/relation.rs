@@ -354,18 +354,9 @@ impl ChainRelation {
 }
 
 #[cfg(test)]
-/// A deterministic white noise of σ 1: splitmix64 of (i, k), Box–Muller.
+/// A deterministic white noise of σ 1, one draw per (i, k).
 pub(crate) fn test_noise(i: u64, k: u64) -> f64 {
-    let mix = |mut z: u64| {
-        z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    };
-    let a = mix(i.wrapping_mul(1_000_003).wrapping_add(k));
-    let b = mix(a);
-    let u = |z: u64| ((z >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
-    (-2.0 * u(a).ln()).sqrt() * (std::f64::consts::TAU * u(b)).cos()
+    crate::gauss::Gauss(i.wrapping_mul(1_000_003).wrapping_add(k)).normal()
 }
 
 #[cfg(test)]

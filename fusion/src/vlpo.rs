@@ -292,22 +292,8 @@ impl Vlpo {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::gauss::Gauss;
     use nalgebra::{DMatrix, DVector};
-
-    /// A deterministic generator of standard normal numbers (splitmix64 + Box–Muller).
-    struct Gauss(u64);
-    impl Gauss {
-        fn uniform(&mut self) -> f64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            (((z ^ (z >> 31)) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        }
-        fn normal(&mut self) -> f64 {
-            (-2.0 * self.uniform().ln()).sqrt() * (std::f64::consts::TAU * self.uniform()).cos()
-        }
-    }
 
     /// A window along a curve, the truth, and frames with noise of the given standard deviations.
     fn window(

@@ -176,6 +176,17 @@ pub fn progress_bar(len: u64, template: &str, hidden: bool) -> indicatif::Progre
     bar
 }
 
+/// `v` rounded to `decimals` decimals as a JSON number, so that the same run prints the same
+/// bytes; null if it is not finite.
+pub fn rounded_json(v: f64, decimals: i32) -> serde_json::Value {
+    let d = 10f64.powi(decimals);
+    if v.is_finite() {
+        serde_json::json!((v * d).round() / d)
+    } else {
+        serde_json::Value::Null
+    }
+}
+
 /// The fusion's estimate of the relation between its two camera chains as JSON (`agvloc
 /// fusion --json`, `agvloc sim --json`): the back chain's fixed offset minus the front one's
 /// in the AGV's frame, each chain's (front, back) range scale and bearing, their σ, and the
@@ -186,16 +197,8 @@ pub fn chain_relation_json(
     let Some(e) = e else {
         return serde_json::Value::Null;
     };
-    // Rounded to a thousandth of the unit (µm, ppm, µrad) and a microdegree, so that the same
-    // run prints the same bytes; a value that is not finite (never expected) is null.
-    let round = |v: f64, k: f64, decimals: i32| {
-        let d = 10f64.powi(decimals);
-        if v.is_finite() {
-            serde_json::json!((v * k * d).round() / d)
-        } else {
-            serde_json::Value::Null
-        }
-    };
+    // Rounded to a thousandth of the unit (µm, ppm, µrad) and a microdegree.
+    let round = |v: f64, k: f64, decimals: i32| rounded_json(v * k, decimals);
     let r = |v: f64, k: f64| round(v, k, 3);
     let deg = 180.0 / std::f64::consts::PI;
     serde_json::json!({

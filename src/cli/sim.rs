@@ -293,13 +293,9 @@ fn ratio(r: &Report, a: usize, b: usize) -> Value {
     num(ma.position_rmse_mm / mb.position_rmse_mm)
 }
 
+/// Rounded to what is meaningful (six decimals), so that the same seed prints the same bytes.
 fn num(v: f64) -> Value {
-    if v.is_finite() {
-        // Rounded to what is meaningful, so that the same seed prints the same bytes.
-        json!((v * 1e6).round() / 1e6)
-    } else {
-        Value::Null
-    }
+    super::rounded_json(v, 6)
 }
 
 /// The JSON contract of docs/fusion.md (without `runtime_s`, which the caller adds).
